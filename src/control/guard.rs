@@ -1,0 +1,341 @@
+//! The capped LQG advice and its safety envelope.
+//!
+//! Order of operations, each recorded as a [`Guard`] when it changes the advice:
+//! 1. raw LQG rate `u = u_r - K (x_hat - x_r)`;
+//! 2. clip to `[0, max_rate]` (the paper's 25 U/h cap);
+//! 3. round to the pump increment;
+//! 4. hypoglycaemia guard: latest BG below the chart's hold threshold gives 0 U/h, whatever the
+//!    model says;
+//! 5. the chart's dextrose rescue is carried over unchanged (the controller doses insulin; it
+//!    does not replace the treatment of hypoglycaemia).
+
+use serde::Serialize;
+
+use super::{LqrWeights, discretize, riccati_gain, steady_state_rate};
+use crate::model::{Params, StateEstimate};
+use crate::units::round_to_increment;
+
+/// Settings of the controller and its envelope.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ControllerSettings {
+    /// LQR weights.
+    pub weights: LqrWeights,
+    /// Upper limit of the advice (U/h); the paper's 25.
+    pub max_rate_u_per_h: f64,
+    /// Pump increment the delivered advice is rounded to (U/h).
+    pub pump_increment_u_per_h: f64,
+    /// A last BG older than this (h) makes the LQG advice unavailable.
+    pub stale_after_h: f64,
+    /// Hold interval used when the next check is unknown (h).
+    pub default_hold_h: f64,
+    /// Measurement-noise variance of the starting BG in the Kalman estimate ((mg/dL)^2); 0 as in
+    /// the MSG fit.
+    pub measurement_var_mg2_dl2: f64,
+}
+
+impl Default for ControllerSettings {
+    fn default() -> Self {
+        Self {
+            weights: LqrWeights::default(),
+            max_rate_u_per_h: 25.0,
+            pump_increment_u_per_h: 0.1,
+            stale_after_h: 4.0,
+            default_hold_h: 1.0,
+            measurement_var_mg2_dl2: 0.0,
+        }
+    }
+}
+
+/// Why the LQG advice is not given. When several apply, the first in declaration order is the
+/// one reported.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Unavailable {
+    /// No non-zero insulin in the window: the insulin effect cannot be learned. The paper's
+    /// rule: the controller starts after the first dose given by the local protocol.
+    NoInsulinInWindow,
+    /// Fewer than three BG values in the window.
+    TooFewGlucoseValues,
+    /// The last BG is older than the staleness limit.
+    StaleGlucose,
+    /// The fit did not converge.
+    FitNotConverged,
+}
+
+impl Unavailable {
+    /// The stable `reason` code.
+    pub fn code(self) -> &'static str {
+        match self {
+            Unavailable::NoInsulinInWindow => "no_insulin_in_window",
+            Unavailable::TooFewGlucoseValues => "too_few_glucose_values",
+            Unavailable::StaleGlucose => "stale_glucose",
+            Unavailable::FitNotConverged => "fit_not_converged",
+        }
+    }
+
+    /// Text for the clinician.
+    pub fn message(self) -> &'static str {
+        match self {
+            Unavailable::NoInsulinInWindow => {
+                "no insulin was given in the last 24 h, so the insulin effect cannot be estimated; follow the protocol until its first dose"
+            }
+            Unavailable::TooFewGlucoseValues => "fewer than 3 glucose values in the last 24 h; follow the protocol",
+            Unavailable::StaleGlucose => "the last glucose value is more than 4 h old; measure glucose and ask again",
+            Unavailable::FitNotConverged => "the model fit did not converge on this window; follow the protocol",
+        }
+    }
+}
+
+/// A guard that changed or qualified the advice.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Guard {
+    /// The raw rate was above the cap and was lowered to it.
+    CappedAtMaximum {
+        /// The cap (U/h).
+        max_rate_u_per_h: f64,
+    },
+    /// The raw rate was negative and was raised to 0.
+    ClippedAtZero,
+    /// The latest BG was below the chart's hold threshold: 0 U/h.
+    Hypoglycaemia {
+        /// Latest BG (mg/dL).
+        latest_bg_mg_dl: f64,
+        /// The chart's threshold (mg/dL).
+        threshold_mg_dl: f64,
+    },
+    /// The chart's dextrose rescue is carried with the LQG advice.
+    DextroseFromProtocol {
+        /// Grams of D50.
+        grams: f64,
+    },
+}
+
+impl Guard {
+    /// Stable machine code.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Guard::CappedAtMaximum { .. } => "capped_at_max_rate",
+            Guard::ClippedAtZero => "clipped_at_zero",
+            Guard::Hypoglycaemia { .. } => "hypoglycaemia_guard",
+            Guard::DextroseFromProtocol { .. } => "dextrose_from_protocol",
+        }
+    }
+
+    /// Text for the clinician.
+    pub fn message(&self) -> String {
+        match self {
+            Guard::CappedAtMaximum { max_rate_u_per_h } => {
+                format!("the model asked for more than {max_rate_u_per_h} U/h; capped")
+            }
+            Guard::ClippedAtZero => "the model asked for a negative rate; 0 U/h".into(),
+            Guard::Hypoglycaemia { latest_bg_mg_dl, threshold_mg_dl } => {
+                format!(
+                    "latest BG {latest_bg_mg_dl:.0} mg/dL is below {threshold_mg_dl:.0} mg/dL: insulin 0 U/h whatever the model says"
+                )
+            }
+            Guard::DextroseFromProtocol { grams } => format!("give {grams} g D50 as the protocol prescribes"),
+        }
+    }
+}
+
+/// What the controller needs at the decision time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LqgInputs {
+    /// The fitted parameters.
+    pub params: Params,
+    /// Kalman estimate of BG at the decision time.
+    pub estimate: StateEstimate,
+    /// Nutrition at the decision time (mg/dL/h).
+    pub nutrition_mg_dl_per_h: f64,
+    /// The target `x_r` (mg/dL): the chart's upper bound or the patient's override.
+    pub target_mg_dl: f64,
+    /// Hours until the next intervention (the chart's next check).
+    pub hold_h: f64,
+    /// The latest measured BG (mg/dL).
+    pub latest_bg_mg_dl: f64,
+    /// The chart's hold threshold (mg/dL).
+    pub hypo_threshold_mg_dl: f64,
+    /// The chart's dextrose rescue, if any (g D50).
+    pub dextrose_g: Option<f64>,
+}
+
+/// The capped LQG advice with everything that explains it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LqgAdvice {
+    /// The rate to deliver (U/h): clipped, rounded, guarded.
+    pub rate_u_per_h: f64,
+    /// The controller's raw output (U/h).
+    pub raw_rate_u_per_h: f64,
+    /// True when clipping to `[0, max]` changed the raw rate.
+    pub capped: bool,
+    /// The target `x_r` (mg/dL).
+    pub target_mg_dl: f64,
+    /// `x_hat` (mg/dL).
+    pub state_estimate_mg_dl: f64,
+    /// `u_r` (U/h).
+    pub steady_state_rate_u_per_h: f64,
+    /// `K` ((U/h) per mg/dL).
+    pub gain: f64,
+    /// The hold interval `h` the gain was computed for (h).
+    pub hold_interval_h: f64,
+    /// Every guard that fired.
+    pub guards: Vec<Guard>,
+}
+
+/// Computes the capped, rounded, guarded LQG advice.
+///
+/// # Examples
+///
+/// ```
+/// use glycemic_cds::control::{lqg_advice, ControllerSettings, LqgInputs};
+/// use glycemic_cds::model::{Params, StateEstimate};
+/// let inputs = LqgInputs {
+///     params: Params { basal_glucose_mg_dl: 120.0, gamma_per_h: 0.5, sigma_mg_dl: 20.0, beta_mg_dl_per_u: 5.0 },
+///     estimate: StateEstimate { mean_mg_dl: 220.0, var_mg2_dl2: 0.0 },
+///     nutrition_mg_dl_per_h: 60.0, target_mg_dl: 180.0, hold_h: 1.0,
+///     latest_bg_mg_dl: 220.0, hypo_threshold_mg_dl: 100.0, dextrose_g: None,
+/// };
+/// let advice = lqg_advice(&inputs, &ControllerSettings::default());
+/// assert!((advice.raw_rate_u_per_h - 7.118).abs() < 1e-3);
+/// assert!((advice.rate_u_per_h - 7.1).abs() < 1e-9);
+/// ```
+pub fn lqg_advice(inputs: &LqgInputs, settings: &ControllerSettings) -> LqgAdvice {
+    let p = &inputs.params;
+    let u_r = steady_state_rate(p, inputs.nutrition_mg_dl_per_h, inputs.target_mg_dl);
+    let gain = riccati_gain(discretize(p, inputs.hold_h), settings.weights);
+    let x_hat = inputs.estimate.mean_mg_dl;
+    let raw = u_r - gain.k * (x_hat - inputs.target_mg_dl);
+
+    let mut guards = Vec::new();
+    let clipped = raw.clamp(0.0, settings.max_rate_u_per_h);
+    if raw > settings.max_rate_u_per_h {
+        guards.push(Guard::CappedAtMaximum { max_rate_u_per_h: settings.max_rate_u_per_h });
+    } else if raw < 0.0 {
+        guards.push(Guard::ClippedAtZero);
+    }
+    // NaN never reaches here in practice (parameters are bounded); if it did, give nothing.
+    let mut rate = if clipped.is_finite() {
+        round_to_increment(clipped, settings.pump_increment_u_per_h).min(settings.max_rate_u_per_h)
+    } else {
+        0.0
+    };
+    if inputs.latest_bg_mg_dl < inputs.hypo_threshold_mg_dl {
+        rate = 0.0;
+        guards.push(Guard::Hypoglycaemia {
+            latest_bg_mg_dl: inputs.latest_bg_mg_dl,
+            threshold_mg_dl: inputs.hypo_threshold_mg_dl,
+        });
+    }
+    if let Some(grams) = inputs.dextrose_g {
+        guards.push(Guard::DextroseFromProtocol { grams });
+    }
+    LqgAdvice {
+        rate_u_per_h: rate,
+        raw_rate_u_per_h: raw,
+        capped: !(0.0..=settings.max_rate_u_per_h).contains(&raw),
+        target_mg_dl: inputs.target_mg_dl,
+        state_estimate_mg_dl: x_hat,
+        steady_state_rate_u_per_h: u_r,
+        gain: gain.k,
+        hold_interval_h: inputs.hold_h,
+        guards,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+    use proptest::prelude::*;
+
+    fn inputs(x_hat: f64, latest: f64) -> LqgInputs {
+        LqgInputs {
+            params: Params { basal_glucose_mg_dl: 120.0, gamma_per_h: 0.5, sigma_mg_dl: 20.0, beta_mg_dl_per_u: 5.0 },
+            estimate: StateEstimate { mean_mg_dl: x_hat, var_mg2_dl2: 0.0 },
+            nutrition_mg_dl_per_h: 60.0,
+            target_mg_dl: 180.0,
+            hold_h: 1.0,
+            latest_bg_mg_dl: latest,
+            hypo_threshold_mg_dl: 100.0,
+            dextrose_g: None,
+        }
+    }
+
+    #[test]
+    fn the_worked_example_advises_7_1_u_per_h() {
+        let a = lqg_advice(&inputs(220.0, 220.0), &ControllerSettings::default());
+        assert_relative_eq!(a.raw_rate_u_per_h, 7.118, epsilon = 1e-3);
+        assert_relative_eq!(a.rate_u_per_h, 7.1, epsilon = 1e-12);
+        assert_relative_eq!(a.steady_state_rate_u_per_h, 6.0, epsilon = 1e-12);
+        assert_relative_eq!(a.gain, -0.0279563, epsilon = 1e-6);
+        assert!(!a.capped);
+        assert!(a.guards.is_empty());
+    }
+
+    #[test]
+    fn a_huge_request_is_capped_at_25_u_per_h() {
+        let mut i = inputs(600.0, 600.0);
+        i.params.beta_mg_dl_per_u = 0.5;
+        let a = lqg_advice(&i, &ControllerSettings::default());
+        assert!(a.raw_rate_u_per_h > 25.0);
+        assert_relative_eq!(a.rate_u_per_h, 25.0);
+        assert!(a.capped);
+        assert_eq!(a.guards[0].code(), "capped_at_max_rate");
+    }
+
+    #[test]
+    fn a_negative_request_is_clipped_to_zero() {
+        let mut i = inputs(120.0, 120.0);
+        i.nutrition_mg_dl_per_h = 0.0;
+        let a = lqg_advice(&i, &ControllerSettings::default());
+        assert!(a.raw_rate_u_per_h < 0.0);
+        assert_relative_eq!(a.rate_u_per_h, 0.0);
+        assert!(a.capped);
+        assert_eq!(a.guards[0].code(), "clipped_at_zero");
+    }
+
+    #[test]
+    fn a_low_latest_bg_gives_zero_whatever_the_model_says() {
+        // The estimate is high (the model would dose) but the measured BG is 95 mg/dL.
+        let mut i = inputs(250.0, 95.0);
+        i.dextrose_g = Some(12.5);
+        let a = lqg_advice(&i, &ControllerSettings::default());
+        assert!(a.raw_rate_u_per_h > 5.0);
+        assert_relative_eq!(a.rate_u_per_h, 0.0);
+        let codes: Vec<_> = a.guards.iter().map(Guard::code).collect();
+        assert_eq!(codes, ["hypoglycaemia_guard", "dextrose_from_protocol"]);
+    }
+
+    #[test]
+    fn the_unavailable_reasons_are_ordered_as_the_spec_lists_them() {
+        let mut all = [
+            Unavailable::FitNotConverged,
+            Unavailable::StaleGlucose,
+            Unavailable::NoInsulinInWindow,
+            Unavailable::TooFewGlucoseValues,
+        ];
+        all.sort();
+        let codes: Vec<_> = all.iter().map(|u| u.code()).collect();
+        assert_eq!(codes, ["no_insulin_in_window", "too_few_glucose_values", "stale_glucose", "fit_not_converged"]);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 512, rng_seed: proptest::test_runner::RngSeed::Fixed(7), ..ProptestConfig::default() })]
+        #[test]
+        fn the_advice_is_always_within_the_cap_and_on_the_pump_grid(
+            basal in 40.0..400.0f64, gamma in 0.01..5.0f64, beta in 0.5..200.0f64,
+            x_hat in 10.0..1500.0f64, d in 0.0..400.0f64, hold in 0.25..4.0f64, target in 110.0..250.0f64,
+        ) {
+            let i = LqgInputs {
+                params: Params { basal_glucose_mg_dl: basal, gamma_per_h: gamma, sigma_mg_dl: 20.0, beta_mg_dl_per_u: beta },
+                estimate: StateEstimate { mean_mg_dl: x_hat, var_mg2_dl2: 0.0 },
+                nutrition_mg_dl_per_h: d, target_mg_dl: target, hold_h: hold,
+                latest_bg_mg_dl: x_hat, hypo_threshold_mg_dl: 100.0, dextrose_g: None,
+            };
+            let a = lqg_advice(&i, &ControllerSettings::default());
+            prop_assert!((0.0..=25.0).contains(&a.rate_u_per_h));
+            let tenths = a.rate_u_per_h * 10.0;
+            prop_assert!((tenths - tenths.round()).abs() < 1e-6);
+            if x_hat < 100.0 { prop_assert!(a.rate_u_per_h.abs() < 1e-12); }
+        }
+    }
+}

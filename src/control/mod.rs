@@ -1,0 +1,26 @@
+//! The LQG controller: Kalman estimate, scalar LQR over the hold interval, and the clinical
+//! safety envelope around it (cap, rounding, hypoglycaemia guard, unavailable cases).
+//!
+//! In deviation variables around the target `x_r` and the steady-state rate `u_r`, the MSG mean
+//! over a hold of `h` hours is the exact discrete system
+//!
+//! ```text
+//! dx' = a dx + b du,   a = exp(-gamma h),   b = -beta (1 - a) / gamma
+//! u_r = (d - gamma (x_r - G_b)) / beta
+//! ```
+//!
+//! and the LQR with stage cost `q dx^2 + r du^2` has the scalar Riccati solution of [`lqr`].
+//! The advice is `u = u_r - K (x_hat - x_r)`, then clipped to [0, 25] U/h and rounded to the
+//! pump increment. By the separation principle the estimate `x_hat` comes from the Kalman
+//! predictor of the fitted model ([`crate::model::predict_state`]).
+//!
+//! # References
+//!
+//! - B. D. O. Anderson, J. B. Moore, *Optimal Control: Linear Quadratic Methods* (2007).
+//! - K. J. Astrom, *Introduction to Stochastic Control Theory* (2012).
+
+mod guard;
+mod lqr;
+
+pub use guard::{ControllerSettings, Guard, LqgAdvice, LqgInputs, Unavailable, lqg_advice};
+pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};

@@ -1,0 +1,83 @@
+//! The `glycemic-cds` binary: parse the command line, set up tracing, call the library.
+
+use std::io::{BufReader, BufWriter};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use glycemic_cds::advice::AdviceSettings;
+use glycemic_cds::commands;
+
+/// Clinical decision support for ICU glucose management: MSG model + capped LQG insulin advice,
+/// next to the flow-chart protocol.
+#[derive(Parser)]
+#[command(name = "glycemic-cds", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Read one window (JSON) or many (JSON Lines) and print one recommendation per window.
+    Recommend {
+        /// Input file; `-` or absent for standard input.
+        #[arg(long, short, env = "GLYCEMIC_CDS_INPUT")]
+        input: Option<PathBuf>,
+        /// Output file; absent for standard output.
+        #[arg(long, short, env = "GLYCEMIC_CDS_OUTPUT")]
+        output: Option<PathBuf>,
+        /// Directory of extra chart files (*.toml) to load beside A and B.
+        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
+        protocols: Option<PathBuf>,
+        /// Worker threads (default: one per core).
+        #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
+        threads: Option<usize>,
+    },
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("GLYCEMIC_CDS_LOG").unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .json()
+        .init();
+    match run(Cli::parse()) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("glycemic-cds: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Recommend { input, output, protocols, threads } => {
+            if let Some(n) = threads {
+                rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting the thread pool")?;
+            }
+            let charts = commands::load_charts(protocols.as_deref())?;
+            let settings = AdviceSettings::default();
+            let reader: Box<dyn std::io::BufRead> = match input.as_deref() {
+                None => Box::new(std::io::stdin().lock()),
+                Some(p) if p.as_os_str() == "-" => Box::new(std::io::stdin().lock()),
+                Some(p) => Box::new(BufReader::new(
+                    std::fs::File::open(p).with_context(|| format!("opening {}", p.display()))?,
+                )),
+            };
+            let writer: Box<dyn std::io::Write> = match output.as_deref() {
+                None => Box::new(BufWriter::new(std::io::stdout().lock())),
+                Some(p) => Box::new(BufWriter::new(
+                    std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
+                )),
+            };
+            let summary = commands::recommend::run(reader, writer, &charts, &settings)?;
+            tracing::info!(ok = summary.ok, failed = summary.failed, "recommend finished");
+            Ok(if summary.failed == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! Tests of the shipped charts, cell by cell.

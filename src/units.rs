@@ -1,0 +1,82 @@
+//! Units, conversions and the documented input defaults.
+//!
+//! Every default the engine may apply to a patient window lives here, so that a reviewer finds
+//! them in one place and every response can say which of them it used.
+
+/// mg/dL per mmol/L for glucose (molar mass of glucose 180.16 g/mol).
+pub const MG_DL_PER_MMOL_L: f64 = 18.016;
+
+/// Body weight assumed when the caller does not send `weight_kg`.
+///
+/// A choice of ours (the spec's default): 70 kg, a standard adult. Reported as
+/// `defaults_applied` whenever it is used.
+pub const DEFAULT_WEIGHT_KG: f64 = 70.0;
+
+/// Carbohydrate content assumed for a feed record without `carbs_g_per_l`: a standard
+/// 1 kcal/mL enteral formula. Reported as `defaults_applied` whenever it is used.
+pub const DEFAULT_CARBS_G_PER_L: f64 = 140.0;
+
+/// Glucose distribution volume per kg of body weight used by the MSG model's nutrition term.
+pub const GLUCOSE_VOLUME_DL_PER_KG: f64 = 1.6;
+
+/// Converts a glucose value in mmol/L to mg/dL.
+pub fn mmol_l_to_mg_dl(mmol_l: f64) -> f64 {
+    mmol_l * MG_DL_PER_MMOL_L
+}
+
+/// Glucose distribution volume (dL) of a patient of the given weight.
+pub fn glucose_volume_dl(weight_kg: f64) -> f64 {
+    GLUCOSE_VOLUME_DL_PER_KG * weight_kg
+}
+
+/// Glucose appearance (mg/dL/h) of an enteral feed, the MSG model's `m`:
+///
+/// `m = 1000 * (feed_ml_per_h * carbs_g_per_l / 1000) / V_G_dL`
+pub fn nutrition_mg_dl_per_h(feed_ml_per_h: f64, carbs_g_per_l: f64, weight_kg: f64) -> f64 {
+    let carbs_g_per_h = feed_ml_per_h * carbs_g_per_l / 1000.0;
+    1000.0 * carbs_g_per_h / glucose_volume_dl(weight_kg)
+}
+
+/// Rise in glucose (mg/dL) from a dextrose bolus of `grams` distributed in the glucose volume.
+pub fn dextrose_rise_mg_dl(grams: f64, weight_kg: f64) -> f64 {
+    1000.0 * grams / glucose_volume_dl(weight_kg)
+}
+
+/// Rounds a rate to the nearest multiple of `increment`, halves rounded up.
+///
+/// A small tolerance keeps values such as 2.25 (which binary floating point may hold as
+/// 2.2499999...) rounding up as a nurse would expect.
+pub fn round_to_increment(value: f64, increment: f64) -> f64 {
+    let steps = value / increment;
+    let rounded = (steps + 0.5 + 1e-9).floor();
+    // Re-derive from the integer count to avoid drift such as 0.30000000000000004.
+    let out = rounded * increment;
+    (out * 1e9).round() / 1e9
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    #[test]
+    fn a_60_ml_per_h_feed_of_140_g_per_l_for_70_kg_is_75_mg_dl_per_h() {
+        // 60 mL/h x 140 g/L = 8.4 g/h = 8400 mg/h over 112 dL.
+        assert_relative_eq!(nutrition_mg_dl_per_h(60.0, 140.0, 70.0), 75.0, epsilon = 1e-12);
+    }
+
+    #[test]
+    fn mmol_per_l_converts_with_18_016() {
+        assert_relative_eq!(mmol_l_to_mg_dl(10.0), 180.16, epsilon = 1e-12);
+    }
+
+    #[test]
+    fn rounding_takes_halves_up_and_stays_on_the_grid() {
+        assert_relative_eq!(round_to_increment(2.25, 0.5), 2.5);
+        assert_relative_eq!(round_to_increment(2.24, 0.5), 2.0);
+        assert_relative_eq!(round_to_increment(1.75, 0.5), 2.0);
+        assert_relative_eq!(round_to_increment(0.25, 0.1), 0.3);
+        assert_relative_eq!(round_to_increment(7.118, 0.1), 7.1);
+        assert_relative_eq!(round_to_increment(0.0, 0.1), 0.0);
+    }
+}

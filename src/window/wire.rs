@@ -1,0 +1,78 @@
+//! The patient window as it travels as JSON (`spec/service.md` section 2), before validation.
+//!
+//! Unknown fields are refused rather than ignored: a misspelt `weight` silently replaced by the
+//! 70 kg default would be a wrong dose, not a convenience.
+
+use serde::{Deserialize, Serialize};
+
+/// The request body of `POST /v1/recommendations` and one input line of `recommend`.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WindowRequest {
+    /// Opaque patient identifier (never logged).
+    pub patient_id: String,
+    /// When the nurse acts on the advice: RFC 3339 with an offset.
+    pub decision_time: String,
+    /// Protocol id (`A`, `B`, or a loaded chart's id).
+    pub protocol: String,
+    /// Body weight (kg); 70 kg assumed when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weight_kg: Option<f64>,
+    /// Patient-specific target overriding the chart's for the LQG (which aims at `high`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_mg_dl: Option<TargetRequest>,
+    /// Blood-glucose measurements, in time order.
+    #[serde(default)]
+    pub glucose: Vec<GlucoseRecord>,
+    /// IV insulin rate changes, in time order.
+    #[serde(default)]
+    pub insulin: Vec<InsulinRecord>,
+    /// Tube-feed rate changes, in time order.
+    #[serde(default)]
+    pub nutrition: Vec<NutritionRecord>,
+}
+
+/// `{ "low": ..., "high": ... }` in mg/dL.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetRequest {
+    /// Lower end (mg/dL).
+    pub low: f64,
+    /// Upper end (mg/dL).
+    pub high: f64,
+}
+
+/// One BG measurement.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct GlucoseRecord {
+    /// Sample time, RFC 3339 with an offset.
+    pub time: String,
+    /// The value, in `unit`.
+    pub value: f64,
+    /// `mg/dL` or `mmol/L`.
+    pub unit: String,
+}
+
+/// An insulin rate change: the rate holds from `time` until the next record.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct InsulinRecord {
+    /// RFC 3339 with an offset.
+    pub time: String,
+    /// New IV insulin rate (U/h).
+    pub rate_u_per_h: f64,
+}
+
+/// A tube-feed rate change: the rate holds from `time` until the next record.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct NutritionRecord {
+    /// RFC 3339 with an offset.
+    pub time: String,
+    /// New feed rate (mL/h).
+    pub rate_ml_per_h: f64,
+    /// Carbohydrate content of the formula (g/L); 140 g/L assumed when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub carbs_g_per_l: Option<f64>,
+}
