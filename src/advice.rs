@@ -9,7 +9,7 @@ use serde::Serialize;
 use time::{Duration, OffsetDateTime};
 
 use crate::control::{ControllerSettings, Guard, LqgAdvice, LqgInputs, Unavailable, lqg_advice};
-use crate::model::{self, Bounds, EventGrid, Fit, ForecastPoint, Params, StateEstimate, StepFunction};
+use crate::model::{self, EventGrid, Fit, FitSettings, ForecastPoint, Params, StateEstimate, StepFunction};
 use crate::protocol::{Chart, ChartAdvice, ChartInput, Charts, Hold, NoRuleMatched, TargetRange};
 use crate::units::dextrose_rise_mg_dl;
 use crate::window::{Warning, Window};
@@ -23,8 +23,8 @@ pub fn engine_version() -> String {
 /// Settings of the whole recommendation.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct AdviceSettings {
-    /// Bounds of the MSG fit.
-    pub bounds: Bounds,
+    /// The MSG fit's bounds and search limits.
+    pub fit: FitSettings,
     /// Controller and safety envelope.
     pub controller: ControllerSettings,
 }
@@ -229,7 +229,7 @@ pub fn decide(window: &Window, chart: &Chart, settings: &AdviceSettings) -> Resu
     let chart_advice = chart.advise(&input)?;
 
     let grid = EventGrid::new(data);
-    let fit = model::fit(&grid, &settings.bounds).ok();
+    let fit = model::fit(&grid, &settings.fit).ok();
     let latest = input.current;
     let mut reasons = Vec::new();
     if !data.insulin_u_per_h.any_nonzero_on(start_h, decision_h) {

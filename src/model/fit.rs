@@ -57,6 +57,28 @@ impl Default for Bounds {
     }
 }
 
+/// Everything the fit can be told.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct FitSettings {
+    /// Box bounds.
+    pub bounds: Bounds,
+    /// Brent iterations allowed per refined basin; a search cut short is reported as not
+    /// converged.
+    pub max_refine_iters: u64,
+}
+
+impl Default for FitSettings {
+    fn default() -> Self {
+        Self { bounds: Bounds::default(), max_refine_iters: 200 }
+    }
+}
+
+impl From<Bounds> for FitSettings {
+    fn from(bounds: Bounds) -> Self {
+        Self { bounds, ..Self::default() }
+    }
+}
+
 impl Bounds {
     fn is_valid(&self) -> bool {
         let ok = |(lo, hi): (f64, f64)| lo.is_finite() && hi.is_finite() && lo < hi;
@@ -145,25 +167,24 @@ pub struct Fit {
 const GAMMA_GRID_POINTS: usize = 48;
 /// How many of the grid's local minima are refined.
 const BASINS_REFINED: usize = 3;
-/// Brent iterations allowed per basin.
-const BRENT_MAX_ITERS: u64 = 200;
 
 /// Fits the MSG model to the grid's glucose series by maximum likelihood within `bounds`.
 ///
 /// # Examples
 ///
 /// ```
-/// use glycemic_cds::model::{fit, Bounds, EventGrid, Observation, PatientData, StepFunction};
+/// use glycemic_cds::model::{fit, EventGrid, Observation, PatientData, StepFunction};
 /// let data = PatientData {
 ///     glucose: [180.0, 170.0, 150.0, 160.0, 140.0].iter().enumerate()
 ///         .map(|(k, &g)| Observation { t_h: 2.0 * k as f64, glucose_mg_dl: g }).collect(),
 ///     insulin_u_per_h: StepFunction { initial: 2.0, changes: vec![(4.0, 4.0)] },
 ///     nutrition_mg_dl_per_h: StepFunction { initial: 60.0, changes: vec![(6.0, 30.0)] },
 /// };
-/// let fit = fit(&EventGrid::new(&data), &Bounds::default()).unwrap();
+/// let fit = fit(&EventGrid::new(&data), &Default::default()).unwrap();
 /// assert!(fit.neg_log_likelihood.is_finite());
 /// ```
-pub fn fit(grid: &EventGrid, bounds: &Bounds) -> Result<Fit, FitError> {
+pub fn fit(grid: &EventGrid, settings: &FitSettings) -> Result<Fit, FitError> {
+    let bounds = &settings.bounds;
     if !bounds.is_valid() {
         return Err(FitError::InvalidBounds);
     }
@@ -201,7 +222,7 @@ pub fn fit(grid: &EventGrid, bounds: &Bounds) -> Result<Fit, FitError> {
     for &k in basins.iter().take(BASINS_REFINED) {
         let lo = ln_grid[k.saturating_sub(1)];
         let hi = ln_grid[(k + 1).min(ln_grid.len() - 1)];
-        if let Some((x, v, ok)) = refine(&profile, lo, hi) {
+        if let Some((x, v, ok)) = refine(&profile, lo, hi, settings.max_refine_iters) {
             if v < best_nll {
                 best_nll = v;
                 best_ln_gamma = x;
@@ -250,12 +271,12 @@ pub fn fit(grid: &EventGrid, bounds: &Bounds) -> Result<Fit, FitError> {
 }
 
 /// Brent's method on `ln gamma` over `[lo, hi]`: `(ln_gamma, nll, converged)`.
-fn refine(profile: &Profile<'_>, lo: f64, hi: f64) -> Option<(f64, f64, bool)> {
+fn refine(profile: &Profile<'_>, lo: f64, hi: f64, max_iters: u64) -> Option<(f64, f64, bool)> {
     if hi <= lo {
         return None;
     }
     let solver = BrentOpt::new(lo, hi).set_tolerance(1.5e-8, 1e-9);
-    let result = Executor::new(*profile, solver).configure(|s| s.max_iters(BRENT_MAX_ITERS)).run().ok()?;
+    let result = Executor::new(*profile, solver).configure(|s| s.max_iters(max_iters)).run().ok()?;
     let state = result.state();
     let x = state.get_best_param().copied()?;
     let v = state.get_best_cost();
@@ -419,7 +440,7 @@ mod tests {
     #[test]
     fn the_fit_beats_nearby_parameter_values() {
         let grid = window();
-        let f = fit(&grid, &Bounds::default()).unwrap();
+        let f = fit(&grid, &FitSettings::default()).unwrap();
         assert!(f.converged);
         let p = f.params;
         for (k, scale) in [(0, 1.01), (0, 0.99), (1, 1.05), (1, 0.95), (2, 1.05), (2, 0.95), (3, 1.05), (3, 0.95)] {
@@ -441,19 +462,27 @@ mod tests {
             insulin_u_per_h: StepFunction::constant(0.0),
             nutrition_mg_dl_per_h: StepFunction::constant(50.0),
         };
-        let f = fit(&EventGrid::new(&data), &Bounds::default()).unwrap();
+        let f = fit(&EventGrid::new(&data), &FitSettings::default()).unwrap();
         assert!(f.warnings.contains(&FitWarning::NoInsulin));
         assert!(f.warnings.contains(&FitWarning::NoNutritionChange));
         data.glucose.truncate(2);
-        let f = fit(&EventGrid::new(&data), &Bounds::default()).unwrap();
+        let f = fit(&EventGrid::new(&data), &FitSettings::default()).unwrap();
         assert!(f.warnings.contains(&FitWarning::FewGlucoseValues(2)));
         data.glucose.truncate(1);
-        assert_eq!(fit(&EventGrid::new(&data), &Bounds::default()), Err(FitError::TooFewGlucoseValues(1)));
+        assert_eq!(fit(&EventGrid::new(&data), &FitSettings::default()), Err(FitError::TooFewGlucoseValues(1)));
+    }
+
+    #[test]
+    fn a_search_cut_short_is_reported_as_not_converged() {
+        let grid = window();
+        assert!(fit(&grid, &FitSettings::default()).unwrap().converged);
+        let short = FitSettings { max_refine_iters: 1, ..FitSettings::default() };
+        assert!(!fit(&grid, &short).unwrap().converged);
     }
 
     #[test]
     fn bad_bounds_are_refused() {
         let bounds = Bounds { beta_mg_dl_per_u: (0.0, 10.0), ..Bounds::default() };
-        assert_eq!(fit(&window(), &bounds), Err(FitError::InvalidBounds));
+        assert_eq!(fit(&window(), &bounds.into()), Err(FitError::InvalidBounds));
     }
 }

@@ -75,6 +75,26 @@ mod tests {
         assert_relative_eq!(var, 400.0 * (1.0 - a * a), epsilon = 1e-12);
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig {
+            cases: 2000, rng_seed: proptest::test_runner::RngSeed::Fixed(3), ..Default::default()
+        })]
+        #[test]
+        fn splitting_a_step_in_two_gives_the_same_mean_and_variance(
+            basal in 40.0..400.0f64, gamma in 0.01..5.0f64, sigma in 1.0..150.0f64, beta in 0.5..200.0f64,
+            mean in 10.0..1500.0f64, var in 0.0..1e4f64, d in 0.0..400.0f64, i in 0.0..100.0f64,
+            h in 1e-3..48.0f64, split in 0.0..1.0f64,
+        ) {
+            let p = Params { basal_glucose_mg_dl: basal, gamma_per_h: gamma, sigma_mg_dl: sigma, beta_mg_dl_per_u: beta };
+            let (m1, v1) = step(&p, mean, var, d, i, h);
+            let (ma, va) = step(&p, mean, var, d, i, split * h);
+            let (m2, v2) = step(&p, ma, va, d, i, (1.0 - split) * h);
+            let scale = mean.abs() + p.equilibrium_mg_dl(d, i).abs();
+            proptest::prop_assert!((m1 - m2).abs() <= 1e-10 * scale, "mean {} vs {}", m1, m2);
+            proptest::prop_assert!((v1 - v2).abs() <= 1e-10 * (var + sigma * sigma), "var {} vs {}", v1, v2);
+        }
+    }
+
     #[test]
     fn a_long_step_forgets_the_start() {
         let (mean, var) = step(&worked(), 400.0, 900.0, 60.0, 0.0, 200.0);

@@ -25,7 +25,7 @@ mod forecast;
 mod likelihood;
 
 pub use data::{EventGrid, Interval, Observation, PatientData, Segment, StepFunction};
-pub use fit::{Bounds, Fit, FitError, FitWarning, fit};
+pub use fit::{Bounds, Fit, FitError, FitSettings, FitWarning, fit};
 pub use forecast::{ForecastPoint, StateEstimate, forecast, predict_state};
 pub use likelihood::{neg_log_likelihood, step};
 

@@ -108,6 +108,8 @@ impl Window {
 
 /// Deserialises a request, turning serde's errors into field issues where it can.
 pub fn parse_request(bytes: &[u8]) -> Result<WindowRequest, WindowError> {
+    // Syntax first, so that a body that is not JSON is a 400 whatever fields it lacks.
+    serde_json::from_slice::<serde::de::IgnoredAny>(bytes).map_err(|e| WindowError::Malformed(e.to_string()))?;
     let mut de = serde_json::Deserializer::from_slice(bytes);
     let req: WindowRequest = match serde_path_to_error::deserialize(&mut de) {
         Ok(req) => req,

@@ -1,1 +1,251 @@
-//! Window validation tests.
+//! Every validation rule, sent as a bad window, with its code and field.
+
+use approx::assert_abs_diff_eq;
+use serde_json::{Value, json};
+
+use super::*;
+
+fn good() -> Value {
+    json!({
+        "patient_id": "p-1",
+        "decision_time": "2026-03-02T14:00:00Z",
+        "protocol": "A",
+        "weight_kg": 82,
+        "glucose": [
+            { "time": "2026-03-02T10:00:00Z", "value": 170, "unit": "mg/dL" },
+            { "time": "2026-03-02T12:00:00+01:00", "value": 9.5, "unit": "mmol/L" },
+            { "time": "2026-03-02T13:55:00Z", "value": 187, "unit": "mg/dL" }
+        ],
+        "insulin": [ { "time": "2026-03-01T09:00:00Z", "rate_u_per_h": 2.0 }, { "time": "2026-03-02T09:00:00Z", "rate_u_per_h": 3.5 } ],
+        "nutrition": [ { "time": "2026-03-01T10:00:00Z", "rate_ml_per_h": 50, "carbs_g_per_l": 140 } ]
+    })
+}
+
+fn parse(v: &Value) -> Result<Window, WindowError> {
+    Window::from_json(v.to_string().as_bytes(), &Charts::shipped())
+}
+
+/// Applies `edit` to a good window and expects exactly an issue with `code` at `pointer`.
+fn refused(edit: impl FnOnce(&mut Value), code: &str, pointer: &str) {
+    let mut v = good();
+    edit(&mut v);
+    match parse(&v) {
+        Err(WindowError::Invalid(issues)) => assert!(
+            issues.iter().any(|i| i.code == code && i.pointer == pointer),
+            "expected {code} at {pointer}, got {issues:?}"
+        ),
+        other => panic!("expected {code} at {pointer}, got {other:?}"),
+    }
+}
+
+#[test]
+fn a_good_window_is_accepted_with_units_converted_and_times_on_the_decision_axis() {
+    let w = parse(&good()).unwrap();
+    assert_eq!(w.data.glucose.len(), 3);
+    assert_abs_diff_eq!(w.data.glucose[1].glucose_mg_dl, 9.5 * 18.016, epsilon = 1e-9);
+    assert_abs_diff_eq!(w.data.glucose[1].t_h, -3.0, epsilon = 1e-12); // 12:00+01:00 is 11:00Z
+    assert_abs_diff_eq!(w.data.glucose[2].t_h, -5.0 / 60.0, epsilon = 1e-12);
+    // The 2.0 U/h record is older than 24 h: it is the rate in force at the window's start.
+    assert_abs_diff_eq!(w.data.insulin_u_per_h.initial, 2.0);
+    assert_eq!(w.data.insulin_u_per_h.changes.len(), 1);
+    assert_abs_diff_eq!(w.data.insulin_u_per_h.value_at(-1.0), 3.5);
+    // 50 mL/h x 140 g/L over 1.6 dL/kg x 82 kg.
+    assert_abs_diff_eq!(w.data.nutrition_mg_dl_per_h.value_at(0.0), 7000.0 / 131.2, epsilon = 1e-9);
+    assert!(w.warnings.is_empty(), "{:?}", w.warnings);
+}
+
+#[test]
+fn records_older_than_24_h_are_ignored_and_counted() {
+    let mut v = good();
+    v["glucose"]
+        .as_array_mut()
+        .unwrap()
+        .insert(0, json!({ "time": "2026-03-01T13:00:00Z", "value": 200, "unit": "mg/dL" }));
+    let w = parse(&v).unwrap();
+    assert_eq!(w.data.glucose.len(), 3);
+    let warning = w.warnings.iter().find(|w| w.code == "records_outside_window").unwrap();
+    assert!(warning.message.contains("1 glucose"), "{}", warning.message);
+}
+
+#[test]
+fn a_record_exactly_24_h_old_is_inside_the_window() {
+    let mut v = good();
+    v["glucose"]
+        .as_array_mut()
+        .unwrap()
+        .insert(0, json!({ "time": "2026-03-01T14:00:00Z", "value": 200, "unit": "mg/dL" }));
+    assert_eq!(parse(&v).unwrap().data.glucose.len(), 4);
+}
+
+#[test]
+fn defaults_are_applied_and_reported() {
+    let mut v = good();
+    v.as_object_mut().unwrap().remove("weight_kg");
+    v["nutrition"][0].as_object_mut().unwrap().remove("carbs_g_per_l");
+    let w = parse(&v).unwrap();
+    assert_abs_diff_eq!(w.weight_kg, 70.0);
+    assert_abs_diff_eq!(w.data.nutrition_mg_dl_per_h.value_at(0.0), 7000.0 / 112.0, epsilon = 1e-9);
+    let d = w.warnings.iter().find(|w| w.code == "defaults_applied").unwrap();
+    assert!(d.message.contains("70 kg") && d.message.contains("140 g/L"), "{}", d.message);
+}
+
+#[test]
+fn inputs_starting_inside_the_window_are_assumed_zero_before_and_reported() {
+    let mut v = good();
+    v["insulin"].as_array_mut().unwrap().remove(0);
+    let w = parse(&v).unwrap();
+    assert_abs_diff_eq!(w.data.insulin_u_per_h.value_at(-10.0), 0.0);
+    assert!(w.warnings.iter().any(|w| w.code == "inputs_assumed_zero" && w.message.contains("insulin")));
+}
+
+#[test]
+fn malformed_json_is_refused_as_malformed() {
+    for body in ["{", "not json", "{\"patient_id\": \"p\"} trailing", "[1, 2", "{\"glucose\": [NaN]}"] {
+        let e = Window::from_json(body.as_bytes(), &Charts::shipped()).unwrap_err();
+        assert!(matches!(e, WindowError::Malformed(_)), "{body}: {e:?}");
+    }
+}
+
+#[test]
+fn a_number_too_large_for_a_double_is_refused_as_not_finite_at_its_field() {
+    let body = good().to_string().replacen("\"value\":170", "\"value\":1e999", 1);
+    let e = Window::from_json(body.as_bytes(), &Charts::shipped()).unwrap_err();
+    assert_eq!(e.issues()[0].code, "not_finite");
+    assert_eq!(e.issues()[0].pointer, "/glucose/0/value");
+}
+
+#[test]
+fn missing_required_fields_are_named() {
+    refused(|v| drop(v.as_object_mut().unwrap().remove("decision_time")), "required", "/decision_time");
+    refused(|v| drop(v["glucose"][1].as_object_mut().unwrap().remove("unit")), "required", "/glucose/1/unit");
+}
+
+#[test]
+fn unknown_fields_are_refused_not_ignored() {
+    refused(|v| v["weight"] = json!(82), "unknown_field", "/weight");
+    refused(|v| v["insulin"][0]["rate"] = json!(2), "unknown_field", "/insulin/0/rate");
+}
+
+#[test]
+fn wrong_types_are_named() {
+    refused(|v| v["glucose"][0]["value"] = json!("170"), "wrong_type", "/glucose/0/value");
+    refused(|v| v["weight_kg"] = json!([82]), "wrong_type", "/weight_kg");
+    refused(|v| v["glucose"] = json!({}), "wrong_type", "/glucose");
+}
+
+#[test]
+fn times_without_an_offset_are_refused() {
+    refused(|v| v["decision_time"] = json!("2026-03-02T14:00:00"), "time_without_offset", "/decision_time");
+    refused(|v| v["glucose"][0]["time"] = json!("2026-03-02 10:00:00"), "time_without_offset", "/glucose/0/time");
+}
+
+#[test]
+fn unparseable_times_are_refused() {
+    refused(|v| v["insulin"][1]["time"] = json!("yesterday"), "invalid_time", "/insulin/1/time");
+    refused(|v| v["glucose"][0]["time"] = json!("2026-02-30T10:00:00Z"), "invalid_time", "/glucose/0/time");
+}
+
+#[test]
+fn unsorted_and_duplicate_times_are_refused() {
+    refused(|v| v["glucose"][2]["time"] = json!("2026-03-02T09:00:00Z"), "unsorted_times", "/glucose/2/time");
+    refused(|v| v["glucose"][1]["time"] = json!("2026-03-02T10:00:00Z"), "duplicate_time", "/glucose/1/time");
+    // The same instant written with another offset is still a duplicate.
+    refused(|v| v["glucose"][1]["time"] = json!("2026-03-02T11:00:00+01:00"), "duplicate_time", "/glucose/1/time");
+}
+
+#[test]
+fn records_after_the_decision_time_are_refused() {
+    refused(|v| v["glucose"][2]["time"] = json!("2026-03-02T14:00:01Z"), "after_decision_time", "/glucose/2/time");
+    refused(|v| v["nutrition"][0]["time"] = json!("2026-03-03T00:00:00Z"), "after_decision_time", "/nutrition/0/time");
+}
+
+#[test]
+fn unknown_units_are_refused_never_guessed() {
+    for unit in ["mg/dl", "mmol/l", "mgdl", ""] {
+        refused(|v| v["glucose"][0]["unit"] = json!(unit), "unknown_unit", "/glucose/0/unit");
+    }
+}
+
+#[test]
+fn negative_values_are_refused() {
+    refused(|v| v["glucose"][0]["value"] = json!(-5), "negative", "/glucose/0/value");
+    refused(|v| v["insulin"][0]["rate_u_per_h"] = json!(-1), "negative", "/insulin/0/rate_u_per_h");
+    refused(|v| v["nutrition"][0]["rate_ml_per_h"] = json!(-1), "negative", "/nutrition/0/rate_ml_per_h");
+    refused(|v| v["nutrition"][0]["carbs_g_per_l"] = json!(-1), "negative", "/nutrition/0/carbs_g_per_l");
+    refused(|v| v["weight_kg"] = json!(-70), "negative", "/weight_kg");
+}
+
+#[test]
+fn values_outside_their_ranges_are_refused() {
+    refused(|v| v["glucose"][0]["value"] = json!(9.9), "out_of_range", "/glucose/0/value");
+    refused(|v| v["glucose"][0]["value"] = json!(1500.1), "out_of_range", "/glucose/0/value");
+    // 90 mmol/L is 1621 mg/dL: the range applies after conversion.
+    refused(|v| v["glucose"][1]["value"] = json!(90), "out_of_range", "/glucose/1/value");
+    refused(|v| v["insulin"][1]["rate_u_per_h"] = json!(100.5), "out_of_range", "/insulin/1/rate_u_per_h");
+    refused(|v| v["nutrition"][0]["rate_ml_per_h"] = json!(501), "out_of_range", "/nutrition/0/rate_ml_per_h");
+    refused(|v| v["nutrition"][0]["carbs_g_per_l"] = json!(501), "out_of_range", "/nutrition/0/carbs_g_per_l");
+    refused(|v| v["weight_kg"] = json!(5), "out_of_range", "/weight_kg");
+    // The ends are accepted.
+    let mut v = good();
+    v["glucose"][0]["value"] = json!(10);
+    v["insulin"][1]["rate_u_per_h"] = json!(100);
+    v["nutrition"][0]["rate_ml_per_h"] = json!(500);
+    assert!(parse(&v).is_ok());
+}
+
+#[test]
+fn a_window_without_glucose_is_refused() {
+    refused(|v| v["glucose"] = json!([]), "no_glucose", "/glucose");
+    refused(|v| drop(v.as_object_mut().unwrap().remove("glucose")), "no_glucose", "/glucose");
+    refused(
+        |v| v["glucose"] = json!([{ "time": "2026-03-01T10:00:00Z", "value": 150, "unit": "mg/dL" }]),
+        "no_glucose_in_window",
+        "/glucose",
+    );
+}
+
+#[test]
+fn an_unknown_protocol_is_refused() {
+    refused(|v| v["protocol"] = json!("C"), "unknown_protocol", "/protocol");
+}
+
+#[test]
+fn bad_patient_ids_are_refused() {
+    refused(|v| v["patient_id"] = json!("  "), "required", "/patient_id");
+    refused(|v| v["patient_id"] = json!("x".repeat(129)), "too_long", "/patient_id");
+    refused(|v| v["patient_id"] = json!("a\u{0}b"), "invalid_characters", "/patient_id");
+}
+
+#[test]
+fn a_bad_target_override_is_refused() {
+    refused(|v| v["target_mg_dl"] = json!({ "low": 180, "high": 140 }), "invalid_target", "/target_mg_dl");
+    refused(|v| v["target_mg_dl"] = json!({ "low": 60, "high": 140 }), "invalid_target", "/target_mg_dl");
+    refused(|v| v["target_mg_dl"] = json!({ "low": 140 }), "required", "/target_mg_dl/high");
+    let mut v = good();
+    v["target_mg_dl"] = json!({ "low": 110, "high": 140 });
+    assert_eq!(parse(&v).unwrap().target_override_mg_dl, Some(TargetRange { low: 110.0, high: 140.0 }));
+}
+
+#[test]
+fn too_many_records_are_refused() {
+    let many: Vec<Value> = (0..=MAX_RECORDS_PER_LIST)
+        .map(|k| json!({ "time": format!("2026-03-02T{:02}:{:02}:{:02}Z", k / 3600 % 14, k / 60 % 60, k % 60), "value": 150, "unit": "mg/dL" }))
+        .collect();
+    refused(|v| v["glucose"] = json!(many), "too_many_records", "/glucose");
+}
+
+#[test]
+fn every_issue_is_reported_at_once() {
+    let mut v = good();
+    v["glucose"][0]["unit"] = json!("mg/dl");
+    v["insulin"][1]["rate_u_per_h"] = json!(-1);
+    v["protocol"] = json!("Z");
+    let issues = parse(&v).unwrap_err().issues().to_vec();
+    let pointers: Vec<&str> = issues.iter().map(|i| i.pointer.as_str()).collect();
+    assert_eq!(pointers, ["/protocol", "/glucose/0/unit", "/insulin/1/rate_u_per_h"]);
+}
+
+#[test]
+fn pointers_escape_slashes_and_tildes() {
+    assert_eq!(pointer(["a/b", "c~d", "0"]), "/a~1b/c~0d/0");
+}
