@@ -276,7 +276,8 @@ fn refine(profile: &Profile<'_>, lo: f64, hi: f64, max_iters: u64) -> Option<(f6
         return None;
     }
     let solver = BrentOpt::new(lo, hi).set_tolerance(1.5e-8, 1e-9);
-    let result = Executor::new(*profile, solver).configure(|s| s.max_iters(max_iters)).run().ok()?;
+    // No timer: the engine never reads the clock.
+    let result = Executor::new(*profile, solver).configure(|s| s.max_iters(max_iters)).timer(false).run().ok()?;
     let state = result.state();
     let x = state.get_best_param().copied()?;
     let v = state.get_best_cost();
@@ -338,17 +339,20 @@ impl Profile<'_> {
         let ln_2pi = (2.0 * std::f64::consts::PI).ln();
         let mut out = Sums { half_ln_2pi_w: 0.0, m: [0.0; 3], b: [0.0; 2], zz: 0.0, k: 0.0 };
         for interval in &self.grid.intervals {
-            let (mut dt, mut cd, mut ci) = (0.0, 0.0, 0.0);
+            // One exp per segment: 1 - A is accumulated as a product of the segments' a, and
+            // w = 1 - A^2 = (1 - A)(1 + A).
+            let (mut a_total, mut cd, mut ci) = (1.0, 0.0, 0.0);
+            let mut one_minus_a_total = 0.0;
             for s in self.grid.interval_segments(interval) {
                 let one_minus_a = -(-gamma * s.h).exp_m1();
                 let a = 1.0 - one_minus_a;
                 cd = a * cd + one_minus_a * s.d_mg_dl_per_h / gamma;
                 ci = a * ci + one_minus_a * s.i_u_per_h / gamma;
-                dt += s.h;
+                // 1 - A a = (1 - A) a + (1 - a), without cancellation when both are small.
+                one_minus_a_total = one_minus_a_total * a + one_minus_a;
+                a_total *= a;
             }
-            let one_minus_a_total = -(-gamma * dt).exp_m1();
-            let a_total = 1.0 - one_minus_a_total;
-            let w = -(-2.0 * gamma * dt).exp_m1();
+            let w = one_minus_a_total * (1.0 + a_total);
             let z = interval.to_mg_dl - a_total * interval.from_mg_dl - cd;
             let (x1, x2) = (one_minus_a_total, -ci);
             out.half_ln_2pi_w += 0.5 * (ln_2pi + w.ln());

@@ -1,0 +1,106 @@
+//! Black-box tests of `glycemic-cds recommend`: the binary, its input forms and exit status.
+
+use std::io::Write;
+use std::process::{Command, Output, Stdio};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))
+}
+
+fn example(name: &str) -> String {
+    format!("{}/examples/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+fn with_stdin(mut cmd: Command, input: &[u8]) -> Output {
+    let mut child = cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    child.stdin.take().unwrap().write_all(input).unwrap();
+    child.wait_with_output().unwrap()
+}
+
+fn lines(out: &Output) -> Vec<serde_json::Value> {
+    String::from_utf8(out.stdout.clone()).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+#[test]
+fn one_pretty_printed_window_gives_one_line_and_exit_0() {
+    let out = bin().args(["recommend", "--input", &example("window-typical.json")]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let recs = lines(&out);
+    assert_eq!(recs.len(), 1);
+    assert_eq!(recs[0]["patient_id"], "example-typical-001");
+    assert_eq!(recs[0]["lqg"]["status"], "available");
+}
+
+#[test]
+fn json_lines_give_one_line_each_in_order_and_a_bad_window_fails_only_its_line() {
+    let out = bin().args(["recommend", "-i", &example("windows.jsonl")]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1), "one window is bad");
+    let recs = lines(&out);
+    assert_eq!(recs.len(), 4);
+    let ids: Vec<_> = recs[..3].iter().map(|r| r["patient_id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["example-typical-001", "example-no-insulin-002", "example-low-003"]);
+    let bad = &recs[3];
+    assert_eq!(bad["line"], 4);
+    assert_eq!(bad["status"], 422);
+    assert_eq!(bad["code"], "invalid_window");
+    let pointers: Vec<_> = bad["errors"].as_array().unwrap().iter().map(|e| e["pointer"].as_str().unwrap()).collect();
+    assert!(pointers.contains(&"/decision_time") && pointers.contains(&"/glucose/3/unit"), "{pointers:?}");
+}
+
+#[test]
+fn standard_input_works_and_malformed_lines_are_400_problems() {
+    let good = std::fs::read_to_string(example("window-no-insulin.json")).unwrap().replace('\n', " ");
+    let input = format!("{good}\n{{not json\n\n{good}\n");
+    let mut cmd = bin();
+    cmd.arg("recommend");
+    let out = with_stdin(cmd, input.as_bytes());
+    assert_eq!(out.status.code(), Some(1));
+    let recs = lines(&out);
+    assert_eq!(recs.len(), 3, "the blank line is skipped");
+    assert_eq!(recs[1]["line"], 2);
+    assert_eq!(recs[1]["status"], 400);
+    assert_eq!(recs[2]["patient_id"], "example-no-insulin-002");
+}
+
+#[test]
+fn no_patient_data_reaches_standard_error() {
+    let out =
+        bin().args(["recommend", "-i", &example("windows.jsonl")]).env("GLYCEMIC_CDS_LOG", "debug").output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    for secret in ["example-typical-001", "example-low-003", "187"] {
+        assert!(!stderr.contains(secret), "{secret} in logs: {stderr}");
+    }
+}
+
+#[test]
+fn a_broken_chart_file_stops_the_command_with_its_name_and_reason() {
+    let dir = std::env::temp_dir().join(format!("gcds-charts-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("ward.toml"), "id = \"W\"\nname = \"x\"\n").unwrap();
+    let out = bin()
+        .args(["recommend", "-i", &example("window-typical.json"), "--protocols", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("ward.toml"), "{stderr}");
+    assert!(out.stdout.is_empty());
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn a_hospital_chart_from_a_directory_can_be_chosen_by_its_id() {
+    let dir = std::env::temp_dir().join(format!("gcds-charts-ok-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let b = std::fs::read_to_string(format!("{}/protocols/B.toml", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    std::fs::write(dir.join("ward7.toml"), b.replacen("id = \"B\"", "id = \"ward-7\"", 1)).unwrap();
+    let window = std::fs::read_to_string(example("window-typical.json"))
+        .unwrap()
+        .replace("\"protocol\": \"A\"", "\"protocol\": \"ward-7\"");
+    let mut cmd = bin();
+    cmd.args(["recommend", "--protocols", dir.to_str().unwrap()]);
+    let out = with_stdin(cmd, window.as_bytes());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+    assert_eq!(lines(&out)[0]["protocol"]["id"], "ward-7");
+    std::fs::remove_dir_all(dir).ok();
+}
