@@ -21,6 +21,8 @@
 //! | [`protocol`] | the chart engine; the charts themselves are `protocols/*.toml` |
 //! | [`advice`] | one window in, one recommendation out |
 //! | [`problem`] | RFC 9457 problem documents for every refusal |
+//! | [`api`] | the HTTP service: routes, errors as problem+json, API keys, metrics |
+//! | [`store`] | the audit log in SQLite: hash chain, group-commit writer, API keys |
 //! | [`commands`] | the command-line jobs (`recommend`) |
 //!
 //! Data flows one way: `commands` call `advice`, which calls `model`, `control` and `protocol`.
@@ -28,10 +30,12 @@
 #![warn(missing_docs)]
 
 pub mod advice;
+pub mod api;
 pub mod commands;
 pub mod control;
 pub mod model;
 pub mod problem;
 pub mod protocol;
+pub mod store;
 pub mod units;
 pub mod window;

@@ -20,6 +20,24 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the HTTP service (SQLite audit log, created and migrated on first start).
+    Serve {
+        /// Address to listen on.
+        #[arg(long, env = "GLYCEMIC_CDS_BIND", default_value = "127.0.0.1:8080")]
+        bind: std::net::SocketAddr,
+        /// SQLite database URL.
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = "sqlite://glycemic-cds.db")]
+        database: String,
+        /// Directory of extra chart files (*.toml) to load beside A and B.
+        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
+        protocols: Option<PathBuf>,
+        /// Largest request body, bytes.
+        #[arg(long, env = "GLYCEMIC_CDS_BODY_LIMIT_BYTES", default_value_t = 2 * 1024 * 1024)]
+        body_limit_bytes: usize,
+        /// Request timeout, seconds.
+        #[arg(long, env = "GLYCEMIC_CDS_REQUEST_TIMEOUT_SECS", default_value_t = 10)]
+        request_timeout_secs: u64,
+    },
     /// Read one window (JSON) or many (JSON Lines) and print one recommendation per window.
     Recommend {
         /// Input file; `-` or absent for standard input.
@@ -40,7 +58,7 @@ enum Command {
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("GLYCEMIC_CDS_LOG").unwrap_or_else(|_| "warn".into()),
+            tracing_subscriber::EnvFilter::try_from_env("GLYCEMIC_CDS_LOG").unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
         .json()
@@ -56,6 +74,17 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Serve { bind, database, protocols, body_limit_bytes, request_timeout_secs } => {
+            let opts = commands::serve::ServeOptions {
+                bind,
+                database,
+                protocols,
+                body_limit_bytes,
+                request_timeout: std::time::Duration::from_secs(request_timeout_secs),
+            };
+            tokio::runtime::Runtime::new().context("starting the runtime")?.block_on(commands::serve::run(opts))?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Recommend { input, output, protocols, threads } => {
             if let Some(n) = threads {
                 rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting the thread pool")?;

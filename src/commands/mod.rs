@@ -1,6 +1,7 @@
 //! The command-line jobs. `main` parses the arguments and calls one of these.
 
 pub mod recommend;
+pub mod serve;
 
 use std::path::Path;
 

@@ -13,6 +13,7 @@ mod error;
 mod wire;
 
 pub use error::{FieldIssue, WindowError, pointer};
+
 pub use wire::{GlucoseRecord, InsulinRecord, NutritionRecord, TargetRequest, WindowRequest};
 
 use serde::Serialize;
@@ -108,15 +109,18 @@ impl Window {
 
 /// Deserialises a request, turning serde's errors into field issues where it can.
 pub fn parse_request(bytes: &[u8]) -> Result<WindowRequest, WindowError> {
+    deserialize_with_pointer(bytes)
+}
+
+/// Deserialises any JSON body: malformed JSON is [`WindowError::Malformed`]; a wrong type, a
+/// missing or unknown field is one issue at its JSON pointer.
+pub fn deserialize_with_pointer<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, WindowError> {
     // Syntax first, so that a body that is not JSON is a 400 whatever fields it lacks.
     serde_json::from_slice::<serde::de::IgnoredAny>(bytes).map_err(|e| WindowError::Malformed(e.to_string()))?;
     let mut de = serde_json::Deserializer::from_slice(bytes);
-    let req: WindowRequest = match serde_path_to_error::deserialize(&mut de) {
-        Ok(req) => req,
-        Err(e) => return Err(classify(e)),
-    };
+    let value: T = serde_path_to_error::deserialize(&mut de).map_err(classify)?;
     de.end().map_err(|e| WindowError::Malformed(e.to_string()))?;
-    Ok(req)
+    Ok(value)
 }
 
 fn classify(e: serde_path_to_error::Error<serde_json::Error>) -> WindowError {

@@ -1,0 +1,695 @@
+openapi: 3.1.0
+info:
+  title: glycemic-cds
+  version: 0.1.0
+  summary: ICU glucose management decision support — MSG model and capped LQG advice beside the flow-chart protocol.
+  description: |
+    Post a patient's last 24 h of blood glucose (BG), IV insulin and tube-feed records; get the
+    flow-chart protocol's advice, the capped LQG controller's advice (or why it is unavailable),
+    the fitted model, forecasts under both rates, and every guard that fired. Every
+    recommendation and every feedback is an append-only, hash-chained audit record, committed
+    before the answer is sent.
+
+    Every error is `application/problem+json` (RFC 9457) with a stable `code`; invalid input
+    names each offending field by JSON pointer in `errors`. A refused request changes nothing.
+
+    Authentication: `Authorization: Bearer <API key>`. Roles: `integration` posts windows;
+    `clinician` reads and gives feedback; `auditor` reads and verifies. A fresh install creates
+    one key per role on first start and prints them once.
+
+    Research software: not validated clinically.
+  license:
+    name: MIT OR Apache-2.0
+servers:
+  - url: http://127.0.0.1:8080
+security:
+  - bearerAuth: []
+tags:
+  - name: recommendations
+  - name: audit
+  - name: protocols
+  - name: operations
+
+paths:
+  /v1/recommendations:
+    post:
+      tags: [recommendations]
+      operationId: createRecommendation
+      summary: Fit the model, advise, audit, and return the recommendation.
+      description: |
+        Role `integration`. The recommendation is stored in the audit log before the 201 is
+        sent. With an `Idempotency-Key`, the same key and body return the first answer (one
+        audit record); the same key with a different body is 409.
+      parameters:
+        - $ref: '#/components/parameters/IdempotencyKey'
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: '#/components/schemas/PatientWindow' }
+            examples:
+              typical: { $ref: '#/components/examples/TypicalWindow' }
+      responses:
+        '201':
+          description: The recommendation, with its id and audit record.
+          headers:
+            x-request-id: { $ref: '#/components/headers/RequestId' }
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Recommendation' }
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '403': { $ref: '#/components/responses/Forbidden' }
+        '409': { $ref: '#/components/responses/Conflict' }
+        '413': { $ref: '#/components/responses/PayloadTooLarge' }
+        '415': { $ref: '#/components/responses/UnsupportedMediaType' }
+        '422': { $ref: '#/components/responses/Unprocessable' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+    get:
+      tags: [recommendations]
+      operationId: listRecommendations
+      summary: Stored recommendations, newest first, with cursor paging.
+      description: Roles `clinician` and `auditor`. Unknown query parameters are refused.
+      parameters:
+        - { name: patient_id, in: query, required: false, schema: { type: string, minLength: 1, maxLength: 128 } }
+        - { name: from, in: query, required: false, description: Decision time at or after this instant., schema: { type: string, format: date-time } }
+        - { name: to, in: query, required: false, description: Decision time before this instant., schema: { type: string, format: date-time } }
+        - { name: protocol, in: query, required: false, schema: { type: string, minLength: 1, maxLength: 32 } }
+        - { name: limit, in: query, required: false, schema: { type: integer, minimum: 1, maximum: 100, default: 20 } }
+        - { name: cursor, in: query, required: false, description: The `next_cursor` of the previous page., schema: { type: string, pattern: '^s[0-9]+$' } }
+      responses:
+        '200':
+          description: One page.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/RecommendationList' }
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '403': { $ref: '#/components/responses/Forbidden' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+
+  /v1/recommendations/{id}:
+    get:
+      tags: [recommendations]
+      operationId: getRecommendation
+      summary: A stored recommendation with its full input window and its feedback.
+      description: Roles `clinician` and `auditor`.
+      parameters:
+        - $ref: '#/components/parameters/RecommendationId'
+      responses:
+        '200':
+          description: The stored recommendation.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/StoredRecommendation' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '403': { $ref: '#/components/responses/Forbidden' }
+        '404': { $ref: '#/components/responses/NotFound' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+
+  /v1/recommendations/{id}/feedback:
+    post:
+      tags: [recommendations]
+      operationId: createFeedback
+      summary: Record whether the advice was accepted or overridden.
+      description: Role `clinician`. Appended to the audit log before the 201 is sent.
+      parameters:
+        - $ref: '#/components/parameters/RecommendationId'
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: '#/components/schemas/FeedbackRequest' }
+            examples:
+              overridden:
+                value: { outcome: overridden, rate_given_u_per_h: 3.0, reason: "patient going to theatre; feeds stopped" }
+      responses:
+        '201':
+          description: The feedback record.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Feedback' }
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '403': { $ref: '#/components/responses/Forbidden' }
+        '404': { $ref: '#/components/responses/NotFound' }
+        '413': { $ref: '#/components/responses/PayloadTooLarge' }
+        '415': { $ref: '#/components/responses/UnsupportedMediaType' }
+        '422': { $ref: '#/components/responses/Unprocessable' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+
+  /v1/audit/verify:
+    get:
+      tags: [audit]
+      operationId: verifyAudit
+      summary: Recompute the audit log's hash chain.
+      description: Role `auditor`. `ok` is false, with the first broken sequence number, when any record was edited, deleted or reordered.
+      responses:
+        '200':
+          description: The result of the check.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Verification' }
+              examples:
+                intact: { value: { ok: true, records: 42, head: "sha256:5f2c0d1e8a7b6c5d4e3f2a1b0c9d8e7f6a5b4c3d2e1f0a9b8c7d6e5f4a3b2c1d" } }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '403': { $ref: '#/components/responses/Forbidden' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+
+  /v1/protocols:
+    get:
+      tags: [protocols]
+      operationId: listProtocols
+      summary: The loaded flow charts.
+      description: Any role.
+      responses:
+        '200':
+          description: The charts.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/ProtocolList' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+
+  /v1/protocols/{id}:
+    get:
+      tags: [protocols]
+      operationId: getProtocol
+      summary: One chart with its rules in words.
+      description: Any role.
+      parameters:
+        - { name: id, in: path, required: true, schema: { type: string, minLength: 1, maxLength: 32 }, example: A }
+      responses:
+        '200':
+          description: The chart.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/ProtocolDetail' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/NotFound' }
+
+  /healthz:
+    get:
+      tags: [operations]
+      operationId: healthz
+      summary: Liveness.
+      security: []
+      responses:
+        '200':
+          description: The process answers.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Health' }
+
+  /readyz:
+    get:
+      tags: [operations]
+      operationId: readyz
+      summary: Readiness, including the database.
+      security: []
+      responses:
+        '200':
+          description: Ready.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Health' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+
+  /metrics:
+    get:
+      tags: [operations]
+      operationId: metrics
+      summary: Prometheus metrics (OpenMetrics text).
+      security: []
+      responses:
+        '200':
+          description: Request counts and latencies, refusals, recommendations by LQG status, guards.
+          content:
+            application/openmetrics-text:
+              schema: { type: string }
+
+  /openapi.yaml:
+    get:
+      tags: [operations]
+      operationId: openapi
+      summary: This document.
+      security: []
+      responses:
+        '200':
+          description: The OpenAPI document.
+          content:
+            application/yaml:
+              schema: { type: string }
+
+components:
+  securitySchemes:
+    bearerAuth:
+      type: http
+      scheme: bearer
+      description: An API key, `gcds_<16 hex id>_<48 hex secret>`. Only its SHA-256 is stored.
+
+  headers:
+    RequestId:
+      description: The request id the service gave this request (also in its log line and audit record).
+      schema: { type: string, format: uuid }
+
+  parameters:
+    IdempotencyKey:
+      name: Idempotency-Key
+      in: header
+      required: false
+      description: 1-255 visible ASCII characters, scoped to the calling key.
+      schema: { type: string, minLength: 1, maxLength: 255, pattern: '^[!-~]+$' }
+    RecommendationId:
+      name: id
+      in: path
+      required: true
+      schema: { type: string, format: uuid }
+
+  responses:
+    BadRequest:
+      description: Malformed JSON, or an invalid header or query parameter.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    Unauthorized:
+      description: Missing or invalid API key.
+      headers:
+        WWW-Authenticate: { schema: { type: string } }
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    Forbidden:
+      description: The key's role may not do this.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    NotFound:
+      description: No such resource.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    Conflict:
+      description: The Idempotency-Key was used before with a different body.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    PayloadTooLarge:
+      description: The body is over the size limit.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    UnsupportedMediaType:
+      description: The body is not application/json.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    Unprocessable:
+      description: JSON, but invalid; `errors` names every offending field.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+          examples:
+            unknownUnit:
+              value:
+                type: https://glycemic-cds.example/problems/invalid_window
+                title: The patient window is invalid
+                status: 422
+                code: invalid_window
+                detail: 'invalid window: 1 issue(s), first at /glucose/3/unit: unit "mg/dl" is not "mg/dL" or "mmol/L"'
+                errors:
+                  - { pointer: /glucose/3/unit, code: unknown_unit, message: 'unit "mg/dl" is not "mg/dL" or "mmol/L"' }
+    Unavailable:
+      description: The database is unavailable; nothing was stored.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+
+  examples:
+    TypicalWindow:
+      value:
+        patient_id: opaque-123
+        decision_time: '2026-03-02T14:00:00Z'
+        protocol: A
+        weight_kg: 82
+        glucose:
+          - { time: '2026-03-02T10:00:00Z', value: 158, unit: mg/dL }
+          - { time: '2026-03-02T12:00:00Z', value: 161, unit: mg/dL }
+          - { time: '2026-03-02T13:55:00Z', value: 187, unit: mg/dL }
+        insulin:
+          - { time: '2026-03-01T09:00:00Z', rate_u_per_h: 3.0 }
+          - { time: '2026-03-02T09:00:00Z', rate_u_per_h: 3.5 }
+        nutrition:
+          - { time: '2026-03-01T20:00:00Z', rate_ml_per_h: 50, carbs_g_per_l: 140 }
+
+  schemas:
+    Instant:
+      type: string
+      format: date-time
+      description: RFC 3339 with a UTC offset.
+
+    PatientWindow:
+      type: object
+      additionalProperties: false
+      required: [patient_id, decision_time, protocol]
+      description: |
+        Only records in the 24 h before `decision_time` are used; for insulin and nutrition the
+        last record before the window gives the rate in force at its start. Records must be in
+        time order without duplicates, and none after `decision_time`. Unknown fields are refused.
+      properties:
+        patient_id: { type: string, minLength: 1, maxLength: 128, description: Opaque; never logged. }
+        decision_time: { $ref: '#/components/schemas/Instant' }
+        protocol: { type: string, minLength: 1, maxLength: 32, description: 'A chart id: A, B, or one loaded from a file.' }
+        weight_kg: { type: number, minimum: 20, maximum: 350, description: 70 kg assumed when absent (reported). }
+        target_mg_dl:
+          type: object
+          additionalProperties: false
+          required: [low, high]
+          description: A patient-specific target; the LQG aims at `high`. The chart keeps its own.
+          properties:
+            low: { type: number, minimum: 70, maximum: 300 }
+            high: { type: number, minimum: 70, maximum: 300 }
+        glucose:
+          type: array
+          maxItems: 5000
+          items:
+            type: object
+            additionalProperties: false
+            required: [time, value, unit]
+            properties:
+              time: { $ref: '#/components/schemas/Instant' }
+              value: { type: number, minimum: 0, description: 'In `unit`; 10-1500 mg/dL after conversion.' }
+              unit: { type: string, enum: [mg/dL, mmol/L] }
+        insulin:
+          type: array
+          maxItems: 5000
+          description: IV insulin rate changes; each rate holds until the next record.
+          items:
+            type: object
+            additionalProperties: false
+            required: [time, rate_u_per_h]
+            properties:
+              time: { $ref: '#/components/schemas/Instant' }
+              rate_u_per_h: { type: number, minimum: 0, maximum: 100 }
+        nutrition:
+          type: array
+          maxItems: 5000
+          description: Tube-feed rate changes; each rate holds until the next record.
+          items:
+            type: object
+            additionalProperties: false
+            required: [time, rate_ml_per_h]
+            properties:
+              time: { $ref: '#/components/schemas/Instant' }
+              rate_ml_per_h: { type: number, minimum: 0, maximum: 500 }
+              carbs_g_per_l: { type: number, minimum: 0, maximum: 500, description: 140 g/L assumed when absent (reported). }
+
+    TargetRange:
+      type: object
+      additionalProperties: false
+      required: [low, high]
+      properties:
+        low: { type: number }
+        high: { type: number }
+
+    Coded:
+      type: object
+      additionalProperties: false
+      required: [code, message]
+      properties:
+        code: { type: string }
+        message: { type: string }
+
+    Audit:
+      type: object
+      additionalProperties: false
+      required: [sequence, hash]
+      properties:
+        sequence: { type: integer, minimum: 1 }
+        hash: { type: string, pattern: '^sha256:[0-9a-f]{64}$' }
+
+    Hold:
+      oneOf:
+        - type: object
+          additionalProperties: false
+          required: [kind]
+          properties:
+            kind: { const: stopped }
+        - type: object
+          additionalProperties: false
+          required: [kind, minutes, then_rate_u_per_h, restart_at]
+          properties:
+            kind: { const: timed }
+            minutes: { type: number }
+            then_rate_u_per_h: { type: number, minimum: 0 }
+            restart_at: { $ref: '#/components/schemas/Instant' }
+
+    ProtocolAdvice:
+      type: object
+      additionalProperties: false
+      required: [id, version, target_mg_dl, rate_u_per_h, bolus_u, next_check_at, hold, dextrose_g, rule, call_physician, change_mg_dl_per_h]
+      properties:
+        id: { type: string }
+        version: { type: string }
+        target_mg_dl: { $ref: '#/components/schemas/TargetRange' }
+        rate_u_per_h: { type: number, minimum: 0 }
+        bolus_u: { type: [number, 'null'], minimum: 0 }
+        next_check_at: { $ref: '#/components/schemas/Instant' }
+        hold:
+          oneOf:
+            - { type: 'null' }
+            - { $ref: '#/components/schemas/Hold' }
+        dextrose_g: { type: [number, 'null'], description: Grams of D50. }
+        rule: { type: string, description: "The rule that fired, in words." }
+        call_physician: { type: boolean }
+        change_mg_dl_per_h: { type: number }
+
+    Lqg:
+      oneOf:
+        - type: object
+          additionalProperties: false
+          required: [status, rate_u_per_h, raw_rate_u_per_h, capped, target_mg_dl, state_estimate_mg_dl, state_sd_mg_dl,
+                     steady_state_rate_u_per_h, gain, hold_interval_h, dextrose_g, guards]
+          properties:
+            status: { const: available }
+            rate_u_per_h: { type: number, minimum: 0, maximum: 25, description: "Clipped to [0, 25] U/h, rounded to 0.1, guarded." }
+            raw_rate_u_per_h: { type: number }
+            capped: { type: boolean }
+            target_mg_dl: { type: number }
+            state_estimate_mg_dl: { type: number }
+            state_sd_mg_dl: { type: number, minimum: 0 }
+            steady_state_rate_u_per_h: { type: number }
+            gain: { type: number, description: (U/h) per mg/dL. }
+            hold_interval_h: { type: number, exclusiveMinimum: 0 }
+            dextrose_g: { type: [number, 'null'] }
+            guards:
+              type: array
+              items: { $ref: '#/components/schemas/Coded' }
+        - type: object
+          additionalProperties: false
+          required: [status, reason, message]
+          properties:
+            status: { const: unavailable }
+            reason: { type: string, enum: [no_insulin_in_window, too_few_glucose_values, stale_glucose, fit_not_converged] }
+            message: { type: string }
+
+    Model:
+      type: object
+      additionalProperties: false
+      required: [name, params, neg_log_likelihood, bg_values_used, converged, warnings]
+      properties:
+        name: { const: MSG }
+        params:
+          type: object
+          additionalProperties: false
+          required: [basal_glucose_mg_dl, gamma_per_h, sigma_mg_dl, beta_mg_dl_per_u]
+          properties:
+            basal_glucose_mg_dl: { type: number }
+            gamma_per_h: { type: number }
+            sigma_mg_dl: { type: number }
+            beta_mg_dl_per_u: { type: number }
+        neg_log_likelihood: { type: number }
+        bg_values_used: { type: integer, minimum: 0 }
+        converged: { type: boolean }
+        warnings:
+          type: array
+          items: { $ref: '#/components/schemas/Coded' }
+
+    ForecastPoint:
+      type: object
+      additionalProperties: false
+      required: [time, mean_mg_dl, low_mg_dl, high_mg_dl]
+      properties:
+        time: { $ref: '#/components/schemas/Instant' }
+        mean_mg_dl: { type: number }
+        low_mg_dl: { type: number, description: Mean minus 2 SD. }
+        high_mg_dl: { type: number, description: Mean plus 2 SD. }
+
+    RecommendationBody:
+      type: object
+      required: [id, patient_id, decision_time, created_at, engine_version, protocol, lqg, model, forecast, next_check_at, warnings, audit]
+      properties:
+        id: { type: string, format: uuid }
+        patient_id: { type: string }
+        decision_time: { $ref: '#/components/schemas/Instant' }
+        created_at: { $ref: '#/components/schemas/Instant' }
+        engine_version: { type: string }
+        protocol: { $ref: '#/components/schemas/ProtocolAdvice' }
+        lqg: { $ref: '#/components/schemas/Lqg' }
+        model:
+          oneOf:
+            - { type: 'null' }
+            - { $ref: '#/components/schemas/Model' }
+        forecast:
+          type: object
+          additionalProperties: false
+          required: [lqg, protocol]
+          properties:
+            lqg: { type: array, items: { $ref: '#/components/schemas/ForecastPoint' } }
+            protocol: { type: array, items: { $ref: '#/components/schemas/ForecastPoint' } }
+        next_check_at: { $ref: '#/components/schemas/Instant' }
+        warnings:
+          type: array
+          items: { $ref: '#/components/schemas/Coded' }
+        audit: { $ref: '#/components/schemas/Audit' }
+
+    Recommendation:
+      allOf:
+        - { $ref: '#/components/schemas/RecommendationBody' }
+      unevaluatedProperties: false
+
+    Feedback:
+      type: object
+      additionalProperties: false
+      required: [id, recommendation_id, created_at, key_id, request_id, outcome, rate_given_u_per_h, reason, audit]
+      properties:
+        id: { type: string, format: uuid }
+        recommendation_id: { type: string, format: uuid }
+        created_at: { $ref: '#/components/schemas/Instant' }
+        key_id: { type: string }
+        request_id: { type: string }
+        outcome: { type: string, enum: [accepted, overridden] }
+        rate_given_u_per_h: { type: [number, 'null'] }
+        reason: { type: [string, 'null'] }
+        audit: { $ref: '#/components/schemas/Audit' }
+
+    StoredRecommendation:
+      allOf:
+        - { $ref: '#/components/schemas/RecommendationBody' }
+      properties:
+        window: { description: The input window exactly as received., type: object }
+        feedback:
+          type: array
+          items: { $ref: '#/components/schemas/Feedback' }
+      required: [window, feedback]
+      unevaluatedProperties: false
+
+    RecommendationList:
+      type: object
+      additionalProperties: false
+      required: [items, next_cursor]
+      properties:
+        items:
+          type: array
+          items: { $ref: '#/components/schemas/Recommendation' }
+        next_cursor: { type: [string, 'null'], description: Pass as `cursor` for the next page; null on the last page. }
+
+    FeedbackRequest:
+      type: object
+      additionalProperties: false
+      required: [outcome]
+      properties:
+        outcome: { type: string, enum: [accepted, overridden] }
+        rate_given_u_per_h: { type: number, minimum: 0, maximum: 100, description: Required when overridden. }
+        reason: { type: string, minLength: 1, maxLength: 1000, description: Required when overridden. }
+
+    Verification:
+      oneOf:
+        - type: object
+          additionalProperties: false
+          required: [ok, records, head]
+          properties:
+            ok: { const: true }
+            records: { type: integer, minimum: 0 }
+            head: { type: string, pattern: '^sha256:[0-9a-f]{64}$' }
+        - type: object
+          additionalProperties: false
+          required: [ok, records, head, first_broken_sequence, reason]
+          properties:
+            ok: { const: false }
+            records: { type: integer, minimum: 0, description: Records checked before the break. }
+            head: { type: string, description: The hash of the last good record. }
+            first_broken_sequence: { type: integer, minimum: 1 }
+            reason: { type: string }
+
+    ProtocolSummary:
+      type: object
+      required: [id, name, version, source, target_mg_dl, hold_threshold_mg_dl, rate_increment_u_per_h]
+      properties:
+        id: { type: string }
+        name: { type: string }
+        version: { type: string }
+        source: { type: string }
+        target_mg_dl: { $ref: '#/components/schemas/TargetRange' }
+        hold_threshold_mg_dl: { type: number }
+        rate_increment_u_per_h: { type: number }
+
+    ProtocolList:
+      type: object
+      additionalProperties: false
+      required: [items]
+      properties:
+        items:
+          type: array
+          items:
+            allOf: [{ $ref: '#/components/schemas/ProtocolSummary' }]
+            unevaluatedProperties: false
+
+    ProtocolDetail:
+      allOf:
+        - { $ref: '#/components/schemas/ProtocolSummary' }
+      properties:
+        rules:
+          type: array
+          items:
+            type: object
+            additionalProperties: false
+            required: [state, bg_mg_dl, previous_bg_mg_dl, change_mg_dl_per_h, lowest_bg_since_stop_mg_dl, text, call_physician]
+            properties:
+              state: { type: string, enum: [not_on_insulin, in_hold, running] }
+              bg_mg_dl: { type: string, description: "An interval, such as (150, 200)." }
+              previous_bg_mg_dl: { type: [string, 'null'] }
+              change_mg_dl_per_h: { type: [string, 'null'] }
+              lowest_bg_since_stop_mg_dl: { type: [string, 'null'] }
+              text: { type: string }
+              call_physician: { type: boolean }
+      required: [rules]
+      unevaluatedProperties: false
+
+    Health:
+      type: object
+      additionalProperties: false
+      required: [status]
+      properties:
+        status: { type: string, enum: [ok, ready] }
+
+    Problem:
+      type: object
+      description: RFC 9457 problem details.
+      additionalProperties: false
+      required: [type, title, status, code, detail]
+      properties:
+        type: { type: string, format: uri-reference }
+        title: { type: string }
+        status: { type: integer, minimum: 400, maximum: 599 }
+        code: { type: string, description: Stable machine code. }
+        detail: { type: string }
+        errors:
+          type: array
+          items:
+            type: object
+            additionalProperties: false
+            required: [pointer, code, message]
+            properties:
+              pointer: { type: string, description: JSON pointer (RFC 6901) of the offending field. }
+              code: { type: string }
+              message: { type: string }

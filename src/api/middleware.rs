@@ -1,0 +1,102 @@
+//! The request pipeline around every handler: a fresh request id, one log line, metrics, and
+//! problem+json for every error response that a layer (not a handler) produced.
+
+use std::time::Instant;
+
+use axum::extract::{MatchedPath, Request, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::middleware::Next;
+use axum::response::Response;
+
+use super::AppState;
+use super::error::{PROBLEM_JSON, ProblemCode, problem_response};
+use crate::problem::Problem;
+
+/// The request id header; the service always sets its own (an incoming value is replaced, so
+/// nothing a client sends is logged).
+pub const REQUEST_ID: &str = "x-request-id";
+
+/// The request id of a request, for handlers.
+#[derive(Debug, Clone)]
+pub struct RequestId(pub String);
+
+/// Request id, logging, metrics and problem+json.
+pub async fn pipeline(State(state): State<AppState>, mut req: Request, next: Next) -> Response {
+    let started = Instant::now();
+    let id = uuid::Uuid::new_v4().to_string();
+    if let Ok(v) = HeaderValue::from_str(&id) {
+        req.headers_mut().insert(REQUEST_ID, v);
+    }
+    req.extensions_mut().insert(RequestId(id.clone()));
+    let method = req.method().as_str().to_string();
+    let route =
+        req.extensions().get::<MatchedPath>().map_or_else(|| "unmatched".to_string(), |m| m.as_str().to_string());
+
+    let mut resp = next.run(req).await;
+    let status = resp.status();
+    if status.as_u16() >= 400 && !is_problem(&resp) {
+        resp = layer_problem(resp);
+    }
+    if let Ok(v) = HeaderValue::from_str(&id) {
+        resp.headers_mut().insert(REQUEST_ID, v);
+    }
+
+    let elapsed = started.elapsed();
+    let m = &state.metrics;
+    m.requests
+        .get_or_create(&vec![
+            ("method", method.clone()),
+            ("route", route.clone()),
+            ("status", status.as_u16().to_string()),
+        ])
+        .inc();
+    m.latency.get_or_create(&vec![("route", route.clone())]).observe(elapsed.as_secs_f64());
+    if let Some(ProblemCode(code)) = resp.extensions().get::<ProblemCode>() {
+        m.refused.get_or_create(&vec![("code", code.clone())]).inc();
+    }
+    // Route templates only: never the path's values or the query string.
+    tracing::info!(request_id = %id, %method, %route, status = status.as_u16(), latency_ms = elapsed.as_secs_f64() * 1e3, "request");
+    resp
+}
+
+fn is_problem(resp: &Response) -> bool {
+    resp.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(PROBLEM_JSON.as_bytes()))
+}
+
+/// A problem document for an error a layer produced (timeout, panic, 405, ...), keeping its
+/// status and headers such as `Allow`.
+fn layer_problem(resp: Response) -> Response {
+    let status = resp.status();
+    let (code, title) = match status {
+        StatusCode::REQUEST_TIMEOUT => ("request_timeout", "The request took too long"),
+        StatusCode::PAYLOAD_TOO_LARGE => ("payload_too_large", "The body is too large"),
+        StatusCode::METHOD_NOT_ALLOWED => ("method_not_allowed", "Method not allowed"),
+        StatusCode::NOT_FOUND => ("not_found", "Not found"),
+        StatusCode::UNSUPPORTED_MEDIA_TYPE => ("unsupported_media_type", "Unsupported media type"),
+        s if s.is_server_error() => ("internal_error", "Internal error"),
+        _ => ("bad_request", "Bad request"),
+    };
+    let problem = Problem::new(status.as_u16(), code, title, title.to_string());
+    let mut out = problem_response(&problem);
+    for (name, value) in resp.headers() {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            out.headers_mut().insert(name.clone(), value.clone());
+        }
+    }
+    out
+}
+
+/// The fallback for unknown paths.
+pub async fn route_not_found() -> Response {
+    problem_response(&Problem::new(404, "not_found", "Not found", "no such route"))
+}
+
+/// The fallback for a known path with the wrong method.
+pub async fn method_not_allowed() -> Response {
+    problem_response(&Problem::new(
+        405,
+        "method_not_allowed",
+        "Method not allowed",
+        "this route does not take that method",
+    ))
+}

@@ -1,0 +1,240 @@
+//! The HTTP service (axum): routes, state, and the server with graceful shutdown.
+//!
+//! Every handler authenticates first (so nothing about a patient is read without a key), runs
+//! the engine off the async runtime, writes the audit record and answers only after its commit.
+//! Every error is `application/problem+json`, chosen in one place ([`ApiError`]).
+
+mod auth;
+mod error;
+mod metrics;
+mod middleware;
+mod recommendations;
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::{Arc, RwLock};
+use std::time::Duration;
+
+use axum::extract::{DefaultBodyLimit, Path, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde_json::json;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::timeout::TimeoutLayer;
+
+pub use auth::Caller;
+pub use error::{ApiError, PROBLEM_JSON};
+pub use metrics::Metrics;
+
+use crate::advice::AdviceSettings;
+use crate::protocol::Charts;
+use crate::store::Store;
+use crate::store::keys::{Role, StoredKey};
+
+/// The OpenAPI document, served at `/openapi.yaml`.
+pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
+
+/// Limits of the service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServiceConfig {
+    /// Largest request body (bytes).
+    pub body_limit_bytes: usize,
+    /// Longest a request may take.
+    pub request_timeout: Duration,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        Self { body_limit_bytes: 2 * 1024 * 1024, request_timeout: Duration::from_secs(10) }
+    }
+}
+
+/// Shared state: cheap to clone.
+#[derive(Clone)]
+pub struct AppState(Arc<Inner>);
+
+/// What the handlers share.
+pub struct Inner {
+    /// The audit log.
+    pub store: Store,
+    /// Loaded charts.
+    pub charts: Charts,
+    /// Engine settings.
+    pub settings: AdviceSettings,
+    /// API keys by id (hashes only).
+    pub keys: RwLock<HashMap<String, StoredKey>>,
+    /// Metrics.
+    pub metrics: Metrics,
+    /// Limits.
+    pub config: ServiceConfig,
+}
+
+impl std::ops::Deref for AppState {
+    type Target = Inner;
+    fn deref(&self) -> &Inner {
+        &self.0
+    }
+}
+
+impl AppState {
+    /// State over an opened store, with its keys loaded.
+    pub async fn new(
+        store: Store,
+        charts: Charts,
+        settings: AdviceSettings,
+        config: ServiceConfig,
+    ) -> Result<Self, ApiError> {
+        let keys = store.keys().await?.into_iter().map(|k| (k.id.clone(), k)).collect();
+        Ok(AppState(Arc::new(Inner {
+            store,
+            charts,
+            settings,
+            keys: RwLock::new(keys),
+            metrics: Metrics::default(),
+            config,
+        })))
+    }
+
+    /// Creates one key per role when there is none yet; returns `(role, key)` to show once.
+    pub async fn bootstrap_keys(&self) -> Result<Vec<(Role, String)>, ApiError> {
+        if !self.keys.read().map_err(|_| ApiError::Internal("lock".into()))?.is_empty() {
+            return Ok(Vec::new());
+        }
+        let mut shown = Vec::new();
+        let mut stored = Vec::new();
+        for role in Role::ALL {
+            let (token, key) = crate::store::keys::generate(role).map_err(|e| ApiError::Internal(e.to_string()))?;
+            shown.push((role, token));
+            stored.push(key);
+        }
+        let now =
+            time::OffsetDateTime::now_utc().format(&time::format_description::well_known::Rfc3339).unwrap_or_default();
+        self.store.add_keys(&stored, &now).await?;
+        let mut keys = self.keys.write().map_err(|_| ApiError::Internal("lock".into()))?;
+        for k in stored {
+            keys.insert(k.id.clone(), k);
+        }
+        Ok(shown)
+    }
+}
+
+/// The routes. Each path and method here is documented in `openapi.yaml` (a test checks both
+/// ways).
+pub fn router(state: AppState) -> Router {
+    let limit = state.config.body_limit_bytes;
+    let timeout = state.config.request_timeout;
+    Router::new()
+        .route("/v1/recommendations", post(recommendations::create).get(recommendations::list))
+        .route("/v1/recommendations/{id}", get(recommendations::get))
+        .route("/v1/recommendations/{id}/feedback", post(recommendations::feedback))
+        .route("/v1/audit/verify", get(verify))
+        .route("/v1/protocols", get(protocols))
+        .route("/v1/protocols/{id}", get(protocol))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics_text))
+        .route("/openapi.yaml", get(openapi))
+        .fallback(middleware::route_not_found)
+        .method_not_allowed_fallback(middleware::method_not_allowed)
+        .layer(DefaultBodyLimit::max(limit))
+        .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, timeout))
+        .layer(CatchPanicLayer::new())
+        .layer(axum::middleware::from_fn_with_state(state.clone(), middleware::pipeline))
+        .with_state(state)
+}
+
+/// `GET /v1/audit/verify`.
+async fn verify(State(state): State<AppState>, caller: Caller) -> Result<Response, ApiError> {
+    caller.require(&[Role::Auditor], "verify the audit log")?;
+    let v = state.store.verify().await?;
+    let body = match v.broken {
+        None => json!({ "ok": true, "records": v.records, "head": v.head }),
+        Some(b) => json!({
+            "ok": false, "records": v.records, "head": v.head,
+            "first_broken_sequence": b.sequence, "reason": b.reason,
+        }),
+    };
+    Ok(Json(body).into_response())
+}
+
+fn chart_summary(c: &crate::protocol::Chart) -> serde_json::Value {
+    json!({
+        "id": c.id(), "name": c.name(), "version": c.version(), "source": c.source(),
+        "target_mg_dl": c.target_mg_dl(), "hold_threshold_mg_dl": c.hold_threshold_mg_dl(),
+        "rate_increment_u_per_h": c.rate_increment_u_per_h(),
+    })
+}
+
+/// `GET /v1/protocols`.
+async fn protocols(State(state): State<AppState>, _caller: Caller) -> Response {
+    let items: Vec<_> = state.charts.iter().map(chart_summary).collect();
+    Json(json!({ "items": items })).into_response()
+}
+
+/// `GET /v1/protocols/{id}`: the chart with its rules in words.
+async fn protocol(
+    State(state): State<AppState>,
+    _caller: Caller,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let chart = state.charts.get(&id).ok_or(ApiError::NotFound("protocol"))?;
+    let mut body = chart_summary(chart);
+    let rules: Vec<_> = chart
+        .rules()
+        .iter()
+        .map(|r| {
+            json!({
+                "state": r.state, "bg_mg_dl": r.bg_mg_dl.to_string(),
+                "previous_bg_mg_dl": r.previous_bg_mg_dl.map(|i| i.to_string()),
+                "change_mg_dl_per_h": r.change_mg_dl_per_h.map(|i| i.to_string()),
+                "lowest_bg_since_stop_mg_dl": r.lowest_bg_since_stop_mg_dl.map(|i| i.to_string()),
+                "text": r.text, "call_physician": r.call_physician,
+            })
+        })
+        .collect();
+    body["rules"] = json!(rules);
+    Ok(Json(body).into_response())
+}
+
+/// `GET /healthz`: the process answers.
+async fn healthz() -> Response {
+    Json(json!({ "status": "ok" })).into_response()
+}
+
+/// `GET /readyz`: the database answers and the writer runs.
+async fn readyz(State(state): State<AppState>) -> Result<Response, ApiError> {
+    if state.store.ready().await {
+        Ok(Json(json!({ "status": "ready" })).into_response())
+    } else {
+        Err(ApiError::Unavailable("not ready".into()))
+    }
+}
+
+/// `GET /metrics`.
+async fn metrics_text(State(state): State<AppState>) -> Response {
+    let mut r = state.metrics.encode().into_response();
+    r.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/openmetrics-text; version=1.0.0; charset=utf-8"),
+    );
+    r
+}
+
+/// `GET /openapi.yaml`.
+async fn openapi() -> Response {
+    let mut r = OPENAPI_YAML.into_response();
+    r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/yaml"));
+    r
+}
+
+/// Serves `router` on `listener` until `shutdown` resolves, finishing in-flight requests.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    state: AppState,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let app = router(state).into_make_service_with_connect_info::<SocketAddr>();
+    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+}

@@ -1,0 +1,107 @@
+//! API keys: generation, parsing and hashing. Only a key's SHA-256 is ever stored.
+//!
+//! A key reads `gcds_<id>_<secret>`: a 16-hex-digit public id (what logs and audit records
+//! name) and 48 hex digits (192 bits) of secret from the operating system's generator.
+
+use rand::TryRngCore;
+use rand::rngs::OsRng;
+use serde::Serialize;
+
+use super::chain::{hex, sha256};
+
+/// What a key may do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// EHR integrations: post windows.
+    Integration,
+    /// Clinicians: read advice, give feedback.
+    Clinician,
+    /// Auditors: read history, verify the chain.
+    Auditor,
+}
+
+impl Role {
+    /// All roles.
+    pub const ALL: [Role; 3] = [Role::Integration, Role::Clinician, Role::Auditor];
+
+    /// Name as stored.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Integration => "integration",
+            Role::Clinician => "clinician",
+            Role::Auditor => "auditor",
+        }
+    }
+
+    /// Parses a stored name.
+    pub fn parse(s: &str) -> Option<Role> {
+        Role::ALL.into_iter().find(|r| r.as_str() == s)
+    }
+}
+
+/// A key as stored: id, role and the SHA-256 of the whole key.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StoredKey {
+    /// Public id.
+    pub id: String,
+    /// Role.
+    pub role: Role,
+    /// `sha256:` + hex of the key.
+    pub secret_sha256: String,
+}
+
+/// A new key: the text to hand over once, and what is stored.
+pub fn generate(role: Role) -> Result<(String, StoredKey), rand::rand_core::OsError> {
+    let mut id = [0u8; 8];
+    let mut secret = [0u8; 24];
+    OsRng.try_fill_bytes(&mut id)?;
+    OsRng.try_fill_bytes(&mut secret)?;
+    let id = hex(&id);
+    let token = format!("gcds_{id}_{}", hex(&secret));
+    let stored = StoredKey { id, role, secret_sha256: sha256(token.as_bytes()) };
+    Ok((token, stored))
+}
+
+/// The public id of a key, if it has the key's shape.
+pub fn key_id(token: &str) -> Option<&str> {
+    let rest = token.strip_prefix("gcds_")?;
+    let (id, secret) = rest.split_once('_')?;
+    let hexish = |s: &str, n: usize| s.len() == n && s.bytes().all(|b| b.is_ascii_hexdigit());
+    (hexish(id, 16) && hexish(secret, 48)).then_some(id)
+}
+
+/// True when `token` is the key stored as `key`; compares hashes in constant time.
+pub fn matches(token: &str, key: &StoredKey) -> bool {
+    let got = sha256(token.as_bytes());
+    got.len() == key.secret_sha256.len()
+        && got.bytes().zip(key.secret_sha256.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_generated_key_parses_and_matches_only_itself() {
+        let (token, stored) = generate(Role::Clinician).unwrap();
+        assert_eq!(key_id(&token), Some(stored.id.as_str()));
+        assert!(matches(&token, &stored));
+        let (other, _) = generate(Role::Clinician).unwrap();
+        assert!(!matches(&other, &stored));
+        assert!(!stored.secret_sha256.contains(&token[22..]), "the secret is not stored");
+    }
+
+    #[test]
+    fn malformed_keys_have_no_id() {
+        for bad in [
+            "",
+            "gcds_",
+            "gcds_0123456789abcdef",
+            "abc_0123456789abcdef_00",
+            "gcds_0123456789abcdeg_000000000000000000000000000000000000000000000000",
+        ] {
+            assert_eq!(key_id(bad), None, "{bad}");
+        }
+    }
+}

@@ -1,0 +1,378 @@
+//! The HTTP API through the real router: every endpoint, every error class, the role matrix,
+//! idempotency, paging and filters. Every response is checked against `openapi.yaml`.
+
+mod common;
+
+use axum::body::Body;
+use axum::http::{Method, Request, StatusCode};
+use common::app::{Reply, TestApp, captured_logs, example, spawn_app, spawn_app_with, spec};
+use glycemic_cds::api::ServiceConfig;
+use glycemic_cds::store::keys::Role;
+use serde_json::{Value, json};
+
+fn is_problem(r: &Reply, status: u16, code: &str) {
+    assert_eq!(r.status.as_u16(), status, "{}", r.text);
+    assert_eq!(r.headers["content-type"], "application/problem+json");
+    assert_eq!(r.json["code"], code, "{}", r.text);
+    assert_eq!(r.json["status"], status);
+}
+
+#[tokio::test]
+async fn a_typical_window_is_advised_audited_and_readable_with_its_window() {
+    let app = spawn_app().await;
+    let window = example("window-typical.json");
+    let created = app.post_window(&window).await;
+    assert_eq!(created.status, StatusCode::CREATED, "{}", created.text);
+    assert_eq!(created.json["lqg"]["status"], "available");
+    assert_eq!(created.json["audit"]["sequence"], 1);
+    let id = created.json["id"].as_str().unwrap();
+    for role in [Role::Clinician, Role::Auditor] {
+        let got = app.send(Method::GET, &format!("/v1/recommendations/{id}"), Some(role), None).await;
+        assert_eq!(got.status, StatusCode::OK);
+        assert_eq!(got.json["window"], window, "the window is stored as received");
+        assert_eq!(got.json["feedback"], json!([]));
+        assert_eq!(got.json["audit"], created.json["audit"]);
+        assert_eq!(got.json["lqg"], created.json["lqg"]);
+    }
+    assert_eq!(app.audit_count().await, 1);
+}
+
+#[tokio::test]
+async fn feedback_is_appended_to_the_log_and_shown_with_its_recommendation() {
+    let app = spawn_app().await;
+    let id = app.post_window(&example("window-typical.json")).await.json["id"].as_str().unwrap().to_string();
+    let uri = format!("/v1/recommendations/{id}/feedback");
+    let fb = json!({ "outcome": "overridden", "rate_given_u_per_h": 3.0, "reason": "feeds stopped for theatre" });
+    let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&fb)).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    assert_eq!(r.json["audit"]["sequence"], 2);
+    let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&json!({ "outcome": "accepted" }))).await;
+    assert_eq!(r.status, StatusCode::CREATED);
+    let got = app.send(Method::GET, &format!("/v1/recommendations/{id}"), Some(Role::Auditor), None).await;
+    let outcomes: Vec<_> = got.json["feedback"].as_array().unwrap().iter().map(|f| f["outcome"].clone()).collect();
+    assert_eq!(outcomes, [json!("overridden"), json!("accepted")]);
+    assert_eq!(app.audit_count().await, 3);
+}
+
+#[tokio::test]
+async fn bad_feedback_is_refused_and_changes_nothing() {
+    let app = spawn_app().await;
+    let id = app.post_window(&example("window-typical.json")).await.json["id"].as_str().unwrap().to_string();
+    let uri = format!("/v1/recommendations/{id}/feedback");
+    let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&json!({ "outcome": "overridden" }))).await;
+    is_problem(&r, 422, "invalid_feedback");
+    let pointers: Vec<_> =
+        r.json["errors"].as_array().unwrap().iter().map(|e| e["pointer"].as_str().unwrap().to_string()).collect();
+    assert_eq!(pointers, ["/rate_given_u_per_h", "/reason"]);
+    let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&json!({ "outcome": "maybe" }))).await;
+    is_problem(&r, 422, "invalid_feedback");
+    let r =
+        app.send(Method::POST, &uri, Some(Role::Clinician), Some(&json!({ "outcome": "accepted", "mood": 1 }))).await;
+    is_problem(&r, 422, "invalid_window");
+    assert_eq!(r.json["errors"][0]["pointer"], "/mood");
+    let other = format!("/v1/recommendations/{}/feedback", uuid_like());
+    let r = app.send(Method::POST, &other, Some(Role::Clinician), Some(&json!({ "outcome": "accepted" }))).await;
+    is_problem(&r, 404, "not_found");
+    let r = app
+        .send(
+            Method::POST,
+            "/v1/recommendations/not-a-uuid/feedback",
+            Some(Role::Clinician),
+            Some(&json!({ "outcome": "accepted" })),
+        )
+        .await;
+    is_problem(&r, 404, "not_found");
+    assert_eq!(app.audit_count().await, 1);
+}
+
+fn uuid_like() -> String {
+    "3f1e2d3c-4b5a-4968-8776-a5b4c3d2e1f0".to_string()
+}
+
+#[tokio::test]
+async fn the_same_idempotency_key_and_body_give_the_first_answer_and_one_record() {
+    let app = spawn_app().await;
+    let body = example("window-typical.json");
+    let post = |body: &Value, key: &str| {
+        let req = Request::post("/v1/recommendations")
+            .header("authorization", format!("Bearer {}", app.keys[&Role::Integration]))
+            .header("content-type", "application/json")
+            .header("idempotency-key", key)
+            .body(Body::from(body.to_string()))
+            .unwrap();
+        app.raw(req)
+    };
+    let first = post(&body, "order-1").await;
+    assert_eq!(first.status, StatusCode::CREATED);
+    let again = post(&body, "order-1").await;
+    assert_eq!(again.status, StatusCode::CREATED);
+    assert_eq!(again.json, first.json, "the replay is the first answer");
+    assert_eq!(app.audit_count().await, 1);
+    let mut changed = body.clone();
+    changed["weight_kg"] = json!(90);
+    let conflict = post(&changed, "order-1").await;
+    is_problem(&conflict, 409, "idempotency_conflict");
+    assert_eq!(app.audit_count().await, 1);
+    // Another key is another request.
+    assert_eq!(post(&body, "order-2").await.status, StatusCode::CREATED);
+    assert_eq!(app.audit_count().await, 2);
+    let bad = post(&body, &"x".repeat(256)).await;
+    is_problem(&bad, 400, "invalid_idempotency_key");
+}
+
+#[tokio::test]
+async fn concurrent_requests_with_one_idempotency_key_store_one_record() {
+    let app = spawn_app().await;
+    let body = example("window-typical.json").to_string();
+    let mut tasks = Vec::new();
+    for _ in 0..8 {
+        let router = app.router.clone();
+        let key = app.keys[&Role::Integration].clone();
+        let body = body.clone();
+        tasks.push(tokio::spawn(async move {
+            use tower::ServiceExt;
+            let req = Request::post("/v1/recommendations")
+                .header("authorization", format!("Bearer {key}"))
+                .header("content-type", "application/json")
+                .header("idempotency-key", "same")
+                .body(Body::from(body))
+                .unwrap();
+            router.oneshot(req).await.unwrap().status()
+        }));
+    }
+    for t in tasks {
+        assert_eq!(t.await.unwrap(), StatusCode::CREATED);
+    }
+    assert_eq!(app.audit_count().await, 1);
+}
+
+async fn post_patients(app: &TestApp) -> Vec<String> {
+    let mut ids = Vec::new();
+    for (k, (patient, protocol, hour)) in
+        [("p-1", "A", 10), ("p-2", "B", 11), ("p-1", "B", 12), ("p-2", "A", 13), ("p-1", "A", 14)]
+            .into_iter()
+            .enumerate()
+    {
+        let mut w = example("window-typical.json");
+        w["patient_id"] = json!(patient);
+        w["protocol"] = json!(protocol);
+        // Shift the whole window so that decision times differ.
+        let shift = |t: &str| t.replacen("2026-03-02T14:00:00Z", &format!("2026-03-02T{hour}:00:00Z"), 1);
+        w["decision_time"] = json!(shift(w["decision_time"].as_str().unwrap()));
+        let cut = format!("2026-03-02T{hour}:00:00Z");
+        for list in ["glucose", "insulin", "nutrition"] {
+            w[list].as_array_mut().unwrap().retain(|g| g["time"].as_str().unwrap() < cut.as_str());
+        }
+        let r = app.post_window(&w).await;
+        assert_eq!(r.status, StatusCode::CREATED, "window {k}: {}", r.text);
+        ids.push(r.json["id"].as_str().unwrap().to_string());
+    }
+    ids
+}
+
+#[tokio::test]
+async fn the_list_is_newest_first_with_cursor_paging_and_filters() {
+    let app = spawn_app().await;
+    let ids = post_patients(&app).await;
+    let app = &app;
+    let list = |q: &str| {
+        let uri = format!("/v1/recommendations{q}");
+        async move { app.send(Method::GET, &uri, Some(Role::Clinician), None).await }
+    };
+    let ids_of = |r: &Reply| -> Vec<String> {
+        r.json["items"].as_array().unwrap().iter().map(|i| i["id"].as_str().unwrap().to_string()).collect()
+    };
+
+    let page1 = list("?limit=2").await;
+    assert_eq!(ids_of(&page1), [ids[4].clone(), ids[3].clone()]);
+    let c1 = page1.json["next_cursor"].as_str().unwrap().to_string();
+    let page2 = list(&format!("?limit=2&cursor={c1}")).await;
+    assert_eq!(ids_of(&page2), [ids[2].clone(), ids[1].clone()]);
+    let c2 = page2.json["next_cursor"].as_str().unwrap().to_string();
+    let page3 = list(&format!("?limit=2&cursor={c2}")).await;
+    assert_eq!(ids_of(&page3), [ids[0].clone()]);
+    assert_eq!(page3.json["next_cursor"], Value::Null);
+
+    assert_eq!(ids_of(&list("?patient_id=p-1").await), [ids[4].clone(), ids[2].clone(), ids[0].clone()]);
+    assert_eq!(ids_of(&list("?protocol=B").await), [ids[2].clone(), ids[1].clone()]);
+    assert_eq!(ids_of(&list("?patient_id=p-1&protocol=A").await), [ids[4].clone(), ids[0].clone()]);
+    // Decision times 10:00 ... 14:00; from is inclusive, to exclusive.
+    assert_eq!(
+        ids_of(&list("?from=2026-03-02T11:00:00Z&to=2026-03-02T13:00:00Z").await),
+        [ids[2].clone(), ids[1].clone()]
+    );
+    assert_eq!(ids_of(&list("?from=2026-03-02T12:00:00%2B01:00").await).len(), 4, "offsets are honoured");
+    assert!(ids_of(&list("?patient_id=nobody").await).is_empty());
+
+    for (q, param) in [
+        ("?limit=0", "/limit"),
+        ("?limit=abc", "/limit"),
+        ("?cursor=42", "/cursor"),
+        ("?from=monday", "/from"),
+        ("?colour=red", "/colour"),
+    ] {
+        let r = list(q).await;
+        assert_eq!(r.status, StatusCode::BAD_REQUEST, "{q}");
+        assert_eq!(r.json["errors"][0]["pointer"], param, "{q}");
+    }
+}
+
+#[tokio::test]
+async fn every_error_class_is_problem_json_and_changes_nothing() {
+    let app = spawn_app_with(ServiceConfig { body_limit_bytes: 8 * 1024, ..ServiceConfig::default() }).await;
+    let key = app.keys[&Role::Integration].clone();
+    let post = |content_type: &str, body: String| {
+        Request::post("/v1/recommendations")
+            .header("authorization", format!("Bearer {key}"))
+            .header("content-type", content_type)
+            .body(Body::from(body))
+            .unwrap()
+    };
+    is_problem(&app.raw(post("application/json", "{\"patient_id\": ".into())).await, 400, "malformed_json");
+    is_problem(
+        &app.raw(post("text/plain", example("window-typical.json").to_string())).await,
+        415,
+        "unsupported_media_type",
+    );
+    let huge = example("window-dense.json").to_string();
+    assert!(huge.len() > 8 * 1024);
+    is_problem(&app.raw(post("application/json", huge)).await, 413, "payload_too_large");
+    let mut bad = example("window-typical.json");
+    bad["glucose"][3]["unit"] = json!("mg/dl");
+    bad["insulin"][1]["rate_u_per_h"] = json!(-2);
+    let r = app.post_window(&bad).await;
+    is_problem(&r, 422, "invalid_window");
+    let pointers: Vec<_> = r.json["errors"].as_array().unwrap().iter().map(|e| e["pointer"].clone()).collect();
+    assert_eq!(pointers, [json!("/glucose/3/unit"), json!("/insulin/1/rate_u_per_h")]);
+    is_problem(&app.send(Method::GET, "/v1/nothing-here", None, None).await, 404, "not_found");
+    is_problem(
+        &app.send(Method::DELETE, "/v1/recommendations", Some(Role::Auditor), None).await,
+        405,
+        "method_not_allowed",
+    );
+    is_problem(&app.send(Method::GET, "/v1/recommendations", None, None).await, 401, "unauthorized");
+    is_problem(&app.send(Method::GET, "/v1/audit/verify", Some(Role::Clinician), None).await, 403, "forbidden");
+    is_problem(
+        &app.send(Method::GET, &format!("/v1/recommendations/{}", uuid_like()), Some(Role::Auditor), None).await,
+        404,
+        "not_found",
+    );
+    is_problem(&app.send(Method::GET, "/v1/protocols/Z", Some(Role::Auditor), None).await, 404, "not_found");
+    assert_eq!(app.audit_count().await, 0, "no refused request was stored");
+}
+
+#[tokio::test]
+async fn the_role_matrix_is_enforced_on_every_route() {
+    let app = spawn_app().await;
+    let id = app.post_window(&example("window-typical.json")).await.json["id"].as_str().unwrap().to_string();
+    let window = example("window-typical.json");
+    let fb = json!({ "outcome": "accepted" });
+    let routes: Vec<(Method, String, Option<&Value>, [bool; 3])> = vec![
+        // allowed for [integration, clinician, auditor]
+        (Method::POST, "/v1/recommendations".into(), Some(&window), [true, false, false]),
+        (Method::GET, "/v1/recommendations".into(), None, [false, true, true]),
+        (Method::GET, format!("/v1/recommendations/{id}"), None, [false, true, true]),
+        (Method::POST, format!("/v1/recommendations/{id}/feedback"), Some(&fb), [false, true, false]),
+        (Method::GET, "/v1/audit/verify".into(), None, [false, false, true]),
+        (Method::GET, "/v1/protocols".into(), None, [true, true, true]),
+        (Method::GET, "/v1/protocols/A".into(), None, [true, true, true]),
+    ];
+    for (method, uri, body, allowed) in &routes {
+        let anon = app.send(method.clone(), uri, None, *body).await;
+        is_problem(&anon, 401, "unauthorized");
+        assert_eq!(anon.headers["www-authenticate"], "Bearer");
+        let forged = Request::builder()
+            .method(method.clone())
+            .uri(uri.as_str())
+            .header("authorization", "Bearer gcds_0123456789abcdef_000000000000000000000000000000000000000000000000")
+            .body(Body::empty())
+            .unwrap();
+        is_problem(&app.raw(forged).await, 401, "unauthorized");
+        for (role, ok) in Role::ALL.iter().zip(allowed) {
+            let r = app.send(method.clone(), uri, Some(*role), *body).await;
+            if *ok {
+                assert!(r.status.is_success(), "{method} {uri} as {role:?}: {}", r.text);
+            } else {
+                is_problem(&r, 403, "forbidden");
+            }
+        }
+    }
+}
+
+#[tokio::test]
+async fn protocols_health_readiness_metrics_and_the_spec_are_served() {
+    let app = spawn_app().await;
+    let list = app.send(Method::GET, "/v1/protocols", Some(Role::Clinician), None).await;
+    let ids: Vec<_> = list.json["items"].as_array().unwrap().iter().map(|p| p["id"].clone()).collect();
+    assert_eq!(ids, [json!("A"), json!("B")]);
+    let b = app.send(Method::GET, "/v1/protocols/B", Some(Role::Integration), None).await;
+    assert_eq!(b.json["target_mg_dl"], json!({ "low": 140.0, "high": 180.0 }));
+    assert!(b.json["rules"].as_array().unwrap().len() > 20);
+    assert_eq!(app.send(Method::GET, "/healthz", None, None).await.json["status"], "ok");
+    assert_eq!(app.send(Method::GET, "/readyz", None, None).await.json["status"], "ready");
+    app.post_window(&example("window-low.json")).await;
+    let m = app.send(Method::GET, "/metrics", None, None).await;
+    assert!(m.text.contains("glycemic_cds_http_requests_total"), "{}", m.text);
+    assert!(m.text.contains("glycemic_cds_guards_total{code=\"hypoglycaemia_guard\"} 1"), "{}", m.text);
+    assert!(m.text.contains("glycemic_cds_recommendations_total{protocol=\"A\",lqg=\"available\"} 1"), "{}", m.text);
+    let s = app.send(Method::GET, "/openapi.yaml", None, None).await;
+    assert!(s.text.starts_with("openapi: 3.1.0"));
+}
+
+#[tokio::test]
+async fn the_router_and_openapi_yaml_agree_both_ways() {
+    let app = spawn_app().await;
+    let doc = spec::document();
+    let methods = [Method::GET, Method::POST, Method::PUT, Method::PATCH, Method::DELETE];
+    let mut documented = Vec::new();
+    for (template, item) in doc["paths"].as_object().unwrap() {
+        let uri = template.replace(
+            "{id}",
+            if template.starts_with("/v1/protocols") { "A" } else { "3f1e2d3c-4b5a-4968-8776-a5b4c3d2e1f0" },
+        );
+        for m in &methods {
+            let doc_has = !item[m.as_str().to_lowercase()].is_null();
+            // With a key that may do everything it is allowed to reach.
+            let r = app.send(m.clone(), &uri, Some(Role::Auditor), None).await;
+            if doc_has {
+                documented.push(format!("{m} {template}"));
+                assert_ne!(r.status, StatusCode::METHOD_NOT_ALLOWED, "{m} {template} is documented but not routed");
+                assert!(
+                    !(r.status == StatusCode::NOT_FOUND && r.json["detail"] == "no such route"),
+                    "{m} {template} not routed"
+                );
+            } else {
+                assert_eq!(r.status, StatusCode::METHOD_NOT_ALLOWED, "{m} {template} is routed but not documented");
+            }
+        }
+    }
+    // Every `.route(...)` in the router's source is a documented path.
+    let source = std::fs::read_to_string(format!("{}/src/api/mod.rs", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let routed: Vec<&str> = source.split(".route(\"").skip(1).map(|s| s.split('"').next().unwrap()).collect();
+    assert_eq!(routed.len(), doc["paths"].as_object().unwrap().len());
+    for path in routed {
+        assert!(doc["paths"].get(path).is_some(), "{path} is routed but not documented");
+    }
+    assert_eq!(documented.len(), 11);
+}
+
+#[tokio::test]
+async fn no_log_line_contains_a_patient_id_a_bg_value_or_a_key() {
+    let app = spawn_app().await;
+    let mut w = example("window-typical.json");
+    w["patient_id"] = json!("zz-patient-77316");
+    let n = w["glucose"].as_array().unwrap().len();
+    w["glucose"][n - 1]["value"] = json!(187.37);
+    assert_eq!(app.post_window(&w).await.status, StatusCode::CREATED);
+    let mut bad = w.clone();
+    bad["glucose"][0]["unit"] = json!("mg/dl");
+    app.post_window(&bad).await;
+    app.send(Method::GET, "/v1/recommendations?patient_id=zz-patient-77316", Some(Role::Clinician), None).await;
+    let logs = captured_logs();
+    assert!(logs.contains("\"request\""), "the capture works");
+    assert!(!logs.contains("zz-patient-77316"), "patient id in the logs");
+    assert!(!logs.contains("187.37"), "a BG value in the logs");
+    for key in app.keys.values() {
+        assert!(!logs.contains(key.as_str()), "a key in the logs");
+    }
+}
