@@ -59,6 +59,7 @@ paths:
               schema: { $ref: '#/components/schemas/Recommendation' }
         '400': { $ref: '#/components/responses/BadRequest' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '409': { $ref: '#/components/responses/Conflict' }
         '413': { $ref: '#/components/responses/PayloadTooLarge' }
@@ -85,6 +86,7 @@ paths:
               schema: { $ref: '#/components/schemas/RecommendationList' }
         '400': { $ref: '#/components/responses/BadRequest' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '503': { $ref: '#/components/responses/Unavailable' }
 
@@ -103,6 +105,7 @@ paths:
             application/json:
               schema: { $ref: '#/components/schemas/StoredRecommendation' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '404': { $ref: '#/components/responses/NotFound' }
         '503': { $ref: '#/components/responses/Unavailable' }
@@ -131,6 +134,7 @@ paths:
               schema: { $ref: '#/components/schemas/Feedback' }
         '400': { $ref: '#/components/responses/BadRequest' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '404': { $ref: '#/components/responses/NotFound' }
         '413': { $ref: '#/components/responses/PayloadTooLarge' }
@@ -153,6 +157,7 @@ paths:
               examples:
                 intact: { value: { ok: true, records: 42, head: "sha256:5f2c0d1e8a7b6c5d4e3f2a1b0c9d8e7f6a5b4c3d2e1f0a9b8c7d6e5f4a3b2c1d" } }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '503': { $ref: '#/components/responses/Unavailable' }
 
@@ -169,6 +174,7 @@ paths:
             application/json:
               schema: { $ref: '#/components/schemas/ProtocolList' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '408': { $ref: '#/components/responses/Timeout' }
 
   /v1/protocols/{id}:
     get:
@@ -185,6 +191,7 @@ paths:
             application/json:
               schema: { $ref: '#/components/schemas/ProtocolDetail' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '408': { $ref: '#/components/responses/Timeout' }
         '404': { $ref: '#/components/responses/NotFound' }
 
   /healthz:
@@ -238,7 +245,7 @@ paths:
           description: The OpenAPI document.
           content:
             application/yaml:
-              schema: { type: string }
+              schema: { type: object, description: This OpenAPI document. }
 
 components:
   securitySchemes:
@@ -318,6 +325,13 @@ components:
                 detail: 'invalid window: 1 issue(s), first at /glucose/3/unit: unit "mg/dl" is not "mg/dL" or "mmol/L"'
                 errors:
                   - { pointer: /glucose/3/unit, code: unknown_unit, message: 'unit "mg/dl" is not "mg/dL" or "mmol/L"' }
+    Timeout:
+      description: |
+        The request took longer than the request timeout. A recommendation whose audit record was
+        already committed stays stored; retry with the same Idempotency-Key to get its answer.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
     Unavailable:
       description: The database is unavailable; nothing was stored.
       content:

@@ -376,3 +376,19 @@ async fn no_log_line_contains_a_patient_id_a_bg_value_or_a_key() {
         assert!(!logs.contains(key.as_str()), "a key in the logs");
     }
 }
+
+#[tokio::test]
+async fn a_request_over_the_time_limit_gets_a_408_problem_and_stores_nothing() {
+    let app =
+        spawn_app_with(ServiceConfig { request_timeout: std::time::Duration::ZERO, ..ServiceConfig::default() }).await;
+    let r = app.post_window(&example("window-typical.json")).await;
+    is_problem(&r, 408, "request_timeout");
+    let count = glycemic_cds::store::Store::open(&format!("sqlite://{}", app.db_path.display()))
+        .await
+        .unwrap()
+        .0
+        .count()
+        .await
+        .unwrap();
+    assert_eq!(count, 0);
+}

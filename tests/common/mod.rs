@@ -3,3 +3,4 @@
 
 pub mod app;
 pub mod msg_sim;
+pub mod server;

@@ -1,0 +1,49 @@
+//! The release of the real binary as a child process: start it on a free port, read its
+//! first-start keys, talk to it over loopback.
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+pub struct Server {
+    pub child: Child,
+    pub base: String,
+    /// Keys printed on first start (empty on a restart).
+    pub keys: HashMap<String, String>,
+    pub stderr_path: std::path::PathBuf,
+}
+
+/// Starts `glycemic-cds serve` on 127.0.0.1 with a free port and the database in `dir`.
+pub fn start(dir: &Path, run: usize) -> Server {
+    let stderr_path = dir.join(format!("stderr-{run}.log"));
+    let mut child = Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--database"])
+        .arg(format!("sqlite://{}", dir.join("audit.db").display()))
+        .env("GLYCEMIC_CDS_LOG", "debug")
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(&stderr_path).unwrap())
+        .spawn()
+        .unwrap();
+    let mut keys = HashMap::new();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let base = loop {
+        let line = lines.next().expect("the server printed its address").unwrap();
+        if let Some(addr) = line.strip_prefix("listening on ") {
+            break addr.trim().to_string();
+        }
+        if let Some((role, key)) = line.split_once(" key: ") {
+            keys.insert(role.to_string(), key.trim().to_string());
+        }
+    };
+    // Keep draining stdout so the child never blocks on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    Server { child, base, keys, stderr_path }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}

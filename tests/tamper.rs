@@ -1,0 +1,63 @@
+//! The audit log is append-only and tamper-evident: SQL cannot update or delete a record, and
+//! an edit or deletion made behind the service's back (triggers dropped by hand) is reported by
+//! `verify` at the first broken sequence number.
+
+mod common;
+
+use axum::http::Method;
+use common::app::{example, spawn_app};
+use glycemic_cds::store::keys::Role;
+use sqlx::{Connection, SqliteConnection};
+
+async fn tampering_connection(path: &std::path::Path) -> SqliteConnection {
+    SqliteConnection::connect(&format!("sqlite://{}", path.display())).await.unwrap()
+}
+
+async fn seeded_app() -> common::app::TestApp {
+    let app = spawn_app().await;
+    for _ in 0..4 {
+        assert_eq!(app.post_window(&example("window-typical.json")).await.status, 201);
+    }
+    app
+}
+
+#[tokio::test]
+async fn update_and_delete_through_sql_are_refused() {
+    let app = seeded_app().await;
+    let mut conn = tampering_connection(&app.db_path).await;
+    let e = sqlx::query("UPDATE audit_log SET created_at = 'x' WHERE seq = 2").execute(&mut conn).await.unwrap_err();
+    assert!(e.to_string().contains("append-only"), "{e}");
+    let e = sqlx::query("DELETE FROM audit_log WHERE seq = 4").execute(&mut conn).await.unwrap_err();
+    assert!(e.to_string().contains("append-only"), "{e}");
+    assert_eq!(app.audit_count().await, 4);
+}
+
+#[tokio::test]
+async fn an_edit_behind_the_services_back_is_found_at_its_sequence_number() {
+    let app = seeded_app().await;
+    let mut conn = tampering_connection(&app.db_path).await;
+    sqlx::query("DROP TRIGGER audit_log_no_update").execute(&mut conn).await.unwrap();
+    let changed = sqlx::query(
+        "UPDATE audit_log SET content = replace(content, '\"rate_u_per_h\":5.0', '\"rate_u_per_h\":9.0') WHERE seq = 3",
+    )
+    .execute(&mut conn)
+    .await
+    .unwrap();
+    assert_eq!(changed.rows_affected(), 1);
+    let v = app.send(Method::GET, "/v1/audit/verify", Some(Role::Auditor), None).await;
+    assert_eq!(v.json["ok"], false, "{}", v.text);
+    assert_eq!(v.json["first_broken_sequence"], 3);
+    assert_eq!(v.json["records"], 2);
+    assert!(v.json["reason"].as_str().unwrap().contains("edited"));
+}
+
+#[tokio::test]
+async fn a_deletion_behind_the_services_back_is_found_at_its_sequence_number() {
+    let app = seeded_app().await;
+    let mut conn = tampering_connection(&app.db_path).await;
+    sqlx::query("DROP TRIGGER audit_log_no_delete").execute(&mut conn).await.unwrap();
+    sqlx::query("DELETE FROM audit_log WHERE seq = 2").execute(&mut conn).await.unwrap();
+    let v = app.send(Method::GET, "/v1/audit/verify", Some(Role::Auditor), None).await;
+    assert_eq!(v.json["ok"], false);
+    assert_eq!(v.json["first_broken_sequence"], 2);
+}
