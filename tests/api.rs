@@ -68,7 +68,7 @@ async fn bad_feedback_is_refused_and_changes_nothing() {
     is_problem(&r, 422, "invalid_feedback");
     let r =
         app.send(Method::POST, &uri, Some(Role::Clinician), Some(&json!({ "outcome": "accepted", "mood": 1 }))).await;
-    is_problem(&r, 422, "invalid_window");
+    is_problem(&r, 422, "invalid_feedback");
     assert_eq!(r.json["errors"][0]["pointer"], "/mood");
     let other = format!("/v1/recommendations/{}/feedback", uuid_like());
     let r = app.send(Method::POST, &other, Some(Role::Clinician), Some(&json!({ "outcome": "accepted" }))).await;

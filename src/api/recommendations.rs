@@ -17,7 +17,7 @@ use crate::advice::{self, LqgSection, Recommendation};
 use crate::store::chain::sha256;
 use crate::store::keys::Role;
 use crate::store::{Appended, Kind, ListFilter, NewRecord, StoredRecord};
-use crate::window::{FieldIssue, Window};
+use crate::window::{FieldIssue, Window, WindowError};
 
 /// Longest accepted `Idempotency-Key`.
 const MAX_IDEMPOTENCY_KEY: usize = 255;
@@ -384,7 +384,15 @@ pub async fn feedback(
 ) -> Result<Response, ApiError> {
     caller.require(&[Role::Clinician], "give feedback")?;
     valid_uuid(&id)?;
-    let req: FeedbackRequest = crate::window::deserialize_with_pointer(&body)?;
+    let req: FeedbackRequest = crate::window::deserialize_with_pointer(&body).map_err(|e| match e {
+        WindowError::Invalid(issues) => ApiError::Invalid {
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            code: "invalid_feedback",
+            detail: format!("{}: {}", issues[0].pointer, issues[0].message),
+            issues,
+        },
+        malformed => ApiError::Window(malformed),
+    })?;
     let issues = feedback_issues(&req);
     if !issues.is_empty() {
         return Err(ApiError::Invalid {

@@ -249,3 +249,71 @@ fn every_issue_is_reported_at_once() {
 fn pointers_escape_slashes_and_tildes() {
     assert_eq!(pointer(["a/b", "c~d", "0"]), "/a~1b/c~0d/0");
 }
+
+mod hostile_input {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Replaces the value at a random path of a good window with a random JSON value.
+    fn mutate(node: &mut Value, path: &[usize], replacement: Value) {
+        let Some((&k, rest)) = path.split_first() else {
+            *node = replacement;
+            return;
+        };
+        match node {
+            Value::Object(m) if !m.is_empty() => {
+                let key = m.keys().nth(k % m.len()).unwrap().clone();
+                mutate(m.get_mut(&key).unwrap(), rest, replacement);
+            }
+            Value::Array(a) if !a.is_empty() => {
+                let n = a.len();
+                mutate(&mut a[k % n], rest, replacement);
+            }
+            _ => *node = replacement,
+        }
+    }
+
+    fn any_json() -> impl Strategy<Value = Value> {
+        let leaf = prop_oneof![
+            Just(Value::Null),
+            any::<bool>().prop_map(Value::from),
+            any::<f64>().prop_filter("finite", |x| x.is_finite()).prop_map(Value::from),
+            any::<i64>().prop_map(Value::from),
+            ".{0,40}".prop_map(Value::from),
+            Just(json!("2026-03-02T13:00:00Z")),
+            Just(json!("mmol/L")),
+        ];
+        leaf.prop_recursive(3, 24, 4, |inner| {
+            prop_oneof![
+                prop::collection::vec(inner.clone(), 0..4).prop_map(Value::from),
+                prop::collection::btree_map(".{0,8}", inner, 0..4).prop_map(|m| Value::Object(m.into_iter().collect())),
+            ]
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 1000, rng_seed: proptest::test_runner::RngSeed::Fixed(5), ..ProptestConfig::default() })]
+
+        #[test]
+        fn random_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..400)) {
+            let _ = Window::from_json(&bytes, &Charts::shipped());
+        }
+
+        #[test]
+        fn a_mutated_window_is_refused_or_accepted_but_never_panics(
+            path in prop::collection::vec(0usize..8, 0..4), replacement in any_json()
+        ) {
+            let mut v = good();
+            mutate(&mut v, &path, replacement);
+            let charts = Charts::shipped();
+            match Window::from_json(v.to_string().as_bytes(), &charts) {
+                Ok(w) => {
+                    // Whatever was accepted can be advised on.
+                    prop_assert!(crate::advice::recommend(&w, &charts, &Default::default()).is_ok());
+                }
+                Err(WindowError::Invalid(issues)) => prop_assert!(!issues.is_empty() && issues.iter().all(|i| i.pointer.starts_with('/') || i.pointer.is_empty())),
+                Err(WindowError::Malformed(_)) => {}
+            }
+        }
+    }
+}
