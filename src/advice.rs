@@ -222,6 +222,17 @@ pub struct Decision {
 
 /// Works out the chart's and the controller's advice for a window.
 pub fn decide(window: &Window, chart: &Chart, settings: &AdviceSettings) -> Result<Decision, AdviceError> {
+    decide_with_hold(window, chart, settings, None)
+}
+
+/// [`decide`], with the LQR's hold interval given (h) when the next intervention is known in
+/// advance (the trial knows its next intervention; the service uses the chart's next check).
+pub fn decide_with_hold(
+    window: &Window,
+    chart: &Chart,
+    settings: &AdviceSettings,
+    hold_override_h: Option<f64>,
+) -> Result<Decision, AdviceError> {
     let data = &window.data;
     let (start_h, decision_h) = (window.start_h(), 0.0);
     let input = ChartInput::from_history(&data.glucose, &data.insulin_u_per_h, start_h, decision_h)
@@ -259,7 +270,9 @@ pub fn decide(window: &Window, chart: &Chart, settings: &AdviceSettings) -> Resu
                 &data.nutrition_mg_dl_per_h,
             );
             let target = window.target_override_mg_dl.unwrap_or(chart.target_mg_dl()).high;
-            let hold_h = if chart_advice.next_check_after_h > 0.0 {
+            let hold_h = if let Some(h) = hold_override_h.filter(|h| *h > 0.0) {
+                h
+            } else if chart_advice.next_check_after_h > 0.0 {
                 chart_advice.next_check_after_h
             } else {
                 settings.controller.default_hold_h

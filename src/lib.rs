@@ -20,6 +20,8 @@
 //! | [`control`] | Kalman estimate, scalar LQR, the capped advice and its guards |
 //! | [`protocol`] | the chart engine; the charts themselves are `protocols/*.toml` |
 //! | [`advice`] | one window in, one recommendation out |
+//! | [`sim`] | ICUMM virtual patients, cohorts and the in-silico trial |
+//! | [`evaluation`] | statistics (paired t, Kolmogorov-Smirnov), regions, the trial's summary |
 //! | [`problem`] | RFC 9457 problem documents for every refusal |
 //! | [`api`] | the HTTP service: routes, errors as problem+json, API keys, metrics |
 //! | [`store`] | the audit log in SQLite: hash chain, group-commit writer, API keys |
@@ -33,9 +35,11 @@ pub mod advice;
 pub mod api;
 pub mod commands;
 pub mod control;
+pub mod evaluation;
 pub mod model;
 pub mod problem;
 pub mod protocol;
+pub mod sim;
 pub mod store;
 pub mod units;
 pub mod window;

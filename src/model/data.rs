@@ -5,7 +5,7 @@
 ///
 /// `initial` holds before the first change; each change `(t_h, value)` holds from `t_h` until
 /// the next change. Changes are sorted by time.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
 pub struct StepFunction {
     /// Value in force before the first change.
     pub initial: f64,
@@ -39,7 +39,7 @@ impl StepFunction {
 }
 
 /// One blood-glucose measurement.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Observation {
     /// Time of the measurement (hours on the data's axis).
     pub t_h: f64,

@@ -96,6 +96,52 @@ impl Window {
         Validator { issues: Vec::new() }.window(req, charts)
     }
 
+    /// The window at `decision_h` of a history on an absolute time axis (hours), for engine
+    /// callers whose values are already checked (the trial, the retrospective evaluation): the
+    /// 24 h before the decision, shifted so that the decision is time 0. Glucose and inputs
+    /// after the decision are left out; the inputs in force at the window's start are kept.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_history(
+        patient_id: &str,
+        protocol_id: &str,
+        decision_time: OffsetDateTime,
+        decision_h: f64,
+        weight_kg: f64,
+        glucose: &[Observation],
+        insulin_u_per_h: &StepFunction,
+        nutrition_mg_dl_per_h: &StepFunction,
+        feed_ml_per_h: &StepFunction,
+    ) -> Window {
+        let start = decision_h - WINDOW_H;
+        let cut = |f: &StepFunction| StepFunction {
+            initial: f.value_at(start),
+            changes: f
+                .changes
+                .iter()
+                .filter(|&&(t, _)| t > start && t <= decision_h)
+                .map(|&(t, v)| (t - decision_h, v))
+                .collect(),
+        };
+        Window {
+            patient_id: patient_id.to_string(),
+            decision_time,
+            protocol_id: protocol_id.to_string(),
+            target_override_mg_dl: None,
+            weight_kg,
+            data: PatientData {
+                glucose: glucose
+                    .iter()
+                    .filter(|o| o.t_h >= start && o.t_h <= decision_h)
+                    .map(|o| Observation { t_h: o.t_h - decision_h, glucose_mg_dl: o.glucose_mg_dl })
+                    .collect(),
+                insulin_u_per_h: cut(insulin_u_per_h),
+                nutrition_mg_dl_per_h: cut(nutrition_mg_dl_per_h),
+            },
+            feed_ml_per_h: cut(feed_ml_per_h),
+            warnings: Vec::new(),
+        }
+    }
+
     /// Start of the window on its axis (h): `-WINDOW_H`.
     pub fn start_h(&self) -> f64 {
         -WINDOW_H

@@ -1,0 +1,5 @@
+//! Evaluation: statistics, the region table, and the trial's summary.
+
+pub mod regions;
+pub mod stats;
+pub mod trial_summary;

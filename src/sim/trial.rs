@@ -1,0 +1,308 @@
+//! The in-silico trial: the paper's Algorithm 2, for one patient and one chart.
+//!
+//! After the training window (24 h of the group's schedule), both arms start from the same
+//! state and the same measured BG:
+//!
+//! - **protocol arm**: at each intervention the chart gives a rate (or a hold) and the next
+//!   check; the patient gets that until the check, whose BG is the next evaluation value;
+//! - **LQG arm**: interventions at the protocol arm's intervention times plus every nutrition
+//!   change in between; at each, the MSG model is refitted on the 24 h before it (the training
+//!   data and what this arm has measured) and the capped LQG rate, aimed at the chart's upper
+//!   bound, is given until the next intervention, where BG is measured.
+//!
+//! Both arms end at the protocol arm's last evaluation time, inside the evaluation window.
+//! Dextrose that the chart prescribes is given in both arms: treating a low is standard care,
+//! not the dosing compared. Both arms call the same chart and controller code as the service
+//! ([`crate::advice::decide_with_hold`], [`Chart::advise`]). When the LQG advice is unavailable
+//! at an intervention, the LQG arm follows the chart there, as a ward would; such fallbacks are
+//! counted.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::Serialize;
+use time::OffsetDateTime;
+
+use super::cohort::{PatientSpec, Schedule, WINDOW_H, stream};
+use super::icumm::VirtualPatient;
+use crate::advice::{AdviceError, AdviceSettings, decide_with_hold};
+use crate::model::{Observation, StepFunction};
+use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, NoRuleMatched};
+use crate::units::nutrition_mg_dl_per_h;
+use crate::window::Window;
+
+/// What a meter reads: 10-1500 mg/dL (outside that, "LO" or "HI").
+const METER_RANGE_MG_DL: (f64, f64) = (10.0, 1500.0);
+
+/// Why a patient's trial could not be run (a defect, not an outcome).
+#[derive(Debug, thiserror::Error)]
+pub enum TrialError {
+    /// The chart found no rule.
+    #[error(transparent)]
+    Chart(#[from] NoRuleMatched),
+    /// The engine failed.
+    #[error(transparent)]
+    Advice(#[from] AdviceError),
+}
+
+/// One intervention of an arm.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Intervention {
+    /// When (h from the start of the training window).
+    pub t_h: f64,
+    /// Rate given (U/h); 0 during a hold.
+    pub rate_u_per_h: f64,
+    /// Dextrose given (g D50).
+    pub dextrose_g: Option<f64>,
+    /// LQG arm: the chart's advice was followed because the LQG advice was unavailable.
+    pub fallback: bool,
+}
+
+/// One arm's course.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Arm {
+    /// Evaluation times (h), inside the evaluation window.
+    pub eval_times_h: Vec<f64>,
+    /// BG measured at them (mg/dL).
+    pub eval_bg_mg_dl: Vec<f64>,
+    /// The interventions.
+    pub interventions: Vec<Intervention>,
+    /// Insulin given over both windows (U/h).
+    pub insulin_u_per_h: StepFunction,
+}
+
+impl Arm {
+    /// Minimum, maximum and mean of the evaluation values (mg/dL).
+    pub fn min_max_mean(&self) -> Option<(f64, f64, f64)> {
+        let v = &self.eval_bg_mg_dl;
+        if v.is_empty() {
+            return None;
+        }
+        let min = v.iter().copied().fold(f64::INFINITY, f64::min);
+        let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        Some((min, max, v.iter().sum::<f64>() / v.len() as f64))
+    }
+}
+
+/// One patient under one chart: both arms.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PatientOutcome {
+    /// Patient index.
+    pub id: usize,
+    /// Schedule index.
+    pub group: usize,
+    /// Chart id.
+    pub protocol: String,
+    /// BG measured over the training window, and at its end (mg/dL).
+    pub training_bg: Vec<Observation>,
+    /// The chart alone.
+    pub protocol_arm: Arm,
+    /// The LQG controller.
+    pub lqg_arm: Arm,
+}
+
+/// A meter.
+struct Meter {
+    cv: f64,
+    rng: ChaCha8Rng,
+}
+
+impl Meter {
+    fn read(&mut self, g_mg_dl: f64) -> f64 {
+        let z: f64 = if self.cv > 0.0 { StandardNormal.sample(&mut self.rng) } else { 0.0 };
+        (g_mg_dl * (1.0 + self.cv * z)).clamp(METER_RANGE_MG_DL.0, METER_RANGE_MG_DL.1)
+    }
+}
+
+/// The arm's records and the patient, moving forward together.
+struct Course<'a> {
+    spec: &'a PatientSpec,
+    schedule: &'a Schedule,
+    chart: &'a Chart,
+    patient: VirtualPatient,
+    glucose: Vec<Observation>,
+    insulin: StepFunction,
+    nutrition: StepFunction,
+    meter: Meter,
+    arm: Arm,
+}
+
+impl Course<'_> {
+    fn window(&self, t_h: f64) -> Window {
+        let at = OffsetDateTime::UNIX_EPOCH + time::Duration::seconds_f64((t_h * 3600.0).round());
+        Window::from_history(
+            &format!("virtual-{}", self.spec.id),
+            self.chart.id(),
+            at,
+            t_h,
+            self.spec.params.weight_kg,
+            &self.glucose,
+            &self.insulin,
+            &self.nutrition,
+            &self.schedule.feed_ml_per_h,
+        )
+    }
+
+    fn measure(&mut self, t_h: f64, evaluation: bool) {
+        self.patient.advance_through(t_h, &self.insulin, &self.schedule.feed_ml_per_h, self.schedule.carbs_g_per_l);
+        let bg = self.meter.read(self.patient.glucose_mg_dl());
+        self.glucose.push(Observation { t_h, glucose_mg_dl: bg });
+        if evaluation {
+            self.arm.eval_times_h.push(t_h);
+            self.arm.eval_bg_mg_dl.push(bg);
+        }
+    }
+
+    fn set_rate(&mut self, t_h: f64, rate: f64) {
+        self.insulin.changes.retain(|&(t, _)| t < t_h - 1e-12);
+        self.insulin.changes.push((t_h, rate));
+    }
+
+    /// Applies a chart's advice at `t_h`: rate or hold, and dextrose.
+    fn apply_chart(&mut self, t_h: f64, advice: &ChartAdvice, fallback: bool) {
+        self.set_rate(t_h, advice.rate_u_per_h);
+        if let Some(Hold::Timed { minutes, then_rate_u_per_h }) = advice.hold {
+            self.insulin.changes.push((t_h + minutes / 60.0, then_rate_u_per_h));
+        }
+        self.give_dextrose(advice.dextrose_g);
+        self.arm.interventions.push(Intervention {
+            t_h,
+            rate_u_per_h: advice.rate_u_per_h,
+            dextrose_g: advice.dextrose_g,
+            fallback,
+        });
+    }
+
+    fn give_dextrose(&mut self, grams: Option<f64>) {
+        if let Some(g) = grams {
+            self.patient.give_dextrose(g);
+        }
+    }
+}
+
+/// Runs both arms for one patient under one chart.
+pub fn run_patient(
+    spec: &PatientSpec,
+    schedule: &Schedule,
+    chart: &Chart,
+    settings: &AdviceSettings,
+    meter_cv: f64,
+) -> Result<PatientOutcome, TrialError> {
+    let end_h = 2.0 * WINDOW_H;
+    let weight = spec.params.weight_kg;
+    let carbs = schedule.carbs_g_per_l;
+    let nutrition = StepFunction {
+        initial: nutrition_mg_dl_per_h(schedule.feed_ml_per_h.initial, carbs, weight),
+        changes: schedule
+            .feed_ml_per_h
+            .changes
+            .iter()
+            .map(|&(t, f)| (t, nutrition_mg_dl_per_h(f, carbs, weight)))
+            .collect(),
+    };
+    let training_insulin = StepFunction {
+        initial: schedule.insulin_u_per_h.initial,
+        changes: schedule.insulin_u_per_h.changes.iter().copied().filter(|&(t, _)| t < WINDOW_H).collect(),
+    };
+
+    // The training window, shared by both arms, ending with a BG at its end.
+    let mut course = Course {
+        spec,
+        schedule,
+        chart,
+        patient: VirtualPatient::new(spec.params, spec.g0_mg_dl),
+        glucose: Vec::new(),
+        insulin: training_insulin,
+        nutrition,
+        meter: Meter { cv: meter_cv, rng: stream(spec.noise_seed, 0, 0) },
+        arm: Arm {
+            eval_times_h: Vec::new(),
+            eval_bg_mg_dl: Vec::new(),
+            interventions: Vec::new(),
+            insulin_u_per_h: StepFunction::default(),
+        },
+    };
+    course.glucose.push(Observation { t_h: 0.0, glucose_mg_dl: course.meter.read(spec.g0_mg_dl) });
+    for &t in spec.bg_times_h.iter().skip(1) {
+        course.measure(t, false);
+    }
+    course.measure(WINDOW_H, false);
+    let training_bg = course.glucose.clone();
+    let arm_meter = |k: u64| Meter { cv: meter_cv, rng: ChaCha8Rng::seed_from_u64(spec.noise_seed.wrapping_add(k)) };
+
+    // Protocol arm.
+    let mut p = Course {
+        meter: arm_meter(1),
+        patient: course.patient.clone(),
+        glucose: course.glucose.clone(),
+        insulin: course.insulin.clone(),
+        nutrition: course.nutrition.clone(),
+        arm: course.arm.clone(),
+        ..course
+    };
+    let mut t = WINDOW_H;
+    loop {
+        let w = p.window(t);
+        let input = ChartInput::from_history(&w.data.glucose, &w.data.insulin_u_per_h, w.start_h(), 0.0)
+            .ok_or(AdviceError::NoGlucose)?;
+        let advice = chart.advise(&input)?;
+        let next = ((t + advice.next_check_after_h) * 60.0).round() / 60.0;
+        if next > end_h + 1e-9 {
+            break;
+        }
+        p.apply_chart(t, &advice, false);
+        p.measure(next, true);
+        t = next;
+    }
+    let final_h = t;
+
+    // LQG arm: the protocol's times plus the nutrition changes before the final time.
+    let mut times: Vec<f64> = p.arm.interventions.iter().map(|i| i.t_h).collect();
+    times.extend(schedule.feed_ml_per_h.change_times_between(WINDOW_H, final_h));
+    times.sort_by(f64::total_cmp);
+    times.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
+    let mut l = Course {
+        meter: arm_meter(2),
+        patient: course.patient.clone(),
+        glucose: course.glucose.clone(),
+        insulin: course.insulin.clone(),
+        nutrition: course.nutrition.clone(),
+        arm: course.arm.clone(),
+        ..course
+    };
+    for (k, &t) in times.iter().enumerate() {
+        if k > 0 {
+            l.measure(t, true);
+        }
+        let next = times.get(k + 1).copied().unwrap_or(final_h);
+        let w = l.window(t);
+        let decision = decide_with_hold(&w, chart, settings, Some(next - t))?;
+        match decision.lqg {
+            Ok(lqg) => {
+                l.set_rate(t, lqg.rate_u_per_h);
+                l.give_dextrose(decision.chart.dextrose_g);
+                l.arm.interventions.push(Intervention {
+                    t_h: t,
+                    rate_u_per_h: lqg.rate_u_per_h,
+                    dextrose_g: decision.chart.dextrose_g,
+                    fallback: false,
+                });
+            }
+            Err(_) => l.apply_chart(t, &decision.chart, true),
+        }
+    }
+    if !times.is_empty() {
+        l.measure(final_h, true);
+    }
+
+    p.arm.insulin_u_per_h = p.insulin.clone();
+    l.arm.insulin_u_per_h = l.insulin.clone();
+    Ok(PatientOutcome {
+        id: spec.id,
+        group: spec.group,
+        protocol: chart.id().to_string(),
+        training_bg,
+        protocol_arm: p.arm,
+        lqg_arm: l.arm,
+    })
+}
