@@ -23,6 +23,7 @@
 //! | [`sim`] | ICUMM virtual patients, cohorts and the in-silico trial |
 //! | [`evaluation`] | statistics (paired t, Kolmogorov-Smirnov), regions, the trial's summary |
 //! | [`problem`] | RFC 9457 problem documents for every refusal |
+//! | [`report`] | SVG figures (plotters) and Markdown tables |
 //! | [`api`] | the HTTP service: routes, errors as problem+json, API keys, metrics |
 //! | [`store`] | the audit log in SQLite: hash chain, group-commit writer, API keys |
 //! | [`commands`] | the command-line jobs (`recommend`) |
@@ -39,6 +40,7 @@ pub mod evaluation;
 pub mod model;
 pub mod problem;
 pub mod protocol;
+pub mod report;
 pub mod sim;
 pub mod store;
 pub mod units;

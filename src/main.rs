@@ -20,6 +20,36 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The in-silico trial: virtual ICU patients under each protocol and under the LQG controller.
+    Simulate {
+        /// Virtual patients.
+        #[arg(long, default_value_t = 200)]
+        patients: usize,
+        /// Input schedules (groups of patients sharing nutrition and training insulin).
+        #[arg(long, default_value_t = 20)]
+        groups: usize,
+        /// Master seed: the same seed gives the same files.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output folder.
+        #[arg(long, default_value = "out/simulate")]
+        out: PathBuf,
+        /// Charts to compare, comma-separated.
+        #[arg(long, default_value = "A,B", value_delimiter = ',')]
+        protocols: Vec<String>,
+        /// Meter noise, coefficient of variation (0 = exact meter, as in the paper).
+        #[arg(long, default_value_t = 0.0)]
+        meter_cv: f64,
+        /// Relative daily swing of insulin sensitivity (0 = constant, as in the paper).
+        #[arg(long, default_value_t = 0.0)]
+        si_drift: f64,
+        /// Worker threads (default: one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Directory of extra chart files (*.toml).
+        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
+        protocol_dir: Option<PathBuf>,
+    },
     /// Run the HTTP service (SQLite audit log, created and migrated on first start).
     Serve {
         /// Address to listen on.
@@ -74,6 +104,27 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Simulate { patients, groups, seed, out, protocols, meter_cv, si_drift, threads, protocol_dir } => {
+            anyhow::ensure!(patients > 0 && groups > 0, "--patients and --groups must be positive");
+            anyhow::ensure!((0.0..=0.5).contains(&meter_cv), "--meter-cv must be in [0, 0.5]");
+            anyhow::ensure!((0.0..=0.9).contains(&si_drift), "--si-drift must be in [0, 0.9]");
+            if let Some(n) = threads {
+                rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting the thread pool")?;
+            }
+            let charts = commands::load_charts(protocol_dir.as_deref())?;
+            let cohort = glycemic_cds::sim::cohort::CohortSettings { patients, groups, seed, meter_cv, si_drift };
+            let opts = commands::simulate::SimulateOptions {
+                cohort,
+                protocols,
+                out: out.clone(),
+                progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            };
+            let started = std::time::Instant::now();
+            let summaries = commands::simulate::run(&opts, &charts)?;
+            println!("{}", commands::simulate::report(&summaries));
+            println!("results in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Serve { bind, database, protocols, body_limit_bytes, request_timeout_secs } => {
             let opts = commands::serve::ServeOptions {
                 bind,

@@ -2,6 +2,7 @@
 
 pub mod recommend;
 pub mod serve;
+pub mod simulate;
 
 use std::path::Path;
 

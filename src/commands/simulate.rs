@@ -1,0 +1,143 @@
+//! `glycemic-cds simulate`: the in-silico trial, from a seed to a folder of results.
+//!
+//! Writes `summary.json` (settings, seed and every figure), `patients.csv` (one row per patient,
+//! chart and arm), `figure3-<chart>.svg` (box plots over the region colours) and
+//! `traces-<chart>.svg` (three example patients), and prints the table of the paper's Table 4
+//! with ours beside it. Patients run in parallel; the results are collected in patient order,
+//! so the files are byte-identical for a seed whatever the thread count. Nothing in them
+//! depends on the clock.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use anyhow::Context;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::advice::{AdviceSettings, engine_version};
+use crate::evaluation::trial_summary::{ProtocolSummary, summarise};
+use crate::protocol::Charts;
+use crate::report::{figures, tables};
+use crate::sim::cohort::{CohortSettings, generate};
+use crate::sim::trial::{PatientOutcome, run_patient};
+
+/// What `simulate` needs.
+#[derive(Debug, Clone)]
+pub struct SimulateOptions {
+    /// Cohort.
+    pub cohort: CohortSettings,
+    /// Chart ids.
+    pub protocols: Vec<String>,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+#[derive(Serialize)]
+struct Summary<'a> {
+    engine_version: String,
+    cohort: CohortSettings,
+    advice: &'a AdviceSettings,
+    protocols: &'a [ProtocolSummary],
+}
+
+/// Runs the trial and writes the results; returns the summaries.
+pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<ProtocolSummary>> {
+    let settings = AdviceSettings::default();
+    let cohort = generate(opts.cohort);
+    let chosen: Vec<_> = opts
+        .protocols
+        .iter()
+        .map(|id| {
+            charts.get(id).with_context(|| format!("unknown protocol {id:?}; loaded: {}", charts.ids().join(", ")))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let jobs: Vec<(usize, usize)> =
+        (0..chosen.len()).flat_map(|c| (0..cohort.patients.len()).map(move |p| (c, p))).collect();
+    let bar = indicatif::ProgressBar::new(jobs.len() as u64);
+    if !opts.progress {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} patient-arms, {elapsed} elapsed, {eta} left")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let done = AtomicU64::new(0);
+    let outcomes: Vec<PatientOutcome> = jobs
+        .par_iter()
+        .map(|&(c, p)| {
+            let spec = &cohort.patients[p];
+            let out = run_patient(spec, &cohort.schedules[spec.group], chosen[c], &settings, opts.cohort.meter_cv);
+            let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+            if n % 64 == 0 {
+                bar.set_position(n);
+            }
+            out
+        })
+        .collect::<Result<_, _>>()?;
+    bar.finish_and_clear();
+
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    let mut summaries = Vec::new();
+    let mut csv = csv::Writer::from_path(opts.out.join("patients.csv"))?;
+    csv.write_record([
+        "protocol",
+        "patient",
+        "group",
+        "arm",
+        "bg_values",
+        "min_mg_dl",
+        "max_mg_dl",
+        "mean_mg_dl",
+        "interventions",
+        "dextrose_doses",
+        "lqg_fallbacks",
+    ])?;
+    for chart in &chosen {
+        let mine: Vec<&PatientOutcome> = outcomes.iter().filter(|o| o.protocol == chart.id()).collect();
+        for o in &mine {
+            for (name, arm) in [("protocol", &o.protocol_arm), ("lqg", &o.lqg_arm)] {
+                let (lo, hi, mean) = arm.min_max_mean().unwrap_or((f64::NAN, f64::NAN, f64::NAN));
+                csv.write_record([
+                    chart.id().to_string(),
+                    o.id.to_string(),
+                    o.group.to_string(),
+                    name.to_string(),
+                    arm.eval_bg_mg_dl.len().to_string(),
+                    format!("{lo:.3}"),
+                    format!("{hi:.3}"),
+                    format!("{mean:.3}"),
+                    arm.interventions.len().to_string(),
+                    arm.interventions.iter().filter(|i| i.dextrose_g.is_some()).count().to_string(),
+                    arm.interventions.iter().filter(|i| i.fallback).count().to_string(),
+                ])?;
+            }
+        }
+        let target = chart.target_mg_dl();
+        let title =
+            format!("Protocol {} vs LQG: {} virtual patients (seed {})", chart.id(), mine.len(), opts.cohort.seed);
+        let svg = figures::box_plots(&mine, target, &title).map_err(|e| anyhow::anyhow!("figure: {e}"))?;
+        std::fs::write(opts.out.join(format!("figure3-{}.svg", chart.id())), svg)?;
+        let examples: Vec<&PatientOutcome> = mine.iter().take(3).copied().collect();
+        let feeds: Vec<&crate::model::StepFunction> =
+            examples.iter().map(|o| &cohort.schedules[o.group].feed_ml_per_h).collect();
+        let svg = figures::traces(&examples, &feeds, target, &format!("Protocol {}: example traces", chart.id()))
+            .map_err(|e| anyhow::anyhow!("figure: {e}"))?;
+        std::fs::write(opts.out.join(format!("traces-{}.svg", chart.id())), svg)?;
+        summaries.push(summarise(chart.id(), target, &mine));
+    }
+    csv.flush()?;
+    let summary =
+        Summary { engine_version: engine_version(), cohort: opts.cohort, advice: &settings, protocols: &summaries };
+    let mut f = std::fs::File::create(opts.out.join("summary.json"))?;
+    serde_json::to_writer_pretty(&mut f, &summary)?;
+    f.write_all(b"\n")?;
+    Ok(summaries)
+}
+
+/// The text printed at the end of a run.
+pub fn report(summaries: &[ProtocolSummary]) -> String {
+    format!("{}\n{}\n{}", tables::table4(summaries), tables::safety(summaries), tables::tests(summaries))
+}

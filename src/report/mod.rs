@@ -1,0 +1,4 @@
+//! Reports: SVG figures and text tables.
+
+pub mod figures;
+pub mod tables;
