@@ -71,7 +71,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
             let spec = &cohort.patients[p];
             let out = run_patient(spec, &cohort.schedules[spec.group], chosen[c], &settings, opts.cohort.meter_cv);
             let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-            if n % 64 == 0 {
+            if n.is_multiple_of(64) {
                 bar.set_position(n);
             }
             out

@@ -12,6 +12,9 @@ fn ci(t: &PairedTest) -> String {
     format!("[{:.1}, {:.1}]", t.ci95_low, t.ci95_high)
 }
 
+/// A row of Table 4: name, which test, which of the paper's CIs.
+type Row = (&'static str, fn(&ProtocolSummary) -> &PairedTest, usize);
+
 /// The paper's Table 4 with ours beside it (Markdown).
 pub fn table4(summaries: &[ProtocolSummary]) -> String {
     let mut out = String::from("| LQG minus protocol, 95% CI (mg/dL) |");
@@ -21,7 +24,7 @@ pub fn table4(summaries: &[ProtocolSummary]) -> String {
     out += "\n|---|";
     out += &"---|---|".repeat(summaries.len());
     out += "\n";
-    let rows: [(&str, fn(&ProtocolSummary) -> &PairedTest, usize); 3] =
+    let rows: [Row; 3] =
         [("minimum BG", |s| &s.minimum, 0), ("maximum BG", |s| &s.maximum, 1), ("mean BG", |s| &s.mean, 2)];
     for (name, pick, k) in rows {
         out += &format!("| {name} |");
