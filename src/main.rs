@@ -49,6 +49,12 @@ enum Command {
         /// Directory of extra chart files (*.toml).
         #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
         protocol_dir: Option<PathBuf>,
+        /// LQR weight on the glucose deviation, per (mg/dL)^2.
+        #[arg(long, default_value_t = 1.0)]
+        lqr_q: f64,
+        /// LQR weight on the insulin deviation, per (U/h)^2.
+        #[arg(long, default_value_t = 100.0)]
+        lqr_r: f64,
     },
     /// Run the HTTP service (SQLite audit log, created and migrated on first start).
     Serve {
@@ -104,7 +110,23 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
-        Command::Simulate { patients, groups, seed, out, protocols, meter_cv, si_drift, threads, protocol_dir } => {
+        Command::Simulate {
+            patients,
+            groups,
+            seed,
+            out,
+            protocols,
+            meter_cv,
+            si_drift,
+            threads,
+            protocol_dir,
+            lqr_q,
+            lqr_r,
+        } => {
+            anyhow::ensure!(
+                lqr_q > 0.0 && lqr_r > 0.0 && lqr_q.is_finite() && lqr_r.is_finite(),
+                "--lqr-q and --lqr-r must be positive"
+            );
             anyhow::ensure!(patients > 0 && groups > 0, "--patients and --groups must be positive");
             anyhow::ensure!((0.0..=0.5).contains(&meter_cv), "--meter-cv must be in [0, 0.5]");
             anyhow::ensure!((0.0..=0.9).contains(&si_drift), "--si-drift must be in [0, 0.9]");
@@ -117,6 +139,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 cohort,
                 protocols,
                 out: out.clone(),
+                weights: glycemic_cds::control::LqrWeights { q: lqr_q, r: lqr_r },
                 progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
             };
             let started = std::time::Instant::now();

@@ -31,6 +31,8 @@ pub struct SimulateOptions {
     pub protocols: Vec<String>,
     /// Output folder.
     pub out: PathBuf,
+    /// LQR weights of the LQG arm.
+    pub weights: crate::control::LqrWeights,
     /// Show a progress bar.
     pub progress: bool,
 }
@@ -45,7 +47,8 @@ struct Summary<'a> {
 
 /// Runs the trial and writes the results; returns the summaries.
 pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<ProtocolSummary>> {
-    let settings = AdviceSettings::default();
+    let mut settings = AdviceSettings::default();
+    settings.controller.weights = opts.weights;
     let cohort = generate(opts.cohort);
     let chosen: Vec<_> = opts
         .protocols

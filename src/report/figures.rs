@@ -163,7 +163,9 @@ pub fn traces(
             bg.configure_mesh().x_desc("h").y_desc("mg/dL").draw()?;
             bands(&mut bg, (0.0, 48.0), t)?;
             let training: Vec<(f64, f64)> = o.training_bg.iter().map(|g| (g.t_h, g.glucose_mg_dl)).collect();
-            bg.draw_series(LineSeries::new(training.clone(), BLACK.stroke_width(2)))?.label("training window");
+            bg.draw_series(LineSeries::new(training.clone(), BLACK.stroke_width(2)))?
+                .label("training window")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.stroke_width(2)));
             for (arm, colour, label) in [(&o.protocol_arm, BLUE, "protocol"), (&o.lqg_arm, RGBColor(200, 80, 0), "LQG")]
             {
                 let mut pts = vec![*training.last().unwrap_or(&(24.0, 0.0))];
