@@ -20,6 +20,30 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Generate a synthetic ward (ICUMM patients under a chart with realistic lapses) as CSV.
+    Cohort {
+        /// Patients.
+        #[arg(long, default_value_t = 30)]
+        patients: usize,
+        /// Seed: the same seed gives the same file.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output CSV file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// The retrospective evaluation of a dataset (CSV, or JSON Lines for .jsonl).
+    Evaluate {
+        /// The data file.
+        #[arg(long)]
+        data: PathBuf,
+        /// Output folder.
+        #[arg(long, default_value = "out/evaluate")]
+        out: PathBuf,
+        /// Directory of extra chart files (*.toml).
+        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
+        protocols: Option<PathBuf>,
+    },
     /// The in-silico trial: virtual ICU patients under each protocol and under the LQG controller.
     Simulate {
         /// Virtual patients.
@@ -110,6 +134,21 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Cohort { patients, seed, out } => {
+            anyhow::ensure!(patients > 0, "--patients must be positive");
+            let n = commands::cohort::run(patients, seed, &out, &glycemic_cds::protocol::Charts::shipped())?;
+            println!("{n} records of {patients} synthetic patients written to {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Evaluate { data, out, protocols } => {
+            let charts = commands::load_charts(protocols.as_deref())?;
+            let progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
+            let started = std::time::Instant::now();
+            let (_, text) = commands::evaluate::run(&data, &out, &charts, progress)?;
+            println!("{text}");
+            println!("\nresults in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Simulate {
             patients,
             groups,

@@ -1,5 +1,7 @@
 //! The command-line jobs. `main` parses the arguments and calls one of these.
 
+pub mod cohort;
+pub mod evaluate;
 pub mod recommend;
 pub mod serve;
 pub mod simulate;

@@ -4,3 +4,4 @@
 pub mod cohort;
 pub mod icumm;
 pub mod trial;
+pub mod ward;

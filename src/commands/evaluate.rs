@@ -1,0 +1,165 @@
+//! `glycemic-cds evaluate`: the retrospective evaluation of a dataset.
+//!
+//! Writes to the output folder `summary.json` (the cohort description, the counts, the paper's
+//! counts and the refused rows' count), `events.csv` (one row per event and chart: times, BG,
+//! `I_real`, `I_protocol`, `I_lqg`, outcome) and `rejected.csv` (line and reason of each refused
+//! row), and prints the tables.
+
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use rayon::prelude::*;
+use serde::Serialize;
+use time::format_description::well_known::Rfc3339;
+
+use crate::advice::{AdviceSettings, engine_version};
+use crate::evaluation::retrospective::summary::{Cohort, Counts, count, describe_cohort, table6};
+use crate::evaluation::retrospective::{Judged, Loaded, judge_patient, read_csv, read_json_lines};
+use crate::protocol::Charts;
+
+/// What `evaluate` produced.
+#[derive(Debug, Serialize)]
+pub struct Report {
+    /// Engine version.
+    pub engine_version: String,
+    /// The data file.
+    pub data: String,
+    /// Data rows read.
+    pub rows: usize,
+    /// Rows refused (see `rejected.csv`).
+    pub rejected_rows: usize,
+    /// The patients.
+    pub cohort: Cohort,
+    /// Table 6.
+    pub counts: Vec<Counts>,
+}
+
+/// Loads `data` (CSV, or JSON Lines for `.jsonl` / `.ndjson`).
+pub fn load(data: &Path, progress: bool) -> anyhow::Result<Loaded> {
+    let file = std::fs::File::open(data).with_context(|| format!("opening {}", data.display()))?;
+    let spinner = indicatif::ProgressBar::new_spinner();
+    if !progress {
+        spinner.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let tick = |rows: usize| spinner.set_message(format!("{rows} rows read"));
+    let jsonl = data.extension().is_some_and(|e| e == "jsonl" || e == "ndjson");
+    let loaded = if jsonl { read_json_lines(BufReader::new(file), tick) } else { read_csv(BufReader::new(file), tick) };
+    spinner.finish_and_clear();
+    Ok(loaded)
+}
+
+/// Runs the evaluation and writes its files.
+pub fn run(data: &Path, out: &PathBuf, charts: &Charts, progress: bool) -> anyhow::Result<(Report, String)> {
+    let loaded = load(data, progress)?;
+    let chosen: Vec<_> = ["A", "B"].iter().filter_map(|id| charts.get(id)).collect();
+    let settings = AdviceSettings::default();
+    let bar = indicatif::ProgressBar::new(loaded.patients.len() as u64);
+    if !progress {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let judged: Vec<Judged> = loaded
+        .patients
+        .par_iter()
+        .map(|p| {
+            let j = judge_patient(p, &chosen, &settings);
+            bar.inc(1);
+            j
+        })
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .flatten()
+        .collect();
+    bar.finish_and_clear();
+
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut w = csv::Writer::from_path(out.join("events.csv"))?;
+    w.write_record([
+        "patient_id",
+        "protocol",
+        "event_type",
+        "event_time",
+        "bg_mg_dl",
+        "intervention_time",
+        "i_real_u_per_h",
+        "i_protocol_u_per_h",
+        "i_lqg_u_per_h",
+        "outcome",
+        "lqg_unavailable",
+    ])?;
+    for j in &judged {
+        let t = |x: time::OffsetDateTime| x.format(&Rfc3339).unwrap_or_default();
+        w.write_record([
+            j.event.patient_id.clone(),
+            j.protocol.clone(),
+            format!("{:?}", j.event.event_type).to_lowercase(),
+            t(j.event.event_time),
+            format!("{:.1}", j.event.bg_mg_dl),
+            t(j.event.intervention_time),
+            format!("{:.1}", j.i_real),
+            format!("{:.1}", j.i_protocol),
+            j.i_lqg.map(|v| format!("{v:.1}")).unwrap_or_default(),
+            j.outcome.map(|o| o.name().to_string()).unwrap_or_default(),
+            j.lqg_unavailable.unwrap_or_default().to_string(),
+        ])?;
+    }
+    w.flush()?;
+    let mut r = csv::Writer::from_path(out.join("rejected.csv"))?;
+    r.write_record(["line", "reason"])?;
+    for e in &loaded.rejected {
+        r.write_record([e.line.to_string(), e.reason.clone()])?;
+    }
+    r.flush()?;
+    let ids: Vec<&str> = chosen.iter().map(|c| c.id()).collect();
+    let counts = count(&judged, &ids);
+    let report = Report {
+        engine_version: engine_version(),
+        data: data.display().to_string(),
+        rows: loaded.rows,
+        rejected_rows: loaded.rejected.len(),
+        cohort: describe_cohort(&loaded.patients),
+        counts,
+    };
+    std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&report)? + "\n")?;
+    let text = render(&report);
+    Ok((report, text))
+}
+
+fn describe_row(name: &str, d: Option<crate::evaluation::retrospective::summary::Describe>) -> String {
+    d.map_or(format!("| {name} | — | — | — | — | — |\n"), |d| {
+        // Adding 0.0 turns a -0.0 into 0.0 for printing.
+        format!(
+            "| {name} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
+            d.mean + 0.0,
+            d.sd + 0.0,
+            d.min + 0.0,
+            d.median + 0.0,
+            d.max + 0.0
+        )
+    })
+}
+
+/// The printed tables.
+pub fn render(r: &Report) -> String {
+    let c = &r.cohort;
+    let mut s = format!(
+        "{} rows read, {} refused; {} patients, {} with counted events ({} hypoglycaemic, {} hyperglycaemic)\n\n",
+        r.rows, r.rejected_rows, c.patients, c.patients_with_events, c.hypoglycaemic_events, c.hyperglycaemic_events
+    );
+    s += "| per patient | mean | SD | min | median | max |\n|---|---|---|---|---|---|\n";
+    s += &describe_row("BG measurements", c.bg_measurements);
+    s += &describe_row("length of record (h)", c.length_of_record_h);
+    s += &describe_row("tube feed (h)", c.tube_feed_h);
+    s += &describe_row("IV insulin (h)", c.iv_insulin_h);
+    s += "\n";
+    s += &table6(&r.counts);
+    for k in &r.counts {
+        if !k.lqg_unavailable.is_empty() {
+            s += &format!(
+                "\nnot judged ({} vs {:?}): LQG unavailable {:?}",
+                k.protocol, k.event_type, k.lqg_unavailable
+            );
+        }
+    }
+    s
+}
