@@ -378,17 +378,19 @@ async fn no_log_line_contains_a_patient_id_a_bg_value_or_a_key() {
 }
 
 #[tokio::test]
-async fn a_request_over_the_time_limit_gets_a_408_problem_and_stores_nothing() {
+async fn a_request_over_the_time_limit_gets_a_408_problem_and_leaves_the_log_intact() {
+    // With a zero limit the answer is a 408; whether the record was queued before the timer
+    // fired depends on scheduling (a committed record stays, as openapi.yaml says), but the log
+    // holds at most that one record and its chain verifies.
     let app =
         spawn_app_with(ServiceConfig { request_timeout: std::time::Duration::ZERO, ..ServiceConfig::default() }).await;
     let r = app.post_window(&example("window-typical.json")).await;
     is_problem(&r, 408, "request_timeout");
-    let count = glycemic_cds::store::Store::open(&format!("sqlite://{}", app.db_path.display()))
-        .await
-        .unwrap()
-        .0
-        .count()
-        .await
-        .unwrap();
-    assert_eq!(count, 0);
+    let (store, _writer) =
+        glycemic_cds::store::Store::open(&format!("sqlite://{}", app.db_path.display())).await.unwrap();
+    // Let a queued record reach its commit before counting.
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    assert!(store.count().await.unwrap() <= 1);
+    let v = store.verify().await.unwrap();
+    assert!(v.broken.is_none());
 }

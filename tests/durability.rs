@@ -101,9 +101,10 @@ async fn sigterm_finishes_in_flight_requests_and_exits_cleanly() {
     let clinician = srv.keys["clinician"].clone();
     let client = reqwest::Client::new();
     let url = format!("{}/v1/recommendations", srv.base);
+    let acked = Arc::new(AtomicUsize::new(0));
     let mut tasks = Vec::new();
     for worker in 0..8 {
-        let (client, url, key) = (client.clone(), url.clone(), key.clone());
+        let (client, url, key, acked) = (client.clone(), url.clone(), key.clone(), acked.clone());
         tasks.push(tokio::spawn(async move {
             let mut ids = Vec::new();
             for n in 0..400 {
@@ -114,6 +115,7 @@ async fn sigterm_finishes_in_flight_requests_and_exits_cleanly() {
                         assert!(!r.status().is_server_error(), "a 5xx during shutdown: {}", r.status());
                         if r.status() == reqwest::StatusCode::CREATED {
                             ids.push(r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string());
+                            acked.fetch_add(1, Ordering::SeqCst);
                         }
                     }
                     Err(_) => break,
@@ -122,7 +124,10 @@ async fn sigterm_finishes_in_flight_requests_and_exits_cleanly() {
             ids
         }));
     }
-    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    // Signal once the burst is well under way.
+    while acked.load(Ordering::SeqCst) < 16 {
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+    }
     let pid = srv.child.id().to_string();
     assert!(std::process::Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
     let exit = tokio::task::spawn_blocking(move || {
