@@ -45,6 +45,13 @@ fn evaluate_on_the_shipped_example_writes_the_tables() {
         let sum: u64 = c["outcomes"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
         assert_eq!(sum, c["events"].as_u64().unwrap(), "every judged event has one outcome");
     }
+    let counts_csv = std::fs::read_to_string(out.join("counts.csv")).unwrap();
+    assert!(
+        counts_csv.starts_with("protocol,event_type,outcome,events")
+            && counts_csv.contains("A,hyperglycaemia,lqg_more_appropriate,")
+    );
+    let cohort_csv = std::fs::read_to_string(out.join("cohort.csv")).unwrap();
+    assert!(cohort_csv.contains("bg_measurements,") && cohort_csv.contains("patients,30"));
     let events = std::fs::read_to_string(out.join("events.csv")).unwrap();
     let header = events.lines().next().unwrap();
     assert!(header.contains("i_real_u_per_h") && header.contains("i_lqg_u_per_h") && header.contains("outcome"));

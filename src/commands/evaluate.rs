@@ -1,7 +1,7 @@
 //! `glycemic-cds evaluate`: the retrospective evaluation of a dataset.
 //!
-//! Writes to the output folder `summary.json` (the cohort description, the counts, the paper's
-//! counts and the refused rows' count), `events.csv` (one row per event and chart: times, BG,
+//! Writes to the output folder `summary.json` (the cohort description, the counts and the refused
+//! rows' count), the same as `counts.csv` and `cohort.csv`, `events.csv` (one row per event and chart: times, BG,
 //! `I_real`, `I_protocol`, `I_lqg`, outcome) and `rejected.csv` (line and reason of each refused
 //! row), and prints the tables.
 
@@ -121,6 +121,47 @@ pub fn run(data: &Path, out: &PathBuf, charts: &Charts, progress: bool) -> anyho
         counts,
     };
     std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&report)? + "\n")?;
+    let mut w = csv::Writer::from_path(out.join("counts.csv"))?;
+    w.write_record(["protocol", "event_type", "outcome", "events"])?;
+    for c in &report.counts {
+        let kind = format!("{:?}", c.event_type).to_lowercase();
+        for (outcome, n) in &c.outcomes {
+            w.write_record([c.protocol.as_str(), &kind, outcome, &n.to_string()])?;
+        }
+        for (reason, n) in &c.lqg_unavailable {
+            w.write_record([c.protocol.as_str(), &kind, &format!("not_judged_{reason}"), &n.to_string()])?;
+        }
+    }
+    w.flush()?;
+    let mut w = csv::Writer::from_path(out.join("cohort.csv"))?;
+    w.write_record(["quantity", "mean", "sd", "min", "median", "max"])?;
+    let c = &report.cohort;
+    for (name, d) in [
+        ("bg_measurements", c.bg_measurements),
+        ("length_of_record_h", c.length_of_record_h),
+        ("tube_feed_h", c.tube_feed_h),
+        ("iv_insulin_h", c.iv_insulin_h),
+    ] {
+        if let Some(d) = d {
+            w.write_record([
+                name.to_string(),
+                format!("{:.3}", d.mean),
+                format!("{:.3}", d.sd),
+                format!("{:.3}", d.min + 0.0),
+                format!("{:.3}", d.median),
+                format!("{:.3}", d.max),
+            ])?;
+        }
+    }
+    for (name, n) in [
+        ("patients", c.patients),
+        ("patients_with_events", c.patients_with_events),
+        ("hypoglycaemic_events", c.hypoglycaemic_events),
+        ("hyperglycaemic_events", c.hyperglycaemic_events),
+    ] {
+        w.write_record([name.to_string(), n.to_string(), String::new(), String::new(), String::new(), String::new()])?;
+    }
+    w.flush()?;
     let text = render(&report);
     Ok((report, text))
 }
