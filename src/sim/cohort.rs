@@ -79,9 +79,9 @@ pub fn stream(seed: u64, kind: u64, k: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(z ^ (z >> 31))
 }
 
-/// A nutrition schedule over both windows: goal 40-80 mL/h; segments of 1-12 h, each at the
-/// goal (60%), at 50-90% of it (25%) or stopped (15%); one formula of 140, 169, 203 or 216 g/L.
-fn nutrition(rng: &mut ChaCha8Rng) -> (StepFunction, f64) {
+/// A nutrition schedule over `hours`: goal 40-80 mL/h; segments of 1-12 h, each at the goal
+/// (60%), at 50-90% of it (25%) or stopped (15%); one formula of 140, 169, 203 or 216 g/L.
+pub fn nutrition(rng: &mut ChaCha8Rng, hours: f64) -> (StepFunction, f64) {
     let goal = rng.random_range(40.0..=80.0_f64).round();
     let segment = |rng: &mut ChaCha8Rng| {
         let u: f64 = rng.random();
@@ -95,7 +95,7 @@ fn nutrition(rng: &mut ChaCha8Rng) -> (StepFunction, f64) {
     };
     let mut f = StepFunction { initial: segment(rng), changes: Vec::new() };
     let mut t = rng.random_range(1.0..=12.0);
-    while t < 2.0 * WINDOW_H {
+    while t < hours {
         f.changes.push((round_min(t), segment(rng)));
         t += rng.random_range(1.0..=12.0);
     }
@@ -156,7 +156,7 @@ pub fn generate(settings: CohortSettings) -> Cohort {
     let schedules = (0..groups)
         .map(|g| {
             let mut rng = stream(settings.seed, 1, g as u64);
-            let (feed_ml_per_h, carbs_g_per_l) = nutrition(&mut rng);
+            let (feed_ml_per_h, carbs_g_per_l) = nutrition(&mut rng, 2.0 * WINDOW_H);
             Schedule { feed_ml_per_h, carbs_g_per_l, insulin_u_per_h: insulin(&mut rng) }
         })
         .collect();

@@ -128,6 +128,21 @@ struct Course<'a> {
 }
 
 impl Course<'_> {
+    /// An arm starting from this course's state, with meter stream `k` of the patient.
+    fn fork(&self, k: u64) -> Self {
+        Course {
+            spec: self.spec,
+            schedule: self.schedule,
+            chart: self.chart,
+            patient: self.patient.clone(),
+            glucose: self.glucose.clone(),
+            insulin: self.insulin.clone(),
+            nutrition: self.nutrition.clone(),
+            meter: Meter { cv: self.meter.cv, rng: ChaCha8Rng::seed_from_u64(self.spec.noise_seed.wrapping_add(k)) },
+            arm: self.arm.clone(),
+        }
+    }
+
     fn window(&self, t_h: f64) -> Window {
         let at = OffsetDateTime::UNIX_EPOCH + time::Duration::seconds_f64((t_h * 3600.0).round());
         Window::from_history(
@@ -228,18 +243,9 @@ pub fn run_patient(
     }
     course.measure(WINDOW_H, false);
     let training_bg = course.glucose.clone();
-    let arm_meter = |k: u64| Meter { cv: meter_cv, rng: ChaCha8Rng::seed_from_u64(spec.noise_seed.wrapping_add(k)) };
 
     // Protocol arm.
-    let mut p = Course {
-        meter: arm_meter(1),
-        patient: course.patient.clone(),
-        glucose: course.glucose.clone(),
-        insulin: course.insulin.clone(),
-        nutrition: course.nutrition.clone(),
-        arm: course.arm.clone(),
-        ..course
-    };
+    let mut p = course.fork(1);
     let mut t = WINDOW_H;
     loop {
         let w = p.window(t);
@@ -261,15 +267,7 @@ pub fn run_patient(
     times.extend(schedule.feed_ml_per_h.change_times_between(WINDOW_H, final_h));
     times.sort_by(f64::total_cmp);
     times.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
-    let mut l = Course {
-        meter: arm_meter(2),
-        patient: course.patient.clone(),
-        glucose: course.glucose.clone(),
-        insulin: course.insulin.clone(),
-        nutrition: course.nutrition.clone(),
-        arm: course.arm.clone(),
-        ..course
-    };
+    let mut l = course.fork(2);
     for (k, &t) in times.iter().enumerate() {
         if k > 0 {
             l.measure(t, true);

@@ -22,7 +22,9 @@ use rand_distr::{Distribution, StandardNormal};
 use time::OffsetDateTime;
 use time::format_description::well_known::Rfc3339;
 
-use super::cohort::stream;
+use rand_chacha::ChaCha8Rng;
+
+use super::cohort::{nutrition, stream};
 use super::icumm::{IcuParams, VirtualPatient};
 use crate::model::{Observation, StepFunction};
 use crate::protocol::{ChartInput, Charts, Hold};
@@ -44,24 +46,9 @@ pub struct WardRecord {
     pub carbs_g_per_l: Option<f64>,
 }
 
-fn feed_schedule(rng: &mut impl Rng, hours: f64) -> StepFunction {
-    let goal = rng.random_range(40.0..=80.0_f64).round();
-    let seg = |rng: &mut dyn rand::RngCore| {
-        let u: f64 = rng.random();
-        if u < 0.6 {
-            goal
-        } else if u < 0.85 {
-            (goal * rng.random_range(0.5..=0.9) / 5.0).round() * 5.0
-        } else {
-            0.0
-        }
-    };
-    let mut f = StepFunction { initial: seg(rng), changes: Vec::new() };
-    let mut t = rng.random_range(1.0..=12.0);
-    while t < hours {
-        f.changes.push(((t * 60.0_f64).round() / 60.0, seg(rng)));
-        t += rng.random_range(1.0..=12.0);
-    }
+/// The trial's nutrition model over the stay, plus unplanned stops.
+fn feed_schedule(rng: &mut ChaCha8Rng, hours: f64) -> (StepFunction, f64) {
+    let (mut f, carbs) = nutrition(rng, hours);
     // Unplanned stops: about one day in five, 2-6 h at 0 mL/h, with no insulin change.
     let mut day = 0.0;
     while day < hours {
@@ -78,7 +65,7 @@ fn feed_schedule(rng: &mut impl Rng, hours: f64) -> StepFunction {
     }
     f.changes.retain(|&(t, _)| t > 0.0 && t < hours);
     f.changes.dedup_by(|a, b| (a.0 - b.0).abs() < 1e-9);
-    f
+    (f, carbs)
 }
 
 /// The records of one ward patient.
@@ -86,8 +73,7 @@ pub fn patient(k: usize, seed: u64, charts: &Charts) -> Vec<WardRecord> {
     let mut rng = stream(seed, 3, k as u64);
     let params = IcuParams::draw(&mut rng, 0.0);
     let stay_h = f64::from(rng.random_range(3..=7) * 24);
-    let feed = feed_schedule(&mut rng, stay_h);
-    let carbs = [140.0, 169.0, 203.0, 216.0][rng.random_range(0..4)];
+    let (feed, carbs) = feed_schedule(&mut rng, stay_h);
     let chart = charts.get(if rng.random_bool(0.5) { "A" } else { "B" }).expect("shipped charts");
     let mmol = rng.random_bool(0.25);
     let offset = if rng.random_bool(1.0 / 3.0) {
