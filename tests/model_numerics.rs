@@ -207,3 +207,18 @@ fn on_24_h_windows_the_fit_beats_the_truth_and_matches_a_brute_force_search() {
         );
     }
 }
+
+/// The README's recovery figures: `cargo test --release --test model_numerics -- --ignored --nocapture`.
+#[test]
+#[ignore = "a measurement, not a check: prints the recovery statistics over 300 datasets"]
+fn recovery_statistics_over_300_datasets() {
+    let errors: Vec<[f64; 4]> = (1000..1300).map(recovery_errors).collect();
+    let n = errors.len() as f64;
+    let within = errors.iter().filter(|e| e.iter().all(|x| x.abs() <= 0.10)).count();
+    println!("{within} of {} datasets have all four parameters within 10%", errors.len());
+    for (k, name) in ["G_b", "gamma", "sigma", "beta"].iter().enumerate() {
+        let mean = errors.iter().map(|e| e[k]).sum::<f64>() / n;
+        let sd = (errors.iter().map(|e| (e[k] - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+        println!("{name}: bias {:+.1}%, SD {:.1}%", 100.0 * mean, 100.0 * sd);
+    }
+}
