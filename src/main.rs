@@ -19,7 +19,31 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+enum KeysAction {
+    /// Create a key for a role; it is printed once, and only its hash is stored.
+    Create {
+        /// The key's role.
+        #[arg(long, value_enum)]
+        role: glycemic_cds::store::keys::Role,
+        /// SQLite database URL (the service's).
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = "sqlite://glycemic-cds.db")]
+        database: String,
+    },
+    /// List the keys' ids and roles (never the keys).
+    List {
+        /// SQLite database URL (the service's).
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = "sqlite://glycemic-cds.db")]
+        database: String,
+    },
+}
+
+#[derive(Subcommand)]
 enum Command {
+    /// Manage API keys.
+    Keys {
+        #[command(subcommand)]
+        action: KeysAction,
+    },
     /// Generate a synthetic ward (ICUMM patients under a chart with realistic lapses) as CSV.
     Cohort {
         /// Patients.
@@ -134,6 +158,22 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Keys { action } => {
+            let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
+            match action {
+                KeysAction::Create { role, database } => {
+                    let (id, key) = rt.block_on(commands::keys::create(&database, role))?;
+                    println!("{} key {id} created. It is shown only now; store it safely.", role.as_str());
+                    println!("{key}");
+                }
+                KeysAction::List { database } => {
+                    for (id, role) in rt.block_on(commands::keys::list(&database))? {
+                        println!("{id}\t{}", role.as_str());
+                    }
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Cohort { patients, seed, out } => {
             anyhow::ensure!(patients > 0, "--patients must be positive");
             let n = commands::cohort::run(patients, seed, &out, &glycemic_cds::protocol::Charts::shipped())?;

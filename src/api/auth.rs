@@ -36,11 +36,24 @@ impl FromRequestParts<AppState> for Caller {
             .map(str::trim)
             .ok_or(ApiError::Unauthorized)?;
         let id = keys::key_id(token).ok_or(ApiError::Unauthorized)?;
-        let keys = state.keys.read().map_err(|_| ApiError::Internal("key table lock poisoned".into()))?;
-        let stored = keys.get(id).ok_or(ApiError::Unauthorized)?;
-        if !keys::matches(token, stored) {
+        let known =
+            state.keys.read().map_err(|_| ApiError::Internal("key table lock poisoned".into()))?.get(id).cloned();
+        let stored = match known {
+            Some(k) => k,
+            // A key made by `glycemic-cds keys create` while the service runs: look it up once.
+            None => {
+                let k = state.store.key(id).await?.ok_or(ApiError::Unauthorized)?;
+                state
+                    .keys
+                    .write()
+                    .map_err(|_| ApiError::Internal("key table lock poisoned".into()))?
+                    .insert(k.id.clone(), k.clone());
+                k
+            }
+        };
+        if !keys::matches(token, &stored) {
             return Err(ApiError::Unauthorized);
         }
-        Ok(Caller { key_id: stored.id.clone(), role: stored.role })
+        Ok(Caller { key_id: stored.id, role: stored.role })
     }
 }

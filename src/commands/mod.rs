@@ -2,6 +2,7 @@
 
 pub mod cohort;
 pub mod evaluate;
+pub mod keys;
 pub mod recommend;
 pub mod serve;
 pub mod simulate;

@@ -326,6 +326,21 @@ impl Store {
         Ok(out)
     }
 
+    /// The key with this id, if stored.
+    pub async fn key(&self, id: &str) -> Result<Option<StoredKey>, StoreError> {
+        let row = sqlx::query("SELECT id, role, secret_sha256 FROM api_keys WHERE id = ?1")
+            .bind(id)
+            .fetch_optional(&self.read)
+            .await?;
+        let Some(r) = row else { return Ok(None) };
+        let role: String = r.try_get("role")?;
+        Ok(Role::parse(&role).map(|role| StoredKey {
+            id: id.to_string(),
+            role,
+            secret_sha256: r.try_get("secret_sha256").unwrap_or_default(),
+        }))
+    }
+
     /// Stores new keys (their hashes).
     pub async fn add_keys(&self, keys: &[StoredKey], created_at: &str) -> Result<(), StoreError> {
         let mut tx = self.read.begin().await?;
