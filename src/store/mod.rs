@@ -29,6 +29,17 @@ use tokio::sync::{mpsc, oneshot};
 use chain::{ChainRow, GENESIS, Verifier};
 use keys::{Role, StoredKey};
 
+/// A query over the columns of [`StoredRecord`]: `select_records!("WHERE ...")`, so that every
+/// reader selects the same columns in the same order.
+macro_rules! select_records {
+    ($tail:literal) => {
+        concat!(
+            "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256 FROM audit_log ",
+            $tail
+        )
+    };
+}
+
 /// Most records committed in one transaction.
 pub const MAX_BATCH: usize = 512;
 /// Records waiting for the writer before callers queue.
@@ -212,13 +223,10 @@ impl Store {
 
     /// The record with this id.
     pub async fn get(&self, record_id: &str) -> Result<Option<StoredRecord>, StoreError> {
-        Ok(sqlx::query_as::<_, StoredRecord>(
-            "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256
-             FROM audit_log WHERE record_id = ?1",
-        )
-        .bind(record_id)
-        .fetch_optional(&self.read)
-        .await?)
+        Ok(sqlx::query_as::<_, StoredRecord>(select_records!("WHERE record_id = ?1"))
+            .bind(record_id)
+            .fetch_optional(&self.read)
+            .await?)
     }
 
     /// The record stored under a caller's idempotency key.
@@ -227,22 +235,18 @@ impl Store {
         key_id: &str,
         idempotency_key: &str,
     ) -> Result<Option<StoredRecord>, StoreError> {
-        Ok(sqlx::query_as::<_, StoredRecord>(
-            "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256
-             FROM audit_log WHERE key_id = ?1 AND idempotency_key = ?2",
-        )
-        .bind(key_id)
-        .bind(idempotency_key)
-        .fetch_optional(&self.read)
-        .await?)
+        Ok(sqlx::query_as::<_, StoredRecord>(select_records!("WHERE key_id = ?1 AND idempotency_key = ?2"))
+            .bind(key_id)
+            .bind(idempotency_key)
+            .fetch_optional(&self.read)
+            .await?)
     }
 
     /// Feedback records on a recommendation, oldest first.
     pub async fn feedback_for(&self, recommendation_id: &str) -> Result<Vec<StoredRecord>, StoreError> {
-        Ok(sqlx::query_as::<_, StoredRecord>(
-            "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256
-             FROM audit_log WHERE recommendation_id = ?1 AND kind = 'feedback' ORDER BY seq",
-        )
+        Ok(sqlx::query_as::<_, StoredRecord>(select_records!(
+            "WHERE recommendation_id = ?1 AND kind = 'feedback' ORDER BY seq"
+        ))
         .bind(recommendation_id)
         .fetch_all(&self.read)
         .await?)
@@ -251,15 +255,7 @@ impl Store {
     /// Recommendations matching the filter, newest first.
     pub async fn list(&self, f: &ListFilter) -> Result<Vec<StoredRecord>, StoreError> {
         Ok(sqlx::query_as::<_, StoredRecord>(
-            "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256
-             FROM audit_log
-             WHERE kind = 'recommendation'
-               AND (?1 IS NULL OR patient_id = ?1)
-               AND (?2 IS NULL OR decision_time_ms >= ?2)
-               AND (?3 IS NULL OR decision_time_ms < ?3)
-               AND (?4 IS NULL OR protocol = ?4)
-               AND (?5 IS NULL OR seq < ?5)
-             ORDER BY seq DESC LIMIT ?6",
+            select_records!("WHERE kind = 'recommendation' AND (?1 IS NULL OR patient_id = ?1) AND (?2 IS NULL OR decision_time_ms >= ?2) AND (?3 IS NULL OR decision_time_ms < ?3) AND (?4 IS NULL OR protocol = ?4) AND (?5 IS NULL OR seq < ?5) ORDER BY seq DESC LIMIT ?6"),
         )
         .bind(&f.patient_id)
         .bind(f.from_ms)
@@ -406,14 +402,12 @@ async fn write_batch(
     for job in batch {
         let r = &job.record;
         if let Some(key) = &r.idempotency_key {
-            let existing = sqlx::query_as::<_, StoredRecord>(
-                "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256
-                 FROM audit_log WHERE key_id = ?1 AND idempotency_key = ?2",
-            )
-            .bind(&r.key_id)
-            .bind(key)
-            .fetch_optional(&mut *tx)
-            .await?;
+            let existing =
+                sqlx::query_as::<_, StoredRecord>(select_records!("WHERE key_id = ?1 AND idempotency_key = ?2"))
+                    .bind(&r.key_id)
+                    .bind(key)
+                    .fetch_optional(&mut *tx)
+                    .await?;
             if let Some(existing) = existing {
                 outcomes.push(Appended::Existing(existing));
                 continue;
