@@ -14,21 +14,27 @@
 //!
 //! | module | what |
 //! |---|---|
-//! | [`units`] | unit conversions and the documented input defaults |
+//! | [`units`] | unit conversions, plausible input ranges and the documented input defaults |
 //! | [`window`] | the patient window: parsing, validation with JSON pointers, the 24 h cut |
 //! | [`model`] | the MSG model: exact step, event grid, O(K) likelihood, fit, forecast |
-//! | [`control`] | Kalman estimate, scalar LQR, the capped advice and its guards |
+//! | [`control`] | the controller abstraction, the paper's LQG (Kalman, scalar LQR), the envelope and guards |
 //! | [`protocol`] | the chart engine; the charts themselves are `protocols/*.toml` |
-//! | [`advice`] | one window in, one recommendation out |
+//! | [`advice`] | one window in, one decision out: fit + controller + chart, forecasts in hours |
 //! | [`sim`] | ICUMM virtual patients, cohorts and the in-silico trial |
-//! | [`evaluation`] | statistics (paired t, Kolmogorov-Smirnov), regions, the trial's summary |
-//! | [`problem`] | RFC 9457 problem documents for every refusal |
+//! | [`evaluation`] | statistics (paired t, Kolmogorov-Smirnov), regions, the trial's summary, the retrospective evaluation |
 //! | [`report`] | SVG figures (plotters) and Markdown tables |
-//! | [`api`] | the HTTP service: routes, errors as problem+json, API keys, metrics |
-//! | [`store`] | the audit log in SQLite: hash chain, group-commit writer, API keys |
-//! | [`commands`] | the command-line jobs (`recommend`) |
+//! | [`wire`] | the boundary's serializable types: the recommendation, audit records, feedback |
+//! | [`problem`] | RFC 9457 problem documents for every refusal |
+//! | [`service`] | the application layer every entry point calls: validate, decide, audit, answer |
+//! | [`store`] | the audit log behind the `AuditStore` trait; SQLite with hash chain and group commit |
+//! | [`api`] | the HTTP facade: routes, errors as problem+json, API keys, metrics |
+//! | [`commands`] | the command-line jobs (`serve`, `recommend`, `simulate`, `evaluate`, `cohort`, `keys`, `healthcheck`) |
 //!
-//! Data flows one way: `commands` call `advice`, which calls `model`, `control` and `protocol`.
+//! Data flows one way. The facades (`api`, `commands`) call `service` (or, for the trial and
+//! the evaluation, `sim` and `evaluation`), which call `advice`, which calls `model`, `control`
+//! and `protocol`. `wire` is built from engine types at the boundary; `store` is called by
+//! `service` only. The engine (`units` to `evaluation`) never touches HTTP, SQL, clocks or the
+//! network: "now" is always an argument.
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
@@ -41,7 +47,9 @@ pub mod model;
 pub mod problem;
 pub mod protocol;
 pub mod report;
+pub mod service;
 pub mod sim;
 pub mod store;
 pub mod units;
 pub mod window;
+pub mod wire;

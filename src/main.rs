@@ -8,31 +8,47 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use glycemic_cds::advice::AdviceSettings;
 use glycemic_cds::commands;
+use glycemic_cds::service::Engine;
+
+/// Every environment variable the commands read, for `--help`.
+const ENVIRONMENT: &str = "Environment variables (each flag's own is shown beside it):
+  GLYCEMIC_CDS_LOG                   log filter (tracing's EnvFilter syntax), default info; logs go to standard error as JSON
+  GLYCEMIC_CDS_DATABASE              audit database URL (serve, keys), default sqlite://glycemic-cds.db
+  GLYCEMIC_CDS_BIND                  address serve listens on (serve; healthcheck asks it)
+  GLYCEMIC_CDS_PROTOCOLS             directory of extra chart files *.toml (serve, recommend, evaluate, simulate)
+  GLYCEMIC_CDS_BODY_LIMIT_BYTES      largest request body (serve)
+  GLYCEMIC_CDS_REQUEST_TIMEOUT_SECS  request timeout (serve)
+  GLYCEMIC_CDS_KEYS_FILE             file for the first start's keys, mode 0600 (serve)
+  GLYCEMIC_CDS_INPUT                 input file (recommend)
+  GLYCEMIC_CDS_OUTPUT                output file (recommend)
+  GLYCEMIC_CDS_THREADS               worker threads (recommend, simulate, evaluate)";
 
 /// Clinical decision support for ICU glucose management: MSG model + capped LQG insulin advice,
 /// next to the flow-chart protocol.
 #[derive(Parser)]
-#[command(name = "glycemic-cds", version, about)]
+#[command(name = "glycemic-cds", version, about, after_help = ENVIRONMENT)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
 }
 
+const DEFAULT_DATABASE: &str = "sqlite://glycemic-cds.db";
+
 #[derive(Subcommand)]
 enum KeysAction {
     /// Create a key for a role; it is printed once, and only its hash is stored.
     Create {
-        /// The key's role.
-        #[arg(long, value_enum)]
+        /// The key's role: integration, clinician or auditor.
+        #[arg(long)]
         role: glycemic_cds::store::keys::Role,
-        /// SQLite database URL (the service's).
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = "sqlite://glycemic-cds.db")]
+        /// Audit database URL (the service's).
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
         database: String,
     },
     /// List the keys' ids and roles (never the keys).
     List {
-        /// SQLite database URL (the service's).
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = "sqlite://glycemic-cds.db")]
+        /// Audit database URL (the service's).
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
         database: String,
     },
 }
@@ -53,7 +69,7 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Output CSV file.
-        #[arg(long)]
+        #[arg(long, default_value = "out/cohort/ward.csv")]
         out: PathBuf,
     },
     /// The retrospective evaluation of a dataset (CSV, or JSON Lines for .jsonl).
@@ -64,11 +80,14 @@ enum Command {
         /// Output folder.
         #[arg(long, default_value = "out/evaluate")]
         out: PathBuf,
-        /// Directory of extra chart files (*.toml).
+        /// Directory of extra chart files (*.toml) to load beside A and B.
         #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
         protocols: Option<PathBuf>,
+        /// Worker threads (default: one per core).
+        #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
+        threads: Option<usize>,
     },
-    /// The in-silico trial: virtual ICU patients under each protocol and under the LQG controller.
+    /// The in-silico trial: virtual ICU patients under each chart and under the controller.
     Simulate {
         /// Virtual patients.
         #[arg(long, default_value_t = 200)]
@@ -82,9 +101,9 @@ enum Command {
         /// Output folder.
         #[arg(long, default_value = "out/simulate")]
         out: PathBuf,
-        /// Charts to compare, comma-separated.
+        /// Charts to compare, by id, comma-separated.
         #[arg(long, default_value = "A,B", value_delimiter = ',')]
-        protocols: Vec<String>,
+        charts: Vec<String>,
         /// Meter noise, coefficient of variation (0 = exact meter, as in the paper).
         #[arg(long, default_value_t = 0.0)]
         meter_cv: f64,
@@ -92,11 +111,11 @@ enum Command {
         #[arg(long, default_value_t = 0.0)]
         si_drift: f64,
         /// Worker threads (default: one per core).
-        #[arg(long)]
+        #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
         threads: Option<usize>,
-        /// Directory of extra chart files (*.toml).
+        /// Directory of extra chart files (*.toml) to load beside A and B.
         #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
-        protocol_dir: Option<PathBuf>,
+        protocols: Option<PathBuf>,
         /// LQR weight on the glucose deviation, per (mg/dL)^2.
         #[arg(long, default_value_t = 1.0)]
         lqr_q: f64,
@@ -109,8 +128,8 @@ enum Command {
         /// Address to listen on.
         #[arg(long, env = "GLYCEMIC_CDS_BIND", default_value = "127.0.0.1:8080")]
         bind: std::net::SocketAddr,
-        /// SQLite database URL.
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = "sqlite://glycemic-cds.db")]
+        /// Audit database URL: sqlite://PATH (PATH relative to the working directory).
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
         database: String,
         /// Directory of extra chart files (*.toml) to load beside A and B.
         #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
@@ -121,8 +140,21 @@ enum Command {
         /// Request timeout, seconds.
         #[arg(long, env = "GLYCEMIC_CDS_REQUEST_TIMEOUT_SECS", default_value_t = 10)]
         request_timeout_secs: u64,
+        /// Also write the first start's keys to this new file, readable by its owner only.
+        #[arg(long, env = "GLYCEMIC_CDS_KEYS_FILE")]
+        keys_file: Option<PathBuf>,
     },
-    /// Read one window (JSON) or many (JSON Lines) and print one recommendation per window.
+    /// Exit 0 when the service at --bind answers /healthz (for container health checks).
+    Healthcheck {
+        /// The service's address.
+        #[arg(long, env = "GLYCEMIC_CDS_BIND", default_value = "127.0.0.1:8080")]
+        bind: std::net::SocketAddr,
+        /// Seconds to wait.
+        #[arg(long, default_value_t = 3)]
+        timeout_secs: u64,
+    },
+    /// Read windows (one JSON document, several one after another, or JSON Lines) and print one
+    /// recommendation per window as JSON Lines. Exits 1 when any window was refused.
     Recommend {
         /// Input file; `-` or absent for standard input.
         #[arg(long, short, env = "GLYCEMIC_CDS_INPUT")]
@@ -156,6 +188,13 @@ fn main() -> ExitCode {
     }
 }
 
+fn threads(n: Option<usize>) -> anyhow::Result<()> {
+    if let Some(n) = n {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting the thread pool")?;
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Keys { action } => {
@@ -180,11 +219,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{n} records of {patients} synthetic patients written to {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Evaluate { data, out, protocols } => {
+        Command::Evaluate { data, out, protocols, threads: n } => {
+            threads(n)?;
             let charts = commands::load_charts(protocols.as_deref())?;
-            let progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
             let started = std::time::Instant::now();
-            let (_, text) = commands::evaluate::run(&data, &out, &charts, progress)?;
+            let (_, text) = commands::evaluate::run(&data, &out, &charts)?;
             println!("{text}");
             println!("\nresults in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
             Ok(ExitCode::SUCCESS)
@@ -194,11 +233,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             groups,
             seed,
             out,
-            protocols,
+            charts: chosen,
             meter_cv,
             si_drift,
-            threads,
-            protocol_dir,
+            threads: n,
+            protocols,
             lqr_q,
             lqr_r,
         } => {
@@ -209,17 +248,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             anyhow::ensure!(patients > 0 && groups > 0, "--patients and --groups must be positive");
             anyhow::ensure!((0.0..=0.5).contains(&meter_cv), "--meter-cv must be in [0, 0.5]");
             anyhow::ensure!((0.0..=0.9).contains(&si_drift), "--si-drift must be in [0, 0.9]");
-            if let Some(n) = threads {
-                rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting the thread pool")?;
-            }
-            let charts = commands::load_charts(protocol_dir.as_deref())?;
+            threads(n)?;
+            let charts = commands::load_charts(protocols.as_deref())?;
             let cohort = glycemic_cds::sim::cohort::CohortSettings { patients, groups, seed, meter_cv, si_drift };
             let opts = commands::simulate::SimulateOptions {
                 cohort,
-                protocols,
+                protocols: chosen,
                 out: out.clone(),
                 weights: glycemic_cds::control::LqrWeights { q: lqr_q, r: lqr_r },
-                progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
             };
             let started = std::time::Instant::now();
             let summaries = commands::simulate::run(&opts, &charts)?;
@@ -227,23 +263,26 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("results in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Serve { bind, database, protocols, body_limit_bytes, request_timeout_secs } => {
+        Command::Serve { bind, database, protocols, body_limit_bytes, request_timeout_secs, keys_file } => {
             let opts = commands::serve::ServeOptions {
                 bind,
                 database,
                 protocols,
                 body_limit_bytes,
                 request_timeout: std::time::Duration::from_secs(request_timeout_secs),
+                keys_file,
             };
             tokio::runtime::Runtime::new().context("starting the runtime")?.block_on(commands::serve::run(opts))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Recommend { input, output, protocols, threads } => {
-            if let Some(n) = threads {
-                rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting the thread pool")?;
-            }
+        Command::Healthcheck { bind, timeout_secs } => {
+            commands::healthcheck::run(bind, std::time::Duration::from_secs(timeout_secs))?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Recommend { input, output, protocols, threads: n } => {
+            threads(n)?;
             let charts = commands::load_charts(protocols.as_deref())?;
-            let settings = AdviceSettings::default();
+            let engine = Engine { charts, settings: AdviceSettings::default() };
             let reader: Box<dyn std::io::BufRead> = match input.as_deref() {
                 None => Box::new(std::io::stdin().lock()),
                 Some(p) if p.as_os_str() == "-" => Box::new(std::io::stdin().lock()),
@@ -257,7 +296,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
                 )),
             };
-            let summary = commands::recommend::run(reader, writer, &charts, &settings)?;
+            // Advice is for now: decision times are checked against this clock.
+            let now = time::OffsetDateTime::now_utc();
+            let summary = commands::recommend::run(reader, writer, &engine, Some(now))?;
             tracing::info!(ok = summary.ok, failed = summary.failed, "recommend finished");
             Ok(if summary.failed == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }

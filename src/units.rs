@@ -1,10 +1,23 @@
-//! Units, conversions and the documented input defaults.
+//! Units, conversions, the plausible glucose range and the documented input defaults.
 //!
 //! Every default the engine may apply to a patient window lives here, so that a reviewer finds
 //! them in one place and every response can say which of them it used.
 
+use time::OffsetDateTime;
+use time::format_description::well_known::Rfc3339;
+
 /// mg/dL per mmol/L for glucose (molar mass of glucose 180.16 g/mol).
 pub const MG_DL_PER_MMOL_L: f64 = 18.016;
+
+/// The BG range (mg/dL) the service accepts, the charts cover and the trial's meter reads;
+/// outside it a meter shows "LO" or "HI".
+pub const GLUCOSE_RANGE_MG_DL: (f64, f64) = (10.0, 1500.0);
+
+/// `t` as RFC 3339 text. Formatting fails only for years outside 0-9999, which no validated
+/// time has; such a time is written as the empty string.
+pub fn rfc3339(t: OffsetDateTime) -> String {
+    t.format(&Rfc3339).unwrap_or_default()
+}
 
 /// Body weight assumed when the caller does not send `weight_kg`.
 ///
@@ -22,6 +35,11 @@ pub const GLUCOSE_VOLUME_DL_PER_KG: f64 = 1.6;
 /// Converts a glucose value in mmol/L to mg/dL.
 pub fn mmol_l_to_mg_dl(mmol_l: f64) -> f64 {
     mmol_l * MG_DL_PER_MMOL_L
+}
+
+/// Converts a glucose value in mg/dL to mmol/L.
+pub fn mg_dl_to_mmol_l(mg_dl: f64) -> f64 {
+    mg_dl / MG_DL_PER_MMOL_L
 }
 
 /// Glucose distribution volume (dL) of a patient of the given weight.

@@ -2,10 +2,11 @@
 //! the LQG advice is unavailable (the protocol's advice is still given in each).
 
 use approx::assert_abs_diff_eq;
-use glycemic_cds::advice::{self, AdviceSettings, LqgSection, Recommendation};
+use glycemic_cds::advice::AdviceSettings;
 use glycemic_cds::model::FitSettings;
 use glycemic_cds::protocol::Charts;
-use glycemic_cds::window::Window;
+use glycemic_cds::service::{self, Engine};
+use glycemic_cds::wire::{LqgSection, Recommendation};
 use serde_json::{Value, json};
 
 fn example(name: &str) -> Value {
@@ -14,26 +15,25 @@ fn example(name: &str) -> Value {
 }
 
 fn recommend_with(v: &Value, settings: &AdviceSettings) -> Recommendation {
-    let charts = Charts::shipped();
-    let w = Window::from_json(v.to_string().as_bytes(), &charts).expect("valid window");
-    advice::recommend(&w, &charts, settings).expect("recommendation")
+    let engine = Engine { charts: Charts::shipped(), settings: *settings };
+    service::advise(&engine, v.to_string().as_bytes(), None).expect("recommendation").recommendation
 }
 
 fn recommend(v: &Value) -> Recommendation {
     recommend_with(v, &AdviceSettings::default())
 }
 
-fn unavailable_reason(r: &Recommendation) -> &'static str {
-    match r.lqg {
+fn unavailable_reason(r: &Recommendation) -> &str {
+    match &r.lqg {
         LqgSection::Unavailable { reason, .. } => reason,
         LqgSection::Available { .. } => panic!("LQG unexpectedly available"),
     }
 }
 
-fn lqg(r: &Recommendation) -> (f64, f64, bool, Vec<&'static str>) {
+fn lqg(r: &Recommendation) -> (f64, f64, bool, Vec<&str>) {
     match &r.lqg {
         LqgSection::Available { rate_u_per_h, raw_rate_u_per_h, capped, guards, .. } => {
-            (*rate_u_per_h, *raw_rate_u_per_h, *capped, guards.iter().map(|g| g.code).collect())
+            (*rate_u_per_h, *raw_rate_u_per_h, *capped, guards.iter().map(|g| g.code.as_str()).collect())
         }
         LqgSection::Unavailable { reason, .. } => panic!("LQG unavailable: {reason}"),
     }

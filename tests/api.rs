@@ -387,7 +387,7 @@ async fn a_request_over_the_time_limit_gets_a_408_problem_and_leaves_the_log_int
     let r = app.post_window(&example("window-typical.json")).await;
     is_problem(&r, 408, "request_timeout");
     let (store, _writer) =
-        glycemic_cds::store::Store::open(&format!("sqlite://{}", app.db_path.display())).await.unwrap();
+        glycemic_cds::store::open(&format!("sqlite://{}", app.db_path.display())).await.unwrap();
     // Let a queued record reach its commit before counting.
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
     assert!(store.count().await.unwrap() <= 1);

@@ -18,7 +18,7 @@ fn the_shipped_example_is_the_generator_s_output_and_loads_without_refusals() {
     let mut again = Vec::new();
     ward::write_csv(&ward::ward(30, 1, &Charts::shipped()), &mut again).unwrap();
     assert!(shipped == again, "examples/synthetic-ward-30.csv is what `cohort --patients 30 --seed 1` writes");
-    let loaded = read_csv(shipped.as_slice(), |_| {});
+    let loaded = read_csv(shipped.as_slice(), |_| {}).unwrap();
     assert!(loaded.rejected.is_empty(), "{:?}", loaded.rejected);
     assert_eq!(loaded.patients.len(), 30);
     assert!(loaded.patients.iter().all(|p| p.patient_id.starts_with("synthetic-")));

@@ -1,48 +1,39 @@
 //! Bearer API keys with roles. Keys are checked against their stored SHA-256; the key itself is
-//! never logged or stored.
+//! never logged or stored. Each way of failing has its own code: `missing_authorization`,
+//! `malformed_authorization`, `unknown_key`. The scheme is case-insensitive (RFC 7235).
 
 use axum::extract::FromRequestParts;
 use axum::http::header::AUTHORIZATION;
 use axum::http::request::Parts;
 
 use super::{ApiError, AppState};
-use crate::store::keys::{self, Role};
+use crate::service::Caller;
+use crate::store::keys;
 
-/// The authenticated caller.
-#[derive(Debug, Clone)]
-pub struct Caller {
-    /// The key's public id.
-    pub key_id: String,
-    /// Its role.
-    pub role: Role,
-}
-
-impl Caller {
-    /// Refuses (403) unless the caller has one of `roles`.
-    pub fn require(&self, roles: &[Role], action: &'static str) -> Result<(), ApiError> {
-        if roles.contains(&self.role) { Ok(()) } else { Err(ApiError::Forbidden { role: self.role.as_str(), action }) }
+/// The token of an `Authorization` header value: `Bearer <token>`, the scheme in any case.
+pub fn bearer_token(value: &[u8]) -> Result<&str, ApiError> {
+    let text = std::str::from_utf8(value).map_err(|_| ApiError::MalformedAuthorization)?;
+    let (scheme, token) = text.trim().split_once(' ').ok_or(ApiError::MalformedAuthorization)?;
+    let token = token.trim();
+    if !scheme.eq_ignore_ascii_case("bearer") || token.is_empty() || token.contains(char::is_whitespace) {
+        return Err(ApiError::MalformedAuthorization);
     }
+    Ok(token)
 }
 
 impl FromRequestParts<AppState> for Caller {
     type Rejection = ApiError;
 
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
-        let token = parts
-            .headers
-            .get(AUTHORIZATION)
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .map(str::trim)
-            .ok_or(ApiError::Unauthorized)?;
-        let id = keys::key_id(token).ok_or(ApiError::Unauthorized)?;
-        let known =
-            state.keys.read().map_err(|_| ApiError::Internal("key table lock poisoned".into()))?.get(id).cloned();
+        let header = parts.headers.get(AUTHORIZATION).ok_or(ApiError::MissingAuthorization)?;
+        let token = bearer_token(header.as_bytes())?;
+        let id = keys::key_id(token).ok_or(ApiError::UnknownKey)?;
+        let known = state.keys.read().map_err(|_| ApiError::Internal("key table lock poisoned".into()))?.get(id).cloned();
         let stored = match known {
             Some(k) => k,
             // A key made by `glycemic-cds keys create` while the service runs: look it up once.
             None => {
-                let k = state.store.key(id).await?.ok_or(ApiError::Unauthorized)?;
+                let k = state.service.store().key(id).await?.ok_or(ApiError::UnknownKey)?;
                 state
                     .keys
                     .write()
@@ -52,8 +43,24 @@ impl FromRequestParts<AppState> for Caller {
             }
         };
         if !keys::matches(token, &stored) {
-            return Err(ApiError::Unauthorized);
+            return Err(ApiError::UnknownKey);
         }
         Ok(Caller { key_id: stored.id, role: stored.role })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_bearer_scheme_is_case_insensitive_and_anything_else_is_malformed() {
+        for ok in ["Bearer k", "bearer k", "BEARER k", "bEaReR  k "] {
+            assert_eq!(bearer_token(ok.as_bytes()).unwrap(), "k", "{ok}");
+        }
+        for bad in ["Bearer", "Bearer ", "Basic k", "k", "Bearer a b", "Token k"] {
+            assert!(matches!(bearer_token(bad.as_bytes()), Err(ApiError::MalformedAuthorization)), "{bad}");
+        }
+        assert!(matches!(bearer_token(&[0x42, 0xff, 0x20, 0x6b]), Err(ApiError::MalformedAuthorization)));
     }
 }

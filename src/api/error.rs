@@ -4,30 +4,32 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 
 use crate::problem::Problem;
+use crate::service::ServiceError;
 use crate::store::StoreError;
 use crate::window::{FieldIssue, WindowError};
 
 /// Media type of every error body.
 pub const PROBLEM_JSON: &str = "application/problem+json";
 
-/// Everything a request can fail with.
+/// Everything a request can fail with: the application layer's refusals and the HTTP ones.
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
-    /// The patient window is malformed (400) or invalid (422).
+    /// Refused or failed by the application layer.
     #[error(transparent)]
-    Window(#[from] WindowError),
-    /// A query parameter, header or small body is invalid (400 or 422 per `status`).
+    Service(#[from] ServiceError),
+    /// A query parameter or header is invalid (400).
     #[error("{detail}")]
-    Invalid {
-        /// 400 or 422.
-        status: StatusCode,
+    BadParameter {
         /// Stable code.
         code: &'static str,
         /// In words.
         detail: String,
-        /// Offending fields.
+        /// The offending parameter.
         issues: Vec<FieldIssue>,
     },
+    /// The body could not be read (400).
+    #[error("the body could not be read: {0}")]
+    UnreadableBody(String),
     /// Body over the limit.
     #[error("request body over {limit} bytes")]
     PayloadTooLarge {
@@ -37,34 +39,35 @@ pub enum ApiError {
     /// Not `application/json`.
     #[error("the body must be application/json")]
     UnsupportedMediaType,
-    /// No key, or not a known key.
-    #[error("missing or invalid API key")]
-    Unauthorized,
-    /// A known key whose role may not do this.
-    #[error("a key with role {role} may not {action}")]
-    Forbidden {
-        /// The caller's role.
-        role: &'static str,
-        /// What was attempted.
-        action: &'static str,
-    },
-    /// No such resource.
+    /// No `Authorization` header.
+    #[error("no Authorization header: send an API key as Authorization: Bearer <key>")]
+    MissingAuthorization,
+    /// An `Authorization` header that is not `Bearer <key>`.
+    #[error("the Authorization header must read Bearer <key> (the scheme in any case, one space, then the key)")]
+    MalformedAuthorization,
+    /// A bearer token that is not a key of this service.
+    #[error("the key is not a key of this service (unknown, revoked or mistyped)")]
+    UnknownKey,
+    /// No such resource outside the application layer (a chart).
     #[error("{0} not found")]
     NotFound(&'static str),
-    /// The same idempotency key with a different body.
-    #[error("the Idempotency-Key was already used with a different body")]
-    IdempotencyConflict,
-    /// The database is unavailable; nothing was stored.
-    #[error("storage unavailable: {0}")]
-    Unavailable(String),
-    /// A defect.
-    #[error("internal error")]
+    /// Not ready to serve.
+    #[error("not ready: {0}")]
+    NotReady(String),
+    /// A defect outside the application layer.
+    #[error("internal error: {0}")]
     Internal(String),
 }
 
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
-        ApiError::Unavailable(e.to_string())
+        ApiError::Service(ServiceError::Store(e))
+    }
+}
+
+impl From<WindowError> for ApiError {
+    fn from(e: WindowError) -> Self {
+        ApiError::Service(ServiceError::Window(e))
     }
 }
 
@@ -72,47 +75,64 @@ impl ApiError {
     /// A 400 about one query parameter or header.
     pub fn bad_parameter(name: &str, code: &'static str, message: impl Into<String>) -> Self {
         let message = message.into();
-        ApiError::Invalid {
-            status: StatusCode::BAD_REQUEST,
+        ApiError::BadParameter {
             code,
             detail: format!("{name}: {message}"),
             issues: vec![FieldIssue { pointer: format!("/{name}"), code, message }],
         }
     }
 
-    /// The problem document and status.
+    /// The problem document: the only place statuses are chosen.
     pub fn problem(&self) -> Problem {
+        let unauthorized = |code: &str| Problem::new(401, code, "Authentication required", self.to_string());
         match self {
-            ApiError::Window(e) => Problem::from(e),
-            ApiError::Invalid { status, code, detail, issues } => Problem {
-                errors: issues.clone(),
-                ..Problem::new(status.as_u16(), code, "The request is invalid", detail.clone())
+            ApiError::Service(e) => match e {
+                ServiceError::Window(w) => Problem::from(w),
+                ServiceError::Invalid { code, detail, issues } => Problem {
+                    errors: issues.clone(),
+                    ..Problem::new(422, code, "The request is invalid", detail.clone())
+                },
+                ServiceError::Forbidden { .. } => {
+                    Problem::new(403, "forbidden", "Not allowed for this key's role", e.to_string())
+                }
+                ServiceError::NotFound(_) => Problem::new(404, "not_found", "Not found", e.to_string()),
+                ServiceError::IdempotencyConflict => {
+                    Problem::new(409, "idempotency_conflict", "Idempotency conflict", e.to_string())
+                }
+                ServiceError::FeedbackConflict { .. } => {
+                    Problem::new(409, "feedback_exists", "Feedback already given", e.to_string())
+                }
+                // Storage and internal details stay in the logs, not in the answer.
+                ServiceError::Store(_) => Problem::new(
+                    503,
+                    "storage_unavailable",
+                    "Storage unavailable",
+                    "the audit log could not be written or read; nothing was stored; retry later",
+                ),
+                ServiceError::Engine(_) | ServiceError::Corrupt(_) | ServiceError::Worker(_) => {
+                    Problem::new(500, "internal_error", "Internal error", "an unexpected error occurred")
+                }
             },
+            ApiError::BadParameter { code, detail, issues } => Problem {
+                errors: issues.clone(),
+                ..Problem::new(400, code, "The request is invalid", detail.clone())
+            },
+            ApiError::UnreadableBody(_) => Problem::new(400, "unreadable_body", "The body could not be read", self.to_string()),
             ApiError::PayloadTooLarge { .. } => {
                 Problem::new(413, "payload_too_large", "The body is too large", self.to_string())
             }
             ApiError::UnsupportedMediaType => {
                 Problem::new(415, "unsupported_media_type", "Unsupported media type", self.to_string())
             }
-            ApiError::Unauthorized => Problem::new(
-                401,
-                "unauthorized",
-                "Authentication required",
-                "send an API key as Authorization: Bearer <key>",
-            ),
-            ApiError::Forbidden { .. } => {
-                Problem::new(403, "forbidden", "Not allowed for this key's role", self.to_string())
-            }
+            ApiError::MissingAuthorization => unauthorized("missing_authorization"),
+            ApiError::MalformedAuthorization => unauthorized("malformed_authorization"),
+            ApiError::UnknownKey => unauthorized("unknown_key"),
             ApiError::NotFound(_) => Problem::new(404, "not_found", "Not found", self.to_string()),
-            ApiError::IdempotencyConflict => {
-                Problem::new(409, "idempotency_conflict", "Idempotency conflict", self.to_string())
-            }
-            // Storage and internal details stay in the logs, not in the answer.
-            ApiError::Unavailable(_) => Problem::new(
+            ApiError::NotReady(_) => Problem::new(
                 503,
                 "storage_unavailable",
                 "Storage unavailable",
-                "the audit log could not be written or read; nothing was stored; retry later",
+                "the audit log does not answer yet; retry later",
             ),
             ApiError::Internal(_) => {
                 Problem::new(500, "internal_error", "Internal error", "an unexpected error occurred")
@@ -138,12 +158,22 @@ pub fn problem_response(problem: &Problem) -> Response {
 #[derive(Debug, Clone)]
 pub struct ProblemCode(pub String);
 
+/// The cause of a 5xx answer, kept on the response for the logging middleware (never in the
+/// body: storage and internal details stay in the logs).
+#[derive(Debug, Clone)]
+pub struct ErrorCause(pub String);
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        match &self {
-            ApiError::Unavailable(e) | ApiError::Internal(e) => tracing::error!(error = %e, "request failed"),
-            _ => {}
+        let problem = self.problem();
+        let mut resp = problem_response(&problem);
+        if problem.status >= 500 {
+            let cause = match &self {
+                ApiError::Service(ServiceError::Store(e)) => e.to_string(),
+                other => other.to_string(),
+            };
+            resp.extensions_mut().insert(ErrorCause(cause));
         }
-        problem_response(&self.problem())
+        resp
     }
 }

@@ -1,5 +1,5 @@
-//! Prometheus metrics: requests, latencies, refusals, fits and guards. Labels carry routes and
-//! codes, never patient data.
+//! Prometheus metrics: requests, latencies, refusals, recommendations by controller status,
+//! guards and warnings. Labels carry methods, routes and codes, never patient data.
 
 use prometheus_client::encoding::text::encode;
 use prometheus_client::metrics::counter::Counter;
@@ -15,14 +15,17 @@ pub struct Metrics {
     registry: Registry,
     /// Requests by method, route template and status.
     pub requests: Family<Labels, Counter>,
-    /// Latency by route template (s).
+    /// Latency by method and route template (s).
     pub latency: Family<Labels, Histogram, fn() -> Histogram>,
     /// Refused requests by problem code.
     pub refused: Family<Labels, Counter>,
-    /// Recommendations made, by protocol and LQG status or reason.
+    /// Recommendations made, by protocol and the controller's status or unavailable reason
+    /// (`insulin_effect_not_identified` among them).
     pub recommendations: Family<Labels, Counter>,
     /// Guards that fired, by code.
     pub guards: Family<Labels, Counter>,
+    /// Warnings given with recommendations, by code (`parameter_at_bound` among them).
+    pub warnings: Family<Labels, Counter>,
 }
 
 fn latency_histogram() -> Histogram {
@@ -37,20 +40,39 @@ impl Default for Metrics {
         let refused = Family::<Labels, Counter>::default();
         let recommendations = Family::<Labels, Counter>::default();
         let guards = Family::<Labels, Counter>::default();
+        let warnings = Family::<Labels, Counter>::default();
         registry.register("http_requests", "HTTP requests by method, route and status", requests.clone());
-        registry.register("http_request_duration_seconds", "HTTP request latency by route", latency.clone());
+        registry.register("http_request_duration_seconds", "HTTP request latency by method and route", latency.clone());
         registry.register(
             "refused_requests",
             "Refused requests by problem code (401 and 403 included)",
             refused.clone(),
         );
-        registry.register("recommendations", "Recommendations by protocol and LQG status", recommendations.clone());
-        registry.register("guards", "LQG guards that fired, by code", guards.clone());
-        Metrics { registry, requests, latency, refused, recommendations, guards }
+        registry.register(
+            "recommendations",
+            "Recommendations by protocol and the controller's status (lqg label)",
+            recommendations.clone(),
+        );
+        registry.register("guards", "Controller guards that fired, by code", guards.clone());
+        registry.register("recommendation_warnings", "Warnings given with recommendations, by code", warnings.clone());
+        Metrics { registry, requests, latency, refused, recommendations, guards, warnings }
     }
 }
 
 impl Metrics {
+    /// Counts a new recommendation: its status, guards and warnings.
+    pub fn count_recommendation(&self, rec: &crate::wire::Recommendation) {
+        for code in rec.guard_codes() {
+            self.guards.get_or_create(&vec![("code", code.to_string())]).inc();
+        }
+        for w in &rec.warnings {
+            self.warnings.get_or_create(&vec![("code", w.code.clone())]).inc();
+        }
+        self.recommendations
+            .get_or_create(&vec![("protocol", rec.protocol.id.clone()), ("lqg", rec.controller_status().to_string())])
+            .inc();
+    }
+
     /// Prometheus text exposition.
     pub fn encode(&self) -> String {
         let mut out = String::new();

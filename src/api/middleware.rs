@@ -1,5 +1,6 @@
-//! The request pipeline around every handler: a fresh request id, one log line, metrics, and
-//! problem+json for every error response that a layer (not a handler) produced.
+//! The request pipeline around every handler: a fresh request id, one log line (and the cause
+//! of any 5xx, which error responses carry as an extension), metrics, and problem+json for every
+//! error response that a layer (not a handler) produced.
 
 use std::time::Instant;
 
@@ -9,7 +10,7 @@ use axum::middleware::Next;
 use axum::response::Response;
 
 use super::AppState;
-use super::error::{PROBLEM_JSON, ProblemCode, problem_response};
+use super::error::{ErrorCause, PROBLEM_JSON, ProblemCode, problem_response};
 use crate::problem::Problem;
 
 /// The request id header; the service always sets its own (an incoming value is replaced, so
@@ -50,9 +51,12 @@ pub async fn pipeline(State(state): State<AppState>, mut req: Request, next: Nex
             ("status", status.as_u16().to_string()),
         ])
         .inc();
-    m.latency.get_or_create(&vec![("route", route.clone())]).observe(elapsed.as_secs_f64());
+    m.latency.get_or_create(&vec![("method", method.clone()), ("route", route.clone())]).observe(elapsed.as_secs_f64());
     if let Some(ProblemCode(code)) = resp.extensions().get::<ProblemCode>() {
         m.refused.get_or_create(&vec![("code", code.clone())]).inc();
+    }
+    if let Some(ErrorCause(cause)) = resp.extensions().get::<ErrorCause>() {
+        tracing::error!(request_id = %id, %method, %route, error = %cause, "request failed");
     }
     // Route templates only: never the path's values or the query string.
     tracing::info!(request_id = %id, %method, %route, status = status.as_u16(), latency_ms = elapsed.as_secs_f64() * 1e3, "request");

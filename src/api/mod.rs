@@ -1,8 +1,9 @@
-//! The HTTP service (axum): routes, state, and the server with graceful shutdown.
+//! The HTTP facade (axum): routes, state, and the server with graceful shutdown.
 //!
-//! Every handler authenticates first (so nothing about a patient is read without a key), runs
-//! the engine off the async runtime, writes the audit record and answers only after its commit.
-//! Every error is `application/problem+json`, chosen in one place ([`ApiError`]).
+//! Every handler authenticates first (so nothing about a patient is read without a key), then
+//! translates the request for the application layer ([`crate::service::Service`]) and its
+//! typed answer back to JSON; it decides nothing. Every error is `application/problem+json`,
+//! chosen in one place ([`ApiError`]). Paths with a trailing slash are served as without it.
 
 mod auth;
 mod error;
@@ -11,7 +12,6 @@ mod middleware;
 mod recommendations;
 
 use std::collections::HashMap;
-use std::net::SocketAddr;
 use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
@@ -22,15 +22,13 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde_json::json;
 use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::normalize_path::NormalizePath;
 use tower_http::timeout::TimeoutLayer;
 
-pub use auth::Caller;
 pub use error::{ApiError, PROBLEM_JSON};
 pub use metrics::Metrics;
 
-use crate::advice::AdviceSettings;
-use crate::protocol::Charts;
-use crate::store::Store;
+use crate::service::{Caller, Service, rfc3339};
 use crate::store::keys::{Role, StoredKey};
 
 /// The OpenAPI document, served at `/openapi.yaml`.
@@ -57,12 +55,8 @@ pub struct AppState(Arc<Inner>);
 
 /// What the handlers share.
 pub struct Inner {
-    /// The audit log.
-    pub store: Store,
-    /// Loaded charts.
-    pub charts: Charts,
-    /// Engine settings.
-    pub settings: AdviceSettings,
+    /// The application layer.
+    pub service: Service,
     /// API keys by id (hashes only).
     pub keys: RwLock<HashMap<String, StoredKey>>,
     /// Metrics.
@@ -79,18 +73,11 @@ impl std::ops::Deref for AppState {
 }
 
 impl AppState {
-    /// State over an opened store, with its keys loaded.
-    pub async fn new(
-        store: Store,
-        charts: Charts,
-        settings: AdviceSettings,
-        config: ServiceConfig,
-    ) -> Result<Self, ApiError> {
-        let keys = store.keys().await?.into_iter().map(|k| (k.id.clone(), k)).collect();
+    /// State over the application, with its store's keys loaded.
+    pub async fn new(service: Service, config: ServiceConfig) -> Result<Self, ApiError> {
+        let keys = service.store().keys().await?.into_iter().map(|k| (k.id.clone(), k)).collect();
         Ok(AppState(Arc::new(Inner {
-            store,
-            charts,
-            settings,
+            service,
             keys: RwLock::new(keys),
             metrics: Metrics::default(),
             config,
@@ -105,19 +92,24 @@ impl AppState {
         let mut shown = Vec::new();
         let mut stored = Vec::new();
         for role in Role::ALL {
-            let (token, key) = crate::store::keys::generate(role).map_err(|e| ApiError::Internal(e.to_string()))?;
+            let (token, key) = crate::store::keys::generate(role)
+                .map_err(|e| ApiError::Internal(format!("the system's random generator failed: {e}")))?;
             shown.push((role, token));
             stored.push(key);
         }
-        let now =
-            time::OffsetDateTime::now_utc().format(&time::format_description::well_known::Rfc3339).unwrap_or_default();
-        self.store.add_keys(&stored, &now).await?;
+        self.service.store().add_keys(&stored, &rfc3339(time::OffsetDateTime::now_utc())).await?;
         let mut keys = self.keys.write().map_err(|_| ApiError::Internal("lock".into()))?;
         for k in stored {
             keys.insert(k.id.clone(), k);
         }
         Ok(shown)
     }
+}
+
+/// The service as served: [`router`] behind trailing-slash normalisation (which must wrap the
+/// router, since routing happens before the router's own layers).
+pub fn app(state: AppState) -> NormalizePath<Router> {
+    NormalizePath::trim_trailing_slash(router(state))
 }
 
 /// The routes. Each path and method here is documented in `openapi.yaml` (a test checks both
@@ -147,16 +139,7 @@ pub fn router(state: AppState) -> Router {
 
 /// `GET /v1/audit/verify`.
 async fn verify(State(state): State<AppState>, caller: Caller) -> Result<Response, ApiError> {
-    caller.require(&[Role::Auditor], "verify the audit log")?;
-    let v = state.store.verify().await?;
-    let body = match v.broken {
-        None => json!({ "ok": true, "records": v.records, "head": v.head }),
-        Some(b) => json!({
-            "ok": false, "records": v.records, "head": v.head,
-            "first_broken_sequence": b.sequence, "reason": b.reason,
-        }),
-    };
-    Ok(Json(body).into_response())
+    Ok(Json(state.service.verify(&caller).await?).into_response())
 }
 
 fn chart_summary(c: &crate::protocol::Chart) -> serde_json::Value {
@@ -169,7 +152,7 @@ fn chart_summary(c: &crate::protocol::Chart) -> serde_json::Value {
 
 /// `GET /v1/protocols`.
 async fn protocols(State(state): State<AppState>, _caller: Caller) -> Response {
-    let items: Vec<_> = state.charts.iter().map(chart_summary).collect();
+    let items: Vec<_> = state.service.engine().charts.iter().map(chart_summary).collect();
     Json(json!({ "items": items })).into_response()
 }
 
@@ -179,7 +162,7 @@ async fn protocol(
     _caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let chart = state.charts.get(&id).ok_or(ApiError::NotFound("protocol"))?;
+    let chart = state.service.engine().charts.get(&id).ok_or(ApiError::NotFound("protocol"))?;
     let mut body = chart_summary(chart);
     let rules: Vec<_> = chart
         .rules()
@@ -205,10 +188,10 @@ async fn healthz() -> Response {
 
 /// `GET /readyz`: the database answers and the writer runs.
 async fn readyz(State(state): State<AppState>) -> Result<Response, ApiError> {
-    if state.store.ready().await {
+    if state.service.store().ready().await {
         Ok(Json(json!({ "status": "ready" })).into_response())
     } else {
-        Err(ApiError::Unavailable("not ready".into()))
+        Err(ApiError::NotReady("the audit database does not answer".into()))
     }
 }
 
@@ -235,6 +218,6 @@ pub async fn serve(
     state: AppState,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    let app = router(state).into_make_service_with_connect_info::<SocketAddr>();
+    let app = axum::ServiceExt::<axum::extract::Request>::into_make_service(app(state));
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await
 }

@@ -11,7 +11,6 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use rayon::prelude::*;
 use serde::Serialize;
-use time::format_description::well_known::Rfc3339;
 
 use crate::advice::{AdviceSettings, engine_version};
 use crate::evaluation::retrospective::summary::{Cohort, Counts, count, describe_cohort, table6};
@@ -36,41 +35,75 @@ pub struct Report {
 }
 
 /// Loads `data` (CSV, or JSON Lines for `.jsonl` / `.ndjson`).
-pub fn load(data: &Path, progress: bool) -> anyhow::Result<Loaded> {
+pub fn load(data: &Path) -> anyhow::Result<Loaded> {
     let file = std::fs::File::open(data).with_context(|| format!("opening {}", data.display()))?;
     let spinner = indicatif::ProgressBar::new_spinner();
-    if !progress {
+    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         spinner.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
-    let tick = |rows: usize| spinner.set_message(format!("{rows} rows read"));
+    let tick = |rows: usize| {
+        spinner.set_message(format!("{rows} rows read"));
+        tracing::info!(rows, "evaluate: {rows} rows read");
+    };
     let jsonl = data.extension().is_some_and(|e| e == "jsonl" || e == "ndjson");
-    let loaded = if jsonl { read_json_lines(BufReader::new(file), tick) } else { read_csv(BufReader::new(file), tick) };
+    let loaded = if jsonl {
+        read_json_lines(BufReader::new(file), tick)
+    } else {
+        read_csv(BufReader::new(file), tick).with_context(|| format!("reading {}", data.display()))?
+    };
     spinner.finish_and_clear();
     Ok(loaded)
 }
 
-/// Runs the evaluation and writes its files.
-pub fn run(data: &Path, out: &PathBuf, charts: &Charts, progress: bool) -> anyhow::Result<(Report, String)> {
-    let loaded = load(data, progress)?;
+/// Why `evaluate` refuses a file it could read.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "every one of the {rows} data rows was refused (first: line {first_line}: {first_reason}); see the expected format in the README; the refusals are in {rejected}"
+)]
+pub struct NothingAccepted {
+    /// Data rows read.
+    pub rows: usize,
+    /// The first refusal's line.
+    pub first_line: usize,
+    /// Its reason.
+    pub first_reason: String,
+    /// Where all refusals were written.
+    pub rejected: String,
+}
+
+/// Runs the evaluation and writes its files. A file none of whose rows is accepted is an error
+/// (after `rejected.csv` is written), not a table of zeros.
+pub fn run(data: &Path, out: &PathBuf, charts: &Charts) -> anyhow::Result<(Report, String)> {
+    let loaded = load(data)?;
+    if loaded.patients.is_empty() {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        write_rejected(out, &loaded)?;
+        let first = loaded.rejected.first();
+        return Err(NothingAccepted {
+            rows: loaded.rows,
+            first_line: first.map_or(0, |r| r.line),
+            first_reason: first.map_or_else(|| "the file has no data rows".into(), |r| r.reason.clone()),
+            rejected: out.join("rejected.csv").display().to_string(),
+        }
+        .into());
+    }
     let chosen: Vec<_> = ["A", "B"].iter().filter_map(|id| charts.get(id)).collect();
     let settings = AdviceSettings::default();
-    let bar = indicatif::ProgressBar::new(loaded.patients.len() as u64);
-    if !progress {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
+    let bar = super::Progress::new(loaded.patients.len() as u64, "patients");
+    let done = std::sync::atomic::AtomicU64::new(0);
     let judged: Vec<Judged> = loaded
         .patients
         .par_iter()
         .map(|p| {
             let j = judge_patient(p, &chosen, &settings);
-            bar.inc(1);
+            bar.set(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
             j
         })
         .collect::<Result<Vec<_>, _>>()?
         .into_iter()
         .flatten()
         .collect();
-    bar.finish_and_clear();
+    bar.finish();
 
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut w = csv::Writer::from_path(out.join("events.csv"))?;
@@ -86,9 +119,10 @@ pub fn run(data: &Path, out: &PathBuf, charts: &Charts, progress: bool) -> anyho
         "i_lqg_u_per_h",
         "outcome",
         "lqg_unavailable",
+        "parameter_at_bound",
     ])?;
     for j in &judged {
-        let t = |x: time::OffsetDateTime| x.format(&Rfc3339).unwrap_or_default();
+        let t = crate::units::rfc3339;
         w.write_record([
             j.event.patient_id.clone(),
             j.protocol.clone(),
@@ -98,18 +132,14 @@ pub fn run(data: &Path, out: &PathBuf, charts: &Charts, progress: bool) -> anyho
             t(j.event.intervention_time),
             format!("{:.1}", j.i_real),
             format!("{:.1}", j.i_protocol),
-            j.i_lqg.map(|v| format!("{v:.1}")).unwrap_or_default(),
+            j.i_controller.map(|v| format!("{v:.1}")).unwrap_or_default(),
             j.outcome.map(|o| o.name().to_string()).unwrap_or_default(),
-            j.lqg_unavailable.unwrap_or_default().to_string(),
+            j.controller_unavailable.unwrap_or_default().to_string(),
+            j.parameter_at_bound.to_string(),
         ])?;
     }
     w.flush()?;
-    let mut r = csv::Writer::from_path(out.join("rejected.csv"))?;
-    r.write_record(["line", "reason"])?;
-    for e in &loaded.rejected {
-        r.write_record([e.line.to_string(), e.reason.clone()])?;
-    }
-    r.flush()?;
+    write_rejected(out, &loaded)?;
     let ids: Vec<&str> = chosen.iter().map(|c| c.id()).collect();
     let counts = count(&judged, &ids);
     let report = Report {
@@ -131,6 +161,7 @@ pub fn run(data: &Path, out: &PathBuf, charts: &Charts, progress: bool) -> anyho
         for (reason, n) in &c.lqg_unavailable {
             w.write_record([c.protocol.as_str(), &kind, &format!("not_judged_{reason}"), &n.to_string()])?;
         }
+        w.write_record([c.protocol.as_str(), &kind, "warning_parameter_at_bound", &c.parameter_at_bound.to_string()])?;
     }
     w.flush()?;
     let mut w = csv::Writer::from_path(out.join("cohort.csv"))?;
@@ -164,6 +195,16 @@ pub fn run(data: &Path, out: &PathBuf, charts: &Charts, progress: bool) -> anyho
     w.flush()?;
     let text = render(&report);
     Ok((report, text))
+}
+
+fn write_rejected(out: &Path, loaded: &Loaded) -> anyhow::Result<()> {
+    let mut r = csv::Writer::from_path(out.join("rejected.csv"))?;
+    r.write_record(["line", "reason"])?;
+    for e in &loaded.rejected {
+        r.write_record([e.line.to_string(), e.reason.clone()])?;
+    }
+    r.flush()?;
+    Ok(())
 }
 
 fn describe_row(name: &str, d: Option<crate::evaluation::retrospective::summary::Describe>) -> String {

@@ -2,6 +2,7 @@
 
 pub mod cohort;
 pub mod evaluate;
+pub mod healthcheck;
 pub mod keys;
 pub mod recommend;
 pub mod serve;
@@ -31,4 +32,48 @@ pub fn load_charts(dir: Option<&Path>) -> anyhow::Result<Charts> {
         }
     }
     Ok(charts)
+}
+
+/// Progress of a long job: a bar on a terminal, otherwise a plain log line at every tenth of the
+/// way (so a job run from a script or CI still says how far it is).
+pub struct Progress {
+    bar: indicatif::ProgressBar,
+    total: u64,
+    what: &'static str,
+    logged_tenths: std::sync::atomic::AtomicU64,
+    terminal: bool,
+}
+
+impl Progress {
+    /// Progress over `total` items called `what`; a bar when standard error is a terminal.
+    pub fn new(total: u64, what: &'static str) -> Self {
+        let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+        let bar = indicatif::ProgressBar::new(total);
+        if terminal {
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what}, {{elapsed}} elapsed, {{eta}} left"))
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+        } else {
+            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+        }
+        Progress { bar, total, what, logged_tenths: std::sync::atomic::AtomicU64::new(0), terminal }
+    }
+
+    /// `done` items are done.
+    pub fn set(&self, done: u64) {
+        self.bar.set_position(done);
+        if !self.terminal && self.total > 0 {
+            let tenths = done * 10 / self.total;
+            let before = self.logged_tenths.fetch_max(tenths, std::sync::atomic::Ordering::Relaxed);
+            if tenths > before {
+                tracing::info!(done, total = self.total, "{} {done}/{} done", self.what, self.total);
+            }
+        }
+    }
+
+    /// The job is over.
+    pub fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
 }

@@ -1,25 +1,29 @@
-//! `glycemic-cds serve`: the HTTP service over the SQLite audit log.
+//! `glycemic-cds serve`: the HTTP service over the audit log.
 //!
-//! On first start the database is created and migrated, and one API key per role is created
-//! and printed to standard output once (only their hashes are stored). SIGINT or SIGTERM stops
-//! accepting connections, finishes in-flight requests, and drains the audit writer.
+//! On start it prints the absolute path of its audit database and whether it created a new
+//! one (so a service started from another folder cannot silently make a second database). On
+//! first start one API key per role is created and shown once: on standard output, and, with
+//! `--keys-file`, written to that file with mode 0600 (only the keys' hashes are stored).
+//! SIGINT or SIGTERM stops accepting connections, finishes in-flight requests, and drains the
+//! audit writer.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::Context;
 
 use crate::advice::AdviceSettings;
 use crate::api::{self, AppState, ServiceConfig};
-use crate::store::Store;
+use crate::service::{Engine, Service};
+use crate::store;
 
 /// What `serve` needs.
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
     /// Address to listen on.
     pub bind: SocketAddr,
-    /// SQLite URL.
+    /// Database URL.
     pub database: String,
     /// Extra chart files.
     pub protocols: Option<PathBuf>,
@@ -27,22 +31,48 @@ pub struct ServeOptions {
     pub body_limit_bytes: usize,
     /// Request timeout.
     pub request_timeout: Duration,
+    /// Where to write the first start's keys (mode 0600), besides standard output.
+    pub keys_file: Option<PathBuf>,
+}
+
+/// Writes `text` to a new file readable by its owner only.
+fn write_private(path: &Path, text: &str) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create_new(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
+    let mut file = options.open(path).with_context(|| format!("creating the keys file {}", path.display()))?;
+    file.write_all(text.as_bytes()).with_context(|| format!("writing the keys file {}", path.display()))?;
+    file.sync_all()?;
+    Ok(())
 }
 
 /// Runs the service until a shutdown signal.
 pub async fn run(opts: ServeOptions) -> anyhow::Result<()> {
     let charts = super::load_charts(opts.protocols.as_deref())?;
-    let (store, writer) = Store::open(&opts.database).await.with_context(|| "opening the audit database")?;
+    let (store, writer) = store::open(&opts.database).await.context("opening the audit database")?;
+    println!(
+        "audit database: {} ({})",
+        store.location(),
+        if store.created() { "created new" } else { "existing" }
+    );
     let config = ServiceConfig { body_limit_bytes: opts.body_limit_bytes, request_timeout: opts.request_timeout };
-    let state =
-        AppState::new(store, charts, AdviceSettings::default(), config).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let service = Service::new(store, Engine { charts, settings: AdviceSettings::default() });
+    let state = AppState::new(service, config).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let shown = state.bootstrap_keys().await.map_err(|e| anyhow::anyhow!("{e}"))?;
     if !shown.is_empty() {
+        let mut text = String::new();
+        for (role, key) in &shown {
+            text += &format!("{} key: {key}\n", role.as_str());
+        }
+        if let Some(path) = &opts.keys_file {
+            write_private(path, &text)?;
+            println!("First start: one API key per role was created and written to {} (mode 0600).", path.display());
+        }
         // Standard output, not the log: shown once, to the operator who started the service.
         println!("First start: one API key per role was created. They are shown only now; store them safely.");
-        for (role, key) in &shown {
-            println!("{} key: {key}", role.as_str());
-        }
+        print!("{text}");
     }
     let listener = tokio::net::TcpListener::bind(opts.bind).await.with_context(|| format!("binding {}", opts.bind))?;
     let addr = listener.local_addr()?;

@@ -16,6 +16,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::advice::{AdviceSettings, engine_version};
+use crate::control::Controller;
 use crate::evaluation::trial_summary::{ProtocolSummary, summarise};
 use crate::protocol::Charts;
 use crate::report::{figures, tables};
@@ -33,8 +34,7 @@ pub struct SimulateOptions {
     pub out: PathBuf,
     /// LQR weights of the LQG arm.
     pub weights: crate::control::LqrWeights,
-    /// Show a progress bar.
-    pub progress: bool,
+
 }
 
 #[derive(Serialize)]
@@ -48,7 +48,7 @@ struct Summary<'a> {
 /// Runs the trial and writes the results; returns the summaries.
 pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<ProtocolSummary>> {
     let mut settings = AdviceSettings::default();
-    settings.controller.weights = opts.weights;
+    settings.controller = Controller::Paper { weights: opts.weights };
     let cohort = generate(opts.cohort);
     let chosen: Vec<_> = opts
         .protocols
@@ -59,14 +59,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         .collect::<anyhow::Result<_>>()?;
     let jobs: Vec<(usize, usize)> =
         (0..chosen.len()).flat_map(|c| (0..cohort.patients.len()).map(move |p| (c, p))).collect();
-    let bar = indicatif::ProgressBar::new(jobs.len() as u64);
-    if !opts.progress {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} patient-arms, {elapsed} elapsed, {eta} left")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
+    let bar = super::Progress::new(jobs.len() as u64, "patient-arms");
     let done = AtomicU64::new(0);
     let outcomes: Vec<PatientOutcome> = jobs
         .par_iter()
@@ -74,13 +67,13 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
             let spec = &cohort.patients[p];
             let out = run_patient(spec, &cohort.schedules[spec.group], chosen[c], &settings, opts.cohort.meter_cv);
             let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-            if n.is_multiple_of(64) {
-                bar.set_position(n);
+            if n.is_multiple_of(16) || n == jobs.len() as u64 {
+                bar.set(n);
             }
             out
         })
         .collect::<Result<_, _>>()?;
-    bar.finish_and_clear();
+    bar.finish();
 
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let mut summaries = Vec::new();

@@ -1,4 +1,4 @@
-//! The capped LQG advice and its safety envelope.
+//! The paper's controller: the capped LQG advice and its safety envelope.
 //!
 //! Order of operations, each recorded as a [`Guard`] when it changes the advice:
 //! 1. raw LQG rate `u = u_r - K (x_hat - x_r)`;
@@ -15,11 +15,10 @@ use super::{LqrWeights, discretize, riccati_gain, steady_state_rate};
 use crate::model::{Params, StateEstimate};
 use crate::units::round_to_increment;
 
-/// Settings of the controller and its envelope.
+/// The safety envelope every controller's advice is held in, and the limits of when advice is
+/// given at all.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct ControllerSettings {
-    /// LQR weights.
-    pub weights: LqrWeights,
+pub struct Envelope {
     /// Upper limit of the advice (U/h); the paper's 25.
     pub max_rate_u_per_h: f64,
     /// Pump increment the delivered advice is rounded to (U/h).
@@ -33,10 +32,9 @@ pub struct ControllerSettings {
     pub measurement_var_mg2_dl2: f64,
 }
 
-impl Default for ControllerSettings {
+impl Default for Envelope {
     fn default() -> Self {
         Self {
-            weights: LqrWeights::default(),
             max_rate_u_per_h: 25.0,
             pump_increment_u_per_h: 0.1,
             stale_after_h: 4.0,
@@ -59,6 +57,9 @@ pub enum Unavailable {
     StaleGlucose,
     /// The fit did not converge.
     FitNotConverged,
+    /// The fitted insulin effect `beta` sits at its lower bound: the data do not tell how much
+    /// insulin lowers glucose, and a rate computed from it would be a guess (often the cap).
+    InsulinEffectNotIdentified,
 }
 
 impl Unavailable {
@@ -69,18 +70,23 @@ impl Unavailable {
             Unavailable::TooFewGlucoseValues => "too_few_glucose_values",
             Unavailable::StaleGlucose => "stale_glucose",
             Unavailable::FitNotConverged => "fit_not_converged",
+            Unavailable::InsulinEffectNotIdentified => "insulin_effect_not_identified",
         }
     }
 
-    /// Text for the clinician.
-    pub fn message(self) -> &'static str {
+    /// Text for the clinician; the staleness limit is the envelope's.
+    pub fn message(self, envelope: &Envelope) -> String {
         match self {
             Unavailable::NoInsulinInWindow => {
-                "no insulin was given in the last 24 h, so the insulin effect cannot be estimated; follow the protocol until its first dose"
+                "no insulin was given in the last 24 h, so the insulin effect cannot be estimated; follow the protocol until its first dose".into()
             }
-            Unavailable::TooFewGlucoseValues => "fewer than 3 glucose values in the last 24 h; follow the protocol",
-            Unavailable::StaleGlucose => "the last glucose value is more than 4 h old; measure glucose and ask again",
-            Unavailable::FitNotConverged => "the model fit did not converge on this window; follow the protocol",
+            Unavailable::TooFewGlucoseValues => "fewer than 3 glucose values in the last 24 h; follow the protocol".into(),
+            Unavailable::StaleGlucose => format!(
+                "the last glucose value is more than {} h old; measure glucose and ask again",
+                envelope.stale_after_h
+            ),
+            Unavailable::FitNotConverged => "the model fit did not converge on this window; follow the protocol".into(),
+            Unavailable::InsulinEffectNotIdentified => "the last 24 h do not show how much insulin lowers this patient's glucose (the fitted effect is at its lower bound), so no model rate is given; follow the protocol".into(),
         }
     }
 }
@@ -139,7 +145,7 @@ impl Guard {
 
 /// What the controller needs at the decision time.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct LqgInputs {
+pub struct ControlInputs {
     /// The fitted parameters.
     pub params: Params,
     /// Kalman estimate of BG at the decision time.
@@ -160,7 +166,7 @@ pub struct LqgInputs {
 
 /// The capped LQG advice with everything that explains it.
 #[derive(Debug, Clone, PartialEq)]
-pub struct LqgAdvice {
+pub struct ControlAdvice {
     /// The rate to deliver (U/h): clipped, rounded, guarded.
     pub rate_u_per_h: f64,
     /// The controller's raw output (U/h).
@@ -186,22 +192,22 @@ pub struct LqgAdvice {
 /// # Examples
 ///
 /// ```
-/// use glycemic_cds::control::{lqg_advice, ControllerSettings, LqgInputs};
+/// use glycemic_cds::control::{paper_lqg, ControlInputs, Envelope, LqrWeights};
 /// use glycemic_cds::model::{Params, StateEstimate};
-/// let inputs = LqgInputs {
+/// let inputs = ControlInputs {
 ///     params: Params { basal_glucose_mg_dl: 120.0, gamma_per_h: 0.5, sigma_mg_dl: 20.0, beta_mg_dl_per_u: 5.0 },
 ///     estimate: StateEstimate { mean_mg_dl: 220.0, var_mg2_dl2: 0.0 },
 ///     nutrition_mg_dl_per_h: 60.0, target_mg_dl: 180.0, hold_h: 1.0,
 ///     latest_bg_mg_dl: 220.0, hypo_threshold_mg_dl: 100.0, dextrose_g: None,
 /// };
-/// let advice = lqg_advice(&inputs, &ControllerSettings::default());
+/// let advice = paper_lqg(&inputs, LqrWeights::default(), &Envelope::default());
 /// assert!((advice.raw_rate_u_per_h - 7.118).abs() < 1e-3);
 /// assert!((advice.rate_u_per_h - 7.1).abs() < 1e-9);
 /// ```
-pub fn lqg_advice(inputs: &LqgInputs, settings: &ControllerSettings) -> LqgAdvice {
+pub fn paper_lqg(inputs: &ControlInputs, weights: LqrWeights, settings: &Envelope) -> ControlAdvice {
     let p = &inputs.params;
     let u_r = steady_state_rate(p, inputs.nutrition_mg_dl_per_h, inputs.target_mg_dl);
-    let gain = riccati_gain(discretize(p, inputs.hold_h), settings.weights);
+    let gain = riccati_gain(discretize(p, inputs.hold_h), weights);
     let x_hat = inputs.estimate.mean_mg_dl;
     let raw = u_r - gain.k * (x_hat - inputs.target_mg_dl);
 
@@ -228,7 +234,7 @@ pub fn lqg_advice(inputs: &LqgInputs, settings: &ControllerSettings) -> LqgAdvic
     if let Some(grams) = inputs.dextrose_g {
         guards.push(Guard::DextroseFromProtocol { grams });
     }
-    LqgAdvice {
+    ControlAdvice {
         rate_u_per_h: rate,
         raw_rate_u_per_h: raw,
         capped: !(0.0..=settings.max_rate_u_per_h).contains(&raw),
@@ -247,8 +253,8 @@ mod tests {
     use approx::assert_relative_eq;
     use proptest::prelude::*;
 
-    fn inputs(x_hat: f64, latest: f64) -> LqgInputs {
-        LqgInputs {
+    fn inputs(x_hat: f64, latest: f64) -> ControlInputs {
+        ControlInputs {
             params: Params { basal_glucose_mg_dl: 120.0, gamma_per_h: 0.5, sigma_mg_dl: 20.0, beta_mg_dl_per_u: 5.0 },
             estimate: StateEstimate { mean_mg_dl: x_hat, var_mg2_dl2: 0.0 },
             nutrition_mg_dl_per_h: 60.0,
@@ -262,7 +268,7 @@ mod tests {
 
     #[test]
     fn the_worked_example_advises_7_1_u_per_h() {
-        let a = lqg_advice(&inputs(220.0, 220.0), &ControllerSettings::default());
+        let a = paper_lqg(&inputs(220.0, 220.0), LqrWeights::default(), &Envelope::default());
         assert_relative_eq!(a.raw_rate_u_per_h, 7.118, epsilon = 1e-3);
         assert_relative_eq!(a.rate_u_per_h, 7.1, epsilon = 1e-12);
         assert_relative_eq!(a.steady_state_rate_u_per_h, 6.0, epsilon = 1e-12);
@@ -275,7 +281,7 @@ mod tests {
     fn a_huge_request_is_capped_at_25_u_per_h() {
         let mut i = inputs(600.0, 600.0);
         i.params.beta_mg_dl_per_u = 0.5;
-        let a = lqg_advice(&i, &ControllerSettings::default());
+        let a = paper_lqg(&i, LqrWeights::default(), &Envelope::default());
         assert!(a.raw_rate_u_per_h > 25.0);
         assert_relative_eq!(a.rate_u_per_h, 25.0);
         assert!(a.capped);
@@ -286,7 +292,7 @@ mod tests {
     fn a_negative_request_is_clipped_to_zero() {
         let mut i = inputs(120.0, 120.0);
         i.nutrition_mg_dl_per_h = 0.0;
-        let a = lqg_advice(&i, &ControllerSettings::default());
+        let a = paper_lqg(&i, LqrWeights::default(), &Envelope::default());
         assert!(a.raw_rate_u_per_h < 0.0);
         assert_relative_eq!(a.rate_u_per_h, 0.0);
         assert!(a.capped);
@@ -298,7 +304,7 @@ mod tests {
         // The estimate is high (the model would dose) but the measured BG is 95 mg/dL.
         let mut i = inputs(250.0, 95.0);
         i.dextrose_g = Some(12.5);
-        let a = lqg_advice(&i, &ControllerSettings::default());
+        let a = paper_lqg(&i, LqrWeights::default(), &Envelope::default());
         assert!(a.raw_rate_u_per_h > 5.0);
         assert_relative_eq!(a.rate_u_per_h, 0.0);
         let codes: Vec<_> = a.guards.iter().map(Guard::code).collect();
@@ -308,6 +314,7 @@ mod tests {
     #[test]
     fn the_unavailable_reasons_are_ordered_as_the_spec_lists_them() {
         let mut all = [
+            Unavailable::InsulinEffectNotIdentified,
             Unavailable::FitNotConverged,
             Unavailable::StaleGlucose,
             Unavailable::NoInsulinInWindow,
@@ -315,7 +322,16 @@ mod tests {
         ];
         all.sort();
         let codes: Vec<_> = all.iter().map(|u| u.code()).collect();
-        assert_eq!(codes, ["no_insulin_in_window", "too_few_glucose_values", "stale_glucose", "fit_not_converged"]);
+        assert_eq!(
+            codes,
+            [
+                "no_insulin_in_window",
+                "too_few_glucose_values",
+                "stale_glucose",
+                "fit_not_converged",
+                "insulin_effect_not_identified"
+            ]
+        );
     }
 
     proptest! {
@@ -325,13 +341,13 @@ mod tests {
             basal in 40.0..400.0f64, gamma in 0.01..5.0f64, beta in 0.5..200.0f64,
             x_hat in 10.0..1500.0f64, d in 0.0..400.0f64, hold in 0.25..4.0f64, target in 110.0..250.0f64,
         ) {
-            let i = LqgInputs {
+            let i = ControlInputs {
                 params: Params { basal_glucose_mg_dl: basal, gamma_per_h: gamma, sigma_mg_dl: 20.0, beta_mg_dl_per_u: beta },
                 estimate: StateEstimate { mean_mg_dl: x_hat, var_mg2_dl2: 0.0 },
                 nutrition_mg_dl_per_h: d, target_mg_dl: target, hold_h: hold,
                 latest_bg_mg_dl: x_hat, hypo_threshold_mg_dl: 100.0, dextrose_g: None,
             };
-            let a = lqg_advice(&i, &ControllerSettings::default());
+            let a = paper_lqg(&i, LqrWeights::default(), &Envelope::default());
             prop_assert!((0.0..=25.0).contains(&a.rate_u_per_h));
             let tenths = a.rate_u_per_h * 10.0;
             prop_assert!((tenths - tenths.round()).abs() < 1e-6);

@@ -1,5 +1,6 @@
-//! The LQG controller: Kalman estimate, scalar LQR over the hold interval, and the clinical
-//! safety envelope around it (cap, rounding, hypoglycaemia guard, unavailable cases).
+//! The controllers behind one abstraction ([`Controller`]) and the clinical safety envelope
+//! around them (cap, rounding, hypoglycaemia guard, unavailable cases). The paper's LQG:
+//! Kalman estimate and scalar LQR over the hold interval.
 //!
 //! In deviation variables around the target `x_r` and the steady-state rate `u_r`, the MSG mean
 //! over a hold of `h` hours is the exact discrete system
@@ -19,8 +20,10 @@
 //! - B. D. O. Anderson, J. B. Moore, *Optimal Control: Linear Quadratic Methods* (2007).
 //! - K. J. Astrom, *Introduction to Stochastic Control Theory* (2012).
 
+mod controller;
 mod guard;
 mod lqr;
 
-pub use guard::{ControllerSettings, Guard, LqgAdvice, LqgInputs, Unavailable, lqg_advice};
+pub use controller::Controller;
+pub use guard::{ControlAdvice, ControlInputs, Envelope, Guard, Unavailable, paper_lqg};
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};

@@ -32,6 +32,22 @@ impl StepFunction {
         self.changes[start..].iter().map(|&(t, _)| t).take_while(move |&t| t < to_h)
     }
 
+    /// From `t_h` on, the value is `value`: later changes are dropped. The one way the trial and
+    /// the ward set a rate, so the changes stay sorted with no two at one time.
+    pub fn set_from(&mut self, t_h: f64, value: f64) {
+        self.changes.retain(|&(t, _)| t < t_h - 1e-9);
+        self.changes.push((t_h, value));
+    }
+
+    /// `value` on `[start_h, end_h)`, then the value that was in force at `end_h`: an
+    /// interruption (a feed stop). Changes inside the interval are dropped.
+    pub fn set_between(&mut self, start_h: f64, end_h: f64, value: f64) {
+        let resume = self.value_at(end_h);
+        self.changes.retain(|&(t, _)| t < start_h - 1e-9 || t > end_h + 1e-9);
+        let at = self.changes.partition_point(|&(t, _)| t < start_h);
+        self.changes.splice(at..at, [(start_h, value), (end_h, resume)]);
+    }
+
     /// True when the function is non-zero anywhere on `[from_h, to_h)`.
     pub fn any_nonzero_on(&self, from_h: f64, to_h: f64) -> bool {
         self.value_at(from_h) > 0.0 || self.change_times_between(from_h, to_h).any(|t| self.value_at(t) > 0.0)

@@ -123,6 +123,11 @@ pub struct NextCheckRule {
     /// Matches only after a timed hold action.
     #[serde(default)]
     pub after_timed_hold: bool,
+    /// Matches only while the infusion stays stopped after this advice (in a hold that a later
+    /// check resumes, or a stop now), so that a stopped infusion is never left unchecked for
+    /// longer than this row says.
+    #[serde(default)]
+    pub while_stopped: bool,
     /// Minutes from the decision time.
     pub minutes: f64,
 }
@@ -213,7 +218,7 @@ pub enum ChartError {
 }
 
 /// Lowest and highest BG a chart is ever asked about (the window's accepted range, mg/dL).
-pub const BG_DOMAIN_MG_DL: (f64, f64) = (10.0, 1500.0);
+pub const BG_DOMAIN_MG_DL: (f64, f64) = crate::units::GLUCOSE_RANGE_MG_DL;
 
 impl Chart {
     /// Parses and validates a chart file.
@@ -287,7 +292,11 @@ impl Chart {
             }
         }
         match self.next_check.last() {
-            Some(last) if last.bg_mg_dl.is_none() && last.previous_bg_mg_dl.is_none() && !last.after_timed_hold => {}
+            Some(last)
+                if last.bg_mg_dl.is_none()
+                    && last.previous_bg_mg_dl.is_none()
+                    && !last.after_timed_hold
+                    && !last.while_stopped => {}
             _ => return Err("the last next_check row must have no condition (the otherwise case)".into()),
         }
         if let Some(bad) = self.next_check.iter().find(|n| !finite_pos(n.minutes)) {

@@ -178,6 +178,9 @@ impl Chart {
             }
         };
         let timed = matches!(hold, Some(Hold::Timed { .. }));
+        let stopped = !timed
+            && rate <= 0.0
+            && (matches!(hold, Some(Hold::Stopped)) || input.state == InfusionState::InHold);
         let next = self
             .next_check
             .iter()
@@ -185,6 +188,7 @@ impl Chart {
                 n.bg_mg_dl.is_none_or(|c| c.contains(bg))
                     && holds(n.previous_bg_mg_dl, previous.filter(|_| input.previous.is_some()))
                     && (!n.after_timed_hold || timed)
+                    && (!n.while_stopped || stopped)
             })
             .map_or(60.0, |n| n.minutes);
         let highest_rate = match hold {

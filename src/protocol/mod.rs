@@ -66,5 +66,15 @@ impl Charts {
     }
 }
 
+impl crate::window::KnownProtocols for Charts {
+    fn knows(&self, id: &str) -> bool {
+        self.by_id.contains_key(id)
+    }
+
+    fn known(&self) -> Vec<&str> {
+        self.ids()
+    }
+}
+
 #[cfg(test)]
 mod tests;

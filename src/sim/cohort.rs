@@ -15,7 +15,7 @@ use super::icumm::IcuParams;
 use crate::model::StepFunction;
 
 /// Length of the training (TTW) and evaluation (ETW) windows (h).
-pub const WINDOW_H: f64 = 24.0;
+pub use crate::window::WINDOW_H;
 
 /// The two stress knobs and the cohort's size.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]

@@ -31,8 +31,8 @@ use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, NoRuleMatched};
 use crate::units::nutrition_mg_dl_per_h;
 use crate::window::Window;
 
-/// What a meter reads: 10-1500 mg/dL (outside that, "LO" or "HI").
-const METER_RANGE_MG_DL: (f64, f64) = (10.0, 1500.0);
+/// What a meter reads (outside that, "LO" or "HI"): the range the service accepts.
+const METER_RANGE_MG_DL: (f64, f64) = crate::units::GLUCOSE_RANGE_MG_DL;
 
 /// Why a patient's trial could not be run (a defect, not an outcome).
 #[derive(Debug, thiserror::Error)]
@@ -169,15 +169,14 @@ impl Course<'_> {
     }
 
     fn set_rate(&mut self, t_h: f64, rate: f64) {
-        self.insulin.changes.retain(|&(t, _)| t < t_h - 1e-12);
-        self.insulin.changes.push((t_h, rate));
+        self.insulin.set_from(t_h, rate);
     }
 
     /// Applies a chart's advice at `t_h`: rate or hold, and dextrose.
     fn apply_chart(&mut self, t_h: f64, advice: &ChartAdvice, fallback: bool) {
         self.set_rate(t_h, advice.rate_u_per_h);
         if let Some(Hold::Timed { minutes, then_rate_u_per_h }) = advice.hold {
-            self.insulin.changes.push((t_h + minutes / 60.0, then_rate_u_per_h));
+            self.insulin.set_from(t_h + minutes / 60.0, then_rate_u_per_h);
         }
         self.give_dextrose(advice.dextrose_g);
         self.arm.interventions.push(Intervention {
@@ -275,13 +274,13 @@ pub fn run_patient(
         let next = times.get(k + 1).copied().unwrap_or(final_h);
         let w = l.window(t);
         let decision = decide_with_hold(&w, chart, settings, Some(next - t))?;
-        match decision.lqg {
-            Ok(lqg) => {
-                l.set_rate(t, lqg.rate_u_per_h);
+        match decision.controller {
+            Ok(advice) => {
+                l.set_rate(t, advice.rate_u_per_h);
                 l.give_dextrose(decision.chart.dextrose_g);
                 l.arm.interventions.push(Intervention {
                     t_h: t,
-                    rate_u_per_h: lqg.rate_u_per_h,
+                    rate_u_per_h: advice.rate_u_per_h,
                     dextrose_g: decision.chart.dextrose_g,
                     fallback: false,
                 });

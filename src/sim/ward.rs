@@ -20,7 +20,6 @@
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 use time::OffsetDateTime;
-use time::format_description::well_known::Rfc3339;
 
 use rand_chacha::ChaCha8Rng;
 
@@ -28,6 +27,8 @@ use super::cohort::{nutrition, stream};
 use super::icumm::{IcuParams, VirtualPatient};
 use crate::model::{Observation, StepFunction};
 use crate::protocol::{ChartInput, Charts, Hold};
+use crate::units::{GLUCOSE_RANGE_MG_DL, mg_dl_to_mmol_l, mmol_l_to_mg_dl, rfc3339};
+use crate::window::WINDOW_H;
 
 /// A written record.
 #[derive(Debug, Clone, PartialEq)]
@@ -55,11 +56,7 @@ fn feed_schedule(rng: &mut ChaCha8Rng, hours: f64) -> (StepFunction, f64) {
         if rng.random_bool(0.2) {
             let start = ((day + rng.random_range(0.0..20.0)) * 60.0_f64).round() / 60.0;
             let end = start + rng.random_range(2.0..=6.0_f64).round();
-            let resume = f.value_at(end);
-            f.changes.retain(|&(t, _)| t < start || t > end);
-            f.changes.push((start, 0.0));
-            f.changes.push((end, resume));
-            f.changes.sort_by(|a, b| a.0.total_cmp(&b.0));
+            f.set_between(start, end, 0.0);
         }
         day += 24.0;
     }
@@ -105,12 +102,16 @@ pub fn patient(k: usize, seed: u64, charts: &Charts) -> Vec<WardRecord> {
     while t < stay_h {
         v.advance_through(t, &insulin, &feed, carbs);
         let z: f64 = StandardNormal.sample(&mut rng);
-        let bg = (v.glucose_mg_dl() * (1.0 + 0.05 * z)).clamp(10.0, 1500.0);
-        let (value, unit) = if mmol { ((bg / 18.016 * 10.0).round() / 10.0, "mmol/L") } else { (bg.round(), "mg/dL") };
-        let recorded = if mmol { value * 18.016 } else { value };
+        let bg = (v.glucose_mg_dl() * (1.0 + 0.05 * z)).clamp(GLUCOSE_RANGE_MG_DL.0, GLUCOSE_RANGE_MG_DL.1);
+        let (value, unit) = if mmol {
+            ((mg_dl_to_mmol_l(bg) * 10.0).round() / 10.0, "mmol/L")
+        } else {
+            (bg.round(), "mg/dL")
+        };
+        let recorded = if mmol { mmol_l_to_mg_dl(value) } else { value };
         records.push(WardRecord { patient_id: id.clone(), time: at(t), kind: "bg", value, unit, carbs_g_per_l: None });
         glucose.push(Observation { t_h: t, glucose_mg_dl: recorded });
-        let Some(input) = ChartInput::from_history(&glucose, &insulin, t - 24.0, t) else { break };
+        let Some(input) = ChartInput::from_history(&glucose, &insulin, t - WINDOW_H, t) else { break };
         let Ok(advice) = chart.advise(&input) else { break };
         if let Some(g) = advice.dextrose_g {
             v.give_dextrose(g);
@@ -151,7 +152,7 @@ fn set_rate(
     rate: f64,
 ) {
     if (insulin.value_at(t_h) - rate).abs() > 1e-9 {
-        insulin.changes.push((t_h, rate));
+        insulin.set_from(t_h, rate);
         records.push(WardRecord {
             patient_id: id.to_string(),
             time,
@@ -176,7 +177,7 @@ pub fn write_csv(records: &[WardRecord], out: impl std::io::Write) -> Result<(),
     let mut w = csv::Writer::from_writer(out);
     w.write_record(["patient_id", "time", "kind", "value", "unit", "carbs_g_per_l"])?;
     for r in records {
-        let time = r.time.format(&Rfc3339).unwrap_or_default();
+        let time = rfc3339(r.time);
         let value =
             if r.kind == "bg" && r.unit == "mmol/L" { format!("{:.1}", r.value) } else { format!("{}", r.value) };
         let carbs = r.carbs_g_per_l.map(|c| c.to_string()).unwrap_or_default();

@@ -1,8 +1,13 @@
 //! The patient window: a validated 24 h history with units, on the decision time's axis.
 //!
-//! Parse, don't validate: [`Window::from_json`] (or [`Window::from_request`]) is the only way to
-//! build a [`Window`], and it refuses anything the spec's rules (`spec/service.md` section 5)
-//! refuse, naming every offending field by JSON pointer. A refused window changes nothing.
+//! Parse, don't validate: from outside, [`Window::from_json`] (or [`Window::from_request`]) is
+//! the way to build a [`Window`], and it refuses anything the spec's rules (`spec/service.md`
+//! section 5) refuse, naming every offending field by JSON pointer. A refused window changes
+//! nothing. [`Window::from_history`] skips validation and is for engine callers (the trial, the
+//! retrospective evaluation) whose values were checked when they were made or loaded.
+//!
+//! Values that are in range but implausible for their unit are refused too: glucose labelled
+//! mg/dL that reads like mmol/L (`likely_mmol_per_l`), and the reverse (`likely_mg_per_dl`).
 //!
 //! On the window's axis, time is in hours relative to the decision time (negative in the past).
 //! Only the 24 h before the decision time are used: older glucose values are ignored (and
@@ -21,15 +26,14 @@ use time::OffsetDateTime;
 use time::format_description::well_known::Rfc3339;
 
 use crate::model::{Observation, PatientData, StepFunction};
-use crate::protocol::{Charts, TargetRange};
+use crate::protocol::TargetRange;
 use crate::units::{self, DEFAULT_CARBS_G_PER_L, DEFAULT_WEIGHT_KG};
 
 /// Length of the window used for the fit (h): the paper's training window.
 pub const WINDOW_H: f64 = 24.0;
 /// Most records accepted in each of `glucose`, `insulin` and `nutrition`.
 pub const MAX_RECORDS_PER_LIST: usize = 5_000;
-/// Accepted BG range (mg/dL), after unit conversion.
-pub const GLUCOSE_RANGE_MG_DL: (f64, f64) = (10.0, 1500.0);
+pub use crate::units::GLUCOSE_RANGE_MG_DL;
 /// Accepted insulin rates (U/h).
 pub const INSULIN_RANGE_U_PER_H: (f64, f64) = (0.0, 100.0);
 /// Accepted feed rates (mL/h).
@@ -42,6 +46,14 @@ pub const WEIGHT_RANGE_KG: (f64, f64) = (20.0, 350.0);
 pub const TARGET_RANGE_MG_DL: (f64, f64) = (70.0, 300.0);
 /// Longest accepted `patient_id`.
 pub const MAX_PATIENT_ID_LEN: usize = 128;
+
+/// The protocol ids a window may name: validation needs to know them, not the charts.
+pub trait KnownProtocols {
+    /// True when `id` names a loaded protocol.
+    fn knows(&self, id: &str) -> bool;
+    /// Every loaded id, for the refusal's message.
+    fn known(&self) -> Vec<&str>;
+}
 
 /// A warning about the window: the advice is still given.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
@@ -87,13 +99,13 @@ impl Window {
     /// assert!((w.data.glucose[0].glucose_mg_dl - 187.37).abs() < 0.01);
     /// assert_eq!(w.warnings[0].code, "defaults_applied"); // no weight: 70 kg
     /// ```
-    pub fn from_json(bytes: &[u8], charts: &Charts) -> Result<Window, WindowError> {
-        Window::from_request(parse_request(bytes)?, charts)
+    pub fn from_json(bytes: &[u8], protocols: &impl KnownProtocols) -> Result<Window, WindowError> {
+        Window::from_request(parse_request(bytes)?, protocols)
     }
 
     /// Validates a parsed request.
-    pub fn from_request(req: WindowRequest, charts: &Charts) -> Result<Window, WindowError> {
-        Validator { issues: Vec::new() }.window(req, charts)
+    pub fn from_request(req: WindowRequest, protocols: &impl KnownProtocols) -> Result<Window, WindowError> {
+        Validator { issues: Vec::new() }.window(req, protocols)
     }
 
     /// The window at `decision_h` of a history on an absolute time axis (hours), for engine
@@ -158,15 +170,82 @@ pub fn parse_request(bytes: &[u8]) -> Result<WindowRequest, WindowError> {
     deserialize_with_pointer(bytes)
 }
 
-/// Deserialises any JSON body: malformed JSON is [`WindowError::Malformed`]; a wrong type, a
-/// missing or unknown field is one issue at its JSON pointer.
+/// Deserialises any JSON body in one pass: malformed JSON is [`WindowError::Malformed`]; a wrong
+/// type, a missing or unknown field is one issue at its JSON pointer, in words a user
+/// understands. Only on failure is the body read a second time, to tell a body that is not JSON
+/// at all (400) from one with a wrong field (422).
 pub fn deserialize_with_pointer<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, WindowError> {
-    // Syntax first, so that a body that is not JSON is a 400 whatever fields it lacks.
-    serde_json::from_slice::<serde::de::IgnoredAny>(bytes).map_err(|e| WindowError::Malformed(e.to_string()))?;
     let mut de = serde_json::Deserializer::from_slice(bytes);
-    let value: T = serde_path_to_error::deserialize(&mut de).map_err(classify)?;
-    de.end().map_err(|e| WindowError::Malformed(e.to_string()))?;
-    Ok(value)
+    match serde_path_to_error::deserialize(&mut de) {
+        Ok(value) => {
+            de.end().map_err(|e| WindowError::Malformed(e.to_string()))?;
+            Ok(value)
+        }
+        Err(e) => {
+            if let Err(syntax) = serde_json::from_slice::<serde::de::IgnoredAny>(bytes) {
+                return Err(WindowError::Malformed(syntax.to_string()));
+            }
+            // Every body here is an object; serde would read an array as one, field by field.
+            if bytes.trim_ascii_start().starts_with(b"[") {
+                return Err(WindowError::single("", "wrong_type", "the body must be a JSON object, not an array"));
+            }
+            Err(classify(e))
+        }
+    }
+}
+
+/// What serde calls a type, in the words of the JSON a user sent.
+fn json_kind(serde_words: &str) -> String {
+    let w = serde_words.trim().trim_matches('`');
+    let first = w.split([' ', '`']).next().unwrap_or(w);
+    match first {
+        "f64" | "f32" | "i64" | "i32" | "u64" | "u32" | "usize" | "u8" | "integer" | "floating" => "a number".into(),
+        "string" | "char" => "a string".into(),
+        "boolean" => "true or false".into(),
+        "map" => "an object".into(),
+        "sequence" => "an array".into(),
+        "null" | "unit" => "null".into(),
+        "struct" if w.contains("TargetRequest") => "an object with \"low\" and \"high\" (mg/dL)".into(),
+        "struct" => "an object".into(),
+        "a" | "an" => {
+            let rest = w.split_once(' ').map_or(w, |(_, r)| r);
+            match rest {
+                "sequence" => "an array".into(),
+                "map" => "an object".into(),
+                "boolean" => "true or false".into(),
+                "borrowed string" | "string" => "a string".into(),
+                _ => w.into(),
+            }
+        }
+        _ => w.replace('`', "\""),
+    }
+}
+
+/// A serde data error as a sentence about the field at `field` (empty for the whole body).
+fn humanize(message: &str, field: &str) -> String {
+    let what = if field.is_empty() { "the body".to_string() } else { field.to_string() };
+    if let Some(rest) = message.strip_prefix("invalid type: ") {
+        if let Some((got, want)) = rest.split_once(", expected ") {
+            return format!("{what} must be {}, not {}", json_kind(want), json_kind(got));
+        }
+    }
+    if message.starts_with("invalid length") {
+        return format!("{what} must be a JSON object, not an array");
+    }
+    if let Some(rest) = message.strip_prefix("unknown variant `") {
+        let got = rest.split('`').next().unwrap_or("");
+        let allowed = rest.split_once("expected ").map_or(String::new(), |(_, a)| a.replace('`', "\""));
+        return format!("{what} must be {allowed}, not \"{got}\"");
+    }
+    if let Some(rest) = message.strip_prefix("missing field `") {
+        return format!("{} is required", rest.split('`').next().unwrap_or(""));
+    }
+    if let Some(rest) = message.strip_prefix("unknown field `") {
+        let name = rest.split('`').next().unwrap_or("");
+        let allowed = rest.split_once("expected ").map_or(String::new(), |(_, a)| a.replace('`', ""));
+        return format!("{name} is not a field here (misspelt?); the fields are {allowed}");
+    }
+    format!("{what} is not valid here")
 }
 
 fn classify(e: serde_path_to_error::Error<serde_json::Error>) -> WindowError {
@@ -195,13 +274,15 @@ fn classify(e: serde_path_to_error::Error<serde_json::Error>) -> WindowError {
             } else {
                 ("wrong_type", None)
             };
+            let named = pointer(segments.iter().map(String::as_str)).trim_start_matches('/').to_string();
+            let human = humanize(&message, &named);
             // serde_path_to_error already names an unknown field in the path; a missing one not.
             if let Some(f) = field
                 && segments.last() != Some(&f)
             {
                 segments.push(f);
             }
-            WindowError::single(pointer(segments.iter().map(String::as_str)), code, message)
+            WindowError::single(pointer(segments.iter().map(String::as_str)), code, human)
         }
         _ => WindowError::Malformed(text),
     }
@@ -220,7 +301,7 @@ impl Validator {
         self.issues.push(FieldIssue { pointer, code, message: message.into() });
     }
 
-    fn window(mut self, req: WindowRequest, charts: &Charts) -> Result<Window, WindowError> {
+    fn window(mut self, req: WindowRequest, protocols: &impl KnownProtocols) -> Result<Window, WindowError> {
         let mut warnings = Vec::new();
         let mut defaults = Vec::new();
 
@@ -238,9 +319,8 @@ impl Validator {
         }
 
         let decision = self.time("/decision_time".into(), &req.decision_time);
-        let chart = charts.get(&req.protocol);
-        if chart.is_none() {
-            let known = charts.ids().join(", ");
+        if !protocols.knows(&req.protocol) {
+            let known = protocols.known().join(", ");
             self.issue(
                 "/protocol".into(),
                 "unknown_protocol",
@@ -276,6 +356,7 @@ impl Validator {
         let i_hours = self.list_times("insulin", req.insulin.iter().map(|r| r.time.as_str()), decision);
         let n_hours = self.list_times("nutrition", req.nutrition.iter().map(|r| r.time.as_str()), decision);
 
+        let unit_suspects = self.implausible_units(&req.glucose);
         let mut glucose_mg_dl = Vec::with_capacity(req.glucose.len());
         for (k, r) in req.glucose.iter().enumerate() {
             let mg_dl = match r.unit.as_str() {
@@ -292,6 +373,7 @@ impl Validator {
             };
             if let Some(v) = mg_dl
                 && self.finite_nonneg(format!("/glucose/{k}/value"), r.value)
+                && !unit_suspects.contains(&k)
                 && !(GLUCOSE_RANGE_MG_DL.0..=GLUCOSE_RANGE_MG_DL.1).contains(&v)
             {
                 self.issue(
@@ -390,6 +472,54 @@ impl Validator {
         })
     }
 
+    /// Glucose values whose label looks wrong (see [`UnitCheck`]): one issue per finding, and
+    /// the indices it covers (they get no separate range issue).
+    fn implausible_units(&mut self, glucose: &[GlucoseRecord]) -> Vec<usize> {
+        let mut covered = Vec::new();
+        for check in [UnitCheck::MMOL_LABELLED_MG_DL, UnitCheck::MG_DL_LABELLED_MMOL] {
+            let labelled: Vec<(usize, f64)> = glucose
+                .iter()
+                .enumerate()
+                .filter(|(_, r)| r.unit == check.label && r.value.is_finite() && r.value >= 0.0)
+                .map(|(k, r)| (k, r.value))
+                .collect();
+            if labelled.is_empty() {
+                continue;
+            }
+            let all = labelled.iter().all(|&(_, v)| check.all_suspect(v));
+            let hits: Vec<(usize, f64)> = if all {
+                labelled.clone()
+            } else {
+                labelled.iter().copied().filter(|&(_, v)| check.mixed_suspect(v)).collect()
+            };
+            let Some(&(first, _)) = hits.first() else { continue };
+            let (lo, hi) = hits.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &(_, v)| (a.min(v), b.max(v)));
+            let span = if hits.len() == 1 { format!("{lo}") } else { format!("{lo}-{hi}") };
+            let message = if all {
+                format!(
+                    "{} glucose value(s) labelled {} ({span}) are not plausible in {} but are in {}; if they are {}, send \"unit\": \"{}\"",
+                    hits.len(),
+                    check.label,
+                    check.label,
+                    check.other,
+                    check.other,
+                    check.other
+                )
+            } else {
+                format!(
+                    "units look mixed: {} glucose value(s) labelled {} ({span}) read like {} beside others that read like {}; send each value with its own unit",
+                    hits.len(),
+                    check.label,
+                    check.other,
+                    check.label
+                )
+            };
+            self.issue(format!("/glucose/{first}/unit"), check.code, message);
+            covered.extend(hits.iter().map(|&(k, _)| k));
+        }
+        covered
+    }
+
     fn time(&mut self, pointer: String, text: &str) -> Option<OffsetDateTime> {
         match OffsetDateTime::parse(text, &Rfc3339) {
             Ok(t) => Some(t),
@@ -470,6 +600,57 @@ impl Validator {
         if self.finite_nonneg(pointer.clone(), x) && !(lo..=hi).contains(&x) {
             self.issue(pointer, "out_of_range", format!("value {x} {unit} is outside {lo}-{hi} {unit}"));
         }
+    }
+}
+
+/// How glucose labelled in one unit can be told to be in the other. A whole window of values
+/// that are implausible in their unit but plausible in the other is refused; in a window whose
+/// other values fit the label, only values that are outside the accepted range *and* plausible
+/// in the other unit are named, as mixed units. A single genuine low of 30 mg/dL among normal
+/// values is therefore still advised on; eleven values of 11-16 "mg/dL" are not.
+struct UnitCheck {
+    label: &'static str,
+    other: &'static str,
+    code: &'static str,
+    /// A whole window of values in this range is not plausible BG in its label's unit but is
+    /// in the other's.
+    all_within: (f64, f64),
+    /// Among plausible values: outside the accepted range but plausible in the other unit.
+    mixed: (f64, f64),
+    /// True for mg/dL-labelled checks (suspect when low), false for mmol/L ones (when high).
+    low: bool,
+}
+
+impl UnitCheck {
+    /// mg/dL-labelled values of mmol/L size: a whole window under 40 mg/dL (2.2 mmol/L) is not
+    /// a survivable 24 h; values from 1 to under 10 mg/dL beside normal ones read as mmol/L.
+    const MMOL_LABELLED_MG_DL: UnitCheck = UnitCheck {
+        label: "mg/dL",
+        other: "mmol/L",
+        code: "likely_mmol_per_l",
+        all_within: (1.0, 40.0),
+        mixed: (1.0, GLUCOSE_RANGE_MG_DL.0),
+        low: true,
+    };
+    /// mmol/L-labelled values of mg/dL size: a whole window over 35 mmol/L (630 mg/dL), or a
+    /// value beyond the accepted range that is a plausible mg/dL value.
+    const MG_DL_LABELLED_MMOL: UnitCheck = UnitCheck {
+        label: "mmol/L",
+        other: "mg/dL",
+        code: "likely_mg_per_dl",
+        all_within: (35.0, GLUCOSE_RANGE_MG_DL.1),
+        mixed: (GLUCOSE_RANGE_MG_DL.1 / units::MG_DL_PER_MMOL_L, GLUCOSE_RANGE_MG_DL.1),
+        low: false,
+    };
+
+    fn all_suspect(&self, v: f64) -> bool {
+        let (lo, hi) = self.all_within;
+        if self.low { (lo..hi).contains(&v) } else { v > lo && v <= hi }
+    }
+
+    fn mixed_suspect(&self, v: f64) -> bool {
+        let (lo, hi) = self.mixed;
+        if self.low { (lo..hi).contains(&v) } else { v > lo && v <= hi }
     }
 }
 

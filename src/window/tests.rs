@@ -4,6 +4,7 @@ use approx::assert_abs_diff_eq;
 use serde_json::{Value, json};
 
 use super::*;
+use crate::protocol::Charts;
 
 fn good() -> Value {
     json!({
@@ -177,10 +178,14 @@ fn negative_values_are_refused() {
 
 #[test]
 fn values_outside_their_ranges_are_refused() {
-    refused(|v| v["glucose"][0]["value"] = json!(9.9), "out_of_range", "/glucose/0/value");
+    refused(|v| v["glucose"][0]["value"] = json!(0.5), "out_of_range", "/glucose/0/value");
+    // Below the range but a plausible mmol/L value, beside mg/dL values: mixed units.
+    refused(|v| v["glucose"][0]["value"] = json!(9.9), "likely_mmol_per_l", "/glucose/0/unit");
     refused(|v| v["glucose"][0]["value"] = json!(1500.1), "out_of_range", "/glucose/0/value");
     // 90 mmol/L is 1621 mg/dL: the range applies after conversion.
-    refused(|v| v["glucose"][1]["value"] = json!(90), "out_of_range", "/glucose/1/value");
+    refused(|v| v["glucose"][1]["value"] = json!(2000), "out_of_range", "/glucose/1/value");
+    // 90 "mmol/L" is 1621 mg/dL, beyond the range, and a plausible mg/dL value.
+    refused(|v| v["glucose"][1]["value"] = json!(90), "likely_mg_per_dl", "/glucose/1/unit");
     refused(|v| v["insulin"][1]["rate_u_per_h"] = json!(100.5), "out_of_range", "/insulin/1/rate_u_per_h");
     refused(|v| v["nutrition"][0]["rate_ml_per_h"] = json!(501), "out_of_range", "/nutrition/0/rate_ml_per_h");
     refused(|v| v["nutrition"][0]["carbs_g_per_l"] = json!(501), "out_of_range", "/nutrition/0/carbs_g_per_l");
@@ -250,6 +255,90 @@ fn pointers_escape_slashes_and_tildes() {
     assert_eq!(pointer(["a/b", "c~d", "0"]), "/a~1b/c~0d/0");
 }
 
+/// True when a message names a Rust type or serde's words rather than the JSON a user sent.
+fn speaks_rust(message: &str) -> bool {
+    ["struct ", "f64", "f32", "usize", "u64", "i64", "Vec<", "Option<", "TargetRequest", "WindowRequest", "Record", "elements", "sequence", "map,"]
+        .iter()
+        .any(|w| message.contains(w))
+}
+
+#[test]
+fn wrong_types_are_told_in_the_words_of_json_not_of_rust() {
+    let cases = [
+        (json!({"weight_kg": "heavy"}), "/weight_kg", "weight_kg must be a number, not a string"),
+        (json!({"target_mg_dl": 5}), "/target_mg_dl", "target_mg_dl must be an object with \"low\" and \"high\" (mg/dL), not a number"),
+        (json!({"glucose": {"a": 1}}), "/glucose", "glucose must be an array, not an object"),
+        (json!({"glucose": [{"time": "2026-03-02T13:00:00Z", "value": true, "unit": "mg/dL"}]}), "/glucose/0/value", "glucose/0/value must be a number, not true or false"),
+    ];
+    for (patch, pointer, message) in cases {
+        let mut v = good();
+        for (k, x) in patch.as_object().unwrap() {
+            v[k] = x.clone();
+        }
+        let e = parse(&v).unwrap_err();
+        let issue = &e.issues()[0];
+        assert_eq!((issue.pointer.as_str(), issue.message.as_str()), (pointer, message));
+    }
+    for body in ["[]", "[1, 2]", "5", "\"window\"", "null"] {
+        let e = Window::from_json(body.as_bytes(), &Charts::shipped()).unwrap_err();
+        let issue = &e.issues()[0];
+        assert!(issue.message.starts_with("the body must be "), "{body}: {}", issue.message);
+        assert!(!speaks_rust(&issue.message), "{body}: {}", issue.message);
+    }
+    let mut v = good();
+    v["weight"] = json!(80);
+    let e = parse(&v).unwrap_err();
+    assert!(e.issues()[0].message.starts_with("weight is not a field here"), "{}", e.issues()[0].message);
+    assert!(!speaks_rust(&e.issues()[0].message));
+}
+
+fn with_glucose(values: &[(f64, &str)]) -> Value {
+    let mut v = good();
+    v["glucose"] = values
+        .iter()
+        .enumerate()
+        .map(|(k, (value, unit))| json!({ "time": format!("2026-03-02T{:02}:00:00Z", 2 + k), "value": value, "unit": unit }))
+        .collect();
+    v
+}
+
+#[test]
+fn mmol_per_l_values_labelled_mg_dl_are_refused_with_what_to_send() {
+    let v = with_glucose(&[(11.2, "mg/dL"), (13.5, "mg/dL"), (16.0, "mg/dL"), (12.1, "mg/dL")]);
+    let e = parse(&v).unwrap_err();
+    let issue = e.issues().iter().find(|i| i.code == "likely_mmol_per_l").expect("refused as mmol/L");
+    assert_eq!(issue.pointer, "/glucose/0/unit");
+    assert!(issue.message.contains("11.2-16") && issue.message.contains("\"unit\": \"mmol/L\""), "{}", issue.message);
+    assert_eq!(e.issues().len(), 1, "one issue, not one per value: {:?}", e.issues());
+}
+
+#[test]
+fn a_mmol_value_below_the_range_among_mg_dl_values_says_units_look_mixed() {
+    let v = with_glucose(&[(150.0, "mg/dL"), (6.5, "mg/dL"), (170.0, "mg/dL")]);
+    let e = parse(&v).unwrap_err();
+    let issue = &e.issues()[0];
+    assert_eq!((issue.code, issue.pointer.as_str()), ("likely_mmol_per_l", "/glucose/1/unit"));
+    assert!(issue.message.starts_with("units look mixed"), "{}", issue.message);
+}
+
+#[test]
+fn a_genuine_low_among_normal_values_is_still_accepted() {
+    let v = with_glucose(&[(150.0, "mg/dL"), (32.0, "mg/dL"), (120.0, "mg/dL")]);
+    assert!(parse(&v).is_ok());
+}
+
+#[test]
+fn mg_dl_values_labelled_mmol_per_l_are_refused() {
+    // 40-80 "mmol/L" would be 720-1440 mg/dL: inside the accepted range, and a hypo read as a
+    // hyperglycaemic crisis.
+    let v = with_glucose(&[(45.0, "mmol/L"), (60.0, "mmol/L"), (80.0, "mmol/L")]);
+    let e = parse(&v).unwrap_err();
+    assert_eq!(e.issues()[0].code, "likely_mg_per_dl");
+    let v = with_glucose(&[(8.0, "mmol/L"), (150.0, "mmol/L"), (9.0, "mmol/L")]);
+    let e = parse(&v).unwrap_err();
+    assert_eq!((e.issues()[0].code, e.issues()[0].pointer.as_str()), ("likely_mg_per_dl", "/glucose/1/unit"));
+}
+
 mod hostile_input {
     use super::*;
     use proptest::prelude::*;
@@ -309,9 +398,15 @@ mod hostile_input {
             match Window::from_json(v.to_string().as_bytes(), &charts) {
                 Ok(w) => {
                     // Whatever was accepted can be advised on.
-                    prop_assert!(crate::advice::recommend(&w, &charts, &Default::default()).is_ok());
+                    let chart = charts.get(&w.protocol_id).unwrap();
+                    prop_assert!(crate::advice::advise(&w, chart, &Default::default()).is_ok());
                 }
-                Err(WindowError::Invalid(issues)) => prop_assert!(!issues.is_empty() && issues.iter().all(|i| i.pointer.starts_with('/') || i.pointer.is_empty())),
+                Err(WindowError::Invalid(issues)) => {
+                    prop_assert!(!issues.is_empty() && issues.iter().all(|i| i.pointer.starts_with('/') || i.pointer.is_empty()));
+                    for i in &issues {
+                        prop_assert!(!speaks_rust(&i.message), "{}", i.message);
+                    }
+                }
                 Err(WindowError::Malformed(_)) => {}
             }
         }

@@ -10,11 +10,13 @@ use axum::http::{Method, Request, StatusCode};
 use glycemic_cds::advice::AdviceSettings;
 use glycemic_cds::api::{self, AppState, ServiceConfig};
 use glycemic_cds::protocol::Charts;
-use glycemic_cds::store::Store;
+use glycemic_cds::service::{Engine, Service};
+use glycemic_cds::store;
 use glycemic_cds::store::keys::Role;
 use http_body_util::BodyExt;
 use serde_json::Value;
 use tower::ServiceExt;
+use tower_http::normalize_path::NormalizePath;
 
 /// Everything the process logged, for the no-patient-data checks.
 pub fn captured_logs() -> String {
@@ -50,7 +52,8 @@ fn init_logs() {
 
 /// A running test service.
 pub struct TestApp {
-    pub router: Router,
+    pub router: NormalizePath<Router>,
+    pub service: Service,
     pub keys: HashMap<Role, String>,
     pub db_path: std::path::PathBuf,
     _dir: TempDir,
@@ -89,10 +92,11 @@ pub async fn spawn_app_with(config: ServiceConfig) -> TestApp {
     init_logs();
     let dir = temp_dir("api");
     let db_path = dir.0.join("audit.db");
-    let (store, _writer) = Store::open(&format!("sqlite://{}", db_path.display())).await.unwrap();
-    let state = AppState::new(store, Charts::shipped(), AdviceSettings::default(), config).await.unwrap();
+    let (store, _writer) = store::open(&format!("sqlite://{}", db_path.display())).await.unwrap();
+    let service = Service::new(store, Engine { charts: Charts::shipped(), settings: AdviceSettings::default() });
+    let state = AppState::new(service.clone(), config).await.unwrap();
     let keys = state.bootstrap_keys().await.unwrap().into_iter().collect();
-    TestApp { router: api::router(state), keys, db_path, _dir: dir }
+    TestApp { router: api::app(state), service, keys, db_path, _dir: dir }
 }
 
 pub fn example(name: &str) -> Value {

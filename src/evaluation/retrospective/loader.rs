@@ -14,7 +14,9 @@ use time::OffsetDateTime;
 use time::format_description::well_known::Rfc3339;
 
 use crate::units::MG_DL_PER_MMOL_L;
-use crate::window::{CARBS_RANGE_G_PER_L, FEED_RANGE_ML_PER_H, GLUCOSE_RANGE_MG_DL, INSULIN_RANGE_U_PER_H};
+use crate::window::{
+    CARBS_RANGE_G_PER_L, FEED_RANGE_ML_PER_H, GLUCOSE_RANGE_MG_DL, INSULIN_RANGE_U_PER_H, MAX_PATIENT_ID_LEN,
+};
 
 /// What a record is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
@@ -96,8 +98,8 @@ fn validate(raw: RawRow, line: usize) -> Result<Record, String> {
         v.map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).ok_or(format!("{name} is missing"))
     };
     let patient_id = field(raw.patient_id, "patient_id")?;
-    if patient_id.chars().count() > 128 || patient_id.chars().any(char::is_control) {
-        return Err("patient_id must be 1-128 characters without control characters".into());
+    if patient_id.chars().count() > MAX_PATIENT_ID_LEN || patient_id.chars().any(char::is_control) {
+        return Err(format!("patient_id must be 1-{MAX_PATIENT_ID_LEN} characters without control characters"));
     }
     let time_text = field(raw.time, "time")?;
     let time = OffsetDateTime::parse(&time_text, &Rfc3339)
@@ -152,15 +154,36 @@ fn validate(raw: RawRow, line: usize) -> Result<Record, String> {
     Ok(Record { patient_id, time, kind, value, carbs_g_per_l, line })
 }
 
-/// Reads the CSV form: a header naming the columns, then one record a line.
-pub fn read_csv(input: impl std::io::Read, mut progress: impl FnMut(usize)) -> Loaded {
+/// The columns a CSV file must have (`carbs_g_per_l` may be left out).
+pub const REQUIRED_COLUMNS: [&str; 5] = ["patient_id", "time", "kind", "value", "unit"];
+
+/// A CSV file whose header is not this format's: nothing in it can be read.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "the CSV header lacks {missing:?}: a retrospective file needs the columns patient_id, time, kind, value, unit (and optionally carbs_g_per_l); its header reads {found:?}"
+)]
+pub struct HeaderError {
+    /// Required columns not found.
+    pub missing: Vec<&'static str>,
+    /// The header as read.
+    pub found: Vec<String>,
+}
+
+/// Reads the CSV form: a header naming the columns, then one record a line. A header without
+/// the required columns is an error, not a file of refused rows.
+pub fn read_csv(input: impl std::io::Read, mut progress: impl FnMut(usize)) -> Result<Loaded, HeaderError> {
     let mut reader = csv::ReaderBuilder::new().flexible(true).trim(csv::Trim::All).from_reader(input);
     let mut records = Vec::new();
     let mut rejected = Vec::new();
     let mut rows = 0;
-    if let Err(e) = reader.headers() {
-        rejected.push(RowError { line: 1, reason: format!("unreadable header: {e}") });
-        return Loaded { rejected, ..Loaded::default() };
+    let found: Vec<String> = match reader.headers() {
+        Ok(h) => h.iter().map(str::to_string).collect(),
+        Err(_) => Vec::new(),
+    };
+    let missing: Vec<&'static str> =
+        REQUIRED_COLUMNS.into_iter().filter(|c| !found.iter().any(|f| f == c)).collect();
+    if !missing.is_empty() {
+        return Err(HeaderError { missing, found });
     }
     for (k, result) in reader.deserialize::<RawRow>().enumerate() {
         rows += 1;
@@ -173,7 +196,7 @@ pub fn read_csv(input: impl std::io::Read, mut progress: impl FnMut(usize)) -> L
             progress(rows);
         }
     }
-    group(records, rejected, rows)
+    Ok(group(records, rejected, rows))
 }
 
 /// Reads the JSON Lines form: one object a line with the CSV's fields (`value` a number).

@@ -4,7 +4,7 @@
 use super::*;
 
 fn load(text: &str) -> Loaded {
-    read_csv(text.as_bytes(), |_| {})
+    read_csv(text.as_bytes(), |_| {}).expect("the header is right")
 }
 
 const HEADER: &str = "patient_id,time,kind,value,unit,carbs_g_per_l\n";

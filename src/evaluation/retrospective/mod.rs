@@ -24,7 +24,7 @@ use crate::model::{Observation, StepFunction};
 use crate::protocol::Chart;
 use crate::units::{DEFAULT_CARBS_G_PER_L, DEFAULT_WEIGHT_KG, nutrition_mg_dl_per_h, round_to_increment};
 use crate::window::Window;
-pub use loader::{Loaded, PatientRecords, RowError, read_csv, read_json_lines};
+pub use loader::{HeaderError, Loaded, PatientRecords, REQUIRED_COLUMNS, RowError, read_csv, read_json_lines};
 
 /// Below this BG (mg/dL) a measurement is a hypoglycaemic event.
 pub const HYPO_BELOW_MG_DL: f64 = 70.0;
@@ -185,12 +185,14 @@ pub struct Judged {
     pub i_real: f64,
     /// `I_protocol` rounded (U/h).
     pub i_protocol: f64,
-    /// `I_lqg` rounded (U/h), when available.
-    pub i_lqg: Option<f64>,
-    /// The outcome, when the LQG advice was available.
+    /// The controller's rate rounded (U/h), when available (`I_lqg` in the paper).
+    pub i_controller: Option<f64>,
+    /// The outcome, when the controller's advice was available.
     pub outcome: Option<Outcome>,
-    /// Why the LQG advice was unavailable.
-    pub lqg_unavailable: Option<&'static str>,
+    /// Why the controller's advice was unavailable.
+    pub controller_unavailable: Option<&'static str>,
+    /// The fit put a parameter at a bound (the `parameter_at_bound` warning of the service).
+    pub parameter_at_bound: bool,
 }
 
 fn hours(origin: OffsetDateTime, t: OffsetDateTime) -> f64 {
@@ -251,7 +253,7 @@ pub fn judge_patient(
             let d = decide(&w, chart, settings)?;
             let round = |x: f64| round_to_increment(x, COMPARE_INCREMENT_U_PER_H);
             let (i_real, i_protocol) = (round(ev.i_real_u_per_h), round(d.chart.rate_u_per_h));
-            let (i_lqg, outcome, lqg_unavailable) = match &d.lqg {
+            let (i_controller, outcome, controller_unavailable) = match &d.controller {
                 Ok(a) => {
                     let l = round(a.rate_u_per_h);
                     (Some(l), Some(classify(ev.event_type, l, i_protocol, i_real)), None)
@@ -263,9 +265,10 @@ pub fn judge_patient(
                 protocol: chart.id().to_string(),
                 i_real,
                 i_protocol,
-                i_lqg,
+                i_controller,
                 outcome,
-                lqg_unavailable,
+                controller_unavailable,
+                parameter_at_bound: !d.parameters_at_bound(settings).is_empty(),
             });
         }
     }
@@ -369,7 +372,7 @@ mod tests {
         let changed = judge_patient(&p, &[a], &AdviceSettings::default()).unwrap();
         for (x, y) in judged.iter().zip(&changed).take(2) {
             assert!((x.i_real - 3.0).abs() < 1e-9 && (y.i_real - 9.0).abs() < 1e-9);
-            assert_eq!((x.i_protocol, x.i_lqg), (y.i_protocol, y.i_lqg));
+            assert_eq!((x.i_protocol, x.i_controller), (y.i_protocol, y.i_controller));
         }
         assert_eq!(judged.len(), 4, "two events sharing an intervention are both counted");
     }

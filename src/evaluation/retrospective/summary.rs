@@ -18,8 +18,11 @@ pub struct Counts {
     pub events: usize,
     /// By outcome.
     pub outcomes: BTreeMap<&'static str, usize>,
-    /// Events not judged because the LQG advice was unavailable, by reason.
+    /// Events not judged because the controller's advice was unavailable, by reason
+    /// (`insulin_effect_not_identified` among them).
     pub lqg_unavailable: BTreeMap<&'static str, usize>,
+    /// Events whose fit put a parameter other than a low `beta` at a bound.
+    pub parameter_at_bound: usize,
 }
 
 /// Five numbers of a per-patient quantity.
@@ -129,7 +132,7 @@ pub fn count(judged: &[Judged], protocols: &[&str]) -> Vec<Counts> {
             let mut outcomes: BTreeMap<&'static str, usize> = Outcome::ALL.iter().map(|o| (o.name(), 0)).collect();
             let mut lqg_unavailable = BTreeMap::new();
             for j in &mine {
-                match (j.outcome, j.lqg_unavailable) {
+                match (j.outcome, j.controller_unavailable) {
                     (Some(o), _) => *outcomes.entry(o.name()).or_default() += 1,
                     (None, Some(r)) => *lqg_unavailable.entry(r).or_default() += 1,
                     (None, None) => {}
@@ -141,6 +144,7 @@ pub fn count(judged: &[Judged], protocols: &[&str]) -> Vec<Counts> {
                 events: mine.iter().filter(|j| j.outcome.is_some()).count(),
                 outcomes,
                 lqg_unavailable,
+                parameter_at_bound: mine.iter().filter(|j| j.parameter_at_bound).count(),
             });
         }
     }

@@ -1,0 +1,224 @@
+//! Feedback on a recommendation: accepted (naming the advice followed) or overridden (with the
+//! rate given and why). One feedback is current at a time; a later one must say which feedback
+//! it corrects, and the history keeps both, each correction naming the one it replaced.
+
+use time::OffsetDateTime;
+
+use super::{Caller, RequestContext, Service, ServiceError, audit_ref, parse_content, recommendation_of, rfc3339};
+use crate::store::chain::sha256;
+use crate::store::keys::Role;
+use crate::store::{Appended, Kind, NewRecord, Precondition, StoredRecord};
+use crate::window::{FieldIssue, WindowError, deserialize_with_pointer};
+use crate::wire::{Arm, AuditRef, FeedbackRecord, FeedbackRequest, FeedbackView, LqgSection, RecommendationRecord};
+
+/// Rates within this of an advised rate match it (U/h): half the finest pump increment.
+const RATE_MATCH_U_PER_H: f64 = 0.05;
+/// Longest reason.
+const MAX_REASON_CHARS: usize = 1000;
+/// Highest rate a feedback may report (U/h): the window's own insulin limit.
+const MAX_RATE_U_PER_H: f64 = crate::window::INSULIN_RANGE_U_PER_H.1;
+
+fn issue(issues: &mut Vec<FieldIssue>, pointer: &str, code: &'static str, message: impl Into<String>) {
+    issues.push(FieldIssue { pointer: pointer.into(), code, message: message.into() });
+}
+
+/// The checks that need no recommendation: outcome, rate range, reason.
+pub fn feedback_issues(req: &FeedbackRequest) -> Vec<FieldIssue> {
+    let mut issues = Vec::new();
+    match req.outcome.as_str() {
+        "accepted" | "overridden" => {}
+        _ => issue(&mut issues, "/outcome", "invalid_outcome", "outcome must be \"accepted\" or \"overridden\""),
+    }
+    match req.rate_given_u_per_h {
+        Some(r) if !(r.is_finite() && (0.0..=MAX_RATE_U_PER_H).contains(&r)) => issue(
+            &mut issues,
+            "/rate_given_u_per_h",
+            "out_of_range",
+            format!("rate must be 0-{MAX_RATE_U_PER_H} U/h"),
+        ),
+        None if req.outcome == "overridden" => {
+            issue(&mut issues, "/rate_given_u_per_h", "required", "an override needs the rate given")
+        }
+        _ => {}
+    }
+    match req.reason.as_deref().map(str::trim) {
+        Some(r) if r.is_empty() || r.chars().count() > MAX_REASON_CHARS => issue(
+            &mut issues,
+            "/reason",
+            "invalid_reason",
+            format!("reason must be 1-{MAX_REASON_CHARS} characters"),
+        ),
+        None if req.outcome == "overridden" => issue(&mut issues, "/reason", "required", "an override needs a reason"),
+        _ => {}
+    }
+    if req.outcome == "overridden" && req.arm.is_some() {
+        issue(&mut issues, "/arm", "arm_with_override", "an override follows neither advice; leave out arm");
+    }
+    issues
+}
+
+/// For an acceptance: the arm and rate it stands for, checked against what was advised.
+fn accepted_arm(
+    req: &FeedbackRequest,
+    rec: &RecommendationRecord,
+    issues: &mut Vec<FieldIssue>,
+) -> (Option<Arm>, Option<f64>) {
+    let lqg = match &rec.recommendation.lqg {
+        LqgSection::Available { rate_u_per_h, .. } => Some(*rate_u_per_h),
+        LqgSection::Unavailable { .. } => None,
+    };
+    let protocol = rec.recommendation.protocol.rate_u_per_h;
+    let advised = |arm: Arm| match arm {
+        Arm::Lqg => lqg,
+        Arm::Protocol => Some(protocol),
+    };
+    let matches = |a: f64, b: f64| (a - b).abs() <= RATE_MATCH_U_PER_H;
+    let lqg_text = lqg.map_or("unavailable".to_string(), |r| format!("{r} U/h"));
+    match (req.arm, req.rate_given_u_per_h) {
+        (Some(Arm::Lqg), _) if lqg.is_none() => {
+            issue(issues, "/arm", "arm_unavailable", "the model's advice was unavailable for this recommendation");
+            (None, None)
+        }
+        (Some(arm), Some(rate)) => {
+            let want = advised(arm).unwrap_or(protocol);
+            if !matches(rate, want) {
+                issue(
+                    issues,
+                    "/rate_given_u_per_h",
+                    "rate_does_not_match_arm",
+                    format!(
+                        "{rate} U/h is not the {} advice of {want} U/h; if another rate was set, send an override",
+                        if arm == Arm::Lqg { "model's" } else { "protocol's" }
+                    ),
+                );
+            }
+            (Some(arm), Some(want))
+        }
+        (Some(arm), None) => (Some(arm), advised(arm)),
+        (None, Some(rate)) => {
+            let by_lqg = lqg.is_some_and(|l| matches(rate, l));
+            let by_protocol = matches(rate, protocol);
+            match (by_lqg, by_protocol) {
+                (true, false) => (Some(Arm::Lqg), lqg),
+                (false, true) => (Some(Arm::Protocol), Some(protocol)),
+                // Both advices were the same rate: which one was followed cannot be told.
+                (true, true) => (None, Some(protocol)),
+                (false, false) => {
+                    issue(
+                        issues,
+                        "/rate_given_u_per_h",
+                        "rate_matches_no_advice",
+                        format!(
+                            "{rate} U/h matches neither advice (model: {lqg_text}, protocol: {protocol} U/h); name the arm accepted, or send an override with the reason"
+                        ),
+                    );
+                    (None, None)
+                }
+            }
+        }
+        (None, None) => {
+            issue(
+                issues,
+                "/arm",
+                "required",
+                "an acceptance names the advice accepted (\"arm\": \"lqg\" or \"protocol\") or the rate given",
+            );
+            (None, None)
+        }
+    }
+}
+
+fn invalid(issues: Vec<FieldIssue>) -> ServiceError {
+    ServiceError::Invalid {
+        code: "invalid_feedback",
+        detail: format!("{} issue(s), first at {}: {}", issues.len(), issues[0].pointer, issues[0].message),
+        issues,
+    }
+}
+
+/// The feedback records of a recommendation as answered, oldest first, each corrected one
+/// naming the feedback that corrected it.
+pub(super) fn history(stored: Vec<StoredRecord>) -> Result<Vec<FeedbackView>, ServiceError> {
+    let records = stored
+        .iter()
+        .map(|s| Ok((parse_content::<FeedbackRecord>(s)?, audit_ref(s))))
+        .collect::<Result<Vec<_>, ServiceError>>()?;
+    let superseded_by = |id: &str| records.iter().find(|(r, _)| r.corrects.as_deref() == Some(id)).map(|(r, _)| r.id.clone());
+    Ok(records.iter().map(|(r, a)| FeedbackView::new(r.clone(), a.clone(), superseded_by(&r.id))).collect())
+}
+
+impl Service {
+    /// Appends a feedback on recommendation `id`.
+    pub async fn feedback(
+        &self,
+        caller: &Caller,
+        ctx: RequestContext,
+        id: &str,
+        body: &[u8],
+        now: OffsetDateTime,
+    ) -> Result<FeedbackView, ServiceError> {
+        caller.require(&[Role::Clinician], "give feedback")?;
+        super::valid_uuid(id)?;
+        let req: FeedbackRequest = deserialize_with_pointer(body).map_err(|e| match e {
+            WindowError::Invalid(issues) => invalid(issues),
+            malformed => ServiceError::Window(malformed),
+        })?;
+        let mut issues = feedback_issues(&req);
+        let stored = recommendation_of(self.store().get(id).await?)?;
+        let rec: RecommendationRecord = parse_content(&stored)?;
+        let (arm, rate) = if req.outcome == "accepted" && issues.is_empty() {
+            accepted_arm(&req, &rec, &mut issues)
+        } else {
+            (None, req.rate_given_u_per_h)
+        };
+        let current = self.store().feedback_for(id).await?.last().map(|f| f.record_id.clone());
+        if current.is_none() && req.corrects.is_some() {
+            issue(&mut issues, "/corrects", "nothing_to_correct", "this recommendation has no feedback to correct");
+        }
+        if !issues.is_empty() {
+            return Err(invalid(issues));
+        }
+        if current.is_some() && req.corrects != current {
+            return Err(ServiceError::FeedbackConflict { current });
+        }
+        let record = FeedbackRecord {
+            id: uuid::Uuid::new_v4().to_string(),
+            kind: Kind::Feedback.as_str().into(),
+            recommendation_id: id.to_string(),
+            created_at: rfc3339(now),
+            key_id: caller.key_id.clone(),
+            request_id: ctx.request_id.clone(),
+            outcome: req.outcome,
+            arm,
+            rate_given_u_per_h: rate,
+            reason: req.reason.map(|r| r.trim().to_string()),
+            corrects: req.corrects,
+        };
+        let appended = self
+            .store()
+            .append(NewRecord {
+                kind: Kind::Feedback,
+                record_id: record.id.clone(),
+                recommendation_id: id.to_string(),
+                patient_id: None,
+                protocol: None,
+                decision_time_ms: None,
+                created_at: record.created_at.clone(),
+                key_id: caller.key_id.clone(),
+                request_id: ctx.request_id,
+                idempotency_key: None,
+                request_sha256: Some(sha256(body)),
+                // Another feedback committed since `current` was read: refuse rather than fork.
+                precondition: Some(Precondition::LatestFeedback(current)),
+                record_json: serde_json::to_string(&record).map_err(|_| ServiceError::Corrupt(record.id.clone()))?,
+            })
+            .await?;
+        match appended {
+            Appended::New { sequence, hash } => Ok(FeedbackView::new(record, AuditRef { sequence, hash }, None)),
+            Appended::PreconditionFailed { latest_feedback } => {
+                Err(ServiceError::FeedbackConflict { current: latest_feedback })
+            }
+            Appended::Existing(_) => Err(ServiceError::Corrupt(record.id)),
+        }
+    }
+}

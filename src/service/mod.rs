@@ -1,0 +1,371 @@
+//! The application layer: every entry point hands it a request and the caller, and it
+//! validates, decides, audits through the [`AuditStore`](crate::store::AuditStore) and returns a
+//! typed answer. Facades (the REST handlers in [`crate::api`], the `recommend` command, and
+//! next CDS Hooks and FHIR) translate to and from it; they never decide.
+//!
+//! A window's path, from any entry point:
+//!
+//! 1. [`advise`] — the one function every entry point calls: parse the body once
+//!    ([`parse_request`]), validate ([`Window::from_request`]), check `decision_time` against the
+//!    clock when there is one ([`check_clock`]), decide ([`advice::advise`]) and build the wire
+//!    form ([`Recommendation::new`]). No I/O: `recommend` calls it directly.
+//! 2. [`Service::recommend`] — the service's use of it: idempotency, [`advise`] off the async
+//!    runtime, the typed audit record, [`AuditStore::append`](crate::store::AuditStore::append),
+//!    the typed response.
+//!
+//! "Now" is an argument, never read here, so tests can pin it.
+
+mod feedback;
+
+use std::sync::Arc;
+
+use time::OffsetDateTime;
+
+use crate::advice::{self, AdviceError, AdviceSettings};
+use crate::protocol::Charts;
+use crate::store::chain::sha256;
+use crate::store::keys::Role;
+use crate::store::{Appended, Kind, ListFilter, NewRecord, Store, StoreError, StoredRecord};
+use crate::window::{FieldIssue, Warning, Window, WindowError, parse_request};
+use crate::wire::{
+    AuditRef, Content, Page, Recommendation, RecommendationDetail, RecommendationRecord, RecommendationResponse,
+    VerifyResponse,
+};
+
+pub use feedback::feedback_issues;
+
+/// A `decision_time` further ahead of the clock than this is refused (min).
+pub const MAX_DECISION_AHEAD_MIN: i64 = 5;
+/// A `decision_time` further behind the clock than this is flagged (min).
+pub const DECISION_BEHIND_WARNING_MIN: i64 = 60;
+
+pub use crate::units::rfc3339;
+
+/// What the engine needs: the charts and the settings.
+#[derive(Debug, Clone)]
+pub struct Engine {
+    /// Loaded charts.
+    pub charts: Charts,
+    /// Fit, controller and envelope settings.
+    pub settings: AdviceSettings,
+}
+
+/// The authenticated caller.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Caller {
+    /// The key's public id.
+    pub key_id: String,
+    /// Its role.
+    pub role: Role,
+}
+
+impl Caller {
+    /// Refuses unless the caller has one of `roles`.
+    pub fn require(&self, roles: &[Role], action: &'static str) -> Result<(), ServiceError> {
+        if roles.contains(&self.role) {
+            Ok(())
+        } else {
+            Err(ServiceError::Forbidden { role: self.role.as_str(), action })
+        }
+    }
+}
+
+/// Everything the application layer can refuse or fail with. [`crate::api::ApiError`] maps
+/// each to a status in one place.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// The window is malformed (400) or invalid (422).
+    #[error(transparent)]
+    Window(#[from] WindowError),
+    /// A small body (feedback) is invalid (422).
+    #[error("{detail}")]
+    Invalid {
+        /// Stable code.
+        code: &'static str,
+        /// In words.
+        detail: String,
+        /// Offending fields.
+        issues: Vec<FieldIssue>,
+    },
+    /// A known caller whose role may not do this.
+    #[error("a key with role {role} may not {action}")]
+    Forbidden {
+        /// The caller's role.
+        role: &'static str,
+        /// What was attempted.
+        action: &'static str,
+    },
+    /// No such resource.
+    #[error("{0} not found")]
+    NotFound(&'static str),
+    /// The same idempotency key with a different body.
+    #[error("the Idempotency-Key was already used with a different body")]
+    IdempotencyConflict,
+    /// Feedback exists and the new one does not say it corrects the current one.
+    #[error("{}", match .current {
+        Some(id) => format!("this recommendation already has feedback {id}; to correct it, send \"corrects\": \"{id}\""),
+        None => "this recommendation has no feedback to correct; leave out \"corrects\"".to_string(),
+    })]
+    FeedbackConflict {
+        /// The current feedback's id.
+        current: Option<String>,
+    },
+    /// The store failed; nothing was stored.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// The engine failed on a valid window: a defect.
+    #[error(transparent)]
+    Engine(#[from] AdviceError),
+    /// A stored record does not read back: a defect or a damaged database.
+    #[error("stored record {0} does not read back")]
+    Corrupt(String),
+    /// The engine's worker thread failed.
+    #[error("the engine's worker failed: {0}")]
+    Worker(#[from] tokio::task::JoinError),
+}
+
+/// A window and its recommendation, as [`advise`] gives them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Advised {
+    /// The validated window.
+    pub window: Window,
+    /// The wire form of the advice.
+    pub recommendation: Recommendation,
+}
+
+/// Checks `window.decision_time` against `now`: more than [`MAX_DECISION_AHEAD_MIN`] ahead is
+/// refused (`decision_time_in_future`), more than [`DECISION_BEHIND_WARNING_MIN`] behind gives
+/// the warning `decision_time_in_past`. The retrospective commands never call this.
+pub fn check_clock(window: &mut Window, now: OffsetDateTime) -> Result<(), WindowError> {
+    let ahead = window.decision_time - now;
+    if ahead > time::Duration::minutes(MAX_DECISION_AHEAD_MIN) {
+        return Err(WindowError::single(
+            "/decision_time",
+            "decision_time_in_future",
+            format!(
+                "decision_time is {:.0} min ahead of the service's clock ({}); advice is for now, not for later: send the time the nurse acts, with its UTC offset",
+                ahead.as_seconds_f64() / 60.0,
+                rfc3339(now)
+            ),
+        ));
+    }
+    let behind = -ahead;
+    if behind > time::Duration::minutes(DECISION_BEHIND_WARNING_MIN) {
+        window.warnings.push(Warning {
+            code: "decision_time_in_past",
+            message: format!(
+                "decision_time is {:.1} h behind the service's clock: this advice is for that past moment, not for now; check the time and its UTC offset",
+                behind.as_seconds_f64() / 3600.0
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// The one path of a window, for every entry point: parse once, validate, check the clock
+/// (when `now` is given), decide and build the wire form. Pure: no I/O, no clock.
+///
+/// # Examples
+///
+/// ```
+/// use glycemic_cds::service::{Engine, advise};
+/// use glycemic_cds::protocol::Charts;
+/// let engine = Engine { charts: Charts::shipped(), settings: Default::default() };
+/// let body = std::fs::read("examples/window-typical.json").unwrap();
+/// let advised = advise(&engine, &body, None).unwrap();
+/// assert_eq!(advised.recommendation.protocol.id, "A");
+/// ```
+pub fn advise(engine: &Engine, body: &[u8], now: Option<OffsetDateTime>) -> Result<Advised, ServiceError> {
+    let mut window = Window::from_request(parse_request(body)?, &engine.charts)?;
+    if let Some(now) = now {
+        check_clock(&mut window, now)?;
+    }
+    // Validation refused unknown protocols, so the chart is there.
+    let chart = engine.charts.get(&window.protocol_id).ok_or_else(|| {
+        WindowError::single("/protocol", "unknown_protocol", format!("unknown protocol {:?}", window.protocol_id))
+    })?;
+    let advice = advice::advise(&window, chart, &engine.settings)?;
+    let recommendation = Recommendation::new(&window, chart, &advice, &engine.settings);
+    Ok(Advised { window, recommendation })
+}
+
+/// Per-request facts the facade knows: the request id and an idempotency key.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RequestContext {
+    /// The request id (logged, stored).
+    pub request_id: String,
+    /// The caller's idempotency key, if sent.
+    pub idempotency_key: Option<String>,
+}
+
+/// A stored answer, and whether this request stored it (false for an idempotent replay).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stored<T> {
+    /// The answer.
+    pub value: T,
+    /// True when this request appended the record.
+    pub new: bool,
+}
+
+/// The application: the engine and the audit store.
+#[derive(Debug, Clone)]
+pub struct Service(Arc<Inner>);
+
+#[derive(Debug)]
+struct Inner {
+    engine: Engine,
+    store: Store,
+}
+
+fn parse_content<T: serde::de::DeserializeOwned>(stored: &StoredRecord) -> Result<T, ServiceError> {
+    serde_json::from_str::<Content<T>>(&stored.content)
+        .map(|c| c.record)
+        .map_err(|_| ServiceError::Corrupt(stored.record_id.clone()))
+}
+
+fn audit_ref(stored: &StoredRecord) -> AuditRef {
+    AuditRef { sequence: stored.seq, hash: stored.hash.clone() }
+}
+
+fn recommendation_of(stored: Option<StoredRecord>) -> Result<StoredRecord, ServiceError> {
+    stored.filter(|s| s.kind == Kind::Recommendation.as_str()).ok_or(ServiceError::NotFound("recommendation"))
+}
+
+fn valid_uuid(id: &str) -> Result<(), ServiceError> {
+    uuid::Uuid::parse_str(id).map(|_| ()).map_err(|_| ServiceError::NotFound("recommendation"))
+}
+
+impl Service {
+    /// The application over a store.
+    pub fn new(store: Store, engine: Engine) -> Self {
+        Service(Arc::new(Inner { engine, store }))
+    }
+
+    /// The engine's charts and settings.
+    pub fn engine(&self) -> &Engine {
+        &self.0.engine
+    }
+
+    /// The audit store.
+    pub fn store(&self) -> &Store {
+        &self.0.store
+    }
+
+    /// Advises on a window and appends the audit record; answers only after the commit. An
+    /// idempotent replay with the same body gives the first answer (`new: false`).
+    pub async fn recommend(
+        &self,
+        caller: &Caller,
+        ctx: RequestContext,
+        body: Vec<u8>,
+        now: OffsetDateTime,
+    ) -> Result<Stored<RecommendationResponse>, ServiceError> {
+        caller.require(&[Role::Integration], "post recommendations")?;
+        let body_sha = sha256(&body);
+        if let Some(key) = &ctx.idempotency_key
+            && let Some(existing) = self.store().find_idempotent(&caller.key_id, key).await?
+        {
+            return Ok(Stored { value: replay(&existing, &body_sha)?, new: false });
+        }
+        // The fit is CPU work: off the async workers.
+        let app = self.clone();
+        let (advised, body) = tokio::task::spawn_blocking(move || {
+            let advised = advise(app.engine(), &body, Some(now));
+            (advised, body)
+        })
+        .await?;
+        let Advised { window, recommendation } = advised?;
+
+        let id = uuid::Uuid::new_v4().to_string();
+        let record = RecommendationRecord {
+            id: id.clone(),
+            kind: Kind::Recommendation.as_str().into(),
+            created_at: rfc3339(now),
+            key_id: caller.key_id.clone(),
+            request_id: ctx.request_id.clone(),
+            idempotency_key: ctx.idempotency_key.clone(),
+            request_sha256: body_sha.clone(),
+            // The body parsed as JSON, so it is UTF-8.
+            window_json: String::from_utf8(body).map_err(|_| ServiceError::Corrupt(id.clone()))?,
+            recommendation,
+        };
+        let appended = self
+            .store()
+            .append(NewRecord {
+                kind: Kind::Recommendation,
+                record_id: id.clone(),
+                recommendation_id: id,
+                patient_id: Some(window.patient_id.clone()),
+                protocol: Some(window.protocol_id.clone()),
+                decision_time_ms: Some(unix_ms(window.decision_time)),
+                created_at: record.created_at.clone(),
+                key_id: caller.key_id.clone(),
+                request_id: ctx.request_id,
+                idempotency_key: ctx.idempotency_key,
+                request_sha256: Some(body_sha.clone()),
+                precondition: None,
+                record_json: serde_json::to_string(&record).map_err(|_| ServiceError::Corrupt(record.id.clone()))?,
+            })
+            .await?;
+        match appended {
+            Appended::New { sequence, hash } => {
+                Ok(Stored { value: RecommendationResponse::new(record, AuditRef { sequence, hash }), new: true })
+            }
+            Appended::Existing(existing) => Ok(Stored { value: replay(&existing, &body_sha)?, new: false }),
+            Appended::PreconditionFailed { .. } => Err(ServiceError::Corrupt(record.id)),
+        }
+    }
+
+    /// A recommendation with its input window and its feedback.
+    pub async fn get(&self, caller: &Caller, id: &str) -> Result<RecommendationDetail, ServiceError> {
+        caller.require(&[Role::Clinician, Role::Auditor], "read recommendations")?;
+        valid_uuid(id)?;
+        let stored = recommendation_of(self.store().get(id).await?)?;
+        let record: RecommendationRecord = parse_content(&stored)?;
+        let window = serde_json::from_str(&record.window_json).unwrap_or(serde_json::Value::Null);
+        let feedback = feedback::history(self.store().feedback_for(id).await?)?;
+        Ok(RecommendationDetail { response: RecommendationResponse::new(record, audit_ref(&stored)), window, feedback })
+    }
+
+    /// Recommendations matching `filter`, newest first; `next_cursor` only when more exist.
+    pub async fn list(&self, caller: &Caller, filter: ListFilter) -> Result<Page, ServiceError> {
+        caller.require(&[Role::Clinician, Role::Auditor], "list recommendations")?;
+        let limit = filter.limit.max(1);
+        // One row more than the page tells whether another page exists.
+        let mut rows = self.store().list(&ListFilter { limit: limit + 1, ..filter }).await?;
+        let more = rows.len() as i64 > limit;
+        rows.truncate(limit as usize);
+        let next_cursor = if more { rows.last().map(|r| format!("s{}", r.seq)) } else { None };
+        let mut items = Vec::with_capacity(rows.len());
+        for r in &rows {
+            items.push(RecommendationResponse::new(parse_content(r)?, audit_ref(r)));
+        }
+        Ok(Page { items, next_cursor })
+    }
+
+    /// Recomputes the audit chain.
+    pub async fn verify(&self, caller: &Caller) -> Result<VerifyResponse, ServiceError> {
+        caller.require(&[Role::Auditor], "verify the audit log")?;
+        let v = self.store().verify().await?;
+        Ok(VerifyResponse {
+            ok: v.broken.is_none(),
+            records: v.records,
+            head: v.head,
+            first_broken_sequence: v.broken.as_ref().map(|b| b.sequence),
+            reason: v.broken.map(|b| b.reason),
+        })
+    }
+}
+
+/// Unix milliseconds of `t`.
+pub fn unix_ms(t: OffsetDateTime) -> i64 {
+    (t.unix_timestamp_nanos() / 1_000_000) as i64
+}
+
+/// A replayed idempotent request: the first answer if the body is the same, else a conflict.
+fn replay(existing: &StoredRecord, body_sha: &str) -> Result<RecommendationResponse, ServiceError> {
+    if existing.request_sha256.as_deref() != Some(body_sha) {
+        return Err(ServiceError::IdempotencyConflict);
+    }
+    Ok(RecommendationResponse::new(parse_content(existing)?, audit_ref(existing)))
+}

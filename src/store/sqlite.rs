@@ -1,0 +1,367 @@
+//! The SQLite backend of the audit log (through sqlx and `migrations/`).
+//!
+//! # Durability and throughput
+//!
+//! Every connection runs in WAL mode with `synchronous = FULL`, so a committed transaction has
+//! been fsynced to the write-ahead log: an acknowledged record survives a power cut, not only a
+//! crash. One writer task owns the only write connection and appends in *group commits*: it
+//! takes every record waiting (up to [`MAX_BATCH`]), assigns sequence numbers and chain hashes,
+//! writes them in one transaction and commits once, then answers each caller. A caller waits
+//! for the commit that holds its own record, so nothing is acknowledged before it is durable,
+//! while one fsync serves many requests. Reads use a separate pool (WAL readers do not block
+//! the writer).
+//!
+//! The writer is the only place sequence numbers and hashes are assigned, so the chain cannot
+//! fork; idempotency keys are checked inside its transaction, so two concurrent requests with
+//! one key cannot both be stored.
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Duration;
+
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{ConnectOptions, Connection, Row, SqliteConnection};
+use tokio::sync::{mpsc, oneshot};
+
+use super::chain::{self, ChainRow, GENESIS, Verifier};
+use super::keys::{Role, StoredKey};
+use super::{
+    Appended, AuditStore, BoxFuture, ListFilter, NewRecord, Precondition, StoreError, StoredRecord, Verification,
+};
+
+/// A query over the columns of [`StoredRecord`]: `select_records!("WHERE ...")`, so that every
+/// reader selects the same columns in the same order.
+macro_rules! select_records {
+    ($tail:literal) => {
+        concat!(
+            "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256 FROM audit_log ",
+            $tail
+        )
+    };
+}
+
+/// Most records committed in one transaction.
+pub const MAX_BATCH: usize = 512;
+/// Records waiting for the writer before callers queue.
+const QUEUE: usize = 4096;
+
+struct Job {
+    record: NewRecord,
+    reply: oneshot::Sender<Result<Appended, String>>,
+}
+
+/// The SQLite audit store: a read pool and the writer's queue.
+#[derive(Debug, Clone)]
+pub struct SqliteStore {
+    read: SqlitePool,
+    writer: mpsc::Sender<Job>,
+    path: PathBuf,
+    created: bool,
+}
+
+/// Connection options for every connection: WAL, `synchronous = FULL`, foreign keys, a busy
+/// timeout.
+fn options(url: &str) -> Result<SqliteConnectOptions, sqlx::Error> {
+    Ok(SqliteConnectOptions::from_str(url)?
+        .create_if_missing(true)
+        .journal_mode(SqliteJournalMode::Wal)
+        .synchronous(SqliteSynchronous::Full)
+        .foreign_keys(true)
+        .busy_timeout(Duration::from_secs(5))
+        // Statements carry only placeholders, but the log has no use for them; slow ones still warn.
+        .log_statements(tracing::log::LevelFilter::Off)
+        .log_slow_statements(tracing::log::LevelFilter::Warn, Duration::from_secs(1)))
+}
+
+/// The file a `sqlite:` URL names, made absolute against the working directory.
+fn file_of(url: &str) -> Option<PathBuf> {
+    let rest = url.split_once(':')?.1;
+    let rest = rest.strip_prefix("//").unwrap_or(rest);
+    let path = rest.split('?').next()?;
+    if path.is_empty() || path == ":memory:" {
+        return None;
+    }
+    let p = Path::new(path);
+    Some(if p.is_absolute() { p.to_path_buf() } else { std::env::current_dir().ok()?.join(p) })
+}
+
+impl SqliteStore {
+    /// Opens (creating and migrating if needed) the database at `url` and starts the writer.
+    /// Returns the store and the writer's handle, which ends once every clone of the store is
+    /// dropped and the queue is drained. Errors name the file.
+    pub async fn open(url: &str) -> Result<(SqliteStore, tokio::task::JoinHandle<()>), StoreError> {
+        let path = file_of(url).unwrap_or_else(|| PathBuf::from(url));
+        let created = !path.exists();
+        let named = |e: &dyn std::fmt::Display| StoreError::Open(format!("audit database {}: {e}", path.display()));
+        let opts = options(url).map_err(|e| named(&e))?;
+        let read = SqlitePoolOptions::new().max_connections(4).connect_with(opts.clone()).await.map_err(|e| named(&e))?;
+        sqlx::migrate!("./migrations").run(&read).await.map_err(|e| named(&e))?;
+        let mut conn = opts.connect().await.map_err(|e| named(&e))?;
+        let head = load_head(&mut conn).await?;
+        let (tx, rx) = mpsc::channel(QUEUE);
+        let handle = tokio::spawn(writer(conn, rx, head));
+        Ok((SqliteStore { read, writer: tx, path, created }, handle))
+    }
+}
+
+impl AuditStore for SqliteStore {
+    fn append(&self, record: NewRecord) -> BoxFuture<'_, Result<Appended, StoreError>> {
+        Box::pin(async move {
+            let (reply, answer) = oneshot::channel();
+            self.writer.send(Job { record, reply }).await.map_err(|_| StoreError::WriterGone)?;
+            match answer.await {
+                Ok(Ok(appended)) => Ok(appended),
+                Ok(Err(e)) => Err(StoreError::BatchFailed(e)),
+                Err(_) => Err(StoreError::WriterGone),
+            }
+        })
+    }
+
+    fn get<'a>(&'a self, record_id: &'a str) -> BoxFuture<'a, Result<Option<StoredRecord>, StoreError>> {
+        Box::pin(async move {
+            Ok(sqlx::query_as::<_, StoredRecord>(select_records!("WHERE record_id = ?1"))
+                .bind(record_id)
+                .fetch_optional(&self.read)
+                .await?)
+        })
+    }
+
+    fn find_idempotent<'a>(
+        &'a self,
+        key_id: &'a str,
+        idempotency_key: &'a str,
+    ) -> BoxFuture<'a, Result<Option<StoredRecord>, StoreError>> {
+        Box::pin(async move {
+            Ok(sqlx::query_as::<_, StoredRecord>(select_records!("WHERE key_id = ?1 AND idempotency_key = ?2"))
+                .bind(key_id)
+                .bind(idempotency_key)
+                .fetch_optional(&self.read)
+                .await?)
+        })
+    }
+
+    fn feedback_for<'a>(&'a self, recommendation_id: &'a str) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>> {
+        Box::pin(async move {
+            Ok(sqlx::query_as::<_, StoredRecord>(select_records!(
+                "WHERE recommendation_id = ?1 AND kind = 'feedback' ORDER BY seq"
+            ))
+            .bind(recommendation_id)
+            .fetch_all(&self.read)
+            .await?)
+        })
+    }
+
+    fn list<'a>(&'a self, f: &'a ListFilter) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>> {
+        Box::pin(async move {
+            Ok(sqlx::query_as::<_, StoredRecord>(
+                select_records!("WHERE kind = 'recommendation' AND (?1 IS NULL OR patient_id = ?1) AND (?2 IS NULL OR decision_time_ms >= ?2) AND (?3 IS NULL OR decision_time_ms < ?3) AND (?4 IS NULL OR protocol = ?4) AND (?5 IS NULL OR seq < ?5) ORDER BY seq DESC LIMIT ?6"),
+            )
+            .bind(&f.patient_id)
+            .bind(f.from_ms)
+            .bind(f.to_ms)
+            .bind(&f.protocol)
+            .bind(f.before_seq)
+            .bind(f.limit)
+            .fetch_all(&self.read)
+            .await?)
+        })
+    }
+
+    fn verify(&self) -> BoxFuture<'_, Result<Verification, StoreError>> {
+        Box::pin(async move {
+            let mut v = Verifier::default();
+            let mut after = 0i64;
+            loop {
+                let rows = sqlx::query(
+                    "SELECT seq, record_id, content, prev_hash, hash FROM audit_log WHERE seq > ?1 ORDER BY seq LIMIT 1000",
+                )
+                .bind(after)
+                .fetch_all(&self.read)
+                .await?;
+                if rows.is_empty() {
+                    let (records, head) = v.head();
+                    return Ok(Verification { records, head, broken: None });
+                }
+                for r in &rows {
+                    let row = ChainRow {
+                        seq: r.try_get("seq")?,
+                        record_id: r.try_get("record_id")?,
+                        content: r.try_get("content")?,
+                        prev_hash: r.try_get("prev_hash")?,
+                        hash: r.try_get("hash")?,
+                    };
+                    after = row.seq;
+                    if let Err(b) = v.check(&row) {
+                        let (records, head) = v.head();
+                        return Ok(Verification { records, head, broken: Some(b) });
+                    }
+                }
+            }
+        })
+    }
+
+    fn ready(&self) -> BoxFuture<'_, bool> {
+        Box::pin(async move {
+            sqlx::query("SELECT 1").execute(&self.read).await.is_ok() && !self.writer.is_closed()
+        })
+    }
+
+    fn count(&self) -> BoxFuture<'_, Result<i64, StoreError>> {
+        Box::pin(async move { Ok(sqlx::query_scalar("SELECT COUNT(*) FROM audit_log").fetch_one(&self.read).await?) })
+    }
+
+    fn keys(&self) -> BoxFuture<'_, Result<Vec<StoredKey>, StoreError>> {
+        Box::pin(async move {
+            let rows = sqlx::query("SELECT id, role, secret_sha256 FROM api_keys").fetch_all(&self.read).await?;
+            let mut out = Vec::with_capacity(rows.len());
+            for r in rows {
+                let role: String = r.try_get("role")?;
+                if let Some(role) = Role::parse(&role) {
+                    out.push(StoredKey { id: r.try_get("id")?, role, secret_sha256: r.try_get("secret_sha256")? });
+                }
+            }
+            Ok(out)
+        })
+    }
+
+    fn key<'a>(&'a self, id: &'a str) -> BoxFuture<'a, Result<Option<StoredKey>, StoreError>> {
+        Box::pin(async move {
+            let row = sqlx::query("SELECT id, role, secret_sha256 FROM api_keys WHERE id = ?1")
+                .bind(id)
+                .fetch_optional(&self.read)
+                .await?;
+            let Some(r) = row else { return Ok(None) };
+            let role: String = r.try_get("role")?;
+            let secret_sha256: String = r.try_get("secret_sha256")?;
+            Ok(Role::parse(&role).map(|role| StoredKey { id: id.to_string(), role, secret_sha256 }))
+        })
+    }
+
+    fn add_keys<'a>(&'a self, keys: &'a [StoredKey], created_at: &'a str) -> BoxFuture<'a, Result<(), StoreError>> {
+        Box::pin(async move {
+            let mut tx = self.read.begin().await?;
+            for k in keys {
+                sqlx::query("INSERT INTO api_keys (id, role, secret_sha256, created_at) VALUES (?1, ?2, ?3, ?4)")
+                    .bind(&k.id)
+                    .bind(k.role.as_str())
+                    .bind(&k.secret_sha256)
+                    .bind(created_at)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            tx.commit().await?;
+            Ok(())
+        })
+    }
+
+    fn location(&self) -> String {
+        self.path.display().to_string()
+    }
+
+    fn created(&self) -> bool {
+        self.created
+    }
+}
+
+async fn load_head(conn: &mut SqliteConnection) -> Result<(i64, String), sqlx::Error> {
+    let row: Option<(i64, String)> =
+        sqlx::query_as("SELECT seq, hash FROM audit_log ORDER BY seq DESC LIMIT 1").fetch_optional(&mut *conn).await?;
+    Ok(row.unwrap_or((0, GENESIS.to_string())))
+}
+
+/// The writer task: group commits until every sender is gone.
+async fn writer(mut conn: SqliteConnection, mut rx: mpsc::Receiver<Job>, mut head: (i64, String)) {
+    let mut batch = Vec::with_capacity(MAX_BATCH);
+    while let Some(first) = rx.recv().await {
+        batch.push(first);
+        while batch.len() < MAX_BATCH {
+            match rx.try_recv() {
+                Ok(job) => batch.push(job),
+                Err(_) => break,
+            }
+        }
+        match write_batch(&mut conn, &batch, &head).await {
+            Ok((outcomes, new_head)) => {
+                head = new_head;
+                for (job, outcome) in batch.drain(..).zip(outcomes) {
+                    let _ = job.reply.send(Ok(outcome));
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, records = batch.len(), "audit batch failed; nothing in it was acknowledged");
+                for job in batch.drain(..) {
+                    let _ = job.reply.send(Err(e.to_string()));
+                }
+                if let Ok(h) = load_head(&mut conn).await {
+                    head = h;
+                }
+            }
+        }
+    }
+}
+
+async fn write_batch(
+    conn: &mut SqliteConnection,
+    batch: &[Job],
+    head: &(i64, String),
+) -> Result<(Vec<Appended>, (i64, String)), sqlx::Error> {
+    let (mut seq, mut prev) = head.clone();
+    let mut outcomes = Vec::with_capacity(batch.len());
+    let mut tx = conn.begin_with("BEGIN IMMEDIATE").await?;
+    for job in batch {
+        let r = &job.record;
+        if let Some(key) = &r.idempotency_key {
+            let existing =
+                sqlx::query_as::<_, StoredRecord>(select_records!("WHERE key_id = ?1 AND idempotency_key = ?2"))
+                    .bind(&r.key_id)
+                    .bind(key)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+            if let Some(existing) = existing {
+                outcomes.push(Appended::Existing(existing));
+                continue;
+            }
+        }
+        if let Some(Precondition::LatestFeedback(expected)) = &r.precondition {
+            let latest: Option<String> = sqlx::query_scalar(
+                "SELECT record_id FROM audit_log WHERE recommendation_id = ?1 AND kind = 'feedback' ORDER BY seq DESC LIMIT 1",
+            )
+            .bind(&r.recommendation_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+            if &latest != expected {
+                outcomes.push(Appended::PreconditionFailed { latest_feedback: latest });
+                continue;
+            }
+        }
+        seq += 1;
+        let content = chain::content(seq, &r.record_json);
+        let hash = chain::link(&prev, &content);
+        sqlx::query(
+            "INSERT INTO audit_log (seq, kind, record_id, recommendation_id, patient_id, protocol, decision_time_ms,
+                created_at, key_id, request_id, idempotency_key, request_sha256, content, prev_hash, hash)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)",
+        )
+        .bind(seq)
+        .bind(r.kind.as_str())
+        .bind(&r.record_id)
+        .bind(&r.recommendation_id)
+        .bind(&r.patient_id)
+        .bind(&r.protocol)
+        .bind(r.decision_time_ms)
+        .bind(&r.created_at)
+        .bind(&r.key_id)
+        .bind(&r.request_id)
+        .bind(&r.idempotency_key)
+        .bind(&r.request_sha256)
+        .bind(&content)
+        .bind(&prev)
+        .bind(&hash)
+        .execute(&mut *tx)
+        .await?;
+        outcomes.push(Appended::New { sequence: seq, hash: hash.clone() });
+        prev = hash;
+    }
+    tx.commit().await?;
+    Ok((outcomes, (seq, prev)))
+}

@@ -1,0 +1,349 @@
+//! The recommendation as it travels: the body of `POST /v1/recommendations`'s answer (without
+//! `id`, `created_at` and `audit`), one output line of `recommend`, and what the audit record
+//! stores. Field names are the published contract (`lqg`, `forecast.lqg`, ...) whichever
+//! controller is configured.
+//!
+//! Numbers are rounded here, once, to a precision that means something at the bedside
+//! ([`precision`]); the response and the audit record carry the same rounded values because the
+//! record stores this very body.
+
+use serde::{Deserialize, Serialize};
+use time::{Duration, OffsetDateTime};
+
+use crate::advice::{Advice, AdviceSettings, engine_version};
+use crate::control::Guard;
+use crate::model::ForecastPoint;
+use crate::protocol::{Chart, Hold, TargetRange};
+use crate::window::{Warning, Window};
+
+/// The decimals each kind of quantity is rounded to.
+pub mod precision {
+    /// Glucose (mg/dL): estimates, forecasts, targets, changes per hour.
+    pub const GLUCOSE_MG_DL: i32 = 1;
+    /// Insulin rates (U/h), boluses (U), dextrose (g).
+    pub const RATE_U_PER_H: i32 = 2;
+    /// The LQR gain ((U/h) per mg/dL): 5 decimals keep 3 significant digits at typical gains.
+    pub const GAIN: i32 = 5;
+    /// Hours (hold intervals): 3 decimals is under 4 s.
+    pub const HOURS: i32 = 3;
+    /// `gamma` (1/h).
+    pub const GAMMA_PER_H: i32 = 4;
+    /// `beta` (mg/dL per U).
+    pub const BETA_MG_DL_PER_U: i32 = 3;
+    /// The negative log-likelihood.
+    pub const NEG_LOG_LIKELIHOOD: i32 = 3;
+}
+
+/// `x` rounded to `decimals` places, with `-0` written as `0`.
+pub fn round_to(x: f64, decimals: i32) -> f64 {
+    let f = 10f64.powi(decimals);
+    (x * f).round() / f + 0.0
+}
+
+fn glucose(x: f64) -> f64 {
+    round_to(x, precision::GLUCOSE_MG_DL)
+}
+
+fn rate(x: f64) -> f64 {
+    round_to(x, precision::RATE_U_PER_H)
+}
+
+/// A code and a message.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Coded {
+    /// Stable code.
+    pub code: String,
+    /// Text for the clinician.
+    pub message: String,
+}
+
+impl From<&Warning> for Coded {
+    fn from(w: &Warning) -> Self {
+        Coded { code: w.code.to_string(), message: w.message.clone() }
+    }
+}
+
+/// The recommendation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Recommendation {
+    /// The patient id of the window.
+    pub patient_id: String,
+    /// The window's decision time (RFC 3339).
+    #[serde(with = "time::serde::rfc3339")]
+    pub decision_time: OffsetDateTime,
+    /// See [`engine_version`].
+    pub engine_version: String,
+    /// The chart's advice.
+    pub protocol: ProtocolAdvice,
+    /// The controller's advice, or why it is unavailable (`lqg` for compatibility).
+    pub lqg: LqgSection,
+    /// The fitted model; `null` with fewer than 2 glucose values.
+    pub model: Option<ModelSection>,
+    /// Forecasts under each advice (empty when the controller's advice is unavailable).
+    pub forecast: ForecastSection,
+    /// The next BG check (the chart's).
+    #[serde(with = "time::serde::rfc3339")]
+    pub next_check_at: OffsetDateTime,
+    /// Defaults applied, records ignored, forecasts withheld, parameters at bounds.
+    pub warnings: Vec<Coded>,
+}
+
+/// The chart's advice.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProtocolAdvice {
+    /// Chart id.
+    pub id: String,
+    /// Chart file version.
+    pub version: String,
+    /// Chart target (mg/dL).
+    pub target_mg_dl: TargetRange,
+    /// Rate to set now (U/h).
+    pub rate_u_per_h: f64,
+    /// Bolus to give now (U).
+    pub bolus_u: Option<f64>,
+    /// When to measure BG next.
+    #[serde(with = "time::serde::rfc3339")]
+    pub next_check_at: OffsetDateTime,
+    /// Any hold.
+    pub hold: Option<HoldSection>,
+    /// Dextrose to give now (g D50).
+    pub dextrose_g: Option<f64>,
+    /// The rule that fired, in words.
+    pub rule: String,
+    /// Call the physician.
+    pub call_physician: bool,
+    /// The change per hour the chart used (mg/dL/h).
+    pub change_mg_dl_per_h: f64,
+}
+
+/// A hold, with the restart time for a timed hold.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum HoldSection {
+    /// Stopped until a later check resumes it.
+    Stopped,
+    /// Restarts by itself.
+    Timed {
+        /// Length (min).
+        minutes: f64,
+        /// Restart rate (U/h).
+        then_rate_u_per_h: f64,
+        /// Restart time.
+        #[serde(with = "time::serde::rfc3339")]
+        restart_at: OffsetDateTime,
+    },
+}
+
+/// The controller's section (`lqg` on the wire).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "status", rename_all = "snake_case")]
+pub enum LqgSection {
+    /// The advice, with its basis.
+    Available {
+        /// Rate to deliver (U/h), clipped, rounded and guarded.
+        rate_u_per_h: f64,
+        /// The controller's raw output (U/h).
+        raw_rate_u_per_h: f64,
+        /// Clipping to [0, 25] U/h changed the raw rate.
+        capped: bool,
+        /// The target `x_r` (mg/dL).
+        target_mg_dl: f64,
+        /// The Kalman estimate at the decision time (mg/dL).
+        state_estimate_mg_dl: f64,
+        /// Its standard deviation (mg/dL).
+        state_sd_mg_dl: f64,
+        /// `u_r` (U/h).
+        steady_state_rate_u_per_h: f64,
+        /// `K` ((U/h) per mg/dL).
+        gain: f64,
+        /// Hold interval of the gain (h).
+        hold_interval_h: f64,
+        /// Dextrose carried over from the chart (g D50).
+        dextrose_g: Option<f64>,
+        /// Every guard that fired.
+        guards: Vec<Coded>,
+    },
+    /// Not given.
+    Unavailable {
+        /// Stable reason code.
+        reason: String,
+        /// Text for the clinician.
+        message: String,
+    },
+}
+
+/// The fitted model's parameters, rounded.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ParamsSection {
+    /// `G_b` (mg/dL).
+    pub basal_glucose_mg_dl: f64,
+    /// `gamma` (1/h).
+    pub gamma_per_h: f64,
+    /// `sigma` (mg/dL).
+    pub sigma_mg_dl: f64,
+    /// `beta` (mg/dL per U).
+    pub beta_mg_dl_per_u: f64,
+}
+
+/// The fitted model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelSection {
+    /// Always `MSG`.
+    pub name: String,
+    /// The parameters.
+    pub params: ParamsSection,
+    /// At the parameters.
+    pub neg_log_likelihood: f64,
+    /// BG values in the 24 h window.
+    pub bg_values_used: usize,
+    /// Whether the fit converged.
+    pub converged: bool,
+    /// Identifiability warnings.
+    pub warnings: Vec<Coded>,
+}
+
+/// Forecasts under each advice.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct ForecastSection {
+    /// Under the controller's rate (`lqg` for compatibility).
+    pub lqg: Vec<ForecastOut>,
+    /// Under the chart's rate (and hold).
+    pub protocol: Vec<ForecastOut>,
+}
+
+/// A forecast point.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ForecastOut {
+    /// The point's time.
+    #[serde(with = "time::serde::rfc3339")]
+    pub time: OffsetDateTime,
+    /// Mean (mg/dL).
+    pub mean_mg_dl: f64,
+    /// Mean - 2 SD (mg/dL).
+    pub low_mg_dl: f64,
+    /// Mean + 2 SD (mg/dL).
+    pub high_mg_dl: f64,
+}
+
+impl Recommendation {
+    /// The wire form of `advice` for `window` under `chart`: absolute times, rounded numbers.
+    pub fn new(window: &Window, chart: &Chart, advice: &Advice, settings: &AdviceSettings) -> Recommendation {
+        let at = |h: f64| window.decision_time + Duration::seconds_f64((h * 3600.0).round());
+        let decision = &advice.decision;
+        let chart_advice = &decision.chart;
+        let out = |points: &[ForecastPoint]| -> Vec<ForecastOut> {
+            points
+                .iter()
+                .map(|p| ForecastOut {
+                    time: at(p.t_h),
+                    mean_mg_dl: glucose(p.mean_mg_dl),
+                    low_mg_dl: glucose(p.low_mg_dl),
+                    high_mg_dl: glucose(p.high_mg_dl),
+                })
+                .collect()
+        };
+        let forecast = advice
+            .forecast
+            .as_ref()
+            .map(|f| ForecastSection { lqg: out(&f.controller), protocol: out(&f.protocol) })
+            .unwrap_or_default();
+        let lqg = match &decision.controller {
+            Ok(a) => LqgSection::Available {
+                rate_u_per_h: rate(a.rate_u_per_h),
+                raw_rate_u_per_h: rate(a.raw_rate_u_per_h),
+                capped: a.capped,
+                target_mg_dl: glucose(a.target_mg_dl),
+                state_estimate_mg_dl: glucose(a.state_estimate_mg_dl),
+                state_sd_mg_dl: glucose(decision.estimate.map_or(0.0, |e| e.sd_mg_dl())),
+                steady_state_rate_u_per_h: rate(a.steady_state_rate_u_per_h),
+                gain: round_to(a.gain, precision::GAIN),
+                hold_interval_h: round_to(a.hold_interval_h, precision::HOURS),
+                dextrose_g: chart_advice.dextrose_g.map(rate),
+                guards: a
+                    .guards
+                    .iter()
+                    .map(|g: &Guard| Coded { code: g.code().to_string(), message: g.message() })
+                    .collect(),
+            },
+            Err(reason) => LqgSection::Unavailable {
+                reason: reason.code().to_string(),
+                message: reason.message(&settings.envelope),
+            },
+        };
+        let model = decision.fit.as_ref().map(|f| ModelSection {
+            name: "MSG".into(),
+            params: ParamsSection {
+                basal_glucose_mg_dl: glucose(f.params.basal_glucose_mg_dl),
+                gamma_per_h: round_to(f.params.gamma_per_h, precision::GAMMA_PER_H),
+                sigma_mg_dl: glucose(f.params.sigma_mg_dl),
+                beta_mg_dl_per_u: round_to(f.params.beta_mg_dl_per_u, precision::BETA_MG_DL_PER_U),
+            },
+            neg_log_likelihood: round_to(f.neg_log_likelihood, precision::NEG_LOG_LIKELIHOOD),
+            bg_values_used: f.bg_values_used,
+            converged: f.converged,
+            warnings: f.warnings.iter().map(|w| Coded { code: w.code().to_string(), message: w.message() }).collect(),
+        });
+        let next_check_at = at(chart_advice.next_check_after_h);
+        let hold = chart_advice.hold.map(|h| match h {
+            Hold::Stopped => HoldSection::Stopped,
+            Hold::Timed { minutes, then_rate_u_per_h } => HoldSection::Timed {
+                minutes,
+                then_rate_u_per_h: rate(then_rate_u_per_h),
+                restart_at: at(minutes / 60.0),
+            },
+        });
+        Recommendation {
+            patient_id: window.patient_id.clone(),
+            decision_time: window.decision_time,
+            engine_version: engine_version(),
+            protocol: ProtocolAdvice {
+                id: chart.id().to_string(),
+                version: chart.version().to_string(),
+                target_mg_dl: chart.target_mg_dl(),
+                rate_u_per_h: rate(chart_advice.rate_u_per_h),
+                bolus_u: chart_advice.bolus_u.map(rate),
+                next_check_at,
+                hold,
+                dextrose_g: chart_advice.dextrose_g.map(rate),
+                rule: chart_advice.rule.clone(),
+                call_physician: chart_advice.call_physician,
+                change_mg_dl_per_h: glucose(chart_advice.change_mg_dl_per_h),
+            },
+            lqg,
+            model,
+            forecast,
+            next_check_at,
+            warnings: advice.warnings.iter().map(Coded::from).collect(),
+        }
+    }
+
+    /// The controller's status for metrics: `available` or the unavailable reason.
+    pub fn controller_status(&self) -> &str {
+        match &self.lqg {
+            LqgSection::Available { .. } => "available",
+            LqgSection::Unavailable { reason, .. } => reason,
+        }
+    }
+
+    /// The codes of the guards that fired (none when unavailable).
+    pub fn guard_codes(&self) -> impl Iterator<Item = &str> {
+        let guards: &[Coded] = match &self.lqg {
+            LqgSection::Available { guards, .. } => guards,
+            LqgSection::Unavailable { .. } => &[],
+        };
+        guards.iter().map(|g| g.code.as_str())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rounding_keeps_the_stated_decimals_and_never_writes_minus_zero() {
+        assert_eq!(round_to(5.346145339564416, 2).to_string(), "5.35");
+        assert_eq!(round_to(-0.0279563, precision::GAIN).to_string(), "-0.02796");
+        assert_eq!(round_to(-0.04, 1).to_string(), "0");
+        assert_eq!(round_to(187.3664, 1).to_string(), "187.4");
+    }
+}
