@@ -4,7 +4,8 @@
 #   docker build -t glycemic-cds .
 #   docker run -p 8080:8080 -v gcds-data:/data glycemic-cds
 #
-# The first start prints one API key per role to standard output (docker logs), once.
+# The first start prints one API key per role to standard output (docker logs), once, and
+# writes them to /data/first-start-keys.txt (mode 0600, on the volume): delete it once stored.
 
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
@@ -29,8 +30,12 @@ USER 10001:10001
 VOLUME ["/data"]
 ENV GLYCEMIC_CDS_BIND=0.0.0.0:8080 \
     GLYCEMIC_CDS_DATABASE=sqlite:///data/glycemic-cds.db \
+    GLYCEMIC_CDS_KEYS_FILE=/data/first-start-keys.txt \
     GLYCEMIC_CDS_LOG=info
 EXPOSE 8080
+# The image has no curl: the binary asks its own /healthz.
+HEALTHCHECK --interval=30s --timeout=5s --start-period=10s --retries=3 \
+    CMD ["glycemic-cds", "healthcheck"]
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["glycemic-cds"]
 CMD ["serve"]

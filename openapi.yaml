@@ -17,6 +17,22 @@ info:
     `clinician` reads and gives feedback; `auditor` reads and verifies. A fresh install creates
     one key per role on first start and prints them once.
 
+    Numbers are rounded once, to a precision that means something clinically, and the response
+    and the audit record carry the same values: glucose (mg/dL) to 0.1, rates (U/h), boluses and
+    dextrose to 0.01, the gain to 1e-5, hours to 0.001, gamma to 1e-4, beta to 1e-3, the
+    negative log-likelihood to 0.001.
+
+    Paths with a trailing slash are served as without it.
+
+    Changes since 0.1.0 of this document (the JSON fields of a recommendation are unchanged):
+    new unavailable reason `insulin_effect_not_identified`; new warnings `parameter_at_bound`
+    and `decision_time_in_past`; new refusals `likely_mmol_per_l`, `likely_mg_per_dl` and
+    `decision_time_in_future` (422); 401s carry `missing_authorization`,
+    `malformed_authorization` or `unknown_key` instead of `unauthorized`; feedback gains `arm`
+    and `corrects` (a second feedback without `corrects` is 409 `feedback_exists`), and an
+    acceptance must name the advice it accepts; the last page's `next_cursor` is null; a 201
+    carries `Location`.
+
     Research software: not validated clinically.
   license:
     name: MIT OR Apache-2.0
@@ -40,6 +56,12 @@ paths:
         Role `integration`. The recommendation is stored in the audit log before the 201 is
         sent. With an `Idempotency-Key`, the same key and body return the first answer (one
         audit record); the same key with a different body is 409.
+
+        `decision_time` is checked against the service's clock: more than 5 min ahead is refused
+        (422 `decision_time_in_future`); more than 1 h behind gives the warning
+        `decision_time_in_past`. Glucose labelled mg/dL that reads like mmol/L (a whole window
+        of 1-40, or a value of 1-10 beside mg/dL values) is refused with `likely_mmol_per_l`;
+        the reverse with `likely_mg_per_dl`.
       parameters:
         - $ref: '#/components/parameters/IdempotencyKey'
       requestBody:
@@ -54,6 +76,7 @@ paths:
           description: The recommendation, with its id and audit record.
           headers:
             x-request-id: { $ref: '#/components/headers/RequestId' }
+            Location: { description: The recommendation's URL., schema: { type: string } }
           content:
             application/json:
               schema: { $ref: '#/components/schemas/Recommendation' }
@@ -115,7 +138,12 @@ paths:
       tags: [recommendations]
       operationId: createFeedback
       summary: Record whether the advice was accepted or overridden.
-      description: Role `clinician`. Appended to the audit log before the 201 is sent.
+      description: |
+        Role `clinician`. Appended to the audit log before the 201 is sent. An acceptance names
+        the advice accepted (`arm`) or gives its rate (which must match one advice); an
+        override gives the rate set and why. One feedback is current at a time: a later one
+        must name the current one in `corrects` (else 409 `feedback_exists`, whose detail names
+        it), and the history shows each corrected feedback's `superseded_by`.
       parameters:
         - $ref: '#/components/parameters/RecommendationId'
       requestBody:
@@ -126,9 +154,13 @@ paths:
             examples:
               overridden:
                 value: { outcome: overridden, rate_given_u_per_h: 3.0, reason: "patient going to theatre; feeds stopped" }
+              accepted:
+                value: { outcome: accepted, arm: lqg }
       responses:
         '201':
           description: The feedback record.
+          headers:
+            Location: { description: The recommendation's URL (which shows the feedback)., schema: { type: string } }
           content:
             application/json:
               schema: { $ref: '#/components/schemas/Feedback' }
@@ -137,6 +169,7 @@ paths:
         '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '404': { $ref: '#/components/responses/NotFound' }
+        '409': { $ref: '#/components/responses/FeedbackConflict' }
         '413': { $ref: '#/components/responses/PayloadTooLarge' }
         '415': { $ref: '#/components/responses/UnsupportedMediaType' }
         '422': { $ref: '#/components/responses/Unprocessable' }
@@ -229,7 +262,7 @@ paths:
       security: []
       responses:
         '200':
-          description: Request counts and latencies, refusals, recommendations by LQG status, guards.
+          description: Request counts and latencies (by method and route), refusals, recommendations by controller status, guards, warnings.
           content:
             application/openmetrics-text:
               schema: { type: string }
@@ -279,7 +312,10 @@ components:
         application/problem+json:
           schema: { $ref: '#/components/schemas/Problem' }
     Unauthorized:
-      description: Missing or invalid API key.
+      description: |
+        No `Authorization` header (`missing_authorization`), one that is not `Bearer <key>`
+        (`malformed_authorization`; the scheme is case-insensitive), or a key this service does
+        not know (`unknown_key`).
       headers:
         WWW-Authenticate: { schema: { type: string } }
       content:
@@ -297,6 +333,11 @@ components:
           schema: { $ref: '#/components/schemas/Problem' }
     Conflict:
       description: The Idempotency-Key was used before with a different body.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    FeedbackConflict:
+      description: Feedback exists and this one does not name it in `corrects` (`feedback_exists`).
       content:
         application/problem+json:
           schema: { $ref: '#/components/schemas/Problem' }
@@ -503,7 +544,7 @@ components:
           required: [status, reason, message]
           properties:
             status: { const: unavailable }
-            reason: { type: string, enum: [no_insulin_in_window, too_few_glucose_values, stale_glucose, fit_not_converged] }
+            reason: { type: string, enum: [no_insulin_in_window, too_few_glucose_values, stale_glucose, fit_not_converged, insulin_effect_not_identified] }
             message: { type: string }
 
     Model:
@@ -574,7 +615,7 @@ components:
     Feedback:
       type: object
       additionalProperties: false
-      required: [id, recommendation_id, created_at, key_id, request_id, outcome, rate_given_u_per_h, reason, audit]
+      required: [id, recommendation_id, created_at, key_id, request_id, outcome, rate_given_u_per_h, reason, corrects, superseded_by, audit]
       properties:
         id: { type: string, format: uuid }
         recommendation_id: { type: string, format: uuid }
@@ -582,8 +623,11 @@ components:
         key_id: { type: string }
         request_id: { type: string }
         outcome: { type: string, enum: [accepted, overridden] }
+        arm: { type: string, enum: [lqg, protocol], description: The advice accepted; absent for overrides and when both advices were the same rate. }
         rate_given_u_per_h: { type: [number, 'null'] }
         reason: { type: [string, 'null'] }
+        corrects: { type: [string, 'null'], description: The feedback this one corrects. }
+        superseded_by: { type: [string, 'null'], description: The feedback that corrected this one; null for the current one. }
         audit: { $ref: '#/components/schemas/Audit' }
 
     StoredRecommendation:
@@ -613,8 +657,10 @@ components:
       required: [outcome]
       properties:
         outcome: { type: string, enum: [accepted, overridden] }
-        rate_given_u_per_h: { type: number, minimum: 0, maximum: 100, description: Required when overridden. }
+        arm: { type: string, enum: [lqg, protocol], description: "Accepted: the advice accepted (or give its rate). Not with an override." }
+        rate_given_u_per_h: { type: number, minimum: 0, maximum: 100, description: "Required when overridden; when accepted, must match the advice accepted." }
         reason: { type: string, minLength: 1, maxLength: 1000, description: Required when overridden. }
+        corrects: { type: string, description: "The id of the current feedback this one corrects; required once feedback exists." }
 
     Verification:
       oneOf:

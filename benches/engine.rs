@@ -1,8 +1,10 @@
 //! Criterion benchmarks of the engine on the shipped example windows.
 //!
 //! - `fit/*`: the MSG fit alone on a validated window;
-//! - `recommend/*`: fit + chart + LQG + forecasts, from a validated window to the recommendation;
-//! - `end_to_end/*`: JSON bytes in, JSON bytes out (parse, validate, recommend, serialise).
+//! - `recommend/*`: fit + chart + controller + forecasts, from a validated window to the wire
+//!   recommendation (rounded, absolute times);
+//! - `end_to_end/*`: JSON bytes in, JSON bytes out through the application layer's one path
+//!   (`service::advise`: parse, validate, decide, build) and serialisation.
 //!
 //! `typical` is `examples/window-typical.json` (19 BG values, 6 insulin and 3 feed changes in
 //! the 24 h); `dense` is `examples/window-dense.json` (288 BG values, 5-minute CGM).
@@ -12,7 +14,9 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use glycemic_cds::advice::{self, AdviceSettings};
 use glycemic_cds::model::{self, EventGrid, FitSettings};
 use glycemic_cds::protocol::Charts;
+use glycemic_cds::service::{self, Engine};
 use glycemic_cds::window::Window;
+use glycemic_cds::wire::Recommendation;
 use std::hint::black_box;
 
 fn read(name: &str) -> Vec<u8> {
@@ -22,19 +26,24 @@ fn read(name: &str) -> Vec<u8> {
 fn benches(c: &mut Criterion) {
     let charts = Charts::shipped();
     let settings = AdviceSettings::default();
+    let engine = Engine { charts: charts.clone(), settings };
     for (label, file) in [("typical", "window-typical.json"), ("dense", "window-dense.json")] {
         let bytes = read(file);
         let window = Window::from_json(&bytes, &charts).unwrap();
+        let chart = charts.get(&window.protocol_id).unwrap();
         c.bench_function(&format!("fit/{label}"), |b| {
             b.iter(|| model::fit(&EventGrid::new(black_box(&window.data)), &FitSettings::default()).unwrap())
         });
         c.bench_function(&format!("recommend/{label}"), |b| {
-            b.iter(|| advice::recommend(black_box(&window), &charts, &settings).unwrap())
+            b.iter(|| {
+                let a = advice::advise(black_box(&window), chart, &settings).unwrap();
+                Recommendation::new(&window, chart, &a, &settings)
+            })
         });
         c.bench_function(&format!("end_to_end/{label}"), |b| {
             b.iter(|| {
-                let w = Window::from_json(black_box(&bytes), &charts).unwrap();
-                serde_json::to_vec(&advice::recommend(&w, &charts, &settings).unwrap()).unwrap()
+                let a = service::advise(&engine, black_box(&bytes), None).unwrap();
+                serde_json::to_vec(&a.recommendation).unwrap()
             })
         });
     }

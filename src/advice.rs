@@ -151,10 +151,8 @@ pub fn decide_with_hold(
     }
     let (lqg, estimate) = match (reasons.into_iter().min(), &fit) {
         (None, Some(f)) => {
-            let start = StateEstimate {
-                mean_mg_dl: latest.glucose_mg_dl,
-                var_mg2_dl2: envelope.measurement_var_mg2_dl2,
-            };
+            let start =
+                StateEstimate { mean_mg_dl: latest.glucose_mg_dl, var_mg2_dl2: envelope.measurement_var_mg2_dl2 };
             let estimate = model::predict_state(
                 &f.params,
                 start,

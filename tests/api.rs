@@ -46,11 +46,17 @@ async fn feedback_is_appended_to_the_log_and_shown_with_its_recommendation() {
     let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&fb)).await;
     assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
     assert_eq!(r.json["audit"]["sequence"], 2);
-    let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&json!({ "outcome": "accepted" }))).await;
-    assert_eq!(r.status, StatusCode::CREATED);
+    assert_eq!(r.headers["location"], format!("/v1/recommendations/{id}"));
+    let first = r.json["id"].as_str().unwrap().to_string();
+    let correction = json!({ "outcome": "accepted", "arm": "protocol", "corrects": first });
+    let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&correction)).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
     let got = app.send(Method::GET, &format!("/v1/recommendations/{id}"), Some(Role::Auditor), None).await;
     let outcomes: Vec<_> = got.json["feedback"].as_array().unwrap().iter().map(|f| f["outcome"].clone()).collect();
     assert_eq!(outcomes, [json!("overridden"), json!("accepted")]);
+    assert_eq!(got.json["feedback"][0]["superseded_by"], r.json["id"]);
+    assert_eq!(got.json["feedback"][1]["superseded_by"], Value::Null);
+    assert_eq!(got.json["feedback"][1]["corrects"], json!(first));
     assert_eq!(app.audit_count().await, 3);
 }
 
@@ -71,14 +77,16 @@ async fn bad_feedback_is_refused_and_changes_nothing() {
     is_problem(&r, 422, "invalid_feedback");
     assert_eq!(r.json["errors"][0]["pointer"], "/mood");
     let other = format!("/v1/recommendations/{}/feedback", uuid_like());
-    let r = app.send(Method::POST, &other, Some(Role::Clinician), Some(&json!({ "outcome": "accepted" }))).await;
+    let r = app
+        .send(Method::POST, &other, Some(Role::Clinician), Some(&json!({ "outcome": "accepted", "arm": "protocol" })))
+        .await;
     is_problem(&r, 404, "not_found");
     let r = app
         .send(
             Method::POST,
             "/v1/recommendations/not-a-uuid/feedback",
             Some(Role::Clinician),
-            Some(&json!({ "outcome": "accepted" })),
+            Some(&json!({ "outcome": "accepted", "arm": "protocol" })),
         )
         .await;
     is_problem(&r, 404, "not_found");
@@ -250,7 +258,7 @@ async fn every_error_class_is_problem_json_and_changes_nothing() {
         405,
         "method_not_allowed",
     );
-    is_problem(&app.send(Method::GET, "/v1/recommendations", None, None).await, 401, "unauthorized");
+    is_problem(&app.send(Method::GET, "/v1/recommendations", None, None).await, 401, "missing_authorization");
     is_problem(&app.send(Method::GET, "/v1/audit/verify", Some(Role::Clinician), None).await, 403, "forbidden");
     is_problem(
         &app.send(Method::GET, &format!("/v1/recommendations/{}", uuid_like()), Some(Role::Auditor), None).await,
@@ -266,7 +274,7 @@ async fn the_role_matrix_is_enforced_on_every_route() {
     let app = spawn_app().await;
     let id = app.post_window(&example("window-typical.json")).await.json["id"].as_str().unwrap().to_string();
     let window = example("window-typical.json");
-    let fb = json!({ "outcome": "accepted" });
+    let fb = json!({ "outcome": "accepted", "arm": "protocol" });
     let routes: Vec<(Method, String, Option<&Value>, [bool; 3])> = vec![
         // allowed for [integration, clinician, auditor]
         (Method::POST, "/v1/recommendations".into(), Some(&window), [true, false, false]),
@@ -279,7 +287,7 @@ async fn the_role_matrix_is_enforced_on_every_route() {
     ];
     for (method, uri, body, allowed) in &routes {
         let anon = app.send(method.clone(), uri, None, *body).await;
-        is_problem(&anon, 401, "unauthorized");
+        is_problem(&anon, 401, "missing_authorization");
         assert_eq!(anon.headers["www-authenticate"], "Bearer");
         let forged = Request::builder()
             .method(method.clone())
@@ -287,7 +295,7 @@ async fn the_role_matrix_is_enforced_on_every_route() {
             .header("authorization", "Bearer gcds_0123456789abcdef_000000000000000000000000000000000000000000000000")
             .body(Body::empty())
             .unwrap();
-        is_problem(&app.raw(forged).await, 401, "unauthorized");
+        is_problem(&app.raw(forged).await, 401, "unknown_key");
         for (role, ok) in Role::ALL.iter().zip(allowed) {
             let r = app.send(method.clone(), uri, Some(*role), *body).await;
             if *ok {
@@ -378,19 +386,28 @@ async fn no_log_line_contains_a_patient_id_a_bg_value_or_a_key() {
 }
 
 #[tokio::test]
-async fn a_request_over_the_time_limit_gets_a_408_problem_and_leaves_the_log_intact() {
-    // With a zero limit the answer is a 408; whether the record was queued before the timer
-    // fired depends on scheduling (a committed record stays, as openapi.yaml says), but the log
-    // holds at most that one record and its chain verifies.
+async fn a_request_over_the_time_limit_gets_a_408_and_a_retry_with_its_key_gives_exactly_one_record() {
+    // With a zero limit the answer is a 408. Whether its record was queued before the timer
+    // fired depends on scheduling (a committed record stays, as openapi.yaml says); the
+    // contract is that a retry with the same Idempotency-Key never makes a second record.
     let app =
         spawn_app_with(ServiceConfig { request_timeout: std::time::Duration::ZERO, ..ServiceConfig::default() }).await;
-    let r = app.post_window(&example("window-typical.json")).await;
-    is_problem(&r, 408, "request_timeout");
-    let (store, _writer) =
-        glycemic_cds::store::open(&format!("sqlite://{}", app.db_path.display())).await.unwrap();
-    // Let a queued record reach its commit before counting.
-    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
-    assert!(store.count().await.unwrap() <= 1);
-    let v = store.verify().await.unwrap();
-    assert!(v.broken.is_none());
+    let window = example("window-typical.json");
+    let request = || {
+        Request::builder()
+            .method(Method::POST)
+            .uri("/v1/recommendations")
+            .header("authorization", format!("Bearer {}", app.keys[&Role::Integration]))
+            .header("content-type", "application/json")
+            .header("idempotency-key", "retry-after-timeout")
+            .body(Body::from(window.to_string()))
+            .unwrap()
+    };
+    is_problem(&app.raw(request()).await, 408, "request_timeout");
+    let patient = app.reopen(ServiceConfig::default()).await;
+    let r = patient.raw(request()).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    let again = patient.raw(request()).await;
+    assert_eq!(again.json["id"], r.json["id"]);
+    assert_eq!(patient.audit_count().await, 1, "exactly one record for the key");
 }

@@ -220,5 +220,8 @@ fn recovery_statistics_over_300_datasets() {
         let mean = errors.iter().map(|e| e[k]).sum::<f64>() / n;
         let sd = (errors.iter().map(|e| (e[k] - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
         println!("{name}: bias {:+.1}%, SD {:.1}%", 100.0 * mean, 100.0 * sd);
+        assert!(mean.abs() < 0.03, "{name} biased by {:+.1}%", 100.0 * mean);
     }
+    // The README reports 87%; the measurement holds it to at least 85%.
+    assert!(within as f64 / n >= 0.85, "{within} of {n} within 10%");
 }

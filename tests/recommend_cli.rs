@@ -66,7 +66,11 @@ fn standard_input_works_and_malformed_lines_are_400_problems() {
 fn no_patient_data_reaches_standard_error() {
     let out =
         bin().args(["recommend", "-i", &example("windows.jsonl")]).env("GLYCEMIC_CDS_LOG", "debug").output().unwrap();
+    // The command ran and logged: a check of an empty log proves nothing.
+    assert_eq!(out.status.code(), Some(1), "one window of four is refused");
+    assert_eq!(lines(&out).len(), 4);
     let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("recommend finished") && stderr.contains("\"ok\":3"), "{stderr}");
     for secret in ["example-typical-001", "example-low-003", "187"] {
         assert!(!stderr.contains(secret), "{secret} in logs: {stderr}");
     }
@@ -103,4 +107,131 @@ fn a_hospital_chart_from_a_directory_can_be_chosen_by_its_id() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
     assert_eq!(lines(&out)[0]["protocol"]["id"], "ward-7");
     std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn concatenated_pretty_printed_windows_are_read_one_document_each() {
+    let one = std::fs::read_to_string(example("window-typical.json")).unwrap();
+    let two = std::fs::read_to_string(example("window-no-insulin.json")).unwrap();
+    let mut cmd = bin();
+    cmd.arg("recommend");
+    let out = with_stdin(cmd, format!("{one}\n{two}\n").as_bytes());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+    let recs = lines(&out);
+    let ids: Vec<_> = recs.iter().map(|r| r["patient_id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["example-typical-001", "example-no-insulin-002"]);
+    // A broken document ends the input with one problem that says why, not hundreds.
+    let mut cmd = bin();
+    cmd.arg("recommend");
+    let out = with_stdin(cmd, format!("{one}\n{{ \"patient_id\": \n{two}").as_bytes());
+    assert_eq!(out.status.code(), Some(1));
+    let recs = lines(&out);
+    assert_eq!(recs.len(), 2, "{recs:?}");
+    assert_eq!((recs[1]["document"].as_u64(), recs[1]["code"].as_str()), (Some(2), Some("malformed_json")));
+    assert!(recs[1]["hint"].as_str().unwrap().contains("one after another"));
+}
+
+#[test]
+fn a_malformed_json_line_carries_a_hint() {
+    let good = std::fs::read_to_string(example("window-no-insulin.json")).unwrap().replace('\n', " ");
+    let mut cmd = bin();
+    cmd.arg("recommend");
+    let out = with_stdin(cmd, format!("{good}\n{{\n").as_bytes());
+    let recs = lines(&out);
+    assert!(recs[1]["hint"].as_str().unwrap().contains("each line must hold one whole window"), "{recs:?}");
+}
+
+#[test]
+fn empty_input_is_an_error_not_a_silent_success() {
+    for input in ["", "\n \n"] {
+        let mut cmd = bin();
+        cmd.arg("recommend");
+        let out = with_stdin(cmd, input.as_bytes());
+        assert_eq!(out.status.code(), Some(2), "{input:?}");
+        assert!(String::from_utf8_lossy(&out.stderr).contains("no window in the input"));
+    }
+}
+
+fn temp(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("gcds-cli-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn evaluate_refuses_a_wrong_header_and_a_file_of_refused_rows_with_a_non_zero_exit() {
+    let dir = temp("evaluate");
+    let wrong = dir.join("wrong.csv");
+    std::fs::write(&wrong, "patient,when,what,amount\np1,2026-03-01T00:00:00Z,bg,150\n").unwrap();
+    let out = bin()
+        .args(["evaluate", "--data", wrong.to_str().unwrap(), "--out", dir.join("o1").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("patient_id, time, kind, value, unit"), "{stderr}");
+    let refused = dir.join("refused.csv");
+    std::fs::write(
+        &refused,
+        "patient_id,time,kind,value,unit\np1,yesterday,bg,150,mg/dL\np1,2026-03-01T00:00:00Z,bg,150,mg/dl\n",
+    )
+    .unwrap();
+    let out = bin()
+        .args(["evaluate", "--data", refused.to_str().unwrap(), "--out", dir.join("o2").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("every one of the 2 data rows was refused"), "{stderr}");
+    assert!(dir.join("o2/rejected.csv").exists());
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn simulate_takes_its_chart_directory_as_protocols_and_writes_its_table_and_progress_lines() {
+    let dir = temp("simulate");
+    let charts = dir.join("charts");
+    std::fs::create_dir_all(&charts).unwrap();
+    let b = std::fs::read_to_string(format!("{}/protocols/B.toml", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    std::fs::write(charts.join("w.toml"), b.replacen("id = \"B\"", "id = \"W\"", 1)).unwrap();
+    let out = bin()
+        .args([
+            "simulate",
+            "--patients",
+            "4",
+            "--groups",
+            "2",
+            "--charts",
+            "W",
+            "--protocols",
+            charts.to_str().unwrap(),
+        ])
+        .args(["--out", dir.join("out").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(dir.join("out/table.md").exists(), "simulate writes the table");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("patient-arms 4/4 done"), "progress lines when not on a terminal: {stderr}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn every_environment_variable_is_in_the_help() {
+    let out = bin().arg("--help").output().unwrap();
+    let help = String::from_utf8_lossy(&out.stdout);
+    let src = std::fs::read_to_string(format!("{}/src/main.rs", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let mut names: Vec<&str> = src
+        .match_indices("GLYCEMIC_CDS_")
+        .map(|(k, _)| {
+            let rest = &src[k..];
+            &rest[..rest.find(|c: char| !(c.is_ascii_uppercase() || c == '_')).unwrap_or(rest.len())]
+        })
+        .collect();
+    names.sort();
+    names.dedup();
+    assert!(names.len() >= 10, "{names:?}");
+    for n in names {
+        assert!(help.contains(n), "{n} missing from --help");
+    }
 }

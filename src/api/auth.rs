@@ -28,7 +28,8 @@ impl FromRequestParts<AppState> for Caller {
         let header = parts.headers.get(AUTHORIZATION).ok_or(ApiError::MissingAuthorization)?;
         let token = bearer_token(header.as_bytes())?;
         let id = keys::key_id(token).ok_or(ApiError::UnknownKey)?;
-        let known = state.keys.read().map_err(|_| ApiError::Internal("key table lock poisoned".into()))?.get(id).cloned();
+        let known =
+            state.keys.read().map_err(|_| ApiError::Internal("key table lock poisoned".into()))?.get(id).cloned();
         let stored = match known {
             Some(k) => k,
             // A key made by `glycemic-cds keys create` while the service runs: look it up once.

@@ -113,11 +113,12 @@ impl ApiError {
                     Problem::new(500, "internal_error", "Internal error", "an unexpected error occurred")
                 }
             },
-            ApiError::BadParameter { code, detail, issues } => Problem {
-                errors: issues.clone(),
-                ..Problem::new(400, code, "The request is invalid", detail.clone())
-            },
-            ApiError::UnreadableBody(_) => Problem::new(400, "unreadable_body", "The body could not be read", self.to_string()),
+            ApiError::BadParameter { code, detail, issues } => {
+                Problem { errors: issues.clone(), ..Problem::new(400, code, "The request is invalid", detail.clone()) }
+            }
+            ApiError::UnreadableBody(_) => {
+                Problem::new(400, "unreadable_body", "The body could not be read", self.to_string())
+            }
             ApiError::PayloadTooLarge { .. } => {
                 Problem::new(413, "payload_too_large", "The body is too large", self.to_string())
             }

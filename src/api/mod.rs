@@ -76,12 +76,7 @@ impl AppState {
     /// State over the application, with its store's keys loaded.
     pub async fn new(service: Service, config: ServiceConfig) -> Result<Self, ApiError> {
         let keys = service.store().keys().await?.into_iter().map(|k| (k.id.clone(), k)).collect();
-        Ok(AppState(Arc::new(Inner {
-            service,
-            keys: RwLock::new(keys),
-            metrics: Metrics::default(),
-            config,
-        })))
+        Ok(AppState(Arc::new(Inner { service, keys: RwLock::new(keys), metrics: Metrics::default(), config })))
     }
 
     /// Creates one key per role when there is none yet; returns `(role, key)` to show once.

@@ -7,7 +7,15 @@ use std::net::{SocketAddr, TcpStream};
 use std::time::Duration;
 
 /// Asks `http://{addr}/healthz`; `Ok(())` on a 200 within `timeout`.
-pub fn run(addr: SocketAddr, timeout: Duration) -> anyhow::Result<()> {
+pub fn run(mut addr: SocketAddr, timeout: Duration) -> anyhow::Result<()> {
+    // A service bound to every address (0.0.0.0) is asked on loopback.
+    if addr.ip().is_unspecified() {
+        addr.set_ip(if addr.is_ipv4() {
+            std::net::Ipv4Addr::LOCALHOST.into()
+        } else {
+            std::net::Ipv6Addr::LOCALHOST.into()
+        });
+    }
     let mut stream = TcpStream::connect_timeout(&addr, timeout)?;
     stream.set_read_timeout(Some(timeout))?;
     stream.set_write_timeout(Some(timeout))?;

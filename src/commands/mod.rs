@@ -51,8 +51,10 @@ impl Progress {
         let bar = indicatif::ProgressBar::new(total);
         if terminal {
             bar.set_style(
-                indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what}, {{elapsed}} elapsed, {{eta}} left"))
-                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+                indicatif::ProgressStyle::with_template(&format!(
+                    "{{bar:40}} {{pos}}/{{len}} {what}, {{elapsed}} elapsed, {{eta}} left"
+                ))
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
             );
         } else {
             bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());

@@ -28,7 +28,8 @@ const CHUNK: usize = 1024;
 const LINES_HINT: &str = "in JSON Lines input each line must hold one whole window; for pretty-printed windows, start the input with one (the input is then read as JSON documents one after another)";
 
 /// Said when a JSON document cannot be read.
-const DOCUMENT_HINT: &str = "the input is read as JSON documents one after another; this one is not valid JSON, so reading stopped here";
+const DOCUMENT_HINT: &str =
+    "the input is read as JSON documents one after another; this one is not valid JSON, so reading stopped here";
 
 /// How many windows were answered and how many refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -173,8 +174,9 @@ pub fn run(
                 Err(e) => {
                     flush(&mut chunk, &mut output, engine, now, &mut summary)?;
                     let problem = Problem::new(400, "malformed_json", "The body is not valid JSON", e.to_string());
-                    let text = serde_json::to_string(&PlacedProblem { place, problem: &problem, hint: Some(DOCUMENT_HINT) })
-                        .unwrap_or_default();
+                    let text =
+                        serde_json::to_string(&PlacedProblem { place, problem: &problem, hint: Some(DOCUMENT_HINT) })
+                            .unwrap_or_default();
                     output.write_all(text.as_bytes())?;
                     output.write_all(b"\n")?;
                     summary.failed += 1;

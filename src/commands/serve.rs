@@ -52,11 +52,7 @@ fn write_private(path: &Path, text: &str) -> anyhow::Result<()> {
 pub async fn run(opts: ServeOptions) -> anyhow::Result<()> {
     let charts = super::load_charts(opts.protocols.as_deref())?;
     let (store, writer) = store::open(&opts.database).await.context("opening the audit database")?;
-    println!(
-        "audit database: {} ({})",
-        store.location(),
-        if store.created() { "created new" } else { "existing" }
-    );
+    println!("audit database: {} ({})", store.location(), if store.created() { "created new" } else { "existing" });
     let config = ServiceConfig { body_limit_bytes: opts.body_limit_bytes, request_timeout: opts.request_timeout };
     let service = Service::new(store, Engine { charts, settings: AdviceSettings::default() });
     let state = AppState::new(service, config).await.map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -34,7 +34,6 @@ pub struct SimulateOptions {
     pub out: PathBuf,
     /// LQR weights of the LQG arm.
     pub weights: crate::control::LqrWeights,
-
 }
 
 #[derive(Serialize)]
@@ -47,8 +46,8 @@ struct Summary<'a> {
 
 /// Runs the trial and writes the results; returns the summaries.
 pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<ProtocolSummary>> {
-    let mut settings = AdviceSettings::default();
-    settings.controller = Controller::Paper { weights: opts.weights };
+    let settings =
+        AdviceSettings { controller: Controller::Paper { weights: opts.weights }, ..AdviceSettings::default() };
     let cohort = generate(opts.cohort);
     let chosen: Vec<_> = opts
         .protocols
@@ -130,6 +129,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
     let mut f = std::fs::File::create(opts.out.join("summary.json"))?;
     serde_json::to_writer_pretty(&mut f, &summary)?;
     f.write_all(b"\n")?;
+    std::fs::write(opts.out.join("table.md"), report(&summaries))?;
     Ok(summaries)
 }
 

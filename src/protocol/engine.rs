@@ -178,9 +178,8 @@ impl Chart {
             }
         };
         let timed = matches!(hold, Some(Hold::Timed { .. }));
-        let stopped = !timed
-            && rate <= 0.0
-            && (matches!(hold, Some(Hold::Stopped)) || input.state == InfusionState::InHold);
+        let stopped =
+            !timed && rate <= 0.0 && (matches!(hold, Some(Hold::Stopped)) || input.state == InfusionState::InHold);
         let next = self
             .next_check
             .iter()

@@ -173,6 +173,12 @@ fn protocol_a_next_check_rules() {
     assert_abs_diff_eq!(next(in_hold(85.0, 4.0, 85.0)), 0.25); // below 90: 15 min
     assert_abs_diff_eq!(next(in_hold(89.9, 4.0, 85.0)), 0.25);
     assert_abs_diff_eq!(next(in_hold(90.0, 4.0, 85.0)), 1.0); // from 90: hourly
+    // In a hold, two in-target readings still give hourly checks: the 2 h rule is for a
+    // running infusion only.
+    let mut held = in_hold(130.0, 4.0, 95.0);
+    held.previous = running(4.0, 0.0, Some(125.0)).previous;
+    assert!(held.previous.is_some());
+    assert_abs_diff_eq!(next(held), 1.0);
     assert_abs_diff_eq!(next(running(4.0, 135.0, Some(125.0))), 2.0); // both in target: 2 h
     assert_abs_diff_eq!(next(running(4.0, 135.0, Some(155.0))), 1.0); // previous out of target
     assert_abs_diff_eq!(next(running(4.0, 135.0, None)), 1.0); // no previous BG

@@ -30,24 +30,18 @@ pub fn feedback_issues(req: &FeedbackRequest) -> Vec<FieldIssue> {
         _ => issue(&mut issues, "/outcome", "invalid_outcome", "outcome must be \"accepted\" or \"overridden\""),
     }
     match req.rate_given_u_per_h {
-        Some(r) if !(r.is_finite() && (0.0..=MAX_RATE_U_PER_H).contains(&r)) => issue(
-            &mut issues,
-            "/rate_given_u_per_h",
-            "out_of_range",
-            format!("rate must be 0-{MAX_RATE_U_PER_H} U/h"),
-        ),
+        Some(r) if !(r.is_finite() && (0.0..=MAX_RATE_U_PER_H).contains(&r)) => {
+            issue(&mut issues, "/rate_given_u_per_h", "out_of_range", format!("rate must be 0-{MAX_RATE_U_PER_H} U/h"))
+        }
         None if req.outcome == "overridden" => {
             issue(&mut issues, "/rate_given_u_per_h", "required", "an override needs the rate given")
         }
         _ => {}
     }
     match req.reason.as_deref().map(str::trim) {
-        Some(r) if r.is_empty() || r.chars().count() > MAX_REASON_CHARS => issue(
-            &mut issues,
-            "/reason",
-            "invalid_reason",
-            format!("reason must be 1-{MAX_REASON_CHARS} characters"),
-        ),
+        Some(r) if r.is_empty() || r.chars().count() > MAX_REASON_CHARS => {
+            issue(&mut issues, "/reason", "invalid_reason", format!("reason must be 1-{MAX_REASON_CHARS} characters"))
+        }
         None if req.outcome == "overridden" => issue(&mut issues, "/reason", "required", "an override needs a reason"),
         _ => {}
     }
@@ -143,7 +137,8 @@ pub(super) fn history(stored: Vec<StoredRecord>) -> Result<Vec<FeedbackView>, Se
         .iter()
         .map(|s| Ok((parse_content::<FeedbackRecord>(s)?, audit_ref(s))))
         .collect::<Result<Vec<_>, ServiceError>>()?;
-    let superseded_by = |id: &str| records.iter().find(|(r, _)| r.corrects.as_deref() == Some(id)).map(|(r, _)| r.id.clone());
+    let superseded_by =
+        |id: &str| records.iter().find(|(r, _)| r.corrects.as_deref() == Some(id)).map(|(r, _)| r.id.clone());
     Ok(records.iter().map(|(r, a)| FeedbackView::new(r.clone(), a.clone(), superseded_by(&r.id))).collect())
 }
 

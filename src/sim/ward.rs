@@ -103,11 +103,8 @@ pub fn patient(k: usize, seed: u64, charts: &Charts) -> Vec<WardRecord> {
         v.advance_through(t, &insulin, &feed, carbs);
         let z: f64 = StandardNormal.sample(&mut rng);
         let bg = (v.glucose_mg_dl() * (1.0 + 0.05 * z)).clamp(GLUCOSE_RANGE_MG_DL.0, GLUCOSE_RANGE_MG_DL.1);
-        let (value, unit) = if mmol {
-            ((mg_dl_to_mmol_l(bg) * 10.0).round() / 10.0, "mmol/L")
-        } else {
-            (bg.round(), "mg/dL")
-        };
+        let (value, unit) =
+            if mmol { ((mg_dl_to_mmol_l(bg) * 10.0).round() / 10.0, "mmol/L") } else { (bg.round(), "mg/dL") };
         let recorded = if mmol { mmol_l_to_mg_dl(value) } else { value };
         records.push(WardRecord { patient_id: id.clone(), time: at(t), kind: "bg", value, unit, carbs_g_per_l: None });
         glucose.push(Observation { t_h: t, glucose_mg_dl: recorded });

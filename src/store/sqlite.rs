@@ -94,7 +94,8 @@ impl SqliteStore {
         let created = !path.exists();
         let named = |e: &dyn std::fmt::Display| StoreError::Open(format!("audit database {}: {e}", path.display()));
         let opts = options(url).map_err(|e| named(&e))?;
-        let read = SqlitePoolOptions::new().max_connections(4).connect_with(opts.clone()).await.map_err(|e| named(&e))?;
+        let read =
+            SqlitePoolOptions::new().max_connections(4).connect_with(opts.clone()).await.map_err(|e| named(&e))?;
         sqlx::migrate!("./migrations").run(&read).await.map_err(|e| named(&e))?;
         let mut conn = opts.connect().await.map_err(|e| named(&e))?;
         let head = load_head(&mut conn).await?;
@@ -201,9 +202,7 @@ impl AuditStore for SqliteStore {
     }
 
     fn ready(&self) -> BoxFuture<'_, bool> {
-        Box::pin(async move {
-            sqlx::query("SELECT 1").execute(&self.read).await.is_ok() && !self.writer.is_closed()
-        })
+        Box::pin(async move { sqlx::query("SELECT 1").execute(&self.read).await.is_ok() && !self.writer.is_closed() })
     }
 
     fn count(&self) -> BoxFuture<'_, Result<i64, StoreError>> {

@@ -224,10 +224,10 @@ fn json_kind(serde_words: &str) -> String {
 /// A serde data error as a sentence about the field at `field` (empty for the whole body).
 fn humanize(message: &str, field: &str) -> String {
     let what = if field.is_empty() { "the body".to_string() } else { field.to_string() };
-    if let Some(rest) = message.strip_prefix("invalid type: ") {
-        if let Some((got, want)) = rest.split_once(", expected ") {
-            return format!("{what} must be {}, not {}", json_kind(want), json_kind(got));
-        }
+    if let Some(rest) = message.strip_prefix("invalid type: ")
+        && let Some((got, want)) = rest.split_once(", expected ")
+    {
+        return format!("{what} must be {}, not {}", json_kind(want), json_kind(got));
     }
     if message.starts_with("invalid length") {
         return format!("{what} must be a JSON object, not an array");

@@ -257,18 +257,41 @@ fn pointers_escape_slashes_and_tildes() {
 
 /// True when a message names a Rust type or serde's words rather than the JSON a user sent.
 fn speaks_rust(message: &str) -> bool {
-    ["struct ", "f64", "f32", "usize", "u64", "i64", "Vec<", "Option<", "TargetRequest", "WindowRequest", "Record", "elements", "sequence", "map,"]
-        .iter()
-        .any(|w| message.contains(w))
+    [
+        "struct ",
+        "f64",
+        "f32",
+        "usize",
+        "u64",
+        "i64",
+        "Vec<",
+        "Option<",
+        "TargetRequest",
+        "WindowRequest",
+        "Record",
+        "elements",
+        "sequence",
+        "map,",
+    ]
+    .iter()
+    .any(|w| message.contains(w))
 }
 
 #[test]
 fn wrong_types_are_told_in_the_words_of_json_not_of_rust() {
     let cases = [
         (json!({"weight_kg": "heavy"}), "/weight_kg", "weight_kg must be a number, not a string"),
-        (json!({"target_mg_dl": 5}), "/target_mg_dl", "target_mg_dl must be an object with \"low\" and \"high\" (mg/dL), not a number"),
+        (
+            json!({"target_mg_dl": 5}),
+            "/target_mg_dl",
+            "target_mg_dl must be an object with \"low\" and \"high\" (mg/dL), not a number",
+        ),
         (json!({"glucose": {"a": 1}}), "/glucose", "glucose must be an array, not an object"),
-        (json!({"glucose": [{"time": "2026-03-02T13:00:00Z", "value": true, "unit": "mg/dL"}]}), "/glucose/0/value", "glucose/0/value must be a number, not true or false"),
+        (
+            json!({"glucose": [{"time": "2026-03-02T13:00:00Z", "value": true, "unit": "mg/dL"}]}),
+            "/glucose/0/value",
+            "glucose/0/value must be a number, not true or false",
+        ),
     ];
     for (patch, pointer, message) in cases {
         let mut v = good();

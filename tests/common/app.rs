@@ -136,6 +136,20 @@ impl TestApp {
         reply
     }
 
+    /// A second service over the same database (and keys), with another configuration.
+    pub async fn reopen(&self, config: ServiceConfig) -> TestApp {
+        let (store, _writer) = store::open(&format!("sqlite://{}", self.db_path.display())).await.unwrap();
+        let service = Service::new(store, Engine { charts: Charts::shipped(), settings: AdviceSettings::default() });
+        let state = AppState::new(service.clone(), config).await.unwrap();
+        TestApp {
+            router: api::app(state),
+            service,
+            keys: self.keys.clone(),
+            db_path: self.db_path.clone(),
+            _dir: TempDir(std::env::temp_dir().join("gcds-reopened-nothing-to-remove")),
+        }
+    }
+
     pub async fn audit_count(&self) -> i64 {
         let r = self.send(Method::GET, "/v1/audit/verify", Some(Role::Auditor), None).await;
         assert_eq!(r.json["ok"], true, "{}", r.text);
@@ -158,6 +172,8 @@ pub mod spec {
 
     /// The documented path template a concrete path matches.
     pub fn template_for(path: &str) -> Option<String> {
+        // The service serves a path with a trailing slash as without it.
+        let path = if path.len() > 1 { path.trim_end_matches('/') } else { path };
         let segs: Vec<&str> = path.trim_start_matches('/').split('/').collect();
         document()["paths"]
             .as_object()?

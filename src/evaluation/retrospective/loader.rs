@@ -180,8 +180,7 @@ pub fn read_csv(input: impl std::io::Read, mut progress: impl FnMut(usize)) -> R
         Ok(h) => h.iter().map(str::to_string).collect(),
         Err(_) => Vec::new(),
     };
-    let missing: Vec<&'static str> =
-        REQUIRED_COLUMNS.into_iter().filter(|c| !found.iter().any(|f| f == c)).collect();
+    let missing: Vec<&'static str> = REQUIRED_COLUMNS.into_iter().filter(|c| !found.iter().any(|f| f == c)).collect();
     if !missing.is_empty() {
         return Err(HeaderError { missing, found });
     }
