@@ -29,7 +29,9 @@ fn a_small_trial_keeps_every_invariant() {
                 assert!(arm.eval_times_h.windows(2).all(|w| w[1] > w[0]));
                 assert!(arm.interventions.iter().all(|i| i.t_h >= WINDOW_H - 1e-9 && i.t_h < 2.0 * WINDOW_H));
             }
-            for i in &o.lqg_arm.interventions {
+            // The controller's own rates are capped; where it was unavailable the arm followed
+            // the chart, whose rates are the chart's.
+            for i in o.lqg_arm.interventions.iter().filter(|i| !i.fallback) {
                 assert!((0.0..=25.0).contains(&i.rate_u_per_h), "LQG rate {} outside [0, 25]", i.rate_u_per_h);
             }
             // Both arms end at the same time; the LQG arm intervenes at least where the chart did.
