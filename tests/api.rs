@@ -5,17 +5,10 @@ mod common;
 
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
-use common::app::{Reply, TestApp, captured_logs, example, spawn_app, spawn_app_with, spec};
+use common::app::{Reply, TestApp, captured_logs, example, is_problem, spawn_app, spawn_app_with, spec};
 use glycemic_cds::api::ServiceConfig;
 use glycemic_cds::store::keys::Role;
 use serde_json::{Value, json};
-
-fn is_problem(r: &Reply, status: u16, code: &str) {
-    assert_eq!(r.status.as_u16(), status, "{}", r.text);
-    assert_eq!(r.headers["content-type"], "application/problem+json");
-    assert_eq!(r.json["code"], code, "{}", r.text);
-    assert_eq!(r.json["status"], status);
-}
 
 #[tokio::test]
 async fn a_typical_window_is_advised_audited_and_readable_with_its_window() {

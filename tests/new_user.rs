@@ -6,17 +6,12 @@ mod common;
 
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
-use common::app::{Reply, example, spawn_app};
+use common::app::{example, is_problem, spawn_app};
 use glycemic_cds::service::{Caller, RequestContext, ServiceError};
 use glycemic_cds::store::keys::Role;
 use serde_json::{Value, json};
 use time::OffsetDateTime;
 use time::macros::datetime;
-
-fn is_problem(r: &Reply, status: u16, code: &str) {
-    assert_eq!(r.status.as_u16(), status, "{}", r.text);
-    assert_eq!(r.json["code"], code, "{}", r.text);
-}
 
 fn integration() -> Caller {
     Caller { key_id: "test-integration".into(), role: Role::Integration }

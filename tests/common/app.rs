@@ -56,7 +56,8 @@ pub struct TestApp {
     pub service: Service,
     pub keys: HashMap<Role, String>,
     pub db_path: std::path::PathBuf,
-    _dir: TempDir,
+    /// The folder this app owns and removes (none for a reopened app).
+    _dir: Option<TempDir>,
 }
 
 /// A response, with its body parsed when it is JSON.
@@ -96,7 +97,15 @@ pub async fn spawn_app_with(config: ServiceConfig) -> TestApp {
     let service = Service::new(store, Engine { charts: Charts::shipped(), settings: AdviceSettings::default() });
     let state = AppState::new(service.clone(), config).await.unwrap();
     let keys = state.bootstrap_keys().await.unwrap().into_iter().collect();
-    TestApp { router: api::app(state), service, keys, db_path, _dir: dir }
+    TestApp { router: api::app(state), service, keys, db_path, _dir: Some(dir) }
+}
+
+/// Asserts a problem+json answer with this status and code.
+pub fn is_problem(r: &Reply, status: u16, code: &str) {
+    assert_eq!(r.status.as_u16(), status, "{}", r.text);
+    assert_eq!(r.headers["content-type"], "application/problem+json");
+    assert_eq!(r.json["code"], code, "{}", r.text);
+    assert_eq!(r.json["status"], status);
 }
 
 pub fn example(name: &str) -> Value {
@@ -141,13 +150,7 @@ impl TestApp {
         let (store, _writer) = store::open(&format!("sqlite://{}", self.db_path.display())).await.unwrap();
         let service = Service::new(store, Engine { charts: Charts::shipped(), settings: AdviceSettings::default() });
         let state = AppState::new(service.clone(), config).await.unwrap();
-        TestApp {
-            router: api::app(state),
-            service,
-            keys: self.keys.clone(),
-            db_path: self.db_path.clone(),
-            _dir: TempDir(std::env::temp_dir().join("gcds-reopened-nothing-to-remove")),
-        }
+        TestApp { router: api::app(state), service, keys: self.keys.clone(), db_path: self.db_path.clone(), _dir: None }
     }
 
     pub async fn audit_count(&self) -> i64 {
