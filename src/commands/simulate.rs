@@ -113,13 +113,20 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         let target = chart.target_mg_dl();
         let title =
             format!("Protocol {} vs LQG: {} virtual patients (seed {})", chart.id(), mine.len(), opts.cohort.seed);
-        let svg = figures::box_plots(&mine, target, &title).map_err(|e| anyhow::anyhow!("figure: {e}"))?;
+        let svg = figures::box_plots(&mine, &figures::trial_arms(), target, &title)
+            .map_err(|e| anyhow::anyhow!("figure: {e}"))?;
         std::fs::write(opts.out.join(format!("figure3-{}.svg", chart.id())), svg)?;
         let examples: Vec<&PatientOutcome> = mine.iter().take(3).copied().collect();
         let feeds: Vec<&crate::model::StepFunction> =
             examples.iter().map(|o| &cohort.schedules[o.group].feed_ml_per_h).collect();
-        let svg = figures::traces(&examples, &feeds, target, &format!("Protocol {}: example traces", chart.id()))
-            .map_err(|e| anyhow::anyhow!("figure: {e}"))?;
+        let svg = figures::traces(
+            &examples,
+            &figures::trial_arms(),
+            &feeds,
+            target,
+            &format!("Protocol {}: example traces", chart.id()),
+        )
+        .map_err(|e| anyhow::anyhow!("figure: {e}"))?;
         std::fs::write(opts.out.join(format!("traces-{}.svg", chart.id())), svg)?;
         summaries.push(summarise(chart.id(), target, &mine));
     }
