@@ -33,6 +33,14 @@ info:
     acceptance must name the advice it accepts; the last page's `next_cursor` is null; a 201
     carries `Location`.
 
+    Engine msg-lqg 3 (the risk-bounded controller, the default; `--controller paper` restores
+    the paper's): `lqg` gains the optional fields `controller`, `paper_rate_u_per_h`,
+    `next_check_at` and `risk`; a guard may carry `value_u_per_h` and `binding`; new guard codes
+    `hypoglycaemia_risk_cap`, `equilibrium_cap`, `step_limit`, `hyperglycaemia_floor`,
+    `risk_at_zero_insulin`; new warning `bg_fell_faster_than_model`. Under the risk-bounded
+    controller `lqg.rate_u_per_h` is its own rate and `lqg.target_mg_dl` the middle of the
+    target range. No field was removed or renamed; records stored before keep their shape.
+
     Research software: not validated clinically.
   license:
     name: MIT OR Apache-2.0
@@ -518,6 +526,39 @@ components:
         call_physician: { type: boolean }
         change_mg_dl_per_h: { type: number }
 
+    Guard:
+      type: object
+      additionalProperties: false
+      required: [code, message]
+      properties:
+        code:
+          type: string
+          description: |
+            `capped_at_max_rate`, `clipped_at_zero`, `hypoglycaemia_guard`, `dextrose_from_protocol`,
+            and under the risk-bounded controller `hypoglycaemia_risk_cap` (u_max), `equilibrium_cap`
+            (u_eq), `step_limit` (previous rate + 3 U/h), `hyperglycaemia_floor` (u_hi) and
+            `risk_at_zero_insulin` (even 0 U/h risks a low: 0 U/h and a check in 15 min).
+        message: { type: string }
+        value_u_per_h: { type: number, description: "The bound's value (U/h), for the guards that have one." }
+        binding: { type: boolean, description: "Present and true on the bound that set the rate." }
+
+    RiskOfRate:
+      type: object
+      additionalProperties: false
+      required: [p_below_70_before_next_check, p_below_80_before_next_check, p_above_250_at_next_check]
+      properties:
+        p_below_70_before_next_check:
+          type: number
+          minimum: 0
+          maximum: 1
+          description: |
+            Largest chance of BG below 70 mg/dL at any 15-minute point from the decision to
+            `lqg.next_check_at` plus the late margin (30 min), from the forecast with the uncertainty
+            of insulin sensitivity (Gauss-Hermite over ln beta, 20 nodes). Pointwise, not a
+            first-passage probability. Includes the chart's dextrose when given.
+        p_below_80_before_next_check: { type: number, minimum: 0, maximum: 1, description: The same below 80 mg/dL. }
+        p_above_250_at_next_check: { type: number, minimum: 0, maximum: 1, description: "Chance of BG above 250 mg/dL at `lqg.next_check_at`." }
+
     Lqg:
       oneOf:
         - type: object
@@ -526,10 +567,27 @@ components:
                      steady_state_rate_u_per_h, gain, hold_interval_h, dextrose_g, guards]
           properties:
             status: { const: available }
-            rate_u_per_h: { type: number, minimum: 0, maximum: 25, description: "Clipped to [0, 25] U/h, rounded to 0.1, guarded." }
-            raw_rate_u_per_h: { type: number }
+            controller:
+              type: string
+              enum: [paper, risk-bounded]
+              description: The configured controller (new in engine msg-lqg 3; absent in older stored records).
+            rate_u_per_h:
+              type: number
+              minimum: 0
+              maximum: 25
+              description: |
+                The configured controller's rate: clipped to [0, 25] U/h, rounded to 0.1 (down, under the
+                risk-bounded controller), guarded.
+            paper_rate_u_per_h: { type: number, minimum: 0, maximum: 25, description: "The paper controller's capped, rounded rate, whichever controller advises (msg-lqg 3)." }
+            next_check_at:
+              allOf: [{ $ref: '#/components/schemas/Instant' }]
+              description: |
+                When to measure BG next under this advice: the chart's next check, or earlier when the
+                risk-bounded controller's forecast asks for it (15, 30, 60 or 120 min; at most 60 min after
+                `bg_fell_faster_than_model`). msg-lqg 3.
+            raw_rate_u_per_h: { type: number, description: "The controller's rate before clipping and rounding (after the risk bounds)." }
             capped: { type: boolean }
-            target_mg_dl: { type: number }
+            target_mg_dl: { type: number, description: "The aim: the top of the target range (paper), its middle (risk-bounded)." }
             state_estimate_mg_dl: { type: number }
             state_sd_mg_dl: { type: number, minimum: 0 }
             steady_state_rate_u_per_h: { type: number }
@@ -538,12 +596,21 @@ components:
             dextrose_g: { type: [number, 'null'] }
             guards:
               type: array
-              items: { $ref: '#/components/schemas/Coded' }
+              items: { $ref: '#/components/schemas/Guard' }
+            risk:
+              type: object
+              additionalProperties: false
+              required: [lqg, protocol]
+              description: The risk of the advised rate and of the chart's rate (and hold), up to `lqg.next_check_at` (msg-lqg 3).
+              properties:
+                lqg: { $ref: '#/components/schemas/RiskOfRate' }
+                protocol: { $ref: '#/components/schemas/RiskOfRate' }
         - type: object
           additionalProperties: false
           required: [status, reason, message]
           properties:
             status: { const: unavailable }
+            controller: { type: string, enum: [paper, risk-bounded], description: The configured controller (msg-lqg 3). }
             reason: { type: string, enum: [no_insulin_in_window, too_few_glucose_values, stale_glucose, fit_not_converged, insulin_effect_not_identified] }
             message: { type: string }
 

@@ -11,7 +11,9 @@
 
 use serde::Serialize;
 
-use crate::control::{ControlAdvice, ControlInputs, Controller, Envelope, Unavailable};
+use crate::control::{
+    ControlAdvice, ControlInputs, Controller, Envelope, Outlook, RiskFigures, Unavailable, risk_figures,
+};
 use crate::model::{self, EventGrid, Fit, FitSettings, FitWarning, ForecastPoint, StateEstimate, StepFunction};
 use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, NoRuleMatched};
 use crate::units::dextrose_rise_mg_dl;
@@ -20,7 +22,7 @@ use crate::window::{Warning, Window};
 /// The engine's version, reported with every recommendation; the number after `msg-lqg` changes
 /// whenever the method's numbers can change.
 pub fn engine_version() -> String {
-    format!("glycemic-cds {} (msg-lqg 2)", env!("CARGO_PKG_VERSION"))
+    format!("glycemic-cds {} (msg-lqg 3)", env!("CARGO_PKG_VERSION"))
 }
 
 /// Settings of the whole recommendation; recorded with every audit record.
@@ -62,6 +64,21 @@ pub struct Decision {
     pub controller: Result<ControlAdvice, Unavailable>,
     /// Kalman estimate at the decision time, when the controller advises.
     pub estimate: Option<StateEstimate>,
+    /// Standard error of ln beta from the fit's observed information, when the controller
+    /// advises.
+    pub se_ln_beta: Option<f64>,
+    /// The risk of the controller's and the chart's rates up to the controller's next check,
+    /// when the controller advises.
+    pub risk: Option<RiskReport>,
+}
+
+/// The risk figures of both rates (`spec/risk-aware.md`, "Risk figures").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RiskReport {
+    /// Under the controller's advised rate.
+    pub controller: RiskFigures,
+    /// Under the chart's rate (and hold).
+    pub protocol: RiskFigures,
 }
 
 impl Decision {
@@ -149,7 +166,7 @@ pub fn decide_with_hold(
         }
         _ => reasons.push(Unavailable::FitNotConverged),
     }
-    let (lqg, estimate) = match (reasons.into_iter().min(), &fit) {
+    let (lqg, estimate, se_ln_beta, risk) = match (reasons.into_iter().min(), &fit) {
         (None, Some(f)) => {
             let start =
                 StateEstimate { mean_mg_dl: latest.glucose_mg_dl, var_mg2_dl2: envelope.measurement_var_mg2_dl2 };
@@ -161,7 +178,6 @@ pub fn decide_with_hold(
                 &data.insulin_u_per_h,
                 &data.nutrition_mg_dl_per_h,
             );
-            let target = window.target_override_mg_dl.unwrap_or(chart.target_mg_dl()).high;
             let hold_h = if let Some(h) = hold_override_h.filter(|h| *h > 0.0) {
                 h
             } else if chart_advice.next_check_after_h > 0.0 {
@@ -169,22 +185,64 @@ pub fn decide_with_hold(
             } else {
                 envelope.default_hold_h
             };
+            let se_ln_beta = model::ln_beta_standard_error(&grid, &f.params);
             let inputs = ControlInputs {
                 params: f.params,
                 estimate,
                 nutrition_mg_dl_per_h: data.nutrition_mg_dl_per_h.value_at(decision_h),
-                target_mg_dl: target,
+                target: window.target_override_mg_dl.unwrap_or(chart.target_mg_dl()),
                 hold_h,
                 latest_bg_mg_dl: latest.glucose_mg_dl,
                 hypo_threshold_mg_dl: chart.hold_threshold_mg_dl(),
                 dextrose_g: chart_advice.dextrose_g,
+                previous_rate_u_per_h: data.insulin_u_per_h.value_at(decision_h),
+                se_ln_beta,
+                innovation_z: model::last_innovation_z(&grid, &f.params),
+                weight_kg: window.weight_kg,
             };
-            (Ok(settings.controller.advise(&inputs, envelope)), Some(estimate))
+            let advice = settings.controller.advise(&inputs, envelope);
+            let risk = risk_report(&inputs, &advice, &chart_advice, &settings.controller);
+            (Ok(advice), Some(estimate), Some(se_ln_beta), Some(risk))
         }
-        (Some(reason), _) => (Err(reason), None),
-        (None, None) => (Err(Unavailable::FitNotConverged), None),
+        (Some(reason), _) => (Err(reason), None, None, None),
+        (None, None) => (Err(Unavailable::FitNotConverged), None, None, None),
     };
-    Ok(Decision { chart: chart_advice, fit, controller: lqg, estimate })
+    Ok(Decision { chart: chart_advice, fit, controller: lqg, estimate, se_ln_beta, risk })
+}
+
+/// The chart's insulin over the hours after the decision: its rate, or a timed hold's 0 then
+/// the restart rate.
+pub fn protocol_schedule(chart_advice: &ChartAdvice) -> StepFunction {
+    match chart_advice.hold {
+        Some(Hold::Timed { minutes, then_rate_u_per_h }) => {
+            StepFunction { initial: 0.0, changes: vec![(minutes / 60.0, then_rate_u_per_h)] }
+        }
+        _ => StepFunction::constant(chart_advice.rate_u_per_h),
+    }
+}
+
+/// The risk of both rates up to the controller's next check (plus the late margin), from the
+/// estimate raised by any dextrose, with the controller's belief about sensitivity (the risk
+/// settings' defaults under the paper's controller).
+fn risk_report(
+    inputs: &ControlInputs,
+    advice: &ControlAdvice,
+    chart_advice: &ChartAdvice,
+    controller: &Controller,
+) -> RiskReport {
+    let risk = controller.risk_settings();
+    let mut start = inputs.estimate;
+    if let Some(g) = inputs.dextrose_g {
+        start.mean_mg_dl += dextrose_rise_mg_dl(g, inputs.weight_kg);
+    }
+    let outlook =
+        Outlook::new(inputs.params, start, inputs.nutrition_mg_dl_per_h, inputs.se_ln_beta, advice.surprise, &risk);
+    let figures =
+        |schedule: &StepFunction| risk_figures(&outlook, schedule, advice.next_check_after_h, risk.late_margin_h);
+    RiskReport {
+        controller: figures(&StepFunction::constant(advice.rate_u_per_h)),
+        protocol: figures(&protocol_schedule(chart_advice)),
+    }
 }
 
 /// The advice for a window under its chart: the decision, forecasts under both rates (every
@@ -216,6 +274,12 @@ pub fn advise(window: &Window, chart: &Chart, settings: &AdviceSettings) -> Resu
             ),
         });
     }
+    if decision.controller.as_ref().is_ok_and(|a| a.surprise) {
+        warnings.push(Warning {
+            code: "bg_fell_faster_than_model",
+            message: "the last BG is well below what the model forecast from the one before: insulin sensitivity has probably risen; the bounds assume more uncertainty and BG is checked within the hour".into(),
+        });
+    }
     let forecast = match (&decision.controller, &decision.fit, decision.estimate) {
         (Ok(advice), Some(fit), Some(estimate)) => {
             let mut start = estimate;
@@ -224,12 +288,7 @@ pub fn advise(window: &Window, chart: &Chart, settings: &AdviceSettings) -> Resu
             }
             let d = window.data.nutrition_mg_dl_per_h.value_at(0.0);
             let times = forecast_times(chart_advice.next_check_after_h);
-            let protocol_schedule = match chart_advice.hold {
-                Some(Hold::Timed { minutes, then_rate_u_per_h }) => {
-                    StepFunction { initial: 0.0, changes: vec![(minutes / 60.0, then_rate_u_per_h)] }
-                }
-                _ => StepFunction::constant(chart_advice.rate_u_per_h),
-            };
+            let protocol_schedule = protocol_schedule(chart_advice);
             Some(Forecasts {
                 controller: model::forecast(
                     &fit.params,

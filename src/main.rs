@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
 use glycemic_cds::advice::AdviceSettings;
 use glycemic_cds::commands;
 use glycemic_cds::service::Engine;
@@ -21,7 +21,32 @@ const ENVIRONMENT: &str = "Environment variables (each flag's own is shown besid
   GLYCEMIC_CDS_KEYS_FILE             file for the first start's keys, mode 0600 (serve)
   GLYCEMIC_CDS_INPUT                 input file (recommend)
   GLYCEMIC_CDS_OUTPUT                output file (recommend)
-  GLYCEMIC_CDS_THREADS               worker threads (recommend, simulate, evaluate)";
+  GLYCEMIC_CDS_THREADS               worker threads (recommend, simulate, evaluate)
+  GLYCEMIC_CDS_CONTROLLER            controller, paper or risk-bounded (serve, recommend, evaluate), default risk-bounded";
+
+/// The controller that chooses the model's rate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum ControllerArg {
+    /// The paper's LQG: aims at the top of the target range, capped at 25 U/h.
+    Paper,
+    /// The paper's LQG aimed at mid-range inside hypoglycaemia-risk bounds, with its own next
+    /// check (the default).
+    RiskBounded,
+}
+
+impl ControllerArg {
+    fn controller(self, weights: glycemic_cds::control::LqrWeights) -> glycemic_cds::control::Controller {
+        use glycemic_cds::control::{Controller, RiskSettings};
+        match self {
+            ControllerArg::Paper => Controller::Paper { weights },
+            ControllerArg::RiskBounded => Controller::RiskBounded { weights, risk: RiskSettings::default() },
+        }
+    }
+
+    fn settings(self) -> AdviceSettings {
+        AdviceSettings { controller: self.controller(Default::default()), ..AdviceSettings::default() }
+    }
+}
 
 /// Clinical decision support for ICU glucose management: MSG model + capped LQG insulin advice,
 /// next to the flow-chart protocol.
@@ -86,6 +111,10 @@ enum Command {
         /// Worker threads (default: one per core).
         #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
         threads: Option<usize>,
+        /// The controller; `I_lqg` is always the paper's rate, and the risk-bounded controller
+        /// adds its own column.
+        #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
+        controller: ControllerArg,
     },
     /// The in-silico trial: virtual ICU patients under each chart and under the controller.
     Simulate {
@@ -122,6 +151,9 @@ enum Command {
         /// LQR weight on the insulin deviation, per (U/h)^2.
         #[arg(long, default_value_t = 100.0)]
         lqr_r: f64,
+        /// The LQG arms to run beside the chart, comma-separated.
+        #[arg(long, value_enum, default_value = "paper,risk-bounded", value_delimiter = ',')]
+        controller: Vec<ControllerArg>,
     },
     /// Run the HTTP service (SQLite audit log, created and migrated on first start).
     Serve {
@@ -143,6 +175,9 @@ enum Command {
         /// Also write the first start's keys to this new file, readable by its owner only.
         #[arg(long, env = "GLYCEMIC_CDS_KEYS_FILE")]
         keys_file: Option<PathBuf>,
+        /// The controller that chooses the model's rate.
+        #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
+        controller: ControllerArg,
     },
     /// Exit 0 when the service at --bind answers /healthz (for container health checks).
     Healthcheck {
@@ -168,6 +203,9 @@ enum Command {
         /// Worker threads (default: one per core).
         #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
         threads: Option<usize>,
+        /// The controller that chooses the model's rate.
+        #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
+        controller: ControllerArg,
     },
 }
 
@@ -219,11 +257,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{n} records of {patients} synthetic patients written to {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Evaluate { data, out, protocols, threads: n } => {
+        Command::Evaluate { data, out, protocols, threads: n, controller } => {
             threads(n)?;
             let charts = commands::load_charts(protocols.as_deref())?;
             let started = std::time::Instant::now();
-            let (_, text) = commands::evaluate::run(&data, &out, &charts)?;
+            let (_, text) = commands::evaluate::run(&data, &out, &charts, &controller.settings())?;
             println!("{text}");
             println!("\nresults in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
             Ok(ExitCode::SUCCESS)
@@ -240,6 +278,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             protocols,
             lqr_q,
             lqr_r,
+            controller,
         } => {
             anyhow::ensure!(
                 lqr_q > 0.0 && lqr_r > 0.0 && lqr_q.is_finite() && lqr_r.is_finite(),
@@ -256,6 +295,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 protocols: chosen,
                 out: out.clone(),
                 weights: glycemic_cds::control::LqrWeights { q: lqr_q, r: lqr_r },
+                controllers: {
+                    let weights = glycemic_cds::control::LqrWeights { q: lqr_q, r: lqr_r };
+                    let mut chosen: Vec<_> = controller.iter().map(|c| c.controller(weights)).collect();
+                    chosen.dedup();
+                    chosen
+                },
             };
             let started = std::time::Instant::now();
             let summaries = commands::simulate::run(&opts, &charts)?;
@@ -263,8 +308,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("results in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Serve { bind, database, protocols, body_limit_bytes, request_timeout_secs, keys_file } => {
+        Command::Serve { bind, database, protocols, body_limit_bytes, request_timeout_secs, keys_file, controller } => {
             let opts = commands::serve::ServeOptions {
+                settings: controller.settings(),
                 bind,
                 database,
                 protocols,
@@ -279,10 +325,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             commands::healthcheck::run(bind, std::time::Duration::from_secs(timeout_secs))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Recommend { input, output, protocols, threads: n } => {
+        Command::Recommend { input, output, protocols, threads: n, controller } => {
             threads(n)?;
             let charts = commands::load_charts(protocols.as_deref())?;
-            let engine = Engine { charts, settings: AdviceSettings::default() };
+            let engine = Engine { charts, settings: controller.settings() };
             let reader: Box<dyn std::io::BufRead> = match input.as_deref() {
                 None => Box::new(std::io::stdin().lock()),
                 Some(p) if p.as_os_str() == "-" => Box::new(std::io::stdin().lock()),

@@ -72,6 +72,13 @@ pub fn round_to_increment(value: f64, increment: f64) -> f64 {
     (out * 1e9).round() / 1e9
 }
 
+/// `value` rounded down to a multiple of `increment` (a value within 1e-9 steps of a multiple
+/// counts as that multiple, so 6.0 stays 6.0).
+pub fn round_down_to_increment(value: f64, increment: f64) -> f64 {
+    let steps = (value / increment + 1e-9).floor();
+    ((steps * increment) * 1e9).round() / 1e9
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -3,6 +3,7 @@
 
 use approx::assert_abs_diff_eq;
 use glycemic_cds::advice::AdviceSettings;
+use glycemic_cds::control::Controller;
 use glycemic_cds::model::FitSettings;
 use glycemic_cds::protocol::Charts;
 use glycemic_cds::service::{self, Engine};
@@ -21,6 +22,12 @@ fn recommend_with(v: &Value, settings: &AdviceSettings) -> Recommendation {
 
 fn recommend(v: &Value) -> Recommendation {
     recommend_with(v, &AdviceSettings::default())
+}
+
+/// Under the paper's controller.
+fn recommend_paper(v: &Value) -> Recommendation {
+    let settings = AdviceSettings { controller: Controller::named("paper").unwrap(), ..AdviceSettings::default() };
+    recommend_with(v, &settings)
 }
 
 fn unavailable_reason(r: &Recommendation) -> &str {
@@ -47,7 +54,7 @@ fn assert_protocol_given(r: &Recommendation) {
 
 #[test]
 fn a_typical_window_gets_both_advices_and_forecasts_over_two_hours() {
-    let r = recommend(&example("window-typical.json"));
+    let r = recommend_paper(&example("window-typical.json"));
     let (rate, raw, capped, guards) = lqg(&r);
     assert!((0.0..=25.0).contains(&rate) && !capped && guards.is_empty());
     assert!((rate - raw).abs() <= 0.05 + 1e-9, "rounded to 0.1 U/h");
@@ -164,18 +171,76 @@ fn a_very_high_bg_with_little_insulin_effect_is_capped_at_25_u_per_h() {
         g["value"] = json!(220.0 + 230.0 * k as f64 / (n - 1) as f64);
     }
     v["nutrition"] = json!([{ "time": "2026-03-01T00:00:00Z", "rate_ml_per_h": 120, "carbs_g_per_l": 216 }]);
-    let r = recommend(&v);
+    let r = recommend_paper(&v);
     let (rate, raw, capped, guards) = lqg(&r);
     assert!(raw > 25.0, "raw {raw}");
     assert!((rate - 25.0).abs() < 1e-12 && capped && guards.contains(&"capped_at_max_rate"));
+    // The risk-bounded controller on the same window: the step limit over the rate in force
+    // holds it, and it says so.
+    let r = recommend(&v);
+    let in_force = v["insulin"].as_array().unwrap().last().unwrap()["rate_u_per_h"].as_f64().unwrap();
+    let (rate, _, _, guards) = lqg(&r);
+    println!("risk-bounded: {rate} U/h after {in_force} U/h, guards {guards:?}");
+    assert!(rate <= in_force + 3.0 + 1e-9 && guards.contains(&"step_limit"), "{rate} {guards:?}");
+}
+
+#[test]
+fn the_risk_bounded_advice_carries_its_bounds_risk_and_next_check() {
+    let v = example("window-typical.json");
+    let r = recommend(&v);
+    let paper = recommend_paper(&v);
+    let LqgSection::Available {
+        controller,
+        rate_u_per_h,
+        paper_rate_u_per_h,
+        next_check_at,
+        guards,
+        risk,
+        target_mg_dl,
+        ..
+    } = &r.lqg
+    else {
+        panic!("unavailable")
+    };
+    println!("{}", serde_json::to_string_pretty(&r.lqg).unwrap());
+    assert_eq!(controller.as_deref(), Some("risk-bounded"));
+    // Mid-range of Protocol A's 120-150, not its top.
+    assert_abs_diff_eq!(*target_mg_dl, 135.0);
+    // The paper's rate is reported beside it and equals the paper controller's own advice.
+    let (paper_rate, ..) = lqg(&paper);
+    assert_abs_diff_eq!(paper_rate_u_per_h.unwrap(), paper_rate);
+    // Every bound that moved the rate is listed with its value; exactly one set it.
+    assert_eq!(guards.iter().filter(|g| g.binding).count(), 1, "{guards:?}");
+    let binding = guards.iter().find(|g| g.binding).unwrap();
+    assert!(binding.value_u_per_h.is_some());
+    assert!(*rate_u_per_h <= binding.value_u_per_h.unwrap() + 1e-9, "rounded down to the binding bound");
+    // The next check is the chart's or earlier.
+    assert!(next_check_at.unwrap() <= r.next_check_at);
+    // The risk figures: the advised rate carries no more risk of a low than the paper's here.
+    let risk = risk.unwrap();
+    let LqgSection::Available { risk: paper_risk, .. } = &paper.lqg else { unreachable!() };
+    assert!(risk.lqg.p_below_80_before_next_check <= 0.05 + 1e-3, "{risk:?}");
+    assert!(risk.lqg.p_below_70_before_next_check <= risk.lqg.p_below_80_before_next_check);
+    assert!(risk.lqg.p_below_80_before_next_check <= paper_risk.unwrap().lqg.p_below_80_before_next_check);
+    // Both controllers report the chart's rate's risk the same way when the next check is the same.
+    if next_check_at == &paper_next_check(&paper) {
+        assert_eq!(risk.protocol, paper_risk.unwrap().protocol);
+    }
+}
+
+fn paper_next_check(r: &Recommendation) -> Option<time::OffsetDateTime> {
+    match &r.lqg {
+        LqgSection::Available { next_check_at, .. } => *next_check_at,
+        LqgSection::Unavailable { .. } => None,
+    }
 }
 
 #[test]
 fn a_patient_specific_target_moves_the_lqg_aim_but_not_the_chart() {
-    let base = recommend(&example("window-typical.json"));
+    let base = recommend_paper(&example("window-typical.json"));
     let mut v = example("window-typical.json");
     v["target_mg_dl"] = json!({ "low": 100, "high": 130 });
-    let r = recommend(&v);
+    let r = recommend_paper(&v);
     let aim = |r: &Recommendation| match r.lqg {
         LqgSection::Available { target_mg_dl, raw_rate_u_per_h, .. } => (target_mg_dl, raw_rate_u_per_h),
         _ => unreachable!(),
@@ -242,12 +307,22 @@ fn the_recommendation_has_the_documented_shape_and_units() {
         "gain",
         "hold_interval_h",
         "guards",
+        "controller",
+        "paper_rate_u_per_h",
+        "next_check_at",
+        "risk",
     ] {
         assert!(v["lqg"].get(key).is_some(), "missing lqg.{key}");
+    }
+    for arm in ["lqg", "protocol"] {
+        for key in ["p_below_70_before_next_check", "p_below_80_before_next_check", "p_above_250_at_next_check"] {
+            let p = v["lqg"]["risk"][arm][key].as_f64().unwrap_or(-1.0);
+            assert!((0.0..=1.0).contains(&p), "lqg.risk.{arm}.{key} = {p}");
+        }
     }
     for key in ["basal_glucose_mg_dl", "gamma_per_h", "sigma_mg_dl", "beta_mg_dl_per_u"] {
         assert!(v["model"]["params"][key].is_f64(), "missing model.params.{key}");
     }
     assert_eq!(v["lqg"]["status"], "available");
-    assert_eq!(v["engine_version"], "glycemic-cds 0.1.0 (msg-lqg 2)");
+    assert_eq!(v["engine_version"], "glycemic-cds 0.1.0 (msg-lqg 3)");
 }

@@ -347,12 +347,14 @@ async fn the_router_and_openapi_yaml_agree_both_ways() {
             }
         }
     }
-    // Every `.route(...)` in the router's source is a documented path.
-    let source = std::fs::read_to_string(format!("{}/src/api/mod.rs", env!("CARGO_MANIFEST_DIR"))).unwrap();
-    let routed: Vec<&str> = source.split(".route(\"").skip(1).map(|s| s.split('"').next().unwrap()).collect();
-    assert_eq!(routed.len(), doc["paths"].as_object().unwrap().len());
-    for path in routed {
-        assert!(doc["paths"].get(path).is_some(), "{path} is routed but not documented");
+    // The router is built from `api::PATHS`: every routed path is documented, and every
+    // documented path is routed.
+    let paths = doc["paths"].as_object().unwrap();
+    for path in glycemic_cds::api::PATHS {
+        assert!(paths.contains_key(path), "{path} is routed but not documented");
+    }
+    for path in paths.keys() {
+        assert!(glycemic_cds::api::PATHS.contains(&path.as_str()), "{path} is documented but not routed");
     }
     assert_eq!(documented.len(), 11);
 }

@@ -4,52 +4,87 @@
 use std::process::Command;
 
 use glycemic_cds::advice::AdviceSettings;
+use glycemic_cds::control::Controller;
 use glycemic_cds::evaluation::trial_summary::summarise;
 use glycemic_cds::protocol::Charts;
 use glycemic_cds::sim::cohort::{CohortSettings, WINDOW_H, generate};
-use glycemic_cds::sim::trial::run_patient;
+use glycemic_cds::sim::trial::{Measurement, run_patient};
 
 #[test]
 fn a_small_trial_keeps_every_invariant() {
     let cohort = generate(CohortSettings { patients: 20, groups: 4, seed: 11, meter_cv: 0.05, si_drift: 0.3 });
     let charts = Charts::shipped();
+    let controllers: Vec<AdviceSettings> = ["paper", "risk-bounded"]
+        .iter()
+        .map(|n| AdviceSettings { controller: Controller::named(n).unwrap(), ..AdviceSettings::default() })
+        .collect();
     for id in ["A", "B"] {
         let chart = charts.get(id).unwrap();
         let outcomes: Vec<_> = cohort
             .patients
             .iter()
-            .map(|p| run_patient(p, &cohort.schedules[p.group], chart, &AdviceSettings::default(), 0.05).unwrap())
+            .map(|p| {
+                run_patient(p, &cohort.schedules[p.group], chart, &controllers, Measurement::with_noise(0.05)).unwrap()
+            })
             .collect();
         assert_eq!(outcomes.len(), 20);
         for o in &outcomes {
-            for arm in [&o.protocol_arm, &o.lqg_arm] {
+            assert_eq!(o.controller_arms.len(), 2);
+            let arms = std::iter::once(&o.protocol_arm).chain(o.controller_arms.iter().map(|a| &a.arm));
+            for arm in arms {
                 assert!(!arm.eval_times_h.is_empty(), "patient {} has evaluations", o.id);
                 assert_eq!(arm.eval_times_h.len(), arm.eval_bg_mg_dl.len());
                 assert!(arm.eval_times_h.iter().all(|&t| t > WINDOW_H && t <= 2.0 * WINDOW_H + 1e-9), "inside the ETW");
                 assert!(arm.eval_times_h.windows(2).all(|w| w[1] > w[0]));
                 assert!(arm.interventions.iter().all(|i| i.t_h >= WINDOW_H - 1e-9 && i.t_h < 2.0 * WINDOW_H));
             }
-            // The controller's own rates are capped; where it was unavailable the arm followed
-            // the chart, whose rates are the chart's.
-            for i in o.lqg_arm.interventions.iter().filter(|i| !i.fallback) {
-                assert!((0.0..=25.0).contains(&i.rate_u_per_h), "LQG rate {} outside [0, 25]", i.rate_u_per_h);
-            }
-            // Both arms end at the same time; the LQG arm intervenes at least where the chart did.
-            assert!(
-                (o.protocol_arm.eval_times_h.last().unwrap() - o.lqg_arm.eval_times_h.last().unwrap()).abs() < 1e-9
-            );
-            assert!(o.lqg_arm.interventions.len() >= o.protocol_arm.interventions.len());
-            let lqg_times: Vec<f64> = o.lqg_arm.interventions.iter().map(|i| i.t_h).collect();
-            for i in &o.protocol_arm.interventions {
-                assert!(lqg_times.iter().any(|t| (t - i.t_h).abs() < 1e-9), "protocol time {} in the LQG arm", i.t_h);
+            for c in &o.controller_arms {
+                let arm = &c.arm;
+                // The controller's own rates are capped; where it was unavailable the arm
+                // followed the chart, whose rates are the chart's.
+                for i in arm.interventions.iter().filter(|i| !i.fallback) {
+                    assert!(
+                        (0.0..=25.0).contains(&i.rate_u_per_h),
+                        "{} rate {} outside [0, 25]",
+                        c.controller,
+                        i.rate_u_per_h
+                    );
+                    if c.controller == "risk-bounded" {
+                        let before = arm.insulin_u_per_h.value_at(i.t_h - 1e-6);
+                        assert!(i.rate_u_per_h <= before + 3.0 + 1e-9, "step limit: {} after {before}", i.rate_u_per_h);
+                    }
+                }
+                // Every arm ends at the same time; a controller arm intervenes at least where
+                // the chart did (the risk-bounded one also at its earlier checks).
+                assert!((o.protocol_arm.eval_times_h.last().unwrap() - arm.eval_times_h.last().unwrap()).abs() < 1e-9);
+                assert!(arm.interventions.len() >= o.protocol_arm.interventions.len());
+                let times: Vec<f64> = arm.interventions.iter().map(|i| i.t_h).collect();
+                for i in &o.protocol_arm.interventions {
+                    assert!(
+                        times.iter().any(|t| (t - i.t_h).abs() < 1e-9),
+                        "protocol time {} in the {} arm",
+                        i.t_h,
+                        c.controller
+                    );
+                }
+                // A forecast is checked against every measurement that followed a controller's own
+                // decision with a forecast.
+                assert!(arm.forecasts.len() <= arm.eval_bg_mg_dl.len());
+                assert!(
+                    arm.forecasts.iter().all(|f| (0.0..=1.0).contains(&f.pit) && (0.0..=1.0).contains(&f.p_below_80))
+                );
             }
         }
         let refs: Vec<_> = outcomes.iter().collect();
-        let s = summarise(id, chart.target_mg_dl(), &refs);
+        let s = summarise(id, chart.target_mg_dl(), &refs, &["paper", "risk-bounded"]);
         assert_eq!(s.patients, 20);
-        assert!(s.minimum.ci95_low <= s.minimum.mean && s.minimum.mean <= s.minimum.ci95_high);
-        let counted: usize = s.lqg_arm.mean.values().sum();
-        assert_eq!(counted, 20, "every patient's mean is in one region");
+        for c in &s.controllers {
+            assert!(c.minimum.ci95_low <= c.minimum.mean && c.minimum.mean <= c.minimum.ci95_high);
+            let counted: usize = c.regions.mean.values().sum();
+            assert_eq!(counted, 20, "every patient's mean is in one region");
+            let binned: usize = c.calibration.reliability.iter().map(|b| b.n).sum();
+            assert_eq!(binned, c.calibration.forecasts);
+        }
         let share: f64 = s.protocol_arm.all_bg_share.values().sum();
         assert!((share - 1.0).abs() < 1e-9);
     }
@@ -80,6 +115,6 @@ fn the_same_seed_gives_byte_identical_files_with_any_thread_count() {
     assert_eq!(summary["protocols"].as_array().unwrap().len(), 2);
     assert_eq!(summary["protocols"][0]["patients"], 24);
     let rows = std::fs::read_to_string(one.join("patients.csv")).unwrap().lines().count();
-    assert_eq!(rows, 1 + 24 * 2 * 2, "a row per patient, chart and arm");
+    assert_eq!(rows, 1 + 24 * 2 * 3, "a row per patient, chart and arm");
     std::fs::remove_dir_all(base).ok();
 }

@@ -18,7 +18,7 @@ use std::time::Duration;
 use axum::extract::{DefaultBodyLimit, Path, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{MethodRouter, get, post};
 use axum::{Json, Router};
 use serde_json::json;
 use tower_http::catch_panic::CatchPanicLayer;
@@ -107,22 +107,46 @@ pub fn app(state: AppState) -> NormalizePath<Router> {
     NormalizePath::trim_trailing_slash(router(state))
 }
 
-/// The routes. Each path and method here is documented in `openapi.yaml` (a test checks both
-/// ways).
+/// Every path the service routes, in the order of [`handlers`]. The router is built from this
+/// list, so a path cannot be served without being in it; a test checks it against
+/// `openapi.yaml` both ways (paths and methods).
+pub const PATHS: [&str; 10] = [
+    "/v1/recommendations",
+    "/v1/recommendations/{id}",
+    "/v1/recommendations/{id}/feedback",
+    "/v1/audit/verify",
+    "/v1/protocols",
+    "/v1/protocols/{id}",
+    "/healthz",
+    "/readyz",
+    "/metrics",
+    "/openapi.yaml",
+];
+
+/// The handlers of [`PATHS`], one per path.
+fn handlers() -> [MethodRouter<AppState>; PATHS.len()] {
+    [
+        post(recommendations::create).get(recommendations::list),
+        get(recommendations::get),
+        post(recommendations::feedback),
+        get(verify),
+        get(protocols),
+        get(protocol),
+        get(healthz),
+        get(readyz),
+        get(metrics_text),
+        get(openapi),
+    ]
+}
+
+/// The routes of [`PATHS`] with the service's layers.
 pub fn router(state: AppState) -> Router {
     let limit = state.config.body_limit_bytes;
     let timeout = state.config.request_timeout;
-    Router::new()
-        .route("/v1/recommendations", post(recommendations::create).get(recommendations::list))
-        .route("/v1/recommendations/{id}", get(recommendations::get))
-        .route("/v1/recommendations/{id}/feedback", post(recommendations::feedback))
-        .route("/v1/audit/verify", get(verify))
-        .route("/v1/protocols", get(protocols))
-        .route("/v1/protocols/{id}", get(protocol))
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics_text))
-        .route("/openapi.yaml", get(openapi))
+    PATHS
+        .iter()
+        .zip(handlers())
+        .fold(Router::new(), |router, (path, handler)| router.route(path, handler))
         .fallback(middleware::route_not_found)
         .method_not_allowed_fallback(middleware::method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::advice::{AdviceSettings, engine_version};
-use crate::evaluation::retrospective::summary::{Cohort, Counts, count, describe_cohort, table6};
+use crate::evaluation::retrospective::summary::{Cohort, Counts, count, describe_cohort, table6, table6_risk_bounded};
 use crate::evaluation::retrospective::{Judged, Loaded, judge_patient, read_csv, read_json_lines};
 use crate::protocol::Charts;
 
@@ -73,7 +73,7 @@ pub struct NothingAccepted {
 
 /// Runs the evaluation and writes its files. A file none of whose rows is accepted is an error
 /// (after `rejected.csv` is written), not a table of zeros.
-pub fn run(data: &Path, out: &PathBuf, charts: &Charts) -> anyhow::Result<(Report, String)> {
+pub fn run(data: &Path, out: &PathBuf, charts: &Charts, settings: &AdviceSettings) -> anyhow::Result<(Report, String)> {
     let loaded = load(data)?;
     if loaded.patients.is_empty() {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -88,14 +88,13 @@ pub fn run(data: &Path, out: &PathBuf, charts: &Charts) -> anyhow::Result<(Repor
         .into());
     }
     let chosen: Vec<_> = ["A", "B"].iter().filter_map(|id| charts.get(id)).collect();
-    let settings = AdviceSettings::default();
     let bar = super::Progress::new(loaded.patients.len() as u64, "patients");
     let done = std::sync::atomic::AtomicU64::new(0);
     let judged: Vec<Judged> = loaded
         .patients
         .par_iter()
         .map(|p| {
-            let j = judge_patient(p, &chosen, &settings);
+            let j = judge_patient(p, &chosen, settings);
             bar.set(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
             j
         })
@@ -118,6 +117,8 @@ pub fn run(data: &Path, out: &PathBuf, charts: &Charts) -> anyhow::Result<(Repor
         "i_protocol_u_per_h",
         "i_lqg_u_per_h",
         "outcome",
+        "i_risk_bounded_u_per_h",
+        "outcome_risk_bounded",
         "lqg_unavailable",
         "parameter_at_bound",
     ])?;
@@ -134,6 +135,8 @@ pub fn run(data: &Path, out: &PathBuf, charts: &Charts) -> anyhow::Result<(Repor
             format!("{:.1}", j.i_protocol),
             j.i_controller.map(|v| format!("{v:.1}")).unwrap_or_default(),
             j.outcome.map(|o| o.name().to_string()).unwrap_or_default(),
+            j.i_risk_bounded.map(|v| format!("{v:.1}")).unwrap_or_default(),
+            j.outcome_risk_bounded.map(|o| o.name().to_string()).unwrap_or_default(),
             j.controller_unavailable.unwrap_or_default().to_string(),
             j.parameter_at_bound.to_string(),
         ])?;
@@ -157,6 +160,9 @@ pub fn run(data: &Path, out: &PathBuf, charts: &Charts) -> anyhow::Result<(Repor
         let kind = format!("{:?}", c.event_type).to_lowercase();
         for (outcome, n) in &c.outcomes {
             w.write_record([c.protocol.as_str(), &kind, outcome, &n.to_string()])?;
+        }
+        for (outcome, n) in &c.outcomes_risk_bounded {
+            w.write_record([c.protocol.as_str(), &kind, &format!("risk_bounded_{outcome}"), &n.to_string()])?;
         }
         for (reason, n) in &c.lqg_unavailable {
             w.write_record([c.protocol.as_str(), &kind, &format!("not_judged_{reason}"), &n.to_string()])?;
@@ -235,6 +241,11 @@ pub fn render(r: &Report) -> String {
     s += &describe_row("IV insulin (h)", c.iv_insulin_h);
     s += "\n";
     s += &table6(&r.counts);
+    let third = table6_risk_bounded(&r.counts);
+    if !third.is_empty() {
+        s += "\nThe risk-bounded LQG as a third column (same events, `I_lqg` replaced by its rate):\n\n";
+        s += &third;
+    }
     for k in &r.counts {
         if !k.lqg_unavailable.is_empty() {
             s += &format!(

@@ -33,6 +33,8 @@ pub struct ServeOptions {
     pub request_timeout: Duration,
     /// Where to write the first start's keys (mode 0600), besides standard output.
     pub keys_file: Option<PathBuf>,
+    /// The engine's settings (the controller).
+    pub settings: AdviceSettings,
 }
 
 /// Writes `text` to a new file readable by its owner only.
@@ -54,7 +56,7 @@ pub async fn run(opts: ServeOptions) -> anyhow::Result<()> {
     let (store, writer) = store::open(&opts.database).await.context("opening the audit database")?;
     println!("audit database: {} ({})", store.location(), if store.created() { "created new" } else { "existing" });
     let config = ServiceConfig { body_limit_bytes: opts.body_limit_bytes, request_timeout: opts.request_timeout };
-    let service = Service::new(store, Engine { charts, settings: AdviceSettings::default() });
+    let service = Service::new(store, Engine { charts, settings: opts.settings });
     let state = AppState::new(service, config).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let shown = state.bootstrap_keys().await.map_err(|e| anyhow::anyhow!("{e}"))?;
     if !shown.is_empty() {

@@ -21,7 +21,7 @@ use crate::evaluation::trial_summary::{ProtocolSummary, summarise};
 use crate::protocol::Charts;
 use crate::report::{figures, tables};
 use crate::sim::cohort::{CohortSettings, generate};
-use crate::sim::trial::{PatientOutcome, run_patient};
+use crate::sim::trial::{Measurement, PatientOutcome, run_patient};
 
 /// What `simulate` needs.
 #[derive(Debug, Clone)]
@@ -32,22 +32,26 @@ pub struct SimulateOptions {
     pub protocols: Vec<String>,
     /// Output folder.
     pub out: PathBuf,
-    /// LQR weights of the LQG arm.
+    /// LQR weights of the LQG arms.
     pub weights: crate::control::LqrWeights,
+    /// The controller arms to run beside the chart.
+    pub controllers: Vec<Controller>,
 }
 
 #[derive(Serialize)]
 struct Summary<'a> {
     engine_version: String,
     cohort: CohortSettings,
-    advice: &'a AdviceSettings,
+    advice: &'a [AdviceSettings],
     protocols: &'a [ProtocolSummary],
 }
 
 /// Runs the trial and writes the results; returns the summaries.
 pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<ProtocolSummary>> {
-    let settings =
-        AdviceSettings { controller: Controller::Paper { weights: opts.weights }, ..AdviceSettings::default() };
+    anyhow::ensure!(!opts.controllers.is_empty(), "--controller must name at least one controller");
+    let settings: Vec<AdviceSettings> =
+        opts.controllers.iter().map(|&controller| AdviceSettings { controller, ..AdviceSettings::default() }).collect();
+    let names: Vec<&str> = settings.iter().map(|s| s.controller.name()).collect();
     let cohort = generate(opts.cohort);
     let chosen: Vec<_> = opts
         .protocols
@@ -64,7 +68,13 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         .par_iter()
         .map(|&(c, p)| {
             let spec = &cohort.patients[p];
-            let out = run_patient(spec, &cohort.schedules[spec.group], chosen[c], &settings, opts.cohort.meter_cv);
+            let out = run_patient(
+                spec,
+                &cohort.schedules[spec.group],
+                chosen[c],
+                &settings,
+                Measurement::with_noise(opts.cohort.meter_cv),
+            );
             let n = done.fetch_add(1, Ordering::Relaxed) + 1;
             if n.is_multiple_of(16) || n == jobs.len() as u64 {
                 bar.set(n);
@@ -93,7 +103,10 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
     for chart in &chosen {
         let mine: Vec<&PatientOutcome> = outcomes.iter().filter(|o| o.protocol == chart.id()).collect();
         for o in &mine {
-            for (name, arm) in [("protocol", &o.protocol_arm), ("lqg", &o.lqg_arm)] {
+            let arms = std::iter::once(("protocol", &o.protocol_arm)).chain(
+                o.controller_arms.iter().map(|a| (if a.controller == "paper" { "lqg" } else { a.controller }, &a.arm)),
+            );
+            for (name, arm) in arms {
                 let (lo, hi, mean) = arm.min_max_mean().unwrap_or((f64::NAN, f64::NAN, f64::NAN));
                 csv.write_record([
                     chart.id().to_string(),
@@ -111,9 +124,14 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
             }
         }
         let target = chart.target_mg_dl();
-        let title =
-            format!("Protocol {} vs LQG: {} virtual patients (seed {})", chart.id(), mine.len(), opts.cohort.seed);
-        let svg = figures::box_plots(&mine, &figures::trial_arms(), target, &title)
+        let title = format!(
+            "Protocol {} vs {}: {} virtual patients (seed {})",
+            chart.id(),
+            names.iter().map(|n| tables::arm_label(n)).collect::<Vec<_>>().join(" and "),
+            mine.len(),
+            opts.cohort.seed
+        );
+        let svg = figures::box_plots(&mine, &figures::trial_arms(&names), target, &title)
             .map_err(|e| anyhow::anyhow!("figure: {e}"))?;
         std::fs::write(opts.out.join(format!("figure3-{}.svg", chart.id())), svg)?;
         let examples: Vec<&PatientOutcome> = mine.iter().take(3).copied().collect();
@@ -121,14 +139,14 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
             examples.iter().map(|o| &cohort.schedules[o.group].feed_ml_per_h).collect();
         let svg = figures::traces(
             &examples,
-            &figures::trial_arms(),
+            &figures::trial_arms(&names),
             &feeds,
             target,
             &format!("Protocol {}: example traces", chart.id()),
         )
         .map_err(|e| anyhow::anyhow!("figure: {e}"))?;
         std::fs::write(opts.out.join(format!("traces-{}.svg", chart.id())), svg)?;
-        summaries.push(summarise(chart.id(), target, &mine));
+        summaries.push(summarise(chart.id(), target, &mine, &names));
     }
     csv.flush()?;
     let summary =
@@ -142,5 +160,12 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
 
 /// The text printed at the end of a run.
 pub fn report(summaries: &[ProtocolSummary]) -> String {
-    format!("{}\n{}\n{}", tables::table4(summaries), tables::safety(summaries), tables::tests(summaries))
+    format!(
+        "{}\n{}\n{}\n{}\n{}",
+        tables::table4(summaries),
+        tables::safety(summaries),
+        tables::tests(summaries),
+        tables::arms(summaries),
+        tables::calibration(summaries)
+    )
 }

@@ -2,13 +2,13 @@
 //! into a rate. The engine asks [`Controller::advise`] and never branches on the kind itself;
 //! the kind and its settings are recorded with every recommendation.
 //!
-//! Today there is one controller, the paper's LQG ([`super::paper_lqg`]). A second one joins
-//! as another variant with its own settings; the wire format keeps its historical field names
+//! Two controllers: the paper's LQG ([`super::paper_lqg`]) and the risk-bounded LQG
+//! ([`super::risk_bounded_lqg`], the default). The wire format keeps its historical field names
 //! (`lqg`, `forecast.lqg`) whichever controller is configured.
 
 use serde::Serialize;
 
-use super::{ControlAdvice, ControlInputs, Envelope, LqrWeights, paper_lqg};
+use super::{ControlAdvice, ControlInputs, Envelope, LqrWeights, RiskSettings, paper_lqg, risk_bounded_lqg};
 
 /// A configured controller.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -19,11 +19,20 @@ pub enum Controller {
         /// The LQR's weights.
         weights: LqrWeights,
     },
+    /// The paper's LQG aimed at mid-range and held inside hypoglycaemia-risk bounds, with the
+    /// next check from the forecast (`spec/risk-aware.md`).
+    RiskBounded {
+        /// The LQR's weights.
+        weights: LqrWeights,
+        /// The bounds' settings.
+        risk: RiskSettings,
+    },
 }
 
 impl Default for Controller {
+    /// The risk-bounded controller with the spec's defaults.
     fn default() -> Self {
-        Controller::Paper { weights: LqrWeights::default() }
+        Controller::RiskBounded { weights: LqrWeights::default(), risk: RiskSettings::default() }
     }
 }
 
@@ -32,6 +41,25 @@ impl Controller {
     pub fn name(&self) -> &'static str {
         match self {
             Controller::Paper { .. } => "paper",
+            Controller::RiskBounded { .. } => "risk-bounded",
+        }
+    }
+
+    /// The controller of that name with default settings: `paper` or `risk-bounded`.
+    pub fn named(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(Controller::Paper { weights: LqrWeights::default() }),
+            "risk-bounded" => Some(Controller::default()),
+            _ => None,
+        }
+    }
+
+    /// The settings the risk figures are computed with: this controller's, or the defaults
+    /// under the paper's controller (which has none of its own).
+    pub fn risk_settings(&self) -> RiskSettings {
+        match self {
+            Controller::Paper { .. } => RiskSettings::default(),
+            Controller::RiskBounded { risk, .. } => *risk,
         }
     }
 
@@ -39,6 +67,7 @@ impl Controller {
     pub fn advise(&self, inputs: &ControlInputs, envelope: &Envelope) -> ControlAdvice {
         match self {
             Controller::Paper { weights } => paper_lqg(inputs, *weights, envelope),
+            Controller::RiskBounded { weights, risk } => risk_bounded_lqg(inputs, *weights, risk, envelope),
         }
     }
 }

@@ -13,6 +13,7 @@ use serde::Serialize;
 
 use super::{LqrWeights, discretize, riccati_gain, steady_state_rate};
 use crate::model::{Params, StateEstimate};
+use crate::protocol::TargetRange;
 use crate::units::round_to_increment;
 
 /// The safety envelope every controller's advice is held in, and the limits of when advice is
@@ -113,6 +114,48 @@ pub enum Guard {
         /// Grams of D50.
         grams: f64,
     },
+    /// A bound of the risk-bounded controller lowered or raised the rate.
+    Bound {
+        /// Which bound.
+        kind: BoundKind,
+        /// The bound's value (U/h).
+        value_u_per_h: f64,
+        /// True for the bound that set the rate.
+        binding: bool,
+    },
+    /// Even no insulin leaves more than alpha chance of BG below the low limit: 0 U/h and a
+    /// check in 15 minutes.
+    RiskAtZeroInsulin {
+        /// `u_max` (U/h), negative.
+        u_max_u_per_h: f64,
+        /// The low limit (mg/dL).
+        low_mg_dl: f64,
+    },
+}
+
+/// The bounds of the risk-bounded controller (`spec/risk-aware.md`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BoundKind {
+    /// `u_max`: the chance of BG below the low limit before the next check is at most alpha.
+    HypoglycaemiaRiskCap,
+    /// `u_eq`: the equilibrium under the rate stays at or above the floor.
+    EquilibriumCap,
+    /// At most the step limit above the rate in force.
+    StepLimit,
+    /// `u_hi`: the chance of BG above the high limit at the next check is at most 10%.
+    HyperglycaemiaFloor,
+}
+
+impl BoundKind {
+    /// Stable machine code.
+    pub fn code(self) -> &'static str {
+        match self {
+            BoundKind::HypoglycaemiaRiskCap => "hypoglycaemia_risk_cap",
+            BoundKind::EquilibriumCap => "equilibrium_cap",
+            BoundKind::StepLimit => "step_limit",
+            BoundKind::HyperglycaemiaFloor => "hyperglycaemia_floor",
+        }
+    }
 }
 
 impl Guard {
@@ -123,6 +166,8 @@ impl Guard {
             Guard::ClippedAtZero => "clipped_at_zero",
             Guard::Hypoglycaemia { .. } => "hypoglycaemia_guard",
             Guard::DextroseFromProtocol { .. } => "dextrose_from_protocol",
+            Guard::Bound { kind, .. } => kind.code(),
+            Guard::RiskAtZeroInsulin { .. } => "risk_at_zero_insulin",
         }
     }
 
@@ -139,7 +184,41 @@ impl Guard {
                 )
             }
             Guard::DextroseFromProtocol { grams } => format!("give {grams} g D50 as the protocol prescribes"),
+            Guard::Bound { kind, value_u_per_h, binding } => {
+                let what = match kind {
+                    BoundKind::HypoglycaemiaRiskCap => {
+                        "the chance of BG below the low limit before the next check (with the late margin) stays at most alpha up to"
+                    }
+                    BoundKind::EquilibriumCap => {
+                        "if the next check never came, BG would settle at or above the floor only up to"
+                    }
+                    BoundKind::StepLimit => "the rate may rise by at most the step limit per decision, to",
+                    BoundKind::HyperglycaemiaFloor => {
+                        "keeping the chance of BG above the high limit at the next check at most 10% needs at least"
+                    }
+                };
+                let role = if *binding { "; this bound set the rate" } else { "" };
+                format!("{what} {value_u_per_h:.2} U/h{role}")
+            }
+            Guard::RiskAtZeroInsulin { u_max_u_per_h: _, low_mg_dl } => format!(
+                "even with no insulin the forecast gives more than the accepted chance of BG below {low_mg_dl:.0} mg/dL: 0 U/h, check BG in 15 minutes"
+            ),
         }
+    }
+
+    /// The value of a bound (U/h), for the guards that have one.
+    pub fn value_u_per_h(&self) -> Option<f64> {
+        match self {
+            Guard::Bound { value_u_per_h, .. } => Some(*value_u_per_h),
+            Guard::RiskAtZeroInsulin { u_max_u_per_h, .. } => Some(*u_max_u_per_h),
+            Guard::CappedAtMaximum { max_rate_u_per_h } => Some(*max_rate_u_per_h),
+            _ => None,
+        }
+    }
+
+    /// True for the bound that set the rate.
+    pub fn binding(&self) -> bool {
+        matches!(self, Guard::Bound { binding: true, .. } | Guard::RiskAtZeroInsulin { .. })
     }
 }
 
@@ -152,8 +231,16 @@ pub struct ControlInputs {
     pub estimate: StateEstimate,
     /// Nutrition at the decision time (mg/dL/h).
     pub nutrition_mg_dl_per_h: f64,
-    /// The target `x_r` (mg/dL): the chart's upper bound or the patient's override.
-    pub target_mg_dl: f64,
+    /// The target range in force: the chart's, or the window's override. The paper's LQG aims
+    /// at its top, the risk-bounded one at its middle.
+    pub target: TargetRange,
+    /// The rate in force at the decision time (U/h; 0 during a hold).
+    pub previous_rate_u_per_h: f64,
+    /// Standard error of ln beta from the fit's observed information (clamped to [0, 1]).
+    pub se_ln_beta: f64,
+    /// The last BG's one-step innovation in standard deviations (measured minus forecast from
+    /// the previous BG), when there is a previous BG.
+    pub innovation_z: Option<f64>,
     /// Hours until the next intervention (the chart's next check).
     pub hold_h: f64,
     /// The latest measured BG (mg/dL).
@@ -162,6 +249,8 @@ pub struct ControlInputs {
     pub hypo_threshold_mg_dl: f64,
     /// The chart's dextrose rescue, if any (g D50).
     pub dextrose_g: Option<f64>,
+    /// Body weight (kg), for the rise a dextrose dose gives.
+    pub weight_kg: f64,
 }
 
 /// The capped LQG advice with everything that explains it.
@@ -173,6 +262,15 @@ pub struct ControlAdvice {
     pub raw_rate_u_per_h: f64,
     /// True when clipping to `[0, max]` changed the raw rate.
     pub capped: bool,
+    /// The configured controller's name (`paper`, `risk-bounded`).
+    pub controller: &'static str,
+    /// The paper controller's capped, rounded, guarded rate (U/h); equal to `rate_u_per_h`
+    /// under the paper's controller.
+    pub paper_rate_u_per_h: f64,
+    /// When to measure next (h after the decision): the chart's next check, or earlier.
+    pub next_check_after_h: f64,
+    /// The last BG fell faster than the model expected (`bg_fell_faster_than_model`).
+    pub surprise: bool,
     /// The target `x_r` (mg/dL).
     pub target_mg_dl: f64,
     /// `x_hat` (mg/dL).
@@ -187,31 +285,23 @@ pub struct ControlAdvice {
     pub guards: Vec<Guard>,
 }
 
-/// Computes the capped, rounded, guarded LQG advice.
-///
-/// # Examples
-///
-/// ```
-/// use glycemic_cds::control::{paper_lqg, ControlInputs, Envelope, LqrWeights};
-/// use glycemic_cds::model::{Params, StateEstimate};
-/// let inputs = ControlInputs {
-///     params: Params { basal_glucose_mg_dl: 120.0, gamma_per_h: 0.5, sigma_mg_dl: 20.0, beta_mg_dl_per_u: 5.0 },
-///     estimate: StateEstimate { mean_mg_dl: 220.0, var_mg2_dl2: 0.0 },
-///     nutrition_mg_dl_per_h: 60.0, target_mg_dl: 180.0, hold_h: 1.0,
-///     latest_bg_mg_dl: 220.0, hypo_threshold_mg_dl: 100.0, dextrose_g: None,
-/// };
-/// let advice = paper_lqg(&inputs, LqrWeights::default(), &Envelope::default());
-/// assert!((advice.raw_rate_u_per_h - 7.118).abs() < 1e-3);
-/// assert!((advice.rate_u_per_h - 7.1).abs() < 1e-9);
-/// ```
-pub fn paper_lqg(inputs: &ControlInputs, weights: LqrWeights, settings: &Envelope) -> ControlAdvice {
+/// The unconstrained LQG rate aiming at `target_mg_dl`: `(u_r, K, u_r - K (x_hat - x_r))`.
+pub(super) fn lqg_rate(inputs: &ControlInputs, weights: LqrWeights, target_mg_dl: f64) -> (f64, f64, f64) {
     let p = &inputs.params;
-    let u_r = steady_state_rate(p, inputs.nutrition_mg_dl_per_h, inputs.target_mg_dl);
+    let u_r = steady_state_rate(p, inputs.nutrition_mg_dl_per_h, target_mg_dl);
     let gain = riccati_gain(discretize(p, inputs.hold_h), weights);
-    let x_hat = inputs.estimate.mean_mg_dl;
-    let raw = u_r - gain.k * (x_hat - inputs.target_mg_dl);
+    (u_r, gain.k, u_r - gain.k * (inputs.estimate.mean_mg_dl - target_mg_dl))
+}
 
-    let mut guards = Vec::new();
+/// Clips `raw` to `[0, max]`, rounds it with `round` and applies the hypoglycaemia guard and the
+/// chart's dextrose: the envelope every controller's rate passes through. Returns the rate.
+pub(super) fn hold_in_envelope(
+    raw: f64,
+    inputs: &ControlInputs,
+    settings: &Envelope,
+    round: fn(f64, f64) -> f64,
+    guards: &mut Vec<Guard>,
+) -> f64 {
     let clipped = raw.clamp(0.0, settings.max_rate_u_per_h);
     if raw > settings.max_rate_u_per_h {
         guards.push(Guard::CappedAtMaximum { max_rate_u_per_h: settings.max_rate_u_per_h });
@@ -220,7 +310,7 @@ pub fn paper_lqg(inputs: &ControlInputs, weights: LqrWeights, settings: &Envelop
     }
     // NaN never reaches here in practice (parameters are bounded); if it did, give nothing.
     let mut rate = if clipped.is_finite() {
-        round_to_increment(clipped, settings.pump_increment_u_per_h).min(settings.max_rate_u_per_h)
+        round(clipped, settings.pump_increment_u_per_h).min(settings.max_rate_u_per_h)
     } else {
         0.0
     };
@@ -234,14 +324,46 @@ pub fn paper_lqg(inputs: &ControlInputs, weights: LqrWeights, settings: &Envelop
     if let Some(grams) = inputs.dextrose_g {
         guards.push(Guard::DextroseFromProtocol { grams });
     }
+    rate
+}
+
+/// Computes the paper's capped, rounded, guarded LQG advice, aiming at the top of the target
+/// range.
+///
+/// # Examples
+///
+/// ```
+/// use glycemic_cds::control::{paper_lqg, ControlInputs, Envelope, LqrWeights};
+/// use glycemic_cds::model::{Params, StateEstimate};
+/// use glycemic_cds::protocol::TargetRange;
+/// let inputs = ControlInputs {
+///     params: Params { basal_glucose_mg_dl: 120.0, gamma_per_h: 0.5, sigma_mg_dl: 20.0, beta_mg_dl_per_u: 5.0 },
+///     estimate: StateEstimate { mean_mg_dl: 220.0, var_mg2_dl2: 0.0 },
+///     nutrition_mg_dl_per_h: 60.0, target: TargetRange { low: 80.0, high: 180.0 }, hold_h: 1.0,
+///     latest_bg_mg_dl: 220.0, hypo_threshold_mg_dl: 100.0, dextrose_g: None,
+///     previous_rate_u_per_h: 0.0, se_ln_beta: 0.0, innovation_z: None, weight_kg: 80.0,
+/// };
+/// let advice = paper_lqg(&inputs, LqrWeights::default(), &Envelope::default());
+/// assert!((advice.raw_rate_u_per_h - 7.118).abs() < 1e-3);
+/// assert!((advice.rate_u_per_h - 7.1).abs() < 1e-9);
+/// ```
+pub fn paper_lqg(inputs: &ControlInputs, weights: LqrWeights, settings: &Envelope) -> ControlAdvice {
+    let target = inputs.target.high;
+    let (u_r, gain, raw) = lqg_rate(inputs, weights, target);
+    let mut guards = Vec::new();
+    let rate = hold_in_envelope(raw, inputs, settings, round_to_increment, &mut guards);
     ControlAdvice {
+        controller: "paper",
         rate_u_per_h: rate,
+        paper_rate_u_per_h: rate,
+        next_check_after_h: inputs.hold_h,
+        surprise: false,
         raw_rate_u_per_h: raw,
         capped: !(0.0..=settings.max_rate_u_per_h).contains(&raw),
-        target_mg_dl: inputs.target_mg_dl,
-        state_estimate_mg_dl: x_hat,
+        target_mg_dl: target,
+        state_estimate_mg_dl: inputs.estimate.mean_mg_dl,
         steady_state_rate_u_per_h: u_r,
-        gain: gain.k,
+        gain,
         hold_interval_h: inputs.hold_h,
         guards,
     }
@@ -258,11 +380,15 @@ mod tests {
             params: Params { basal_glucose_mg_dl: 120.0, gamma_per_h: 0.5, sigma_mg_dl: 20.0, beta_mg_dl_per_u: 5.0 },
             estimate: StateEstimate { mean_mg_dl: x_hat, var_mg2_dl2: 0.0 },
             nutrition_mg_dl_per_h: 60.0,
-            target_mg_dl: 180.0,
+            target: TargetRange { low: 80.0, high: 180.0 },
             hold_h: 1.0,
             latest_bg_mg_dl: latest,
             hypo_threshold_mg_dl: 100.0,
             dextrose_g: None,
+            previous_rate_u_per_h: 0.0,
+            se_ln_beta: 0.0,
+            innovation_z: None,
+            weight_kg: 80.0,
         }
     }
 
@@ -344,8 +470,9 @@ mod tests {
             let i = ControlInputs {
                 params: Params { basal_glucose_mg_dl: basal, gamma_per_h: gamma, sigma_mg_dl: 20.0, beta_mg_dl_per_u: beta },
                 estimate: StateEstimate { mean_mg_dl: x_hat, var_mg2_dl2: 0.0 },
-                nutrition_mg_dl_per_h: d, target_mg_dl: target, hold_h: hold,
+                nutrition_mg_dl_per_h: d, target: TargetRange { low: 80.0, high: target }, hold_h: hold,
                 latest_bg_mg_dl: x_hat, hypo_threshold_mg_dl: 100.0, dextrose_g: None,
+                previous_rate_u_per_h: 0.0, se_ln_beta: 0.0, innovation_z: None, weight_kg: 80.0,
             };
             let a = paper_lqg(&i, LqrWeights::default(), &Envelope::default());
             prop_assert!((0.0..=25.0).contains(&a.rate_u_per_h));

@@ -40,6 +40,62 @@ pub struct ArmRegions {
     pub interventions: usize,
     /// Dextrose doses given.
     pub dextrose_doses: usize,
+    /// Patients with any evaluation BG below 70 mg/dL.
+    pub patients_below_70: usize,
+    /// Share of evaluation BG values below 80 mg/dL.
+    pub share_below_80: f64,
+    /// Mean of all evaluation BG values (mg/dL).
+    pub mean_bg_mg_dl: f64,
+    /// BG checks per patient-day of the evaluation window.
+    pub checks_per_patient_day: f64,
+}
+
+/// One controller arm against the chart.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ControllerSummary {
+    /// The controller (`paper`, `risk-bounded`).
+    pub controller: String,
+    /// Controller minus protocol: per-patient minimum.
+    pub minimum: PairedTest,
+    /// ... maximum.
+    pub maximum: PairedTest,
+    /// ... mean.
+    pub mean: PairedTest,
+    /// The arm's regions and counts.
+    pub regions: ArmRegions,
+    /// Interventions at which the controller's advice was unavailable and the chart was
+    /// followed.
+    pub fallbacks: usize,
+    /// How well the forecasts matched the next measured BG.
+    pub calibration: Calibration,
+}
+
+/// The calibration of a controller arm's forecasts against the next measured BG.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Calibration {
+    /// Decisions with a forecast and a next measurement.
+    pub forecasts: usize,
+    /// Share of next measurements inside the forecast's 5-95% band.
+    pub inside_5_95: f64,
+    /// Deciles of the predicted chance of BG < 80 before the next check: the predicted range,
+    /// the number of decisions, their mean prediction and the observed share of next
+    /// measurements below 80 mg/dL.
+    pub reliability: Vec<ReliabilityBin>,
+}
+
+/// One bin of a reliability table.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ReliabilityBin {
+    /// Lowest prediction in the bin.
+    pub from: f64,
+    /// Highest prediction in the bin.
+    pub to: f64,
+    /// Decisions in the bin.
+    pub n: usize,
+    /// Mean predicted chance.
+    pub predicted: f64,
+    /// Observed share of next measurements below 80 mg/dL.
+    pub observed: f64,
 }
 
 /// One chart's comparison.
@@ -51,27 +107,26 @@ pub struct ProtocolSummary {
     pub target_mg_dl: TargetRange,
     /// Patients compared.
     pub patients: usize,
-    /// LQG minus protocol: per-patient minimum.
-    pub minimum: PairedTest,
-    /// ... maximum.
-    pub maximum: PairedTest,
-    /// ... mean.
-    pub mean: PairedTest,
     /// The paper's CIs for its cohort, for comparison.
     pub paper_ci95: Option<[(f64, f64); 3]>,
     /// Protocol arm regions.
     pub protocol_arm: ArmRegions,
-    /// LQG arm regions.
-    pub lqg_arm: ArmRegions,
-    /// LQG interventions at which the LQG advice was unavailable and the chart was followed.
-    pub lqg_fallbacks: usize,
+    /// Each controller arm.
+    pub controllers: Vec<ControllerSummary>,
 }
 
 fn arm_regions<'a>(arms: impl Iterator<Item = &'a crate::sim::trial::Arm> + Clone, t: TargetRange) -> ArmRegions {
     let empty = || Region::ALL.iter().map(|r| (r.name(), 0usize)).collect::<BTreeMap<_, _>>();
     let (mut minimum, mut maximum, mut mean, mut all) = (empty(), empty(), empty(), empty());
     let (mut n, mut lowest, mut highest, mut interventions, mut dextrose) = (0, f64::INFINITY, f64::NEG_INFINITY, 0, 0);
+    let (mut patients_below_70, mut below_80, mut sum, mut hours) = (0, 0usize, 0.0, 0.0);
     for arm in arms {
+        patients_below_70 += usize::from(arm.eval_bg_mg_dl.iter().any(|&g| g < 70.0));
+        below_80 += arm.eval_bg_mg_dl.iter().filter(|&&g| g < 80.0).count();
+        sum += arm.eval_bg_mg_dl.iter().sum::<f64>();
+        if let (Some(first), Some(last)) = (arm.interventions.first(), arm.eval_times_h.last()) {
+            hours += last - first.t_h;
+        }
         if let Some((lo, hi, m)) = arm.min_max_mean() {
             *minimum.entry(Region::of(lo, t).name()).or_default() += 1;
             *maximum.entry(Region::of(hi, t).name()).or_default() += 1;
@@ -97,27 +152,74 @@ fn arm_regions<'a>(arms: impl Iterator<Item = &'a crate::sim::trial::Arm> + Clon
         highest_mg_dl: highest,
         interventions,
         dextrose_doses: dextrose,
+        patients_below_70,
+        share_below_80: if n > 0 { below_80 as f64 / n as f64 } else { 0.0 },
+        mean_bg_mg_dl: if n > 0 { sum / n as f64 } else { f64::NAN },
+        checks_per_patient_day: if hours > 0.0 { n as f64 / (hours / 24.0) } else { 0.0 },
     }
+}
+
+/// The calibration of the forecasts of some arms.
+pub fn calibration<'a>(arms: impl Iterator<Item = &'a crate::sim::trial::Arm>) -> Calibration {
+    let mut all: Vec<crate::sim::trial::CheckedForecast> = arms.flat_map(|a| a.forecasts.iter().copied()).collect();
+    let n = all.len();
+    let inside = all.iter().filter(|f| (0.05..=0.95).contains(&f.pit)).count();
+    all.sort_by(|a, b| a.p_below_80.total_cmp(&b.p_below_80));
+    let reliability = (0..10)
+        .filter_map(|k| {
+            let bin = &all[k * n / 10..(k + 1) * n / 10];
+            let m = bin.len();
+            (m > 0).then(|| ReliabilityBin {
+                from: bin[0].p_below_80,
+                to: bin[m - 1].p_below_80,
+                n: m,
+                predicted: bin.iter().map(|f| f.p_below_80).sum::<f64>() / m as f64,
+                observed: bin.iter().filter(|f| f.measured_mg_dl < 80.0).count() as f64 / m as f64,
+            })
+        })
+        .collect();
+    Calibration { forecasts: n, inside_5_95: if n > 0 { inside as f64 / n as f64 } else { f64::NAN }, reliability }
 }
 
 /// `(minimum, maximum, mean)` of one arm (mg/dL).
 type MinMaxMean = (f64, f64, f64);
 
-/// Summarises the outcomes of one chart.
-pub fn summarise(protocol: &str, target: TargetRange, outcomes: &[&PatientOutcome]) -> ProtocolSummary {
-    let pairs: Vec<(MinMaxMean, MinMaxMean)> =
-        outcomes.iter().filter_map(|o| Some((o.protocol_arm.min_max_mean()?, o.lqg_arm.min_max_mean()?))).collect();
-    let diff = |f: fn(&MinMaxMean) -> f64| -> Vec<f64> { pairs.iter().map(|(p, l)| f(l) - f(p)).collect() };
+/// Summarises the outcomes of one chart, for each controller in `controllers` (names).
+pub fn summarise(
+    protocol: &str,
+    target: TargetRange,
+    outcomes: &[&PatientOutcome],
+    controllers: &[&str],
+) -> ProtocolSummary {
+    let per_controller = controllers
+        .iter()
+        .map(|&name| {
+            let pairs: Vec<(MinMaxMean, MinMaxMean)> = outcomes
+                .iter()
+                .filter_map(|o| Some((o.protocol_arm.min_max_mean()?, o.controller_arm(name)?.min_max_mean()?)))
+                .collect();
+            let diff = |f: fn(&MinMaxMean) -> f64| -> Vec<f64> { pairs.iter().map(|(p, l)| f(l) - f(p)).collect() };
+            let arms = || outcomes.iter().filter_map(|o| o.controller_arm(name));
+            (
+                pairs.len(),
+                ControllerSummary {
+                    controller: name.to_string(),
+                    minimum: paired(&diff(|x| x.0)),
+                    maximum: paired(&diff(|x| x.1)),
+                    mean: paired(&diff(|x| x.2)),
+                    regions: arm_regions(arms(), target),
+                    fallbacks: arms().map(|a| a.interventions.iter().filter(|i| i.fallback).count()).sum(),
+                    calibration: calibration(arms()),
+                },
+            )
+        })
+        .collect::<Vec<_>>();
     ProtocolSummary {
         protocol: protocol.to_string(),
         target_mg_dl: target,
-        patients: pairs.len(),
-        minimum: paired(&diff(|x| x.0)),
-        maximum: paired(&diff(|x| x.1)),
-        mean: paired(&diff(|x| x.2)),
+        patients: per_controller.first().map_or(outcomes.len(), |c| c.0),
         paper_ci95: paper_ci95(protocol),
         protocol_arm: arm_regions(outcomes.iter().map(|o| &o.protocol_arm), target),
-        lqg_arm: arm_regions(outcomes.iter().map(|o| &o.lqg_arm), target),
-        lqg_fallbacks: outcomes.iter().map(|o| o.lqg_arm.interventions.iter().filter(|i| i.fallback).count()).sum(),
+        controllers: per_controller.into_iter().map(|c| c.1).collect(),
     }
 }

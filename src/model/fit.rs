@@ -270,6 +270,65 @@ pub fn fit(grid: &EventGrid, settings: &FitSettings) -> Result<Fit, FitError> {
     Ok(Fit { params, neg_log_likelihood: nll, bg_values_used: n_values, converged, warnings })
 }
 
+/// Standard error of `ln beta` from the observed information: the numerical Hessian of the
+/// exact negative log-likelihood at `params`, in the log parameters
+/// `(ln G_b, ln gamma, ln sigma, ln beta)`, inverted; the square root of its `ln beta` entry,
+/// clamped to [0, 1]. An information matrix that cannot be inverted, or gives no positive
+/// variance, means the data say nothing about `beta`: 1.
+///
+/// Central differences with step 1e-4 in the logs. For each `gamma` the likelihood is a closed
+/// form in the other three parameters (the sums of the profile), so the 33 evaluations need the
+/// grid's exponentials at three values of `gamma` only.
+pub fn ln_beta_standard_error(grid: &EventGrid, params: &Params) -> f64 {
+    const H: f64 = 1e-4;
+    const MAX: f64 = 1.0;
+    let bounds = Bounds::default();
+    let profile = Profile { grid, bounds: &bounds };
+    let x0 = [
+        params.basal_glucose_mg_dl.ln(),
+        params.gamma_per_h.ln(),
+        params.sigma_mg_dl.ln(),
+        params.beta_mg_dl_per_u.ln(),
+    ];
+    if grid.intervals.is_empty() || x0.iter().any(|x| !x.is_finite()) {
+        return MAX;
+    }
+    // Sums at gamma e^-H, gamma, gamma e^H.
+    let sums: [Sums; 3] = [-1.0, 0.0, 1.0].map(|k| profile.sums((x0[1] + k * H).exp()));
+    // f at x0 + H (steps): steps[1] (the gamma step) is -1, 0 or 1.
+    let f = |steps: [f64; 4]| -> f64 {
+        let s = &sums[(steps[1] as i32 + 1) as usize];
+        let basal = (x0[0] + steps[0] * H).exp();
+        let sigma2 = (2.0 * (x0[2] + steps[2] * H)).exp();
+        let beta = (x0[3] + steps[3] * H).exp();
+        s.half_ln_2pi_w + 0.5 * s.k * sigma2.ln() + 0.5 * sum_of_squares(s, basal, beta) / sigma2
+    };
+    let unit = |i: usize, v: f64| {
+        let mut e = [0.0; 4];
+        e[i] = v;
+        e
+    };
+    let plus = |a: [f64; 4], b: [f64; 4]| [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3]];
+    let f0 = f([0.0; 4]);
+    let mut hessian = nalgebra::Matrix4::<f64>::zeros();
+    for i in 0..4 {
+        hessian[(i, i)] = (f(unit(i, 1.0)) - 2.0 * f0 + f(unit(i, -1.0))) / (H * H);
+        for j in 0..i {
+            let v = (f(plus(unit(i, 1.0), unit(j, 1.0)))
+                - f(plus(unit(i, 1.0), unit(j, -1.0)))
+                - f(plus(unit(i, -1.0), unit(j, 1.0)))
+                + f(plus(unit(i, -1.0), unit(j, -1.0))))
+                / (4.0 * H * H);
+            hessian[(i, j)] = v;
+            hessian[(j, i)] = v;
+        }
+    }
+    match hessian.try_inverse() {
+        Some(inv) if inv[(3, 3)].is_finite() && inv[(3, 3)] > 0.0 => inv[(3, 3)].sqrt().clamp(0.0, MAX),
+        _ => MAX,
+    }
+}
+
 /// Brent's method on `ln gamma` over `[lo, hi]`: `(ln_gamma, nll, converged)`.
 fn refine(profile: &Profile<'_>, lo: f64, hi: f64, max_iters: u64) -> Option<(f64, f64, bool)> {
     if hi <= lo {

@@ -55,6 +55,18 @@ pub fn neg_log_likelihood(grid: &EventGrid, p: &Params) -> f64 {
         .sum()
 }
 
+/// The last glucose value's one-step innovation in standard deviations: measured minus the
+/// forecast from the value before it, over the forecast's standard deviation. `None` with
+/// fewer than two values.
+pub fn last_innovation_z(grid: &EventGrid, p: &Params) -> Option<f64> {
+    let interval = grid.intervals.last()?;
+    let (mu, v) = grid
+        .interval_segments(interval)
+        .iter()
+        .fold((interval.from_mg_dl, 0.0), |(m, v), s| step(p, m, v, s.d_mg_dl_per_h, s.i_u_per_h, s.h));
+    (v > 0.0).then(|| (interval.to_mg_dl - mu) / v.sqrt())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

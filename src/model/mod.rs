@@ -25,9 +25,9 @@ mod forecast;
 mod likelihood;
 
 pub use data::{EventGrid, Interval, Observation, PatientData, Segment, StepFunction};
-pub use fit::{Bounds, Fit, FitError, FitSettings, FitWarning, fit};
+pub use fit::{Bounds, Fit, FitError, FitSettings, FitWarning, fit, ln_beta_standard_error};
 pub use forecast::{ForecastPoint, StateEstimate, forecast, predict_state};
-pub use likelihood::{neg_log_likelihood, step};
+pub use likelihood::{last_innovation_z, neg_log_likelihood, step};
 
 use serde::Serialize;
 

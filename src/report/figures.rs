@@ -27,16 +27,31 @@ pub struct ArmStyle {
     pub label: &'static str,
     /// Line and box colour.
     pub colour: RGBColor,
-    /// The arm of a patient's outcome.
-    pub arm: fn(&PatientOutcome) -> &Arm,
+    /// Which arm: `None` for the chart's, else the controller's name.
+    pub controller: Option<&'static str>,
 }
 
-/// The arms of today's trial: the chart alone, then the LQG controller.
-pub fn trial_arms() -> Vec<ArmStyle> {
-    vec![
-        ArmStyle { label: "protocol", colour: RGBColor(31, 90, 200), arm: |o| &o.protocol_arm },
-        ArmStyle { label: "LQG", colour: RGBColor(200, 80, 0), arm: |o| &o.lqg_arm },
-    ]
+impl ArmStyle {
+    /// This arm of a patient's outcome.
+    pub fn of<'a>(&self, o: &'a PatientOutcome) -> Option<&'a Arm> {
+        match self.controller {
+            None => Some(&o.protocol_arm),
+            Some(name) => o.controller_arm(name),
+        }
+    }
+}
+
+/// The arms of a trial: the chart alone, then each controller's, by name.
+pub fn trial_arms(controllers: &[&str]) -> Vec<ArmStyle> {
+    let mut arms = vec![ArmStyle { label: "protocol", colour: RGBColor(31, 90, 200), controller: None }];
+    for &name in controllers {
+        let (label, colour, name) = match name {
+            "paper" => ("LQG", RGBColor(200, 80, 0), "paper"),
+            _ => ("risk-bounded", RGBColor(20, 140, 90), "risk-bounded"),
+        };
+        arms.push(ArmStyle { label, colour, controller: Some(name) });
+    }
+    arms
 }
 
 /// The four colour bands: target, then mild, moderate and severe on both sides, with their
@@ -168,10 +183,10 @@ pub fn box_plots(
         ))?;
         let panels = body.split_evenly((1, 4));
         let per_patient = |arm: &ArmStyle, pick: fn((f64, f64, f64)) -> f64| -> Vec<f64> {
-            outcomes.iter().filter_map(|o| (arm.arm)(o).min_max_mean().map(pick)).collect()
+            outcomes.iter().filter_map(|o| arm.of(o)?.min_max_mean().map(pick)).collect()
         };
         let every = |arm: &ArmStyle| -> Vec<f64> {
-            outcomes.iter().flat_map(|o| (arm.arm)(o).eval_bg_mg_dl.iter().copied()).collect()
+            outcomes.iter().filter_map(|o| arm.of(o)).flat_map(|a| a.eval_bg_mg_dl.iter().copied()).collect()
         };
         let data: [(&str, Vec<Vec<f64>>); 4] = [
             ("Minimum BG per patient", arms.iter().map(|a| per_patient(a, |m| m.0)).collect()),
@@ -306,7 +321,7 @@ pub fn traces(
             let training: Vec<(f64, f64)> = o.training_bg.iter().map(|g| (g.t_h, g.glucose_mg_dl)).collect();
             bg.draw_series(LineSeries::new(training.clone(), BLACK.stroke_width(2)))?;
             for arm in arms {
-                let a = (arm.arm)(o);
+                let Some(a) = arm.of(o) else { continue };
                 let mut pts = vec![*training.last().unwrap_or(&(END_H / 2.0, 0.0))];
                 pts.extend(a.eval_times_h.iter().copied().zip(a.eval_bg_mg_dl.iter().copied()));
                 bg.draw_series(LineSeries::new(pts.clone(), arm.colour.stroke_width(2)))?;
@@ -332,12 +347,13 @@ pub fn traces(
             // The training window's insulin is shared by every arm: black up to its end, then
             // each arm's own.
             let split_h = o.training_bg.last().map_or(END_H / 2.0, |g| g.t_h);
-            if let Some(first) = arms.first() {
-                let shared = steps(&(first.arm)(o).insulin_u_per_h, 1.0, END_H);
+            if let Some(first) = arms.first().and_then(|a| a.of(o)) {
+                let shared = steps(&first.insulin_u_per_h, 1.0, END_H);
                 ins.draw_series(LineSeries::new(before(&shared, split_h), BLACK.stroke_width(2)))?;
             }
             for arm in arms {
-                let own = steps(&(arm.arm)(o).insulin_u_per_h, 1.0, END_H);
+                let Some(a) = arm.of(o) else { continue };
+                let own = steps(&a.insulin_u_per_h, 1.0, END_H);
                 ins.draw_series(LineSeries::new(after(&own, split_h), arm.colour.stroke_width(2)))?;
             }
         }
@@ -359,6 +375,7 @@ mod tests {
             eval_bg_mg_dl: (1..=24).map(|k| 120.0 + shift + offset + 3.0 * (k % 5) as f64).collect(),
             interventions: vec![Intervention { t_h: 24.0, rate_u_per_h: 2.0, dextrose_g: None, fallback: false }],
             insulin_u_per_h: StepFunction { initial: 1.0, changes: vec![(24.0, 2.0 + offset / 10.0)] },
+            forecasts: Vec::new(),
         };
         PatientOutcome {
             id,
@@ -366,7 +383,10 @@ mod tests {
             protocol: "A".into(),
             training_bg: (0..=12).map(|k| Observation { t_h: 2.0 * k as f64, glucose_mg_dl: 150.0 + shift }).collect(),
             protocol_arm: arm(0.0),
-            lqg_arm: arm(10.0),
+            controller_arms: vec![
+                crate::sim::trial::ControllerArm { controller: "paper", arm: arm(10.0) },
+                crate::sim::trial::ControllerArm { controller: "risk-bounded", arm: arm(-10.0) },
+            ],
         }
     }
 
@@ -400,8 +420,9 @@ mod tests {
         let refs: Vec<&PatientOutcome> = outcomes.iter().collect();
         let feed = StepFunction { initial: 50.0, changes: vec![(30.0, 0.0)] };
         let t = TargetRange { low: 120.0, high: 150.0 };
-        let boxes = box_plots(&refs, &trial_arms(), t, "box plots").unwrap();
-        let traces = traces(&refs, &trial_arms(), &[&feed, &feed, &feed], t, "traces").unwrap();
+        let boxes = box_plots(&refs, &trial_arms(&["paper", "risk-bounded"]), t, "box plots").unwrap();
+        let traces =
+            traces(&refs, &trial_arms(&["paper", "risk-bounded"]), &[&feed, &feed, &feed], t, "traces").unwrap();
         for (svg, legend) in [
             (
                 &boxes,
@@ -442,7 +463,7 @@ mod tests {
             assert!(numbers.iter().all(|s| !s.contains('.')), "{numbers:?}");
         }
         // Every arm is named under the boxes of each of the four panels.
-        for arm in trial_arms() {
+        for arm in trial_arms(&["paper", "risk-bounded"]) {
             assert_eq!(texts(&boxes).iter().filter(|t| t.3 == arm.label).count(), 4, "{}", arm.label);
         }
     }

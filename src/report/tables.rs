@@ -1,7 +1,17 @@
 //! Text tables for the terminal and the README.
 
 use crate::evaluation::stats::PairedTest;
-use crate::evaluation::trial_summary::ProtocolSummary;
+use crate::evaluation::trial_summary::{ArmRegions, ControllerSummary, ProtocolSummary};
+
+/// How a controller's arm is named in tables and figures: the paper's controller is "LQG", as
+/// in the paper.
+pub fn arm_label(controller: &str) -> &'static str {
+    match controller {
+        "paper" => "LQG",
+        "risk-bounded" => "risk-bounded LQG",
+        _ => "controller",
+    }
+}
 
 /// A p-value as text; below double precision it is "< 1e-15", not 0.
 pub fn p(value: f64) -> String {
@@ -13,11 +23,20 @@ fn ci(t: &PairedTest) -> String {
 }
 
 /// A row of Table 4: name, which test, which of the paper's CIs.
-type Row = (&'static str, fn(&ProtocolSummary) -> &PairedTest, usize);
+type Row = (&'static str, fn(&ControllerSummary) -> &PairedTest, usize);
 
-/// The paper's Table 4 with ours beside it (Markdown).
+/// The paper's Table 4 with ours beside it, one table per controller arm (Markdown).
 pub fn table4(summaries: &[ProtocolSummary]) -> String {
-    let mut out = String::from("| LQG minus protocol, 95% CI (mg/dL) |");
+    let controllers: Vec<&str> =
+        summaries.first().map(|s| s.controllers.iter().map(|c| c.controller.as_str()).collect()).unwrap_or_default();
+    controllers.iter().map(|c| table4_of(summaries, c)).collect::<Vec<_>>().join("\n")
+}
+
+fn table4_of(summaries: &[ProtocolSummary], controller: &str) -> String {
+    fn arm<'a>(s: &'a ProtocolSummary, controller: &str) -> Option<&'a ControllerSummary> {
+        s.controllers.iter().find(|c| c.controller == controller)
+    }
+    let mut out = format!("| {} minus protocol, 95% CI (mg/dL) |", arm_label(controller));
     for s in summaries {
         out += &format!(" ours vs {} | paper vs {} |", s.protocol, s.protocol);
     }
@@ -30,9 +49,13 @@ pub fn table4(summaries: &[ProtocolSummary]) -> String {
         out += &format!("| {name} |");
         for s in summaries {
             let paper = s.paper_ci95.map_or("—".to_string(), |p| format!("[{:.1}, {:.1}]", p[k].0, p[k].1));
-            let pv = p(pick(s).p_value);
+            let Some(c) = arm(s, controller) else {
+                out += &format!(" — | {paper} |");
+                continue;
+            };
+            let pv = p(pick(c).p_value);
             let shown = if pv.starts_with('<') { format!("p {pv}") } else { format!("p = {pv}") };
-            out += &format!(" {} ({shown}) | {paper} |", ci(pick(s)));
+            out += &format!(" {} ({shown}) | {paper} |", ci(pick(c)));
         }
         out += "\n";
     }
@@ -45,7 +68,9 @@ pub fn safety(summaries: &[ProtocolSummary]) -> String {
         "| chart | arm | lowest BG | highest BG | patients with min < 70 | with max > 250 | mean in target | BG values in target | interventions | dextrose doses |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for s in summaries {
-        for (arm, r) in [("protocol", &s.protocol_arm), ("LQG", &s.lqg_arm)] {
+        let arms = std::iter::once(("protocol", &s.protocol_arm))
+            .chain(s.controllers.iter().map(|c| (arm_label(&c.controller), &c.regions)));
+        for (arm, r) in arms {
             let below70 = r.minimum["moderate_hypoglycaemia"] + r.minimum["severe_hypoglycaemia"];
             let above250 = r.maximum["moderate_hyperglycaemia"] + r.maximum["severe_hyperglycaemia"];
             out += &format!(
@@ -69,13 +94,69 @@ pub fn tests(summaries: &[ProtocolSummary]) -> String {
         "| chart | statistic | mean difference | paired t p-value | KS normality p-value |\n|---|---|---|---|---|\n",
     );
     for s in summaries {
-        for (name, t) in [("minimum", &s.minimum), ("maximum", &s.maximum), ("mean", &s.mean)] {
+        for c in &s.controllers {
+            // The paper's controller keeps the historical row names.
+            let suffix =
+                if c.controller == "paper" { String::new() } else { format!(" ({})", arm_label(&c.controller)) };
+            for (name, t) in [("minimum", &c.minimum), ("maximum", &c.maximum), ("mean", &c.mean)] {
+                out += &format!(
+                    "| {} | {name}{suffix} | {:+.2} | {} | {:.2} |\n",
+                    s.protocol,
+                    t.mean,
+                    p(t.p_value),
+                    t.ks_normality_p_value
+                );
+            }
+        }
+    }
+    out
+}
+
+/// The arms side by side on the measures of `spec/risk-aware.md` (Markdown).
+pub fn arms(summaries: &[ProtocolSummary]) -> String {
+    let mut out = String::from(
+        "| chart | arm | patients with a BG < 70 | BG < 80 | lowest BG | highest BG | mean BG | BG in target | BG checks per patient-day | min, max, mean vs chart: 95% CI (mg/dL) |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let row = |chart: &str, arm: &str, r: &ArmRegions, vs: String| {
+        format!(
+            "| {chart} | {arm} | {} | {:.1}% | {:.1} | {:.1} | {:.1} | {:.1}% | {:.1} | {vs} |\n",
+            r.patients_below_70,
+            100.0 * r.share_below_80,
+            r.lowest_mg_dl,
+            r.highest_mg_dl,
+            r.mean_bg_mg_dl,
+            100.0 * r.all_bg_share["target"],
+            r.checks_per_patient_day
+        )
+    };
+    for s in summaries {
+        out += &row(&s.protocol, "protocol", &s.protocol_arm, "—".into());
+        for c in &s.controllers {
+            let vs = format!("{}, {}, {}", ci(&c.minimum), ci(&c.maximum), ci(&c.mean));
+            out += &row(&s.protocol, arm_label(&c.controller), &c.regions, vs);
+        }
+    }
+    out
+}
+
+/// The calibration of each controller arm's forecasts: the share of next measurements inside
+/// the 5-95% band, and the reliability of the predicted chance of BG < 80 (Markdown).
+pub fn calibration(summaries: &[ProtocolSummary]) -> String {
+    let mut out = String::from(
+        "| chart | arm | forecasts | next BG inside the 5-95% band | reliability of P(BG < 80 before the next check), by decile: predicted / observed |\n|---|---|---|---|---|\n",
+    );
+    for s in summaries {
+        for c in &s.controllers {
+            let k = &c.calibration;
+            let bins: Vec<String> =
+                k.reliability.iter().map(|b| format!("{:.3} / {:.3}", b.predicted, b.observed)).collect();
             out += &format!(
-                "| {} | {name} | {:+.2} | {} | {:.2} |\n",
+                "| {} | {} | {} | {:.1}% | {} |\n",
                 s.protocol,
-                t.mean,
-                p(t.p_value),
-                t.ks_normality_p_value
+                arm_label(&c.controller),
+                k.forecasts,
+                100.0 * k.inside_5_95,
+                bins.join("; ")
             );
         }
     }

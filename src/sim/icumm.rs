@@ -61,6 +61,8 @@ pub struct IcuParams {
     pub si_drift: f64,
     /// Phase of that swing (rad).
     pub si_phase: f64,
+    /// A step change of `S_I` for scenarios: from `.0` minutes on, `S_I` is multiplied by `.1`.
+    pub si_step: Option<(f64, f64)>,
 }
 
 impl IcuParams {
@@ -82,12 +84,17 @@ impl IcuParams {
             vi_l: rng.random_range(0.08..=0.15) * weight_kg,
             si_drift,
             si_phase: rng.random_range(0.0..std::f64::consts::TAU),
+            si_step: None,
         }
     }
 
-    /// `S_I` at time `t_min` (constant unless drift is on).
+    /// `S_I` at time `t_min` (constant unless drift or a step is on).
     pub fn si_at(&self, t_min: f64) -> f64 {
-        self.si * (1.0 + self.si_drift * (std::f64::consts::TAU * t_min / 1440.0 + self.si_phase).sin())
+        let step = match self.si_step {
+            Some((from_min, factor)) if t_min >= from_min => factor,
+            _ => 1.0,
+        };
+        step * self.si * (1.0 + self.si_drift * (std::f64::consts::TAU * t_min / 1440.0 + self.si_phase).sin())
     }
 }
 

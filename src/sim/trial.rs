@@ -5,10 +5,11 @@
 //!
 //! - **protocol arm**: at each intervention the chart gives a rate (or a hold) and the next
 //!   check; the patient gets that until the check, whose BG is the next evaluation value;
-//! - **LQG arm**: interventions at the protocol arm's intervention times plus every nutrition
-//!   change in between; at each, the MSG model is refitted on the 24 h before it (the training
-//!   data and what this arm has measured) and the capped LQG rate, aimed at the chart's upper
-//!   bound, is given until the next intervention, where BG is measured.
+//! - **controller arms** (the paper's LQG, the risk-bounded LQG, or both): interventions at the
+//!   protocol arm's intervention times plus every nutrition change in between; at each, the MSG
+//!   model is refitted on the 24 h before it (the training data and what this arm has measured)
+//!   and the controller's rate is given until the next intervention, where BG is measured. The
+//!   risk-bounded arm also measures, and decides again, at each earlier check it asks for.
 //!
 //! Both arms end at the protocol arm's last evaluation time, inside the evaluation window.
 //! Dextrose that the chart prescribes is given in both arms: treating a low is standard care,
@@ -25,7 +26,8 @@ use time::OffsetDateTime;
 
 use super::cohort::{PatientSpec, Schedule, WINDOW_H, stream};
 use super::icumm::VirtualPatient;
-use crate::advice::{AdviceError, AdviceSettings, decide_with_hold};
+use crate::advice::{AdviceError, AdviceSettings, Decision, decide_with_hold};
+use crate::control::{Outlook, chance_below};
 use crate::model::{Observation, StepFunction};
 use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, NoRuleMatched};
 use crate::units::nutrition_mg_dl_per_h;
@@ -69,6 +71,31 @@ pub struct Arm {
     pub interventions: Vec<Intervention>,
     /// Insulin given over both windows (U/h).
     pub insulin_u_per_h: StepFunction,
+    /// At each controller decision with a forecast: what the forecast said about the next
+    /// measurement, and what it was (for calibration). Empty for the protocol arm.
+    pub forecasts: Vec<CheckedForecast>,
+}
+
+/// A controller decision's forecast of the next measured BG, and the measurement.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CheckedForecast {
+    /// The forecast's predicted chance of BG below 80 mg/dL before the next check (the
+    /// response's `p_below_80_before_next_check` for the rate given).
+    pub p_below_80: f64,
+    /// The forecast's chance of a value below the one measured at the next check (the
+    /// probability integral transform: within [0.05, 0.95] when the 5-95% band holds it).
+    pub pit: f64,
+    /// The BG measured at the next check (mg/dL).
+    pub measured_mg_dl: f64,
+}
+
+/// One controller's arm.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ControllerArm {
+    /// The controller's name (`paper`, `risk-bounded`).
+    pub controller: &'static str,
+    /// The course.
+    pub arm: Arm,
 }
 
 impl Arm {
@@ -97,20 +124,47 @@ pub struct PatientOutcome {
     pub training_bg: Vec<Observation>,
     /// The chart alone.
     pub protocol_arm: Arm,
-    /// The LQG controller.
-    pub lqg_arm: Arm,
+    /// One arm per controller run, in the order asked for.
+    pub controller_arms: Vec<ControllerArm>,
+}
+
+impl PatientOutcome {
+    /// The arm of the named controller.
+    pub fn controller_arm(&self, name: &str) -> Option<&Arm> {
+        self.controller_arms.iter().find(|a| a.controller == name).map(|a| &a.arm)
+    }
+}
+
+/// How BG is measured in the arms.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Measurement {
+    /// Meter noise, coefficient of variation (0: exact).
+    pub meter_cv: f64,
+    /// The meter reads this multiple of the true BG (1: unbiased; 0.75 reads 25% low).
+    pub meter_bias: f64,
+    /// In the controller arms, the first check due after `.0` h (from the start of the training
+    /// window) is taken `.1` h late, the rate running on meanwhile.
+    pub late_check: Option<(f64, f64)>,
+}
+
+impl Measurement {
+    /// An unbiased meter with noise `cv`, checks on time.
+    pub fn with_noise(meter_cv: f64) -> Self {
+        Self { meter_cv, meter_bias: 1.0, late_check: None }
+    }
 }
 
 /// A meter.
 struct Meter {
     cv: f64,
+    bias: f64,
     rng: ChaCha8Rng,
 }
 
 impl Meter {
     fn read(&mut self, g_mg_dl: f64) -> f64 {
         let z: f64 = if self.cv > 0.0 { StandardNormal.sample(&mut self.rng) } else { 0.0 };
-        (g_mg_dl * (1.0 + self.cv * z)).clamp(METER_RANGE_MG_DL.0, METER_RANGE_MG_DL.1)
+        (g_mg_dl * self.bias * (1.0 + self.cv * z)).clamp(METER_RANGE_MG_DL.0, METER_RANGE_MG_DL.1)
     }
 }
 
@@ -138,7 +192,11 @@ impl Course<'_> {
             glucose: self.glucose.clone(),
             insulin: self.insulin.clone(),
             nutrition: self.nutrition.clone(),
-            meter: Meter { cv: self.meter.cv, rng: ChaCha8Rng::seed_from_u64(self.spec.noise_seed.wrapping_add(k)) },
+            meter: Meter {
+                cv: self.meter.cv,
+                bias: self.meter.bias,
+                rng: ChaCha8Rng::seed_from_u64(self.spec.noise_seed.wrapping_add(k)),
+            },
             arm: self.arm.clone(),
         }
     }
@@ -194,13 +252,14 @@ impl Course<'_> {
     }
 }
 
-/// Runs both arms for one patient under one chart.
+/// Runs the chart's arm and one arm per controller in `controllers` for one patient under one
+/// chart.
 pub fn run_patient(
     spec: &PatientSpec,
     schedule: &Schedule,
     chart: &Chart,
-    settings: &AdviceSettings,
-    meter_cv: f64,
+    controllers: &[AdviceSettings],
+    measurement: Measurement,
 ) -> Result<PatientOutcome, TrialError> {
     let end_h = 2.0 * WINDOW_H;
     let weight = spec.params.weight_kg;
@@ -228,12 +287,13 @@ pub fn run_patient(
         glucose: Vec::new(),
         insulin: training_insulin,
         nutrition,
-        meter: Meter { cv: meter_cv, rng: stream(spec.noise_seed, 0, 0) },
+        meter: Meter { cv: measurement.meter_cv, bias: measurement.meter_bias, rng: stream(spec.noise_seed, 0, 0) },
         arm: Arm {
             eval_times_h: Vec::new(),
             eval_bg_mg_dl: Vec::new(),
             interventions: Vec::new(),
             insulin_u_per_h: StepFunction::default(),
+            forecasts: Vec::new(),
         },
     };
     course.glucose.push(Observation { t_h: 0.0, glucose_mg_dl: course.meter.read(spec.g0_mg_dl) });
@@ -261,20 +321,54 @@ pub fn run_patient(
     }
     let final_h = t;
 
-    // LQG arm: the protocol's times plus the nutrition changes before the final time.
+    // Controller arms: the protocol's times plus the nutrition changes before the final time.
     let mut times: Vec<f64> = p.arm.interventions.iter().map(|i| i.t_h).collect();
     times.extend(schedule.feed_ml_per_h.change_times_between(WINDOW_H, final_h));
     times.sort_by(f64::total_cmp);
     times.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
-    let mut l = course.fork(2);
-    for (k, &t) in times.iter().enumerate() {
-        if k > 0 {
-            l.measure(t, true);
-        }
-        let next = times.get(k + 1).copied().unwrap_or(final_h);
+    let controller_arms = controllers
+        .iter()
+        .map(|settings| {
+            let name = settings.controller.name();
+            // Each controller has its own meter stream, whichever others run.
+            let stream = if name == "paper" { 2 } else { 3 };
+            let arm = controller_arm(course.fork(stream), chart, settings, &times, final_h, measurement.late_check)?;
+            Ok(ControllerArm { controller: name, arm })
+        })
+        .collect::<Result<Vec<_>, TrialError>>()?;
+
+    p.arm.insulin_u_per_h = p.insulin.clone();
+    Ok(PatientOutcome {
+        id: spec.id,
+        group: spec.group,
+        protocol: chart.id().to_string(),
+        training_bg,
+        protocol_arm: p.arm,
+        controller_arms,
+    })
+}
+
+/// One controller's arm from the shared state: decide at each of `times`, and at any earlier
+/// check the controller asks for; measure at each next decision and at `final_h`.
+fn controller_arm(
+    mut l: Course<'_>,
+    chart: &Chart,
+    settings: &AdviceSettings,
+    times: &[f64],
+    final_h: f64,
+    mut late_check: Option<(f64, f64)>,
+) -> Result<Arm, TrialError> {
+    let Some(&first) = times.first() else {
+        l.arm.insulin_u_per_h = l.insulin.clone();
+        return Ok(l.arm);
+    };
+    let mut t = first;
+    loop {
+        let scheduled = times.iter().copied().find(|&x| x > t + 1e-9).unwrap_or(final_h);
         let w = l.window(t);
-        let decision = decide_with_hold(&w, chart, settings, Some(next - t))?;
-        match decision.controller {
+        let decision = decide_with_hold(&w, chart, settings, Some(scheduled - t))?;
+        let mut asked = None;
+        match &decision.controller {
             Ok(advice) => {
                 l.set_rate(t, advice.rate_u_per_h);
                 l.give_dextrose(decision.chart.dextrose_g);
@@ -284,22 +378,61 @@ pub fn run_patient(
                     dextrose_g: decision.chart.dextrose_g,
                     fallback: false,
                 });
+                asked = Some(advice.next_check_after_h);
             }
             Err(_) => l.apply_chart(t, &decision.chart, true),
         }
+        let early = asked.map(|h| ((t + h) * 60.0).round() / 60.0).filter(|&c| c < scheduled - 1e-9 && c > t);
+        let mut next = early.unwrap_or(scheduled).min(final_h);
+        if let Some((after_h, delay_h)) = late_check.filter(|&(after_h, _)| next > after_h) {
+            next = (next + delay_h).min(final_h);
+            late_check = None;
+            let _ = after_h;
+        }
+        l.measure(next, true);
+        if let (Some(measured), Some(f)) = (l.glucose.last(), forecast_of(&decision, &w, settings, next - t)) {
+            l.arm.forecasts.push(CheckedForecast {
+                p_below_80: f.0,
+                pit: f.1(measured.glucose_mg_dl),
+                measured_mg_dl: measured.glucose_mg_dl,
+            });
+        }
+        if next >= final_h - 1e-9 {
+            break;
+        }
+        t = next;
     }
-    if !times.is_empty() {
-        l.measure(final_h, true);
-    }
-
-    p.arm.insulin_u_per_h = p.insulin.clone();
     l.arm.insulin_u_per_h = l.insulin.clone();
-    Ok(PatientOutcome {
-        id: spec.id,
-        group: spec.group,
-        protocol: chart.id().to_string(),
-        training_bg,
-        protocol_arm: p.arm,
-        lqg_arm: l.arm,
-    })
+    Ok(l.arm)
+}
+
+/// The decision's predicted chance of BG < 80 before the next check, and the forecast's CDF at
+/// `after_h` under the rate given (with the uncertainty of insulin sensitivity), when the
+/// controller advised.
+#[allow(clippy::type_complexity)]
+fn forecast_of(
+    decision: &Decision,
+    window: &Window,
+    settings: &AdviceSettings,
+    after_h: f64,
+) -> Option<(f64, Box<dyn Fn(f64) -> f64>)> {
+    let advice = decision.controller.as_ref().ok()?;
+    let fit = decision.fit.as_ref()?;
+    let estimate = decision.estimate?;
+    let risk = decision.risk?;
+    let belief = settings.controller.risk_settings();
+    let mut start = estimate;
+    if let Some(g) = decision.chart.dextrose_g {
+        start.mean_mg_dl += crate::units::dextrose_rise_mg_dl(g, window.weight_kg);
+    }
+    let outlook = Outlook::new(
+        fit.params,
+        start,
+        window.data.nutrition_mg_dl_per_h.value_at(0.0),
+        decision.se_ln_beta.unwrap_or(0.0),
+        advice.surprise,
+        &belief,
+    );
+    let rate = StepFunction::constant(advice.rate_u_per_h);
+    Some((risk.controller.p_below_80, Box::new(move |x| chance_below(&outlook, &rate, after_h, x))))
 }

@@ -7,8 +7,8 @@
 mod recommendation;
 
 pub use recommendation::{
-    Coded, ForecastOut, ForecastSection, HoldSection, LqgSection, ModelSection, ParamsSection, ProtocolAdvice,
-    Recommendation, precision, round_to,
+    Coded, ForecastOut, ForecastSection, GuardOut, HoldSection, LqgSection, ModelSection, ParamsSection,
+    ProtocolAdvice, Recommendation, RiskOut, RiskSection, precision, round_to,
 };
 
 use serde::{Deserialize, Serialize};

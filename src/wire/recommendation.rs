@@ -32,6 +32,8 @@ pub mod precision {
     pub const BETA_MG_DL_PER_U: i32 = 3;
     /// The negative log-likelihood.
     pub const NEG_LOG_LIKELIHOOD: i32 = 3;
+    /// Probabilities: 3 decimals, a tenth of a percentage point.
+    pub const PROBABILITY: i32 = 3;
 }
 
 /// `x` rounded to `decimals` places, with `-0` written as `0`.
@@ -140,9 +142,20 @@ pub enum HoldSection {
 pub enum LqgSection {
     /// The advice, with its basis.
     Available {
+        /// The configured controller: `paper` or `risk-bounded` (absent in records made before
+        /// engine `msg-lqg 3`).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        controller: Option<String>,
         /// Rate to deliver (U/h), clipped, rounded and guarded.
         rate_u_per_h: f64,
-        /// The controller's raw output (U/h).
+        /// The paper controller's capped, rounded rate (U/h), whichever controller advises.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        paper_rate_u_per_h: Option<f64>,
+        /// When to measure BG next under this advice: the chart's next check or earlier.
+        #[serde(default, skip_serializing_if = "Option::is_none", with = "time::serde::rfc3339::option")]
+        next_check_at: Option<OffsetDateTime>,
+        /// The controller's rate before clipping and rounding (U/h): after the risk bounds under
+        /// the risk-bounded controller.
         raw_rate_u_per_h: f64,
         /// Clipping to [0, 25] U/h changed the raw rate.
         capped: bool,
@@ -160,16 +173,70 @@ pub enum LqgSection {
         hold_interval_h: f64,
         /// Dextrose carried over from the chart (g D50).
         dextrose_g: Option<f64>,
-        /// Every guard that fired.
-        guards: Vec<Coded>,
+        /// Every guard and bound that changed or qualified the rate.
+        guards: Vec<GuardOut>,
+        /// The chance of low and high BG under this rate and under the chart's, up to the next
+        /// check.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        risk: Option<RiskSection>,
     },
     /// Not given.
     Unavailable {
+        /// The configured controller (absent in records made before engine `msg-lqg 3`).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        controller: Option<String>,
         /// Stable reason code.
         reason: String,
         /// Text for the clinician.
         message: String,
     },
+}
+
+/// A guard or bound, with its value and whether it set the rate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GuardOut {
+    /// Stable code.
+    pub code: String,
+    /// Text for the clinician.
+    pub message: String,
+    /// The bound's value (U/h), for the guards that have one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value_u_per_h: Option<f64>,
+    /// True for the bound that set the rate.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub binding: bool,
+}
+
+/// The risk figures of both rates.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RiskSection {
+    /// Under the controller's advised rate.
+    pub lqg: RiskOut,
+    /// Under the chart's rate (and hold).
+    pub protocol: RiskOut,
+}
+
+/// The risk of one rate, from the same forecast with the uncertainty of insulin sensitivity.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RiskOut {
+    /// Largest chance of BG below 70 mg/dL at any 15-minute point from now to the controller's
+    /// next check plus the late margin.
+    pub p_below_70_before_next_check: f64,
+    /// The same below 80 mg/dL.
+    pub p_below_80_before_next_check: f64,
+    /// Chance of BG above 250 mg/dL at the controller's next check.
+    pub p_above_250_at_next_check: f64,
+}
+
+impl From<crate::control::RiskFigures> for RiskOut {
+    fn from(r: crate::control::RiskFigures) -> Self {
+        let p = |x: f64| round_to(x, precision::PROBABILITY);
+        RiskOut {
+            p_below_70_before_next_check: p(r.p_below_70),
+            p_below_80_before_next_check: p(r.p_below_80),
+            p_above_250_at_next_check: p(r.p_above_250),
+        }
+    }
 }
 
 /// The fitted model's parameters, rounded.
@@ -249,7 +316,10 @@ impl Recommendation {
             .unwrap_or_default();
         let lqg = match &decision.controller {
             Ok(a) => LqgSection::Available {
+                controller: Some(a.controller.to_string()),
                 rate_u_per_h: rate(a.rate_u_per_h),
+                paper_rate_u_per_h: Some(rate(a.paper_rate_u_per_h)),
+                next_check_at: Some(at(a.next_check_after_h)),
                 raw_rate_u_per_h: rate(a.raw_rate_u_per_h),
                 capped: a.capped,
                 target_mg_dl: glucose(a.target_mg_dl),
@@ -262,10 +332,17 @@ impl Recommendation {
                 guards: a
                     .guards
                     .iter()
-                    .map(|g: &Guard| Coded { code: g.code().to_string(), message: g.message() })
+                    .map(|g: &Guard| GuardOut {
+                        code: g.code().to_string(),
+                        message: g.message(),
+                        value_u_per_h: g.value_u_per_h().map(rate),
+                        binding: g.binding(),
+                    })
                     .collect(),
+                risk: decision.risk.map(|r| RiskSection { lqg: r.controller.into(), protocol: r.protocol.into() }),
             },
             Err(reason) => LqgSection::Unavailable {
+                controller: Some(settings.controller.name().to_string()),
                 reason: reason.code().to_string(),
                 message: reason.message(&settings.envelope),
             },
@@ -327,7 +404,7 @@ impl Recommendation {
 
     /// The codes of the guards that fired (none when unavailable).
     pub fn guard_codes(&self) -> impl Iterator<Item = &str> {
-        let guards: &[Coded] = match &self.lqg {
+        let guards: &[GuardOut] = match &self.lqg {
             LqgSection::Available { guards, .. } => guards,
             LqgSection::Unavailable { .. } => &[],
         };

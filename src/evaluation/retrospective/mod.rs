@@ -185,10 +185,15 @@ pub struct Judged {
     pub i_real: f64,
     /// `I_protocol` rounded (U/h).
     pub i_protocol: f64,
-    /// The controller's rate rounded (U/h), when available (`I_lqg` in the paper).
+    /// The paper controller's rate rounded (U/h), when available (`I_lqg` in the paper),
+    /// whichever controller is configured.
     pub i_controller: Option<f64>,
-    /// The outcome, when the controller's advice was available.
+    /// The outcome of `I_lqg`, when the controller's advice was available.
     pub outcome: Option<Outcome>,
+    /// The risk-bounded controller's rate rounded (U/h), when it is configured and advised.
+    pub i_risk_bounded: Option<f64>,
+    /// The outcome with the risk-bounded rate in the place of `I_lqg`.
+    pub outcome_risk_bounded: Option<Outcome>,
     /// Why the controller's advice was unavailable.
     pub controller_unavailable: Option<&'static str>,
     /// The fit put a parameter at a bound (the `parameter_at_bound` warning of the service).
@@ -255,11 +260,14 @@ pub fn judge_patient(
             let (i_real, i_protocol) = (round(ev.i_real_u_per_h), round(d.chart.rate_u_per_h));
             let (i_controller, outcome, controller_unavailable) = match &d.controller {
                 Ok(a) => {
-                    let l = round(a.rate_u_per_h);
+                    let l = round(a.paper_rate_u_per_h);
                     (Some(l), Some(classify(ev.event_type, l, i_protocol, i_real)), None)
                 }
                 Err(u) => (None, None, Some(u.code())),
             };
+            let i_risk_bounded =
+                d.controller.as_ref().ok().filter(|a| a.controller == "risk-bounded").map(|a| round(a.rate_u_per_h));
+            let outcome_risk_bounded = i_risk_bounded.map(|r| classify(ev.event_type, r, i_protocol, i_real));
             out.push(Judged {
                 event: ev.clone(),
                 protocol: chart.id().to_string(),
@@ -267,6 +275,8 @@ pub fn judge_patient(
                 i_protocol,
                 i_controller,
                 outcome,
+                i_risk_bounded,
+                outcome_risk_bounded,
                 controller_unavailable,
                 parameter_at_bound: !d.parameters_at_bound(settings).is_empty(),
             });

@@ -18,6 +18,9 @@ pub struct Counts {
     pub events: usize,
     /// By outcome.
     pub outcomes: BTreeMap<&'static str, usize>,
+    /// By outcome with the risk-bounded rate in the place of `I_lqg` (empty when that
+    /// controller was not configured).
+    pub outcomes_risk_bounded: BTreeMap<&'static str, usize>,
     /// Events not judged because the controller's advice was unavailable, by reason
     /// (`insulin_effect_not_identified` among them).
     pub lqg_unavailable: BTreeMap<&'static str, usize>,
@@ -131,7 +134,11 @@ pub fn count(judged: &[Judged], protocols: &[&str]) -> Vec<Counts> {
                 judged.iter().filter(|j| j.protocol == protocol && j.event.event_type == event_type).collect();
             let mut outcomes: BTreeMap<&'static str, usize> = Outcome::ALL.iter().map(|o| (o.name(), 0)).collect();
             let mut lqg_unavailable = BTreeMap::new();
+            let mut outcomes_risk_bounded = BTreeMap::new();
             for j in &mine {
+                if let Some(o) = j.outcome_risk_bounded {
+                    *outcomes_risk_bounded.entry(o.name()).or_default() += 1;
+                }
                 match (j.outcome, j.controller_unavailable) {
                     (Some(o), _) => *outcomes.entry(o.name()).or_default() += 1,
                     (None, Some(r)) => *lqg_unavailable.entry(r).or_default() += 1,
@@ -143,6 +150,7 @@ pub fn count(judged: &[Judged], protocols: &[&str]) -> Vec<Counts> {
                 event_type,
                 events: mine.iter().filter(|j| j.outcome.is_some()).count(),
                 outcomes,
+                outcomes_risk_bounded,
                 lqg_unavailable,
                 parameter_at_bound: mine.iter().filter(|j| j.parameter_at_bound).count(),
             });
@@ -195,6 +203,37 @@ pub fn table6(counts: &[Counts]) -> String {
             hyper("A", ya),
             hyper("B", yb)
         );
+    }
+    s
+}
+
+/// The classification with the risk-bounded rate in the place of `I_lqg`, beside the paper's
+/// controller (Markdown): the third column of the comparison. Empty when the risk-bounded
+/// controller was not configured.
+pub fn table6_risk_bounded(counts: &[Counts]) -> String {
+    if counts.iter().all(|c| c.outcomes_risk_bounded.is_empty()) {
+        return String::new();
+    }
+    let get = |p: &str, e: EventType, o: Outcome, rb: bool| {
+        counts.iter().find(|c| c.protocol == p && c.event_type == e).map_or(0, |c| {
+            let m = if rb { &c.outcomes_risk_bounded } else { &c.outcomes };
+            m.get(o.name()).copied().unwrap_or(0)
+        })
+    };
+    let mut s = String::from(
+        "| outcome (\"LQG\" = the controller named) | hypo vs A: paper LQG / risk-bounded | hypo vs B: paper LQG / risk-bounded | hyper vs A: paper LQG / risk-bounded | hyper vs B: paper LQG / risk-bounded |\n|---|---|---|---|---|\n",
+    );
+    for o in Outcome::ALL {
+        s += &format!("| {} |", o.label());
+        for (p, e) in [
+            ("A", EventType::Hypoglycaemia),
+            ("B", EventType::Hypoglycaemia),
+            ("A", EventType::Hyperglycaemia),
+            ("B", EventType::Hyperglycaemia),
+        ] {
+            s += &format!(" {} / {} |", get(p, e, o, false), get(p, e, o, true));
+        }
+        s += "\n";
     }
     s
 }

@@ -1,0 +1,423 @@
+//! The risk-bounded LQG (`spec/risk-aware.md`): the paper's LQG aimed at the middle of the
+//! target range, then held inside bounds that limit the chance of hypoglycaemia given what the
+//! fit does not know about insulin sensitivity, and a next check chosen from the forecast.
+//!
+//! Under a constant rate `u` held for `t` hours from the estimate `x_hat` (variance `P0`), with
+//! `a = exp(-gamma t)`:
+//!
+//! ```text
+//! mean(t, u) = m0(t) - k(t) u,   m0 = a x_hat + (1 - a)(G_b + d / gamma),   k = beta (1 - a) / gamma
+//! var(t)     = a^2 P0 + sigma^2 (1 - a^2)
+//! ln beta_true ~ N(ln beta_hat, e(t)^2),   e(t)^2 = se^2 + omega^2 (T_eff + t)
+//! ```
+//!
+//! The bounds, each a closed form on that forecast ([`Outlook`]):
+//!
+//! - `u_max`: the largest rate with `P(BG < L) <= alpha` at every 15-minute grid time up to the
+//!   hold plus the late margin, taking `beta` at its upper `z`-quantile;
+//! - `u_eq`: the rate whose equilibrium stays at or above `L_eq` with `beta` one `e` high;
+//! - the step limit `u_prev + 3`;
+//! - `u_hi`: the smallest rate with `P(BG(h) > 250) <= 0.10`, `beta` at its lower quantile;
+//!   it raises the rate only up to the lower caps.
+//!
+//! The risk figures of a schedule ([`risk_figures`]) are the same forecast averaged over
+//! `ln beta` by 20-node Gauss-Hermite quadrature.
+
+use std::sync::OnceLock;
+
+use nalgebra::DMatrix;
+use serde::Serialize;
+use statrs::distribution::{ContinuousCDF, Normal};
+
+use super::guard::{hold_in_envelope, lqg_rate};
+use super::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, LqrWeights, paper_lqg};
+use crate::model::{Params, StateEstimate, StepFunction, predict_state};
+use crate::units::{dextrose_rise_mg_dl, round_down_to_increment};
+
+/// The risk-bounded controller's settings; recorded with every audit record.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RiskSettings {
+    /// Largest accepted chance of BG below `low_mg_dl` at any grid time (alpha).
+    pub alpha: f64,
+    /// The low limit `L` of the chance constraint (mg/dL).
+    pub low_mg_dl: f64,
+    /// Drift of ln(insulin sensitivity), per sqrt(hour) (omega).
+    pub omega_per_sqrt_h: f64,
+    /// Mean age of the fit's information, as a random-walk variance factor (h): `W / 3`.
+    pub effective_age_h: f64,
+    /// How late a check may come and still be covered by the constraint (h).
+    pub late_margin_h: f64,
+    /// Largest increase over the rate in force, per decision (U/h).
+    pub step_limit_u_per_h: f64,
+    /// The equilibrium under the advised rate stays at or above this (mg/dL) (`L_eq`).
+    pub equilibrium_floor_mg_dl: f64,
+    /// The high limit of the upper side (mg/dL).
+    pub high_mg_dl: f64,
+    /// Largest accepted chance of BG above `high_mg_dl` at the next check.
+    pub high_probability: f64,
+    /// A last BG this many one-step standard deviations below its forecast is a surprise.
+    pub surprise_sd: f64,
+}
+
+impl Default for RiskSettings {
+    fn default() -> Self {
+        Self {
+            alpha: 0.05,
+            low_mg_dl: 80.0,
+            omega_per_sqrt_h: 0.15,
+            effective_age_h: 8.0,
+            late_margin_h: 0.5,
+            step_limit_u_per_h: 3.0,
+            equilibrium_floor_mg_dl: 100.0,
+            high_mg_dl: 250.0,
+            high_probability: 0.10,
+            surprise_sd: 2.0,
+        }
+    }
+}
+
+/// The grid of the constraint (h): every 15 min after 0 up to `horizon_h`, and `horizon_h`
+/// itself.
+pub fn grid(horizon_h: f64) -> Vec<f64> {
+    const STEP_H: f64 = 0.25;
+    let mut out: Vec<f64> = (1..).map(|k| k as f64 * STEP_H).take_while(|&t| t < horizon_h - 1e-9).collect();
+    if horizon_h > 0.0 {
+        out.push(horizon_h);
+    }
+    out
+}
+
+/// `Phi^-1(p)` of the standard normal.
+pub fn normal_quantile(p: f64) -> f64 {
+    standard_normal().inverse_cdf(p)
+}
+
+fn normal_cdf(x: f64) -> f64 {
+    standard_normal().cdf(x)
+}
+
+fn standard_normal() -> &'static Normal {
+    static N: OnceLock<Normal> = OnceLock::new();
+    N.get_or_init(Normal::standard)
+}
+
+/// The forecast under a constant rate from the decision time, with the uncertainty of `beta`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Outlook {
+    /// The fitted parameters.
+    pub params: Params,
+    /// The state estimate at the decision time (including any dextrose given now).
+    pub start: StateEstimate,
+    /// Nutrition now (mg/dL/h), held.
+    pub nutrition_mg_dl_per_h: f64,
+    /// `se^2` of ln beta, times the surprise factor.
+    pub se2: f64,
+    /// `omega^2` (per hour), times the surprise factor.
+    pub omega2: f64,
+    /// `T_eff` (h).
+    pub effective_age_h: f64,
+}
+
+impl Outlook {
+    /// The outlook of `settings` for a fit whose ln beta has standard error `se_ln_beta`;
+    /// `surprise` doubles the variance of ln beta.
+    pub fn new(
+        params: Params,
+        start: StateEstimate,
+        nutrition_mg_dl_per_h: f64,
+        se_ln_beta: f64,
+        surprise: bool,
+        settings: &RiskSettings,
+    ) -> Self {
+        let factor = if surprise { 2.0 } else { 1.0 };
+        Self {
+            params,
+            start,
+            nutrition_mg_dl_per_h,
+            se2: factor * se_ln_beta * se_ln_beta,
+            omega2: factor * settings.omega_per_sqrt_h * settings.omega_per_sqrt_h,
+            effective_age_h: settings.effective_age_h,
+        }
+    }
+
+    fn one_minus_a(&self, t: f64) -> f64 {
+        -(-self.params.gamma_per_h * t).exp_m1()
+    }
+
+    /// The mean at `t` without insulin (mg/dL).
+    pub fn m0(&self, t: f64) -> f64 {
+        let p = &self.params;
+        let oma = self.one_minus_a(t);
+        (1.0 - oma) * self.start.mean_mg_dl + oma * (p.basal_glucose_mg_dl + self.nutrition_mg_dl_per_h / p.gamma_per_h)
+    }
+
+    /// The fall of the mean at `t` per U/h held (mg/dL per U/h), at the estimated `beta`.
+    pub fn k(&self, t: f64) -> f64 {
+        self.params.beta_mg_dl_per_u * self.one_minus_a(t) / self.params.gamma_per_h
+    }
+
+    /// The standard deviation at `t` for a known `beta` (mg/dL).
+    pub fn sd(&self, t: f64) -> f64 {
+        let a = 1.0 - self.one_minus_a(t);
+        let s2 = self.params.sigma_mg_dl * self.params.sigma_mg_dl;
+        (a * a * self.start.var_mg2_dl2 + s2 * (1.0 - a * a)).max(0.0).sqrt()
+    }
+
+    /// The standard deviation of ln beta at `t` (`e(t)`).
+    pub fn e(&self, t: f64) -> f64 {
+        (self.se2 + self.omega2 * (self.effective_age_h + t)).max(0.0).sqrt()
+    }
+
+    /// `u_max`: the largest rate with `P(BG(t) < low) <= alpha` at every grid time up to
+    /// `horizon_h`, with `beta` at `exp(z e(t))` times its estimate. Negative when even no
+    /// insulin breaks the constraint.
+    pub fn u_max(&self, low_mg_dl: f64, alpha: f64, horizon_h: f64) -> f64 {
+        let z = normal_quantile(1.0 - alpha);
+        grid(horizon_h)
+            .into_iter()
+            .map(|t| (self.m0(t) - low_mg_dl - z * self.sd(t)) / (self.k(t) * (z * self.e(t)).exp()))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// `u_eq`: the rate whose equilibrium is `floor_mg_dl` with `beta` one `e(h)` above its
+    /// estimate.
+    pub fn u_eq(&self, floor_mg_dl: f64, hold_h: f64) -> f64 {
+        let p = &self.params;
+        (self.nutrition_mg_dl_per_h + p.gamma_per_h * (p.basal_glucose_mg_dl - floor_mg_dl))
+            / (p.beta_mg_dl_per_u * self.e(hold_h).exp())
+    }
+
+    /// `u_hi`: the smallest rate with `P(BG(h) > high) <= probability`, with `beta` at
+    /// `exp(-z e(h))` times its estimate (`z` of alpha).
+    pub fn u_hi(&self, settings: &RiskSettings, hold_h: f64) -> f64 {
+        let z = normal_quantile(1.0 - settings.alpha);
+        let z_hi = normal_quantile(1.0 - settings.high_probability);
+        (self.m0(hold_h) + z_hi * self.sd(hold_h) - settings.high_mg_dl)
+            / (self.k(hold_h) * (-z * self.e(hold_h)).exp())
+    }
+
+    /// The lower `q`-quantile bound at `t` under rate `u` (the closed form of `u_max`, read the
+    /// other way): `m0 - k u exp(z e) - z sd`, `z = Phi^-1(1 - q)`.
+    pub fn low_quantile(&self, t: f64, u: f64, q: f64) -> f64 {
+        let z = normal_quantile(1.0 - q);
+        self.m0(t) - self.k(t) * u * (z * self.e(t)).exp() - z * self.sd(t)
+    }
+
+    /// The upper `q`-quantile bound at `t` under rate `u`: `m0 - k u exp(-z e) + z sd`.
+    pub fn high_quantile(&self, t: f64, u: f64, q: f64) -> f64 {
+        let z = normal_quantile(q);
+        self.m0(t) - self.k(t) * u * (-z * self.e(t)).exp() + z * self.sd(t)
+    }
+
+    /// True when the mean under `u` rises (its slope `gamma a(t) (G_eq(u) - x_hat)` has the
+    /// same sign at every time).
+    pub fn rising(&self, u: f64) -> bool {
+        self.params.equilibrium_mg_dl(self.nutrition_mg_dl_per_h, u) > self.start.mean_mg_dl
+    }
+}
+
+/// The 20-node Gauss-Hermite rule for `E[f(xi)]`, `xi ~ N(0, 1)`: points and weights
+/// (probabilists' form, weights summing to 1). Built once by the Golub-Welsch method: the nodes
+/// are the eigenvalues of the Jacobi matrix of the Hermite polynomials, the weights the squared
+/// first components of its eigenvectors.
+pub fn gauss_hermite() -> &'static [(f64, f64)] {
+    static RULE: OnceLock<Vec<(f64, f64)>> = OnceLock::new();
+    RULE.get_or_init(|| {
+        const N: usize = 20;
+        // Probabilists' Hermite recurrence: off-diagonal sqrt(k), k = 1..N-1.
+        let mut j = DMatrix::<f64>::zeros(N, N);
+        for k in 1..N {
+            let b = (k as f64).sqrt();
+            j[(k - 1, k)] = b;
+            j[(k, k - 1)] = b;
+        }
+        let eig = j.symmetric_eigen();
+        let mut rule: Vec<(f64, f64)> =
+            (0..N).map(|i| (eig.eigenvalues[i], eig.eigenvectors[(0, i)].powi(2))).collect();
+        rule.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let total: f64 = rule.iter().map(|r| r.1).sum();
+        rule.iter().map(|&(x, w)| (x, w / total)).collect()
+    })
+}
+
+/// The risk of one insulin schedule, from the decision to the next check.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RiskFigures {
+    /// Largest pointwise chance of BG below 70 mg/dL on the grid to the next check plus the
+    /// late margin.
+    pub p_below_70: f64,
+    /// The same below 80 mg/dL.
+    pub p_below_80: f64,
+    /// Chance of BG above 250 mg/dL at the next check.
+    pub p_above_250: f64,
+}
+
+/// The forecast at `t` under a schedule, split the way the quadrature needs it: the mean
+/// without insulin `m0`, the insulin effect per unit of beta `J` (the mean is `m0 - beta J`),
+/// and the standard deviation for a known beta.
+fn moments(outlook: &Outlook, insulin_u_per_h: &StepFunction, t: f64) -> (f64, f64, f64) {
+    let p = outlook.params;
+    let nutrition = StepFunction::constant(outlook.nutrition_mg_dl_per_h);
+    let no_insulin = Params { beta_mg_dl_per_u: 0.0, ..p };
+    let unit_insulin = Params { beta_mg_dl_per_u: 1.0, ..p };
+    let m0 = predict_state(&no_insulin, outlook.start, 0.0, t, insulin_u_per_h, &nutrition);
+    let m1 = predict_state(&unit_insulin, outlook.start, 0.0, t, insulin_u_per_h, &nutrition);
+    (m0.mean_mg_dl, m0.mean_mg_dl - m1.mean_mg_dl, m0.sd_mg_dl())
+}
+
+/// `P(BG(t) < limit)` averaged over ln beta by the Gauss-Hermite rule.
+fn chance_from_moments(outlook: &Outlook, (m0, j, sd): (f64, f64, f64), t: f64, limit: f64) -> f64 {
+    let e = outlook.e(t);
+    let beta = outlook.params.beta_mg_dl_per_u;
+    gauss_hermite()
+        .iter()
+        .map(|&(x, w)| w * normal_cdf((limit - (m0 - beta * (e * x).exp() * j)) / sd.max(1e-9)))
+        .sum::<f64>()
+        .clamp(0.0, 1.0)
+}
+
+/// `P(BG(t) < limit)` under `insulin_u_per_h` (a schedule on hours after the decision), with
+/// the uncertainty of insulin sensitivity: the forecast's cumulative distribution.
+pub fn chance_below(outlook: &Outlook, insulin_u_per_h: &StepFunction, t: f64, limit: f64) -> f64 {
+    chance_from_moments(outlook, moments(outlook, insulin_u_per_h, t), t, limit)
+}
+
+/// The risk figures of `insulin_u_per_h` (a schedule on hours after the decision) from the
+/// outlook's start, with nutrition held, up to `next_check_h` (plus `late_margin_h` for the
+/// lower figures), averaged over ln beta by Gauss-Hermite quadrature.
+pub fn risk_figures(
+    outlook: &Outlook,
+    insulin_u_per_h: &StepFunction,
+    next_check_h: f64,
+    late_margin_h: f64,
+) -> RiskFigures {
+    let (mut p70, mut p80) = (0.0f64, 0.0f64);
+    for t in grid(next_check_h + late_margin_h) {
+        let m = moments(outlook, insulin_u_per_h, t);
+        p70 = p70.max(chance_from_moments(outlook, m, t, 70.0));
+        p80 = p80.max(chance_from_moments(outlook, m, t, 80.0));
+    }
+    let at_check = moments(outlook, insulin_u_per_h, next_check_h);
+    RiskFigures {
+        p_below_70: p70,
+        p_below_80: p80,
+        p_above_250: 1.0 - chance_from_moments(outlook, at_check, next_check_h, 250.0),
+    }
+}
+
+/// The times (h after the decision) the risk-bounded controller may ask for the next check.
+pub const CHECK_CANDIDATES_H: [f64; 4] = [0.25, 0.5, 1.0, 2.0];
+/// After a surprise the next check is at most this far away (h).
+pub const SURPRISE_CHECK_H: f64 = 1.0;
+/// The percentile the next check keeps inside the limits (5th above the low limit, 95th below
+/// the high one).
+pub const NEXT_CHECK_QUANTILE: f64 = 0.05;
+
+/// The risk-bounded LQG: the LQG aimed at the middle of the target range, held inside the
+/// bounds of the module docs, rounded down to the pump increment, guarded like the paper's; the
+/// next check from the forecast.
+pub fn risk_bounded_lqg(
+    inputs: &ControlInputs,
+    weights: LqrWeights,
+    risk: &RiskSettings,
+    envelope: &Envelope,
+) -> ControlAdvice {
+    let target = 0.5 * (inputs.target.low + inputs.target.high);
+    let (u_r, gain, u_lqg) = lqg_rate(inputs, weights, target);
+    let paper = paper_lqg(inputs, weights, envelope);
+    let surprise = inputs.innovation_z.is_some_and(|z| z < -risk.surprise_sd);
+    let outlook = Outlook::new(
+        inputs.params,
+        start_with_dextrose(inputs),
+        inputs.nutrition_mg_dl_per_h,
+        inputs.se_ln_beta,
+        surprise,
+        risk,
+    );
+    let h = inputs.hold_h;
+    let u_max = outlook.u_max(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h);
+    let mut guards = Vec::new();
+    let (raw, forced_check) = if u_max < 0.0 || !u_max.is_finite() {
+        guards.push(Guard::RiskAtZeroInsulin { u_max_u_per_h: u_max, low_mg_dl: risk.low_mg_dl });
+        (0.0, Some(CHECK_CANDIDATES_H[0]))
+    } else {
+        (bounded(u_lqg, &outlook, inputs, risk, u_max, &mut guards), None)
+    };
+    let rate = hold_in_envelope(raw, inputs, envelope, round_down_to_increment, &mut guards);
+    let next_check_after_h = forced_check.unwrap_or_else(|| next_check(&outlook, rate, h, surprise, risk));
+    ControlAdvice {
+        controller: "risk-bounded",
+        rate_u_per_h: rate,
+        paper_rate_u_per_h: paper.rate_u_per_h,
+        next_check_after_h,
+        surprise,
+        raw_rate_u_per_h: raw,
+        capped: !(0.0..=envelope.max_rate_u_per_h).contains(&raw),
+        target_mg_dl: target,
+        state_estimate_mg_dl: inputs.estimate.mean_mg_dl,
+        steady_state_rate_u_per_h: u_r,
+        gain,
+        hold_interval_h: h,
+        guards,
+    }
+}
+
+/// The state the forecasts start from: the estimate, raised by the chart's dextrose when given.
+fn start_with_dextrose(inputs: &ControlInputs) -> StateEstimate {
+    let mut start = inputs.estimate;
+    if let Some(g) = inputs.dextrose_g {
+        start.mean_mg_dl += dextrose_rise_mg_dl(g, inputs.weight_kg);
+    }
+    start
+}
+
+/// `min(max(u_lqg, u_hi), u_max, u_eq, u_prev + step)`, recording every bound that moved the
+/// rate and which one set it.
+fn bounded(
+    u_lqg: f64,
+    outlook: &Outlook,
+    inputs: &ControlInputs,
+    risk: &RiskSettings,
+    u_max: f64,
+    guards: &mut Vec<Guard>,
+) -> f64 {
+    let h = inputs.hold_h;
+    let u_hi = outlook.u_hi(risk, h);
+    let raised = u_hi > u_lqg;
+    let floor = u_lqg.max(u_hi);
+    let caps = [
+        (BoundKind::HypoglycaemiaRiskCap, u_max),
+        (BoundKind::EquilibriumCap, outlook.u_eq(risk.equilibrium_floor_mg_dl, h)),
+        (BoundKind::StepLimit, inputs.previous_rate_u_per_h + risk.step_limit_u_per_h),
+    ];
+    let lowest = caps.iter().copied().filter(|c| c.1 < floor).min_by(|a, b| a.1.total_cmp(&b.1));
+    if raised {
+        guards.push(Guard::Bound {
+            kind: BoundKind::HyperglycaemiaFloor,
+            value_u_per_h: u_hi,
+            binding: lowest.is_none(),
+        });
+    }
+    for (kind, value) in caps.into_iter().filter(|c| c.1 < floor) {
+        guards.push(Guard::Bound { kind, value_u_per_h: value, binding: lowest.is_some_and(|l| l.0 == kind) });
+    }
+    lowest.map_or(floor, |l| l.1)
+}
+
+/// The latest candidate check (never after the chart's, at most 1 h after a surprise) at which
+/// `rate` keeps the 5th percentile at or above the low limit up to that time plus the late
+/// margin, and, while the mean is rising, the 95th percentile at or below the high limit at it.
+fn next_check(outlook: &Outlook, rate: f64, chart_h: f64, surprise: bool, risk: &RiskSettings) -> f64 {
+    let latest = if surprise { chart_h.min(SURPRISE_CHECK_H) } else { chart_h };
+    let mut candidates: Vec<f64> = CHECK_CANDIDATES_H.iter().map(|&c| c.min(latest)).collect();
+    candidates.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
+    let rising = outlook.rising(rate);
+    let safe = |c: f64| {
+        let low_ok = grid(c + risk.late_margin_h)
+            .into_iter()
+            .all(|t| outlook.low_quantile(t, rate, NEXT_CHECK_QUANTILE) >= risk.low_mg_dl);
+        let high_ok = !rising || outlook.high_quantile(c, rate, 1.0 - NEXT_CHECK_QUANTILE) <= risk.high_mg_dl;
+        low_ok && high_ok
+    };
+    candidates.iter().rev().copied().find(|&c| safe(c)).unwrap_or(candidates[0])
+}
