@@ -222,6 +222,19 @@ impl Guard {
     }
 }
 
+/// The values of the risk-bounded controller's bounds at one decision (U/h).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RiskBounds {
+    /// `u_max`, the hypoglycaemia chance constraint.
+    pub u_max: f64,
+    /// `u_eq`, the equilibrium cap.
+    pub u_eq: f64,
+    /// The rate in force plus the step limit.
+    pub u_step: f64,
+    /// `u_hi`, the hyperglycaemia floor.
+    pub u_hi: f64,
+}
+
 /// What the controller needs at the decision time.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ControlInputs {
@@ -271,6 +284,8 @@ pub struct ControlAdvice {
     pub next_check_after_h: f64,
     /// The last BG fell faster than the model expected (`bg_fell_faster_than_model`).
     pub surprise: bool,
+    /// The risk-bounded controller's bounds, each computed whether or not it moved the rate.
+    pub bounds: Option<RiskBounds>,
     /// The target `x_r` (mg/dL).
     pub target_mg_dl: f64,
     /// `x_hat` (mg/dL).
@@ -358,6 +373,7 @@ pub fn paper_lqg(inputs: &ControlInputs, weights: LqrWeights, settings: &Envelop
         paper_rate_u_per_h: rate,
         next_check_after_h: inputs.hold_h,
         surprise: false,
+        bounds: None,
         raw_rate_u_per_h: raw,
         capped: !(0.0..=settings.max_rate_u_per_h).contains(&raw),
         target_mg_dl: target,

@@ -26,7 +26,7 @@ mod lqr;
 mod risk;
 
 pub use controller::Controller;
-pub use guard::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, Unavailable, paper_lqg};
+pub use guard::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, RiskBounds, Unavailable, paper_lqg};
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
 pub use risk::{
     CHECK_CANDIDATES_H, Outlook, RiskFigures, RiskSettings, chance_below, gauss_hermite, grid, normal_quantile,

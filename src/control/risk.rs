@@ -30,7 +30,7 @@ use serde::Serialize;
 use statrs::distribution::{ContinuousCDF, Normal};
 
 use super::guard::{hold_in_envelope, lqg_rate};
-use super::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, LqrWeights, paper_lqg};
+use super::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, LqrWeights, RiskBounds, paper_lqg};
 use crate::model::{Params, StateEstimate, StepFunction, predict_state};
 use crate::units::{dextrose_rise_mg_dl, round_down_to_increment};
 
@@ -335,13 +335,18 @@ pub fn risk_bounded_lqg(
         risk,
     );
     let h = inputs.hold_h;
-    let u_max = outlook.u_max(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h);
+    let bounds = RiskBounds {
+        u_max: outlook.u_max(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h),
+        u_eq: outlook.u_eq(risk.equilibrium_floor_mg_dl, h),
+        u_step: inputs.previous_rate_u_per_h + risk.step_limit_u_per_h,
+        u_hi: outlook.u_hi(risk, h),
+    };
     let mut guards = Vec::new();
-    let (raw, forced_check) = if u_max < 0.0 || !u_max.is_finite() {
-        guards.push(Guard::RiskAtZeroInsulin { u_max_u_per_h: u_max, low_mg_dl: risk.low_mg_dl });
+    let (raw, forced_check) = if bounds.u_max < 0.0 || !bounds.u_max.is_finite() {
+        guards.push(Guard::RiskAtZeroInsulin { u_max_u_per_h: bounds.u_max, low_mg_dl: risk.low_mg_dl });
         (0.0, Some(CHECK_CANDIDATES_H[0]))
     } else {
-        (bounded(u_lqg, &outlook, inputs, risk, u_max, &mut guards), None)
+        (bounded(u_lqg, &bounds, &mut guards), None)
     };
     let rate = hold_in_envelope(raw, inputs, envelope, round_down_to_increment, &mut guards);
     let next_check_after_h = forced_check.unwrap_or_else(|| next_check(&outlook, rate, h, surprise, risk));
@@ -351,6 +356,7 @@ pub fn risk_bounded_lqg(
         paper_rate_u_per_h: paper.rate_u_per_h,
         next_check_after_h,
         surprise,
+        bounds: Some(bounds),
         raw_rate_u_per_h: raw,
         capped: !(0.0..=envelope.max_rate_u_per_h).contains(&raw),
         target_mg_dl: target,
@@ -373,28 +379,19 @@ fn start_with_dextrose(inputs: &ControlInputs) -> StateEstimate {
 
 /// `min(max(u_lqg, u_hi), u_max, u_eq, u_prev + step)`, recording every bound that moved the
 /// rate and which one set it.
-fn bounded(
-    u_lqg: f64,
-    outlook: &Outlook,
-    inputs: &ControlInputs,
-    risk: &RiskSettings,
-    u_max: f64,
-    guards: &mut Vec<Guard>,
-) -> f64 {
-    let h = inputs.hold_h;
-    let u_hi = outlook.u_hi(risk, h);
-    let raised = u_hi > u_lqg;
-    let floor = u_lqg.max(u_hi);
+fn bounded(u_lqg: f64, b: &RiskBounds, guards: &mut Vec<Guard>) -> f64 {
+    let raised = b.u_hi > u_lqg;
+    let floor = u_lqg.max(b.u_hi);
     let caps = [
-        (BoundKind::HypoglycaemiaRiskCap, u_max),
-        (BoundKind::EquilibriumCap, outlook.u_eq(risk.equilibrium_floor_mg_dl, h)),
-        (BoundKind::StepLimit, inputs.previous_rate_u_per_h + risk.step_limit_u_per_h),
+        (BoundKind::HypoglycaemiaRiskCap, b.u_max),
+        (BoundKind::EquilibriumCap, b.u_eq),
+        (BoundKind::StepLimit, b.u_step),
     ];
     let lowest = caps.iter().copied().filter(|c| c.1 < floor).min_by(|a, b| a.1.total_cmp(&b.1));
     if raised {
         guards.push(Guard::Bound {
             kind: BoundKind::HyperglycaemiaFloor,
-            value_u_per_h: u_hi,
+            value_u_per_h: b.u_hi,
             binding: lowest.is_none(),
         });
     }

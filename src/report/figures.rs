@@ -373,7 +373,15 @@ mod tests {
         let arm = |offset: f64| Arm {
             eval_times_h: (1..=24).map(|k| 24.0 + k as f64).collect(),
             eval_bg_mg_dl: (1..=24).map(|k| 120.0 + shift + offset + 3.0 * (k % 5) as f64).collect(),
-            interventions: vec![Intervention { t_h: 24.0, rate_u_per_h: 2.0, dextrose_g: None, fallback: false }],
+            interventions: vec![Intervention {
+                t_h: 24.0,
+                rate_u_per_h: 2.0,
+                dextrose_g: None,
+                fallback: false,
+                equilibrium_cap_u_per_h: None,
+                surprise: false,
+                next_check_h: None,
+            }],
             insulin_u_per_h: StepFunction { initial: 1.0, changes: vec![(24.0, 2.0 + offset / 10.0)] },
             forecasts: Vec::new(),
         };

@@ -56,8 +56,15 @@ pub struct Intervention {
     pub rate_u_per_h: f64,
     /// Dextrose given (g D50).
     pub dextrose_g: Option<f64>,
-    /// LQG arm: the chart's advice was followed because the LQG advice was unavailable.
+    /// Controller arm: the chart's advice was followed because the controller's advice was
+    /// unavailable.
     pub fallback: bool,
+    /// Risk-bounded arm: the equilibrium cap `u_eq` at this decision (U/h).
+    pub equilibrium_cap_u_per_h: Option<f64>,
+    /// Controller arm: the last BG fell faster than the model expected.
+    pub surprise: bool,
+    /// Controller arm: the next check the controller asked for (h after this decision).
+    pub next_check_h: Option<f64>,
 }
 
 /// One arm's course.
@@ -242,6 +249,9 @@ impl Course<'_> {
             rate_u_per_h: advice.rate_u_per_h,
             dextrose_g: advice.dextrose_g,
             fallback,
+            equilibrium_cap_u_per_h: None,
+            surprise: false,
+            next_check_h: None,
         });
     }
 
@@ -377,6 +387,9 @@ fn controller_arm(
                     rate_u_per_h: advice.rate_u_per_h,
                     dextrose_g: decision.chart.dextrose_g,
                     fallback: false,
+                    equilibrium_cap_u_per_h: advice.bounds.map(|b| b.u_eq),
+                    surprise: advice.surprise,
+                    next_check_h: Some(advice.next_check_after_h),
                 });
                 asked = Some(advice.next_check_after_h);
             }

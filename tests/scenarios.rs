@@ -1,0 +1,202 @@
+//! Scenarios on ICUMM virtual patients: the risk-bounded LQG against the paper's LQG when the
+//! world changes under the model. Each scenario runs 20 patients under Protocol A with both
+//! controller arms from the same state, prints its numbers, and asserts the qualitative outcome
+//! the risk-bounded design is for.
+
+use glycemic_cds::advice::AdviceSettings;
+use glycemic_cds::control::Controller;
+use glycemic_cds::model::StepFunction;
+use glycemic_cds::protocol::Charts;
+use glycemic_cds::sim::cohort::{CohortSettings, PatientSpec, Schedule, generate};
+use glycemic_cds::sim::trial::{Arm, Measurement, PatientOutcome, run_patient};
+
+/// The moment the world changes (h from the start of the training window): 6 h into the
+/// evaluation window.
+const CHANGE_H: f64 = 30.0;
+
+fn controllers() -> Vec<AdviceSettings> {
+    ["paper", "risk-bounded"]
+        .iter()
+        .map(|n| AdviceSettings { controller: Controller::named(n).unwrap(), ..AdviceSettings::default() })
+        .collect()
+}
+
+/// Runs 20 patients of a fixed cohort under Protocol A, each changed by `patient` and
+/// `schedule` first.
+fn run(
+    patient: impl Fn(&mut PatientSpec),
+    schedule: impl Fn(&mut Schedule),
+    measurement: Measurement,
+) -> Vec<PatientOutcome> {
+    let cohort = generate(CohortSettings { patients: 20, groups: 5, seed: 41, meter_cv: 0.0, si_drift: 0.0 });
+    let charts = Charts::shipped();
+    let chart = charts.get("A").unwrap();
+    cohort
+        .patients
+        .iter()
+        .map(|p| {
+            let mut spec = p.clone();
+            patient(&mut spec);
+            let mut s = cohort.schedules[p.group].clone();
+            schedule(&mut s);
+            run_patient(&spec, &s, chart, &controllers(), measurement).unwrap()
+        })
+        .collect()
+}
+
+/// True BG values of an arm measured after `from_h` (the meter's readings divided by its
+/// bias; the meter is exact otherwise).
+fn true_bg(arm: &Arm, bias: f64, from_h: f64) -> Vec<f64> {
+    arm.eval_times_h.iter().zip(&arm.eval_bg_mg_dl).filter(|(t, _)| **t > from_h).map(|(_, g)| g / bias).collect()
+}
+
+/// `(readings below 70, patients with one, lowest, highest)` of one controller over the cohort,
+/// from `from_h` on.
+fn tally(outcomes: &[PatientOutcome], controller: &str, bias: f64, from_h: f64) -> (usize, usize, f64, f64) {
+    let mut out = (0, 0, f64::INFINITY, f64::NEG_INFINITY);
+    for o in outcomes {
+        let bg = true_bg(o.controller_arm(controller).unwrap(), bias, from_h);
+        let lows = bg.iter().filter(|&&g| g < 70.0).count();
+        out.0 += lows;
+        out.1 += usize::from(lows > 0);
+        out.2 = bg.iter().copied().fold(out.2, f64::min);
+        out.3 = bg.iter().copied().fold(out.3, f64::max);
+    }
+    out
+}
+
+/// Prints the whole evaluation window and the part after `from_h`; returns the latter for
+/// (paper, risk-bounded).
+fn report(name: &str, outcomes: &[PatientOutcome], bias: f64, from_h: f64) -> [(usize, usize, f64, f64); 2] {
+    let checks = |c: &str| outcomes.iter().map(|o| o.controller_arm(c).unwrap().eval_bg_mg_dl.len()).sum::<usize>();
+    println!("{name}: BG < 70 readings (patients), lowest, highest; whole evaluation window | after {from_h} h");
+    for c in ["paper", "risk-bounded"] {
+        let all = tally(outcomes, c, bias, 0.0);
+        let late = tally(outcomes, c, bias, from_h);
+        println!(
+            "  {c:>12}: {} ({}), {:.1}, {:.1} | {} ({}), {:.1}, {:.1}; {} checks",
+            all.0,
+            all.1,
+            all.2,
+            all.3,
+            late.0,
+            late.1,
+            late.2,
+            late.3,
+            checks(c)
+        );
+    }
+    [tally(outcomes, "paper", bias, from_h), tally(outcomes, "risk-bounded", bias, from_h)]
+}
+
+#[test]
+fn a_feed_stopped_without_an_insulin_change_brings_the_rate_to_at_most_u_eq_at_once() {
+    let stop = |s: &mut Schedule| {
+        s.feed_ml_per_h = StepFunction { initial: 80.0, changes: vec![(CHANGE_H, 0.0)] };
+    };
+    let outcomes = run(|_| {}, stop, Measurement::with_noise(0.0));
+    let [paper, rb] = report("feed stopped at 30 h", &outcomes, 1.0, CHANGE_H);
+    let mut checked = 0;
+    for o in &outcomes {
+        let arm = o.controller_arm("risk-bounded").unwrap();
+        let Some(first) = arm.interventions.iter().find(|i| i.t_h >= CHANGE_H - 1e-9) else { continue };
+        let paper_rate = o
+            .controller_arm("paper")
+            .unwrap()
+            .interventions
+            .iter()
+            .find(|i| (i.t_h - first.t_h).abs() < 1e-9)
+            .map(|i| i.rate_u_per_h);
+        println!(
+            "  patient {}: at {:.2} h risk-bounded {:.1} U/h (u_eq {:?}), paper {:?}",
+            o.id, first.t_h, first.rate_u_per_h, first.equilibrium_cap_u_per_h, paper_rate
+        );
+        if let Some(u_eq) = first.equilibrium_cap_u_per_h {
+            assert!((first.t_h - CHANGE_H).abs() < 1e-9, "the stop itself is a decision");
+            assert!(first.rate_u_per_h <= u_eq.max(0.0) + 1e-9, "{} > u_eq {u_eq}", first.rate_u_per_h);
+            checked += 1;
+        }
+    }
+    assert!(checked >= 15, "the controller advised at the stop for most patients ({checked})");
+    assert!(rb.0 <= paper.0, "no more lows than the paper's controller");
+}
+
+#[test]
+fn sensitivity_doubled_mid_course_gives_no_more_lows_and_the_surprise_fires_within_two_checks() {
+    let doubled = |p: &mut PatientSpec| p.params.si_step = Some((CHANGE_H * 60.0, 2.0));
+    let outcomes = run(doubled, |_| {}, Measurement::with_noise(0.0));
+    let [paper, rb] = report("insulin sensitivity doubled at 30 h", &outcomes, 1.0, CHANGE_H);
+    assert!(rb.0 <= paper.0, "risk-bounded lows {} vs paper {}", rb.0, paper.0);
+    // Where the doubling shows (a reading after the change at least 15 mg/dL below the one
+    // before it), the surprise rule fires at one of the first two decisions after the change.
+    let (mut shown, mut fired) = (0, 0);
+    for o in &outcomes {
+        let arm = o.controller_arm("risk-bounded").unwrap();
+        let after: Vec<_> =
+            arm.interventions.iter().filter(|i| i.t_h > CHANGE_H + 1e-9 && !i.fallback).take(2).collect();
+        let before =
+            arm.eval_times_h.iter().zip(&arm.eval_bg_mg_dl).filter(|(t, _)| **t <= CHANGE_H).last().map(|x| *x.1);
+        let next = arm.eval_times_h.iter().zip(&arm.eval_bg_mg_dl).find(|(t, _)| **t > CHANGE_H).map(|x| *x.1);
+        if let (Some(b), Some(n)) = (before, next)
+            && n < b - 15.0
+        {
+            shown += 1;
+            let hit = after.iter().any(|i| i.surprise);
+            fired += usize::from(hit);
+            println!("  patient {}: BG {b:.0} -> {n:.0}; surprise within 2 checks: {hit}", o.id);
+        }
+    }
+    println!("  surprise fired in {fired} of {shown} patients whose BG fell after the change");
+    assert!(shown > 0, "the doubling shows in some patients");
+    assert!(2 * fired >= shown, "the surprise fires in most patients whose BG fell ({fired} of {shown})");
+}
+
+#[test]
+fn sensitivity_halved_gives_no_low_and_a_median_maximum_within_20_mg_dl_of_the_papers() {
+    let halved = |p: &mut PatientSpec| p.params.si_step = Some((CHANGE_H * 60.0, 0.5));
+    let outcomes = run(halved, |_| {}, Measurement::with_noise(0.0));
+    let [paper, rb] = report("insulin sensitivity halved at 30 h", &outcomes, 1.0, CHANGE_H);
+    assert_eq!(rb.0, 0, "no BG below 70 under the risk-bounded controller");
+    // Per patient: the highest BG after the change under each controller.
+    let mut gaps: Vec<f64> = outcomes
+        .iter()
+        .map(|o| {
+            let top = |c: &str| {
+                true_bg(o.controller_arm(c).unwrap(), 1.0, CHANGE_H).into_iter().fold(f64::NEG_INFINITY, f64::max)
+            };
+            let (p, r) = (top("paper"), top("risk-bounded"));
+            println!("  patient {}: highest after the change: paper {p:.1}, risk-bounded {r:.1} ({:+.1})", o.id, r - p);
+            r - p
+        })
+        .collect();
+    gaps.sort_by(f64::total_cmp);
+    let median = 0.5 * (gaps[9] + gaps[10]);
+    println!("  median gap {median:+.1} mg/dL, largest {:+.1}; cohort highest {:.1} vs {:.1}", gaps[19], rb.3, paper.3);
+    assert!(median <= 20.0, "the median patient's highest BG within 20 mg/dL of the paper's: {median:+.1}");
+}
+
+#[test]
+fn a_meter_reading_25_percent_low_or_high() {
+    for bias in [0.75, 1.25] {
+        let m = Measurement { meter_cv: 0.0, meter_bias: bias, late_check: None };
+        let outcomes = run(|_| {}, |_| {}, m);
+        let [paper, rb] = report(&format!("meter reading {:+.0}%", 100.0 * (bias - 1.0)), &outcomes, bias, 0.0);
+        // A meter reading high makes every controller give too much insulin: no more patients
+        // with a low, and no deeper low, under the risk bounds (the number of low readings is
+        // printed and reported as it comes). A meter reading low keeps BG high under both.
+        assert!(rb.1 <= paper.1, "bias {bias}: patients with a low {} vs {}", rb.1, paper.1);
+        assert!(rb.2 >= paper.2, "bias {bias}: lowest {:.1} vs {:.1}", rb.2, paper.2);
+        if bias < 1.0 {
+            assert_eq!(rb.0 + paper.0, 0, "a meter reading low gives no true low");
+        }
+    }
+}
+
+#[test]
+fn a_check_two_hours_late() {
+    let m = Measurement { meter_cv: 0.0, meter_bias: 1.0, late_check: Some((CHANGE_H, 2.0)) };
+    let outcomes = run(|_| {}, |_| {}, m);
+    let [paper, rb] = report("one check 2 h late after 30 h", &outcomes, 1.0, CHANGE_H);
+    assert!(rb.0 <= paper.0, "lows {} vs {}", rb.0, paper.0);
+    assert!(rb.2 >= paper.2 - 5.0, "lowest {:.1} vs {:.1}", rb.2, paper.2);
+}
