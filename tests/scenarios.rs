@@ -134,8 +134,7 @@ fn sensitivity_doubled_mid_course_gives_no_more_lows_and_the_surprise_fires_with
         let arm = o.controller_arm("risk-bounded").unwrap();
         let after: Vec<_> =
             arm.interventions.iter().filter(|i| i.t_h > CHANGE_H + 1e-9 && !i.fallback).take(2).collect();
-        let before =
-            arm.eval_times_h.iter().zip(&arm.eval_bg_mg_dl).filter(|(t, _)| **t <= CHANGE_H).last().map(|x| *x.1);
+        let before = arm.eval_times_h.iter().zip(&arm.eval_bg_mg_dl).rfind(|(t, _)| **t <= CHANGE_H).map(|x| *x.1);
         let next = arm.eval_times_h.iter().zip(&arm.eval_bg_mg_dl).find(|(t, _)| **t > CHANGE_H).map(|x| *x.1);
         if let (Some(b), Some(n)) = (before, next)
             && n < b - 15.0
