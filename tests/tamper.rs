@@ -61,3 +61,29 @@ async fn a_deletion_behind_the_services_back_is_found_at_its_sequence_number() {
     assert_eq!(v.json["ok"], false);
     assert_eq!(v.json["first_broken_sequence"], 2);
 }
+
+#[tokio::test]
+async fn every_recommendation_record_holds_the_controller_and_its_settings() {
+    use sqlx::Row;
+    let app = seeded_app().await;
+    let mut conn = tampering_connection(&app.db_path).await;
+    let row = sqlx::query("SELECT content FROM audit_log WHERE seq = 1").fetch_one(&mut conn).await.unwrap();
+    let content: serde_json::Value = serde_json::from_str(row.get::<&str, _>("content")).unwrap();
+    let record = &content["record"];
+    let controller = &record["settings"]["controller"];
+    assert_eq!(controller["name"], "risk-bounded", "{record}");
+    let risk = &controller["risk"];
+    for (key, value) in [
+        ("alpha", 0.05),
+        ("low_mg_dl", 80.0),
+        ("omega_per_sqrt_h", 0.15),
+        ("late_margin_h", 0.5),
+        ("step_limit_u_per_h", 3.0),
+    ] {
+        assert_eq!(risk[key].as_f64(), Some(value), "settings.controller.risk.{key}");
+    }
+    // And every bound that moved the rate, with its value, is in the stored answer.
+    let guards = record["recommendation"]["lqg"]["guards"].as_array().unwrap();
+    assert!(guards.iter().any(|g| g["binding"] == true && g["value_u_per_h"].is_number()), "{guards:?}");
+    assert_eq!(record["recommendation"]["lqg"]["controller"], "risk-bounded");
+}

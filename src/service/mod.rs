@@ -288,6 +288,7 @@ impl Service {
             // The body parsed as JSON, so it is UTF-8.
             window_json: String::from_utf8(body).map_err(|_| ServiceError::Corrupt(id.clone()))?,
             recommendation,
+            settings: serde_json::to_value(self.engine().settings).ok(),
         };
         let appended = self
             .store()

@@ -50,6 +50,11 @@ pub struct RecommendationRecord {
     pub window_json: String,
     /// The recommendation as answered.
     pub recommendation: Recommendation,
+    /// The engine's settings for this advice: the fit's bounds, the controller with its settings
+    /// (alpha, L, omega, late margin, step limit, ...) and the envelope. Absent in records made
+    /// before engine `msg-lqg 3`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub settings: Option<serde_json::Value>,
 }
 
 /// The answer for a stored recommendation.
