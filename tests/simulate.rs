@@ -118,3 +118,20 @@ fn the_same_seed_gives_byte_identical_files_with_any_thread_count() {
     assert_eq!(rows, 1 + 24 * 2 * 3, "a row per patient, chart and arm");
     std::fs::remove_dir_all(base).ok();
 }
+
+#[test]
+fn the_papers_controller_reproduces_the_trial_tables_from_before_the_risk_bounded_one() {
+    let out = std::env::temp_dir().join(format!("gcds-sim-paper-{}", std::process::id()));
+    let status = Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))
+        .args(["simulate", "--patients", "200", "--groups", "20", "--seed", "1", "--controller", "paper", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let now = std::fs::read_to_string(out.join("table.md")).unwrap();
+    let before = std::fs::read_to_string(format!("{}/docs/trial/paper/table.md", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    // The tables of that version, then the ones added since (arms, calibration).
+    assert!(now.starts_with(&before), "--controller paper changed the paper's tables:\n{now}");
+    assert!(now[before.len()..].contains("| chart | arm | forecasts |"));
+    std::fs::remove_dir_all(out).ok();
+}
