@@ -199,3 +199,30 @@ fn a_check_two_hours_late() {
     assert!(rb.0 <= paper.0, "lows {} vs {}", rb.0, paper.0);
     assert!(rb.2 >= paper.2 - 5.0, "lowest {:.1} vs {:.1}", rb.2, paper.2);
 }
+
+#[test]
+fn a_feed_restarted_after_hours_off_is_met_with_insulin_at_the_restart_itself() {
+    // Feed off from 20 h (training) to 32 h, then 80 mL/h again: insulin has been stopped or low.
+    let restart_h = 32.0;
+    let pause = |s: &mut Schedule| {
+        s.feed_ml_per_h = StepFunction { initial: 80.0, changes: vec![(20.0, 0.0), (restart_h, 80.0)] };
+    };
+    let outcomes = run(|_| {}, pause, Measurement::with_noise(0.0));
+    let [paper, rb] = report("feed restarted at 32 h after 12 h off", &outcomes, 1.0, restart_h);
+    let (mut raised, mut decided) = (0, 0);
+    for o in &outcomes {
+        let arm = o.controller_arm("risk-bounded").unwrap();
+        let before = arm.interventions.iter().rfind(|i| i.t_h < restart_h - 1e-9).map(|i| i.rate_u_per_h);
+        let at = arm.interventions.iter().find(|i| (i.t_h - restart_h).abs() < 1e-9 && !i.fallback);
+        if let (Some(b), Some(i)) = (before, at) {
+            decided += 1;
+            raised += usize::from(i.rate_u_per_h > b);
+            println!("  patient {}: at the restart {b:.1} -> {:.1} U/h", o.id, i.rate_u_per_h);
+        }
+    }
+    println!("  the rate rose at the restart decision itself in {raised} of {decided} patients");
+    // The restart is a decision, and the forecast under the new feed raises the rate there.
+    assert!(decided >= 15, "{decided}");
+    assert!(2 * raised >= decided, "{raised} of {decided}");
+    assert!(rb.0 <= paper.0);
+}
