@@ -41,6 +41,10 @@ info:
     controller `lqg.rate_u_per_h` is its own rate and `lqg.target_mg_dl` the middle of the
     target range. No field was removed or renamed; records stored before keep their shape.
 
+    FHIR R4 input: `POST /v1/recommendations` also takes a Bundle as `application/fhir+json`
+    (query parameters `decision_time` and `protocol`); window records gain the optional
+    `source`.
+
     Research software: not validated clinically.
   license:
     name: MIT OR Apache-2.0
@@ -70,8 +74,31 @@ paths:
         `decision_time_in_past`. Glucose labelled mg/dL that reads like mmol/L (a whole window
         of 1-40, or a value of 1-10 beside mg/dL values) is refused with `likely_mmol_per_l`;
         the reverse with `likely_mg_per_dl`.
+
+        **FHIR R4 input.** With `Content-Type: application/fhir+json` the body is a FHIR R4
+        Bundle (`searchset`, `collection` or `batch-response`) of the patient's glucose and
+        weight `Observation`s, insulin `MedicationAdministration`s and `NutritionOrder`s, and
+        `decision_time` and `protocol` are query parameters (required then, refused otherwise).
+        The Bundle is read into the native window (`spec/interop.md`: LOINC glucose codes, UCUM
+        units from `valueQuantity.code`, statuses, `rateQuantity` or `rateRatio` in U/h, [IU]/h,
+        units/hr, or mL/h with the Medication's strength); each record keeps its `source`
+        (resource and code) in the stored window. A Bundle that cannot be read is a 422
+        `invalid_window` whose `errors` point into the Bundle (`/entry/3/resource/valueQuantity/code`)
+        and name the resource (`Observation/bg-3`). Feeds read from NutritionOrder add the warning
+        `feeds_as_ordered`; a formula missing from the formula table (`--formulas`) adds
+        `formula_carbs_assumed`.
       parameters:
         - $ref: '#/components/parameters/IdempotencyKey'
+        - name: decision_time
+          in: query
+          required: false
+          description: FHIR input only (then required). RFC 3339 with an offset.
+          schema: { type: string }
+        - name: protocol
+          in: query
+          required: false
+          description: FHIR input only (then required). The chart's id.
+          schema: { type: string }
       requestBody:
         required: true
         content:
@@ -79,6 +106,20 @@ paths:
             schema: { $ref: '#/components/schemas/PatientWindow' }
             examples:
               typical: { $ref: '#/components/examples/TypicalWindow' }
+          application/fhir+json:
+            schema:
+              type: object
+              description: A FHIR R4 Bundle; only the elements named above are read, others are ignored.
+              required: [resourceType, type]
+              properties:
+                resourceType: { const: Bundle }
+                type: { type: string, enum: [searchset, collection, batch-response] }
+                entry:
+                  type: array
+                  items:
+                    type: object
+                    properties:
+                      resource: { type: object }
       responses:
         '201':
           description: The recommendation, with its id and audit record.
@@ -442,6 +483,7 @@ components:
               time: { $ref: '#/components/schemas/Instant' }
               value: { type: number, minimum: 0, description: 'In `unit`; 10-1500 mg/dL after conversion.' }
               unit: { type: string, enum: [mg/dL, mmol/L] }
+              source: { $ref: '#/components/schemas/RecordSource' }
         insulin:
           type: array
           maxItems: 5000
@@ -453,6 +495,7 @@ components:
             properties:
               time: { $ref: '#/components/schemas/Instant' }
               rate_u_per_h: { type: number, minimum: 0, maximum: 100 }
+              source: { $ref: '#/components/schemas/RecordSource' }
         nutrition:
           type: array
           maxItems: 5000
@@ -465,6 +508,16 @@ components:
               time: { $ref: '#/components/schemas/Instant' }
               rate_ml_per_h: { type: number, minimum: 0, maximum: 500 }
               carbs_g_per_l: { type: number, minimum: 0, maximum: 500, description: 140 g/L assumed when absent (reported). }
+              source: { $ref: '#/components/schemas/RecordSource' }
+
+    RecordSource:
+      type: object
+      additionalProperties: false
+      required: [resource]
+      description: Where a record came from (set when the window was read from a FHIR Bundle; optional otherwise).
+      properties:
+        resource: { type: string, description: "`ResourceType/id`, e.g. `Observation/bg-3`." }
+        code: { type: string, description: "`system|code`, e.g. `http://loinc.org|41653-7` (glucose)." }
 
     TargetRange:
       type: object

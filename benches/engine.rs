@@ -26,7 +26,7 @@ fn read(name: &str) -> Vec<u8> {
 fn benches(c: &mut Criterion) {
     let charts = Charts::shipped();
     let settings = AdviceSettings::default();
-    let engine = Engine { charts: charts.clone(), settings };
+    let engine = Engine::new(charts.clone(), settings);
     for (label, file) in [("typical", "window-typical.json"), ("dense", "window-dense.json")] {
         let bytes = read(file);
         let window = Window::from_json(&bytes, &charts).unwrap();

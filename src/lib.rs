@@ -43,6 +43,7 @@ pub mod api;
 pub mod commands;
 pub mod control;
 pub mod evaluation;
+pub mod fhir;
 pub mod model;
 pub mod problem;
 pub mod protocol;

@@ -22,7 +22,8 @@ const ENVIRONMENT: &str = "Environment variables (each flag's own is shown besid
   GLYCEMIC_CDS_INPUT                 input file (recommend)
   GLYCEMIC_CDS_OUTPUT                output file (recommend)
   GLYCEMIC_CDS_THREADS               worker threads (recommend, simulate, evaluate)
-  GLYCEMIC_CDS_CONTROLLER            controller, paper or risk-bounded (serve, recommend, evaluate), default risk-bounded";
+  GLYCEMIC_CDS_CONTROLLER            controller, paper or risk-bounded (serve, recommend, evaluate), default risk-bounded
+  GLYCEMIC_CDS_FORMULAS              formula table (TOML) for FHIR NutritionOrders (serve, recommend)";
 
 /// The controller that chooses the model's rate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -178,6 +179,9 @@ enum Command {
         /// The controller that chooses the model's rate.
         #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
         controller: ControllerArg,
+        /// Formula table (TOML) for the carbohydrate content of FHIR NutritionOrders.
+        #[arg(long, env = "GLYCEMIC_CDS_FORMULAS")]
+        formulas: Option<PathBuf>,
     },
     /// Exit 0 when the service at --bind answers /healthz (for container health checks).
     Healthcheck {
@@ -206,6 +210,16 @@ enum Command {
         /// The controller that chooses the model's rate.
         #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
         controller: ControllerArg,
+        /// Read every input document as a FHIR R4 Bundle advised at this decision time (RFC 3339
+        /// with an offset); needs --protocol.
+        #[arg(long, requires = "protocol")]
+        decision_time: Option<String>,
+        /// The chart for FHIR Bundle input (A, B or a loaded chart's id); needs --decision-time.
+        #[arg(long, requires = "decision_time")]
+        protocol: Option<String>,
+        /// Formula table (TOML) for the carbohydrate content of FHIR NutritionOrders.
+        #[arg(long, env = "GLYCEMIC_CDS_FORMULAS")]
+        formulas: Option<PathBuf>,
     },
 }
 
@@ -224,6 +238,13 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
+}
+
+fn load_formulas(path: Option<&std::path::Path>) -> anyhow::Result<glycemic_cds::fhir::Formulas> {
+    Ok(match path {
+        Some(p) => glycemic_cds::fhir::Formulas::load(p)?,
+        None => glycemic_cds::fhir::Formulas::default(),
+    })
 }
 
 fn threads(n: Option<usize>) -> anyhow::Result<()> {
@@ -308,9 +329,19 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("results in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Serve { bind, database, protocols, body_limit_bytes, request_timeout_secs, keys_file, controller } => {
+        Command::Serve {
+            bind,
+            database,
+            protocols,
+            body_limit_bytes,
+            request_timeout_secs,
+            keys_file,
+            controller,
+            formulas,
+        } => {
             let opts = commands::serve::ServeOptions {
                 settings: controller.settings(),
+                formulas: load_formulas(formulas.as_deref())?,
                 bind,
                 database,
                 protocols,
@@ -325,10 +356,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             commands::healthcheck::run(bind, std::time::Duration::from_secs(timeout_secs))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Recommend { input, output, protocols, threads: n, controller } => {
+        Command::Recommend { input, output, protocols, threads: n, controller, decision_time, protocol, formulas } => {
             threads(n)?;
             let charts = commands::load_charts(protocols.as_deref())?;
-            let engine = Engine { charts, settings: controller.settings() };
+            let engine =
+                Engine { formulas: load_formulas(formulas.as_deref())?, ..Engine::new(charts, controller.settings()) };
+            let bundle = decision_time
+                .zip(protocol)
+                .map(|(decision_time, protocol)| glycemic_cds::fhir::BundleContext { decision_time, protocol });
             let reader: Box<dyn std::io::BufRead> = match input.as_deref() {
                 None => Box::new(std::io::stdin().lock()),
                 Some(p) if p.as_os_str() == "-" => Box::new(std::io::stdin().lock()),
@@ -344,7 +379,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             };
             // Advice is for now: decision times are checked against this clock.
             let now = time::OffsetDateTime::now_utc();
-            let summary = commands::recommend::run(reader, writer, &engine, Some(now))?;
+            let summary = commands::recommend::run_with(reader, writer, &engine, Some(now), bundle.as_ref())?;
             tracing::info!(ok = summary.ok, failed = summary.failed, "recommend finished");
             Ok(if summary.failed == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }

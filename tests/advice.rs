@@ -16,7 +16,7 @@ fn example(name: &str) -> Value {
 }
 
 fn recommend_with(v: &Value, settings: &AdviceSettings) -> Recommendation {
-    let engine = Engine { charts: Charts::shipped(), settings: *settings };
+    let engine = Engine::new(Charts::shipped(), *settings);
     service::advise(&engine, v.to_string().as_bytes(), None).expect("recommendation").recommendation
 }
 

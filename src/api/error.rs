@@ -37,7 +37,9 @@ pub enum ApiError {
         limit: usize,
     },
     /// Not `application/json`.
-    #[error("the body must be application/json")]
+    #[error(
+        "the body must be application/json (POST /v1/recommendations also takes a FHIR R4 Bundle as application/fhir+json)"
+    )]
     UnsupportedMediaType,
     /// No `Authorization` header.
     #[error("no Authorization header: send an API key as Authorization: Bearer <key>")]

@@ -11,7 +11,8 @@ use time::format_description::well_known::Rfc3339;
 
 use super::middleware::RequestId;
 use super::{ApiError, AppState};
-use crate::service::{Caller, RequestContext};
+use crate::fhir::BundleContext;
+use crate::service::{Caller, RequestContext, WindowInput};
 use crate::store::ListFilter;
 use crate::window::MAX_PATIENT_ID_LEN;
 
@@ -24,26 +25,89 @@ const MAX_LIMIT: i64 = 100;
 /// A JSON body: `application/json`, within the body limit, as bytes.
 pub struct JsonBody(pub Bytes);
 
+/// The media type of a request body, without parameters, lower case.
+fn media_type(req: &Request) -> String {
+    req.headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split(';').next())
+        .map(|v| v.trim().to_ascii_lowercase())
+        .unwrap_or_default()
+}
+
+async fn bytes_within_limit(req: Request, state: &AppState) -> Result<Bytes, ApiError> {
+    let limit = state.config.body_limit_bytes;
+    match Bytes::from_request(req, state).await {
+        Ok(b) => Ok(b),
+        Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => Err(ApiError::PayloadTooLarge { limit }),
+        Err(e) => Err(ApiError::UnreadableBody(e.body_text())),
+    }
+}
+
 impl FromRequest<AppState> for JsonBody {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &AppState) -> Result<Self, Self::Rejection> {
-        let json = req
-            .headers()
-            .get(header::CONTENT_TYPE)
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.split(';').next())
-            .is_some_and(|v| v.trim().eq_ignore_ascii_case("application/json"));
-        if !json {
+        if media_type(&req) != "application/json" {
             return Err(ApiError::UnsupportedMediaType);
         }
-        let limit = state.config.body_limit_bytes;
-        match Bytes::from_request(req, state).await {
-            Ok(b) => Ok(JsonBody(b)),
-            Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => Err(ApiError::PayloadTooLarge { limit }),
-            Err(e) => Err(ApiError::UnreadableBody(e.body_text())),
+        Ok(JsonBody(bytes_within_limit(req, state).await?))
+    }
+}
+
+/// A window body: the native window (`application/json`) or a FHIR R4 Bundle
+/// (`application/fhir+json`, with `decision_time` and `protocol` as query parameters).
+pub struct WindowBody(pub WindowInput);
+
+impl FromRequest<AppState> for WindowBody {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &AppState) -> Result<Self, Self::Rejection> {
+        match media_type(&req).as_str() {
+            "application/json" => Ok(WindowBody(WindowInput::Json(bytes_within_limit(req, state).await?.to_vec()))),
+            "application/fhir+json" => {
+                let context = bundle_context(req.uri().query())?;
+                let bundle = bytes_within_limit(req, state).await?.to_vec();
+                Ok(WindowBody(WindowInput::Fhir { bundle, context }))
+            }
+            _ => Err(ApiError::UnsupportedMediaType),
         }
     }
+}
+
+/// `decision_time` and `protocol` of a FHIR post, both required, nothing else allowed.
+fn bundle_context(query: Option<&str>) -> Result<BundleContext, ApiError> {
+    let (mut decision_time, mut protocol) = (None, None);
+    for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
+        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
+        let k = percent_decode(k)
+            .ok_or_else(|| ApiError::bad_parameter("query", "invalid_query", "bad percent-encoding"))?;
+        let v =
+            percent_decode(v).ok_or_else(|| ApiError::bad_parameter(&k, "invalid_query", "bad percent-encoding"))?;
+        let slot = match k.as_str() {
+            "decision_time" => &mut decision_time,
+            "protocol" => &mut protocol,
+            _ => {
+                return Err(ApiError::bad_parameter(
+                    &k,
+                    "unknown_parameter",
+                    "a FHIR post takes only decision_time and protocol",
+                ));
+            }
+        };
+        if slot.replace(v).is_some() {
+            return Err(ApiError::bad_parameter(&k, "duplicate_parameter", "given more than once"));
+        }
+    }
+    let required = |v: Option<String>, name: &str, what: &str| {
+        v.filter(|v| !v.is_empty()).ok_or_else(|| {
+            ApiError::bad_parameter(name, "missing_parameter", format!("a FHIR Bundle needs ?{name}= ({what})"))
+        })
+    };
+    Ok(BundleContext {
+        decision_time: required(decision_time, "decision_time", "RFC 3339 with an offset")?,
+        protocol: required(protocol, "protocol", "the chart's id, e.g. A")?,
+    })
 }
 
 /// A 201 with `Location` naming the recommendation.
@@ -76,10 +140,10 @@ pub async fn create(
     caller: Caller,
     axum::Extension(RequestId(request_id)): axum::Extension<RequestId>,
     headers: HeaderMap,
-    JsonBody(body): JsonBody,
+    WindowBody(input): WindowBody,
 ) -> Result<Response, ApiError> {
     let ctx = RequestContext { request_id, idempotency_key: idempotency_key(&headers)? };
-    let stored = state.service.recommend(&caller, ctx, body.to_vec(), OffsetDateTime::now_utc()).await?;
+    let stored = state.service.recommend_input(&caller, ctx, input, OffsetDateTime::now_utc()).await?;
     if stored.new {
         state.metrics.count_recommendation(&stored.value.recommendation);
     }

@@ -11,6 +11,9 @@
 //!
 //! Windows are advised in parallel (rayon) in chunks and written in input order. A refused
 //! window gives its problem document on its line, with `"line"` (or `"document"`) added.
+//!
+//! With a [`BundleContext`] (`--decision-time` and `--protocol`), every document is a FHIR R4
+//! Bundle, read into the window as `POST /v1/recommendations` reads `application/fhir+json`.
 
 use std::io::{BufRead, Read, Write};
 
@@ -18,8 +21,9 @@ use rayon::prelude::*;
 use serde::Serialize;
 use time::OffsetDateTime;
 
+use crate::fhir::BundleContext;
 use crate::problem::Problem;
-use crate::service::{self, Engine, ServiceError};
+use crate::service::{self, Engine, ServiceError, WindowInput};
 
 /// Windows handed to the thread pool at a time: with the streaming reader, this bounds memory.
 const CHUNK: usize = 1024;
@@ -79,8 +83,21 @@ fn problem_of(e: &ServiceError) -> Problem {
 }
 
 /// One window's output line (without the newline) and whether it was advised.
-fn recommend_one(bytes: &[u8], place: Place, engine: &Engine, now: Option<OffsetDateTime>) -> (String, bool) {
-    match service::advise(engine, bytes, now) {
+fn recommend_one(
+    bytes: &[u8],
+    place: Place,
+    engine: &Engine,
+    now: Option<OffsetDateTime>,
+    bundle: Option<&BundleContext>,
+) -> (String, bool) {
+    let advised = match bundle {
+        None => service::advise(engine, bytes, now),
+        Some(context) => {
+            let input = WindowInput::Fhir { bundle: bytes.to_vec(), context: context.clone() };
+            service::advise_input(engine, &input, now).map(|(a, _)| a)
+        }
+    };
+    match advised {
         Ok(a) => (serde_json::to_string(&a.recommendation).unwrap_or_default(), true),
         Err(e) => {
             let problem = problem_of(&e);
@@ -98,10 +115,11 @@ fn flush(
     output: &mut impl Write,
     engine: &Engine,
     now: Option<OffsetDateTime>,
+    bundle: Option<&BundleContext>,
     summary: &mut Summary,
 ) -> std::io::Result<()> {
     let results: Vec<(String, bool)> =
-        chunk.par_iter().map(|(place, bytes)| recommend_one(bytes, *place, engine, now)).collect();
+        chunk.par_iter().map(|(place, bytes)| recommend_one(bytes, *place, engine, now, bundle)).collect();
     for (text, ok) in results {
         output.write_all(text.as_bytes())?;
         output.write_all(b"\n")?;
@@ -127,10 +145,21 @@ fn trim_newline(mut line: &[u8]) -> &[u8] {
 /// Reads windows from `input` and writes recommendations to `output`. `now` is the clock the
 /// decision times are checked against (`None`: no check).
 pub fn run(
+    input: impl BufRead,
+    output: impl Write,
+    engine: &Engine,
+    now: Option<OffsetDateTime>,
+) -> Result<Summary, RecommendError> {
+    run_with(input, output, engine, now, None)
+}
+
+/// [`run`], reading every document as a FHIR Bundle when `bundle` is given.
+pub fn run_with(
     mut input: impl BufRead,
     mut output: impl Write,
     engine: &Engine,
     now: Option<OffsetDateTime>,
+    bundle: Option<&BundleContext>,
 ) -> Result<Summary, RecommendError> {
     let mut summary = Summary::default();
     let mut line = Vec::new();
@@ -160,7 +189,7 @@ pub fn run(
             }
             chunk.push((Place::Line(number), trim_newline(&line).to_vec()));
             if chunk.len() == CHUNK {
-                flush(&mut chunk, &mut output, engine, now, &mut summary)?;
+                flush(&mut chunk, &mut output, engine, now, bundle, &mut summary)?;
             }
         }
     } else {
@@ -172,7 +201,7 @@ pub fn run(
                 Ok(value) => chunk.push((place, serde_json::to_vec(&value).unwrap_or_default())),
                 Err(e) if e.is_io() => return Err(RecommendError::Io(e.into())),
                 Err(e) => {
-                    flush(&mut chunk, &mut output, engine, now, &mut summary)?;
+                    flush(&mut chunk, &mut output, engine, now, bundle, &mut summary)?;
                     let problem = Problem::new(400, "malformed_json", "The body is not valid JSON", e.to_string());
                     let text =
                         serde_json::to_string(&PlacedProblem { place, problem: &problem, hint: Some(DOCUMENT_HINT) })
@@ -184,11 +213,11 @@ pub fn run(
                 }
             }
             if chunk.len() == CHUNK {
-                flush(&mut chunk, &mut output, engine, now, &mut summary)?;
+                flush(&mut chunk, &mut output, engine, now, bundle, &mut summary)?;
             }
         }
     }
-    flush(&mut chunk, &mut output, engine, now, &mut summary)?;
+    flush(&mut chunk, &mut output, engine, now, bundle, &mut summary)?;
     output.flush()?;
     Ok(summary)
 }

@@ -35,6 +35,8 @@ pub struct ServeOptions {
     pub keys_file: Option<PathBuf>,
     /// The engine's settings (the controller).
     pub settings: AdviceSettings,
+    /// The formula table for FHIR NutritionOrders.
+    pub formulas: crate::fhir::Formulas,
 }
 
 /// Writes `text` to a new file readable by its owner only.
@@ -56,7 +58,7 @@ pub async fn run(opts: ServeOptions) -> anyhow::Result<()> {
     let (store, writer) = store::open(&opts.database).await.context("opening the audit database")?;
     println!("audit database: {} ({})", store.location(), if store.created() { "created new" } else { "existing" });
     let config = ServiceConfig { body_limit_bytes: opts.body_limit_bytes, request_timeout: opts.request_timeout };
-    let service = Service::new(store, Engine { charts, settings: opts.settings });
+    let service = Service::new(store, Engine { charts, settings: opts.settings, formulas: opts.formulas.clone() });
     let state = AppState::new(service, config).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let shown = state.bootstrap_keys().await.map_err(|e| anyhow::anyhow!("{e}"))?;
     if !shown.is_empty() {

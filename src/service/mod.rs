@@ -22,6 +22,7 @@ use std::sync::Arc;
 use time::OffsetDateTime;
 
 use crate::advice::{self, AdviceError, AdviceSettings};
+use crate::fhir::{self, BundleContext, Formulas};
 use crate::protocol::Charts;
 use crate::store::chain::sha256;
 use crate::store::keys::Role;
@@ -41,13 +42,54 @@ pub const DECISION_BEHIND_WARNING_MIN: i64 = 60;
 
 pub use crate::units::rfc3339;
 
-/// What the engine needs: the charts and the settings.
+/// What the engine needs: the charts, the settings, and for FHIR input the formula table.
 #[derive(Debug, Clone)]
 pub struct Engine {
     /// Loaded charts.
     pub charts: Charts,
     /// Fit, controller and envelope settings.
     pub settings: AdviceSettings,
+    /// Carbohydrate content of enteral formulas, for FHIR NutritionOrders.
+    pub formulas: Formulas,
+}
+
+impl Engine {
+    /// The charts and settings, with an empty formula table.
+    pub fn new(charts: Charts, settings: AdviceSettings) -> Self {
+        Engine { charts, settings, formulas: Formulas::default() }
+    }
+}
+
+/// A window as a caller sends it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WindowInput {
+    /// The native window JSON.
+    Json(Vec<u8>),
+    /// A FHIR R4 Bundle with the decision time and chart given beside it.
+    Fhir {
+        /// The Bundle's bytes.
+        bundle: Vec<u8>,
+        /// Decision time and chart.
+        context: BundleContext,
+    },
+}
+
+impl WindowInput {
+    /// SHA-256 of everything that makes the request: the body, and for a Bundle the decision
+    /// time and chart (so that idempotency compares them too).
+    fn sha256(&self) -> String {
+        match self {
+            WindowInput::Json(b) => sha256(b),
+            WindowInput::Fhir { bundle, context } => {
+                let mut all = bundle.clone();
+                all.extend_from_slice(b"\n");
+                all.extend_from_slice(context.decision_time.as_bytes());
+                all.extend_from_slice(b"\n");
+                all.extend_from_slice(context.protocol.as_bytes());
+                sha256(&all)
+            }
+        }
+    }
 }
 
 /// The authenticated caller.
@@ -170,13 +212,57 @@ pub fn check_clock(window: &mut Window, now: OffsetDateTime) -> Result<(), Windo
 /// ```
 /// use glycemic_cds::service::{Engine, advise};
 /// use glycemic_cds::protocol::Charts;
-/// let engine = Engine { charts: Charts::shipped(), settings: Default::default() };
+/// let engine = Engine::new(Charts::shipped(), Default::default());
 /// let body = std::fs::read("examples/window-typical.json").unwrap();
 /// let advised = advise(&engine, &body, None).unwrap();
 /// assert_eq!(advised.recommendation.protocol.id, "A");
 /// ```
 pub fn advise(engine: &Engine, body: &[u8], now: Option<OffsetDateTime>) -> Result<Advised, ServiceError> {
-    let mut window = Window::from_request(parse_request(body)?, &engine.charts)?;
+    let request = parse_request(body).map_err(|e| fhir_hint(body).unwrap_or(e))?;
+    advise_window(engine, Window::from_request(request, &engine.charts)?, now)
+}
+
+/// A FHIR resource sent as a native window gets a refusal that says how to send it.
+fn fhir_hint(body: &[u8]) -> Option<WindowError> {
+    #[derive(serde::Deserialize)]
+    struct Probe {
+        #[serde(rename = "resourceType")]
+        resource_type: String,
+    }
+    let probe: Probe = serde_json::from_slice(body).ok()?;
+    Some(WindowError::single(
+        "/resourceType",
+        "fhir_resource_as_window",
+        format!(
+            "this is a FHIR {}, not a patient window: post a Bundle as application/fhir+json with ?decision_time=...&protocol=... (recommend: --decision-time and --protocol)",
+            probe.resource_type
+        ),
+    ))
+}
+
+/// [`advise`] for any input: a FHIR Bundle is read into the native window first (its records
+/// keeping their sources, its assumptions added to the warnings). Returns the window JSON that
+/// the audit record stores: the body as received for native input, the window read from the
+/// Bundle for FHIR input.
+pub fn advise_input(
+    engine: &Engine,
+    input: &WindowInput,
+    now: Option<OffsetDateTime>,
+) -> Result<(Advised, Vec<u8>), ServiceError> {
+    match input {
+        WindowInput::Json(body) => Ok((advise(engine, body, now)?, body.clone())),
+        WindowInput::Fhir { bundle, context } => {
+            let mapped = fhir::to_window(bundle, context, &engine.formulas)?;
+            let json = serde_json::to_vec(&mapped.request).map_err(|e| ServiceError::Corrupt(e.to_string()))?;
+            let mut window = Window::from_request(mapped.request, &engine.charts)?;
+            window.warnings.extend(mapped.warnings);
+            Ok((advise_window(engine, window, now)?, json))
+        }
+    }
+}
+
+/// The one path from a validated window: clock check, decision, wire form.
+fn advise_window(engine: &Engine, mut window: Window, now: Option<OffsetDateTime>) -> Result<Advised, ServiceError> {
     if let Some(now) = now {
         check_clock(&mut window, now)?;
     }
@@ -260,8 +346,19 @@ impl Service {
         body: Vec<u8>,
         now: OffsetDateTime,
     ) -> Result<Stored<RecommendationResponse>, ServiceError> {
+        self.recommend_input(caller, ctx, WindowInput::Json(body), now).await
+    }
+
+    /// [`Service::recommend`] for any input (a native window or a FHIR Bundle).
+    pub async fn recommend_input(
+        &self,
+        caller: &Caller,
+        ctx: RequestContext,
+        input: WindowInput,
+        now: OffsetDateTime,
+    ) -> Result<Stored<RecommendationResponse>, ServiceError> {
         caller.require(&[Role::Integration], "post recommendations")?;
-        let body_sha = sha256(&body);
+        let body_sha = input.sha256();
         if let Some(key) = &ctx.idempotency_key
             && let Some(existing) = self.store().find_idempotent(&caller.key_id, key).await?
         {
@@ -269,12 +366,8 @@ impl Service {
         }
         // The fit is CPU work: off the async workers.
         let app = self.clone();
-        let (advised, body) = tokio::task::spawn_blocking(move || {
-            let advised = advise(app.engine(), &body, Some(now));
-            (advised, body)
-        })
-        .await?;
-        let Advised { window, recommendation } = advised?;
+        let advised = tokio::task::spawn_blocking(move || advise_input(app.engine(), &input, Some(now))).await?;
+        let (Advised { window, recommendation }, body) = advised?;
 
         let id = uuid::Uuid::new_v4().to_string();
         let record = RecommendationRecord {
@@ -285,7 +378,7 @@ impl Service {
             request_id: ctx.request_id.clone(),
             idempotency_key: ctx.idempotency_key.clone(),
             request_sha256: body_sha.clone(),
-            // The body parsed as JSON, so it is UTF-8.
+            // The body parsed as JSON (or was written as JSON), so it is UTF-8.
             window_json: String::from_utf8(body).map_err(|_| ServiceError::Corrupt(id.clone()))?,
             recommendation,
             settings: serde_json::to_value(self.engine().settings).ok(),

@@ -19,7 +19,7 @@ mod wire;
 
 pub use error::{FieldIssue, WindowError, pointer};
 
-pub use wire::{GlucoseRecord, InsulinRecord, NutritionRecord, TargetRequest, WindowRequest};
+pub use wire::{GlucoseRecord, InsulinRecord, NutritionRecord, RecordSource, TargetRequest, WindowRequest};
 
 use serde::Serialize;
 use time::OffsetDateTime;

@@ -52,6 +52,21 @@ pub struct GlucoseRecord {
     pub value: f64,
     /// `mg/dL` or `mmol/L`.
     pub unit: String,
+    /// Where the value came from (FHIR input: the resource and its code), kept for the audit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<RecordSource>,
+}
+
+/// The origin of a record: a FHIR resource (`Observation/obs-1`) and, for glucose, its LOINC
+/// code (`http://loinc.org|41653-7`).
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordSource {
+    /// `ResourceType/id`.
+    pub resource: String,
+    /// `system|code`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub code: Option<String>,
 }
 
 /// An insulin rate change: the rate holds from `time` until the next record.
@@ -62,6 +77,9 @@ pub struct InsulinRecord {
     pub time: String,
     /// New IV insulin rate (U/h).
     pub rate_u_per_h: f64,
+    /// Where the change came from (FHIR input), kept for the audit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<RecordSource>,
 }
 
 /// A tube-feed rate change: the rate holds from `time` until the next record.
@@ -75,4 +93,7 @@ pub struct NutritionRecord {
     /// Carbohydrate content of the formula (g/L); 140 g/L assumed when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub carbs_g_per_l: Option<f64>,
+    /// Where the change came from (FHIR input), kept for the audit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<RecordSource>,
 }

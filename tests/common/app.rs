@@ -94,7 +94,7 @@ pub async fn spawn_app_with(config: ServiceConfig) -> TestApp {
     let dir = temp_dir("api");
     let db_path = dir.0.join("audit.db");
     let (store, _writer) = store::open(&format!("sqlite://{}", db_path.display())).await.unwrap();
-    let service = Service::new(store, Engine { charts: Charts::shipped(), settings: AdviceSettings::default() });
+    let service = Service::new(store, Engine::new(Charts::shipped(), AdviceSettings::default()));
     let state = AppState::new(service.clone(), config).await.unwrap();
     let keys = state.bootstrap_keys().await.unwrap().into_iter().collect();
     TestApp { router: api::app(state), service, keys, db_path, _dir: Some(dir) }
@@ -148,7 +148,7 @@ impl TestApp {
     /// A second service over the same database (and keys), with another configuration.
     pub async fn reopen(&self, config: ServiceConfig) -> TestApp {
         let (store, _writer) = store::open(&format!("sqlite://{}", self.db_path.display())).await.unwrap();
-        let service = Service::new(store, Engine { charts: Charts::shipped(), settings: AdviceSettings::default() });
+        let service = Service::new(store, Engine::new(Charts::shipped(), AdviceSettings::default()));
         let state = AppState::new(service.clone(), config).await.unwrap();
         TestApp { router: api::app(state), service, keys: self.keys.clone(), db_path: self.db_path.clone(), _dir: None }
     }

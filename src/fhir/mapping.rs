@@ -1,0 +1,639 @@
+//! A FHIR R4 Bundle to the patient window (`spec/interop.md`, "FHIR R4 resources read"): every
+//! unit and status rule, every value's source kept, every refusal naming the resource and the
+//! element.
+
+use std::collections::BTreeSet;
+
+use serde::de::DeserializeOwned;
+use time::OffsetDateTime;
+use time::format_description::well_known::Rfc3339;
+
+use super::Formulas;
+use super::resources::{
+    Bundle, CodeableConcept, Medication, MedicationAdministration, NutritionOrder, Observation, OperationOutcome,
+    Period, Quantity, Ratio, Reference,
+};
+use crate::window::{
+    FieldIssue, GlucoseRecord, InsulinRecord, NutritionRecord, RecordSource, Warning, WindowError, WindowRequest,
+    deserialize_with_pointer,
+};
+
+/// LOINC's system URI.
+pub const LOINC: &str = "http://loinc.org";
+/// UCUM's system URI.
+pub const UCUM: &str = "http://unitsofmeasure.org";
+/// RxNorm's system URI.
+pub const RXNORM: &str = "http://www.nlm.nih.gov/research/umls/rxnorm";
+/// The WHO ATC system URI.
+pub const ATC: &str = "http://www.whocc.no/atc";
+
+/// The glucose LOINC codes read, with their specimen and the unit their property implies.
+pub const GLUCOSE_CODES: [(&str, &str, &str); 15] = [
+    ("41653-7", "capillary blood, glucometer", "mg/dL"),
+    ("14743-9", "capillary blood, glucometer", "mmol/L"),
+    ("32016-8", "capillary blood", "mg/dL"),
+    ("51596-5", "capillary blood", "mmol/L"),
+    ("2339-0", "blood", "mg/dL"),
+    ("15074-8", "blood", "mmol/L"),
+    ("2340-8", "blood, test strip", "mg/dL"),
+    ("2341-6", "blood, test strip", "mg/dL"),
+    ("2345-7", "serum or plasma", "mg/dL"),
+    ("14749-6", "serum or plasma", "mmol/L"),
+    ("41651-1", "arterial blood", "mg/dL"),
+    ("39481-7", "arterial blood", "mmol/L"),
+    ("104598-8", "arterial blood, glucometer", "mg/dL"),
+    ("41652-9", "venous blood", "mg/dL"),
+    ("39480-9", "venous blood", "mmol/L"),
+];
+/// Body weight.
+pub const WEIGHT_CODE: &str = "29463-7";
+/// Regular insulin: RxNorm ingredient and a product containing it; ATC.
+pub const INSULIN_RXNORM: [&str; 2] = ["253182", "2179744"];
+/// Regular (human) insulin, fast-acting, in ATC.
+pub const INSULIN_ATC: &str = "A10AB01";
+
+/// The window read from a Bundle, with what was assumed on the way.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mapped {
+    /// The native window, each record with its source.
+    pub request: WindowRequest,
+    /// Assumptions and skipped records, for the recommendation's warnings.
+    pub warnings: Vec<Warning>,
+}
+
+/// What the mapping is told beside the Bundle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BundleContext {
+    /// The decision time (RFC 3339 with an offset).
+    pub decision_time: String,
+    /// The chart's id.
+    pub protocol: String,
+}
+
+struct Mapper<'a> {
+    issues: Vec<FieldIssue>,
+    warnings: Vec<Warning>,
+    patients: BTreeSet<String>,
+    skipped: usize,
+    formulas: &'a Formulas,
+}
+
+/// `/entry/{k}/resource` and below.
+fn at(k: usize, element: &str) -> String {
+    if element.is_empty() {
+        format!("/entry/{k}/resource")
+    } else {
+        format!("/entry/{k}/resource/{}", element.replace('.', "/"))
+    }
+}
+
+fn name(kind: &str, id: &Option<String>) -> String {
+    format!("{kind}/{}", id.as_deref().unwrap_or("(no id)"))
+}
+
+fn parse_time(s: &str) -> Option<OffsetDateTime> {
+    OffsetDateTime::parse(s, &Rfc3339).ok()
+}
+
+/// Rate changes with the end of the period each start opens.
+type Changes<T> = Vec<(Change<T>, Option<OffsetDateTime>)>;
+
+/// A change of a rate at a time, from a source; `stop` marks the change to 0 at an end.
+struct Change<T> {
+    at: OffsetDateTime,
+    time: String,
+    value: T,
+    stop: bool,
+    source: RecordSource,
+}
+
+impl Mapper<'_> {
+    fn refuse(&mut self, pointer: String, code: &'static str, message: String) {
+        self.issues.push(FieldIssue { pointer, code, message });
+    }
+
+    fn read<T: DeserializeOwned + Default>(&mut self, k: usize, kind: &str, v: &serde_json::Value) -> Option<T> {
+        match serde_json::from_value::<T>(v.clone()) {
+            Ok(r) => Some(r),
+            Err(e) => {
+                // serde's message names the element and what it expected, in FHIR's JSON terms.
+                let text = e.to_string().replace("invalid type: ", "").replace(", expected", ": expected");
+                self.refuse(at(k, ""), "fhir_invalid_resource", format!("{kind} is not valid FHIR R4 JSON: {text}"));
+                None
+            }
+        }
+    }
+
+    fn patient(&mut self, r: &Option<Reference>) {
+        if let Some(id) = r.as_ref().and_then(|r| r.reference.as_deref()).and_then(|s| s.strip_prefix("Patient/")) {
+            self.patients.insert(id.to_string());
+        }
+    }
+
+    /// The time of an element that must be a dateTime with an offset.
+    fn time(&mut self, k: usize, who: &str, element: &str, value: Option<&str>) -> Option<(OffsetDateTime, String)> {
+        let Some(s) = value else {
+            self.refuse(at(k, element), "fhir_missing_time", format!("{who}: {element} is missing"));
+            return None;
+        };
+        match parse_time(s) {
+            Some(t) => Some((t, s.to_string())),
+            None => {
+                self.refuse(
+                    at(k, element),
+                    "fhir_time_without_offset",
+                    format!("{who}: {element} {s:?} is not a date and time with a UTC offset (e.g. 2026-03-02T14:00:00+01:00)"),
+                );
+                None
+            }
+        }
+    }
+
+    fn observation(
+        &mut self,
+        k: usize,
+        o: Observation,
+        glucose: &mut Vec<(OffsetDateTime, GlucoseRecord)>,
+        weights: &mut Vec<(OffsetDateTime, f64, String)>,
+    ) {
+        let who = name("Observation", &o.id);
+        let loinc: Vec<&str> = o.code.codes(LOINC).collect();
+        let glucose_code = GLUCOSE_CODES.iter().find(|(c, ..)| loinc.contains(c));
+        let is_weight = loinc.contains(&WEIGHT_CODE);
+        if glucose_code.is_none() && !is_weight {
+            return; // another observation: not ours
+        }
+        match o.status.as_deref() {
+            Some("final" | "amended" | "corrected") => {}
+            Some("entered-in-error" | "cancelled" | "preliminary" | "registered") => {
+                self.skipped += 1;
+                return;
+            }
+            other => {
+                self.refuse(
+                    at(k, "status"),
+                    "fhir_unknown_status",
+                    format!("{who}: status {other:?} is not one of final, amended, corrected (used) or entered-in-error, cancelled, preliminary, registered (skipped)"),
+                );
+                return;
+            }
+        }
+        self.patient(&o.subject);
+        let (element, when) = match (&o.effective_date_time, &o.effective_period) {
+            (Some(t), _) => ("effectiveDateTime", Some(t.as_str())),
+            (None, Some(p)) => ("effectivePeriod.start", p.start.as_deref()),
+            (None, None) => ("effectiveDateTime", None),
+        };
+        let Some((t, time)) = self.time(k, &who, element, when) else { return };
+        let Some(q) = o.value_quantity else {
+            self.refuse(at(k, "valueQuantity"), "fhir_missing_value", format!("{who}: valueQuantity is missing"));
+            return;
+        };
+        let Some(value) = q.value.filter(|v| v.is_finite()) else {
+            self.refuse(
+                at(k, "valueQuantity.value"),
+                "fhir_missing_value",
+                format!("{who}: valueQuantity.value is missing"),
+            );
+            return;
+        };
+        if q.system.as_deref() != Some(UCUM) {
+            self.refuse(
+                at(k, "valueQuantity.system"),
+                "fhir_unit_not_ucum",
+                format!("{who}: valueQuantity.system must be {UCUM} (the unit is read from valueQuantity.code)"),
+            );
+            return;
+        }
+        let unit = q.code.as_deref().unwrap_or("");
+        if let Some(&(code, _, implied)) = glucose_code {
+            if unit != "mg/dL" && unit != "mmol/L" {
+                self.refuse(
+                    at(k, "valueQuantity.code"),
+                    "fhir_unknown_unit",
+                    format!("{who}: valueQuantity.code {unit:?} is not a glucose unit (mg/dL or mmol/L)"),
+                );
+                return;
+            }
+            if unit != implied {
+                self.refuse(
+                    at(k, "valueQuantity.code"),
+                    "fhir_contradictory_unit",
+                    format!("{who}: LOINC {code} is measured in {implied}, but valueQuantity.code is {unit}"),
+                );
+                return;
+            }
+            let source = RecordSource { resource: who, code: Some(format!("{LOINC}|{code}")) };
+            glucose.push((t, GlucoseRecord { time, value, unit: unit.to_string(), source: Some(source) }));
+        } else {
+            let kg = match unit {
+                "kg" => value,
+                "g" => value / 1000.0,
+                "[lb_av]" => value * 0.453_592_37,
+                _ => {
+                    self.refuse(
+                        at(k, "valueQuantity.code"),
+                        "fhir_unknown_unit",
+                        format!("{who}: valueQuantity.code {unit:?} is not a weight unit (kg, g or [lb_av])"),
+                    );
+                    return;
+                }
+            };
+            weights.push((t, kg, at(k, "valueQuantity")));
+        }
+    }
+
+    /// `Some(strength in U/mL, or None)` when the administration is of regular insulin.
+    fn insulin_kind(&mut self, k: usize, who: &str, m: &MedicationAdministration) -> Option<Option<f64>> {
+        let is_insulin = |c: &CodeableConcept| {
+            c.codes(RXNORM).any(|x| INSULIN_RXNORM.contains(&x)) || c.codes(ATC).any(|x| x == INSULIN_ATC)
+        };
+        if m.medication_codeable_concept.as_ref().is_some_and(is_insulin) {
+            return Some(None);
+        }
+        let target = m.medication_reference.as_ref()?.reference.as_deref()?.strip_prefix('#')?;
+        let med = m
+            .contained
+            .iter()
+            .filter(|v| v.get("resourceType").and_then(|t| t.as_str()) == Some("Medication"))
+            .filter_map(|v| serde_json::from_value::<Medication>(v.clone()).ok())
+            .find(|med| med.id.as_deref() == Some(target))?;
+        let mut found = is_insulin(&med.code);
+        let mut strength = None;
+        for ing in &med.ingredient {
+            if ing.item_codeable_concept.as_ref().is_some_and(is_insulin) {
+                found = true;
+                strength = ing.strength.as_ref().and_then(|r| self.strength(k, who, r));
+            }
+        }
+        found.then_some(strength)
+    }
+
+    /// Units per mL of a strength `Ratio` (`100 U / 100 mL`).
+    fn strength(&mut self, k: usize, who: &str, r: &Ratio) -> Option<f64> {
+        let (n, d) = (r.numerator.as_ref()?, r.denominator.as_ref()?);
+        let units = matches!(unit_of(n).as_str(), "U" | "[IU]" | "[iU]" | "units");
+        let ml = unit_of(d) == "mL";
+        match (units, ml, n.value, d.value) {
+            (true, true, Some(a), Some(b)) if a > 0.0 && b > 0.0 => Some(a / b),
+            _ => {
+                self.refuse(
+                    at(k, "contained"),
+                    "fhir_unreadable_strength",
+                    format!("{who}: the insulin's strength must be units per mL (e.g. 100 U / 100 mL)"),
+                );
+                None
+            }
+        }
+    }
+
+    fn administration(
+        &mut self,
+        k: usize,
+        m: MedicationAdministration,
+        changes: &mut Vec<(Change<f64>, Option<OffsetDateTime>)>,
+    ) {
+        let who = name("MedicationAdministration", &m.id);
+        let Some(strength) = self.insulin_kind(k, &who, &m) else { return };
+        match m.status.as_deref() {
+            Some("in-progress" | "completed" | "on-hold" | "stopped") => {}
+            Some("entered-in-error" | "not-done") => {
+                self.skipped += 1;
+                return;
+            }
+            other => {
+                self.refuse(
+                    at(k, "status"),
+                    "fhir_unknown_status",
+                    format!("{who}: status {other:?} is not one of in-progress, completed, on-hold, stopped (used) or entered-in-error, not-done (skipped)"),
+                );
+                return;
+            }
+        }
+        self.patient(&m.subject);
+        let (start, end) = match (&m.effective_period, &m.effective_date_time) {
+            (Some(Period { start, end }), _) => (
+                self.time(k, &who, "effectivePeriod.start", start.as_deref()),
+                end.as_deref().map(|e| self.time(k, &who, "effectivePeriod.end", Some(e))),
+            ),
+            (None, t) => (self.time(k, &who, "effectiveDateTime", t.as_deref()), None),
+        };
+        let Some((t0, time)) = start else { return };
+        let end = match end {
+            Some(None) => return,
+            Some(Some((t1, _))) if t1 < t0 => {
+                self.refuse(
+                    at(k, "effectivePeriod.end"),
+                    "fhir_contradictory_period",
+                    format!("{who}: effectivePeriod ends before it starts"),
+                );
+                return;
+            }
+            Some(Some((t1, s))) => Some((t1, s)),
+            None => None,
+        };
+        let Some(rate) = self.insulin_rate(k, &who, m.dosage.as_ref(), strength) else { return };
+        let source = RecordSource { resource: who, code: None };
+        let until = end.as_ref().map(|e| e.0);
+        if let Some((t1, s)) = end {
+            changes.push((Change { at: t1, time: s, value: 0.0, stop: true, source: source.clone() }, None));
+        }
+        changes.push((Change { at: t0, time, value: rate, stop: false, source }, until));
+    }
+
+    /// The rate in U/h of a dosage.
+    fn insulin_rate(
+        &mut self,
+        k: usize,
+        who: &str,
+        dosage: Option<&super::resources::Dosage>,
+        strength: Option<f64>,
+    ) -> Option<f64> {
+        let d = dosage?;
+        let (value, per_hour_unit, element) = if let Some(q) = &d.rate_quantity {
+            (q.value, unit_of(q), "dosage.rateQuantity")
+        } else if let Some(r) = &d.rate_ratio {
+            let (n, den) = (r.numerator.clone().unwrap_or_default(), r.denominator.clone().unwrap_or_default());
+            let hours = match (unit_of(&den).as_str(), den.value) {
+                ("h", Some(v)) if v > 0.0 => v,
+                ("min", Some(v)) if v > 0.0 => v / 60.0,
+                _ => {
+                    self.refuse(
+                        at(k, "dosage.rateRatio.denominator"),
+                        "fhir_unknown_unit",
+                        format!("{who}: dosage.rateRatio.denominator must be a time in h or min"),
+                    );
+                    return None;
+                }
+            };
+            (n.value.map(|v| v / hours), format!("{}/h", unit_of(&n)), "dosage.rateRatio")
+        } else {
+            self.refuse(
+                at(k, "dosage"),
+                "fhir_missing_rate",
+                format!("{who}: dosage.rateQuantity or dosage.rateRatio is missing"),
+            );
+            return None;
+        };
+        let Some(v) = value.filter(|v| v.is_finite() && *v >= 0.0) else {
+            self.refuse(at(k, element), "fhir_missing_value", format!("{who}: {element} has no non-negative value"));
+            return None;
+        };
+        match per_hour_unit.as_str() {
+            "U/h" | "[IU]/h" | "[iU]/h" | "units/hr" | "units/h" | "U/hr" => Some(v),
+            "mL/h" | "ml/h" | "mL/hr" => match strength {
+                Some(s) => Some(v * s),
+                None => {
+                    self.refuse(
+                        at(k, element),
+                        "fhir_rate_needs_strength",
+                        format!("{who}: a rate in mL/h needs the insulin's strength (units per mL) in its Medication's ingredient"),
+                    );
+                    None
+                }
+            },
+            other => {
+                self.refuse(
+                    at(k, element),
+                    "fhir_unknown_unit",
+                    format!("{who}: {element} unit {other:?} is not an insulin rate (U/h, [IU]/h, units/hr, or mL/h with a strength)"),
+                );
+                None
+            }
+        }
+    }
+
+    fn nutrition_order(&mut self, k: usize, n: NutritionOrder, changes: &mut Changes<(f64, Option<f64>)>) {
+        let who = name("NutritionOrder", &n.id);
+        match n.status.as_deref() {
+            Some("active" | "completed" | "on-hold" | "revoked") => {}
+            Some("entered-in-error" | "draft") => {
+                self.skipped += 1;
+                return;
+            }
+            other => {
+                self.refuse(
+                    at(k, "status"),
+                    "fhir_unknown_status",
+                    format!("{who}: status {other:?} is not one of active, completed, on-hold, revoked (used) or draft, entered-in-error (skipped)"),
+                );
+                return;
+            }
+        }
+        self.patient(&n.patient);
+        let Some(f) = n.enteral_formula else { return };
+        let codes: Vec<String> =
+            f.base_formula_type.iter().flat_map(|c| c.coding.iter().filter_map(|c| c.code.clone())).collect();
+        let formula_name = f
+            .base_formula_product_name
+            .clone()
+            .or_else(|| f.base_formula_type.as_ref().and_then(|c| c.text.clone()))
+            .or_else(|| f.base_formula_type.as_ref().and_then(|c| c.coding.iter().find_map(|c| c.display.clone())));
+        let carbs = self.formulas.carbs_g_per_l(&codes, formula_name.as_deref());
+        if carbs.is_none() && !f.administration.is_empty() {
+            self.warnings.push(Warning {
+                code: "formula_carbs_assumed",
+                message: format!(
+                    "{who}: the carbohydrate content of {} is not in the formula table; 140 g/L assumed",
+                    formula_name.as_deref().map_or("the formula".to_string(), |n| format!("{n:?}"))
+                ),
+            });
+        }
+        for (j, a) in f.administration.iter().enumerate() {
+            let base = format!("enteralFormula.administration.{j}");
+            let period = a.schedule.as_ref().and_then(|s| s.repeat.as_ref()).and_then(|r| r.bounds_period.clone());
+            let Some(period) = period else {
+                self.refuse(
+                    at(k, &format!("{base}.schedule")),
+                    "fhir_missing_time",
+                    format!("{who}: {base}.schedule.repeat.boundsPeriod is missing"),
+                );
+                continue;
+            };
+            let Some((t0, time)) =
+                self.time(k, &who, &format!("{base}.schedule.repeat.boundsPeriod.start"), period.start.as_deref())
+            else {
+                continue;
+            };
+            let end = match period.end.as_deref() {
+                Some(e) => match self.time(k, &who, &format!("{base}.schedule.repeat.boundsPeriod.end"), Some(e)) {
+                    Some(x) => Some(x),
+                    None => continue,
+                },
+                None => None,
+            };
+            if end.as_ref().is_some_and(|e| e.0 < t0) {
+                self.refuse(
+                    at(k, &format!("{base}.schedule.repeat.boundsPeriod.end")),
+                    "fhir_contradictory_period",
+                    format!("{who}: {base} ends before it starts"),
+                );
+                continue;
+            }
+            let (value, unit) = if let Some(q) = &a.rate_quantity {
+                (q.value, unit_of(q))
+            } else if let Some(r) = &a.rate_ratio {
+                let (n, d) = (r.numerator.clone().unwrap_or_default(), r.denominator.clone().unwrap_or_default());
+                match (unit_of(&d).as_str(), d.value) {
+                    ("h", Some(h)) if h > 0.0 => (n.value.map(|v| v / h), format!("{}/h", unit_of(&n))),
+                    _ => (None, String::new()),
+                }
+            } else {
+                (None, String::new())
+            };
+            let rate = match (value, unit.as_str()) {
+                (Some(v), "mL/h" | "ml/h" | "mL/hr") if v.is_finite() && v >= 0.0 => v,
+                _ => {
+                    self.refuse(
+                        at(k, &base),
+                        "fhir_unknown_unit",
+                        format!("{who}: {base} needs a rate in mL/h (rateQuantity or rateRatio)"),
+                    );
+                    continue;
+                }
+            };
+            let source = RecordSource { resource: who.clone(), code: None };
+            let until = end.as_ref().map(|e| e.0);
+            if let Some((t1, s)) = end {
+                changes
+                    .push((Change { at: t1, time: s, value: (0.0, carbs), stop: true, source: source.clone() }, None));
+            }
+            changes.push((Change { at: t0, time, value: (rate, carbs), stop: false, source }, until));
+        }
+    }
+}
+
+fn unit_of(q: &Quantity) -> String {
+    q.code.clone().or_else(|| q.unit.clone()).unwrap_or_default()
+}
+
+/// Orders rate changes: each period's start is a change to its rate; its end is a change to 0
+/// only where no other period covers that instant (started at or before it, running past it).
+fn sequence<T>(mut changes: Changes<T>) -> Vec<Change<T>> {
+    let periods: Vec<(OffsetDateTime, Option<OffsetDateTime>)> =
+        changes.iter().filter(|c| !c.0.stop).map(|c| (c.0.at, c.1)).collect();
+    changes.retain(|(c, _)| !c.stop || !periods.iter().any(|&(s, e)| s <= c.at && e.is_none_or(|e| e > c.at)));
+    let mut out: Vec<Change<T>> = changes.into_iter().map(|c| c.0).collect();
+    out.sort_by(|a, b| a.at.cmp(&b.at).then(b.stop.cmp(&a.stop)));
+    out
+}
+
+/// Reads a Bundle into the native window.
+pub fn to_window(bytes: &[u8], context: &BundleContext, formulas: &Formulas) -> Result<Mapped, WindowError> {
+    let bundle: Bundle = deserialize_with_pointer(bytes)?;
+    if bundle.resource_type.as_deref() != Some("Bundle") {
+        return Err(WindowError::single(
+            "/resourceType",
+            "fhir_not_a_bundle",
+            "the body must be a FHIR Bundle (resourceType \"Bundle\")",
+        ));
+    }
+    if !matches!(bundle.kind.as_deref(), Some("searchset" | "collection" | "batch-response")) {
+        return Err(WindowError::single(
+            "/type",
+            "fhir_bundle_type",
+            format!("Bundle.type {:?} is not searchset, collection or batch-response", bundle.kind),
+        ));
+    }
+    let mut m = Mapper { issues: Vec::new(), warnings: Vec::new(), patients: BTreeSet::new(), skipped: 0, formulas };
+    let (mut glucose, mut weights, mut insulin, mut feeds) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut any_feed = false;
+    for (k, entry) in bundle.entry.iter().enumerate() {
+        let Some(resource) = &entry.resource else { continue };
+        match resource.get("resourceType").and_then(|t| t.as_str()) {
+            Some("Observation") => {
+                if let Some(o) = m.read::<Observation>(k, "Observation", resource) {
+                    m.observation(k, o, &mut glucose, &mut weights);
+                }
+            }
+            Some("MedicationAdministration") => {
+                if let Some(a) = m.read::<MedicationAdministration>(k, "MedicationAdministration", resource) {
+                    m.administration(k, a, &mut insulin);
+                }
+            }
+            Some("NutritionOrder") => {
+                if let Some(n) = m.read::<NutritionOrder>(k, "NutritionOrder", resource) {
+                    any_feed = true;
+                    m.nutrition_order(k, n, &mut feeds);
+                }
+            }
+            Some("OperationOutcome") => {
+                let o = m.read::<OperationOutcome>(k, "OperationOutcome", resource).unwrap_or_default();
+                let text: Vec<String> =
+                    o.issue.iter().filter_map(|i| i.diagnostics.clone().or(i.code.clone())).collect();
+                m.refuse(
+                    at(k, ""),
+                    "fhir_operation_outcome",
+                    format!("the Bundle holds an OperationOutcome in place of data: {}", text.join("; ")),
+                );
+            }
+            _ => {}
+        }
+    }
+    // One weight per minute: two different ones are a contradiction; the latest wins.
+    weights.sort_by_key(|w| w.0);
+    for pair in weights.windows(2) {
+        if (pair[1].0 - pair[0].0).whole_seconds().abs() < 60 && (pair[1].1 - pair[0].1).abs() > 1e-9 {
+            m.refuse(
+                pair[1].2.clone(),
+                "fhir_contradictory_weight",
+                "two different weights recorded in the same minute".into(),
+            );
+        }
+    }
+    if m.patients.len() > 1 {
+        let ids: Vec<&str> = m.patients.iter().map(String::as_str).collect();
+        m.refuse(
+            "/entry".into(),
+            "fhir_several_patients",
+            format!("the resources name several patients: {}", ids.join(", ")),
+        );
+    }
+    if !m.issues.is_empty() {
+        return Err(WindowError::Invalid(m.issues));
+    }
+    let Some(patient_id) = m.patients.iter().next().cloned() else {
+        return Err(WindowError::single(
+            "/entry",
+            "fhir_no_patient",
+            "no glucose, insulin or feed resource names its patient (subject or patient: Patient/<id>)",
+        ));
+    };
+    if m.skipped > 0 {
+        m.warnings.push(Warning {
+            code: "fhir_records_skipped",
+            message: format!("{} resource(s) skipped by status (entered-in-error, cancelled, preliminary, registered, not-done, draft)", m.skipped),
+        });
+    }
+    if any_feed {
+        m.warnings.push(Warning {
+            code: "feeds_as_ordered",
+            message: "tube feeds are read from NutritionOrder: FHIR R4 records what was ordered, not what ran".into(),
+        });
+    }
+    glucose.sort_by_key(|g| g.0);
+    let insulin = sequence(insulin)
+        .into_iter()
+        .map(|c| InsulinRecord { time: c.time, rate_u_per_h: c.value, source: Some(c.source) })
+        .collect();
+    let nutrition = sequence(feeds)
+        .into_iter()
+        .map(|c| NutritionRecord {
+            time: c.time,
+            rate_ml_per_h: c.value.0,
+            carbs_g_per_l: c.value.1,
+            source: Some(c.source),
+        })
+        .collect();
+    let request = WindowRequest {
+        patient_id,
+        decision_time: context.decision_time.clone(),
+        protocol: context.protocol.clone(),
+        weight_kg: weights.last().map(|w| w.1),
+        target_mg_dl: None,
+        glucose: glucose.into_iter().map(|g| g.1).collect(),
+        insulin,
+        nutrition,
+    };
+    Ok(Mapped { request, warnings: m.warnings })
+}

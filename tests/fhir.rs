@@ -1,0 +1,228 @@
+//! FHIR R4 input end to end: a native window turned into a Bundle (the helper below) and read
+//! back gives the same window, and `POST /v1/recommendations` with `application/fhir+json`
+//! gives the same recommendation as the native endpoint, audited with each value's source.
+
+mod common;
+
+use axum::body::Body;
+use axum::http::{Method, Request, StatusCode};
+use common::app::{TestApp, example, is_problem, spawn_app};
+use glycemic_cds::fhir::{BundleContext, Formulas, to_window};
+use glycemic_cds::store::keys::Role;
+use glycemic_cds::window::WindowRequest;
+use serde_json::{Value, json};
+
+const TEST_FORMULA: &str = "Test formula 140";
+
+/// The Bundle an EHR would hold for a native window: glucose Observations, a weight
+/// Observation, one MedicationAdministration per insulin rate (ending where the next change
+/// starts), one NutritionOrder with an administration per feed rate.
+fn bundle_of(window: &Value) -> Value {
+    let patient = json!({ "reference": format!("Patient/{}", window["patient_id"].as_str().unwrap()) });
+    let mut entries = Vec::new();
+    for (k, g) in window["glucose"].as_array().unwrap().iter().enumerate() {
+        let unit = g["unit"].as_str().unwrap();
+        let code = if unit == "mg/dL" { "41653-7" } else { "14743-9" };
+        entries.push(json!({
+            "resourceType": "Observation", "id": format!("bg-{k}"), "status": "final",
+            "code": { "coding": [{ "system": "http://loinc.org", "code": code }] },
+            "subject": patient, "effectiveDateTime": g["time"],
+            "valueQuantity": { "value": g["value"], "unit": unit, "system": "http://unitsofmeasure.org", "code": unit }
+        }));
+    }
+    if let Some(w) = window.get("weight_kg") {
+        entries.push(json!({
+            "resourceType": "Observation", "id": "weight", "status": "final",
+            "code": { "coding": [{ "system": "http://loinc.org", "code": "29463-7" }] },
+            "subject": patient, "effectiveDateTime": window["glucose"][0]["time"],
+            "valueQuantity": { "value": w, "unit": "kg", "system": "http://unitsofmeasure.org", "code": "kg" }
+        }));
+    }
+    let insulin = window["insulin"].as_array().unwrap();
+    for (k, r) in insulin.iter().enumerate() {
+        let rate = r["rate_u_per_h"].as_f64().unwrap();
+        if rate == 0.0 {
+            continue; // the previous administration's end is the stop
+        }
+        let mut period = json!({ "start": r["time"] });
+        if let Some(next) = insulin.get(k + 1) {
+            period["end"] = next["time"].clone();
+        }
+        entries.push(json!({
+            "resourceType": "MedicationAdministration", "id": format!("ins-{k}"),
+            "status": if insulin.get(k + 1).is_some() { "completed" } else { "in-progress" },
+            "medicationCodeableConcept": { "coding": [{ "system": "http://www.nlm.nih.gov/research/umls/rxnorm", "code": "253182" }] },
+            "subject": patient, "effectivePeriod": period,
+            "dosage": { "rateQuantity": { "value": rate, "unit": "U/h", "system": "http://unitsofmeasure.org", "code": "U/h" } }
+        }));
+    }
+    let feeds = window["nutrition"].as_array().unwrap();
+    let administration: Vec<Value> = feeds
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| f["rate_ml_per_h"].as_f64().unwrap() > 0.0)
+        .map(|(k, f)| {
+            let mut period = json!({ "start": f["time"] });
+            if let Some(next) = feeds.get(k + 1) {
+                period["end"] = next["time"].clone();
+            }
+            json!({ "schedule": { "repeat": { "boundsPeriod": period } },
+                    "rateQuantity": { "value": f["rate_ml_per_h"], "unit": "mL/h", "system": "http://unitsofmeasure.org", "code": "mL/h" } })
+        })
+        .collect();
+    if !administration.is_empty() {
+        entries.push(json!({
+            "resourceType": "NutritionOrder", "id": "feed", "status": "active", "patient": patient,
+            "enteralFormula": { "baseFormulaProductName": TEST_FORMULA, "administration": administration }
+        }));
+    }
+    let entry: Vec<Value> = entries.into_iter().map(|r| json!({ "resource": r })).collect();
+    json!({ "resourceType": "Bundle", "type": "searchset", "entry": entry })
+}
+
+/// The window without the records' sources.
+fn without_sources(mut w: WindowRequest) -> WindowRequest {
+    w.glucose.iter_mut().for_each(|g| g.source = None);
+    w.insulin.iter_mut().for_each(|r| r.source = None);
+    w.nutrition.iter_mut().for_each(|r| r.source = None);
+    w
+}
+
+#[test]
+fn a_window_turned_into_a_bundle_and_read_back_is_the_same_window() {
+    let table =
+        Formulas::from_toml(&format!("[[formula]]\nname = \"{TEST_FORMULA}\"\ncarbs_g_per_l = 140\n"), "t").unwrap();
+    for name in ["window-typical.json", "window-insulin-effect-unknown.json"] {
+        let native = example(name);
+        let mut want: WindowRequest = serde_json::from_value(native.clone()).unwrap();
+        // The table gives the formula's 140 g/L, which the native window may leave to the default.
+        want.nutrition.iter_mut().for_each(|n| n.carbs_g_per_l = n.carbs_g_per_l.or(Some(140.0)));
+        let context = BundleContext {
+            decision_time: native["decision_time"].as_str().unwrap().into(),
+            protocol: native["protocol"].as_str().unwrap().into(),
+        };
+        let bundle = serde_json::to_vec(&bundle_of(&native)).unwrap();
+        let mapped = to_window(&bundle, &context, &table).unwrap();
+        let mut got = without_sources(mapped.request.clone());
+        // The native example may state the default explicitly; the Bundle cannot.
+        got.target_mg_dl = want.target_mg_dl;
+        assert_eq!(got, want, "{name}");
+        assert!(
+            mapped
+                .request
+                .glucose
+                .iter()
+                .all(|g| g.source.as_ref().unwrap().code.as_deref() == Some("http://loinc.org|41653-7"))
+        );
+    }
+}
+
+async fn post_bundle(app: &TestApp, bundle: &Value, query: &str) -> common::app::Reply {
+    let req = Request::builder()
+        .method(Method::POST)
+        .uri(format!("/v1/recommendations{query}"))
+        .header("authorization", format!("Bearer {}", app.keys[&Role::Integration]))
+        .header("content-type", "application/fhir+json")
+        .body(Body::from(bundle.to_string()))
+        .unwrap();
+    app.raw(req).await
+}
+
+#[tokio::test]
+async fn a_posted_bundle_gets_the_same_recommendation_as_the_native_window_and_is_audited_with_its_sources() {
+    let app = spawn_app().await;
+    let native = example("window-typical.json");
+    let bundle = bundle_of(&native);
+    let query = "?decision_time=2026-03-02T14%3A00%3A00Z&protocol=A";
+    let from_fhir = post_bundle(&app, &bundle, query).await;
+    assert_eq!(from_fhir.status, StatusCode::CREATED, "{}", from_fhir.text);
+    let from_json = app.post_window(&native).await;
+    assert_eq!(from_json.status, StatusCode::CREATED);
+    for key in ["protocol", "lqg", "model", "forecast", "next_check_at", "patient_id", "decision_time"] {
+        assert_eq!(from_fhir.json[key], from_json.json[key], "{key}");
+    }
+    let codes = |r: &Value| -> Vec<String> {
+        r["warnings"].as_array().unwrap().iter().map(|w| w["code"].as_str().unwrap().to_string()).collect()
+    };
+    assert!(codes(&from_fhir.json).contains(&"feeds_as_ordered".to_string()));
+    assert!(codes(&from_fhir.json).contains(&"formula_carbs_assumed".to_string()));
+    // The stored window is the one read from the Bundle, each value with its source.
+    let id = from_fhir.json["id"].as_str().unwrap();
+    let detail = app.send(Method::GET, &format!("/v1/recommendations/{id}"), Some(Role::Auditor), None).await;
+    assert_eq!(detail.json["window"]["glucose"][0]["source"]["resource"], "Observation/bg-0");
+    assert_eq!(detail.json["window"]["insulin"][0]["source"]["resource"], "MedicationAdministration/ins-0");
+    // The same Idempotency-Key and Bundle give the first answer; another decision time is a
+    // different request.
+    let send = |q: &str| {
+        Request::builder()
+            .method(Method::POST)
+            .uri(format!("/v1/recommendations{q}"))
+            .header("authorization", format!("Bearer {}", app.keys[&Role::Integration]))
+            .header("content-type", "application/fhir+json")
+            .header("idempotency-key", "fhir-1")
+            .body(Body::from(bundle.to_string()))
+            .unwrap()
+    };
+    let first = app.raw(send(query)).await;
+    let again = app.raw(send(query)).await;
+    assert_eq!(first.json["id"], again.json["id"]);
+    let other = app.raw(send("?decision_time=2026-03-02T14%3A05%3A00Z&protocol=A")).await;
+    is_problem(&other, 409, "idempotency_conflict");
+}
+
+#[tokio::test]
+async fn a_bundle_without_its_query_parameters_or_with_bad_data_is_refused_by_name() {
+    let app = spawn_app().await;
+    let bundle = bundle_of(&example("window-typical.json"));
+    let r = post_bundle(&app, &bundle, "?protocol=A").await;
+    is_problem(&r, 400, "missing_parameter");
+    assert!(r.text.contains("decision_time"));
+    let r = post_bundle(&app, &bundle, "?decision_time=2026-03-02T14%3A00%3A00Z&protocol=A&x=1").await;
+    is_problem(&r, 400, "unknown_parameter");
+    let mut bad = bundle.clone();
+    bad["entry"][2]["resource"]["valueQuantity"]["code"] = json!("mg/dl");
+    let r = post_bundle(&app, &bad, "?decision_time=2026-03-02T14%3A00%3A00Z&protocol=A").await;
+    is_problem(&r, 422, "invalid_window");
+    assert_eq!(r.json["errors"][0]["pointer"], "/entry/2/resource/valueQuantity/code");
+    assert!(r.json["errors"][0]["message"].as_str().unwrap().contains("Observation/bg-2"), "{}", r.text);
+    let r =
+        post_bundle(&app, &json!({ "resourceType": "Patient" }), "?decision_time=2026-03-02T14%3A00%3A00Z&protocol=A")
+            .await;
+    is_problem(&r, 422, "invalid_window");
+    assert_eq!(app.audit_count().await, 0, "refusals change nothing");
+}
+
+#[test]
+fn recommend_reads_a_bundle_file_with_its_decision_time_and_chart() {
+    let dir = std::env::temp_dir().join(format!("gcds-fhir-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("bundle.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(&bundle_of(&example("window-typical.json"))).unwrap()).unwrap();
+    let run = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))
+            .arg("recommend")
+            .args(args)
+            .arg("-i")
+            .arg(&path)
+            .output()
+            .unwrap()
+    };
+    let out = run(&["--decision-time", "2026-03-02T14:00:00Z", "--protocol", "A"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<Value> =
+        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 1);
+    assert_eq!(lines[0]["patient_id"], "example-typical-001");
+    assert_eq!(lines[0]["lqg"]["status"], "available");
+    // Read as a native window, the same file is refused, and says why.
+    let out = run(&[]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("fhir_resource_as_window"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    // One flag without the other is a usage error.
+    assert_eq!(run(&["--protocol", "A"]).status.code(), Some(2));
+    std::fs::remove_dir_all(dir).ok();
+}
