@@ -57,6 +57,7 @@ tags:
   - name: audit
   - name: protocols
   - name: operations
+  - name: cds-hooks
 
 paths:
   /v1/recommendations:
@@ -329,8 +330,80 @@ paths:
             application/yaml:
               schema: { type: object, description: This OpenAPI document. }
 
+  /cds-services:
+    get:
+      tags: [cds-hooks]
+      operationId: cdsDiscovery
+      summary: CDS Hooks 2.0.1 discovery.
+      description: |
+        The two services and their prefetch templates. Like every CDS call it needs a JWT from a
+        configured CDS client (`--cds-clients`); without clients the CDS endpoints answer 404.
+        A failed check is a 401 whose `code` names it: `jwt_missing`, `jwt_malformed`,
+        `jwt_algorithm_not_allowed` (none, HMAC), `jwt_wrong_type`, `jwt_unknown_issuer`,
+        `jwt_unknown_key`, `jwt_bad_signature`, `jwt_wrong_audience` (the exact URL called,
+        from `--public-url`), `jwt_expired`, `jwt_iat_too_old` (over 5 min, 60 s leeway),
+        `jwt_missing_claim`, `jwt_replayed` (a `jti` seen before).
+      security: [{ cdsJwt: [] }]
+      responses:
+        '200':
+          description: The services.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/CdsDiscovery' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/NotFound' }
+
+  /cds-services/{id}:
+    post:
+      tags: [cds-hooks]
+      operationId: cdsCall
+      summary: "Call a CDS service: `icu-insulin-advice` (patient-view) or `icu-insulin-order` (order-sign)."
+      description: |
+        The prefetch (`glucose`, `weight`, `insulin`, `feeds`; a key may be `null` for no data)
+        is read as FHIR R4 (see `POST /v1/recommendations`), advised at the service's clock with
+        the chart of `--cds-protocol`, audited like any recommendation (the request's
+        `fhirAuthorization` is never stored), and answered as one card whose `uuid` is the
+        recommendation's id. `hookInstance` is the idempotency key: the same call (ignoring
+        `fhirAuthorization`) gives the first answer. order-sign adds a suggestion updating the
+        draft MedicationRequest to the advised rate. A missing or failed prefetch key is 412
+        (this version does not fetch from `fhirServer`).
+      security: [{ cdsJwt: [] }]
+      parameters:
+        - name: id
+          in: path
+          required: true
+          schema: { type: string }
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: '#/components/schemas/CdsRequest' }
+      responses:
+        '200':
+          description: The card.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/CdsResponse' }
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/NotFound' }
+        '409': { $ref: '#/components/responses/Conflict' }
+        '412':
+          description: A prefetch key is missing or failed, and could not be fetched.
+          content:
+            application/problem+json:
+              schema: { $ref: '#/components/schemas/Problem' }
+        '413': { $ref: '#/components/responses/PayloadTooLarge' }
+        '422': { $ref: '#/components/responses/Unprocessable' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+
 components:
   securitySchemes:
+    cdsJwt:
+      type: http
+      scheme: bearer
+      bearerFormat: JWT
+      description: A JWT signed by a configured CDS client (ES384, RS384, ES256 or RS256), `aud` the URL called.
     bearerAuth:
       type: http
       scheme: bearer
@@ -851,6 +924,65 @@ components:
       required: [status]
       properties:
         status: { type: string, enum: [ok, ready] }
+
+    CdsDiscovery:
+      type: object
+      required: [services]
+      properties:
+        services:
+          type: array
+          items:
+            type: object
+            required: [hook, id, description]
+            properties:
+              hook: { type: string }
+              id: { type: string }
+              title: { type: string }
+              description: { type: string }
+              prefetch: { type: object, additionalProperties: { type: string } }
+
+    CdsRequest:
+      type: object
+      required: [hook, hookInstance, context]
+      properties:
+        hook: { type: string }
+        hookInstance: { type: string, format: uuid }
+        fhirServer: { type: string }
+        fhirAuthorization: { type: object }
+        context:
+          type: object
+          required: [userId, patientId]
+          properties:
+            userId: { type: string }
+            patientId: { type: string }
+            encounterId: { type: string }
+            draftOrders: { type: object }
+        prefetch: { type: object }
+
+    CdsResponse:
+      type: object
+      required: [cards]
+      properties:
+        cards:
+          type: array
+          items:
+            type: object
+            required: [summary, indicator, source]
+            properties:
+              uuid: { type: string, format: uuid }
+              summary: { type: string, maxLength: 139 }
+              indicator: { type: string, enum: [info, warning, critical] }
+              detail: { type: string }
+              source:
+                type: object
+                required: [label]
+                properties:
+                  label: { type: string }
+                  topic: { type: object }
+              suggestions: { type: array, items: { type: object } }
+              selectionBehavior: { type: string, enum: [at-most-one, any] }
+              overrideReasons: { type: array, items: { type: object } }
+              links: { type: array, items: { type: object } }
 
     Problem:
       type: object

@@ -40,6 +40,7 @@
 
 pub mod advice;
 pub mod api;
+pub mod cds;
 pub mod commands;
 pub mod control;
 pub mod evaluation;

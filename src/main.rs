@@ -23,7 +23,10 @@ const ENVIRONMENT: &str = "Environment variables (each flag's own is shown besid
   GLYCEMIC_CDS_OUTPUT                output file (recommend)
   GLYCEMIC_CDS_THREADS               worker threads (recommend, simulate, evaluate)
   GLYCEMIC_CDS_CONTROLLER            controller, paper or risk-bounded (serve, recommend, evaluate), default risk-bounded
-  GLYCEMIC_CDS_FORMULAS              formula table (TOML) for FHIR NutritionOrders (serve, recommend)";
+  GLYCEMIC_CDS_FORMULAS              formula table (TOML) for FHIR NutritionOrders (serve, recommend)
+  GLYCEMIC_CDS_CDS_CLIENTS           CDS Hooks client file, JSON (serve)
+  GLYCEMIC_CDS_PUBLIC_URL            the service's public base URL, the JWT audience's prefix (serve)
+  GLYCEMIC_CDS_CDS_PROTOCOL          the chart beside the CDS advice, default A (serve)";
 
 /// The controller that chooses the model's rate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -182,6 +185,17 @@ enum Command {
         /// Formula table (TOML) for the carbohydrate content of FHIR NutritionOrders.
         #[arg(long, env = "GLYCEMIC_CDS_FORMULAS")]
         formulas: Option<PathBuf>,
+        /// CDS Hooks client file (JSON: each client's iss and JWKS); without it the CDS
+        /// endpoints answer 404. Needs --public-url.
+        #[arg(long, env = "GLYCEMIC_CDS_CDS_CLIENTS", requires = "public_url")]
+        cds_clients: Option<PathBuf>,
+        /// The service's public base URL, e.g. https://cds.example.org (the JWT's aud is this
+        /// plus the path called).
+        #[arg(long, env = "GLYCEMIC_CDS_PUBLIC_URL")]
+        public_url: Option<String>,
+        /// The chart the CDS advice is given beside.
+        #[arg(long, env = "GLYCEMIC_CDS_CDS_PROTOCOL", default_value = "A")]
+        cds_protocol: String,
     },
     /// Exit 0 when the service at --bind answers /healthz (for container health checks).
     Healthcheck {
@@ -338,8 +352,20 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             keys_file,
             controller,
             formulas,
+            cds_clients,
+            public_url,
+            cds_protocol,
         } => {
+            let cds = match (cds_clients, public_url) {
+                (Some(path), Some(public_url)) => Some(glycemic_cds::api::CdsConfig {
+                    clients: glycemic_cds::cds::auth::Clients::load(&path)?,
+                    public_url,
+                    protocol: cds_protocol,
+                }),
+                _ => None,
+            };
             let opts = commands::serve::ServeOptions {
+                cds,
                 settings: controller.settings(),
                 formulas: load_formulas(formulas.as_deref())?,
                 bind,

@@ -59,6 +59,15 @@ pub enum ApiError {
     /// A defect outside the application layer.
     #[error("internal error: {0}")]
     Internal(String),
+    /// A CDS call whose JWT failed a check (401 with that check's code).
+    #[error("{0}")]
+    CdsToken(crate::cds::auth::TokenRejection),
+    /// A CDS call that cannot be answered: prefetch missing and nothing to fetch it with (412).
+    #[error("{0}")]
+    PreconditionFailed(String),
+    /// A CDS request that is not a valid hook call (400).
+    #[error("{0}")]
+    BadHookRequest(String),
 }
 
 impl From<StoreError> for ApiError {
@@ -88,6 +97,13 @@ impl ApiError {
     pub fn problem(&self) -> Problem {
         let unauthorized = |code: &str| Problem::new(401, code, "Authentication required", self.to_string());
         match self {
+            ApiError::CdsToken(r) => unauthorized(r.code()),
+            ApiError::PreconditionFailed(why) => {
+                Problem::new(412, "prefetch_unavailable", "The patient's data could not be obtained", why.clone())
+            }
+            ApiError::BadHookRequest(why) => {
+                Problem::new(400, "invalid_hook_request", "Not a valid CDS Hooks call", why.clone())
+            }
             ApiError::Service(e) => match e {
                 ServiceError::Window(w) => Problem::from(w),
                 ServiceError::Invalid { code, detail, issues } => Problem {

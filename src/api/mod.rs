@@ -6,6 +6,7 @@
 //! chosen in one place ([`ApiError`]). Paths with a trailing slash are served as without it.
 
 mod auth;
+mod cds;
 mod error;
 mod metrics;
 mod middleware;
@@ -63,6 +64,19 @@ pub struct Inner {
     pub metrics: Metrics,
     /// Limits.
     pub config: ServiceConfig,
+    /// CDS Hooks, when clients are configured (else its endpoints answer 404).
+    pub cds: Option<CdsConfig>,
+}
+
+/// The CDS Hooks facade's configuration.
+#[derive(Debug)]
+pub struct CdsConfig {
+    /// The clients and their keys.
+    pub clients: crate::cds::auth::Clients,
+    /// The service's public base URL (`aud` of the tokens is this plus the path).
+    pub public_url: String,
+    /// The chart the CDS advice uses.
+    pub protocol: String,
 }
 
 impl std::ops::Deref for AppState {
@@ -75,8 +89,13 @@ impl std::ops::Deref for AppState {
 impl AppState {
     /// State over the application, with its store's keys loaded.
     pub async fn new(service: Service, config: ServiceConfig) -> Result<Self, ApiError> {
+        Self::with_cds(service, config, None).await
+    }
+
+    /// [`AppState::new`] with the CDS Hooks facade configured.
+    pub async fn with_cds(service: Service, config: ServiceConfig, cds: Option<CdsConfig>) -> Result<Self, ApiError> {
         let keys = service.store().keys().await?.into_iter().map(|k| (k.id.clone(), k)).collect();
-        Ok(AppState(Arc::new(Inner { service, keys: RwLock::new(keys), metrics: Metrics::default(), config })))
+        Ok(AppState(Arc::new(Inner { service, keys: RwLock::new(keys), metrics: Metrics::default(), config, cds })))
     }
 
     /// Creates one key per role when there is none yet; returns `(role, key)` to show once.
@@ -110,7 +129,7 @@ pub fn app(state: AppState) -> NormalizePath<Router> {
 /// Every path the service routes, in the order of [`handlers`]. The router is built from this
 /// list, so a path cannot be served without being in it; a test checks it against
 /// `openapi.yaml` both ways (paths and methods).
-pub const PATHS: [&str; 10] = [
+pub const PATHS: [&str; 12] = [
     "/v1/recommendations",
     "/v1/recommendations/{id}",
     "/v1/recommendations/{id}/feedback",
@@ -121,6 +140,8 @@ pub const PATHS: [&str; 10] = [
     "/readyz",
     "/metrics",
     "/openapi.yaml",
+    "/cds-services",
+    "/cds-services/{id}",
 ];
 
 /// The handlers of [`PATHS`], one per path.
@@ -136,6 +157,8 @@ fn handlers() -> [MethodRouter<AppState>; PATHS.len()] {
         get(readyz),
         get(metrics_text),
         get(openapi),
+        get(cds::discovery),
+        post(cds::call),
     ]
 }
 

@@ -68,7 +68,7 @@ impl FromRequest<AppState> for WindowBody {
             "application/fhir+json" => {
                 let context = bundle_context(req.uri().query())?;
                 let bundle = bytes_within_limit(req, state).await?.to_vec();
-                Ok(WindowBody(WindowInput::Fhir { bundle, context }))
+                Ok(WindowBody(WindowInput::Fhir { bundle, context, fingerprint: None }))
             }
             _ => Err(ApiError::UnsupportedMediaType),
         }

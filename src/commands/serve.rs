@@ -19,7 +19,7 @@ use crate::service::{Engine, Service};
 use crate::store;
 
 /// What `serve` needs.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct ServeOptions {
     /// Address to listen on.
     pub bind: SocketAddr,
@@ -37,6 +37,8 @@ pub struct ServeOptions {
     pub settings: AdviceSettings,
     /// The formula table for FHIR NutritionOrders.
     pub formulas: crate::fhir::Formulas,
+    /// CDS Hooks: the client file, the public base URL and the chart (all three or none).
+    pub cds: Option<crate::api::CdsConfig>,
 }
 
 /// Writes `text` to a new file readable by its owner only.
@@ -59,7 +61,11 @@ pub async fn run(opts: ServeOptions) -> anyhow::Result<()> {
     println!("audit database: {} ({})", store.location(), if store.created() { "created new" } else { "existing" });
     let config = ServiceConfig { body_limit_bytes: opts.body_limit_bytes, request_timeout: opts.request_timeout };
     let service = Service::new(store, Engine { charts, settings: opts.settings, formulas: opts.formulas.clone() });
-    let state = AppState::new(service, config).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let cds_on = opts.cds.is_some();
+    let state = AppState::with_cds(service, config, opts.cds).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    if cds_on {
+        println!("CDS Hooks: discovery at /cds-services");
+    }
     let shown = state.bootstrap_keys().await.map_err(|e| anyhow::anyhow!("{e}"))?;
     if !shown.is_empty() {
         let mut text = String::new();

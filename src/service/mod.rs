@@ -71,6 +71,10 @@ pub enum WindowInput {
         bundle: Vec<u8>,
         /// Decision time and chart.
         context: BundleContext,
+        /// What idempotency compares instead of the Bundle and context, when given (a CDS
+        /// call: its request without `fhirAuthorization`, since the decision time is the
+        /// service's clock).
+        fingerprint: Option<Vec<u8>>,
     },
 }
 
@@ -80,7 +84,8 @@ impl WindowInput {
     fn sha256(&self) -> String {
         match self {
             WindowInput::Json(b) => sha256(b),
-            WindowInput::Fhir { bundle, context } => {
+            WindowInput::Fhir { fingerprint: Some(f), .. } => sha256(f),
+            WindowInput::Fhir { bundle, context, fingerprint: None } => {
                 let mut all = bundle.clone();
                 all.extend_from_slice(b"\n");
                 all.extend_from_slice(context.decision_time.as_bytes());
@@ -251,7 +256,7 @@ pub fn advise_input(
 ) -> Result<(Advised, Vec<u8>), ServiceError> {
     match input {
         WindowInput::Json(body) => Ok((advise(engine, body, now)?, body.clone())),
-        WindowInput::Fhir { bundle, context } => {
+        WindowInput::Fhir { bundle, context, .. } => {
             let mapped = fhir::to_window(bundle, context, &engine.formulas)?;
             let json = serde_json::to_vec(&mapped.request).map_err(|e| ServiceError::Corrupt(e.to_string()))?;
             let mut window = Window::from_request(mapped.request, &engine.charts)?;

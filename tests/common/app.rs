@@ -90,12 +90,17 @@ pub async fn spawn_app() -> TestApp {
 }
 
 pub async fn spawn_app_with(config: ServiceConfig) -> TestApp {
+    spawn_app_full(config, None).await
+}
+
+/// A test service with the CDS Hooks facade configured.
+pub async fn spawn_app_full(config: ServiceConfig, cds: Option<api::CdsConfig>) -> TestApp {
     init_logs();
     let dir = temp_dir("api");
     let db_path = dir.0.join("audit.db");
     let (store, _writer) = store::open(&format!("sqlite://{}", db_path.display())).await.unwrap();
     let service = Service::new(store, Engine::new(Charts::shipped(), AdviceSettings::default()));
-    let state = AppState::new(service.clone(), config).await.unwrap();
+    let state = AppState::with_cds(service.clone(), config, cds).await.unwrap();
     let keys = state.bootstrap_keys().await.unwrap().into_iter().collect();
     TestApp { router: api::app(state), service, keys, db_path, _dir: Some(dir) }
 }

@@ -2,5 +2,6 @@
 #![allow(dead_code)]
 
 pub mod app;
+pub mod fhir;
 pub mod msg_sim;
 pub mod server;

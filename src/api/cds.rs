@@ -1,0 +1,98 @@
+//! `/cds-services`: CDS Hooks 2.0.1 discovery and the two services, over the same application
+//! layer, audit log and errors as the REST API. Every call, discovery included, carries a JWT
+//! from a configured client ([`crate::cds::auth`]); without clients the endpoints answer 404.
+
+use axum::Json;
+use axum::body::Bytes;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, Uri, header};
+use axum::response::{IntoResponse, Response};
+use serde_json::Value;
+use time::OffsetDateTime;
+
+use super::middleware::RequestId;
+use super::{ApiError, AppState, CdsConfig};
+use crate::cds::auth::{TokenRejection, Verified};
+use crate::cds::{self, ADVICE_SERVICE, CardFacts, HookRequest, ORDER_SERVICE, PrefetchGap};
+use crate::fhir::BundleContext;
+use crate::service::{Caller, RequestContext, WindowInput};
+use crate::store::keys::Role;
+
+fn config(state: &AppState) -> Result<&CdsConfig, ApiError> {
+    state.cds.as_ref().ok_or(ApiError::NotFound("CDS Hooks service (no CDS clients are configured)"))
+}
+
+/// Checks the call's JWT for the URL called.
+fn verify(cfg: &CdsConfig, headers: &HeaderMap, uri: &Uri) -> Result<Verified, ApiError> {
+    let header = headers.get(header::AUTHORIZATION).ok_or(ApiError::CdsToken(TokenRejection::Missing))?;
+    let token =
+        super::auth::bearer_token(header.as_bytes()).map_err(|_| ApiError::CdsToken(TokenRejection::Malformed))?;
+    let audience = format!("{}{}", cfg.public_url.trim_end_matches('/'), uri.path());
+    cfg.clients.verify(token, &audience, OffsetDateTime::now_utc().unix_timestamp()).map_err(ApiError::CdsToken)
+}
+
+/// `GET /cds-services`.
+pub async fn discovery(State(state): State<AppState>, headers: HeaderMap, uri: Uri) -> Result<Response, ApiError> {
+    let cfg = config(&state)?;
+    verify(cfg, &headers, &uri)?;
+    Ok(Json(cds::discovery()).into_response())
+}
+
+/// `POST /cds-services/{id}`: the advice as a card.
+pub async fn call(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    axum::Extension(RequestId(request_id)): axum::Extension<RequestId>,
+    headers: HeaderMap,
+    uri: Uri,
+    body: Bytes,
+) -> Result<Response, ApiError> {
+    let cfg = config(&state)?;
+    let hook = match id.as_str() {
+        ADVICE_SERVICE => "patient-view",
+        ORDER_SERVICE => "order-sign",
+        _ => return Err(ApiError::NotFound("CDS service")),
+    };
+    let verified = verify(cfg, &headers, &uri)?;
+    let raw: Value =
+        serde_json::from_slice(&body).map_err(|e| ApiError::BadHookRequest(format!("the body is not JSON: {e}")))?;
+    let request: HookRequest = serde_json::from_value(raw.clone())
+        .map_err(|e| ApiError::BadHookRequest(format!("not a CDS Hooks request: {e}")))?;
+    if request.hook != hook {
+        return Err(ApiError::BadHookRequest(format!("{id} answers the {hook} hook, not {}", request.hook)));
+    }
+    if uuid::Uuid::parse_str(&request.hook_instance).is_err() {
+        return Err(ApiError::BadHookRequest("hookInstance must be a UUID".into()));
+    }
+    if request.context.patient_id.is_empty() || request.context.user_id.is_empty() {
+        return Err(ApiError::BadHookRequest("context.userId and context.patientId are required".into()));
+    }
+    let bundle = match cds::prefetch_bundle(request.prefetch.as_ref()) {
+        Ok(b) => b,
+        // Fetching a missing key from fhirServer is not built yet: say so, with the key.
+        Err(PrefetchGap::Missing(key) | PrefetchGap::Failed(key)) => {
+            return Err(ApiError::PreconditionFailed(format!(
+                "prefetch {key:?} is missing or failed, and this service does not yet fetch from fhirServer: send every prefetch key ({})",
+                cds::PREFETCH_KEYS.join(", ")
+            )));
+        }
+    };
+    let now = OffsetDateTime::now_utc();
+    let context = BundleContext { decision_time: crate::units::rfc3339(now), protocol: cfg.protocol.clone() };
+    let bundle = serde_json::to_vec(&bundle).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let facts = crate::fhir::to_window(&bundle, &context, &state.service.engine().formulas).ok();
+    // The stored request and the idempotency fingerprint leave out the EHR's access token.
+    let fingerprint =
+        serde_json::to_vec(&cds::without_authorization(&raw)).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let caller = Caller { key_id: format!("cds:{}", verified.iss), role: Role::Integration };
+    let ctx = RequestContext { request_id, idempotency_key: Some(format!("cds:{}", request.hook_instance)) };
+    let input = WindowInput::Fhir { bundle, context, fingerprint: Some(fingerprint) };
+    let stored = state.service.recommend_input(&caller, ctx, input, now).await?;
+    if stored.new {
+        state.metrics.count_recommendation(&stored.value.recommendation);
+    }
+    let (latest_bg, counts) = facts.as_ref().map_or((None, (0, 0, 0)), |m| cds::facts_of(&m.request));
+    let facts = CardFacts { latest_bg, counts, version: env!("CARGO_PKG_VERSION").into(), link: None };
+    let card = cds::card(&stored.value, &facts, request.context.draft_orders.as_ref());
+    Ok(Json(serde_json::json!({ "cards": [card] })).into_response())
+}

@@ -1,0 +1,371 @@
+//! CDS Hooks 2.0.1 end to end: JWTs signed with keys generated here (openssl), checked against
+//! a client file; discovery, patient-view and order-sign cards from a prefetch; every refusal
+//! with its own code; no token in any log line.
+
+mod common;
+
+use std::process::Command;
+
+use axum::body::Body;
+use axum::http::{Method, Request};
+use base64::Engine as _;
+use common::app::{Reply, TestApp, captured_logs, example, is_problem, spawn_app, spawn_app_full, temp_dir};
+use common::fhir::bundle_of;
+use glycemic_cds::api::{CdsConfig, ServiceConfig};
+use glycemic_cds::cds::auth::Clients;
+use jsonwebtoken::{Algorithm, EncodingKey, Header};
+use serde_json::{Value, json};
+use time::OffsetDateTime;
+use time::format_description::well_known::Rfc3339;
+
+const PUBLIC_URL: &str = "https://cds.test";
+const ISS: &str = "https://ehr.test";
+
+fn b64(bytes: &[u8]) -> String {
+    base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(bytes)
+}
+
+fn openssl(args: &[&str]) -> Vec<u8> {
+    let out = Command::new("openssl").args(args).output().expect("openssl runs");
+    assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    out.stdout
+}
+
+/// A signing key made by openssl, with its public JWK.
+struct Key {
+    alg: Algorithm,
+    kid: String,
+    private_pem: Vec<u8>,
+    jwk: Value,
+}
+
+fn ec_key(dir: &std::path::Path, kid: &str, curve: &str, alg: Algorithm) -> Key {
+    let sec1 = dir.join(format!("{kid}.sec1.pem"));
+    openssl(&["ecparam", "-name", curve, "-genkey", "-noout", "-out", sec1.to_str().unwrap()]);
+    let private_pem = openssl(&["pkcs8", "-topk8", "-nocrypt", "-in", sec1.to_str().unwrap()]);
+    let der = openssl(&["ec", "-in", sec1.to_str().unwrap(), "-pubout", "-outform", "DER"]);
+    // The SubjectPublicKeyInfo ends with the uncompressed point 0x04 || X || Y.
+    let n = if curve == "secp384r1" { 48 } else { 32 };
+    let point = &der[der.len() - (2 * n + 1)..];
+    assert_eq!(point[0], 4);
+    let crv = if curve == "secp384r1" { "P-384" } else { "P-256" };
+    let jwk = json!({ "kty": "EC", "crv": crv, "x": b64(&point[1..=n]), "y": b64(&point[n + 1..]), "kid": kid,
+                      "alg": if n == 48 { "ES384" } else { "ES256" }, "use": "sig" });
+    Key { alg, kid: kid.into(), private_pem, jwk }
+}
+
+fn rsa_key(dir: &std::path::Path, kid: &str) -> Key {
+    let path = dir.join(format!("{kid}.pem"));
+    openssl(&["genpkey", "-algorithm", "RSA", "-pkeyopt", "rsa_keygen_bits:2048", "-out", path.to_str().unwrap()]);
+    let private_pem = std::fs::read(&path).unwrap();
+    let modulus = String::from_utf8(openssl(&["rsa", "-in", path.to_str().unwrap(), "-noout", "-modulus"])).unwrap();
+    let hex = modulus.trim().strip_prefix("Modulus=").unwrap();
+    let bytes: Vec<u8> = (0..hex.len()).step_by(2).map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap()).collect();
+    let jwk = json!({ "kty": "RSA", "n": b64(&bytes), "e": "AQAB", "kid": kid, "alg": "RS384", "use": "sig" });
+    Key { alg: Algorithm::RS384, kid: kid.into(), private_pem, jwk }
+}
+
+struct Fixture {
+    app: TestApp,
+    es384: Key,
+    rs384: Key,
+    es256: Key,
+    other: Key,
+    _dir: common::app::TempDir,
+}
+
+async fn fixture() -> Fixture {
+    let dir = temp_dir("cds-keys");
+    let es384 = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
+    let es256 = ec_key(&dir.0, "ec256", "prime256v1", Algorithm::ES256);
+    let rs384 = rsa_key(&dir.0, "rsa384");
+    // Not in the client file: signs with a kid that is.
+    let other = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
+    let file = json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [es384.jwk, es256.jwk, rs384.jwk] } }] });
+    let clients = Clients::from_json(&file.to_string(), "test").unwrap();
+    let cds = CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into() };
+    let app = spawn_app_full(ServiceConfig::default(), Some(cds)).await;
+    Fixture { app, es384, rs384, es256, other, _dir: dir }
+}
+
+fn now() -> i64 {
+    OffsetDateTime::now_utc().unix_timestamp()
+}
+
+fn claims(path: &str) -> Value {
+    json!({ "iss": ISS, "aud": format!("{PUBLIC_URL}{path}"), "exp": now() + 300, "iat": now(),
+            "jti": uuid::Uuid::new_v4().to_string() })
+}
+
+fn sign(key: &Key, claims: &Value) -> String {
+    let mut header = Header::new(key.alg);
+    header.kid = Some(key.kid.clone());
+    header.typ = Some("JWT".into());
+    let enc = match key.alg {
+        Algorithm::RS384 => EncodingKey::from_rsa_pem(&key.private_pem).unwrap(),
+        _ => EncodingKey::from_ec_pem(&key.private_pem).unwrap(),
+    };
+    jsonwebtoken::encode(&header, claims, &enc).unwrap()
+}
+
+async fn call(app: &TestApp, method: Method, path: &str, token: Option<&str>, body: Option<&Value>) -> Reply {
+    let mut req = Request::builder().method(method).uri(path);
+    if let Some(t) = token {
+        req = req.header("authorization", format!("Bearer {t}"));
+    }
+    let body = match body {
+        Some(b) => {
+            req = req.header("content-type", "application/json");
+            Body::from(b.to_string())
+        }
+        None => Body::empty(),
+    };
+    app.raw(req.body(body).unwrap()).await
+}
+
+#[tokio::test]
+async fn the_jwt_matrix_accepts_es384_rs384_es256_and_refuses_each_bad_token_by_its_code() {
+    let f = fixture().await;
+    let path = "/cds-services";
+    let mut tokens = Vec::new();
+    for key in [&f.es384, &f.rs384, &f.es256] {
+        let t = sign(key, &claims(path));
+        let r = call(&f.app, Method::GET, path, Some(&t), None).await;
+        assert_eq!(r.status, 200, "{:?}: {}", key.alg, r.text);
+        assert_eq!(r.json["services"].as_array().unwrap().len(), 2);
+        tokens.push(t);
+    }
+    let enc_claims = b64(claims(path).to_string().as_bytes());
+    let none = format!("{}.{enc_claims}.", b64(br#"{"alg":"none","typ":"JWT"}"#));
+    let hs256 = {
+        let mut h = Header::new(Algorithm::HS256);
+        h.kid = Some("ec384".into());
+        jsonwebtoken::encode(&h, &claims(path), &EncodingKey::from_secret(b"shared secret")).unwrap()
+    };
+    let with = |edit: &dyn Fn(&mut Value)| {
+        let mut c = claims(path);
+        edit(&mut c);
+        sign(&f.es384, &c)
+    };
+    let unknown_kid = {
+        let mut h = Header::new(Algorithm::ES384);
+        h.kid = Some("nope".into());
+        jsonwebtoken::encode(&h, &claims(path), &EncodingKey::from_ec_pem(&f.es384.private_pem).unwrap()).unwrap()
+    };
+    let replay = sign(&f.es384, &claims(path));
+    assert_eq!(call(&f.app, Method::GET, path, Some(&replay), None).await.status, 200);
+    let cases: Vec<(&str, String)> = vec![
+        ("jwt_algorithm_not_allowed", none),
+        ("jwt_algorithm_not_allowed", hs256),
+        ("jwt_wrong_audience", with(&|c| c["aud"] = json!("https://cds.test/elsewhere"))),
+        ("jwt_expired", with(&|c| c["exp"] = json!(now() - 3600))),
+        ("jwt_iat_too_old", with(&|c| c["iat"] = json!(now() - 3600))),
+        ("jwt_replayed", replay),
+        ("jwt_unknown_issuer", with(&|c| c["iss"] = json!("https://stranger.test"))),
+        ("jwt_unknown_key", unknown_kid),
+        ("jwt_bad_signature", sign(&f.other, &claims(path))),
+        (
+            "jwt_missing_claim",
+            with(&|c| {
+                c.as_object_mut().unwrap().remove("jti");
+            }),
+        ),
+        ("jwt_malformed", "not.a-jwt".into()),
+    ];
+    for (code, token) in &cases {
+        let r = call(&f.app, Method::GET, path, Some(token), None).await;
+        is_problem(&r, 401, code);
+        tokens.push(token.clone());
+    }
+    is_problem(&call(&f.app, Method::GET, path, None, None).await, 401, "jwt_missing");
+    // No token, nor any part of one, in any log line.
+    let logs = captured_logs();
+    for t in &tokens {
+        for part in t.split('.').filter(|p| p.len() > 20) {
+            assert!(!logs.contains(part), "a token part is in the logs");
+        }
+    }
+}
+
+/// The typical window moved so that its decision time is now, as the EHR's prefetch.
+fn prefetch_now() -> (Value, Value) {
+    let mut w = example("window-typical.json");
+    let decided = OffsetDateTime::parse(w["decision_time"].as_str().unwrap(), &Rfc3339).unwrap();
+    let shift = OffsetDateTime::now_utc() - decided - time::Duration::minutes(1);
+    let move_time = |v: &mut Value| {
+        let t = OffsetDateTime::parse(v.as_str().unwrap(), &Rfc3339).unwrap() + shift;
+        *v = json!(t.format(&Rfc3339).unwrap());
+    };
+    move_time(&mut w["decision_time"]);
+    for key in ["glucose", "insulin", "nutrition"] {
+        for r in w[key].as_array_mut().unwrap() {
+            move_time(&mut r["time"]);
+        }
+    }
+    let bundle = bundle_of(&w);
+    let pick = |kind: &str, weight: Option<bool>| {
+        let entry: Vec<Value> = bundle["entry"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| e["resource"]["resourceType"] == kind)
+            .filter(|e| weight.is_none_or(|wt| (e["resource"]["id"] == "weight") == wt))
+            .cloned()
+            .collect();
+        json!({ "resourceType": "Bundle", "type": "searchset", "entry": entry })
+    };
+    let prefetch = json!({
+        "glucose": pick("Observation", Some(false)),
+        "weight": pick("Observation", Some(true)),
+        "insulin": pick("MedicationAdministration", None),
+        "feeds": pick("NutritionOrder", None),
+    });
+    (w, prefetch)
+}
+
+fn hook_call(hook: &str, prefetch: &Value) -> Value {
+    json!({
+        "hook": hook, "hookInstance": uuid::Uuid::new_v4().to_string(),
+        "fhirServer": "https://ehr.test/fhir",
+        "fhirAuthorization": { "access_token": "secret-access-token-123456789", "token_type": "Bearer", "expires_in": 300, "scope": "patient/*.read", "subject": "cds" },
+        "context": { "userId": "Practitioner/n1", "patientId": "example-typical-001" },
+        "prefetch": prefetch
+    })
+}
+
+/// The rules of a card that a schema cannot express.
+fn check_card(card: &Value) {
+    assert!(card["summary"].as_str().unwrap().chars().count() <= 139);
+    assert!(uuid::Uuid::parse_str(card["uuid"].as_str().unwrap()).is_ok());
+    assert!(["info", "warning", "critical"].contains(&card["indicator"].as_str().unwrap()));
+    assert!(card["source"]["label"].as_str().unwrap().starts_with("glycemic-cds "));
+    if card.get("suggestions").is_some() {
+        assert_eq!(card["selectionBehavior"], "at-most-one");
+    }
+    fn no_empty(v: &Value, at: &str) {
+        match v {
+            Value::Null => panic!("null at {at}"),
+            Value::String(s) => assert!(!s.is_empty(), "empty string at {at}"),
+            Value::Array(a) => {
+                assert!(!a.is_empty(), "empty array at {at}");
+                a.iter().enumerate().for_each(|(k, x)| no_empty(x, &format!("{at}/{k}")));
+            }
+            Value::Object(o) => {
+                assert!(!o.is_empty(), "empty object at {at}");
+                o.iter().for_each(|(k, x)| no_empty(x, &format!("{at}/{k}")));
+            }
+            _ => {}
+        }
+    }
+    no_empty(card, "");
+}
+
+#[tokio::test]
+async fn patient_view_answers_a_card_from_the_prefetch_idempotently_and_audits_it_without_the_access_token() {
+    let f = fixture().await;
+    let path = "/cds-services/icu-insulin-advice";
+    let (_, prefetch) = prefetch_now();
+    let body = hook_call("patient-view", &prefetch);
+    let r = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&body)).await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    let card = &r.json["cards"][0];
+    println!("{}", serde_json::to_string_pretty(card).unwrap());
+    check_card(card);
+    assert!(card["summary"].as_str().unwrap().starts_with("Insulin "), "{card}");
+    assert!(card["detail"].as_str().unwrap().contains("feeds"), "the assumptions are in the detail");
+    // The same hookInstance with a new access token: the first answer, one record.
+    let mut again = body.clone();
+    again["fhirAuthorization"]["access_token"] = json!("another-token-987654321");
+    let r2 = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&again)).await;
+    assert_eq!(r2.json["cards"][0]["uuid"], card["uuid"]);
+    assert_eq!(f.app.audit_count().await, 1);
+    // The audit record is the recommendation of the card; the access token is nowhere.
+    let id = card["uuid"].as_str().unwrap();
+    let key = f.app.keys[&glycemic_cds::store::keys::Role::Auditor].clone();
+    let detail = f
+        .app
+        .raw(
+            Request::builder()
+                .uri(format!("/v1/recommendations/{id}"))
+                .header("authorization", format!("Bearer {key}"))
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(detail.status, 200);
+    assert!(!detail.text.contains("secret-access-token"));
+    let db = std::fs::read(&f.app.db_path).unwrap();
+    assert!(!String::from_utf8_lossy(&db).contains("secret-access-token"));
+    assert!(!captured_logs().contains("secret-access-token"));
+}
+
+#[tokio::test]
+async fn order_sign_suggests_the_advised_rate_on_the_draft_order() {
+    let f = fixture().await;
+    let path = "/cds-services/icu-insulin-order";
+    let (_, prefetch) = prefetch_now();
+    let mut body = hook_call("order-sign", &prefetch);
+    body["context"]["draftOrders"] = json!({ "resourceType": "Bundle", "type": "collection", "entry": [{ "resource": {
+        "resourceType": "MedicationRequest", "id": "draft-1", "status": "draft", "intent": "order",
+        "medicationCodeableConcept": { "coding": [{ "system": "http://www.nlm.nih.gov/research/umls/rxnorm", "code": "253182" }] },
+        "subject": { "reference": "Patient/example-typical-001" },
+        "dosageInstruction": [{ "doseAndRate": [{ "rateQuantity": { "value": 8, "unit": "U/h", "system": "http://unitsofmeasure.org", "code": "U/h" } }] }]
+    } }] });
+    let r = call(&f.app, Method::POST, path, Some(&sign(&f.rs384, &claims(path))), Some(&body)).await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    let card = &r.json["cards"][0];
+    check_card(card);
+    let action = &card["suggestions"][0]["actions"][0];
+    assert_eq!(action["type"], "update");
+    assert_eq!(action["resource"]["id"], "draft-1");
+    let rate = action["resource"]["dosageInstruction"][0]["doseAndRate"][0]["rateQuantity"]["value"].as_f64().unwrap();
+    let summary = card["summary"].as_str().unwrap();
+    assert!(summary.contains(&format!("{rate:.1} U/h (model)")), "{summary} vs {rate}");
+    assert!(card["overrideReasons"].as_array().unwrap().iter().all(|o| o["display"].is_string()));
+    // The wrong hook for the service is refused.
+    let mut wrong = hook_call("patient-view", &prefetch);
+    wrong["hook"] = json!("patient-view");
+    let r = call(&f.app, Method::POST, path, Some(&sign(&f.rs384, &claims(path))), Some(&wrong)).await;
+    is_problem(&r, 400, "invalid_hook_request");
+}
+
+#[tokio::test]
+async fn a_missing_or_failed_prefetch_is_412_with_the_key_and_cds_without_clients_is_404() {
+    let f = fixture().await;
+    let path = "/cds-services/icu-insulin-advice";
+    let (_, prefetch) = prefetch_now();
+    let mut missing = prefetch.clone();
+    missing.as_object_mut().unwrap().remove("insulin");
+    let r = call(
+        &f.app,
+        Method::POST,
+        path,
+        Some(&sign(&f.es384, &claims(path))),
+        Some(&hook_call("patient-view", &missing)),
+    )
+    .await;
+    is_problem(&r, 412, "prefetch_unavailable");
+    assert!(r.text.contains("insulin"));
+    let mut failed = prefetch.clone();
+    failed["glucose"] =
+        json!({ "resourceType": "OperationOutcome", "issue": [{ "severity": "error", "code": "timeout" }] });
+    let r = call(
+        &f.app,
+        Method::POST,
+        path,
+        Some(&sign(&f.es384, &claims(path))),
+        Some(&hook_call("patient-view", &failed)),
+    )
+    .await;
+    is_problem(&r, 412, "prefetch_unavailable");
+    // A null key means no such data: the weight default applies.
+    let mut none = prefetch;
+    none["weight"] = Value::Null;
+    let r =
+        call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&hook_call("patient-view", &none)))
+            .await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    assert_eq!(f.app.audit_count().await, 1);
+    let plain = spawn_app().await;
+    is_problem(&call(&plain, Method::GET, "/cds-services", None, None).await, 404, "not_found");
+}
