@@ -369,3 +369,45 @@ async fn a_missing_or_failed_prefetch_is_412_with_the_key_and_cds_without_client
     let plain = spawn_app().await;
     is_problem(&call(&plain, Method::GET, "/cds-services", None, None).await, 404, "not_found");
 }
+
+#[tokio::test]
+async fn the_readmes_script_makes_a_client_file_and_tokens_the_service_accepts() {
+    let dir = temp_dir("cds-script");
+    let key = dir.0.join("ehr-key.pem");
+    let sec1 = openssl(&["ecparam", "-name", "secp384r1", "-genkey", "-noout"]);
+    let pkcs8 = Command::new("openssl")
+        .args(["pkcs8", "-topk8", "-nocrypt", "-out", key.to_str().unwrap()])
+        .stdin(std::process::Stdio::piped())
+        .spawn()
+        .and_then(|mut c| {
+            use std::io::Write;
+            c.stdin.take().unwrap().write_all(&sec1)?;
+            c.wait()
+        })
+        .unwrap();
+    assert!(pkcs8.success());
+    let script = format!("{}/scripts/cds-jwt.py", env!("CARGO_MANIFEST_DIR"));
+    let run = |args: &[&str]| {
+        let out = Command::new("python3").arg(&script).args(args).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let k = key.to_str().unwrap();
+    let file = run(&["client-file", "--key", k, "--kid", "ehr-1", "--iss", ISS]);
+    let clients = Clients::from_json(&file, "script").unwrap();
+    let app = spawn_app_full(
+        ServiceConfig::default(),
+        Some(CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into() }),
+    )
+    .await;
+    let token =
+        run(&["token", "--key", k, "--kid", "ehr-1", "--iss", ISS, "--aud", &format!("{PUBLIC_URL}/cds-services")]);
+    let r = call(&app, Method::GET, "/cds-services", Some(token.trim()), None).await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    let path = "/cds-services/icu-insulin-advice";
+    let token = run(&["token", "--key", k, "--kid", "ehr-1", "--iss", ISS, "--aud", &format!("{PUBLIC_URL}{path}")]);
+    let body: Value = serde_json::from_str(&run(&["hook-call"])).unwrap();
+    let r = call(&app, Method::POST, path, Some(token.trim()), Some(&body)).await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    check_card(&r.json["cards"][0]);
+}
