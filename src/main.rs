@@ -196,6 +196,9 @@ enum Command {
         /// The chart the CDS advice is given beside.
         #[arg(long, env = "GLYCEMIC_CDS_CDS_PROTOCOL", default_value = "A")]
         cds_protocol: String,
+        /// Allow plain-HTTP FHIR servers for missing prefetch (for tests on loopback only).
+        #[arg(long)]
+        allow_http_fhir: bool,
     },
     /// Exit 0 when the service at --bind answers /healthz (for container health checks).
     Healthcheck {
@@ -355,12 +358,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             cds_clients,
             public_url,
             cds_protocol,
+            allow_http_fhir,
         } => {
             let cds = match (cds_clients, public_url) {
                 (Some(path), Some(public_url)) => Some(glycemic_cds::api::CdsConfig {
                     clients: glycemic_cds::cds::auth::Clients::load(&path)?,
                     public_url,
                     protocol: cds_protocol,
+                    fetcher: glycemic_cds::cds::fetch::Fetcher::new(allow_http_fhir),
                 }),
                 _ => None,
             };

@@ -13,6 +13,7 @@ use common::app::{Reply, TestApp, captured_logs, example, is_problem, spawn_app,
 use common::fhir::bundle_of;
 use glycemic_cds::api::{CdsConfig, ServiceConfig};
 use glycemic_cds::cds::auth::Clients;
+use glycemic_cds::cds::fetch::Fetcher;
 use jsonwebtoken::{Algorithm, EncodingKey, Header};
 use serde_json::{Value, json};
 use time::OffsetDateTime;
@@ -75,15 +76,20 @@ struct Fixture {
 }
 
 async fn fixture() -> Fixture {
+    fixture_with(&[]).await
+}
+
+async fn fixture_with(fhir_servers: &[&str]) -> Fixture {
     let dir = temp_dir("cds-keys");
     let es384 = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
     let es256 = ec_key(&dir.0, "ec256", "prime256v1", Algorithm::ES256);
     let rs384 = rsa_key(&dir.0, "rsa384");
     // Not in the client file: signs with a kid that is.
     let other = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
-    let file = json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [es384.jwk, es256.jwk, rs384.jwk] } }] });
+    let file = json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [es384.jwk, es256.jwk, rs384.jwk] },
+                                     "fhir_servers": fhir_servers }] });
     let clients = Clients::from_json(&file.to_string(), "test").unwrap();
-    let cds = CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into() };
+    let cds = CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into(), fetcher: Fetcher::new(true) };
     let app = spawn_app_full(ServiceConfig::default(), Some(cds)).await;
     Fixture { app, es384, rs384, es256, other, _dir: dir }
 }
@@ -108,7 +114,38 @@ fn sign(key: &Key, claims: &Value) -> String {
     jsonwebtoken::encode(&header, claims, &enc).unwrap()
 }
 
+/// The project's CDS Hooks 2.0.1 schemas (`schemas/cds-hooks-2.0.1/`).
+fn schema(name: &str) -> jsonschema::Validator {
+    let path = format!("{}/schemas/cds-hooks-2.0.1/{name}.schema.json", env!("CARGO_MANIFEST_DIR"));
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    jsonschema::options().should_validate_formats(true).build(&doc).unwrap()
+}
+
+/// Checks a CDS body against a schema, and keeps it for `check-jsonschema` in CI
+/// (`target/cds-bodies/<schema>/`).
+fn conforms(name: &str, body: &Value) {
+    let errors: Vec<String> = schema(name).iter_errors(body).map(|e| format!("{e} at {}", e.instance_path)).collect();
+    assert!(errors.is_empty(), "{name}: {errors:?}\n{body}");
+    let dir = format!("{}/target/cds-bodies/{name}", env!("CARGO_MANIFEST_DIR"));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(format!("{dir}/{}.json", uuid::Uuid::new_v4()), body.to_string()).unwrap();
+}
+
 async fn call(app: &TestApp, method: Method, path: &str, token: Option<&str>, body: Option<&Value>) -> Reply {
+    let r = send(app, method.clone(), path, token, body).await;
+    if r.status == 200 {
+        conforms(if method == Method::GET { "discovery" } else { "response" }, &r.json);
+    }
+    if let Some(b) = body.filter(|_| path.starts_with("/cds-services/"))
+        && b.get("hook").is_some_and(|h| h == "patient-view" || h == "order-sign")
+        && b.get("hookInstance").is_some()
+    {
+        conforms("request", b);
+    }
+    r
+}
+
+async fn send(app: &TestApp, method: Method, path: &str, token: Option<&str>, body: Option<&Value>) -> Reply {
     let mut req = Request::builder().method(method).uri(path);
     if let Some(t) = token {
         req = req.header("authorization", format!("Bearer {t}"));
@@ -397,7 +434,7 @@ async fn the_readmes_script_makes_a_client_file_and_tokens_the_service_accepts()
     let clients = Clients::from_json(&file, "script").unwrap();
     let app = spawn_app_full(
         ServiceConfig::default(),
-        Some(CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into() }),
+        Some(CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into(), fetcher: Fetcher::new(true) }),
     )
     .await;
     let token =
@@ -410,4 +447,49 @@ async fn the_readmes_script_makes_a_client_file_and_tokens_the_service_accepts()
     let r = call(&app, Method::POST, path, Some(token.trim()), Some(&body)).await;
     assert_eq!(r.status, 200, "{}", r.text);
     check_card(&r.json["cards"][0]);
+}
+
+#[tokio::test]
+async fn a_missing_prefetch_is_fetched_from_the_fhir_server_with_the_calls_token_or_is_412() {
+    use common::fhir_server::{FhirState, start};
+    let state = FhirState::default();
+    let base = start(state.clone()).await;
+    let (_, prefetch) = prefetch_now();
+    *state.data.lock().unwrap() = prefetch;
+    let f = fixture_with(&[base.as_str()]).await;
+    let path = "/cds-services/icu-insulin-advice";
+    let mut body = hook_call("patient-view", &Value::Null);
+    body.as_object_mut().unwrap().remove("prefetch");
+    body["fhirServer"] = json!(base);
+    let r = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&body)).await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    check_card(&r.json["cards"][0]);
+    let seen = state.seen.lock().unwrap().clone();
+    println!("{seen:?}");
+    assert_eq!(seen.len(), 5, "four searches and the glucose search's second page");
+    assert!(seen.iter().all(|(_, auth)| auth == "Bearer secret-access-token-123456789"), "the call's token");
+    assert!(seen.iter().any(|(p, _)| p.starts_with("/Observation?patient=example-typical-001&code=")));
+    assert!(seen.iter().any(|(p, _)| p.contains("page=2")));
+    assert!(!captured_logs().contains("secret-access-token"));
+    // The server refuses: 412 with its reason.
+    *state.refuse.lock().unwrap() = Some("MedicationAdministration".into());
+    let mut again = body.clone();
+    again["hookInstance"] = json!(uuid::Uuid::new_v4().to_string());
+    let r = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&again)).await;
+    is_problem(&r, 412, "prefetch_unavailable");
+    assert!(r.text.contains("access denied"), "{}", r.text);
+    // An unreachable server, and one not on the client's list.
+    for server in ["http://127.0.0.1:9/fhir", "http://127.0.0.1:1/elsewhere"] {
+        let f2 = fixture_with(&["http://127.0.0.1:9/fhir"]).await;
+        let mut call_body = body.clone();
+        call_body["fhirServer"] = json!(server);
+        let r = call(&f2.app, Method::POST, path, Some(&sign(&f2.es384, &claims(path))), Some(&call_body)).await;
+        is_problem(&r, 412, "prefetch_unavailable");
+        println!("{server}: {}", r.json["detail"]);
+    }
+    // No fhirServer at all.
+    let mut bare = body.clone();
+    bare.as_object_mut().unwrap().remove("fhirServer");
+    let r = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&bare)).await;
+    is_problem(&r, 412, "prefetch_unavailable");
 }

@@ -67,14 +67,33 @@ pub async fn call(
     if request.context.patient_id.is_empty() || request.context.user_id.is_empty() {
         return Err(ApiError::BadHookRequest("context.userId and context.patientId are required".into()));
     }
-    let bundle = match cds::prefetch_bundle(request.prefetch.as_ref()) {
-        Ok(b) => b,
-        // Fetching a missing key from fhirServer is not built yet: say so, with the key.
-        Err(PrefetchGap::Missing(key) | PrefetchGap::Failed(key)) => {
+    let mut prefetch = request.prefetch.clone().unwrap_or_default();
+    let gaps = cds::gaps(Some(&prefetch));
+    if !gaps.is_empty() {
+        let token = raw.pointer("/fhirAuthorization/access_token").and_then(Value::as_str);
+        let (Some(server), Some(token)) = (request.fhir_server.as_deref(), token) else {
             return Err(ApiError::PreconditionFailed(format!(
-                "prefetch {key:?} is missing or failed, and this service does not yet fetch from fhirServer: send every prefetch key ({})",
-                cds::PREFETCH_KEYS.join(", ")
+                "prefetch {} missing or failed, and the call has no fhirServer with fhirAuthorization to fetch it",
+                gaps.join(", ")
             )));
+        };
+        let allowed = cfg.clients.client(&verified.iss).map(|c| c.fhir_servers.clone()).unwrap_or_default();
+        let templates = cds::prefetch_templates();
+        for key in gaps {
+            let template = templates[key].as_str().unwrap_or_default();
+            let search = cds::fetch::search_for(template, &request.context.patient_id);
+            let found = cfg
+                .fetcher
+                .search(server, token, &search, &allowed)
+                .await
+                .map_err(|why| ApiError::PreconditionFailed(format!("prefetch {key}: {why}")))?;
+            prefetch.insert(key.to_string(), found);
+        }
+    }
+    let bundle = match cds::prefetch_bundle(Some(&prefetch)) {
+        Ok(b) => b,
+        Err(PrefetchGap::Missing(key) | PrefetchGap::Failed(key)) => {
+            return Err(ApiError::PreconditionFailed(format!("prefetch {key} could not be obtained")));
         }
     };
     let now = OffsetDateTime::now_utc();

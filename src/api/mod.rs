@@ -77,6 +77,8 @@ pub struct CdsConfig {
     pub public_url: String,
     /// The chart the CDS advice uses.
     pub protocol: String,
+    /// For prefetch keys the EHR did not send.
+    pub fetcher: crate::cds::fetch::Fetcher,
 }
 
 impl std::ops::Deref for AppState {

@@ -4,6 +4,7 @@
 //! layer like every other window.
 
 pub mod auth;
+pub mod fetch;
 
 use serde::Deserialize;
 use serde_json::{Map, Value, json};
@@ -101,6 +102,17 @@ pub fn without_authorization(body: &Value) -> Value {
         o.remove("fhirAuthorization");
     }
     v
+}
+
+/// The keys that must be fetched: missing, or holding an OperationOutcome (`null` is no data).
+pub fn gaps(prefetch: Option<&Map<String, Value>>) -> Vec<&'static str> {
+    PREFETCH_KEYS
+        .into_iter()
+        .filter(|k| match prefetch.and_then(|p| p.get(*k)) {
+            None => true,
+            Some(v) => v.get("resourceType").and_then(Value::as_str) == Some("OperationOutcome"),
+        })
+        .collect()
 }
 
 /// The prefetched searches as one `collection` Bundle, or the first key that must be fetched.
@@ -254,7 +266,7 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, draft: Option<&Value>
     if let (Some(rate), Some(order)) = (advised, draft.and_then(insulin_order)) {
         card["suggestions"] = json!([{
             "label": format!("Set the infusion to {rate:.1} U/h"),
-            "uuid": format!("{}-rate", r.id),
+            "uuid": suggestion_uuid(&r.id),
             "actions": [{
                 "type": "update",
                 "description": format!("Set the insulin infusion rate to {rate:.1} U/h, the model's advice"),
@@ -269,6 +281,13 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, draft: Option<&Value>
         ]);
     }
     card
+}
+
+/// The suggestion's uuid: derived from the recommendation's (UUID v5), so that a replayed card
+/// carries the same one.
+pub fn suggestion_uuid(recommendation_id: &str) -> String {
+    let namespace = uuid::Uuid::parse_str(recommendation_id).unwrap_or(uuid::Uuid::NAMESPACE_URL);
+    uuid::Uuid::new_v5(&namespace, b"set-rate").to_string()
 }
 
 /// The draft insulin-infusion MedicationRequest among the draft orders.

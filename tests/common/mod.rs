@@ -3,5 +3,6 @@
 
 pub mod app;
 pub mod fhir;
+pub mod fhir_server;
 pub mod msg_sim;
 pub mod server;
