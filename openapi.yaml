@@ -397,6 +397,58 @@ paths:
         '422': { $ref: '#/components/responses/Unprocessable' }
         '503': { $ref: '#/components/responses/Unavailable' }
 
+  /cds-services/{id}/feedback:
+    post:
+      tags: [cds-hooks]
+      operationId: cdsFeedback
+      summary: CDS Hooks feedback on a card (accepted or overridden).
+      description: |
+        Each item is appended to the audit history of the card's recommendation (its `uuid`),
+        with `via: cds-hooks`, the `outcomeTimestamp` and the suggestions accepted. The same item
+        again gives the feedback already stored; a different one corrects the current feedback.
+        Answers the ids of the feedback records.
+      security: [{ cdsJwt: [] }]
+      parameters:
+        - name: id
+          in: path
+          required: true
+          schema: { type: string }
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [feedback]
+              properties:
+                feedback:
+                  type: array
+                  items:
+                    type: object
+                    required: [card, outcome, outcomeTimestamp]
+                    properties:
+                      card: { type: string, format: uuid }
+                      outcome: { type: string, enum: [accepted, overridden] }
+                      acceptedSuggestions: { type: array, items: { type: object, required: [id], properties: { id: { type: string } } } }
+                      overrideReason: { type: object }
+                      outcomeTimestamp: { type: string }
+      responses:
+        '200':
+          description: The feedback records.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [recorded]
+                properties:
+                  recorded: { type: array, items: { type: string, format: uuid } }
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/NotFound' }
+        '409': { $ref: '#/components/responses/FeedbackConflict' }
+        '422': { $ref: '#/components/responses/Unprocessable' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+
 components:
   securitySchemes:
     cdsJwt:

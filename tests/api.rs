@@ -356,7 +356,7 @@ async fn the_router_and_openapi_yaml_agree_both_ways() {
     for path in paths.keys() {
         assert!(glycemic_cds::api::PATHS.contains(&path.as_str()), "{path} is documented but not routed");
     }
-    assert_eq!(documented.len(), 13);
+    assert_eq!(documented.len(), 14);
 }
 
 #[tokio::test]

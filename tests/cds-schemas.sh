@@ -12,7 +12,7 @@ if [ ! -x "$venv/bin/check-jsonschema" ] || ! "$venv/bin/check-jsonschema" --ver
   "$venv/bin/pip" install --quiet "check-jsonschema==$version"
 fi
 status=0
-for name in discovery request response; do
+for name in discovery request response feedback; do
   files=(target/cds-bodies/"$name"/*.json)
   if [ ! -e "${files[0]}" ]; then echo "no $name bodies kept by the tests"; status=1; continue; fi
   echo "== ${#files[@]} $name bodies against schemas/cds-hooks-2.0.1/$name.schema.json"

@@ -133,8 +133,11 @@ fn conforms(name: &str, body: &Value) {
 
 async fn call(app: &TestApp, method: Method, path: &str, token: Option<&str>, body: Option<&Value>) -> Reply {
     let r = send(app, method.clone(), path, token, body).await;
-    if r.status == 200 {
+    if r.status == 200 && !path.ends_with("/feedback") {
         conforms(if method == Method::GET { "discovery" } else { "response" }, &r.json);
+    }
+    if let Some(b) = body.filter(|_| path.ends_with("/feedback") && r.status == 200) {
+        conforms("feedback", b);
     }
     if let Some(b) = body.filter(|_| path.starts_with("/cds-services/"))
         && b.get("hook").is_some_and(|h| h == "patient-view" || h == "order-sign")
@@ -404,7 +407,8 @@ async fn a_missing_or_failed_prefetch_is_412_with_the_key_and_cds_without_client
     assert_eq!(r.status, 200, "{}", r.text);
     assert_eq!(f.app.audit_count().await, 1);
     let plain = spawn_app().await;
-    is_problem(&call(&plain, Method::GET, "/cds-services", None, None).await, 404, "not_found");
+    is_problem(&call(&plain, Method::GET, "/cds-services", Some("any"), None).await, 404, "not_found");
+    is_problem(&call(&plain, Method::GET, "/cds-services", None, None).await, 401, "jwt_missing");
 }
 
 #[tokio::test]
@@ -492,4 +496,68 @@ async fn a_missing_prefetch_is_fetched_from_the_fhir_server_with_the_calls_token
     bare.as_object_mut().unwrap().remove("fhirServer");
     let r = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&bare)).await;
     is_problem(&r, 412, "prefetch_unavailable");
+}
+
+#[tokio::test]
+async fn feedback_accepted_and_overridden_is_idempotent_and_in_the_recommendations_history() {
+    let f = fixture().await;
+    let path = "/cds-services/icu-insulin-order";
+    let (_, prefetch) = prefetch_now();
+    let mut body = hook_call("order-sign", &prefetch);
+    body["context"]["draftOrders"] = json!({ "resourceType": "Bundle", "type": "collection", "entry": [{ "resource": {
+        "resourceType": "MedicationRequest", "id": "draft-1", "status": "draft", "intent": "order",
+        "subject": { "reference": "Patient/example-typical-001" },
+        "medicationCodeableConcept": { "coding": [{ "system": "http://www.nlm.nih.gov/research/umls/rxnorm", "code": "253182" }] }
+    } }] });
+    let r = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&body)).await;
+    let card = r.json["cards"][0].clone();
+    let card_id = card["uuid"].as_str().unwrap().to_string();
+    let suggestion = card["suggestions"][0]["uuid"].as_str().unwrap().to_string();
+    let fb_path = "/cds-services/icu-insulin-order/feedback";
+    let accepted = json!({ "feedback": [{ "card": card_id, "outcome": "accepted",
+        "acceptedSuggestions": [{ "id": suggestion }], "outcomeTimestamp": "2026-12-12T10:00:00Z" }] });
+    let first = call(&f.app, Method::POST, fb_path, Some(&sign(&f.es384, &claims(fb_path))), Some(&accepted)).await;
+    assert_eq!(first.status, 200, "{}", first.text);
+    let again = call(&f.app, Method::POST, fb_path, Some(&sign(&f.es384, &claims(fb_path))), Some(&accepted)).await;
+    assert_eq!(again.json["recorded"], first.json["recorded"], "the same feedback twice is one record");
+    let overridden = json!({ "feedback": [{ "card": card_id, "outcome": "overridden",
+        "overrideReason": { "reason": { "code": "clinical-judgement", "system": "https://glycemic-cds.example/override-reasons", "display": "Clinical judgement differs" }, "userComment": "patient going to theatre" },
+        "outcomeTimestamp": "2026-12-12T10:05:00Z" }] });
+    let second = call(&f.app, Method::POST, fb_path, Some(&sign(&f.es384, &claims(fb_path))), Some(&overridden)).await;
+    assert_eq!(second.status, 200, "{}", second.text);
+    // 1 recommendation + 2 feedback records.
+    assert_eq!(f.app.audit_count().await, 3);
+    let key = f.app.keys[&glycemic_cds::store::keys::Role::Auditor].clone();
+    let detail = f
+        .app
+        .raw(
+            Request::builder()
+                .uri(format!("/v1/recommendations/{card_id}"))
+                .header("authorization", format!("Bearer {key}"))
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    let history = detail.json["feedback"].as_array().unwrap();
+    assert_eq!(history.len(), 2, "{}", detail.text);
+    assert_eq!(history[0]["outcome"], "accepted");
+    assert_eq!(history[0]["arm"], "lqg");
+    assert_eq!(history[0]["superseded_by"], history[1]["id"]);
+    assert_eq!(history[1]["outcome"], "overridden");
+    assert_eq!(history[1]["corrects"], history[0]["id"]);
+    assert!(history[1]["reason"].as_str().unwrap().contains("Clinical judgement differs: patient going to theatre"));
+    // A card that is not ours, and a bad outcome.
+    let stranger = json!({ "feedback": [{ "card": uuid::Uuid::new_v4().to_string(), "outcome": "accepted", "outcomeTimestamp": "2026-12-12T10:00:00Z" }] });
+    is_problem(
+        &call(&f.app, Method::POST, fb_path, Some(&sign(&f.es384, &claims(fb_path))), Some(&stranger)).await,
+        404,
+        "not_found",
+    );
+    let bad =
+        json!({ "feedback": [{ "card": card_id, "outcome": "ignored", "outcomeTimestamp": "2026-12-12T10:00:00Z" }] });
+    is_problem(
+        &call(&f.app, Method::POST, fb_path, Some(&sign(&f.es384, &claims(fb_path))), Some(&bad)).await,
+        422,
+        "invalid_feedback",
+    );
 }

@@ -18,7 +18,12 @@ use crate::fhir::BundleContext;
 use crate::service::{Caller, RequestContext, WindowInput};
 use crate::store::keys::Role;
 
-fn config(state: &AppState) -> Result<&CdsConfig, ApiError> {
+/// The CDS configuration; a call without a token is a 401 even when CDS Hooks is off (a 404
+/// needs a token), so that no unauthenticated request is answered as if accepted.
+fn config<'a>(state: &'a AppState, headers: &HeaderMap) -> Result<&'a CdsConfig, ApiError> {
+    if !headers.contains_key(header::AUTHORIZATION) {
+        return Err(ApiError::CdsToken(TokenRejection::Missing));
+    }
     state.cds.as_ref().ok_or(ApiError::NotFound("CDS Hooks service (no CDS clients are configured)"))
 }
 
@@ -33,7 +38,7 @@ fn verify(cfg: &CdsConfig, headers: &HeaderMap, uri: &Uri) -> Result<Verified, A
 
 /// `GET /cds-services`.
 pub async fn discovery(State(state): State<AppState>, headers: HeaderMap, uri: Uri) -> Result<Response, ApiError> {
-    let cfg = config(&state)?;
+    let cfg = config(&state, &headers)?;
     verify(cfg, &headers, &uri)?;
     Ok(Json(cds::discovery()).into_response())
 }
@@ -47,7 +52,7 @@ pub async fn call(
     uri: Uri,
     body: Bytes,
 ) -> Result<Response, ApiError> {
-    let cfg = config(&state)?;
+    let cfg = config(&state, &headers)?;
     let hook = match id.as_str() {
         ADVICE_SERVICE => "patient-view",
         ORDER_SERVICE => "order-sign",
@@ -114,4 +119,35 @@ pub async fn call(
     let facts = CardFacts { latest_bg, counts, version: env!("CARGO_PKG_VERSION").into(), link: None };
     let card = cds::card(&stored.value, &facts, request.context.draft_orders.as_ref());
     Ok(Json(serde_json::json!({ "cards": [card] })).into_response())
+}
+
+/// `POST /cds-services/{id}/feedback`: each item appended to the audit log of its card's
+/// recommendation, idempotently.
+pub async fn feedback(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    axum::Extension(RequestId(request_id)): axum::Extension<RequestId>,
+    headers: HeaderMap,
+    uri: Uri,
+    body: Bytes,
+) -> Result<Response, ApiError> {
+    let cfg = config(&state, &headers)?;
+    if id != ADVICE_SERVICE && id != ORDER_SERVICE {
+        return Err(ApiError::NotFound("CDS service"));
+    }
+    let verified = verify(cfg, &headers, &uri)?;
+    #[derive(serde::Deserialize)]
+    struct Body {
+        feedback: Vec<crate::service::CdsFeedback>,
+    }
+    let parsed: Body = serde_json::from_slice(&body)
+        .map_err(|e| ApiError::BadHookRequest(format!("not a CDS Hooks feedback: {e}")))?;
+    let caller = Caller { key_id: format!("cds:{}", verified.iss), role: Role::Integration };
+    let mut ids = Vec::new();
+    for item in parsed.feedback {
+        let ctx = RequestContext { request_id: request_id.clone(), idempotency_key: None };
+        let view = state.service.cds_feedback(&caller, ctx, item, OffsetDateTime::now_utc()).await?;
+        ids.push(view.id);
+    }
+    Ok(Json(serde_json::json!({ "recorded": ids })).into_response())
 }

@@ -131,7 +131,7 @@ pub fn app(state: AppState) -> NormalizePath<Router> {
 /// Every path the service routes, in the order of [`handlers`]. The router is built from this
 /// list, so a path cannot be served without being in it; a test checks it against
 /// `openapi.yaml` both ways (paths and methods).
-pub const PATHS: [&str; 12] = [
+pub const PATHS: [&str; 13] = [
     "/v1/recommendations",
     "/v1/recommendations/{id}",
     "/v1/recommendations/{id}/feedback",
@@ -144,6 +144,7 @@ pub const PATHS: [&str; 12] = [
     "/openapi.yaml",
     "/cds-services",
     "/cds-services/{id}",
+    "/cds-services/{id}/feedback",
 ];
 
 /// The handlers of [`PATHS`], one per path.
@@ -161,6 +162,7 @@ fn handlers() -> [MethodRouter<AppState>; PATHS.len()] {
         get(openapi),
         get(cds::discovery),
         post(cds::call),
+        post(cds::feedback),
     ]
 }
 

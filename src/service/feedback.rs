@@ -188,6 +188,9 @@ impl Service {
             rate_given_u_per_h: rate,
             reason: req.reason.map(|r| r.trim().to_string()),
             corrects: req.corrects,
+            via: None,
+            outcome_timestamp: None,
+            accepted_suggestions: Vec::new(),
         };
         let appended = self
             .store()
@@ -204,6 +207,141 @@ impl Service {
                 idempotency_key: None,
                 request_sha256: Some(sha256(body)),
                 // Another feedback committed since `current` was read: refuse rather than fork.
+                precondition: Some(Precondition::LatestFeedback(current)),
+                record_json: serde_json::to_string(&record).map_err(|_| ServiceError::Corrupt(record.id.clone()))?,
+            })
+            .await?;
+        match appended {
+            Appended::New { sequence, hash } => Ok(FeedbackView::new(record, AuditRef { sequence, hash }, None)),
+            Appended::PreconditionFailed { latest_feedback } => {
+                Err(ServiceError::FeedbackConflict { current: latest_feedback })
+            }
+            Appended::Existing(_) => Err(ServiceError::Corrupt(record.id)),
+        }
+    }
+}
+
+/// One CDS Hooks feedback item (`spec/interop.md`): on the card whose uuid is the
+/// recommendation's id.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(rename_all = "camelCase")]
+pub struct CdsFeedback {
+    /// The card's uuid.
+    pub card: String,
+    /// `accepted` or `overridden`.
+    pub outcome: String,
+    /// The suggestions accepted.
+    #[serde(default)]
+    pub accepted_suggestions: Vec<CdsSuggestionRef>,
+    /// Why it was overridden.
+    #[serde(default)]
+    pub override_reason: Option<CdsOverrideReason>,
+    /// When the clinician acted.
+    pub outcome_timestamp: String,
+}
+
+/// `acceptedSuggestions[]`.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub struct CdsSuggestionRef {
+    /// The suggestion's uuid.
+    pub id: String,
+}
+
+/// `overrideReason`.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(rename_all = "camelCase")]
+pub struct CdsOverrideReason {
+    /// The coded reason.
+    #[serde(default)]
+    pub reason: Option<serde_json::Value>,
+    /// Free text.
+    #[serde(default)]
+    pub user_comment: Option<String>,
+}
+
+impl Service {
+    /// Appends a CDS Hooks feedback, idempotently: the same item again (card, outcome,
+    /// timestamp, suggestions) gives the feedback already stored; a different one corrects the
+    /// current feedback (an EHR cannot name our ids).
+    pub async fn cds_feedback(
+        &self,
+        caller: &Caller,
+        ctx: RequestContext,
+        f: CdsFeedback,
+        now: OffsetDateTime,
+    ) -> Result<FeedbackView, ServiceError> {
+        caller.require(&[Role::Integration], "send CDS feedback")?;
+        super::valid_uuid(&f.card)?;
+        let mut issues = Vec::new();
+        if f.outcome != "accepted" && f.outcome != "overridden" {
+            issue(&mut issues, "/outcome", "invalid_outcome", "outcome must be \"accepted\" or \"overridden\"");
+        }
+        if OffsetDateTime::parse(&f.outcome_timestamp, &time::format_description::well_known::Rfc3339).is_err() {
+            issue(&mut issues, "/outcomeTimestamp", "invalid_time", "outcomeTimestamp must be RFC 3339 with an offset");
+        }
+        if !issues.is_empty() {
+            return Err(invalid(issues));
+        }
+        let stored = recommendation_of(self.store().get(&f.card).await?)?;
+        let rec: RecommendationRecord = parse_content(&stored)?;
+        let accepted: Vec<String> = f.accepted_suggestions.iter().map(|s| s.id.clone()).collect();
+        let history = self.store().feedback_for(&f.card).await?;
+        for (k, s) in history.iter().enumerate() {
+            let r: FeedbackRecord = parse_content(s)?;
+            if r.via.as_deref() == Some("cds-hooks")
+                && r.outcome == f.outcome
+                && r.outcome_timestamp.as_deref() == Some(f.outcome_timestamp.as_str())
+                && r.accepted_suggestions == accepted
+            {
+                let superseded_by = history.get(k + 1).map(|n| n.record_id.clone());
+                return Ok(FeedbackView::new(r, AuditRef { sequence: s.seq, hash: s.hash.clone() }, superseded_by));
+            }
+        }
+        let current = history.last().map(|s| s.record_id.clone());
+        // Accepting the suggestion sets the model's rate; an acknowledged card or an override
+        // says nothing of the rate set.
+        let lqg = match &rec.recommendation.lqg {
+            LqgSection::Available { rate_u_per_h, .. } => Some(*rate_u_per_h),
+            LqgSection::Unavailable { .. } => None,
+        };
+        let (arm, rate) =
+            if f.outcome == "accepted" && !accepted.is_empty() { (Some(Arm::Lqg), lqg) } else { (None, None) };
+        let reason = f.override_reason.as_ref().map(|o| {
+            let coded = o.reason.as_ref().and_then(|r| r.get("display").or(r.get("code"))).and_then(|v| v.as_str());
+            [coded, o.user_comment.as_deref()].into_iter().flatten().collect::<Vec<_>>().join(": ")
+        });
+        let record = FeedbackRecord {
+            id: uuid::Uuid::new_v4().to_string(),
+            kind: Kind::Feedback.as_str().into(),
+            recommendation_id: f.card.clone(),
+            created_at: rfc3339(now),
+            key_id: caller.key_id.clone(),
+            request_id: ctx.request_id.clone(),
+            outcome: f.outcome.clone(),
+            arm,
+            rate_given_u_per_h: rate,
+            reason: reason
+                .filter(|r| !r.is_empty())
+                .or_else(|| (f.outcome == "overridden").then(|| "overridden in the EHR".into())),
+            corrects: current.clone(),
+            via: Some("cds-hooks".into()),
+            outcome_timestamp: Some(f.outcome_timestamp.clone()),
+            accepted_suggestions: accepted,
+        };
+        let appended = self
+            .store()
+            .append(NewRecord {
+                kind: Kind::Feedback,
+                record_id: record.id.clone(),
+                recommendation_id: f.card.clone(),
+                patient_id: None,
+                protocol: None,
+                decision_time_ms: None,
+                created_at: record.created_at.clone(),
+                key_id: caller.key_id.clone(),
+                request_id: ctx.request_id,
+                idempotency_key: None,
+                request_sha256: None,
                 precondition: Some(Precondition::LatestFeedback(current)),
                 record_json: serde_json::to_string(&record).map_err(|_| ServiceError::Corrupt(record.id.clone()))?,
             })

@@ -33,7 +33,7 @@ use crate::wire::{
     VerifyResponse,
 };
 
-pub use feedback::feedback_issues;
+pub use feedback::{CdsFeedback, CdsOverrideReason, CdsSuggestionRef, feedback_issues};
 
 /// A `decision_time` further ahead of the clock than this is refused (min).
 pub const MAX_DECISION_AHEAD_MIN: i64 = 5;

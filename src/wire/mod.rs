@@ -161,6 +161,15 @@ pub struct FeedbackRecord {
     /// The feedback this one corrects.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub corrects: Option<String>,
+    /// How it came: `cds-hooks` for a CDS Hooks feedback call (absent for the REST API).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub via: Option<String>,
+    /// CDS Hooks: the EHR's `outcomeTimestamp`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outcome_timestamp: Option<String>,
+    /// CDS Hooks: the suggestions accepted (their uuids).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub accepted_suggestions: Vec<String>,
 }
 
 /// A feedback as answered.
