@@ -365,8 +365,10 @@ paths:
         `fhirAuthorization` is never stored), and answered as one card whose `uuid` is the
         recommendation's id. `hookInstance` is the idempotency key: the same call (ignoring
         `fhirAuthorization`) gives the first answer. order-sign adds a suggestion updating the
-        draft MedicationRequest to the advised rate. A missing or failed prefetch key is 412
-        (this version does not fetch from `fhirServer`).
+        draft MedicationRequest to the advised rate. A missing or failed prefetch key is fetched
+        from `fhirServer` with `fhirAuthorization.access_token` (only a server on the client's
+        `fhir_servers` list, over https); failing that, 412 `prefetch_unavailable` with the
+        reason.
       security: [{ cdsJwt: [] }]
       parameters:
         - name: id
