@@ -561,3 +561,34 @@ async fn feedback_accepted_and_overridden_is_idempotent_and_in_the_recommendatio
         "invalid_feedback",
     );
 }
+
+#[tokio::test]
+async fn browser_clients_get_cors_only_for_the_origins_their_entry_lists() {
+    use tower::ServiceExt;
+    let dir = temp_dir("cds-cors");
+    let key = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
+    let file =
+        json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [key.jwk] }, "origins": ["https://ehr-app.test"] }] });
+    let clients = Clients::from_json(&file.to_string(), "test").unwrap();
+    let cds = CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into(), fetcher: Fetcher::new(true) };
+    let app = spawn_app_full(ServiceConfig::default(), Some(cds)).await;
+    let preflight = |origin: &str| {
+        Request::builder()
+            .method(Method::OPTIONS)
+            .uri("/cds-services/icu-insulin-advice")
+            .header("origin", origin)
+            .header("access-control-request-method", "POST")
+            .header("access-control-request-headers", "authorization, content-type")
+            .body(Body::empty())
+            .unwrap()
+    };
+    let ok = app.router.clone().oneshot(preflight("https://ehr-app.test")).await.unwrap();
+    assert_eq!(ok.headers().get("access-control-allow-origin").unwrap(), "https://ehr-app.test");
+    let other = app.router.clone().oneshot(preflight("https://evil.test")).await.unwrap();
+    assert!(other.headers().get("access-control-allow-origin").is_none());
+    // The REST API has no CORS at all.
+    let mut rest = preflight("https://ehr-app.test");
+    *rest.uri_mut() = "/v1/recommendations".parse().unwrap();
+    let rest = app.router.clone().oneshot(rest).await.unwrap();
+    assert!(rest.headers().get("access-control-allow-origin").is_none());
+}

@@ -166,13 +166,32 @@ fn handlers() -> [MethodRouter<AppState>; PATHS.len()] {
     ]
 }
 
+/// CORS for the CDS endpoints: the origins of every client's `"origins"`, none by default.
+fn cds_cors(clients: &crate::cds::auth::Clients) -> tower_http::cors::CorsLayer {
+    use axum::http::{Method, header};
+    let origins: Vec<HeaderValue> = clients.origins().filter_map(|o| HeaderValue::from_str(o).ok()).collect();
+    tower_http::cors::CorsLayer::new()
+        .allow_origin(tower_http::cors::AllowOrigin::list(origins))
+        .allow_methods([Method::GET, Method::POST])
+        .allow_headers([header::AUTHORIZATION, header::CONTENT_TYPE])
+}
+
 /// The routes of [`PATHS`] with the service's layers.
 pub fn router(state: AppState) -> Router {
     let limit = state.config.body_limit_bytes;
     let timeout = state.config.request_timeout;
+    let cors = state.cds.as_ref().map(|c| cds_cors(&c.clients));
     PATHS
         .iter()
         .zip(handlers())
+        .map(|(path, handler)| match &cors {
+            // Browser-based CDS clients: only the origins their client entries list.
+            // The OPTIONS route only lets a preflight reach the CORS layer, which answers it.
+            Some(layer) if path.starts_with("/cds-services") => {
+                (path, handler.options(|| async { StatusCode::NO_CONTENT }).layer(layer.clone()))
+            }
+            _ => (path, handler),
+        })
         .fold(Router::new(), |router, (path, handler)| router.route(path, handler))
         .fallback(middleware::route_not_found)
         .method_not_allowed_fallback(middleware::method_not_allowed)

@@ -184,6 +184,11 @@ impl Clients {
         Self::from_json(&text, &path.display().to_string())
     }
 
+    /// Every client's allowed browser origins.
+    pub fn origins(&self) -> impl Iterator<Item = &str> {
+        self.clients.iter().flat_map(|c| c.origins.iter().map(String::as_str))
+    }
+
     /// The client of `iss`.
     pub fn client(&self, iss: &str) -> Option<&Client> {
         self.clients.iter().find(|c| c.iss == iss)
