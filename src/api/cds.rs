@@ -7,6 +7,7 @@ use axum::body::Bytes;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, Uri, header};
 use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
 use serde_json::Value;
 use time::OffsetDateTime;
 
@@ -61,7 +62,7 @@ pub async fn call(
     let verified = verify(cfg, &headers, &uri)?;
     let raw: Value =
         serde_json::from_slice(&body).map_err(|e| ApiError::BadHookRequest(format!("the body is not JSON: {e}")))?;
-    let request: HookRequest = serde_json::from_value(raw.clone())
+    let request = HookRequest::deserialize(&raw)
         .map_err(|e| ApiError::BadHookRequest(format!("not a CDS Hooks request: {e}")))?;
     if request.hook != hook {
         return Err(ApiError::BadHookRequest(format!("{id} answers the {hook} hook, not {}", request.hook)));

@@ -4,6 +4,7 @@
 
 use std::collections::BTreeSet;
 
+use serde::Deserialize;
 use serde::de::DeserializeOwned;
 use time::OffsetDateTime;
 use time::format_description::well_known::Rfc3339;
@@ -113,7 +114,7 @@ impl Mapper<'_> {
     }
 
     fn read<T: DeserializeOwned + Default>(&mut self, k: usize, kind: &str, v: &serde_json::Value) -> Option<T> {
-        match serde_json::from_value::<T>(v.clone()) {
+        match T::deserialize(v) {
             Ok(r) => Some(r),
             Err(e) => {
                 // serde's message names the element and what it expected, in FHIR's JSON terms.
@@ -256,7 +257,7 @@ impl Mapper<'_> {
             .contained
             .iter()
             .filter(|v| v.get("resourceType").and_then(|t| t.as_str()) == Some("Medication"))
-            .filter_map(|v| serde_json::from_value::<Medication>(v.clone()).ok())
+            .filter_map(|v| Medication::deserialize(v).ok())
             .find(|med| med.id.as_deref() == Some(target))?;
         let mut found = is_insulin(&med.code);
         let mut strength = None;
