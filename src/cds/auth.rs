@@ -160,6 +160,7 @@ impl Clients {
     /// Reads the client file: `{"clients": [{"iss", "jwks": {"keys": [...]}, "fhir_servers",
     /// "origins"}]}`.
     pub fn from_json(text: &str, path: &str) -> Result<Self, ClientFileError> {
+        super::crypto::install();
         let file: ClientFile =
             serde_json::from_str(text).map_err(|e| ClientFileError { path: path.into(), message: e.to_string() })?;
         for c in &file.clients {

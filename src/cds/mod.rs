@@ -4,6 +4,7 @@
 //! layer like every other window.
 
 pub mod auth;
+pub mod crypto;
 pub mod fetch;
 
 use serde::Deserialize;
