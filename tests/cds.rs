@@ -592,3 +592,31 @@ async fn browser_clients_get_cors_only_for_the_origins_their_entry_lists() {
     let rest = app.router.clone().oneshot(rest).await.unwrap();
     assert!(rest.headers().get("access-control-allow-origin").is_none());
 }
+
+#[tokio::test]
+async fn a_client_may_publish_its_keys_at_a_jwks_url_fetched_once_at_start() {
+    use common::fhir_server::{FhirState, start};
+    let dir = temp_dir("cds-jwks");
+    let key = ec_key(&dir.0, "pub-1", "secp384r1", Algorithm::ES384);
+    let state = FhirState::default();
+    *state.jwks.lock().unwrap() = json!({ "keys": [key.jwk] });
+    let fhir_base = start(state).await;
+    let jwks_url = fhir_base.replace("/fhir", "/jwks.json");
+    let file = json!({ "clients": [{ "iss": ISS, "jwks_url": jwks_url }] });
+    // Plain HTTP is refused unless allowed (tests on loopback).
+    let mut strict = Clients::from_json(&file.to_string(), "test").unwrap();
+    assert!(strict.fetch_key_sets(&Fetcher::new(false)).await.is_err());
+    let mut clients = Clients::from_json(&file.to_string(), "test").unwrap();
+    clients.fetch_key_sets(&Fetcher::new(true)).await.unwrap();
+    let cds = CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into(), fetcher: Fetcher::new(true) };
+    let app = spawn_app_full(ServiceConfig::default(), Some(cds)).await;
+    let r = call(&app, Method::GET, "/cds-services", Some(&sign(&key, &claims("/cds-services"))), None).await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    // A client file must give keys one way.
+    for bad in [
+        json!({ "clients": [{ "iss": ISS }] }),
+        json!({ "clients": [{ "iss": ISS, "jwks_url": "https://x", "jwks": { "keys": [key.jwk] } }] }),
+    ] {
+        assert!(Clients::from_json(&bad.to_string(), "test").is_err(), "{bad}");
+    }
+}

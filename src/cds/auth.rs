@@ -25,14 +25,33 @@ pub const LEEWAY_S: i64 = 60;
 pub struct Client {
     /// The `iss` its tokens carry.
     pub iss: String,
-    /// Its public keys.
+    /// Its public keys, inline (or fetched from `jwks_url` at start).
+    #[serde(default = "empty_key_set")]
     pub jwks: JwkSet,
+    /// Where its key set is published (https), instead of `jwks`; fetched once at start.
+    #[serde(default)]
+    pub jwks_url: Option<String>,
     /// FHIR servers the service may fetch from for this client.
     #[serde(default)]
     pub fhir_servers: Vec<String>,
     /// Browser origins allowed by CORS.
     #[serde(default)]
     pub origins: Vec<String>,
+}
+
+fn empty_key_set() -> JwkSet {
+    JwkSet { keys: Vec::new() }
+}
+
+/// Every key has a kid and is a usable public key.
+fn check_keys(iss: &str, set: &JwkSet, path: &str) -> Result<(), ClientFileError> {
+    for k in &set.keys {
+        if k.common.key_id.is_none() {
+            return Err(ClientFileError { path: path.into(), message: format!("{iss}: every key needs a kid") });
+        }
+        DecodingKey::from_jwk(k).map_err(|e| ClientFileError { path: path.into(), message: format!("{iss}: {e}") })?;
+    }
+    Ok(())
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -164,15 +183,20 @@ impl Clients {
         let file: ClientFile =
             serde_json::from_str(text).map_err(|e| ClientFileError { path: path.into(), message: e.to_string() })?;
         for c in &file.clients {
-            for k in &c.jwks.keys {
-                if k.common.key_id.is_none() {
+            match (&c.jwks_url, c.jwks.keys.is_empty()) {
+                (None, true) => {
                     return Err(ClientFileError {
                         path: path.into(),
-                        message: format!("{}: every key needs a kid", c.iss),
+                        message: format!("{}: give its keys as jwks or jwks_url", c.iss),
                     });
                 }
-                DecodingKey::from_jwk(k)
-                    .map_err(|e| ClientFileError { path: path.into(), message: format!("{}: {e}", c.iss) })?;
+                (Some(_), false) => {
+                    return Err(ClientFileError {
+                        path: path.into(),
+                        message: format!("{}: give jwks or jwks_url, not both", c.iss),
+                    });
+                }
+                _ => check_keys(&c.iss, &c.jwks, path)?,
             }
         }
         Ok(Clients { clients: file.clients, seen: Mutex::new(HashMap::new()) })
@@ -183,6 +207,20 @@ impl Clients {
         let text = std::fs::read_to_string(path)
             .map_err(|e| ClientFileError { path: path.display().to_string(), message: e.to_string() })?;
         Self::from_json(&text, &path.display().to_string())
+    }
+
+    /// Fetches the key set of every client that publishes one (`jwks_url`), once; keys are
+    /// then cached for the life of the process (restart to pick up rotated keys).
+    pub async fn fetch_key_sets(&mut self, fetcher: &super::fetch::Fetcher) -> Result<(), ClientFileError> {
+        for c in &mut self.clients {
+            let Some(url) = c.jwks_url.clone() else { continue };
+            let err = |message: String| ClientFileError { path: url.clone(), message: format!("{}: {message}", c.iss) };
+            let value = fetcher.get_json(&url).await.map_err(err)?;
+            let set: JwkSet = serde_json::from_value(value).map_err(|e| err(format!("not a JWK set: {e}")))?;
+            check_keys(&c.iss, &set, &url)?;
+            c.jwks = set;
+        }
+        Ok(())
     }
 
     /// Every client's allowed browser origins.

@@ -81,6 +81,26 @@ impl Fetcher {
     }
 }
 
+impl Fetcher {
+    /// A JSON document from `url` (https unless plain HTTP is allowed), e.g. a client's JWKS.
+    pub async fn get_json(&self, url: &str) -> Result<Value, String> {
+        if !(url.starts_with("https://") || (self.allow_http && url.starts_with("http://"))) {
+            return Err(format!("{url} is not https"));
+        }
+        let resp = self
+            .client
+            .get(url)
+            .send()
+            .await
+            .map_err(|e| format!("{url} could not be reached ({})", e.without_url()))?;
+        let status = resp.status();
+        if !status.is_success() {
+            return Err(format!("{url} answered {status}"));
+        }
+        resp.json().await.map_err(|_| format!("{url} did not answer JSON"))
+    }
+}
+
 /// The search of a prefetch key for a patient (the template with `{{context.patientId}}`
 /// filled in, the id percent-encoded).
 pub fn search_for(template: &str, patient_id: &str) -> String {

@@ -55,7 +55,10 @@ fn write_private(path: &Path, text: &str) -> anyhow::Result<()> {
 }
 
 /// Runs the service until a shutdown signal.
-pub async fn run(opts: ServeOptions) -> anyhow::Result<()> {
+pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
+    if let Some(cds) = opts.cds.as_mut() {
+        cds.clients.fetch_key_sets(&cds.fetcher).await?;
+    }
     let charts = super::load_charts(opts.protocols.as_deref())?;
     let (store, writer) = store::open(&opts.database).await.context("opening the audit database")?;
     println!("audit database: {} ({})", store.location(), if store.created() { "created new" } else { "existing" });

@@ -21,6 +21,12 @@ pub struct FhirState {
     pub refuse: Arc<Mutex<Option<String>>>,
     /// The server's base URL.
     pub base: Arc<Mutex<String>>,
+    /// A JWK set served at `/jwks.json` (a client's published keys).
+    pub jwks: Arc<Mutex<Value>>,
+}
+
+async fn jwks(State(s): State<FhirState>) -> Response {
+    axum::Json(s.jwks.lock().unwrap().clone()).into_response()
 }
 
 async fn search(
@@ -62,7 +68,10 @@ async fn search(
 
 /// Starts the server on a free loopback port; returns its base URL (`http://127.0.0.1:P/fhir`).
 pub async fn start(state: FhirState) -> String {
-    let app = Router::new().route("/fhir/{kind}", axum::routing::get(search)).with_state(state.clone());
+    let app = Router::new()
+        .route("/fhir/{kind}", axum::routing::get(search))
+        .route("/jwks.json", axum::routing::get(jwks))
+        .with_state(state.clone());
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let base = format!("http://{}/fhir", listener.local_addr().unwrap());
     *state.base.lock().unwrap() = base.clone();
