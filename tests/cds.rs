@@ -620,3 +620,57 @@ async fn a_client_may_publish_its_keys_at_a_jwks_url_fetched_once_at_start() {
         assert!(Clients::from_json(&bad.to_string(), "test").is_err(), "{bad}");
     }
 }
+
+#[test]
+fn the_cards_indicator_is_critical_for_a_low_or_dextrose_warning_for_a_guard_or_no_model_else_info() {
+    use glycemic_cds::cds::{CardFacts, card};
+    use glycemic_cds::service::{Engine, advise};
+    use glycemic_cds::wire::{AuditRef, LqgSection, RecommendationResponse};
+    let engine = Engine::new(glycemic_cds::protocol::Charts::shipped(), Default::default());
+    let body = serde_json::to_vec(&example("window-typical.json")).unwrap();
+    let recommendation = advise(&engine, &body, None).unwrap().recommendation;
+    let response = |edit: &dyn Fn(&mut glycemic_cds::wire::Recommendation)| {
+        let mut r = recommendation.clone();
+        edit(&mut r);
+        RecommendationResponse {
+            id: uuid::Uuid::new_v4().to_string(),
+            created_at: "2026-03-02T14:00:01Z".into(),
+            recommendation: r,
+            audit: AuditRef { sequence: 1, hash: format!("sha256:{}", "0".repeat(64)) },
+        }
+    };
+    let facts = |bg: f64| CardFacts {
+        latest_bg: Some((bg, "2026-03-02T13:54:00Z".into())),
+        counts: (19, 7, 4),
+        version: "t".into(),
+        link: None,
+    };
+    let no_guards = |r: &mut glycemic_cds::wire::Recommendation| {
+        if let LqgSection::Available { guards, .. } = &mut r.lqg {
+            guards.clear();
+        }
+    };
+    let indicator =
+        |r: &RecommendationResponse, bg: f64| card(r, &facts(bg), None)["indicator"].as_str().unwrap().to_string();
+    assert_eq!(indicator(&response(&no_guards), 187.0), "info");
+    assert_eq!(indicator(&response(&|_| {}), 187.0), "warning", "the typical window's bounds fired");
+    assert_eq!(indicator(&response(&no_guards), 65.0), "critical", "BG below 70");
+    assert_eq!(
+        indicator(
+            &response(&|r| {
+                no_guards(r);
+                r.protocol.dextrose_g = Some(12.5);
+            }),
+            120.0
+        ),
+        "critical",
+        "dextrose"
+    );
+    let unavailable = |r: &mut glycemic_cds::wire::Recommendation| {
+        r.lqg = LqgSection::Unavailable { controller: None, reason: "stale_glucose".into(), message: "old".into() };
+    };
+    let c = card(&response(&unavailable), &facts(187.0), None);
+    assert_eq!(c["indicator"], "warning");
+    assert!(c["summary"].as_str().unwrap().starts_with("Model unavailable (stale glucose)"));
+    conforms("response", &json!({ "cards": [c] }));
+}
