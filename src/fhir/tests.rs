@@ -333,3 +333,26 @@ fn bundles_other_resources_patients_and_failed_reads() {
     let issues = refused(vec![broken]);
     assert_eq!((issues[0].code, issues[0].pointer.as_str()), ("fhir_invalid_resource", "/entry/0/resource"));
 }
+
+#[test]
+fn a_missing_sample_time_and_an_unreadable_strength_are_refused_by_element() {
+    let mut o = glucose("g", "41653-7", 150.0, "mg/dL", "2026-03-02T13:00:00Z");
+    o.as_object_mut().unwrap().remove("effectiveDateTime");
+    let issues = refused(vec![o]);
+    assert_eq!(
+        (issues[0].code, issues[0].pointer.as_str()),
+        ("fhir_missing_time", "/entry/0/resource/effectiveDateTime")
+    );
+    let g = glucose("g", "41653-7", 150.0, "mg/dL", "2026-03-02T13:00:00Z");
+    let mut a = insulin("a", "2026-03-02T10:00:00Z", None, json!({ "rateQuantity": { "value": 5, "code": "mL/h" } }));
+    a.as_object_mut().unwrap().remove("medicationCodeableConcept");
+    a["medicationReference"] = json!({ "reference": "#m" });
+    a["contained"] = json!([{ "resourceType": "Medication", "id": "m", "ingredient": [{
+        "itemCodeableConcept": { "coding": [{ "system": "http://www.whocc.no/atc", "code": "A10AB01" }] },
+        "strength": { "numerator": { "value": 100, "code": "mg" }, "denominator": { "value": 1, "code": "mL" } } }] }]);
+    let issues = refused(vec![g, a]);
+    assert!(
+        issues.iter().any(|i| i.code == "fhir_unreadable_strength" && i.pointer == "/entry/1/resource/contained"),
+        "{issues:?}"
+    );
+}
