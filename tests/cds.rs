@@ -334,8 +334,12 @@ async fn patient_view_answers_a_card_from_the_prefetch_idempotently_and_audits_i
         .await;
     assert_eq!(detail.status, 200);
     assert!(!detail.text.contains("secret-access-token"));
-    let db = std::fs::read(&f.app.db_path).unwrap();
+    // The database and its write-ahead log, where the latest records are until a checkpoint.
+    let mut db = std::fs::read(&f.app.db_path).unwrap();
+    db.extend(std::fs::read(f.app.db_path.with_extension("db-wal")).unwrap_or_default());
     assert!(!String::from_utf8_lossy(&db).contains("secret-access-token"));
+    // The call itself is in the record, without its fhirAuthorization.
+    assert!(String::from_utf8_lossy(&db).contains(body["hookInstance"].as_str().unwrap()), "the request is stored");
     assert!(!captured_logs().contains("secret-access-token"));
 }
 

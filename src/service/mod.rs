@@ -369,6 +369,10 @@ impl Service {
         {
             return Ok(Stored { value: replay(&existing, &body_sha)?, new: false });
         }
+        let cds_request = match &input {
+            WindowInput::Fhir { fingerprint: Some(f), .. } => serde_json::from_slice(f).ok(),
+            _ => None,
+        };
         // The fit is CPU work: off the async workers.
         let app = self.clone();
         let advised = tokio::task::spawn_blocking(move || advise_input(app.engine(), &input, Some(now))).await?;
@@ -387,6 +391,7 @@ impl Service {
             window_json: String::from_utf8(body).map_err(|_| ServiceError::Corrupt(id.clone()))?,
             recommendation,
             settings: serde_json::to_value(self.engine().settings).ok(),
+            cds_request,
         };
         let appended = self
             .store()

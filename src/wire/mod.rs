@@ -55,6 +55,9 @@ pub struct RecommendationRecord {
     /// before engine `msg-lqg 3`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub settings: Option<serde_json::Value>,
+    /// A CDS Hooks call: its request as received, without `fhirAuthorization`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cds_request: Option<serde_json::Value>,
 }
 
 /// The answer for a stored recommendation.
