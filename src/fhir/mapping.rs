@@ -48,6 +48,9 @@ pub const GLUCOSE_CODES: [(&str, &str, &str); 15] = [
 ];
 /// Body weight.
 pub const WEIGHT_CODE: &str = "29463-7";
+/// How far (min) the EHR's clock may run ahead: records this close after the decision count
+/// as at the decision.
+pub const CLOCK_SKEW_MIN: i64 = 5;
 /// Regular insulin: RxNorm ingredient and a product containing it; ATC.
 pub const INSULIN_RXNORM: [&str; 2] = ["253182", "2179744"];
 /// Regular (human) insulin, fast-acting, in ATC.
@@ -613,26 +616,50 @@ pub fn to_window(bytes: &[u8], context: &BundleContext, formulas: &Formulas) -> 
         });
     }
     glucose.sort_by_key(|g| g.0);
-    let insulin = sequence(insulin)
+    // The EHR's clock may run a little ahead of ours: a record up to 5 minutes after the
+    // decision counts as at the decision (with a warning); a later one is left for validation
+    // to refuse.
+    let decision = parse_time(&context.decision_time);
+    let mut moved = 0usize;
+    let mut at_decision = |t: OffsetDateTime, time: String| -> String {
+        match decision {
+            Some(d) if t > d && t <= d + time::Duration::minutes(CLOCK_SKEW_MIN) => {
+                moved += 1;
+                context.decision_time.clone()
+            }
+            _ => time,
+        }
+    };
+    let glucose: Vec<GlucoseRecord> =
+        glucose.into_iter().map(|(t, g)| GlucoseRecord { time: at_decision(t, g.time.clone()), ..g }).collect();
+    let insulin: Vec<InsulinRecord> = sequence(insulin)
         .into_iter()
-        .map(|c| InsulinRecord { time: c.time, rate_u_per_h: c.value, source: Some(c.source) })
+        .map(|c| InsulinRecord { time: at_decision(c.at, c.time), rate_u_per_h: c.value, source: Some(c.source) })
         .collect();
-    let nutrition = sequence(feeds)
+    let nutrition: Vec<NutritionRecord> = sequence(feeds)
         .into_iter()
         .map(|c| NutritionRecord {
-            time: c.time,
+            time: at_decision(c.at, c.time),
             rate_ml_per_h: c.value.0,
             carbs_g_per_l: c.value.1,
             source: Some(c.source),
         })
         .collect();
+    if moved > 0 {
+        m.warnings.push(Warning {
+            code: "records_after_decision_time",
+            message: format!(
+                "{moved} record(s) up to {CLOCK_SKEW_MIN} minutes after the decision time (the EHR's clock ahead of ours?) were taken as at the decision time"
+            ),
+        });
+    }
     let request = WindowRequest {
         patient_id,
         decision_time: context.decision_time.clone(),
         protocol: context.protocol.clone(),
         weight_kg: weights.last().map(|w| w.1),
         target_mg_dl: None,
-        glucose: glucose.into_iter().map(|g| g.1).collect(),
+        glucose,
         insulin,
         nutrition,
     };

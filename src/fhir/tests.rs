@@ -356,3 +356,17 @@ fn a_missing_sample_time_and_an_unreadable_strength_are_refused_by_element() {
         "{issues:?}"
     );
 }
+
+#[test]
+fn records_up_to_5_minutes_after_the_decision_count_as_at_it_and_later_ones_are_left_to_refuse() {
+    // Decision 14:00Z; the EHR's clock 3 minutes ahead.
+    let early = glucose("a", "41653-7", 150.0, "mg/dL", "2026-03-02T13:00:00Z");
+    let skewed = glucose("b", "41653-7", 160.0, "mg/dL", "2026-03-02T14:03:00Z");
+    let m = map(vec![early.clone(), skewed]).unwrap();
+    assert_eq!(m.request.glucose[1].time, "2026-03-02T14:00:00Z");
+    assert!(m.warnings.iter().any(|w| w.code == "records_after_decision_time"));
+    let late = glucose("c", "41653-7", 160.0, "mg/dL", "2026-03-02T14:06:00Z");
+    let m = map(vec![early, late]).unwrap();
+    assert_eq!(m.request.glucose[1].time, "2026-03-02T14:06:00Z", "left as is: validation refuses it");
+    assert!(!m.warnings.iter().any(|w| w.code == "records_after_decision_time"));
+}
