@@ -131,6 +131,13 @@ fn conforms(name: &str, body: &Value) {
     std::fs::write(format!("{dir}/{}.json", uuid::Uuid::new_v4()), body.to_string()).unwrap();
 }
 
+/// A GET with the auditor's API key.
+async fn as_auditor(app: &TestApp, path: &str) -> Reply {
+    let key = &app.keys[&glycemic_cds::store::keys::Role::Auditor];
+    app.raw(Request::builder().uri(path).header("authorization", format!("Bearer {key}")).body(Body::empty()).unwrap())
+        .await
+}
+
 async fn call(app: &TestApp, method: Method, path: &str, token: Option<&str>, body: Option<&Value>) -> Reply {
     let r = send(app, method.clone(), path, token, body).await;
     if r.status == 200 && !path.ends_with("/feedback") {
@@ -321,17 +328,7 @@ async fn patient_view_answers_a_card_from_the_prefetch_idempotently_and_audits_i
     assert_eq!(f.app.audit_count().await, 1);
     // The audit record is the recommendation of the card; the access token is nowhere.
     let id = card["uuid"].as_str().unwrap();
-    let key = f.app.keys[&glycemic_cds::store::keys::Role::Auditor].clone();
-    let detail = f
-        .app
-        .raw(
-            Request::builder()
-                .uri(format!("/v1/recommendations/{id}"))
-                .header("authorization", format!("Bearer {key}"))
-                .body(Body::empty())
-                .unwrap(),
-        )
-        .await;
+    let detail = as_auditor(&f.app, &format!("/v1/recommendations/{id}")).await;
     assert_eq!(detail.status, 200);
     assert!(!detail.text.contains("secret-access-token"));
     // The database and its write-ahead log, where the latest records are until a checkpoint.
@@ -531,17 +528,7 @@ async fn feedback_accepted_and_overridden_is_idempotent_and_in_the_recommendatio
     assert_eq!(second.status, 200, "{}", second.text);
     // 1 recommendation + 2 feedback records.
     assert_eq!(f.app.audit_count().await, 3);
-    let key = f.app.keys[&glycemic_cds::store::keys::Role::Auditor].clone();
-    let detail = f
-        .app
-        .raw(
-            Request::builder()
-                .uri(format!("/v1/recommendations/{card_id}"))
-                .header("authorization", format!("Bearer {key}"))
-                .body(Body::empty())
-                .unwrap(),
-        )
-        .await;
+    let detail = as_auditor(&f.app, &format!("/v1/recommendations/{card_id}")).await;
     let history = detail.json["feedback"].as_array().unwrap();
     assert_eq!(history.len(), 2, "{}", detail.text);
     assert_eq!(history[0]["outcome"], "accepted");

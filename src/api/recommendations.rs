@@ -75,15 +75,27 @@ impl FromRequest<AppState> for WindowBody {
     }
 }
 
-/// `decision_time` and `protocol` of a FHIR post, both required, nothing else allowed.
-fn bundle_context(query: Option<&str>) -> Result<BundleContext, ApiError> {
-    let (mut decision_time, mut protocol) = (None, None);
+/// The query's `name=value` pairs, percent-decoded; a name given twice is refused.
+fn query_pairs(query: Option<&str>) -> Result<Vec<(String, String)>, ApiError> {
+    let mut out: Vec<(String, String)> = Vec::new();
     for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
         let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
         let k = percent_decode(k)
             .ok_or_else(|| ApiError::bad_parameter("query", "invalid_query", "bad percent-encoding"))?;
         let v =
             percent_decode(v).ok_or_else(|| ApiError::bad_parameter(&k, "invalid_query", "bad percent-encoding"))?;
+        if out.iter().any(|(seen, _)| *seen == k) {
+            return Err(ApiError::bad_parameter(&k, "duplicate_parameter", "given more than once"));
+        }
+        out.push((k, v));
+    }
+    Ok(out)
+}
+
+/// `decision_time` and `protocol` of a FHIR post, both required, nothing else allowed.
+fn bundle_context(query: Option<&str>) -> Result<BundleContext, ApiError> {
+    let (mut decision_time, mut protocol) = (None, None);
+    for (k, v) in query_pairs(query)? {
         let slot = match k.as_str() {
             "decision_time" => &mut decision_time,
             "protocol" => &mut protocol,
@@ -95,9 +107,7 @@ fn bundle_context(query: Option<&str>) -> Result<BundleContext, ApiError> {
                 ));
             }
         };
-        if slot.replace(v).is_some() {
-            return Err(ApiError::bad_parameter(&k, "duplicate_parameter", "given more than once"));
-        }
+        *slot = Some(v);
     }
     let required = |v: Option<String>, name: &str, what: &str| {
         v.filter(|v| !v.is_empty()).ok_or_else(|| {
@@ -163,16 +173,7 @@ fn list_filter(query: Option<&str>) -> Result<ListFilter, ApiError> {
             .map(|t| (t.unix_timestamp_nanos() / 1_000_000) as i64)
             .map_err(|_| ApiError::bad_parameter(name, "invalid_time", "must be an RFC 3339 timestamp with an offset"))
     };
-    let mut seen = std::collections::HashSet::new();
-    for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
-        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
-        let k = percent_decode(k)
-            .ok_or_else(|| ApiError::bad_parameter("query", "invalid_query", "bad percent-encoding"))?;
-        let v =
-            percent_decode(v).ok_or_else(|| ApiError::bad_parameter(&k, "invalid_query", "bad percent-encoding"))?;
-        if !seen.insert(k.clone()) {
-            return Err(ApiError::bad_parameter(&k, "duplicate_parameter", "given more than once"));
-        }
+    for (k, v) in query_pairs(query)? {
         match k.as_str() {
             "patient_id" if !v.is_empty() && v.chars().count() <= MAX_PATIENT_ID_LEN => f.patient_id = Some(v),
             "patient_id" => {

@@ -128,6 +128,30 @@ impl Mapper<'_> {
         }
     }
 
+    /// True when the resource's status is one of `used`; one of `skipped` is counted; anything
+    /// else is refused at its `status`.
+    fn status_used(&mut self, k: usize, who: &str, status: Option<&str>, used: &[&str], skipped: &[&str]) -> bool {
+        match status {
+            Some(s) if used.contains(&s) => true,
+            Some(s) if skipped.contains(&s) => {
+                self.skipped += 1;
+                false
+            }
+            other => {
+                self.refuse(
+                    at(k, "status"),
+                    "fhir_unknown_status",
+                    format!(
+                        "{who}: status {other:?} is not one of {} (used) or {} (skipped)",
+                        used.join(", "),
+                        skipped.join(", ")
+                    ),
+                );
+                false
+            }
+        }
+    }
+
     fn patient(&mut self, r: &Option<Reference>) {
         if let Some(id) = r.as_ref().and_then(|r| r.reference.as_deref()).and_then(|s| s.strip_prefix("Patient/")) {
             self.patients.insert(id.to_string());
@@ -167,20 +191,14 @@ impl Mapper<'_> {
         if glucose_code.is_none() && !is_weight {
             return; // another observation: not ours
         }
-        match o.status.as_deref() {
-            Some("final" | "amended" | "corrected") => {}
-            Some("entered-in-error" | "cancelled" | "preliminary" | "registered") => {
-                self.skipped += 1;
-                return;
-            }
-            other => {
-                self.refuse(
-                    at(k, "status"),
-                    "fhir_unknown_status",
-                    format!("{who}: status {other:?} is not one of final, amended, corrected (used) or entered-in-error, cancelled, preliminary, registered (skipped)"),
-                );
-                return;
-            }
+        if !self.status_used(
+            k,
+            &who,
+            o.status.as_deref(),
+            &["final", "amended", "corrected"],
+            &["entered-in-error", "cancelled", "preliminary", "registered"],
+        ) {
+            return;
         }
         self.patient(&o.subject);
         let (element, when) = match (&o.effective_date_time, &o.effective_period) {
@@ -299,20 +317,14 @@ impl Mapper<'_> {
     ) {
         let who = name("MedicationAdministration", &m.id);
         let Some(strength) = self.insulin_kind(k, &who, &m) else { return };
-        match m.status.as_deref() {
-            Some("in-progress" | "completed" | "on-hold" | "stopped") => {}
-            Some("entered-in-error" | "not-done") => {
-                self.skipped += 1;
-                return;
-            }
-            other => {
-                self.refuse(
-                    at(k, "status"),
-                    "fhir_unknown_status",
-                    format!("{who}: status {other:?} is not one of in-progress, completed, on-hold, stopped (used) or entered-in-error, not-done (skipped)"),
-                );
-                return;
-            }
+        if !self.status_used(
+            k,
+            &who,
+            m.status.as_deref(),
+            &["in-progress", "completed", "on-hold", "stopped"],
+            &["entered-in-error", "not-done"],
+        ) {
+            return;
         }
         self.patient(&m.subject);
         let (start, end) = match (&m.effective_period, &m.effective_date_time) {
@@ -409,20 +421,14 @@ impl Mapper<'_> {
 
     fn nutrition_order(&mut self, k: usize, n: NutritionOrder, changes: &mut Changes<(f64, Option<f64>)>) {
         let who = name("NutritionOrder", &n.id);
-        match n.status.as_deref() {
-            Some("active" | "completed" | "on-hold" | "revoked") => {}
-            Some("entered-in-error" | "draft") => {
-                self.skipped += 1;
-                return;
-            }
-            other => {
-                self.refuse(
-                    at(k, "status"),
-                    "fhir_unknown_status",
-                    format!("{who}: status {other:?} is not one of active, completed, on-hold, revoked (used) or draft, entered-in-error (skipped)"),
-                );
-                return;
-            }
+        if !self.status_used(
+            k,
+            &who,
+            n.status.as_deref(),
+            &["active", "completed", "on-hold", "revoked"],
+            &["draft", "entered-in-error"],
+        ) {
+            return;
         }
         self.patient(&n.patient);
         let Some(f) = n.enteral_formula else { return };

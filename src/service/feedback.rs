@@ -192,21 +192,34 @@ impl Service {
             outcome_timestamp: None,
             accepted_suggestions: Vec::new(),
         };
+        self.append_feedback(record, ctx, Some(sha256(body)), current).await
+    }
+}
+
+impl Service {
+    /// Appends a feedback record on condition that `current` is still the latest feedback of
+    /// its recommendation (another one committed meanwhile is a conflict, not a fork).
+    async fn append_feedback(
+        &self,
+        record: FeedbackRecord,
+        ctx: RequestContext,
+        request_sha256: Option<String>,
+        current: Option<String>,
+    ) -> Result<FeedbackView, ServiceError> {
         let appended = self
             .store()
             .append(NewRecord {
                 kind: Kind::Feedback,
                 record_id: record.id.clone(),
-                recommendation_id: id.to_string(),
+                recommendation_id: record.recommendation_id.clone(),
                 patient_id: None,
                 protocol: None,
                 decision_time_ms: None,
                 created_at: record.created_at.clone(),
-                key_id: caller.key_id.clone(),
+                key_id: record.key_id.clone(),
                 request_id: ctx.request_id,
                 idempotency_key: None,
-                request_sha256: Some(sha256(body)),
-                // Another feedback committed since `current` was read: refuse rather than fork.
+                request_sha256,
                 precondition: Some(Precondition::LatestFeedback(current)),
                 record_json: serde_json::to_string(&record).map_err(|_| ServiceError::Corrupt(record.id.clone()))?,
             })
@@ -328,30 +341,6 @@ impl Service {
             outcome_timestamp: Some(f.outcome_timestamp.clone()),
             accepted_suggestions: accepted,
         };
-        let appended = self
-            .store()
-            .append(NewRecord {
-                kind: Kind::Feedback,
-                record_id: record.id.clone(),
-                recommendation_id: f.card.clone(),
-                patient_id: None,
-                protocol: None,
-                decision_time_ms: None,
-                created_at: record.created_at.clone(),
-                key_id: caller.key_id.clone(),
-                request_id: ctx.request_id,
-                idempotency_key: None,
-                request_sha256: None,
-                precondition: Some(Precondition::LatestFeedback(current)),
-                record_json: serde_json::to_string(&record).map_err(|_| ServiceError::Corrupt(record.id.clone()))?,
-            })
-            .await?;
-        match appended {
-            Appended::New { sequence, hash } => Ok(FeedbackView::new(record, AuditRef { sequence, hash }, None)),
-            Appended::PreconditionFailed { latest_feedback } => {
-                Err(ServiceError::FeedbackConflict { current: latest_feedback })
-            }
-            Appended::Existing(_) => Err(ServiceError::Corrupt(record.id)),
-        }
+        self.append_feedback(record, ctx, None, current).await
     }
 }
