@@ -225,6 +225,35 @@ paths:
         '422': { $ref: '#/components/responses/Unprocessable' }
         '503': { $ref: '#/components/responses/Unavailable' }
 
+  /v1/recommendations/{id}/chart.svg:
+    get:
+      tags: [recommendations]
+      operationId: getRecommendationChart
+      summary: The picture of a stored recommendation (SVG).
+      description: |
+        Roles `clinician` and `auditor`, by API key only (the pages show the same picture inline;
+        no `/v1` route accepts the pages' session cookie). Drawn from the stored record, never
+        recomputed: BG over the 24 h window and the forecast horizon (the later next check plus
+        2 h) with the measured values, the target range, lines at 70, 180 and 250 mg/dL, the
+        forecast mean and its 5-95% band under the model's rate and under the protocol's; below,
+        the insulin rate (U/h) and the feed rate (mL/h, right scale) with both advised rates from
+        the decision on; the decision and next-check times marked. Times are local clock times
+        of the decision's UTC offset, shown once on the axis. Each request is written to the
+        access log.
+      parameters:
+        - $ref: '#/components/parameters/RecommendationId'
+      responses:
+        '200':
+          description: The picture.
+          content:
+            image/svg+xml:
+              schema: { type: string }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '408': { $ref: '#/components/responses/Timeout' }
+        '403': { $ref: '#/components/responses/Forbidden' }
+        '404': { $ref: '#/components/responses/NotFound' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+
   /v1/audit/verify:
     get:
       tags: [audit]
@@ -868,6 +897,7 @@ components:
         recommendation_id: { type: string, format: uuid }
         created_at: { $ref: '#/components/schemas/Instant' }
         key_id: { type: string }
+        user: { type: string, description: 'The person the key is labelled with (`keys create --user`); absent for a shared role key.' }
         request_id: { type: string }
         outcome: { type: string, enum: [accepted, overridden] }
         arm: { type: string, enum: [lqg, protocol], description: The advice accepted; absent for overrides and when both advices were the same rate. }

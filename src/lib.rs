@@ -52,6 +52,7 @@ pub mod report;
 pub mod service;
 pub mod sim;
 pub mod store;
+pub mod ui;
 pub mod units;
 pub mod window;
 pub mod wire;

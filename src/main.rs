@@ -70,11 +70,15 @@ enum KeysAction {
         /// The key's role: integration, clinician or auditor.
         #[arg(long)]
         role: glycemic_cds::store::keys::Role,
+        /// The person the key is for ("RN J. Smith"): their sessions, feedback and page views
+        /// carry this label. Prefer one key per person to shared role keys.
+        #[arg(long)]
+        user: Option<String>,
         /// Audit database URL (the service's).
         #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
         database: String,
     },
-    /// List the keys' ids and roles (never the keys).
+    /// List the keys' ids, roles and user labels (never the keys).
     List {
         /// Audit database URL (the service's).
         #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
@@ -276,14 +280,17 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Keys { action } => {
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
             match action {
-                KeysAction::Create { role, database } => {
-                    let (id, key) = rt.block_on(commands::keys::create(&database, role))?;
+                KeysAction::Create { role, user, database } => {
+                    let (id, key) = rt.block_on(commands::keys::create(&database, role, user))?;
                     println!("{} key {id} created. It is shown only now; store it safely.", role.as_str());
                     println!("{key}");
                 }
                 KeysAction::List { database } => {
-                    for (id, role) in rt.block_on(commands::keys::list(&database))? {
-                        println!("{id}\t{}", role.as_str());
+                    for (id, role, user) in rt.block_on(commands::keys::list(&database))? {
+                        match user {
+                            Some(u) => println!("{id}\t{}\t{u}", role.as_str()),
+                            None => println!("{id}\t{}", role.as_str()),
+                        }
                     }
                 }
             }

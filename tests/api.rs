@@ -273,6 +273,7 @@ async fn the_role_matrix_is_enforced_on_every_route() {
         (Method::POST, "/v1/recommendations".into(), Some(&window), [true, false, false]),
         (Method::GET, "/v1/recommendations".into(), None, [false, true, true]),
         (Method::GET, format!("/v1/recommendations/{id}"), None, [false, true, true]),
+        (Method::GET, format!("/v1/recommendations/{id}/chart.svg"), None, [false, true, true]),
         (Method::POST, format!("/v1/recommendations/{id}/feedback"), Some(&fb), [false, true, false]),
         (Method::GET, "/v1/audit/verify".into(), None, [false, false, true]),
         (Method::GET, "/v1/protocols".into(), None, [true, true, true]),
@@ -356,7 +357,7 @@ async fn the_router_and_openapi_yaml_agree_both_ways() {
     for path in paths.keys() {
         assert!(glycemic_cds::api::PATHS.contains(&path.as_str()), "{path} is documented but not routed");
     }
-    assert_eq!(documented.len(), 14);
+    assert_eq!(documented.len(), 15);
 }
 
 #[tokio::test]

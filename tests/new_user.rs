@@ -14,7 +14,7 @@ use time::OffsetDateTime;
 use time::macros::datetime;
 
 fn integration() -> Caller {
-    Caller { key_id: "test-integration".into(), role: Role::Integration }
+    Caller { key_id: "test-integration".into(), role: Role::Integration, user: None }
 }
 
 fn ctx() -> RequestContext {

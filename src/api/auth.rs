@@ -21,32 +21,36 @@ pub fn bearer_token(value: &[u8]) -> Result<&str, ApiError> {
     Ok(token)
 }
 
+/// The caller a key stands for: its hash checked against the stored one.
+pub async fn caller_of_token(state: &AppState, token: &str) -> Result<Caller, ApiError> {
+    let id = keys::key_id(token).ok_or(ApiError::UnknownKey)?;
+    let known = state.keys.read().map_err(|_| ApiError::Internal("key table lock poisoned".into()))?.get(id).cloned();
+    let stored = match known {
+        Some(k) => k,
+        // A key made by `glycemic-cds keys create` while the service runs: look it up once.
+        None => {
+            let k = state.service.store().key(id).await?.ok_or(ApiError::UnknownKey)?;
+            state
+                .keys
+                .write()
+                .map_err(|_| ApiError::Internal("key table lock poisoned".into()))?
+                .insert(k.id.clone(), k.clone());
+            k
+        }
+    };
+    if !keys::matches(token, &stored) {
+        return Err(ApiError::UnknownKey);
+    }
+    Ok(Caller { key_id: stored.id, role: stored.role, user: stored.user })
+}
+
 impl FromRequestParts<AppState> for Caller {
     type Rejection = ApiError;
 
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
         let header = parts.headers.get(AUTHORIZATION).ok_or(ApiError::MissingAuthorization)?;
         let token = bearer_token(header.as_bytes())?;
-        let id = keys::key_id(token).ok_or(ApiError::UnknownKey)?;
-        let known =
-            state.keys.read().map_err(|_| ApiError::Internal("key table lock poisoned".into()))?.get(id).cloned();
-        let stored = match known {
-            Some(k) => k,
-            // A key made by `glycemic-cds keys create` while the service runs: look it up once.
-            None => {
-                let k = state.service.store().key(id).await?.ok_or(ApiError::UnknownKey)?;
-                state
-                    .keys
-                    .write()
-                    .map_err(|_| ApiError::Internal("key table lock poisoned".into()))?
-                    .insert(k.id.clone(), k.clone());
-                k
-            }
-        };
-        if !keys::matches(token, &stored) {
-            return Err(ApiError::UnknownKey);
-        }
-        Ok(Caller { key_id: stored.id, role: stored.role })
+        caller_of_token(state, token).await
     }
 }
 

@@ -109,7 +109,7 @@ pub async fn call(
     // The stored request and the idempotency fingerprint leave out the EHR's access token.
     let fingerprint =
         serde_json::to_vec(&cds::without_authorization(&raw)).map_err(|e| ApiError::Internal(e.to_string()))?;
-    let caller = Caller { key_id: format!("cds:{}", verified.iss), role: Role::Integration };
+    let caller = Caller { key_id: format!("cds:{}", verified.iss), role: Role::Integration, user: None };
     let ctx = RequestContext { request_id, idempotency_key: Some(format!("cds:{}", request.hook_instance)) };
     let input = WindowInput::Fhir { bundle, context, fingerprint: Some(fingerprint) };
     let stored = state.service.recommend_input(&caller, ctx, input, now).await?;
@@ -143,7 +143,7 @@ pub async fn feedback(
     }
     let parsed: Body = serde_json::from_slice(&body)
         .map_err(|e| ApiError::BadHookRequest(format!("not a CDS Hooks feedback: {e}")))?;
-    let caller = Caller { key_id: format!("cds:{}", verified.iss), role: Role::Integration };
+    let caller = Caller { key_id: format!("cds:{}", verified.iss), role: Role::Integration, user: None };
     let mut ids = Vec::new();
     for item in parsed.feedback {
         let ctx = RequestContext { request_id: request_id.clone(), idempotency_key: None };

@@ -35,7 +35,8 @@ pub async fn pipeline(State(state): State<AppState>, mut req: Request, next: Nex
 
     let mut resp = next.run(req).await;
     let status = resp.status();
-    if status.as_u16() >= 400 && !is_problem(&resp) {
+    // Pages answer their errors as pages.
+    if status.as_u16() >= 400 && !is_problem(&resp) && !is_html(&resp) {
         resp = layer_problem(resp);
     }
     if let Ok(v) = HeaderValue::from_str(&id) {
@@ -61,6 +62,10 @@ pub async fn pipeline(State(state): State<AppState>, mut req: Request, next: Nex
     // Route templates only: never the path's values or the query string.
     tracing::info!(request_id = %id, %method, %route, status = status.as_u16(), latency_ms = elapsed.as_secs_f64() * 1e3, "request");
     resp
+}
+
+fn is_html(resp: &Response) -> bool {
+    resp.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"text/html"))
 }
 
 fn is_problem(resp: &Response) -> bool {

@@ -26,8 +26,10 @@ use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::normalize_path::NormalizePath;
 use tower_http::timeout::TimeoutLayer;
 
-pub use error::{ApiError, PROBLEM_JSON};
+pub use auth::caller_of_token;
+pub use error::{ApiError, ErrorCause, PROBLEM_JSON};
 pub use metrics::Metrics;
+pub use middleware::REQUEST_ID;
 
 use crate::service::{Caller, Service, rfc3339};
 use crate::store::keys::{Role, StoredKey};
@@ -108,7 +110,7 @@ impl AppState {
         let mut shown = Vec::new();
         let mut stored = Vec::new();
         for role in Role::ALL {
-            let (token, key) = crate::store::keys::generate(role)
+            let (token, key) = crate::store::keys::generate(role, None)
                 .map_err(|e| ApiError::Internal(format!("the system's random generator failed: {e}")))?;
             shown.push((role, token));
             stored.push(key);
@@ -131,10 +133,11 @@ pub fn app(state: AppState) -> NormalizePath<Router> {
 /// Every path the service routes, in the order of [`handlers`]. The router is built from this
 /// list, so a path cannot be served without being in it; a test checks it against
 /// `openapi.yaml` both ways (paths and methods).
-pub const PATHS: [&str; 13] = [
+pub const PATHS: [&str; 14] = [
     "/v1/recommendations",
     "/v1/recommendations/{id}",
     "/v1/recommendations/{id}/feedback",
+    "/v1/recommendations/{id}/chart.svg",
     "/v1/audit/verify",
     "/v1/protocols",
     "/v1/protocols/{id}",
@@ -153,6 +156,7 @@ fn handlers() -> [MethodRouter<AppState>; PATHS.len()] {
         post(recommendations::create).get(recommendations::list),
         get(recommendations::get),
         post(recommendations::feedback),
+        get(recommendations::chart),
         get(verify),
         get(protocols),
         get(protocol),
@@ -193,6 +197,7 @@ pub fn router(state: AppState) -> Router {
             _ => (path, handler),
         })
         .fold(Router::new(), |router, (path, handler)| router.route(path, handler))
+        .merge(crate::ui::routes())
         .fallback(middleware::route_not_found)
         .method_not_allowed_fallback(middleware::method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))

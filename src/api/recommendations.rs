@@ -252,6 +252,24 @@ pub async fn feedback(
     Ok(created(&id, view))
 }
 
+/// `GET /v1/recommendations/{id}/chart.svg`: the picture of the stored recommendation (API keys
+/// only: the pages inline it, so no cookie ever opens a `/v1` route). Recorded in the access log.
+pub async fn chart(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let svg = state.service.chart(&caller, &id).await?;
+    state.service.record_access(&caller, "view_chart", &id, None, OffsetDateTime::now_utc()).await?;
+    let mut r = svg.into_response();
+    let h = r.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("image/svg+xml; charset=utf-8"));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    h.insert(header::CONTENT_SECURITY_POLICY, HeaderValue::from_static("default-src 'none'"));
+    h.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
+    Ok(r)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -6,11 +6,12 @@ use anyhow::Context;
 use crate::store;
 use crate::store::keys::{self, Role};
 
-/// Creates a key; returns `(key id, key)`.
-pub async fn create(database: &str, role: Role) -> anyhow::Result<(String, String)> {
+/// Creates a key for `role`, labelled with the person it belongs to; returns `(key id, key)`.
+pub async fn create(database: &str, role: Role, user: Option<String>) -> anyhow::Result<(String, String)> {
+    let user = user.map(|u| keys::user_label(&u)).transpose().map_err(|e| anyhow::anyhow!(e))?;
     let (store, writer) = store::open(database).await.context("opening the audit database")?;
     let (token, stored) =
-        keys::generate(role).map_err(|e| anyhow::anyhow!("the system's random generator failed: {e}"))?;
+        keys::generate(role, user).map_err(|e| anyhow::anyhow!("the system's random generator failed: {e}"))?;
     let now = crate::units::rfc3339(time::OffsetDateTime::now_utc());
     store.add_keys(std::slice::from_ref(&stored), &now).await?;
     drop(store);
@@ -18,10 +19,10 @@ pub async fn create(database: &str, role: Role) -> anyhow::Result<(String, Strin
     Ok((stored.id, token))
 }
 
-/// Every key's id and role (never the key).
-pub async fn list(database: &str) -> anyhow::Result<Vec<(String, Role)>> {
+/// Every key's id, role and user label (never the key).
+pub async fn list(database: &str) -> anyhow::Result<Vec<(String, Role, Option<String>)>> {
     let (store, writer) = store::open(database).await.context("opening the audit database")?;
-    let mut out: Vec<_> = store.keys().await?.into_iter().map(|k| (k.id, k.role)).collect();
+    let mut out: Vec<_> = store.keys().await?.into_iter().map(|k| (k.id, k.role, k.user)).collect();
     out.sort();
     drop(store);
     writer.await.ok();

@@ -152,6 +152,19 @@ impl Service {
         body: &[u8],
         now: OffsetDateTime,
     ) -> Result<FeedbackView, ServiceError> {
+        self.feedback_via(caller, ctx, id, body, now, None).await
+    }
+
+    /// [`Service::feedback`], recording the facade it came through (`ui` for the page's form).
+    pub async fn feedback_via(
+        &self,
+        caller: &Caller,
+        ctx: RequestContext,
+        id: &str,
+        body: &[u8],
+        now: OffsetDateTime,
+        via: Option<&str>,
+    ) -> Result<FeedbackView, ServiceError> {
         caller.require(&[Role::Clinician], "give feedback")?;
         super::valid_uuid(id)?;
         let req: FeedbackRequest = deserialize_with_pointer(body).map_err(|e| match e {
@@ -182,13 +195,14 @@ impl Service {
             recommendation_id: id.to_string(),
             created_at: rfc3339(now),
             key_id: caller.key_id.clone(),
+            user: caller.user.clone(),
             request_id: ctx.request_id.clone(),
             outcome: req.outcome,
             arm,
             rate_given_u_per_h: rate,
             reason: req.reason.map(|r| r.trim().to_string()),
             corrects: req.corrects,
-            via: None,
+            via: via.map(str::to_string),
             outcome_timestamp: None,
             accepted_suggestions: Vec::new(),
         };
@@ -329,6 +343,7 @@ impl Service {
             recommendation_id: f.card.clone(),
             created_at: rfc3339(now),
             key_id: caller.key_id.clone(),
+            user: caller.user.clone(),
             request_id: ctx.request_id.clone(),
             outcome: f.outcome.clone(),
             arm,

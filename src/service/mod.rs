@@ -16,6 +16,7 @@
 //! "Now" is an argument, never read here, so tests can pin it.
 
 mod feedback;
+mod sessions;
 
 use std::sync::Arc;
 
@@ -26,14 +27,17 @@ use crate::fhir::{self, BundleContext, Formulas};
 use crate::protocol::Charts;
 use crate::store::chain::sha256;
 use crate::store::keys::Role;
-use crate::store::{Appended, Kind, ListFilter, NewRecord, Store, StoreError, StoredRecord};
+use crate::store::{Appended, Kind, ListFilter, NewRecord, OutcomeCount, Store, StoreError, StoredRecord};
 use crate::window::{FieldIssue, Warning, Window, WindowError, parse_request};
 use crate::wire::{
-    AuditRef, Content, Page, Recommendation, RecommendationDetail, RecommendationRecord, RecommendationResponse,
-    VerifyResponse,
+    AuditRef, Content, FeedbackView, Page, Recommendation, RecommendationDetail, RecommendationRecord,
+    RecommendationResponse, VerifyResponse,
 };
 
 pub use feedback::{CdsFeedback, CdsOverrideReason, CdsSuggestionRef, feedback_issues};
+pub use sessions::{
+    NewSession, SESSION_IDLE_MS, SESSION_MAX_MS, Session, SessionEnded, csrf_matches, csrf_token, login_secret,
+};
 
 /// A `decision_time` further ahead of the clock than this is refused (min).
 pub const MAX_DECISION_AHEAD_MIN: i64 = 5;
@@ -104,6 +108,8 @@ pub struct Caller {
     pub key_id: String,
     /// Its role.
     pub role: Role,
+    /// The person the key is labelled with, if any.
+    pub user: Option<String>,
 }
 
 impl Caller {
@@ -169,6 +175,17 @@ pub enum ServiceError {
     /// The engine's worker thread failed.
     #[error("the engine's worker failed: {0}")]
     Worker(#[from] tokio::task::JoinError),
+}
+
+/// A stored recommendation as the pages show it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordView {
+    /// The audit record (the window as received, the answer, who posted it).
+    pub record: RecommendationRecord,
+    /// Its place in the chain.
+    pub audit: AuditRef,
+    /// Every feedback, oldest first.
+    pub feedback: Vec<FeedbackView>,
 }
 
 /// A window and its recommendation, as [`advise`] gives them.
@@ -422,13 +439,39 @@ impl Service {
 
     /// A recommendation with its input window and its feedback.
     pub async fn get(&self, caller: &Caller, id: &str) -> Result<RecommendationDetail, ServiceError> {
+        let v = self.record_view(caller, id).await?;
+        let window = serde_json::from_str(&v.record.window_json).unwrap_or(serde_json::Value::Null);
+        Ok(RecommendationDetail {
+            response: RecommendationResponse::new(v.record, v.audit),
+            window,
+            feedback: v.feedback,
+        })
+    }
+
+    /// A stored recommendation as recorded (with who posted it), its place in the chain and its
+    /// feedback: what the pages show.
+    pub async fn record_view(&self, caller: &Caller, id: &str) -> Result<RecordView, ServiceError> {
         caller.require(&[Role::Clinician, Role::Auditor], "read recommendations")?;
         valid_uuid(id)?;
         let stored = recommendation_of(self.store().get(id).await?)?;
         let record: RecommendationRecord = parse_content(&stored)?;
-        let window = serde_json::from_str(&record.window_json).unwrap_or(serde_json::Value::Null);
         let feedback = feedback::history(self.store().feedback_for(id).await?)?;
-        Ok(RecommendationDetail { response: RecommendationResponse::new(record, audit_ref(&stored)), window, feedback })
+        Ok(RecordView { record, audit: audit_ref(&stored), feedback })
+    }
+
+    /// Recommendations matching `filter` with each one's current feedback, newest first.
+    pub async fn list_with_feedback(
+        &self,
+        caller: &Caller,
+        filter: ListFilter,
+    ) -> Result<(Page, Vec<Option<FeedbackView>>), ServiceError> {
+        let page = self.list(caller, filter).await?;
+        let mut current = Vec::with_capacity(page.items.len());
+        for item in &page.items {
+            let history = feedback::history(self.store().feedback_for(&item.id).await?)?;
+            current.push(history.into_iter().rfind(|f| f.superseded_by.is_none()));
+        }
+        Ok((page, current))
     }
 
     /// Recommendations matching `filter`, newest first; `next_cursor` only when more exist.
@@ -447,6 +490,21 @@ impl Service {
         Ok(Page { items, next_cursor })
     }
 
+    /// The picture of a stored recommendation (SVG), drawn from its record and window.
+    pub async fn chart(&self, caller: &Caller, id: &str) -> Result<String, ServiceError> {
+        picture(&self.record_view(caller, id).await?.record)
+    }
+
+    /// Counts of the current feedback's outcome per protocol over the filter (auditors).
+    pub async fn outcome_counts(
+        &self,
+        caller: &Caller,
+        filter: &ListFilter,
+    ) -> Result<Vec<OutcomeCount>, ServiceError> {
+        caller.require(&[Role::Auditor], "count outcomes")?;
+        Ok(self.store().outcome_counts(filter).await?)
+    }
+
     /// Recomputes the audit chain.
     pub async fn verify(&self, caller: &Caller) -> Result<VerifyResponse, ServiceError> {
         caller.require(&[Role::Auditor], "verify the audit log")?;
@@ -459,6 +517,30 @@ impl Service {
             reason: v.broken.map(|b| b.reason),
         })
     }
+}
+
+/// The window a stored recommendation was made from, validated again (it was valid when
+/// stored) against the chart id it names, whether or not that chart is still loaded.
+pub fn stored_window(record: &RecommendationRecord) -> Result<Window, ServiceError> {
+    struct Named<'a>(&'a str);
+    impl crate::window::KnownProtocols for Named<'_> {
+        fn knows(&self, id: &str) -> bool {
+            id == self.0
+        }
+        fn known(&self) -> Vec<&str> {
+            vec![self.0]
+        }
+    }
+    let corrupt = || ServiceError::Corrupt(record.id.clone());
+    let request = parse_request(record.window_json.as_bytes()).map_err(|_| corrupt())?;
+    Window::from_request(request, &Named(&record.recommendation.protocol.id)).map_err(|_| corrupt())
+}
+
+/// The picture of a stored recommendation (SVG): its advice and its window, never recomputed.
+pub fn picture(record: &RecommendationRecord) -> Result<String, ServiceError> {
+    let window = stored_window(record)?;
+    crate::report::advice_chart::svg(&record.recommendation, &window)
+        .map_err(|e| ServiceError::Corrupt(format!("{}: picture: {e}", record.id)))
 }
 
 /// Unix milliseconds of `t`.

@@ -57,18 +57,41 @@ pub struct StoredKey {
     pub role: Role,
     /// `sha256:` + hex of the key.
     pub secret_sha256: String,
+    /// The person the key belongs to (`keys create --user`); `None` for a shared role key.
+    pub user: Option<String>,
 }
 
-/// A new key: the text to hand over once, and what is stored.
-pub fn generate(role: Role) -> Result<(String, StoredKey), rand::rand_core::OsError> {
+/// Longest user label.
+pub const MAX_USER_LABEL_CHARS: usize = 100;
+
+/// Checks a user label: 1-100 printable characters after trimming.
+pub fn user_label(label: &str) -> Result<String, String> {
+    let t = label.trim();
+    if t.is_empty() || t.chars().count() > MAX_USER_LABEL_CHARS || t.chars().any(char::is_control) {
+        return Err(format!("a user label is 1-{MAX_USER_LABEL_CHARS} printable characters, such as \"RN J. Smith\""));
+    }
+    Ok(t.to_string())
+}
+
+/// A new key for `role`, labelled with `user`: the text to hand over once, and what is stored.
+pub fn generate(role: Role, user: Option<String>) -> Result<(String, StoredKey), rand::rand_core::OsError> {
     let mut id = [0u8; 8];
     let mut secret = [0u8; 24];
     OsRng.try_fill_bytes(&mut id)?;
     OsRng.try_fill_bytes(&mut secret)?;
     let id = hex(&id);
     let token = format!("gcds_{id}_{}", hex(&secret));
-    let stored = StoredKey { id, role, secret_sha256: sha256(token.as_bytes()) };
+    let stored = StoredKey { id, role, secret_sha256: sha256(token.as_bytes()), user };
     Ok((token, stored))
+}
+
+/// `n` bytes from the operating system's generator, base64url without padding: session ids
+/// and one-time form tokens.
+pub fn random_token(n: usize) -> Result<String, rand::rand_core::OsError> {
+    use base64::Engine as _;
+    let mut bytes = vec![0u8; n];
+    OsRng.try_fill_bytes(&mut bytes)?;
+    Ok(base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(bytes))
 }
 
 /// The public id of a key, if it has the key's shape.
@@ -92,10 +115,10 @@ mod tests {
 
     #[test]
     fn a_generated_key_parses_and_matches_only_itself() {
-        let (token, stored) = generate(Role::Clinician).unwrap();
+        let (token, stored) = generate(Role::Clinician, None).unwrap();
         assert_eq!(key_id(&token), Some(stored.id.as_str()));
         assert!(matches(&token, &stored));
-        let (other, _) = generate(Role::Clinician).unwrap();
+        let (other, _) = generate(Role::Clinician, None).unwrap();
         assert!(!matches(&other, &stored));
         assert!(!stored.secret_sha256.contains(&token[22..]), "the secret is not stored");
     }

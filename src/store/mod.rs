@@ -178,6 +178,107 @@ pub struct ListFilter {
     pub protocol: Option<String>,
     /// Only records with a smaller sequence number (the cursor).
     pub before_seq: Option<i64>,
+    /// The current feedback's outcome.
+    pub outcome: Option<OutcomeFilter>,
+    /// Most rows returned.
+    pub limit: i64,
+}
+
+/// The state of a recommendation's current (latest) feedback.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutcomeFilter {
+    /// Its current feedback accepted an advice.
+    Accepted,
+    /// Its current feedback overrode both.
+    Overridden,
+    /// No feedback yet.
+    NoFeedback,
+}
+
+impl OutcomeFilter {
+    /// The names of the filter as a query parameter.
+    pub const NAMES: [&'static str; 3] = ["accepted", "overridden", "none"];
+
+    /// Parses a query parameter's value.
+    pub fn parse(s: &str) -> Option<OutcomeFilter> {
+        match s {
+            "accepted" => Some(OutcomeFilter::Accepted),
+            "overridden" => Some(OutcomeFilter::Overridden),
+            "none" => Some(OutcomeFilter::NoFeedback),
+            _ => None,
+        }
+    }
+
+    /// The name as a query parameter.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            OutcomeFilter::Accepted => "accepted",
+            OutcomeFilter::Overridden => "overridden",
+            OutcomeFilter::NoFeedback => "none",
+        }
+    }
+}
+
+/// How many recommendations of a protocol have a current feedback of an outcome.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OutcomeCount {
+    /// Protocol id.
+    pub protocol: String,
+    /// `accepted`, `overridden`, or `None` for no feedback yet.
+    pub outcome: Option<String>,
+    /// Recommendations.
+    pub count: i64,
+}
+
+/// A browser session as stored, with its key.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StoredSession {
+    /// The key it was made from (as stored now).
+    pub key: StoredKey,
+    /// Unix ms.
+    pub created_at_ms: i64,
+    /// Unix ms of the last request.
+    pub last_seen_ms: i64,
+    /// Unix ms of the absolute expiry.
+    pub expires_at_ms: i64,
+    /// Unix ms of the logout, if any.
+    pub ended_at_ms: Option<i64>,
+}
+
+/// One line of the access log: who saw what, and when.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct AccessEntry {
+    /// RFC 3339, UTC.
+    pub at: String,
+    /// The key's id.
+    pub key_id: String,
+    /// The key's user label.
+    pub user: Option<String>,
+    /// What was done (`view_recommendation`, `export_csv`, ...).
+    pub action: String,
+    /// The record, patient or filter.
+    pub target: String,
+}
+
+/// A stored access-log line.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct AccessRow {
+    /// Sequence number.
+    pub seq: i64,
+    /// The entry.
+    #[serde(flatten)]
+    pub entry: AccessEntry,
+}
+
+/// Filters of the access log, newest first.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct AccessFilter {
+    /// Exact key id.
+    pub key_id: Option<String>,
+    /// Exact action.
+    pub action: Option<String>,
+    /// Only lines with a smaller sequence number.
+    pub before_seq: Option<i64>,
     /// Most rows returned.
     pub limit: i64,
 }
@@ -210,6 +311,30 @@ pub trait AuditStore: Send + Sync + std::fmt::Debug {
     fn key<'a>(&'a self, id: &'a str) -> BoxFuture<'a, Result<Option<StoredKey>, StoreError>>;
     /// Stores new keys (their hashes).
     fn add_keys<'a>(&'a self, keys: &'a [StoredKey], created_at: &'a str) -> BoxFuture<'a, Result<(), StoreError>>;
+    /// Counts of current-feedback outcomes per protocol over the recommendations matching
+    /// `filter` (its cursor and limit ignored).
+    fn outcome_counts<'a>(&'a self, filter: &'a ListFilter) -> BoxFuture<'a, Result<Vec<OutcomeCount>, StoreError>>;
+    /// Stores a new session (the SHA-256 of its id) for a key.
+    fn create_session<'a>(
+        &'a self,
+        id_sha256: &'a str,
+        key_id: &'a str,
+        now_ms: i64,
+        expires_at_ms: i64,
+    ) -> BoxFuture<'a, Result<(), StoreError>>;
+    /// The session with this id hash, with its key; `None` when unknown or its key is gone.
+    fn session<'a>(&'a self, id_sha256: &'a str) -> BoxFuture<'a, Result<Option<StoredSession>, StoreError>>;
+    /// Ends a session (logout).
+    fn end_session<'a>(&'a self, id_sha256: &'a str, now_ms: i64) -> BoxFuture<'a, Result<(), StoreError>>;
+    /// Appends an access-log line and, in the same transaction, marks the session seen now.
+    fn record_access<'a>(
+        &'a self,
+        entry: &'a AccessEntry,
+        session_sha256: Option<&'a str>,
+        now_ms: i64,
+    ) -> BoxFuture<'a, Result<(), StoreError>>;
+    /// Access-log lines matching the filter, newest first.
+    fn access_log<'a>(&'a self, filter: &'a AccessFilter) -> BoxFuture<'a, Result<Vec<AccessRow>, StoreError>>;
     /// Where the data lives, for the operator (an absolute path for SQLite).
     fn location(&self) -> String;
     /// True when opening created a new, empty database.

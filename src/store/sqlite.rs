@@ -26,7 +26,8 @@ use tokio::sync::{mpsc, oneshot};
 use super::chain::{self, ChainRow, GENESIS, Verifier};
 use super::keys::{Role, StoredKey};
 use super::{
-    Appended, AuditStore, BoxFuture, ListFilter, NewRecord, Precondition, StoreError, StoredRecord, Verification,
+    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, ListFilter, NewRecord, OutcomeCount,
+    Precondition, StoreError, StoredRecord, StoredSession, Verification,
 };
 
 /// A query over the columns of [`StoredRecord`]: `select_records!("WHERE ...")`, so that every
@@ -38,6 +39,43 @@ macro_rules! select_records {
             $tail
         )
     };
+}
+
+/// The outcome of a recommendation row's current (latest) feedback, `NULL` without feedback.
+macro_rules! current_outcome {
+    () => {
+        "(SELECT json_extract(f.content, '$.record.outcome') FROM audit_log f WHERE f.recommendation_id = audit_log.record_id AND f.kind = 'feedback' ORDER BY f.seq DESC LIMIT 1)"
+    };
+}
+
+/// The filter of [`ListFilter`] over recommendation rows, parameters `?1` to `?5`.
+macro_rules! list_where {
+    () => {
+        concat!(
+            "WHERE kind = 'recommendation' AND (?1 IS NULL OR patient_id = ?1) AND (?2 IS NULL OR decision_time_ms >= ?2) AND (?3 IS NULL OR decision_time_ms < ?3) AND (?4 IS NULL OR protocol = ?4) AND (?5 IS NULL OR (?5 = 'none' AND ",
+            current_outcome!(),
+            " IS NULL) OR ",
+            current_outcome!(),
+            " = ?5)"
+        )
+    };
+}
+
+/// A key's columns (table alias `k`), for [`key_of`].
+macro_rules! key_columns {
+    () => {
+        "k.id, k.role, k.secret_sha256, k.user_label"
+    };
+}
+
+fn key_of(r: &sqlx::sqlite::SqliteRow) -> Result<Option<StoredKey>, sqlx::Error> {
+    let role: String = r.try_get("role")?;
+    Ok(Role::parse(&role).map(|role| StoredKey {
+        id: r.try_get("id").unwrap_or_default(),
+        role,
+        secret_sha256: r.try_get("secret_sha256").unwrap_or_default(),
+        user: r.try_get("user_label").ok().flatten(),
+    }))
 }
 
 /// Most records committed in one transaction.
@@ -154,13 +192,16 @@ impl AuditStore for SqliteStore {
 
     fn list<'a>(&'a self, f: &'a ListFilter) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>> {
         Box::pin(async move {
-            Ok(sqlx::query_as::<_, StoredRecord>(
-                select_records!("WHERE kind = 'recommendation' AND (?1 IS NULL OR patient_id = ?1) AND (?2 IS NULL OR decision_time_ms >= ?2) AND (?3 IS NULL OR decision_time_ms < ?3) AND (?4 IS NULL OR protocol = ?4) AND (?5 IS NULL OR seq < ?5) ORDER BY seq DESC LIMIT ?6"),
-            )
+            Ok(sqlx::query_as::<_, StoredRecord>(concat!(
+                "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256 FROM audit_log ",
+                list_where!(),
+                " AND (?6 IS NULL OR seq < ?6) ORDER BY seq DESC LIMIT ?7"
+            ))
             .bind(&f.patient_id)
             .bind(f.from_ms)
             .bind(f.to_ms)
             .bind(&f.protocol)
+            .bind(f.outcome.map(|o| o.as_str()))
             .bind(f.before_seq)
             .bind(f.limit)
             .fetch_all(&self.read)
@@ -211,13 +252,11 @@ impl AuditStore for SqliteStore {
 
     fn keys(&self) -> BoxFuture<'_, Result<Vec<StoredKey>, StoreError>> {
         Box::pin(async move {
-            let rows = sqlx::query("SELECT id, role, secret_sha256 FROM api_keys").fetch_all(&self.read).await?;
+            let rows =
+                sqlx::query(concat!("SELECT ", key_columns!(), " FROM api_keys k")).fetch_all(&self.read).await?;
             let mut out = Vec::with_capacity(rows.len());
-            for r in rows {
-                let role: String = r.try_get("role")?;
-                if let Some(role) = Role::parse(&role) {
-                    out.push(StoredKey { id: r.try_get("id")?, role, secret_sha256: r.try_get("secret_sha256")? });
-                }
+            for r in &rows {
+                out.extend(key_of(r)?);
             }
             Ok(out)
         })
@@ -225,14 +264,14 @@ impl AuditStore for SqliteStore {
 
     fn key<'a>(&'a self, id: &'a str) -> BoxFuture<'a, Result<Option<StoredKey>, StoreError>> {
         Box::pin(async move {
-            let row = sqlx::query("SELECT id, role, secret_sha256 FROM api_keys WHERE id = ?1")
+            let row = sqlx::query(concat!("SELECT ", key_columns!(), " FROM api_keys k WHERE k.id = ?1"))
                 .bind(id)
                 .fetch_optional(&self.read)
                 .await?;
-            let Some(r) = row else { return Ok(None) };
-            let role: String = r.try_get("role")?;
-            let secret_sha256: String = r.try_get("secret_sha256")?;
-            Ok(Role::parse(&role).map(|role| StoredKey { id: id.to_string(), role, secret_sha256 }))
+            Ok(match row {
+                Some(r) => key_of(&r)?,
+                None => None,
+            })
         })
     }
 
@@ -240,16 +279,160 @@ impl AuditStore for SqliteStore {
         Box::pin(async move {
             let mut tx = self.read.begin().await?;
             for k in keys {
-                sqlx::query("INSERT INTO api_keys (id, role, secret_sha256, created_at) VALUES (?1, ?2, ?3, ?4)")
-                    .bind(&k.id)
-                    .bind(k.role.as_str())
-                    .bind(&k.secret_sha256)
-                    .bind(created_at)
+                sqlx::query(
+                    "INSERT INTO api_keys (id, role, secret_sha256, created_at, user_label) VALUES (?1, ?2, ?3, ?4, ?5)",
+                )
+                .bind(&k.id)
+                .bind(k.role.as_str())
+                .bind(&k.secret_sha256)
+                .bind(created_at)
+                .bind(&k.user)
+                .execute(&mut *tx)
+                .await?;
+            }
+            tx.commit().await?;
+            Ok(())
+        })
+    }
+
+    fn outcome_counts<'a>(&'a self, f: &'a ListFilter) -> BoxFuture<'a, Result<Vec<OutcomeCount>, StoreError>> {
+        Box::pin(async move {
+            let rows = sqlx::query(concat!(
+                "SELECT protocol, ",
+                current_outcome!(),
+                " AS outcome, COUNT(*) AS n FROM audit_log ",
+                list_where!(),
+                " GROUP BY 1, 2 ORDER BY 1, 2"
+            ))
+            .bind(&f.patient_id)
+            .bind(f.from_ms)
+            .bind(f.to_ms)
+            .bind(&f.protocol)
+            .bind(f.outcome.map(|o| o.as_str()))
+            .fetch_all(&self.read)
+            .await?;
+            rows.iter()
+                .map(|r| {
+                    Ok(OutcomeCount {
+                        protocol: r.try_get::<Option<String>, _>("protocol")?.unwrap_or_default(),
+                        outcome: r.try_get("outcome")?,
+                        count: r.try_get("n")?,
+                    })
+                })
+                .collect()
+        })
+    }
+
+    fn create_session<'a>(
+        &'a self,
+        id_sha256: &'a str,
+        key_id: &'a str,
+        now_ms: i64,
+        expires_at_ms: i64,
+    ) -> BoxFuture<'a, Result<(), StoreError>> {
+        Box::pin(async move {
+            sqlx::query(
+                "INSERT INTO ui_sessions (id_sha256, key_id, created_at_ms, last_seen_ms, expires_at_ms) VALUES (?1, ?2, ?3, ?3, ?4)",
+            )
+            .bind(id_sha256)
+            .bind(key_id)
+            .bind(now_ms)
+            .bind(expires_at_ms)
+            .execute(&self.read)
+            .await?;
+            Ok(())
+        })
+    }
+
+    fn session<'a>(&'a self, id_sha256: &'a str) -> BoxFuture<'a, Result<Option<StoredSession>, StoreError>> {
+        Box::pin(async move {
+            let row = sqlx::query(concat!(
+                "SELECT ",
+                key_columns!(),
+                ", s.created_at_ms, s.last_seen_ms, s.expires_at_ms, s.ended_at_ms
+                 FROM ui_sessions s JOIN api_keys k ON k.id = s.key_id WHERE s.id_sha256 = ?1"
+            ))
+            .bind(id_sha256)
+            .fetch_optional(&self.read)
+            .await?;
+            let Some(r) = row else { return Ok(None) };
+            let Some(key) = key_of(&r)? else { return Ok(None) };
+            Ok(Some(StoredSession {
+                key,
+                created_at_ms: r.try_get("created_at_ms")?,
+                last_seen_ms: r.try_get("last_seen_ms")?,
+                expires_at_ms: r.try_get("expires_at_ms")?,
+                ended_at_ms: r.try_get("ended_at_ms")?,
+            }))
+        })
+    }
+
+    fn end_session<'a>(&'a self, id_sha256: &'a str, now_ms: i64) -> BoxFuture<'a, Result<(), StoreError>> {
+        Box::pin(async move {
+            sqlx::query("UPDATE ui_sessions SET ended_at_ms = ?2 WHERE id_sha256 = ?1 AND ended_at_ms IS NULL")
+                .bind(id_sha256)
+                .bind(now_ms)
+                .execute(&self.read)
+                .await?;
+            Ok(())
+        })
+    }
+
+    fn record_access<'a>(
+        &'a self,
+        e: &'a AccessEntry,
+        session_sha256: Option<&'a str>,
+        now_ms: i64,
+    ) -> BoxFuture<'a, Result<(), StoreError>> {
+        Box::pin(async move {
+            let mut tx = self.read.begin().await?;
+            sqlx::query("INSERT INTO access_log (at, key_id, user_label, action, target) VALUES (?1, ?2, ?3, ?4, ?5)")
+                .bind(&e.at)
+                .bind(&e.key_id)
+                .bind(&e.user)
+                .bind(&e.action)
+                .bind(&e.target)
+                .execute(&mut *tx)
+                .await?;
+            if let Some(s) = session_sha256 {
+                sqlx::query("UPDATE ui_sessions SET last_seen_ms = ?2 WHERE id_sha256 = ?1")
+                    .bind(s)
+                    .bind(now_ms)
                     .execute(&mut *tx)
                     .await?;
             }
             tx.commit().await?;
             Ok(())
+        })
+    }
+
+    fn access_log<'a>(&'a self, f: &'a AccessFilter) -> BoxFuture<'a, Result<Vec<AccessRow>, StoreError>> {
+        Box::pin(async move {
+            let rows = sqlx::query(
+                "SELECT seq, at, key_id, user_label, action, target FROM access_log
+                 WHERE (?1 IS NULL OR key_id = ?1) AND (?2 IS NULL OR action = ?2) AND (?3 IS NULL OR seq < ?3)
+                 ORDER BY seq DESC LIMIT ?4",
+            )
+            .bind(&f.key_id)
+            .bind(&f.action)
+            .bind(f.before_seq)
+            .bind(f.limit)
+            .fetch_all(&self.read)
+            .await?;
+            rows.iter()
+                .map(|r| {
+                    Ok(AccessRow {
+                        seq: r.try_get("seq")?,
+                        entry: AccessEntry {
+                            at: r.try_get("at")?,
+                            key_id: r.try_get("key_id")?,
+                            user: r.try_get("user_label")?,
+                            action: r.try_get("action")?,
+                            target: r.try_get("target")?,
+                        },
+                    })
+                })
+                .collect()
         })
     }
 

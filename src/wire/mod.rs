@@ -150,6 +150,9 @@ pub struct FeedbackRecord {
     pub created_at: String,
     /// The caller's key id.
     pub key_id: String,
+    /// The key's user label, when it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub user: Option<String>,
     /// The request id.
     pub request_id: String,
     /// `accepted` or `overridden`.
@@ -164,7 +167,8 @@ pub struct FeedbackRecord {
     /// The feedback this one corrects.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub corrects: Option<String>,
-    /// How it came: `cds-hooks` for a CDS Hooks feedback call (absent for the REST API).
+    /// How it came: `cds-hooks` for a CDS Hooks feedback call, `ui` for the page's form (absent
+    /// for the REST API).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub via: Option<String>,
     /// CDS Hooks: the EHR's `outcomeTimestamp`.
@@ -186,6 +190,9 @@ pub struct FeedbackView {
     pub created_at: String,
     /// The caller's key id.
     pub key_id: String,
+    /// The key's user label, when it has one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub user: Option<String>,
     /// The request id.
     pub request_id: String,
     /// `accepted` or `overridden`.
@@ -213,6 +220,7 @@ impl FeedbackView {
             recommendation_id: r.recommendation_id,
             created_at: r.created_at,
             key_id: r.key_id,
+            user: r.user,
             request_id: r.request_id,
             outcome: r.outcome,
             arm: r.arm,

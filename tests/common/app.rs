@@ -207,6 +207,10 @@ pub mod spec {
     /// Fails the test unless the response is documented for its operation and status and its
     /// body validates against the documented schema.
     pub fn check(method: &Method, path: &str, reply: &Reply) {
+        // The pages are HTML for browsers, not part of the API.
+        if path == "/ui" || path.starts_with("/ui/") {
+            return;
+        }
         let Some(template) = template_for(path) else {
             assert_eq!(reply.status, StatusCode::NOT_FOUND, "undocumented path {path} answered {}", reply.status);
             assert_eq!(reply.json["code"], "not_found");

@@ -1,0 +1,546 @@
+//! The pages for clinicians and auditors (`spec/clinician-view.md`): server-rendered HTML,
+//! one stylesheet, no script, no external asset. A facade like [`crate::api`]: each handler
+//! opens the session, asks [`crate::service::Service`], records the view in the access log and
+//! renders; it decides nothing.
+//!
+//! Security: sessions from a pasted clinician or auditor key ([`session`]); a CSRF token on
+//! every form, login and logout included; on every response a Content-Security-Policy without
+//! inline script (`default-src 'none'`, the stylesheet from `'self'`), `frame-ancestors
+//! 'none'`, `nosniff`, `no-referrer` and `Cache-Control: no-store`. The picture is inline SVG;
+//! no `/v1` route accepts the cookie.
+
+pub mod pages;
+pub mod session;
+
+use axum::Router;
+use axum::body::Bytes;
+use axum::extract::{Path, RawQuery, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{Html, IntoResponse, Redirect, Response};
+use axum::routing::{get, post};
+use time::OffsetDateTime;
+
+use crate::api::AppState;
+use crate::service::{RecordView, ServiceError, SessionEnded, csrf_matches, csrf_token, login_secret, picture};
+use crate::store::keys::Role;
+use crate::store::{AccessFilter, ListFilter, OutcomeFilter};
+use pages::audit::AuditQuery;
+use session::{LOGIN_COOKIE, SESSION_COOKIE, UiSession, clear_cookie, cookie, login_cookie, session_cookie};
+
+/// The stylesheet.
+const STYLE_CSS: &str = include_str!("style.css");
+/// The policy of every page: nothing but this service's stylesheet, forms to itself, no frames.
+pub const CSP: &str =
+    "default-src 'none'; style-src 'self'; img-src 'self'; form-action 'self'; frame-ancestors 'none'; base-uri 'none'";
+/// Rows on a page.
+const PAGE_ROWS: i64 = 50;
+/// Most rows in one CSV export.
+const MAX_CSV_ROWS: usize = 100_000;
+
+/// Everything a page request can fail with, each as a page.
+#[derive(Debug, thiserror::Error)]
+pub enum UiError {
+    /// No open session: the login page, saying why.
+    #[error("{}", .0.message())]
+    LoginNeeded(SessionEnded),
+    /// A form without its token, or with another session's.
+    #[error("this form has expired or did not come from this service's page; reload the page and submit again")]
+    Csrf,
+    /// A form that cannot be read.
+    #[error("{0}")]
+    BadForm(String),
+    /// Refused or failed by the application layer.
+    #[error(transparent)]
+    Service(#[from] ServiceError),
+}
+
+impl From<crate::store::StoreError> for UiError {
+    fn from(e: crate::store::StoreError) -> Self {
+        UiError::Service(ServiceError::Store(e))
+    }
+}
+
+impl IntoResponse for UiError {
+    fn into_response(self) -> Response {
+        match self {
+            UiError::LoginNeeded(why) => match login_form(StatusCode::UNAUTHORIZED, Some(why.message()), None) {
+                Ok(r) => r,
+                Err(e) => e.into_response(),
+            },
+            other => {
+                let (status, title) = match &other {
+                    UiError::Csrf => (StatusCode::FORBIDDEN, "Form refused"),
+                    UiError::BadForm(_) => (StatusCode::BAD_REQUEST, "Form refused"),
+                    UiError::Service(ServiceError::Forbidden { .. }) => (StatusCode::FORBIDDEN, "Not for this key"),
+                    UiError::Service(ServiceError::NotFound(_)) => (StatusCode::NOT_FOUND, "Not found"),
+                    UiError::Service(ServiceError::Store(_)) => {
+                        (StatusCode::SERVICE_UNAVAILABLE, "Service unavailable")
+                    }
+                    UiError::Service(ServiceError::Invalid { .. } | ServiceError::Window(_)) => {
+                        (StatusCode::UNPROCESSABLE_ENTITY, "Refused")
+                    }
+                    _ => (StatusCode::INTERNAL_SERVER_ERROR, "Internal error"),
+                };
+                let text = match &other {
+                    UiError::Service(ServiceError::Store(_)) => {
+                        "The audit database does not answer; nothing was saved. Try again shortly, and follow the paper chart meanwhile.".to_string()
+                    }
+                    UiError::Service(
+                        ServiceError::Engine(_) | ServiceError::Corrupt(_) | ServiceError::Worker(_),
+                    ) => "Something went wrong in the service; the error is logged under this request's id.".to_string(),
+                    e => sentence(&e.to_string()),
+                };
+                let mut r = (status, Html(pages::error_page(title, &text, None).into_string())).into_response();
+                if status.is_server_error() {
+                    r.extensions_mut().insert(crate::api::ErrorCause(other.to_string()));
+                }
+                r
+            }
+        }
+    }
+}
+
+/// A message as a sentence: capital first letter, full stop.
+fn sentence(s: &str) -> String {
+    let mut c = s.chars();
+    let mut out: String = c.next().map(|f| f.to_uppercase().collect::<String>()).unwrap_or_default();
+    out.push_str(c.as_str());
+    if !out.ends_with('.') {
+        out.push('.');
+    }
+    out
+}
+
+/// The pages' routes (merged into the service's router, under its request pipeline).
+pub fn routes() -> Router<AppState> {
+    Router::new()
+        .route("/ui", get(home))
+        .route("/ui/login", get(login_page).post(login))
+        .route("/ui/logout", post(logout))
+        .route("/ui/style.css", get(style))
+        .route("/ui/patients", get(find_patient))
+        .route("/ui/patients/{patient_id}", get(patient))
+        .route("/ui/recommendations/{id}", get(recommendation))
+        .route("/ui/recommendations/{id}/feedback", post(feedback))
+        .route("/ui/audit", get(audit))
+        .route("/ui/audit.csv", get(audit_csv))
+        .route("/ui/access", get(access))
+        .layer(axum::middleware::map_response(security_headers))
+}
+
+/// The headers of every page response.
+async fn security_headers(mut r: Response) -> Response {
+    let h = r.headers_mut();
+    h.insert(header::CONTENT_SECURITY_POLICY, HeaderValue::from_static(CSP));
+    h.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
+    h.insert(header::REFERRER_POLICY, HeaderValue::from_static("no-referrer"));
+    h.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
+    if !h.contains_key(header::CACHE_CONTROL) {
+        h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    }
+    r
+}
+
+fn now() -> OffsetDateTime {
+    OffsetDateTime::now_utc()
+}
+
+fn page(markup: maud::Markup) -> Response {
+    Html(markup.into_string()).into_response()
+}
+
+fn with_cookie(mut r: Response, cookie: &str) -> Response {
+    if let Ok(v) = HeaderValue::from_str(cookie) {
+        r.headers_mut().append(header::SET_COOKIE, v);
+    }
+    r
+}
+
+/// The login form with a fresh login secret in its cookie.
+fn login_form(status: StatusCode, notice: Option<&str>, error: Option<&str>) -> Result<Response, UiError> {
+    let secret = login_secret()?;
+    let body = pages::login(&csrf_token(&secret), notice, error);
+    Ok(with_cookie((status, Html(body.into_string())).into_response(), &login_cookie(&secret)))
+}
+
+/// A urlencoded form's fields; a field sent twice is refused.
+fn form_fields(headers: &HeaderMap, body: &[u8]) -> Result<Vec<(String, String)>, UiError> {
+    let media = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
+    if !media.split(';').next().unwrap_or("").trim().eq_ignore_ascii_case("application/x-www-form-urlencoded") {
+        return Err(UiError::BadForm("a form is sent as application/x-www-form-urlencoded".into()));
+    }
+    let fields: Vec<(String, String)> =
+        serde_urlencoded::from_bytes(body).map_err(|_| UiError::BadForm("the form could not be read".into()))?;
+    for (k, (name, _)) in fields.iter().enumerate() {
+        if fields[..k].iter().any(|(n, _)| n == name) {
+            return Err(UiError::BadForm(format!("the form sent {name} twice")));
+        }
+    }
+    Ok(fields)
+}
+
+fn get_field<'a>(fields: &'a [(String, String)], name: &str) -> Option<&'a str> {
+    fields.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str())
+}
+
+/// `GET /ui/login`.
+async fn login_page() -> Result<Response, UiError> {
+    login_form(StatusCode::OK, None, None)
+}
+
+/// `POST /ui/login`: the pasted key, checked like a bearer key; integration keys are refused.
+async fn login(State(state): State<AppState>, headers: HeaderMap, body: Bytes) -> Result<Response, UiError> {
+    let fields = form_fields(&headers, &body)?;
+    let secret = cookie(&headers, LOGIN_COOKIE).ok_or(UiError::Csrf)?;
+    if !get_field(&fields, "csrf").is_some_and(|t| csrf_matches(t, secret)) {
+        return Err(UiError::Csrf);
+    }
+    let key = get_field(&fields, "key").unwrap_or("").trim();
+    let caller = match crate::api::caller_of_token(&state, key).await {
+        Ok(c) => c,
+        Err(crate::api::ApiError::Service(e)) => return Err(e.into()),
+        Err(_) => {
+            return login_form(
+                StatusCode::UNAUTHORIZED,
+                None,
+                Some("This is not a key of this service. Check it and paste it again."),
+            );
+        }
+    };
+    if caller.role == Role::Integration {
+        return login_form(
+            StatusCode::FORBIDDEN,
+            None,
+            Some(
+                "This is an integration key: it posts windows for an EHR and cannot open the pages. Log in with a clinician or auditor key.",
+            ),
+        );
+    }
+    let new = state.service.start_session(&caller, now()).await?;
+    let r = Redirect::to("/ui").into_response();
+    let r = with_cookie(r, &session_cookie(&new.cookie));
+    Ok(with_cookie(r, &clear_cookie(LOGIN_COOKIE)))
+}
+
+/// Checks a session form's CSRF token.
+fn check_csrf(s: &UiSession, fields: &[(String, String)]) -> Result<(), UiError> {
+    // The session's token is derived from its id; compare against the one it carries.
+    match get_field(fields, "csrf") {
+        Some(t)
+            if t.len() == s.0.csrf.len() && t.bytes().zip(s.0.csrf.bytes()).fold(0u8, |a, (x, y)| a | (x ^ y)) == 0 =>
+        {
+            Ok(())
+        }
+        _ => Err(UiError::Csrf),
+    }
+}
+
+/// `POST /ui/logout`.
+async fn logout(
+    State(state): State<AppState>,
+    s: UiSession,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Response, UiError> {
+    check_csrf(&s, &form_fields(&headers, &body)?)?;
+    state.service.logout(&s.0, now()).await?;
+    Ok(with_cookie(Redirect::to("/ui/login").into_response(), &clear_cookie(SESSION_COOKIE)))
+}
+
+/// `GET /ui/style.css`.
+async fn style() -> Response {
+    let mut r = STYLE_CSS.into_response();
+    r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("text/css; charset=utf-8"));
+    r.headers_mut().insert(header::CACHE_CONTROL, HeaderValue::from_static("public, max-age=3600"));
+    r
+}
+
+/// `GET /ui`: find a patient; the latest recommendations.
+async fn home(State(state): State<AppState>, s: UiSession) -> Result<Response, UiError> {
+    let (p, fb) =
+        state.service.list_with_feedback(&s.0.caller, ListFilter { limit: 20, ..ListFilter::default() }).await?;
+    state.service.record_access(&s.0.caller, "view_start_page", "-", Some(&s.0), now()).await?;
+    Ok(page(pages::advice::home(&s.0, &p.items.into_iter().zip(fb).collect::<Vec<_>>())))
+}
+
+/// `GET /ui/patients?patient_id=...`: to the patient's page.
+async fn find_patient(_s: UiSession, RawQuery(q): RawQuery) -> Result<Response, UiError> {
+    let fields: Vec<(String, String)> = serde_urlencoded::from_str(q.as_deref().unwrap_or(""))
+        .map_err(|_| UiError::BadForm("the search could not be read".into()))?;
+    let id = get_field(&fields, "patient_id").unwrap_or("").trim();
+    if id.is_empty() {
+        return Ok(Redirect::to("/ui").into_response());
+    }
+    Ok(Redirect::to(&format!("/ui/patients/{}", pages::advice::encode(id))).into_response())
+}
+
+fn cursor_of(fields: &[(String, String)]) -> Result<Option<i64>, UiError> {
+    match get_field(fields, "cursor").filter(|c| !c.is_empty()) {
+        None => Ok(None),
+        Some(c) => c
+            .strip_prefix('s')
+            .and_then(|n| n.parse::<i64>().ok())
+            .filter(|n| *n > 0)
+            .map(Some)
+            .ok_or_else(|| UiError::BadForm("the page link is not valid; start from the first page".into())),
+    }
+}
+
+/// `GET /ui/patients/{patient_id}`.
+async fn patient(
+    State(state): State<AppState>,
+    s: UiSession,
+    Path(patient_id): Path<String>,
+    RawQuery(q): RawQuery,
+) -> Result<Response, UiError> {
+    let fields: Vec<(String, String)> =
+        serde_urlencoded::from_str(q.as_deref().unwrap_or("")).map_err(|_| UiError::BadForm("bad link".into()))?;
+    if patient_id.chars().count() > crate::window::MAX_PATIENT_ID_LEN {
+        return Err(UiError::BadForm("a patient id is at most 128 characters".into()));
+    }
+    let filter = ListFilter {
+        patient_id: Some(patient_id.clone()),
+        before_seq: cursor_of(&fields)?,
+        limit: PAGE_ROWS,
+        ..ListFilter::default()
+    };
+    let (p, fb) = state.service.list_with_feedback(&s.0.caller, filter).await?;
+    state.service.record_access(&s.0.caller, "view_patient", &patient_id, Some(&s.0), now()).await?;
+    let items: Vec<_> = p.items.into_iter().zip(fb).collect();
+    Ok(page(pages::advice::patient(&s.0, &patient_id, &items, p.next_cursor)))
+}
+
+async fn recommendation_page(
+    state: &AppState,
+    s: &UiSession,
+    id: &str,
+    status: StatusCode,
+    form_error: Option<&str>,
+) -> Result<Response, UiError> {
+    let v: RecordView = state.service.record_view(&s.0.caller, id).await?;
+    let svg = picture(&v.record)?;
+    state.service.record_access(&s.0.caller, "view_recommendation", id, Some(&s.0), now()).await?;
+    Ok((status, Html(pages::advice::recommendation(&s.0, &v, svg, form_error).into_string())).into_response())
+}
+
+/// `GET /ui/recommendations/{id}`.
+async fn recommendation(
+    State(state): State<AppState>,
+    s: UiSession,
+    Path(id): Path<String>,
+) -> Result<Response, UiError> {
+    recommendation_page(&state, &s, &id, StatusCode::OK, None).await
+}
+
+/// `POST /ui/recommendations/{id}/feedback`: the form as the API's feedback body, through the
+/// same checks, audited with `via: ui`.
+async fn feedback(
+    State(state): State<AppState>,
+    s: UiSession,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    req: Request,
+) -> Result<Response, UiError> {
+    let body = axum::body::to_bytes(req.into_body(), state.config.body_limit_bytes)
+        .await
+        .map_err(|_| UiError::BadForm("the form is too large".into()))?;
+    let fields = form_fields(&headers, &body)?;
+    check_csrf(&s, &fields)?;
+    let text = |n: &str| get_field(&fields, n).map(str::trim).filter(|v| !v.is_empty());
+    let mut json = serde_json::Map::new();
+    match text("choice") {
+        Some("accept_lqg") => {
+            json.insert("outcome".into(), "accepted".into());
+            json.insert("arm".into(), "lqg".into());
+        }
+        Some("accept_protocol") => {
+            json.insert("outcome".into(), "accepted".into());
+            json.insert("arm".into(), "protocol".into());
+        }
+        Some("override") => {
+            json.insert("outcome".into(), "overridden".into());
+            if let Some(r) = text("rate") {
+                let Ok(rate) = r.parse::<f64>() else {
+                    return recommendation_page(
+                        &state,
+                        &s,
+                        &id,
+                        StatusCode::UNPROCESSABLE_ENTITY,
+                        Some("The rate given must be a number of U/h, such as 2.5."),
+                    )
+                    .await;
+                };
+                json.insert("rate_given_u_per_h".into(), rate.into());
+            }
+            if let Some(r) = text("reason") {
+                json.insert("reason".into(), r.into());
+            }
+        }
+        _ => {
+            return recommendation_page(
+                &state,
+                &s,
+                &id,
+                StatusCode::UNPROCESSABLE_ENTITY,
+                Some("Choose what was done: the model's rate, the protocol's rate, or another rate."),
+            )
+            .await;
+        }
+    }
+    if let Some(c) = text("corrects") {
+        json.insert("corrects".into(), c.into());
+    }
+    let body = serde_json::to_vec(&json).map_err(|e| UiError::BadForm(e.to_string()))?;
+    let ctx = crate::service::RequestContext {
+        request_id: headers.get(crate::api::REQUEST_ID).and_then(|v| v.to_str().ok()).unwrap_or("").to_string(),
+        idempotency_key: None,
+    };
+    match state.service.feedback_via(&s.0.caller, ctx, &id, &body, now(), Some("ui")).await {
+        Ok(_) => Ok(Redirect::to(&format!("/ui/recommendations/{id}#feedback")).into_response()),
+        Err(ServiceError::Invalid { issues, .. }) => {
+            let words: Vec<String> = issues.iter().map(|i| sentence(&i.message)).collect();
+            recommendation_page(&state, &s, &id, StatusCode::UNPROCESSABLE_ENTITY, Some(&words.join(" "))).await
+        }
+        Err(ServiceError::FeedbackConflict { .. }) => {
+            recommendation_page(
+                &state,
+                &s,
+                &id,
+                StatusCode::CONFLICT,
+                Some("Other feedback was recorded meanwhile (shown above). Check it, then submit again to correct it."),
+            )
+            .await
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Reads the audit filters; a refusal in words.
+fn audit_filter(q: &AuditQuery, protocols: &[String]) -> Result<ListFilter, String> {
+    let time = |s: &str, name: &str| -> Result<Option<i64>, String> {
+        let s = s.trim();
+        if s.is_empty() {
+            return Ok(None);
+        }
+        let t = pages::parse_time(s).or_else(|| pages::parse_time(&format!("{s}T00:00:00Z")));
+        t.map(|t| Some(crate::service::unix_ms(t)))
+            .ok_or_else(|| format!("{name} must be a date (2026-03-01) or an RFC 3339 time with an offset"))
+    };
+    let outcome = match q.outcome.as_str() {
+        "" => None,
+        o => Some(OutcomeFilter::parse(o).ok_or("feedback must be accepted, overridden or none")?),
+    };
+    if !q.protocol.is_empty() && !protocols.contains(&q.protocol) {
+        return Err(format!("unknown protocol {:?}", q.protocol));
+    }
+    if q.patient_id.chars().count() > crate::window::MAX_PATIENT_ID_LEN {
+        return Err("a patient id is at most 128 characters".into());
+    }
+    let before_seq = match q.cursor.as_str() {
+        "" => None,
+        c => Some(c.strip_prefix('s').and_then(|n| n.parse::<i64>().ok()).ok_or("the page link is not valid")?),
+    };
+    Ok(ListFilter {
+        patient_id: Some(q.patient_id.trim().to_string()).filter(|p| !p.is_empty()),
+        from_ms: time(&q.from, "From")?,
+        to_ms: time(&q.to, "Before")?,
+        protocol: Some(q.protocol.clone()).filter(|p| !p.is_empty()),
+        before_seq,
+        outcome,
+        limit: PAGE_ROWS,
+    })
+}
+
+fn audit_query(q: Option<&str>) -> Result<AuditQuery, UiError> {
+    serde_urlencoded::from_str(q.unwrap_or("")).map_err(|_| UiError::BadForm("the filters could not be read".into()))
+}
+
+fn protocol_ids(state: &AppState) -> Vec<String> {
+    state.service.engine().charts.iter().map(|c| c.id().to_string()).collect()
+}
+
+/// `GET /ui/audit` (auditors).
+async fn audit(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQuery) -> Result<Response, UiError> {
+    s.0.caller.require(&[Role::Auditor], "open the audit pages")?;
+    let query = audit_query(q.as_deref())?;
+    let protocols = protocol_ids(&state);
+    let verify = state.service.verify(&s.0.caller).await?;
+    let (filter, error) = match audit_filter(&query, &protocols) {
+        Ok(f) => (f, None),
+        Err(e) => (ListFilter { limit: PAGE_ROWS, ..ListFilter::default() }, Some(sentence(&e))),
+    };
+    let counts = state.service.outcome_counts(&s.0.caller, &filter).await?;
+    let (p, fb) = state.service.list_with_feedback(&s.0.caller, filter).await?;
+    state
+        .service
+        .record_access(&s.0.caller, "view_audit", &format!("?{}", query.query_string()), Some(&s.0), now())
+        .await?;
+    let view = pages::audit::AuditView {
+        query: &query,
+        error,
+        items: p.items.into_iter().zip(fb).collect(),
+        next: p.next_cursor,
+        counts,
+        verify,
+        protocols,
+    };
+    let status = if view.error.is_some() { StatusCode::BAD_REQUEST } else { StatusCode::OK };
+    Ok((status, Html(pages::audit::audit(&s.0, &view).into_string())).into_response())
+}
+
+/// `GET /ui/audit.csv` (auditors): the filtered list, every page of it.
+async fn audit_csv(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQuery) -> Result<Response, UiError> {
+    s.0.caller.require(&[Role::Auditor], "export the audit log")?;
+    let query = audit_query(q.as_deref())?;
+    let mut filter = audit_filter(&query, &protocol_ids(&state)).map_err(|e| UiError::BadForm(sentence(&e)))?;
+    filter.limit = 500;
+    state
+        .service
+        .record_access(&s.0.caller, "export_csv", &format!("?{}", query.query_string()), Some(&s.0), now())
+        .await?;
+    let mut out = csv::Writer::from_writer(Vec::new());
+    let fail = |e: csv::Error| UiError::BadForm(e.to_string());
+    out.write_record(pages::audit::CSV_HEADER).map_err(fail)?;
+    let mut rows = 0;
+    loop {
+        let (p, fb) = state.service.list_with_feedback(&s.0.caller, filter.clone()).await?;
+        for (item, f) in p.items.iter().zip(&fb) {
+            out.write_record(pages::audit::csv_row(item, f.as_ref())).map_err(fail)?;
+            rows += 1;
+        }
+        match p.next_cursor.and_then(|c| c.strip_prefix('s').and_then(|n| n.parse().ok())) {
+            Some(n) if rows < MAX_CSV_ROWS => filter.before_seq = Some(n),
+            _ => break,
+        }
+    }
+    let bytes = out.into_inner().map_err(|e| UiError::BadForm(e.to_string()))?;
+    let mut r = bytes.into_response();
+    let h = r.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("text/csv; charset=utf-8"));
+    h.insert(header::CONTENT_DISPOSITION, HeaderValue::from_static("attachment; filename=\"glycemic-cds-audit.csv\""));
+    Ok(r)
+}
+
+/// `GET /ui/access` (auditors).
+async fn access(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQuery) -> Result<Response, UiError> {
+    s.0.caller.require(&[Role::Auditor], "read the access log")?;
+    let fields: Vec<(String, String)> =
+        serde_urlencoded::from_str(q.as_deref().unwrap_or("")).map_err(|_| UiError::BadForm("bad link".into()))?;
+    let key_id = get_field(&fields, "key_id").unwrap_or("").trim().to_string();
+    let before_seq = match get_field(&fields, "before").filter(|b| !b.is_empty()) {
+        None => None,
+        Some(b) => Some(b.parse::<i64>().map_err(|_| UiError::BadForm("the page link is not valid".into()))?),
+    };
+    let filter = AccessFilter {
+        key_id: Some(key_id.clone()).filter(|k| !k.is_empty()),
+        action: None,
+        before_seq,
+        limit: PAGE_ROWS + 1,
+    };
+    let mut rows = state.service.access_log(&s.0.caller, filter).await?;
+    state.service.record_access(&s.0.caller, "view_access_log", &format!("key_id={key_id}"), Some(&s.0), now()).await?;
+    let more = rows.len() as i64 > PAGE_ROWS;
+    rows.truncate(PAGE_ROWS as usize);
+    let next = if more { rows.last().map(|r| r.seq) } else { None };
+    Ok(page(pages::audit::access(&s.0, &rows, &key_id, next)))
+}

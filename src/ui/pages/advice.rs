@@ -1,0 +1,397 @@
+//! The clinician's pages: the start page, a patient's recommendations, and one recommendation
+//! with both advices, its basis, its picture and the feedback form.
+
+use maud::{Markup, html};
+use time::UtcOffset;
+
+use super::{clock, date_time, field, message, num, offset_text, parse_time, percent, shell, trusted};
+use crate::service::{RecordView, Session};
+use crate::window::WindowRequest;
+use crate::wire::{FeedbackView, GuardOut, HoldSection, LqgSection, Recommendation, RecommendationResponse, RiskOut};
+
+/// The start page: find a patient, and the latest recommendations.
+pub fn home(session: &Session, latest: &[(RecommendationResponse, Option<FeedbackView>)]) -> Markup {
+    shell(
+        "Patients",
+        Some(session),
+        html! {
+            h1 { "Patients" }
+            form.filters method="get" action="/ui/patients" role="search" {
+                div {
+                    label for="patient_id" { "Patient id" }
+                    input #patient_id type="text" name="patient_id" required maxlength="128";
+                }
+                div { button.primary type="submit" { "Open" } }
+            }
+            h2 { "Latest recommendations" }
+            (list_table(latest, true))
+        },
+    )
+}
+
+/// A patient's recommendations, newest first.
+pub fn patient(
+    session: &Session,
+    patient_id: &str,
+    items: &[(RecommendationResponse, Option<FeedbackView>)],
+    next: Option<String>,
+) -> Markup {
+    shell(
+        &format!("Patient {patient_id}"),
+        Some(session),
+        html! {
+            h1 { "Patient " span #patient-id { (patient_id) } }
+            @if items.is_empty() { p { "No recommendations for this patient id." } }
+            @else { (list_table(items, false)) }
+            @if let Some(c) = next {
+                p.pager { a href=(format!("/ui/patients/{}?cursor={c}", encode(patient_id))) { "Older recommendations" } }
+            }
+        },
+    )
+}
+
+/// Percent-encodes a path segment.
+pub fn encode(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for b in s.bytes() {
+        if b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.' | b'~') {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
+fn model_rate(r: &Recommendation) -> String {
+    match &r.lqg {
+        LqgSection::Available { rate_u_per_h, .. } => format!("{} U/h", num(*rate_u_per_h)),
+        LqgSection::Unavailable { reason, .. } => format!("unavailable ({})", reason.replace('_', " ")),
+    }
+}
+
+fn guards_of(r: &Recommendation) -> Vec<&GuardOut> {
+    match &r.lqg {
+        LqgSection::Available { guards, .. } => guards.iter().collect(),
+        LqgSection::Unavailable { .. } => Vec::new(),
+    }
+}
+
+/// Feedback state in words.
+pub fn feedback_state(f: Option<&FeedbackView>) -> String {
+    match f {
+        None => "no feedback yet".into(),
+        Some(f) if f.outcome == "accepted" => match f.arm {
+            Some(crate::wire::Arm::Lqg) => "accepted: model's rate".into(),
+            Some(crate::wire::Arm::Protocol) => "accepted: protocol's rate".into(),
+            None => "accepted".into(),
+        },
+        Some(f) => format!("overridden: {} U/h", f.rate_given_u_per_h.map_or("?".into(), num)),
+    }
+}
+
+/// The list of recommendations (with the patient column on the start page).
+pub fn list_table(items: &[(RecommendationResponse, Option<FeedbackView>)], with_patient: bool) -> Markup {
+    html! {
+        div.scroll {
+            table {
+                thead { tr {
+                    th scope="col" { "Decision time" }
+                    @if with_patient { th scope="col" { "Patient" } }
+                    th scope="col" { "Protocol" }
+                    th.num scope="col" { "Protocol's rate" }
+                    th.num scope="col" { "Model's rate" }
+                    th scope="col" { "Guards" }
+                    th scope="col" { "Feedback" }
+                } }
+                tbody {
+                    @for (item, fb) in items {
+                        @let r = &item.recommendation;
+                        tr {
+                            td { a href=(format!("/ui/recommendations/{}", item.id)) { (date_time(r.decision_time, r.decision_time.offset())) } }
+                            @if with_patient {
+                                td { a href=(format!("/ui/patients/{}", encode(&r.patient_id))) { (r.patient_id) } }
+                            }
+                            td { (r.protocol.id) }
+                            td.num { (num(r.protocol.rate_u_per_h)) " U/h" }
+                            td.num { (model_rate(r)) }
+                            td { (guards_of(r).iter().map(|g| g.code.replace('_', " ")).collect::<Vec<_>>().join(", ")) }
+                            td { (feedback_state(fb.as_ref())) }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn risk_rows(prefix: &str, r: &RiskOut) -> Markup {
+    html! {
+        dt { "Chance of BG < 70 before next check" }
+        dd { (percent(&format!("{prefix}.p_below_70_before_next_check"), r.p_below_70_before_next_check)) }
+        dt { "Chance of BG < 80 before next check" }
+        dd { (percent(&format!("{prefix}.p_below_80_before_next_check"), r.p_below_80_before_next_check)) }
+        dt { "Chance of BG > 250 at next check" }
+        dd { (percent(&format!("{prefix}.p_above_250_at_next_check"), r.p_above_250_at_next_check)) }
+    }
+}
+
+fn protocol_card(r: &Recommendation, o: UtcOffset) -> Markup {
+    let p = &r.protocol;
+    let risk = match &r.lqg {
+        LqgSection::Available { risk: Some(risk), .. } => Some(risk.protocol),
+        _ => None,
+    };
+    html! {
+        section.advice.protocol aria-labelledby="protocol-advice" {
+            h2 #protocol-advice { "Protocol " (p.id) " (the chart)" }
+            div.rate { (field("protocol.rate_u_per_h", p.rate_u_per_h)) small { " U/h" } }
+            dl {
+                dt { "Next BG check" } dd { (clock(p.next_check_at, o, Some("protocol.next_check_at"))) }
+                @match &p.hold {
+                    Some(HoldSection::Stopped) => { dt { "Insulin" } dd.alert { "stop the infusion" } }
+                    Some(HoldSection::Timed { minutes, then_rate_u_per_h, restart_at }) => {
+                        dt { "Insulin" }
+                        dd.alert {
+                            "hold for " (field("protocol.hold.minutes", *minutes)) " min, then "
+                            (field("protocol.hold.then_rate_u_per_h", *then_rate_u_per_h)) " U/h at "
+                            (clock(*restart_at, o, Some("protocol.hold.restart_at")))
+                        }
+                    }
+                    None => {}
+                }
+                @if let Some(b) = p.bolus_u { dt { "Bolus" } dd { (field("protocol.bolus_u", b)) " U" } }
+                @if let Some(d) = p.dextrose_g { dt { "Dextrose" } dd.alert { "give " (field("protocol.dextrose_g", d)) " g D50" } }
+                dt { "Call the physician" } dd class=[p.call_physician.then_some("alert")] { (if p.call_physician { "yes" } else { "no" }) }
+                dt { "Rule" } dd { (p.rule) }
+                @if let Some(risk) = risk { (risk_rows("lqg.risk.protocol", &risk)) }
+            }
+        }
+    }
+}
+
+fn model_card(r: &Recommendation, o: UtcOffset) -> Markup {
+    match &r.lqg {
+        LqgSection::Available {
+            controller, rate_u_per_h, paper_rate_u_per_h, next_check_at, dextrose_g, risk, ..
+        } => {
+            let name = controller.as_deref().unwrap_or("LQG");
+            html! {
+                section.advice.model aria-labelledby="model-advice" {
+                    h2 #model-advice { "Model (" (name) " LQG)" }
+                    div.rate { (field("lqg.rate_u_per_h", *rate_u_per_h)) small { " U/h" } }
+                    dl {
+                        dt { "Next BG check" }
+                        dd { (clock(next_check_at.unwrap_or(r.next_check_at), o, Some("lqg.next_check_at"))) }
+                        @if let Some(d) = dextrose_g { dt { "Dextrose" } dd.alert { "give " (field("lqg.dextrose_g", *d)) " g D50" } }
+                        @if let Some(p) = paper_rate_u_per_h {
+                            dt { "The paper's controller" } dd { (field("lqg.paper_rate_u_per_h", *p)) " U/h" }
+                        }
+                        dt { "Call the physician" } dd class=[r.protocol.call_physician.then_some("alert")] { (if r.protocol.call_physician { "yes (the chart's rule)" } else { "no" }) }
+                        @if let Some(risk) = risk { (risk_rows("lqg.risk.lqg", &risk.lqg)) }
+                    }
+                }
+            }
+        }
+        LqgSection::Unavailable { reason, message, .. } => html! {
+            section.advice.model aria-labelledby="model-advice" {
+                h2 #model-advice { "Model" }
+                p.unavailable { "No model advice" }
+                p { (message) " " code { (reason) } }
+                p { "Follow the protocol's advice." }
+            }
+        },
+    }
+}
+
+/// One recommendation: both advices, why, the picture, the data, the model, the audit record
+/// and the feedback form.
+pub fn recommendation(session: &Session, v: &RecordView, svg: String, form_error: Option<&str>) -> Markup {
+    let r = &v.record.recommendation;
+    let o = r.decision_time.offset();
+    let window: Option<WindowRequest> = serde_json::from_str(&v.record.window_json).ok();
+    html! {
+        (shell(&format!("Advice for {}", r.patient_id), Some(session), html! {
+            h1 {
+                "Patient " a #patient-id href=(format!("/ui/patients/{}", super::advice::encode(&r.patient_id))) { (r.patient_id) }
+                ": advice at " (date_time(r.decision_time, o))
+            }
+            p.note { "Times are local clock times (" (offset_text(o)) "). Engine " (r.engine_version) ", protocol " (r.protocol.id) " version " (r.protocol.version) "." }
+            @if !r.warnings.is_empty() {
+                ul.guards aria-label="Warnings" {
+                    @for w in &r.warnings { li { strong { "Warning: " } (w.message) " " code { (w.code) } } }
+                }
+            }
+            div.advices { (protocol_card(r, o)) (model_card(r, o)) }
+            (why(r))
+            h2 { "Picture" }
+            div.chart { (trusted(svg)) }
+            (data_used(window.as_ref(), o))
+            (model_section(r))
+            (audit_section(v))
+            (feedback_section(session, v, form_error))
+        }))
+    }
+}
+
+fn why(r: &Recommendation) -> Markup {
+    let guards = guards_of(r);
+    html! {
+        h2 { "Why the model's rate" }
+        @if guards.is_empty() { p { "No guard or bound changed the model's rate." } }
+        @else {
+            ul.guards {
+                @for (k, g) in guards.iter().enumerate() {
+                    li {
+                        @if g.binding { strong { "Sets the rate: " } }
+                        (g.message)
+                        @if let Some(v) = g.value_u_per_h { " (" (field(&format!("lqg.guards.{k}.value_u_per_h"), v)) " U/h)" }
+                        " " code { (g.code) }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn data_used(w: Option<&WindowRequest>, o: UtcOffset) -> Markup {
+    let t = |s: &str| parse_time(s).map_or_else(|| html! { (s) }, |t| date_time(t, o));
+    html! {
+        h2 { "Data used (the last 24 h as received)" }
+        @if let Some(w) = w {
+            div.columns {
+                div.scroll {
+                    table {
+                        caption { "Blood glucose" }
+                        thead { tr { th scope="col" { "Time" } th.num scope="col" { "Value" } th scope="col" { "Unit" } } }
+                        tbody { @for (k, g) in w.glucose.iter().enumerate() {
+                            tr { td { (t(&g.time)) } td.num { (field(&format!("window.glucose.{k}.value"), g.value)) } td { (g.unit) } }
+                        } }
+                    }
+                }
+                div.scroll {
+                    table {
+                        caption { "Insulin infusion" }
+                        thead { tr { th scope="col" { "From" } th.num scope="col" { "Rate (U/h)" } } }
+                        tbody { @for (k, i) in w.insulin.iter().enumerate() {
+                            tr { td { (t(&i.time)) } td.num { (field(&format!("window.insulin.{k}.rate_u_per_h"), i.rate_u_per_h)) } }
+                        } }
+                    }
+                }
+                div.scroll {
+                    table {
+                        caption { "Tube feed" }
+                        thead { tr { th scope="col" { "From" } th.num scope="col" { "Rate (mL/h)" } th.num scope="col" { "Carbohydrate (g/L)" } } }
+                        tbody { @for (k, n) in w.nutrition.iter().enumerate() {
+                            tr {
+                                td { (t(&n.time)) }
+                                td.num { (field(&format!("window.nutrition.{k}.rate_ml_per_h"), n.rate_ml_per_h)) }
+                                td.num { @if let Some(c) = n.carbs_g_per_l { (field(&format!("window.nutrition.{k}.carbs_g_per_l"), c)) } @else { "140 (default)" } }
+                            }
+                        } }
+                    }
+                }
+            }
+        } @else { p { "The stored window does not read back." } }
+    }
+}
+
+fn model_section(r: &Recommendation) -> Markup {
+    html! {
+        h2 { "The fitted model" }
+        @match &r.model {
+            None => p { "No model: fewer than 2 BG values." },
+            Some(m) => div.scroll { table {
+                tbody {
+                    tr { th scope="row" { "Basal glucose G_b" } td.num { (field("model.params.basal_glucose_mg_dl", m.params.basal_glucose_mg_dl)) " mg/dL" } }
+                    tr { th scope="row" { "Relaxation rate gamma" } td.num { (field("model.params.gamma_per_h", m.params.gamma_per_h)) " per h" } }
+                    tr { th scope="row" { "Noise sigma" } td.num { (field("model.params.sigma_mg_dl", m.params.sigma_mg_dl)) " mg/dL" } }
+                    tr { th scope="row" { "Insulin effect beta" } td.num { (field("model.params.beta_mg_dl_per_u", m.params.beta_mg_dl_per_u)) " mg/dL per U" } }
+                    tr { th scope="row" { "BG values used" } td.num { (field("model.bg_values_used", m.bg_values_used as f64)) } }
+                    tr { th scope="row" { "Fit converged" } td.num { (if m.converged { "yes" } else { "no" }) } }
+                    @if let LqgSection::Available { state_estimate_mg_dl, state_sd_mg_dl, target_mg_dl, steady_state_rate_u_per_h, gain, .. } = &r.lqg {
+                        tr { th scope="row" { "BG estimate now" } td.num { (field("lqg.state_estimate_mg_dl", *state_estimate_mg_dl)) " ± " (field("lqg.state_sd_mg_dl", *state_sd_mg_dl)) " mg/dL" } }
+                        tr { th scope="row" { "Controller's target" } td.num { (field("lqg.target_mg_dl", *target_mg_dl)) " mg/dL" } }
+                        tr { th scope="row" { "Steady-state rate" } td.num { (field("lqg.steady_state_rate_u_per_h", *steady_state_rate_u_per_h)) " U/h" } }
+                        tr { th scope="row" { "Gain K" } td.num { (field("lqg.gain", *gain)) " (U/h) per mg/dL" } }
+                    }
+                }
+            } },
+        }
+        @if let Some(m) = &r.model {
+            @for w in &m.warnings { p { strong { "Fit: " } (w.message) } }
+        }
+    }
+}
+
+fn audit_section(v: &RecordView) -> Markup {
+    html! {
+        h2 { "Audit record" }
+        div.scroll { table { tbody {
+            tr { th scope="row" { "Sequence" } td { span data-field="audit.sequence" { (v.audit.sequence) } } }
+            tr { th scope="row" { "Hash" } td { code { (v.audit.hash) } } }
+            tr { th scope="row" { "Posted by key" } td { code { (v.record.key_id) } } }
+            tr { th scope="row" { "Recorded at" } td { (v.record.created_at) } }
+            tr { th scope="row" { "Request id" } td { code { (v.record.request_id) } } }
+            tr { th scope="row" { "Recommendation id" } td { code #recommendation-id { (v.record.id) } } }
+        } } }
+    }
+}
+
+fn feedback_section(session: &Session, v: &RecordView, form_error: Option<&str>) -> Markup {
+    let r = &v.record.recommendation;
+    let current = v.feedback.iter().rfind(|f| f.superseded_by.is_none());
+    let model = match &r.lqg {
+        LqgSection::Available { rate_u_per_h, .. } => Some(*rate_u_per_h),
+        LqgSection::Unavailable { .. } => None,
+    };
+    let can_give = session.caller.role == crate::store::keys::Role::Clinician;
+    html! {
+        h2 #feedback { "Feedback" }
+        @if v.feedback.is_empty() { p { "No feedback yet." } }
+        @else {
+            div.scroll { table #feedback-history {
+                thead { tr {
+                    th scope="col" { "When (UTC)" } th scope="col" { "Outcome" } th scope="col" { "Reason" }
+                    th scope="col" { "By" } th scope="col" { "Sequence" } th scope="col" { "State" }
+                } }
+                tbody { @for f in &v.feedback {
+                    tr {
+                        td { (f.created_at) }
+                        td { (feedback_state(Some(f))) }
+                        td { (f.reason.as_deref().unwrap_or("")) }
+                        td { (f.user.as_deref().unwrap_or(&f.key_id)) }
+                        td { (f.audit.sequence) }
+                        td { (if f.superseded_by.is_some() { "corrected" } else { "current" }) }
+                    }
+                } }
+            } }
+        }
+        @if let Some(e) = form_error { (message("error", e)) }
+        @if can_give {
+            form.stack method="post" action=(format!("/ui/recommendations/{}/feedback", v.record.id)) {
+                input type="hidden" name="csrf" value=(session.csrf);
+                @if let Some(c) = current { input type="hidden" name="corrects" value=(c.id); }
+                fieldset {
+                    legend { @if current.is_some() { "Correct the feedback: what was done?" } @else { "What was done?" } }
+                    @if let Some(m) = model {
+                        label { input type="radio" name="choice" value="accept_lqg" required; "Gave the model's rate, " (num(m)) " U/h" }
+                    }
+                    label { input type="radio" name="choice" value="accept_protocol" required; "Gave the protocol's rate, " (num(r.protocol.rate_u_per_h)) " U/h" }
+                    label { input type="radio" name="choice" value="override" required; "Gave another rate (enter it and why)" }
+                }
+                div {
+                    label for="rate" { "Rate given (U/h) " span.hint { "for another rate" } }
+                    input #rate type="number" name="rate" min="0" max="100" step="0.1" inputmode="decimal";
+                }
+                div {
+                    label for="reason" { "Reason " span.hint { "for another rate" } }
+                    textarea #reason name="reason" rows="2" maxlength="1000" {}
+                }
+                button.primary type="submit" { "Record feedback" }
+            }
+        } @else {
+            p.note { "Feedback is given with a clinician key." }
+        }
+    }
+}

@@ -1,0 +1,387 @@
+//! The pages, through the real router: sessions and their cookie rules, CSRF on every form,
+//! the security headers, escaping of patient data, the feedback form, the auditor's pages and
+//! the CSV export, and the picture's API route. (The browser test, `tests/browser.sh`, runs the
+//! same pages in Chromium.)
+
+mod common;
+
+use axum::body::Body;
+use axum::http::{Method, Request, StatusCode};
+use common::app::{Reply, TestApp, example, spawn_app};
+use glycemic_cds::store::keys::Role;
+use serde_json::{Value, json};
+
+/// A browser in miniature: it keeps the cookies the service sets.
+struct Client<'a> {
+    app: &'a TestApp,
+    cookies: Vec<(String, String)>,
+}
+
+impl<'a> Client<'a> {
+    fn new(app: &'a TestApp) -> Self {
+        Client { app, cookies: Vec::new() }
+    }
+
+    fn cookie_header(&self) -> String {
+        self.cookies.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join("; ")
+    }
+
+    fn keep(&mut self, r: &Reply) {
+        for v in r.headers.get_all("set-cookie") {
+            let text = v.to_str().unwrap();
+            let (pair, attrs) = text.split_once(';').unwrap();
+            let (k, v) = pair.split_once('=').unwrap();
+            self.cookies.retain(|(n, _)| n != k);
+            if !attrs.contains("Max-Age=0") {
+                self.cookies.push((k.to_string(), v.to_string()));
+            }
+        }
+    }
+
+    async fn get(&mut self, uri: &str) -> Reply {
+        let req = Request::builder().uri(uri).header("cookie", self.cookie_header()).body(Body::empty()).unwrap();
+        let r = self.app.raw(req).await;
+        self.keep(&r);
+        r
+    }
+
+    async fn post(&mut self, uri: &str, form: &[(&str, &str)]) -> Reply {
+        let body = form.iter().map(|(k, v)| format!("{k}={}", urlencode(v))).collect::<Vec<_>>().join("&");
+        let req = Request::builder()
+            .method(Method::POST)
+            .uri(uri)
+            .header("cookie", self.cookie_header())
+            .header("content-type", "application/x-www-form-urlencoded")
+            .body(Body::from(body))
+            .unwrap();
+        let r = self.app.raw(req).await;
+        self.keep(&r);
+        r
+    }
+
+    /// Logs in with a key; the login page's answer to the form.
+    async fn login(&mut self, key: &str) -> Reply {
+        let page = self.get("/ui/login").await;
+        let csrf = form_token(&page.text);
+        self.post("/ui/login", &[("key", key), ("csrf", &csrf)]).await
+    }
+
+    fn session(&self) -> Option<&str> {
+        self.cookies.iter().find(|(k, _)| k == "gcds_session").map(|(_, v)| v.as_str())
+    }
+}
+
+fn urlencode(s: &str) -> String {
+    s.bytes()
+        .map(|b| {
+            if b.is_ascii_alphanumeric() || b"-_.~".contains(&b) {
+                (b as char).to_string()
+            } else {
+                format!("%{b:02X}")
+            }
+        })
+        .collect()
+}
+
+/// The first form's CSRF token on a page.
+fn form_token(html: &str) -> String {
+    let at = html.find("name=\"csrf\" value=\"").expect("a CSRF field") + 19;
+    html[at..].split('"').next().unwrap().to_string()
+}
+
+async fn post_example(app: &TestApp, patient_id: &str) -> String {
+    let mut w = example("window-typical.json");
+    w["patient_id"] = json!(patient_id);
+    let r = app.post_window(&w).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    r.json["id"].as_str().unwrap().to_string()
+}
+
+#[tokio::test]
+async fn a_clinician_logs_in_reads_a_recommendation_and_logs_out() {
+    let app = spawn_app().await;
+    let id = post_example(&app, "ward-3-bed-7").await;
+    let mut c = Client::new(&app);
+    let r = c.login(&app.keys[&Role::Clinician]).await;
+    assert_eq!(r.status, StatusCode::SEE_OTHER, "{}", r.text);
+    assert_eq!(r.headers["location"], "/ui");
+    let set: Vec<&str> = r.headers.get_all("set-cookie").iter().map(|v| v.to_str().unwrap()).collect();
+    let session = set.iter().find(|c| c.starts_with("gcds_session=")).expect("a session cookie");
+    for attr in ["HttpOnly", "Secure", "SameSite=Strict", "Path=/ui", "Max-Age=43200"] {
+        assert!(session.contains(attr), "{session}");
+    }
+    let cookie = c.session().unwrap().to_string();
+    assert_eq!(cookie.len(), 43, "256 bits, base64url");
+
+    let page = c.get(&format!("/ui/recommendations/{id}")).await;
+    assert_eq!(page.status, StatusCode::OK);
+    assert!(page.text.contains("<svg class=\"advice-chart\""), "the picture is inline");
+    assert!(page.text.contains("data-field=\"lqg.rate_u_per_h\""));
+    // Only the hash of the session id is stored.
+    let db = std::fs::read(&app.db_path).unwrap();
+    let wal = std::fs::read(app.db_path.with_extension("db-wal")).unwrap_or_default();
+    for bytes in [&db, &wal] {
+        assert!(!String::from_utf8_lossy(bytes).contains(&cookie), "the session id is not stored in clear");
+    }
+
+    let home = c.get("/ui").await;
+    let token = form_token(&home.text);
+    let out = c.post("/ui/logout", &[("csrf", &token)]).await;
+    assert_eq!(out.status, StatusCode::SEE_OTHER);
+    // The old cookie, sent again, opens nothing.
+    let mut again = Client::new(&app);
+    again.cookies.push(("gcds_session".into(), cookie));
+    let r = again.get(&format!("/ui/recommendations/{id}")).await;
+    assert_eq!(r.status, StatusCode::UNAUTHORIZED);
+    assert!(r.text.contains("You have logged out"), "{}", r.text);
+    assert!(!r.text.contains("ward-3-bed-7"));
+}
+
+#[tokio::test]
+async fn an_integration_key_an_unknown_key_and_a_login_without_its_token_are_refused() {
+    let app = spawn_app().await;
+    let mut c = Client::new(&app);
+    let r = c.login(&app.keys[&Role::Integration]).await;
+    assert_eq!(r.status, StatusCode::FORBIDDEN);
+    assert!(r.text.contains("integration key"), "{}", r.text);
+    assert!(c.session().is_none());
+
+    let r = c.login("gcds_0123456789abcdef_000000000000000000000000000000000000000000000000").await;
+    assert_eq!(r.status, StatusCode::UNAUTHORIZED);
+    assert!(c.session().is_none());
+
+    // The right key without the form's token (a login forged from another site).
+    let mut bare = Client::new(&app);
+    let r = bare.post("/ui/login", &[("key", &app.keys[&Role::Clinician])]).await;
+    assert_eq!(r.status, StatusCode::FORBIDDEN);
+    assert!(bare.session().is_none());
+    // ... or with a token from another login page.
+    let mut other = Client::new(&app);
+    let page = other.get("/ui/login").await;
+    let mut thief = Client::new(&app);
+    thief.get("/ui/login").await;
+    let r = thief.post("/ui/login", &[("key", &app.keys[&Role::Clinician]), ("csrf", &form_token(&page.text))]).await;
+    assert_eq!(r.status, StatusCode::FORBIDDEN);
+    assert!(thief.session().is_none());
+}
+
+#[tokio::test]
+async fn a_forged_an_idle_and_an_expired_cookie_are_refused() {
+    let app = spawn_app().await;
+    let mut forged = Client::new(&app);
+    forged.cookies.push(("gcds_session".into(), "A".repeat(43)));
+    let r = forged.get("/ui").await;
+    assert_eq!(r.status, StatusCode::UNAUTHORIZED);
+    assert!(r.text.contains("not known"), "{}", r.text);
+
+    for (column, minutes, words) in
+        [("last_seen_ms", 16, "15 minutes without activity"), ("expires_at_ms", 1, "12-hour limit")]
+    {
+        let mut c = Client::new(&app);
+        c.login(&app.keys[&Role::Clinician]).await;
+        assert_eq!(c.get("/ui").await.status, StatusCode::OK);
+        // Move the session's clock back, as if the time had passed.
+        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", app.db_path.display())).await.unwrap();
+        let shift = minutes * 60 * 1000 + if column == "expires_at_ms" { 12 * 3600 * 1000 } else { 0 };
+        let sql = if column == "last_seen_ms" {
+            "UPDATE ui_sessions SET last_seen_ms = last_seen_ms - ?1"
+        } else {
+            "UPDATE ui_sessions SET expires_at_ms = expires_at_ms - ?1"
+        };
+        sqlx::query(sql).bind(shift).execute(&pool).await.unwrap();
+        pool.close().await;
+        let r = c.get("/ui").await;
+        assert_eq!(r.status, StatusCode::UNAUTHORIZED, "{column}");
+        assert!(r.text.contains(words), "{column}: {}", r.text);
+    }
+}
+
+#[tokio::test]
+async fn every_page_carries_the_security_headers_and_no_script() {
+    let app = spawn_app().await;
+    let id = post_example(&app, "p-headers").await;
+    let mut c = Client::new(&app);
+    c.login(&app.keys[&Role::Auditor]).await;
+    for uri in [
+        "/ui/login".to_string(),
+        "/ui".into(),
+        "/ui/patients/p-headers".into(),
+        format!("/ui/recommendations/{id}"),
+        "/ui/audit".into(),
+        "/ui/access".into(),
+        "/ui/recommendations/00000000-0000-4000-8000-000000000000".into(),
+    ] {
+        let r = c.get(&uri).await;
+        let h = &r.headers;
+        let csp = h["content-security-policy"].to_str().unwrap();
+        assert!(csp.contains("default-src 'none'") && csp.contains("frame-ancestors 'none'"), "{uri}: {csp}");
+        assert!(!csp.contains("unsafe-inline") && !csp.contains("script-src"), "{uri}: no script is allowed: {csp}");
+        assert_eq!(h["x-content-type-options"], "nosniff", "{uri}");
+        assert_eq!(h["referrer-policy"], "no-referrer", "{uri}");
+        assert_eq!(h["cache-control"], "no-store", "{uri}");
+        assert!(h["content-type"].to_str().unwrap().starts_with("text/html"), "{uri}");
+        assert!(!r.text.contains("<script"), "{uri} has no script");
+        assert!(!r.text.contains(" style=\""), "{uri} has no inline style");
+    }
+    let css = c.get("/ui/style.css").await;
+    assert_eq!(css.status, StatusCode::OK);
+    assert!(css.headers["content-type"].to_str().unwrap().starts_with("text/css"));
+}
+
+#[tokio::test]
+async fn a_patient_id_holding_markup_renders_as_text() {
+    let app = spawn_app().await;
+    let hostile = "<script>alert(1)</script><img src=x onerror=alert(2)>";
+    let id = post_example(&app, hostile).await;
+    let mut c = Client::new(&app);
+    c.login(&app.keys[&Role::Clinician]).await;
+    for uri in [format!("/ui/recommendations/{id}"), format!("/ui/patients/{}", urlencode(hostile)), "/ui".into()] {
+        let r = c.get(&uri).await;
+        assert_eq!(r.status, StatusCode::OK, "{uri}");
+        assert!(!r.text.contains("<script>") && !r.text.contains("<img"), "{uri}: markup escaped");
+        assert!(r.text.contains("&lt;script&gt;alert(1)&lt;/script&gt;"), "{uri}: shown as text");
+    }
+}
+
+#[tokio::test]
+async fn feedback_from_the_form_is_audited_with_the_person_and_needs_its_token() {
+    let app = spawn_app().await;
+    let id = post_example(&app, "p-feedback").await;
+    // A key labelled with a person.
+    let (token, key) = glycemic_cds::store::keys::generate(Role::Clinician, Some("RN J. Smith".into())).unwrap();
+    app.service.store().add_keys(&[key], "2026-03-02T00:00:00Z").await.unwrap();
+    let mut c = Client::new(&app);
+    assert_eq!(c.login(&token).await.status, StatusCode::SEE_OTHER);
+    let page = c.get(&format!("/ui/recommendations/{id}")).await;
+    assert!(page.text.contains("RN J. Smith (clinician)"));
+    let csrf = form_token(&page.text);
+    let uri = format!("/ui/recommendations/{id}/feedback");
+
+    // Without the token, with another's, or with a bad rate: refused, nothing written.
+    let before = app.audit_count().await;
+    assert_eq!(c.post(&uri, &[("choice", "accept_protocol")]).await.status, StatusCode::FORBIDDEN);
+    assert_eq!(
+        c.post(&uri, &[("choice", "accept_protocol"), ("csrf", &"0".repeat(64))]).await.status,
+        StatusCode::FORBIDDEN
+    );
+    let r = c.post(&uri, &[("choice", "override"), ("rate", "lots"), ("reason", "x"), ("csrf", &csrf)]).await;
+    assert_eq!(r.status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(r.text.contains("must be a number"), "{}", r.text);
+    let r = c.post(&uri, &[("choice", "override"), ("csrf", &csrf)]).await;
+    assert_eq!(r.status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(r.text.contains("An override needs the rate given"), "{}", r.text);
+    assert_eq!(app.audit_count().await, before);
+
+    let r = c.post(&uri, &[("choice", "accept_protocol"), ("csrf", &csrf)]).await;
+    assert_eq!(r.status, StatusCode::SEE_OTHER, "{}", r.text);
+    let detail = app.send(Method::GET, &format!("/v1/recommendations/{id}"), Some(Role::Auditor), None).await;
+    let fb = &detail.json["feedback"][0];
+    assert_eq!(fb["outcome"], "accepted");
+    assert_eq!(fb["arm"], "protocol");
+    assert_eq!(fb["user"], "RN J. Smith");
+    assert_eq!(app.audit_count().await, before + 1);
+
+    // A correction names the current feedback (the page's hidden field).
+    let page = c.get(&format!("/ui/recommendations/{id}")).await;
+    let current = fb["id"].as_str().unwrap();
+    assert!(page.text.contains(&format!("name=\"corrects\" value=\"{current}\"")));
+    let r = c
+        .post(
+            &uri,
+            &[
+                ("choice", "override"),
+                ("rate", "1.5"),
+                ("reason", "feed stopped"),
+                ("corrects", current),
+                ("csrf", &csrf),
+            ],
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::SEE_OTHER, "{}", r.text);
+    let detail = app.send(Method::GET, &format!("/v1/recommendations/{id}"), Some(Role::Auditor), None).await;
+    assert_eq!(detail.json["feedback"][1]["outcome"], "overridden");
+    assert_eq!(detail.json["feedback"][0]["superseded_by"], detail.json["feedback"][1]["id"]);
+
+    // The views were recorded with the person.
+    let mut auditor = Client::new(&app);
+    auditor.login(&app.keys[&Role::Auditor]).await;
+    let log = auditor.get("/ui/access").await;
+    assert!(log.text.contains("RN J. Smith") && log.text.contains("view_recommendation"), "{}", log.text);
+}
+
+#[tokio::test]
+async fn the_auditor_filters_counts_verifies_and_exports_with_formulas_neutralised() {
+    let app = spawn_app().await;
+    let a = post_example(&app, "=HYPERLINK(\"http://x\")").await;
+    let b = post_example(&app, "p-plain").await;
+    let fb = json!({ "outcome": "overridden", "rate_given_u_per_h": 2.0, "reason": "-1 feed off" });
+    let r =
+        app.send(Method::POST, &format!("/v1/recommendations/{a}/feedback"), Some(Role::Clinician), Some(&fb)).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    let _ = b;
+
+    let mut c = Client::new(&app);
+    c.login(&app.keys[&Role::Auditor]).await;
+    let page = c.get("/ui/audit").await;
+    assert_eq!(page.status, StatusCode::OK);
+    assert!(page.text.contains("Verified: all 3 records hold"), "{}", page.text);
+    assert!(page.text.contains("data-count=\"overridden\">1<") && page.text.contains("data-count=\"none\">1<"));
+    let only = c.get("/ui/audit?outcome=overridden").await;
+    assert!(
+        only.text.contains(&format!("/ui/recommendations/{a}"))
+            && !only.text.contains(&format!("/ui/recommendations/{b}"))
+    );
+    let none = c.get("/ui/audit?outcome=none&protocol=A").await;
+    assert!(
+        none.text.contains(&format!("/ui/recommendations/{b}"))
+            && !none.text.contains(&format!("/ui/recommendations/{a}"))
+    );
+    let bad = c.get("/ui/audit?from=yesterday").await;
+    assert_eq!(bad.status, StatusCode::BAD_REQUEST);
+    assert!(bad.text.contains("From must be a date"), "{}", bad.text);
+
+    let csv = c.get("/ui/audit.csv").await;
+    assert_eq!(csv.status, StatusCode::OK);
+    assert!(csv.headers["content-type"].to_str().unwrap().starts_with("text/csv"));
+    let mut rows = csv::Reader::from_reader(csv.text.as_bytes());
+    let rows: Vec<csv::StringRecord> = rows.records().map(Result::unwrap).collect();
+    assert_eq!(rows.len(), 2);
+    let hostile = rows.iter().find(|r| r[1] == *a).unwrap();
+    assert_eq!(&hostile[4], "'=HYPERLINK(\"http://x\")", "the formula is neutralised");
+    assert_eq!(&hostile[12], "'-1 feed off");
+    // A clinician has no audit pages.
+    let mut clin = Client::new(&app);
+    clin.login(&app.keys[&Role::Clinician]).await;
+    assert_eq!(clin.get("/ui/audit").await.status, StatusCode::FORBIDDEN);
+    assert_eq!(clin.get("/ui/audit.csv").await.status, StatusCode::FORBIDDEN);
+    let log = c.get("/ui/access").await;
+    assert!(log.text.contains("export_csv"));
+}
+
+#[tokio::test]
+async fn the_picture_is_served_to_api_keys_only_and_drawn_from_the_stored_record() {
+    let app = spawn_app().await;
+    let id = post_example(&app, "p-chart").await;
+    let r = app.send(Method::GET, &format!("/v1/recommendations/{id}/chart.svg"), Some(Role::Clinician), None).await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert_eq!(r.headers["content-type"], "image/svg+xml; charset=utf-8");
+    assert!(r.text.starts_with("<svg") && r.text.contains("class=\"data-area\""));
+    let stored = app.send(Method::GET, &format!("/v1/recommendations/{id}"), Some(Role::Clinician), None).await;
+    let rate = stored.json["lqg"]["rate_u_per_h"].as_f64().unwrap();
+    assert!(r.text.contains(&format!("the model's {rate} U/h")), "the picture names the stored rate");
+    // The session cookie opens no /v1 route.
+    let mut c = Client::new(&app);
+    c.login(&app.keys[&Role::Clinician]).await;
+    let cookie = c.cookie_header();
+    let req = Request::builder()
+        .uri(format!("/v1/recommendations/{id}/chart.svg"))
+        .header("cookie", cookie)
+        .body(Body::empty())
+        .unwrap();
+    let r = app.raw(req).await;
+    assert_eq!(r.status, StatusCode::UNAUTHORIZED);
+    let r = app.send(Method::GET, &format!("/v1/recommendations/{id}/chart.svg"), Some(Role::Integration), None).await;
+    assert_eq!(r.status, StatusCode::FORBIDDEN);
+    let v: Value = r.json;
+    assert_eq!(v["code"], "forbidden");
+}
