@@ -167,18 +167,14 @@ fn text_w(text: &str) -> i32 {
 
 fn legend_items(s: &Scene) -> Vec<(Swatch, String)> {
     let t = s.rec.protocol.target_mg_dl;
-    let controller = match &s.rec.lqg {
-        LqgSection::Available { controller, .. } => controller.clone().unwrap_or_else(|| "LQG".into()),
-        LqgSection::Unavailable { .. } => String::new(),
-    };
     let mut items = vec![(Swatch::Points(MEASURED), "measured BG".to_string())];
     if let Some(r) = s.model_rate {
-        items.push((Swatch::Band(MODEL), format!("forecast at the model's {r} U/h ({controller}), 5-95%")));
+        items.push((Swatch::Band(MODEL), format!("model's rate {r} U/h: forecast, 5-95%")));
     }
     if !s.rec.forecast.protocol.is_empty() {
         items.push((
             Swatch::Band(PROTOCOL),
-            format!("forecast at protocol {}'s {} U/h, 5-95%", s.rec.protocol.id, s.rec.protocol.rate_u_per_h),
+            format!("protocol {}'s rate {} U/h: forecast, 5-95%", s.rec.protocol.id, s.rec.protocol.rate_u_per_h),
         ));
     }
     items.push((Swatch::Area(TARGET), format!("target {:.0}-{:.0} mg/dL", t.low, t.high)));
@@ -188,21 +184,27 @@ fn legend_items(s: &Scene) -> Vec<(Swatch, String)> {
         items.push((Swatch::Dashed(MODEL), "model's rate from now".into()));
     }
     items.push((Swatch::Dashed(PROTOCOL), "protocol's rate from now".into()));
-    if let LqgSection::Unavailable { reason, .. } = &s.rec.lqg {
-        items.push((Swatch::Line(WHITE), format!("no model advice ({})", reason.replace('_', " "))));
+    if let LqgSection::Unavailable { .. } = &s.rec.lqg {
+        items.push((Swatch::Line(WHITE), "no model advice (see the page)".into()));
     }
     items
 }
 
-/// Where each legend entry goes: wrapped into rows that fit the width.
+/// Where each legend entry goes: two columns when every entry fits half the width, else
+/// wrapped rows.
 fn legend_layout(items: &[(Swatch, String)]) -> Vec<(i32, i32)> {
-    let (mut x, mut row) = (LEFT as i32 - 60, 0);
+    let start = 16;
+    let column = (WIDTH as i32 - 2 * start) / 2;
+    if items.iter().all(|(_, t)| 30 + text_w(t) + 12 <= column) {
+        return (0..items.len() as i32).map(|k| (start + (k % 2) * column, k / 2)).collect();
+    }
+    let (mut x, mut row) = (start, 0);
     let mut out = Vec::new();
     for (_, text) in items {
         let w = 30 + text_w(text);
-        if x + w > WIDTH as i32 - 8 && x > LEFT as i32 - 60 {
+        if x + w > WIDTH as i32 - 8 && x > start {
             row += 1;
-            x = LEFT as i32 - 60;
+            x = start;
         }
         out.push((x, row));
         x += w + 22;
@@ -552,8 +554,9 @@ fn annotate(svg: String, areas: &[Area], legend_h: u32, rec: &Recommendation) ->
         .and_then(|h| h.parse::<u32>().ok())
         .unwrap_or(600);
     let title = match &rec.lqg {
-        LqgSection::Available { rate_u_per_h, .. } => format!(
-            "BG over the last 24 h with forecasts at the model's {rate_u_per_h} U/h and the protocol's {} U/h; insulin and feed below",
+        LqgSection::Available { rate_u_per_h, controller, .. } => format!(
+            "BG over the last 24 h with forecasts at the model's {rate_u_per_h} U/h ({} LQG) and the protocol's {} U/h; insulin and feed below",
+            controller.as_deref().unwrap_or("paper"),
             rec.protocol.rate_u_per_h
         ),
         LqgSection::Unavailable { .. } => format!(

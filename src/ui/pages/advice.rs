@@ -163,9 +163,9 @@ fn protocol_card(r: &Recommendation, o: UtcOffset) -> Markup {
                 @if let Some(b) = p.bolus_u { dt { "Bolus" } dd { (field("protocol.bolus_u", b)) " U" } }
                 @if let Some(d) = p.dextrose_g { dt { "Dextrose" } dd.alert { "give " (field("protocol.dextrose_g", d)) " g D50" } }
                 dt { "Call the physician" } dd class=[p.call_physician.then_some("alert")] { (if p.call_physician { "yes" } else { "no" }) }
-                dt { "Rule" } dd { (p.rule) }
                 @if let Some(risk) = risk { (risk_rows("lqg.risk.protocol", &risk)) }
             }
+            p.rule { span.note { "Rule: " } (p.rule) }
         }
     }
 }
