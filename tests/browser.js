@@ -250,8 +250,10 @@ async function axe(page, url, label) {
     await apage.setViewport({ width: 1440, height: 900 });
     await login(apage, 'auditor');
     await apage.goto(`${BASE}/ui/audit`);
+    await Promise.all([apage.waitForNavigation(), apage.click('#verify-button')]);
     const verified = await apage.$eval('#verify-result', (e) => e.textContent);
     check(verified.includes('Verified: all 6 records hold'), 'the audit page verifies the chain', verified);
+    await apage.goto(`${BASE}/ui/audit`);
     const accepted = await apage.$eval('#counts tr[data-protocol=A] td[data-count=accepted]', (e) => e.textContent.trim());
     check(accepted === '1', 'the counts show the one accepted advice', accepted);
     await apage.screenshot({ path: path.join(ROOT, 'docs/ui/audit-1440.png') });
@@ -267,7 +269,7 @@ async function axe(page, url, label) {
     await apage.goto(`${BASE}/ui/access`);
     const access = await apage.$eval('main table', (t) => t.textContent);
     check(access.includes('RN Test Nurse') && access.includes('view_recommendation') && access.includes('export_csv'), 'the access log shows who saw what');
-    for (const [url, label] of [[`${BASE}/ui/audit`, 'the audit page'], [`${BASE}/ui/access`, 'the access log']]) await axe(ap, url, label);
+    for (const [url, label] of [[`${BASE}/ui/audit`, 'the audit page'], [`${BASE}/ui/audit/verify`, 'the chain check'], [`${BASE}/ui/access`, 'the access log']]) await axe(ap, url, label);
     await actx.close();
   } finally {
     await browser.close();

@@ -286,6 +286,9 @@ fn check_card(card: &Value) {
     assert!(uuid::Uuid::parse_str(card["uuid"].as_str().unwrap()).is_ok());
     assert!(["info", "warning", "critical"].contains(&card["indicator"].as_str().unwrap()));
     assert!(card["source"]["label"].as_str().unwrap().starts_with("glycemic-cds "));
+    // The link opens the clinician's page of this very recommendation.
+    assert_eq!(card["links"][0]["type"], "absolute");
+    assert_eq!(card["links"][0]["url"], format!("{PUBLIC_URL}/ui/recommendations/{}", card["uuid"].as_str().unwrap()));
     if card.get("suggestions").is_some() {
         assert_eq!(card["selectionBehavior"], "at-most-one");
     }

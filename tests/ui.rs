@@ -130,11 +130,17 @@ async fn a_clinician_logs_in_reads_a_recommendation_and_logs_out() {
     assert_eq!(out.status, StatusCode::SEE_OTHER);
     // The old cookie, sent again, opens nothing.
     let mut again = Client::new(&app);
-    again.cookies.push(("gcds_session".into(), cookie));
+    again.cookies.push(("gcds_session".into(), cookie.clone()));
     let r = again.get(&format!("/ui/recommendations/{id}")).await;
     assert_eq!(r.status, StatusCode::UNAUTHORIZED);
     assert!(r.text.contains("You have logged out"), "{}", r.text);
     assert!(!r.text.contains("ward-3-bed-7"));
+    // Neither the patient, the key nor the session id reached the service's log.
+    let logs = common::app::captured_logs();
+    assert!(logs.contains("/ui/recommendations/{id}"), "the capture works");
+    for secret in ["ward-3-bed-7", app.keys[&Role::Clinician].as_str(), cookie.as_str()] {
+        assert!(!logs.contains(secret), "{secret} is in the log");
+    }
 }
 
 #[tokio::test]
@@ -208,6 +214,7 @@ async fn every_page_carries_the_security_headers_and_no_script() {
         "/ui/patients/p-headers".into(),
         format!("/ui/recommendations/{id}"),
         "/ui/audit".into(),
+        "/ui/audit/verify".into(),
         "/ui/access".into(),
         "/ui/recommendations/00000000-0000-4000-8000-000000000000".into(),
     ] {
@@ -324,7 +331,8 @@ async fn the_auditor_filters_counts_verifies_and_exports_with_formulas_neutralis
     c.login(&app.keys[&Role::Auditor]).await;
     let page = c.get("/ui/audit").await;
     assert_eq!(page.status, StatusCode::OK);
-    assert!(page.text.contains("Verified: all 3 records hold"), "{}", page.text);
+    let verified = c.get("/ui/audit/verify").await;
+    assert!(verified.text.contains("Verified: all 3 records hold"), "{}", verified.text);
     assert!(page.text.contains("data-count=\"overridden\">1<") && page.text.contains("data-count=\"none\">1<"));
     let only = c.get("/ui/audit?outcome=overridden").await;
     assert!(

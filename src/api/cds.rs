@@ -117,7 +117,9 @@ pub async fn call(
         state.metrics.count_recommendation(&stored.value.recommendation);
     }
     let (latest_bg, counts) = facts.as_ref().map_or((None, (0, 0, 0)), |m| cds::facts_of(&m.request));
-    let facts = CardFacts { latest_bg, counts, version: env!("CARGO_PKG_VERSION").into(), link: None };
+    // The clinician's page of the recommendation (the EHR opens it; the clinician logs in there).
+    let link = format!("{}/ui/recommendations/{}", cfg.public_url.trim_end_matches('/'), stored.value.id);
+    let facts = CardFacts { latest_bg, counts, version: env!("CARGO_PKG_VERSION").into(), link: Some(link) };
     let card = cds::card(&stored.value, &facts, request.context.draft_orders.as_ref());
     Ok(Json(serde_json::json!({ "cards": [card] })).into_response())
 }

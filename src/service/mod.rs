@@ -466,11 +466,16 @@ impl Service {
         filter: ListFilter,
     ) -> Result<(Page, Vec<Option<FeedbackView>>), ServiceError> {
         let page = self.list(caller, filter).await?;
-        let mut current = Vec::with_capacity(page.items.len());
-        for item in &page.items {
-            let history = feedback::history(self.store().feedback_for(&item.id).await?)?;
-            current.push(history.into_iter().rfind(|f| f.superseded_by.is_none()));
-        }
+        let ids: Vec<String> = page.items.iter().map(|i| i.id.clone()).collect();
+        let all = self.store().feedback_for_all(&ids).await?;
+        let current = ids
+            .iter()
+            .map(|id| {
+                // The latest feedback is the current one (a later one must correct it).
+                let latest = all.iter().rfind(|f| &f.recommendation_id == id).cloned();
+                latest.map(|f| feedback::history(vec![f]).map(|mut h| h.remove(0))).transpose()
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         Ok((page, current))
     }
 

@@ -297,6 +297,11 @@ pub trait AuditStore: Send + Sync + std::fmt::Debug {
     ) -> BoxFuture<'a, Result<Option<StoredRecord>, StoreError>>;
     /// Feedback records on a recommendation, oldest first.
     fn feedback_for<'a>(&'a self, recommendation_id: &'a str) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>>;
+    /// Feedback records on any of these recommendations, oldest first.
+    fn feedback_for_all<'a>(
+        &'a self,
+        recommendation_ids: &'a [String],
+    ) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>>;
     /// Recommendations matching the filter, newest first, at most `filter.limit`.
     fn list<'a>(&'a self, filter: &'a ListFilter) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>>;
     /// Recomputes the whole chain.

@@ -48,11 +48,15 @@ macro_rules! current_outcome {
     };
 }
 
-/// The filter of [`ListFilter`] over recommendation rows, parameters `?1` to `?5`.
+/// The filter of [`ListFilter`] over recommendation rows, parameters `?1` to `?5`; the patient
+/// clause is written out (`patient_id = ?1` or `?1 IS NULL`) so that a patient's list uses its
+/// index, which SQLite does not for `(?1 IS NULL OR patient_id = ?1)`.
 macro_rules! list_where {
-    () => {
+    ($patient:literal) => {
         concat!(
-            "WHERE kind = 'recommendation' AND (?1 IS NULL OR patient_id = ?1) AND (?2 IS NULL OR decision_time_ms >= ?2) AND (?3 IS NULL OR decision_time_ms < ?3) AND (?4 IS NULL OR protocol = ?4) AND (?5 IS NULL OR (?5 = 'none' AND ",
+            "WHERE kind = 'recommendation' AND ",
+            $patient,
+            " AND (?2 IS NULL OR decision_time_ms >= ?2) AND (?3 IS NULL OR decision_time_ms < ?3) AND (?4 IS NULL OR protocol = ?4) AND (?5 IS NULL OR (?5 = 'none' AND ",
             current_outcome!(),
             " IS NULL) OR ",
             current_outcome!(),
@@ -83,9 +87,17 @@ pub const MAX_BATCH: usize = 512;
 /// Records waiting for the writer before callers queue.
 const QUEUE: usize = 4096;
 
+/// What the writer is asked to write: an audit record, or an access-log line (which shares the
+/// group commit, so that page views never wait on SQLite's lock against the writer).
+enum Work {
+    Record(NewRecord),
+    Access { entry: AccessEntry, session_sha256: Option<String>, now_ms: i64 },
+}
+
 struct Job {
-    record: NewRecord,
-    reply: oneshot::Sender<Result<Appended, String>>,
+    work: Work,
+    /// The record's outcome; `None` for an access-log line.
+    reply: oneshot::Sender<Result<Option<Appended>, String>>,
 }
 
 /// The SQLite audit store: a read pool and the writer's queue.
@@ -106,6 +118,9 @@ fn options(url: &str) -> Result<SqliteConnectOptions, sqlx::Error> {
         .synchronous(SqliteSynchronous::Full)
         .foreign_keys(true)
         .busy_timeout(Duration::from_secs(5))
+        // Every write (an access-log line per page view) makes the other connections drop their
+        // page caches; reading the file through a memory map makes refilling them cheap.
+        .pragma("mmap_size", "268435456")
         // Statements carry only placeholders, but the log has no use for them; slow ones still warn.
         .log_statements(tracing::log::LevelFilter::Off)
         .log_slow_statements(tracing::log::LevelFilter::Warn, Duration::from_secs(1)))
@@ -147,9 +162,12 @@ impl AuditStore for SqliteStore {
     fn append(&self, record: NewRecord) -> BoxFuture<'_, Result<Appended, StoreError>> {
         Box::pin(async move {
             let (reply, answer) = oneshot::channel();
-            self.writer.send(Job { record, reply }).await.map_err(|_| StoreError::WriterGone)?;
+            self.writer.send(Job { work: Work::Record(record), reply }).await.map_err(|_| StoreError::WriterGone)?;
             match answer.await {
-                Ok(Ok(appended)) => Ok(appended),
+                Ok(Ok(Some(appended))) => Ok(appended),
+                Ok(Ok(None)) => {
+                    Err(StoreError::BatchFailed("the writer answered an append without its outcome".into()))
+                }
                 Ok(Err(e)) => Err(StoreError::BatchFailed(e)),
                 Err(_) => Err(StoreError::WriterGone),
             }
@@ -191,19 +209,40 @@ impl AuditStore for SqliteStore {
     }
 
     fn list<'a>(&'a self, f: &'a ListFilter) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>> {
+        macro_rules! list {
+            ($patient:literal) => {
+                concat!(
+                    "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256 FROM audit_log ",
+                    list_where!($patient),
+                    " AND (?6 IS NULL OR seq < ?6) ORDER BY seq DESC LIMIT ?7"
+                )
+            };
+        }
+        let sql = if f.patient_id.is_some() { list!("patient_id = ?1") } else { list!("?1 IS NULL") };
         Box::pin(async move {
-            Ok(sqlx::query_as::<_, StoredRecord>(concat!(
-                "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256 FROM audit_log ",
-                list_where!(),
-                " AND (?6 IS NULL OR seq < ?6) ORDER BY seq DESC LIMIT ?7"
+            Ok(sqlx::query_as::<_, StoredRecord>(sql)
+                .bind(&f.patient_id)
+                .bind(f.from_ms)
+                .bind(f.to_ms)
+                .bind(&f.protocol)
+                .bind(f.outcome.map(|o| o.as_str()))
+                .bind(f.before_seq)
+                .bind(f.limit)
+                .fetch_all(&self.read)
+                .await?)
+        })
+    }
+
+    fn feedback_for_all<'a>(
+        &'a self,
+        recommendation_ids: &'a [String],
+    ) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>> {
+        Box::pin(async move {
+            let ids = serde_json::to_string(recommendation_ids).map_err(|e| StoreError::Open(e.to_string()))?;
+            Ok(sqlx::query_as::<_, StoredRecord>(select_records!(
+                "WHERE kind = 'feedback' AND recommendation_id IN (SELECT value FROM json_each(?1)) ORDER BY seq"
             ))
-            .bind(&f.patient_id)
-            .bind(f.from_ms)
-            .bind(f.to_ms)
-            .bind(&f.protocol)
-            .bind(f.outcome.map(|o| o.as_str()))
-            .bind(f.before_seq)
-            .bind(f.limit)
+            .bind(ids)
             .fetch_all(&self.read)
             .await?)
         })
@@ -296,21 +335,27 @@ impl AuditStore for SqliteStore {
     }
 
     fn outcome_counts<'a>(&'a self, f: &'a ListFilter) -> BoxFuture<'a, Result<Vec<OutcomeCount>, StoreError>> {
+        macro_rules! counts {
+            ($patient:literal) => {
+                concat!(
+                    "SELECT protocol, ",
+                    current_outcome!(),
+                    " AS outcome, COUNT(*) AS n FROM audit_log ",
+                    list_where!($patient),
+                    " GROUP BY 1, 2 ORDER BY 1, 2"
+                )
+            };
+        }
+        let sql = if f.patient_id.is_some() { counts!("patient_id = ?1") } else { counts!("?1 IS NULL") };
         Box::pin(async move {
-            let rows = sqlx::query(concat!(
-                "SELECT protocol, ",
-                current_outcome!(),
-                " AS outcome, COUNT(*) AS n FROM audit_log ",
-                list_where!(),
-                " GROUP BY 1, 2 ORDER BY 1, 2"
-            ))
-            .bind(&f.patient_id)
-            .bind(f.from_ms)
-            .bind(f.to_ms)
-            .bind(&f.protocol)
-            .bind(f.outcome.map(|o| o.as_str()))
-            .fetch_all(&self.read)
-            .await?;
+            let rows = sqlx::query(sql)
+                .bind(&f.patient_id)
+                .bind(f.from_ms)
+                .bind(f.to_ms)
+                .bind(&f.protocol)
+                .bind(f.outcome.map(|o| o.as_str()))
+                .fetch_all(&self.read)
+                .await?;
             rows.iter()
                 .map(|r| {
                     Ok(OutcomeCount {
@@ -385,24 +430,14 @@ impl AuditStore for SqliteStore {
         now_ms: i64,
     ) -> BoxFuture<'a, Result<(), StoreError>> {
         Box::pin(async move {
-            let mut tx = self.read.begin().await?;
-            sqlx::query("INSERT INTO access_log (at, key_id, user_label, action, target) VALUES (?1, ?2, ?3, ?4, ?5)")
-                .bind(&e.at)
-                .bind(&e.key_id)
-                .bind(&e.user)
-                .bind(&e.action)
-                .bind(&e.target)
-                .execute(&mut *tx)
-                .await?;
-            if let Some(s) = session_sha256 {
-                sqlx::query("UPDATE ui_sessions SET last_seen_ms = ?2 WHERE id_sha256 = ?1")
-                    .bind(s)
-                    .bind(now_ms)
-                    .execute(&mut *tx)
-                    .await?;
+            let (reply, answer) = oneshot::channel();
+            let work = Work::Access { entry: e.clone(), session_sha256: session_sha256.map(str::to_string), now_ms };
+            self.writer.send(Job { work, reply }).await.map_err(|_| StoreError::WriterGone)?;
+            match answer.await {
+                Ok(Ok(_)) => Ok(()),
+                Ok(Err(e)) => Err(StoreError::BatchFailed(e)),
+                Err(_) => Err(StoreError::WriterGone),
             }
-            tx.commit().await?;
-            Ok(())
         })
     }
 
@@ -486,12 +521,35 @@ async fn write_batch(
     conn: &mut SqliteConnection,
     batch: &[Job],
     head: &(i64, String),
-) -> Result<(Vec<Appended>, (i64, String)), sqlx::Error> {
+) -> Result<(Vec<Option<Appended>>, (i64, String)), sqlx::Error> {
     let (mut seq, mut prev) = head.clone();
     let mut outcomes = Vec::with_capacity(batch.len());
     let mut tx = conn.begin_with("BEGIN IMMEDIATE").await?;
     for job in batch {
-        let r = &job.record;
+        let r = match &job.work {
+            Work::Record(r) => r,
+            Work::Access { entry: e, session_sha256, now_ms } => {
+                sqlx::query(
+                    "INSERT INTO access_log (at, key_id, user_label, action, target) VALUES (?1, ?2, ?3, ?4, ?5)",
+                )
+                .bind(&e.at)
+                .bind(&e.key_id)
+                .bind(&e.user)
+                .bind(&e.action)
+                .bind(&e.target)
+                .execute(&mut *tx)
+                .await?;
+                if let Some(s) = session_sha256 {
+                    sqlx::query("UPDATE ui_sessions SET last_seen_ms = ?2 WHERE id_sha256 = ?1")
+                        .bind(s)
+                        .bind(now_ms)
+                        .execute(&mut *tx)
+                        .await?;
+                }
+                outcomes.push(None);
+                continue;
+            }
+        };
         if let Some(key) = &r.idempotency_key {
             let existing =
                 sqlx::query_as::<_, StoredRecord>(select_records!("WHERE key_id = ?1 AND idempotency_key = ?2"))
@@ -500,7 +558,7 @@ async fn write_batch(
                     .fetch_optional(&mut *tx)
                     .await?;
             if let Some(existing) = existing {
-                outcomes.push(Appended::Existing(existing));
+                outcomes.push(Some(Appended::Existing(existing)));
                 continue;
             }
         }
@@ -512,7 +570,7 @@ async fn write_batch(
             .fetch_optional(&mut *tx)
             .await?;
             if &latest != expected {
-                outcomes.push(Appended::PreconditionFailed { latest_feedback: latest });
+                outcomes.push(Some(Appended::PreconditionFailed { latest_feedback: latest }));
                 continue;
             }
         }
@@ -541,7 +599,7 @@ async fn write_batch(
         .bind(&hash)
         .execute(&mut *tx)
         .await?;
-        outcomes.push(Appended::New { sequence: seq, hash: hash.clone() });
+        outcomes.push(Some(Appended::New { sequence: seq, hash: hash.clone() }));
         prev = hash;
     }
     tx.commit().await?;

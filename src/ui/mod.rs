@@ -124,6 +124,7 @@ pub fn routes() -> Router<AppState> {
         .route("/ui/recommendations/{id}/feedback", post(feedback))
         .route("/ui/audit", get(audit))
         .route("/ui/audit.csv", get(audit_csv))
+        .route("/ui/audit/verify", get(verify))
         .route("/ui/access", get(access))
         .layer(axum::middleware::map_response(security_headers))
 }
@@ -464,13 +465,16 @@ async fn audit(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQuer
     s.0.caller.require(&[Role::Auditor], "open the audit pages")?;
     let query = audit_query(q.as_deref())?;
     let protocols = protocol_ids(&state);
-    let verify = state.service.verify(&s.0.caller).await?;
     let (filter, error) = match audit_filter(&query, &protocols) {
         Ok(f) => (f, None),
         Err(e) => (ListFilter { limit: PAGE_ROWS, ..ListFilter::default() }, Some(sentence(&e))),
     };
-    let counts = state.service.outcome_counts(&s.0.caller, &filter).await?;
-    let (p, fb) = state.service.list_with_feedback(&s.0.caller, filter).await?;
+    // Two independent reads, on two connections at once.
+    let (counts, listed) = tokio::join!(
+        state.service.outcome_counts(&s.0.caller, &filter),
+        state.service.list_with_feedback(&s.0.caller, filter.clone())
+    );
+    let (counts, (p, fb)) = (counts?, listed?);
     state
         .service
         .record_access(&s.0.caller, "view_audit", &format!("?{}", query.query_string()), Some(&s.0), now())
@@ -481,11 +485,17 @@ async fn audit(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQuer
         items: p.items.into_iter().zip(fb).collect(),
         next: p.next_cursor,
         counts,
-        verify,
         protocols,
     };
     let status = if view.error.is_some() { StatusCode::BAD_REQUEST } else { StatusCode::OK };
     Ok((status, Html(pages::audit::audit(&s.0, &view).into_string())).into_response())
+}
+
+/// `GET /ui/audit/verify` (auditors): recomputes the whole chain.
+async fn verify(State(state): State<AppState>, s: UiSession) -> Result<Response, UiError> {
+    let v = state.service.verify(&s.0.caller).await?;
+    state.service.record_access(&s.0.caller, "verify_chain", "-", Some(&s.0), now()).await?;
+    Ok(page(pages::audit::verified(&s.0, &v)))
 }
 
 /// `GET /ui/audit.csv` (auditors): the filtered list, every page of it.

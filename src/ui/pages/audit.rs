@@ -57,8 +57,6 @@ pub struct AuditView<'a> {
     pub next: Option<String>,
     /// Counts per protocol and outcome over the filter.
     pub counts: Vec<OutcomeCount>,
-    /// The chain's verification now.
-    pub verify: VerifyResponse,
     /// The loaded protocols, for the filter.
     pub protocols: Vec<String>,
 }
@@ -75,13 +73,9 @@ pub fn audit(session: &Session, v: &AuditView) -> Markup {
             h1 { "Audit" }
             section aria-labelledby="verify-heading" {
                 h2 #verify-heading { "The audit chain" }
-                @if v.verify.ok {
-                    p #verify-result .ok { "Verified: all " (v.verify.records) " records hold, head " code { (v.verify.head) } "." }
-                } @else {
-                    p #verify-result .broken {
-                        "Broken at sequence " (v.verify.first_broken_sequence.unwrap_or(0)) ": "
-                        (v.verify.reason.as_deref().unwrap_or("")) " (" (v.verify.records) " records before it hold)."
-                    }
+                p { "Verification recomputes every record's hash, which takes time on a long log." }
+                form method="get" action="/ui/audit/verify" {
+                    button.primary #verify-button type="submit" { "Verify the whole chain now" }
                 }
             }
             h2 { "Filters" }
@@ -141,6 +135,26 @@ fn counts_table(counts: &[OutcomeCount]) -> Markup {
             } }
         } }
     }
+}
+
+/// The result of verifying the chain.
+pub fn verified(session: &Session, v: &VerifyResponse) -> Markup {
+    shell(
+        "Audit chain",
+        Some(session),
+        html! {
+            h1 { "The audit chain" }
+            @if v.ok {
+                p #verify-result .ok { "Verified: all " (v.records) " records hold, head " code { (v.head) } "." }
+            } @else {
+                p #verify-result .broken {
+                    "Broken at sequence " (v.first_broken_sequence.unwrap_or(0)) ": "
+                    (v.reason.as_deref().unwrap_or("")) " (" (v.records) " records before it hold)."
+                }
+            }
+            p { a href="/ui/audit" { "Back to the audit page" } }
+        },
+    )
 }
 
 /// The access-log page.
