@@ -22,15 +22,16 @@
 //! | [`advice`] | one window in, one decision out: fit + controller + chart, forecasts in hours |
 //! | [`sim`] | ICUMM virtual patients, cohorts and the in-silico trial |
 //! | [`evaluation`] | statistics (paired t, Kolmogorov-Smirnov), regions, the trial's summary, the retrospective evaluation |
-//! | [`report`] | SVG figures (plotters) and Markdown tables |
+//! | [`report`] | SVG figures (plotters), the picture of one recommendation, and Markdown tables |
 //! | [`wire`] | the boundary's serializable types: the recommendation, audit records, feedback |
 //! | [`problem`] | RFC 9457 problem documents for every refusal |
 //! | [`service`] | the application layer every entry point calls: validate, decide, audit, answer |
 //! | [`store`] | the audit log behind the `AuditStore` trait; SQLite with hash chain and group commit |
 //! | [`api`] | the HTTP facade: routes, errors as problem+json, API keys, metrics |
+//! | [`ui`] | the pages for clinicians and auditors: sessions, CSRF, maud templates, the access log's views |
 //! | [`commands`] | the command-line jobs (`serve`, `recommend`, `simulate`, `evaluate`, `cohort`, `keys`, `healthcheck`) |
 //!
-//! Data flows one way. The facades (`api`, `commands`) call `service` (or, for the trial and
+//! Data flows one way. The facades (`api`, `ui`, `commands`) call `service` (or, for the trial and
 //! the evaluation, `sim` and `evaluation`), which call `advice`, which calls `model`, `control`
 //! and `protocol`. `wire` is built from engine types at the boundary; `store` is called by
 //! `service` only. The engine (`units` to `evaluation`) never touches HTTP, SQL, clocks or the

@@ -61,12 +61,13 @@ function lookup(json, dotted) {
   return dotted.split('.').reduce((v, k) => (v === undefined || v === null ? undefined : v[/^\d+$/.test(k) ? Number(k) : k]), json);
 }
 
-// HH:MM of an instant in the UTC offset of an RFC 3339 time such as 2026-03-02T15:00:00+02:00.
-function clockIn(instant, like) {
+// "YYYY-MM-DD HH:MM" of an instant in the UTC offset of an RFC 3339 time such as
+// 2026-03-02T15:00:00+02:00.
+function localIn(instant, like) {
   const m = /([+-])(\d\d):(\d\d)$/.exec(like);
   const minutes = m ? (m[1] === '-' ? -1 : 1) * (Number(m[2]) * 60 + Number(m[3])) : 0;
   const d = new Date(new Date(instant).getTime() + minutes * 60000);
-  return d.toISOString().slice(11, 16);
+  return d.toISOString().slice(0, 16).replace('T', ' ');
 }
 
 async function login(page, role) {
@@ -76,15 +77,18 @@ async function login(page, role) {
   return resp;
 }
 
-// Every [data-field] on the page against the record's JSON.
+// Every [data-field] (a number or a time) and [data-text] (a text) on the page against the
+// record's JSON. A time is shown as the decision's local clock time, with the date or without.
 async function compareNumbers(page, detail, label) {
   const fields = await page.$$eval('[data-field]', (els) =>
     els.map((e) => ({ path: e.dataset.field, scale: e.dataset.scale, text: e.textContent.trim(), datetime: e.getAttribute('datetime') })));
-  const wrong = [];
+  const texts = await page.$$eval('[data-text]', (els) => els.map((e) => ({ path: e.dataset.text, text: e.textContent.trim() })));
+  const wrong = texts.filter((t) => lookup(detail, t.path) !== t.text).map((t) => ({ ...t, want: lookup(detail, t.path) }));
   for (const f of fields) {
     const want = lookup(detail, f.path);
     if (f.datetime !== null) {
-      if (typeof want !== 'string' || new Date(f.datetime).getTime() !== new Date(want).getTime() || f.text !== clockIn(want, detail.decision_time)) {
+      const local = typeof want === 'string' ? localIn(want, detail.decision_time) : '';
+      if (typeof want !== 'string' || new Date(f.datetime).getTime() !== new Date(want).getTime() || (f.text !== local && f.text !== local.slice(11))) {
         wrong.push({ ...f, want });
       }
     } else {
@@ -94,7 +98,7 @@ async function compareNumbers(page, detail, label) {
       if (typeof want !== 'number' || !(Math.abs(got - want * scale) <= tol)) wrong.push({ ...f, want });
     }
   }
-  check(wrong.length === 0, `${label}: all ${fields.length} numbers and times on the page equal the record's JSON`, wrong.slice(0, 5));
+  check(wrong.length === 0 && texts.length > 0, `${label}: all ${fields.length} numbers and times and ${texts.length} texts on the page equal the record's JSON`, wrong.slice(0, 5));
   return fields.map((f) => f.path);
 }
 
@@ -211,6 +215,8 @@ async function axe(page, url, label) {
     const after = (await api('GET', `/v1/recommendations/${typicalId}`, 'auditor')).json;
     const fb = after.feedback[0] || {};
     check(after.feedback.length === 1 && fb.outcome === 'accepted' && fb.arm === 'lqg' && fb.user === 'RN Test Nurse', 'the feedback is in the audit log', after.feedback);
+    const withFeedback = await compareNumbers(page, after, 'with its feedback');
+    check(withFeedback.includes('feedback.0.audit.sequence'), "the feedback's sequence number is on the page");
     const verify = (await api('GET', '/v1/audit/verify', 'auditor')).json;
     check(verify.ok === true && verify.records === 6, 'the chain verifies with the feedback in it', verify);
 

@@ -393,3 +393,66 @@ async fn the_picture_is_served_to_api_keys_only_and_drawn_from_the_stored_record
     let v: Value = r.json;
     assert_eq!(v["code"], "forbidden");
 }
+
+#[tokio::test]
+async fn malformed_and_hostile_page_requests_get_a_clear_4xx_and_change_nothing() {
+    let app = spawn_app().await;
+    let id = post_example(&app, "p-hostile").await;
+    let mut c = Client::new(&app);
+    c.login(&app.keys[&Role::Clinician]).await;
+    let long = "x".repeat(5000);
+    let before = app.audit_count().await;
+    for uri in [
+        format!("/ui/patients/{long}"),
+        "/ui/patients/p-hostile?cursor=s-1".into(),
+        "/ui/patients/p-hostile?cursor=%FF%FE".into(),
+        "/ui/recommendations/not-a-uuid".into(),
+        "/ui/recommendations/00000000-0000-4000-8000-000000000000".into(),
+        "/ui/audit".into(),
+        format!("/ui/audit?patient_id={long}"),
+        "/ui/access?before=abc".into(),
+    ] {
+        let r = c.get(&uri).await;
+        assert!(r.status.is_client_error(), "{uri}: {}", r.status);
+        assert!(r.headers["content-type"].to_str().unwrap().starts_with("text/html"), "{uri}");
+    }
+    let token = form_token(&c.get(&format!("/ui/recommendations/{id}")).await.text);
+    let uri = format!("/ui/recommendations/{id}/feedback");
+    for body in [
+        vec![0xff, 0xfe, b'=', 0x80],
+        b"csrf=a&csrf=b".to_vec(),
+        format!("csrf={token}&choice=accept_lqg&choice=override").into_bytes(),
+        format!("csrf={token}&choice=override&rate=1e309&reason=x").into_bytes(),
+        format!("csrf={token}&choice=override&rate=-3&reason=x").into_bytes(),
+        format!("csrf={token}&choice=override&rate=2&reason={}", "r".repeat(2000)).into_bytes(),
+        format!("csrf={token}&choice=accept_lqg&corrects=00000000-0000-4000-8000-000000000000").into_bytes(),
+    ] {
+        let req = Request::builder()
+            .method(Method::POST)
+            .uri(&uri)
+            .header("cookie", c.cookie_header())
+            .header("content-type", "application/x-www-form-urlencoded")
+            .body(Body::from(body.clone()))
+            .unwrap();
+        let r = app.raw(req).await;
+        assert!(r.status.is_client_error(), "{:?}: {} {}", String::from_utf8_lossy(&body), r.status, r.text);
+    }
+    // A form sent as JSON, or with no session at all.
+    let req = Request::builder()
+        .method(Method::POST)
+        .uri(&uri)
+        .header("cookie", c.cookie_header())
+        .header("content-type", "application/json")
+        .body(Body::from(format!("{{\"csrf\":\"{token}\"}}")))
+        .unwrap();
+    assert_eq!(app.raw(req).await.status, StatusCode::BAD_REQUEST);
+    let mut stranger = Client::new(&app);
+    assert_eq!(
+        stranger.post(&uri, &[("csrf", &token), ("choice", "accept_lqg")]).await.status,
+        StatusCode::UNAUTHORIZED
+    );
+    assert_eq!(app.audit_count().await, before, "nothing was written");
+    // A clinician's pages do not include the auditor's.
+    assert_eq!(c.get("/ui/audit").await.status, StatusCode::FORBIDDEN);
+    assert_eq!(c.get("/ui/access").await.status, StatusCode::FORBIDDEN);
+}

@@ -165,7 +165,7 @@ fn protocol_card(r: &Recommendation, o: UtcOffset) -> Markup {
                 dt { "Call the physician" } dd class=[p.call_physician.then_some("alert")] { (if p.call_physician { "yes" } else { "no" }) }
                 @if let Some(risk) = risk { (risk_rows("lqg.risk.protocol", &risk)) }
             }
-            p.rule { span.note { "Rule: " } (p.rule) }
+            p.rule { span.note { "Rule: " } span data-text="protocol.rule" { (p.rule) } }
         }
     }
 }
@@ -214,12 +214,14 @@ pub fn recommendation(session: &Session, v: &RecordView, svg: String, form_error
         (shell(&format!("Advice for {}", r.patient_id), Some(session), html! {
             h1 {
                 "Patient " a #patient-id href=(format!("/ui/patients/{}", super::advice::encode(&r.patient_id))) { (r.patient_id) }
-                ": advice at " (date_time(r.decision_time, o))
+                ": advice at " (super::date_time_field(r.decision_time, o, "decision_time"))
             }
             p.note { "Times are local clock times (" (offset_text(o)) "). Engine " (r.engine_version) ", protocol " (r.protocol.id) " version " (r.protocol.version) "." }
             @if !r.warnings.is_empty() {
                 ul.guards aria-label="Warnings" {
-                    @for w in &r.warnings { li { strong { "Warning: " } (w.message) " " code { (w.code) } } }
+                    @for (k, w) in r.warnings.iter().enumerate() {
+                        li { strong { "Warning: " } span data-text=(format!("warnings.{k}.message")) { (w.message) } " " code { (w.code) } }
+                    }
                 }
             }
             div.advices { (protocol_card(r, o)) (model_card(r, o)) }
@@ -244,7 +246,7 @@ fn why(r: &Recommendation) -> Markup {
                 @for (k, g) in guards.iter().enumerate() {
                     li {
                         @if g.binding { strong { "Sets the rate: " } }
-                        (g.message)
+                        span data-text=(format!("lqg.guards.{k}.message")) { (g.message) }
                         @if let Some(v) = g.value_u_per_h { " (" (field(&format!("lqg.guards.{k}.value_u_per_h"), v)) " U/h)" }
                         " " code { (g.code) }
                     }
@@ -319,7 +321,9 @@ fn model_section(r: &Recommendation) -> Markup {
             } },
         }
         @if let Some(m) = &r.model {
-            @for w in &m.warnings { p { strong { "Fit: " } (w.message) } }
+            @for (k, w) in m.warnings.iter().enumerate() {
+                p { strong { "Fit: " } span data-text=(format!("model.warnings.{k}.message")) { (w.message) } }
+            }
         }
     }
 }
@@ -329,9 +333,9 @@ fn audit_section(v: &RecordView) -> Markup {
         h2 { "Audit record" }
         div.scroll { table { tbody {
             tr { th scope="row" { "Sequence" } td { span data-field="audit.sequence" { (v.audit.sequence) } } }
-            tr { th scope="row" { "Hash" } td { code { (v.audit.hash) } } }
+            tr { th scope="row" { "Hash" } td { code data-text="audit.hash" { (v.audit.hash) } } }
             tr { th scope="row" { "Posted by key" } td { code { (v.record.key_id) } } }
-            tr { th scope="row" { "Recorded at" } td { (v.record.created_at) } }
+            tr { th scope="row" { "Recorded at" } td data-text="created_at" { (v.record.created_at) } }
             tr { th scope="row" { "Request id" } td { code { (v.record.request_id) } } }
             tr { th scope="row" { "Recommendation id" } td { code #recommendation-id { (v.record.id) } } }
         } } }
@@ -355,13 +359,13 @@ fn feedback_section(session: &Session, v: &RecordView, form_error: Option<&str>)
                     th scope="col" { "When (UTC)" } th scope="col" { "Outcome" } th scope="col" { "Reason" }
                     th scope="col" { "By" } th scope="col" { "Sequence" } th scope="col" { "State" }
                 } }
-                tbody { @for f in &v.feedback {
+                tbody { @for (k, f) in v.feedback.iter().enumerate() {
                     tr {
                         td { (f.created_at) }
                         td { (feedback_state(Some(f))) }
-                        td { (f.reason.as_deref().unwrap_or("")) }
+                        td data-text=[f.reason.is_some().then(|| format!("feedback.{k}.reason"))] { (f.reason.as_deref().unwrap_or("")) }
                         td { (f.user.as_deref().unwrap_or(&f.key_id)) }
-                        td { (f.audit.sequence) }
+                        td { span data-field=(format!("feedback.{k}.audit.sequence")) { (f.audit.sequence) } }
                         td { (if f.superseded_by.is_some() { "corrected" } else { "current" }) }
                     }
                 } }
@@ -375,9 +379,9 @@ fn feedback_section(session: &Session, v: &RecordView, form_error: Option<&str>)
                 fieldset {
                     legend { @if current.is_some() { "Correct the feedback: what was done?" } @else { "What was done?" } }
                     @if let Some(m) = model {
-                        label { input type="radio" name="choice" value="accept_lqg" required; "Gave the model's rate, " (num(m)) " U/h" }
+                        label { input type="radio" name="choice" value="accept_lqg" required; "Gave the model's rate, " (field("lqg.rate_u_per_h", m)) " U/h" }
                     }
-                    label { input type="radio" name="choice" value="accept_protocol" required; "Gave the protocol's rate, " (num(r.protocol.rate_u_per_h)) " U/h" }
+                    label { input type="radio" name="choice" value="accept_protocol" required; "Gave the protocol's rate, " (field("protocol.rate_u_per_h", r.protocol.rate_u_per_h)) " U/h" }
                     label { input type="radio" name="choice" value="override" required; "Gave another rate (enter it and why)" }
                 }
                 div {

@@ -83,6 +83,16 @@ pub fn clock(t: OffsetDateTime, offset: UtcOffset, path: Option<&str>) -> Markup
     }
 }
 
+/// A record's time as date and clock time in `offset`, with its JSON path.
+pub fn date_time_field(t: OffsetDateTime, offset: UtcOffset, path: &str) -> Markup {
+    let l = t.to_offset(offset);
+    html! {
+        time datetime=(crate::units::rfc3339(t)) data-field=(path) {
+            (format!("{}-{:02}-{:02} {:02}:{:02}", l.year(), l.month() as u8, l.day(), l.hour(), l.minute()))
+        }
+    }
+}
+
 /// A time as date and clock time in `offset`.
 pub fn date_time(t: OffsetDateTime, offset: UtcOffset) -> Markup {
     let l = t.to_offset(offset);
