@@ -4,6 +4,12 @@
 -- The person a key belongs to ("RN J. Smith"); NULL for a shared role key.
 ALTER TABLE api_keys ADD COLUMN user_label TEXT;
 
+-- The auditor's page counts and filters recommendations by their current feedback: a feedback
+-- index that never touches recommendation rows, and a covering index of what the counts read.
+CREATE INDEX audit_log_feedback ON audit_log (recommendation_id, seq) WHERE kind = 'feedback';
+CREATE INDEX audit_log_summary ON audit_log (protocol, decision_time_ms, patient_id, record_id)
+    WHERE kind = 'recommendation';
+
 -- Browser sessions, made by pasting a clinician or auditor key at /ui/login. Only the SHA-256
 -- of the session id (the cookie's value) is stored. A session ends at `expires_at_ms` (12 h
 -- after login), after 15 minutes without a request, at logout (`ended_at_ms`), or when its key
