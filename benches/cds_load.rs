@@ -5,9 +5,8 @@
 //!
 //! Usage: cds_load BASE_URL KEY.pem KID ISS BODY.json [N] [C]
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::{Duration, Instant};
+#[path = "common/latency.rs"]
+mod latency;
 
 use jsonwebtoken::{Algorithm, EncodingKey, Header};
 use serde_json::json;
@@ -39,60 +38,12 @@ fn main() {
         })
         .collect();
     eprintln!("{n} tokens and bodies ready ({} bytes each)", work[0].1.len());
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
-    let (latencies, statuses, elapsed) = rt.block_on(async move {
-        let work = Arc::new(work);
-        let next = Arc::new(AtomicUsize::new(0));
-        let start = Instant::now();
-        let tasks: Vec<_> = (0..c)
-            .map(|_| {
-                let (work, next, url) = (work.clone(), next.clone(), url.clone());
-                tokio::spawn(async move {
-                    let client = reqwest::Client::builder().pool_max_idle_per_host(1).build().expect("client");
-                    let mut out = Vec::new();
-                    loop {
-                        let k = next.fetch_add(1, Ordering::Relaxed);
-                        let Some((token, body)) = work.get(k) else { break };
-                        let t0 = Instant::now();
-                        let resp = client
-                            .post(&url)
-                            .bearer_auth(token)
-                            .header("content-type", "application/json")
-                            .body(body.clone())
-                            .send()
-                            .await
-                            .expect("request");
-                        let status = resp.status().as_u16();
-                        let _ = resp.bytes().await;
-                        out.push((t0.elapsed(), status));
-                    }
-                    out
-                })
-            })
-            .collect();
-        let mut all = Vec::new();
-        for t in tasks {
-            all.extend(t.await.expect("task"));
-        }
-        let elapsed = start.elapsed();
-        let mut lat: Vec<Duration> = all.iter().map(|x| x.0).collect();
-        lat.sort();
-        let mut statuses = std::collections::BTreeMap::new();
-        for (_, s) in &all {
-            *statuses.entry(*s).or_insert(0usize) += 1;
-        }
-        (lat, statuses, elapsed)
+    let run = latency::run(n, c, move |client, k| {
+        let (token, body) = &work[k];
+        client.post(&url).bearer_auth(token).header("content-type", "application/json").body(body.clone())
     });
-    let pct = |p: f64| latencies[((p * latencies.len() as f64) as usize).min(latencies.len() - 1)].as_secs_f64() * 1e3;
-    println!(
-        "CDS patient-view calls: {n} over {c} connections in {:.2} s: {:.0} calls/s; latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms; statuses {statuses:?}",
-        elapsed.as_secs_f64(),
-        n as f64 / elapsed.as_secs_f64(),
-        pct(0.50),
-        pct(0.99),
-        latencies.last().map_or(0.0, |d| d.as_secs_f64() * 1e3)
-    );
-    if statuses.keys().any(|s| *s != 200) {
+    println!("CDS patient-view calls: {}", run.summary(n, c));
+    if run.statuses.keys().any(|s| *s != 200) {
         std::process::exit(1);
     }
 }

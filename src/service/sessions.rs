@@ -90,8 +90,7 @@ pub fn csrf_token(secret: &str) -> String {
 
 /// True when `token` is the CSRF token of `secret`; compares in constant time.
 pub fn csrf_matches(token: &str, secret: &str) -> bool {
-    let want = csrf_token(secret);
-    token.len() == want.len() && token.bytes().zip(want.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+    keys::same_secret(token, &csrf_token(secret))
 }
 
 /// A fresh random secret for the login form's cookie.

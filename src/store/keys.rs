@@ -104,9 +104,13 @@ pub fn key_id(token: &str) -> Option<&str> {
 
 /// True when `token` is the key stored as `key`; compares hashes in constant time.
 pub fn matches(token: &str, key: &StoredKey) -> bool {
-    let got = sha256(token.as_bytes());
-    got.len() == key.secret_sha256.len()
-        && got.bytes().zip(key.secret_sha256.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+    same_secret(&sha256(token.as_bytes()), &key.secret_sha256)
+}
+
+/// True when two secrets (hashes, tokens) are equal, compared in time that does not depend on
+/// where they differ.
+pub fn same_secret(a: &str, b: &str) -> bool {
+    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 #[cfg(test)]

@@ -225,13 +225,8 @@ async fn login(State(state): State<AppState>, headers: HeaderMap, body: Bytes) -
 
 /// Checks a session form's CSRF token.
 fn check_csrf(s: &UiSession, fields: &[(String, String)]) -> Result<(), UiError> {
-    // The session's token is derived from its id; compare against the one it carries.
     match get_field(fields, "csrf") {
-        Some(t)
-            if t.len() == s.0.csrf.len() && t.bytes().zip(s.0.csrf.bytes()).fold(0u8, |a, (x, y)| a | (x ^ y)) == 0 =>
-        {
-            Ok(())
-        }
+        Some(t) if crate::store::keys::same_secret(t, &s.0.csrf) => Ok(()),
         _ => Err(UiError::Csrf),
     }
 }
@@ -509,7 +504,7 @@ async fn audit_csv(State(state): State<AppState>, s: UiSession, RawQuery(q): Raw
         .record_access(&s.0.caller, "export_csv", &format!("?{}", query.query_string()), Some(&s.0), now())
         .await?;
     let mut out = csv::Writer::from_writer(Vec::new());
-    let fail = |e: csv::Error| UiError::BadForm(e.to_string());
+    let fail = |e: csv::Error| UiError::Service(ServiceError::Corrupt(format!("CSV export: {e}")));
     out.write_record(pages::audit::CSV_HEADER).map_err(fail)?;
     let mut rows = 0;
     loop {
@@ -523,7 +518,7 @@ async fn audit_csv(State(state): State<AppState>, s: UiSession, RawQuery(q): Raw
             _ => break,
         }
     }
-    let bytes = out.into_inner().map_err(|e| UiError::BadForm(e.to_string()))?;
+    let bytes = out.into_inner().map_err(|e| UiError::Service(ServiceError::Corrupt(format!("CSV export: {e}"))))?;
     let mut r = bytes.into_response();
     let h = r.headers_mut();
     h.insert(header::CONTENT_TYPE, HeaderValue::from_static("text/csv; charset=utf-8"));
