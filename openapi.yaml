@@ -519,8 +519,9 @@ components:
     Unauthorized:
       description: |
         No `Authorization` header (`missing_authorization`), one that is not `Bearer <key>`
-        (`malformed_authorization`; the scheme is case-insensitive), or a key this service does
-        not know (`unknown_key`).
+        (`malformed_authorization`; the scheme is case-insensitive), a key this service does
+        not know (`unknown_key`), a key that was revoked (`key_revoked`; every replica refuses
+        it within a second) or one past its expiry (`key_expired`).
       headers:
         WWW-Authenticate: { schema: { type: string } }
       content:

@@ -74,12 +74,56 @@ enum KeysAction {
         /// carry this label. Prefer one key per person to shared role keys.
         #[arg(long)]
         user: Option<String>,
+        /// How long the key works: 90d, 12h or 30m (default: until revoked).
+        #[arg(long)]
+        expires_in: Option<String>,
         /// Audit database URL (the service's).
         #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
         database: String,
     },
-    /// List the keys' ids, roles and user labels (never the keys).
+    /// List the keys: id, role, user label, creation, expiry and revocation (never the keys).
     List {
+        /// Audit database URL (the service's).
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
+        database: String,
+    },
+    /// Revoke a key by its id: refused by every replica within a second, its sessions ended.
+    Revoke {
+        /// The key's id (`keys list`).
+        id: String,
+        /// Audit database URL (the service's).
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
+        database: String,
+    },
+}
+
+#[derive(Subcommand)]
+enum AuditAction {
+    /// Write every record with its hash to a JSON Lines file, for verifying offline.
+    Export {
+        /// The file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Audit database URL (the service's).
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
+        database: String,
+    },
+    /// Recompute the chain of an export (--file) or of the database, without the server; exit 1
+    /// when it does not hold.
+    Verify {
+        /// An export written by `audit export`; without it the database is read.
+        #[arg(long)]
+        file: Option<PathBuf>,
+        /// A checkpoint kept earlier (`audit checkpoint`): the log must still hold that record
+        /// with that hash (finds a log whose newest records were cut off).
+        #[arg(long)]
+        expect_head: Option<glycemic_cds::commands::audit::Checkpoint>,
+        /// Audit database URL (the service's), when no --file is given.
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
+        database: String,
+    },
+    /// Print the head of the verified chain as SEQ:HASH, to keep somewhere else.
+    Checkpoint {
         /// Audit database URL (the service's).
         #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
         database: String,
@@ -88,6 +132,11 @@ enum KeysAction {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Export, verify and checkpoint the audit log.
+    Audit {
+        #[command(subcommand)]
+        action: AuditAction,
+    },
     /// Manage API keys.
     Keys {
         #[command(subcommand)]
@@ -277,21 +326,44 @@ fn threads(n: Option<usize>) -> anyhow::Result<()> {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Audit { action } => {
+            use glycemic_cds::commands::audit;
+            let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
+            match action {
+                AuditAction::Export { out, database } => {
+                    let n = rt.block_on(audit::export(&database, &out))?;
+                    println!("{n} records written to {}", out.display());
+                    Ok(ExitCode::SUCCESS)
+                }
+                AuditAction::Verify { file, expect_head, database } => {
+                    let outcome = match file {
+                        Some(f) => audit::verify_file(&f, expect_head.as_ref())?,
+                        None => rt.block_on(audit::verify_database(&database, expect_head.as_ref()))?,
+                    };
+                    println!("{}", outcome.text());
+                    Ok(if outcome.broken.is_none() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+                }
+                AuditAction::Checkpoint { database } => {
+                    println!("{}", rt.block_on(audit::checkpoint(&database))?);
+                    Ok(ExitCode::SUCCESS)
+                }
+            }
+        }
         Command::Keys { action } => {
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
             match action {
-                KeysAction::Create { role, user, database } => {
-                    let (id, key) = rt.block_on(commands::keys::create(&database, role, user))?;
+                KeysAction::Create { role, user, expires_in, database } => {
+                    let (id, key) =
+                        rt.block_on(commands::keys::create(&database, role, user, expires_in.as_deref()))?;
                     println!("{} key {id} created. It is shown only now; store it safely.", role.as_str());
                     println!("{key}");
                 }
                 KeysAction::List { database } => {
-                    for (id, role, user) in rt.block_on(commands::keys::list(&database))? {
-                        match user {
-                            Some(u) => println!("{id}\t{}\t{u}", role.as_str()),
-                            None => println!("{id}\t{}", role.as_str()),
-                        }
-                    }
+                    print!("{}", commands::keys::listing(&rt.block_on(commands::keys::list(&database))?));
+                }
+                KeysAction::Revoke { id, database } => {
+                    rt.block_on(commands::keys::revoke(&database, &id))?;
+                    println!("key {id} revoked: refused from now on (within a second by a running service)");
                 }
             }
             Ok(ExitCode::SUCCESS)

@@ -456,3 +456,23 @@ async fn malformed_and_hostile_page_requests_get_a_clear_4xx_and_change_nothing(
     assert_eq!(c.get("/ui/audit").await.status, StatusCode::FORBIDDEN);
     assert_eq!(c.get("/ui/access").await.status, StatusCode::FORBIDDEN);
 }
+
+#[tokio::test]
+async fn revoking_a_key_ends_its_sessions_and_a_revoked_key_cannot_log_in() {
+    let app = spawn_app().await;
+    let mut c = Client::new(&app);
+    c.login(&app.keys[&Role::Clinician]).await;
+    assert_eq!(c.get("/ui").await.status, StatusCode::OK);
+    let id = glycemic_cds::store::keys::key_id(&app.keys[&Role::Clinician]).unwrap().to_string();
+    assert!(app.service.store().revoke_key(&id, "2026-12-12T08:00:00Z").await.unwrap());
+    let r = c.get("/ui").await;
+    assert_eq!(r.status, StatusCode::UNAUTHORIZED);
+    assert!(r.text.contains("revoked or has expired"), "{}", r.text);
+    // The key cache trusts an entry for a second; after it the login is refused too.
+    tokio::time::sleep(std::time::Duration::from_millis(1100)).await;
+    let mut again = Client::new(&app);
+    let r = again.login(&app.keys[&Role::Clinician]).await;
+    assert_eq!(r.status, StatusCode::UNAUTHORIZED);
+    assert!(r.text.contains("This key was revoked"), "{}", r.text);
+    assert!(again.session().is_none());
+}

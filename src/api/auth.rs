@@ -21,27 +21,34 @@ pub fn bearer_token(value: &[u8]) -> Result<&str, ApiError> {
     Ok(token)
 }
 
-/// The caller a key stands for: its hash checked against the stored one.
+/// The caller a key stands for: its hash checked against the stored one, then its revocation
+/// and expiry (only for the holder of the secret: a wrong secret is `unknown_key` whatever the
+/// key's state).
 pub async fn caller_of_token(state: &AppState, token: &str) -> Result<Caller, ApiError> {
     let id = keys::key_id(token).ok_or(ApiError::UnknownKey)?;
-    let known = state.keys.read().map_err(|_| ApiError::Internal("key table lock poisoned".into()))?.get(id).cloned();
-    let stored = match known {
-        Some(k) => k,
-        // A key made by `glycemic-cds keys create` while the service runs: look it up once.
-        None => {
-            let k = state.service.store().key(id).await?.ok_or(ApiError::UnknownKey)?;
-            state
-                .keys
-                .write()
-                .map_err(|_| ApiError::Internal("key table lock poisoned".into()))?
-                .insert(k.id.clone(), k.clone());
+    let lock = || ApiError::Internal("key table lock poisoned".into());
+    let cached = state.keys.read().map_err(|_| lock())?.get(id).cloned();
+    let stored = match cached {
+        Some((k, read)) if read.elapsed() < super::KEY_CACHE_TTL => k,
+        // Not seen yet (made by `keys create` while the service runs), or read over a second ago
+        // (it may have been revoked since): read it again.
+        _ => {
+            let Some(k) = state.service.store().key(id).await? else {
+                state.keys.write().map_err(|_| lock())?.remove(id);
+                return Err(ApiError::UnknownKey);
+            };
+            state.keys.write().map_err(|_| lock())?.insert(k.id.clone(), (k.clone(), std::time::Instant::now()));
             k
         }
     };
     if !keys::matches(token, &stored) {
         return Err(ApiError::UnknownKey);
     }
-    Ok(Caller { key_id: stored.id, role: stored.role, user: stored.user })
+    match stored.usable(time::OffsetDateTime::now_utc()) {
+        Ok(()) => Ok(Caller { key_id: stored.id, role: stored.role, user: stored.user }),
+        Err(keys::KeyRefusal::Revoked) => Err(ApiError::KeyRevoked),
+        Err(keys::KeyRefusal::Expired) => Err(ApiError::KeyExpired),
+    }
 }
 
 impl FromRequestParts<AppState> for Caller {

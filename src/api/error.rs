@@ -50,6 +50,12 @@ pub enum ApiError {
     /// A bearer token that is not a key of this service.
     #[error("the key is not a key of this service (unknown, revoked or mistyped)")]
     UnknownKey,
+    /// A key that was revoked.
+    #[error("this key was revoked; ask for a new one")]
+    KeyRevoked,
+    /// A key past its expiry.
+    #[error("this key has expired; ask for a new one")]
+    KeyExpired,
     /// No such resource outside the application layer (a chart).
     #[error("{0} not found")]
     NotFound(&'static str),
@@ -146,6 +152,8 @@ impl ApiError {
             ApiError::MissingAuthorization => unauthorized("missing_authorization"),
             ApiError::MalformedAuthorization => unauthorized("malformed_authorization"),
             ApiError::UnknownKey => unauthorized("unknown_key"),
+            ApiError::KeyRevoked => unauthorized("key_revoked"),
+            ApiError::KeyExpired => unauthorized("key_expired"),
             ApiError::NotFound(_) => Problem::new(404, "not_found", "Not found", self.to_string()),
             ApiError::NotReady(_) => Problem::new(
                 503,

@@ -37,6 +37,9 @@ use crate::store::keys::{Role, StoredKey};
 /// The OpenAPI document, served at `/openapi.yaml`.
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
 
+/// Longest a key read from the store is trusted before it is read again.
+pub const KEY_CACHE_TTL: Duration = Duration::from_secs(1);
+
 /// Limits of the service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ServiceConfig {
@@ -60,8 +63,10 @@ pub struct AppState(Arc<Inner>);
 pub struct Inner {
     /// The application layer.
     pub service: Service,
-    /// API keys by id (hashes only).
-    pub keys: RwLock<HashMap<String, StoredKey>>,
+    /// API keys by id (hashes only), each with when it was read from the store: an entry older
+    /// than [`KEY_CACHE_TTL`] is read again, so that a revocation reaches every replica within
+    /// a second.
+    pub keys: RwLock<HashMap<String, (StoredKey, std::time::Instant)>>,
     /// Metrics.
     pub metrics: Metrics,
     /// Limits.
@@ -98,7 +103,8 @@ impl AppState {
 
     /// [`AppState::new`] with the CDS Hooks facade configured.
     pub async fn with_cds(service: Service, config: ServiceConfig, cds: Option<CdsConfig>) -> Result<Self, ApiError> {
-        let keys = service.store().keys().await?.into_iter().map(|k| (k.id.clone(), k)).collect();
+        let read = std::time::Instant::now();
+        let keys = service.store().keys().await?.into_iter().map(|k| (k.id.clone(), (k, read))).collect();
         Ok(AppState(Arc::new(Inner { service, keys: RwLock::new(keys), metrics: Metrics::default(), config, cds })))
     }
 
@@ -118,7 +124,7 @@ impl AppState {
         self.service.store().add_keys(&stored, &rfc3339(time::OffsetDateTime::now_utc())).await?;
         let mut keys = self.keys.write().map_err(|_| ApiError::Internal("lock".into()))?;
         for k in stored {
-            keys.insert(k.id.clone(), k);
+            keys.insert(k.id.clone(), (k, std::time::Instant::now()));
         }
         Ok(shown)
     }

@@ -1,5 +1,6 @@
 //! The command-line jobs. `main` parses the arguments and calls one of these.
 
+pub mod audit;
 pub mod cohort;
 pub mod evaluate;
 pub mod healthcheck;

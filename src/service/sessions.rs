@@ -37,6 +37,8 @@ pub enum SessionEnded {
     Idle,
     /// 12 h after login.
     Expired,
+    /// Its key was revoked or has expired.
+    KeyWithdrawn,
 }
 
 impl SessionEnded {
@@ -48,6 +50,7 @@ impl SessionEnded {
             SessionEnded::LoggedOut => "session_logged_out",
             SessionEnded::Idle => "session_idle",
             SessionEnded::Expired => "session_expired",
+            SessionEnded::KeyWithdrawn => "session_key_withdrawn",
         }
     }
 
@@ -59,6 +62,9 @@ impl SessionEnded {
             SessionEnded::LoggedOut => "You have logged out. Log in again to continue.",
             SessionEnded::Idle => "Your session ended after 15 minutes without activity. Log in again.",
             SessionEnded::Expired => "Your session reached its 12-hour limit. Log in again.",
+            SessionEnded::KeyWithdrawn => {
+                "The key of this session was revoked or has expired, which ended the session. Log in with a current key."
+            }
         }
     }
 }
@@ -137,6 +143,11 @@ impl Service {
         }
         if !matches!(s.key.role, Role::Clinician | Role::Auditor) {
             return Ok(Err(SessionEnded::Unknown));
+        }
+        // Revoking a key ends its sessions.
+        if s.key.usable(now).is_err() {
+            self.store().end_session(&id_sha256, now_ms).await?;
+            return Ok(Err(SessionEnded::KeyWithdrawn));
         }
         let caller = Caller { key_id: s.key.id, role: s.key.role, user: s.key.user };
         Ok(Ok(Session { caller, id_sha256, csrf: csrf_token(cookie) }))

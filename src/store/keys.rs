@@ -59,6 +59,53 @@ pub struct StoredKey {
     pub secret_sha256: String,
     /// The person the key belongs to (`keys create --user`); `None` for a shared role key.
     pub user: Option<String>,
+    /// When it was made (RFC 3339, UTC); empty until stored.
+    pub created_at: String,
+    /// When it stops working (RFC 3339, UTC), if ever.
+    pub expires_at: Option<String>,
+    /// When it was revoked (RFC 3339, UTC), if it was.
+    pub revoked_at: Option<String>,
+}
+
+/// Why a stored key that matches is refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KeyRefusal {
+    /// `keys revoke` was run on it.
+    Revoked,
+    /// Its expiry has passed.
+    Expired,
+}
+
+impl StoredKey {
+    /// Whether the key may be used at `now`.
+    pub fn usable(&self, now: time::OffsetDateTime) -> Result<(), KeyRefusal> {
+        let parse = |s: &str| time::OffsetDateTime::parse(s, &time::format_description::well_known::Rfc3339).ok();
+        if self.revoked_at.is_some() {
+            return Err(KeyRefusal::Revoked);
+        }
+        // An expiry that does not read back is taken as passed: refuse rather than guess.
+        match self.expires_at.as_deref().map(parse) {
+            Some(Some(t)) if now < t => Ok(()),
+            Some(_) => Err(KeyRefusal::Expired),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Parses a lifetime such as `90d`, `12h` or `30m`.
+pub fn lifetime(text: &str) -> Result<time::Duration, String> {
+    let t = text.trim();
+    let (n, unit) = t.split_at(t.len().saturating_sub(1));
+    let n: i64 = n.parse().map_err(|_| format!("{text:?} is not a lifetime such as 90d, 12h or 30m"))?;
+    if n <= 0 || n > 3650 * 24 * 60 {
+        return Err(format!("{text:?}: a lifetime is positive and at most 10 years"));
+    }
+    match unit {
+        "d" => Ok(time::Duration::days(n)),
+        "h" => Ok(time::Duration::hours(n)),
+        "m" => Ok(time::Duration::minutes(n)),
+        _ => Err(format!("{text:?} is not a lifetime such as 90d, 12h or 30m")),
+    }
 }
 
 /// Longest user label.
@@ -81,7 +128,15 @@ pub fn generate(role: Role, user: Option<String>) -> Result<(String, StoredKey),
     OsRng.try_fill_bytes(&mut secret)?;
     let id = hex(&id);
     let token = format!("gcds_{id}_{}", hex(&secret));
-    let stored = StoredKey { id, role, secret_sha256: sha256(token.as_bytes()), user };
+    let stored = StoredKey {
+        id,
+        role,
+        secret_sha256: sha256(token.as_bytes()),
+        user,
+        created_at: String::new(),
+        expires_at: None,
+        revoked_at: None,
+    };
     Ok((token, stored))
 }
 
@@ -125,6 +180,27 @@ mod tests {
         let (other, _) = generate(Role::Clinician, None).unwrap();
         assert!(!matches(&other, &stored));
         assert!(!stored.secret_sha256.contains(&token[22..]), "the secret is not stored");
+    }
+
+    #[test]
+    fn a_revoked_or_expired_key_is_refused_with_its_reason() {
+        let (_, mut k) = generate(Role::Clinician, None).unwrap();
+        let now = time::macros::datetime!(2026-12-12 08:00 UTC);
+        assert_eq!(k.usable(now), Ok(()));
+        k.expires_at = Some("2026-12-12T08:00:01Z".into());
+        assert_eq!(k.usable(now), Ok(()));
+        k.expires_at = Some("2026-12-12T08:00:00Z".into());
+        assert_eq!(k.usable(now), Err(KeyRefusal::Expired));
+        k.expires_at = Some("soon".into());
+        assert_eq!(k.usable(now), Err(KeyRefusal::Expired), "an unreadable expiry refuses");
+        k.expires_at = None;
+        k.revoked_at = Some("2026-12-01T00:00:00Z".into());
+        assert_eq!(k.usable(now), Err(KeyRefusal::Revoked));
+        assert_eq!(lifetime("90d"), Ok(time::Duration::days(90)));
+        assert_eq!(lifetime("12h"), Ok(time::Duration::hours(12)));
+        for bad in ["", "d", "0d", "-1d", "5y", "1.5d"] {
+            assert!(lifetime(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]

@@ -306,6 +306,8 @@ pub trait AuditStore: Send + Sync + std::fmt::Debug {
     fn list<'a>(&'a self, filter: &'a ListFilter) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>>;
     /// Recomputes the whole chain.
     fn verify(&self) -> BoxFuture<'_, Result<Verification, StoreError>>;
+    /// Up to `limit` rows of the chain after sequence number `after`, in order (for exports).
+    fn chain_rows(&self, after: i64, limit: i64) -> BoxFuture<'_, Result<Vec<chain::ChainRow>, StoreError>>;
     /// True when the database answers and the writer runs.
     fn ready(&self) -> BoxFuture<'_, bool>;
     /// Number of records.
@@ -316,6 +318,8 @@ pub trait AuditStore: Send + Sync + std::fmt::Debug {
     fn key<'a>(&'a self, id: &'a str) -> BoxFuture<'a, Result<Option<StoredKey>, StoreError>>;
     /// Stores new keys (their hashes).
     fn add_keys<'a>(&'a self, keys: &'a [StoredKey], created_at: &'a str) -> BoxFuture<'a, Result<(), StoreError>>;
+    /// Revokes a key; false when there is no such key or it was already revoked.
+    fn revoke_key<'a>(&'a self, id: &'a str, at: &'a str) -> BoxFuture<'a, Result<bool, StoreError>>;
     /// Counts of current-feedback outcomes per protocol over the recommendations matching
     /// `filter` (its cursor and limit ignored).
     fn outcome_counts<'a>(&'a self, filter: &'a ListFilter) -> BoxFuture<'a, Result<Vec<OutcomeCount>, StoreError>>;

@@ -68,7 +68,7 @@ macro_rules! list_where {
 /// A key's columns (table alias `k`), for [`key_of`].
 macro_rules! key_columns {
     () => {
-        "k.id, k.role, k.secret_sha256, k.user_label"
+        "k.id, k.role, k.secret_sha256, k.user_label, k.created_at, k.expires_at, k.revoked_at"
     };
 }
 
@@ -79,6 +79,9 @@ fn key_of(r: &sqlx::sqlite::SqliteRow) -> Result<Option<StoredKey>, sqlx::Error>
         role,
         secret_sha256: r.try_get("secret_sha256").unwrap_or_default(),
         user: r.try_get("user_label").ok().flatten(),
+        created_at: r.try_get("created_at").unwrap_or_default(),
+        expires_at: r.try_get("expires_at").ok().flatten(),
+        revoked_at: r.try_get("revoked_at").ok().flatten(),
     }))
 }
 
@@ -253,31 +256,42 @@ impl AuditStore for SqliteStore {
             let mut v = Verifier::default();
             let mut after = 0i64;
             loop {
-                let rows = sqlx::query(
-                    "SELECT seq, record_id, content, prev_hash, hash FROM audit_log WHERE seq > ?1 ORDER BY seq LIMIT 1000",
-                )
-                .bind(after)
-                .fetch_all(&self.read)
-                .await?;
+                let rows = self.chain_rows(after, 1000).await?;
                 if rows.is_empty() {
                     let (records, head) = v.head();
                     return Ok(Verification { records, head, broken: None });
                 }
-                for r in &rows {
-                    let row = ChainRow {
-                        seq: r.try_get("seq")?,
-                        record_id: r.try_get("record_id")?,
-                        content: r.try_get("content")?,
-                        prev_hash: r.try_get("prev_hash")?,
-                        hash: r.try_get("hash")?,
-                    };
+                for row in &rows {
                     after = row.seq;
-                    if let Err(b) = v.check(&row) {
+                    if let Err(b) = v.check(row) {
                         let (records, head) = v.head();
                         return Ok(Verification { records, head, broken: Some(b) });
                     }
                 }
             }
+        })
+    }
+
+    fn chain_rows(&self, after: i64, limit: i64) -> BoxFuture<'_, Result<Vec<ChainRow>, StoreError>> {
+        Box::pin(async move {
+            let rows = sqlx::query(
+                "SELECT seq, record_id, content, prev_hash, hash FROM audit_log WHERE seq > ?1 ORDER BY seq LIMIT ?2",
+            )
+            .bind(after)
+            .bind(limit)
+            .fetch_all(&self.read)
+            .await?;
+            rows.iter()
+                .map(|r| {
+                    Ok(ChainRow {
+                        seq: r.try_get("seq")?,
+                        record_id: r.try_get("record_id")?,
+                        content: r.try_get("content")?,
+                        prev_hash: r.try_get("prev_hash")?,
+                        hash: r.try_get("hash")?,
+                    })
+                })
+                .collect()
         })
     }
 
@@ -319,18 +333,30 @@ impl AuditStore for SqliteStore {
             let mut tx = self.read.begin().await?;
             for k in keys {
                 sqlx::query(
-                    "INSERT INTO api_keys (id, role, secret_sha256, created_at, user_label) VALUES (?1, ?2, ?3, ?4, ?5)",
+                    "INSERT INTO api_keys (id, role, secret_sha256, created_at, user_label, expires_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
                 )
                 .bind(&k.id)
                 .bind(k.role.as_str())
                 .bind(&k.secret_sha256)
                 .bind(created_at)
                 .bind(&k.user)
+                .bind(&k.expires_at)
                 .execute(&mut *tx)
                 .await?;
             }
             tx.commit().await?;
             Ok(())
+        })
+    }
+
+    fn revoke_key<'a>(&'a self, id: &'a str, at: &'a str) -> BoxFuture<'a, Result<bool, StoreError>> {
+        Box::pin(async move {
+            let done = sqlx::query("UPDATE api_keys SET revoked_at = ?2 WHERE id = ?1 AND revoked_at IS NULL")
+                .bind(id)
+                .bind(at)
+                .execute(&self.read)
+                .await?;
+            Ok(done.rows_affected() == 1)
         })
     }
 

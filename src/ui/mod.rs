@@ -200,6 +200,12 @@ async fn login(State(state): State<AppState>, headers: HeaderMap, body: Bytes) -
     let caller = match crate::api::caller_of_token(&state, key).await {
         Ok(c) => c,
         Err(crate::api::ApiError::Service(e)) => return Err(e.into()),
+        Err(crate::api::ApiError::KeyRevoked) => {
+            return login_form(StatusCode::UNAUTHORIZED, None, Some("This key was revoked. Ask for a new one."));
+        }
+        Err(crate::api::ApiError::KeyExpired) => {
+            return login_form(StatusCode::UNAUTHORIZED, None, Some("This key has expired. Ask for a new one."));
+        }
         Err(_) => {
             return login_form(
                 StatusCode::UNAUTHORIZED,
