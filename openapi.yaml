@@ -132,6 +132,7 @@ paths:
               schema: { $ref: '#/components/schemas/Recommendation' }
         '400': { $ref: '#/components/responses/BadRequest' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '429': { $ref: '#/components/responses/TooManyRequests' }
         '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '409': { $ref: '#/components/responses/Conflict' }
@@ -159,6 +160,7 @@ paths:
               schema: { $ref: '#/components/schemas/RecommendationList' }
         '400': { $ref: '#/components/responses/BadRequest' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '429': { $ref: '#/components/responses/TooManyRequests' }
         '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '503': { $ref: '#/components/responses/Unavailable' }
@@ -178,6 +180,7 @@ paths:
             application/json:
               schema: { $ref: '#/components/schemas/StoredRecommendation' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '429': { $ref: '#/components/responses/TooManyRequests' }
         '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '404': { $ref: '#/components/responses/NotFound' }
@@ -216,6 +219,7 @@ paths:
               schema: { $ref: '#/components/schemas/Feedback' }
         '400': { $ref: '#/components/responses/BadRequest' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '429': { $ref: '#/components/responses/TooManyRequests' }
         '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '404': { $ref: '#/components/responses/NotFound' }
@@ -249,6 +253,7 @@ paths:
             image/svg+xml:
               schema: { type: string }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '429': { $ref: '#/components/responses/TooManyRequests' }
         '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '404': { $ref: '#/components/responses/NotFound' }
@@ -269,6 +274,7 @@ paths:
               examples:
                 intact: { value: { ok: true, records: 42, head: "sha256:5f2c0d1e8a7b6c5d4e3f2a1b0c9d8e7f6a5b4c3d2e1f0a9b8c7d6e5f4a3b2c1d" } }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '429': { $ref: '#/components/responses/TooManyRequests' }
         '408': { $ref: '#/components/responses/Timeout' }
         '403': { $ref: '#/components/responses/Forbidden' }
         '503': { $ref: '#/components/responses/Unavailable' }
@@ -286,6 +292,7 @@ paths:
             application/json:
               schema: { $ref: '#/components/schemas/ProtocolList' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '429': { $ref: '#/components/responses/TooManyRequests' }
         '408': { $ref: '#/components/responses/Timeout' }
 
   /v1/protocols/{id}:
@@ -303,6 +310,7 @@ paths:
             application/json:
               schema: { $ref: '#/components/schemas/ProtocolDetail' }
         '401': { $ref: '#/components/responses/Unauthorized' }
+        '429': { $ref: '#/components/responses/TooManyRequests' }
         '408': { $ref: '#/components/responses/Timeout' }
         '404': { $ref: '#/components/responses/NotFound' }
 
@@ -524,6 +532,15 @@ components:
         it within a second) or one past its expiry (`key_expired`).
       headers:
         WWW-Authenticate: { schema: { type: string } }
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    TooManyRequests:
+      description: |
+        The key sent more requests than `serve --rate-limit-per-minute` allows (`rate_limited`;
+        off unless configured, counted per replica). `Retry-After` gives the seconds to wait.
+      headers:
+        Retry-After: { schema: { type: integer, minimum: 1 } }
       content:
         application/problem+json:
           schema: { $ref: '#/components/schemas/Problem' }

@@ -252,6 +252,18 @@ enum Command {
         /// Allow plain-HTTP FHIR servers for missing prefetch (for tests on loopback only).
         #[arg(long)]
         allow_http_fhir: bool,
+        /// Serve HTTPS with this certificate chain (PEM); plain HTTP without (then put the
+        /// service behind a TLS proxy).
+        #[arg(long, env = "GLYCEMIC_CDS_TLS_CERT", requires = "tls_key")]
+        tls_cert: Option<PathBuf>,
+        /// The private key of --tls-cert (PEM).
+        #[arg(long, env = "GLYCEMIC_CDS_TLS_KEY", requires = "tls_cert")]
+        tls_key: Option<PathBuf>,
+        /// Requests per minute allowed to each key, with bursts of a tenth of it; over it the
+        /// answer is 429 with Retry-After. Counted per replica (limits add up across replicas).
+        /// Default: no limit.
+        #[arg(long, env = "GLYCEMIC_CDS_RATE_LIMIT_PER_MINUTE")]
+        rate_limit_per_minute: Option<std::num::NonZeroU32>,
     },
     /// Exit 0 when the service at --bind answers /healthz (for container health checks).
     Healthcheck {
@@ -438,6 +450,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             public_url,
             cds_protocol,
             allow_http_fhir,
+            tls_cert,
+            tls_key,
+            rate_limit_per_minute,
         } => {
             let cds = match (cds_clients, public_url) {
                 (Some(path), Some(public_url)) => Some(glycemic_cds::api::CdsConfig {
@@ -458,6 +473,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 body_limit_bytes,
                 request_timeout: std::time::Duration::from_secs(request_timeout_secs),
                 keys_file,
+                tls: tls_cert.zip(tls_key).map(|(cert, key)| glycemic_cds::api::TlsFiles { cert, key }),
+                rate_limit_per_minute,
             };
             tokio::runtime::Runtime::new().context("starting the runtime")?.block_on(commands::serve::run(opts))?;
             Ok(ExitCode::SUCCESS)

@@ -407,3 +407,23 @@ async fn a_request_over_the_time_limit_gets_a_408_and_a_retry_with_its_key_gives
     assert_eq!(again.json["id"], r.json["id"]);
     assert_eq!(patient.audit_count().await, 1, "exactly one record for the key");
 }
+
+#[tokio::test]
+async fn a_key_over_its_rate_limit_gets_429_with_retry_after_and_other_keys_do_not() {
+    let per_minute = std::num::NonZeroU32::new(60).unwrap();
+    let app =
+        spawn_app_with(ServiceConfig { rate_limit_per_minute: Some(per_minute), ..ServiceConfig::default() }).await;
+    // A burst of a tenth of the minute's budget passes, then the key must wait.
+    let mut statuses = Vec::new();
+    for _ in 0..8 {
+        statuses.push(app.send(Method::GET, "/v1/protocols", Some(Role::Clinician), None).await);
+    }
+    let ok = statuses.iter().take_while(|r| r.status == StatusCode::OK).count();
+    assert_eq!(ok, 6, "a burst of 6 (60 per minute / 10)");
+    let limited = &statuses[ok];
+    is_problem(limited, 429, "rate_limited");
+    let wait: u64 = limited.headers["retry-after"].to_str().unwrap().parse().unwrap();
+    assert!((1..=2).contains(&wait), "one request a second: {wait}");
+    // Another key has its own budget; a wrong secret spends nobody's.
+    assert_eq!(app.send(Method::GET, "/v1/protocols", Some(Role::Auditor), None).await.status, StatusCode::OK);
+}

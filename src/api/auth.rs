@@ -45,7 +45,17 @@ pub async fn caller_of_token(state: &AppState, token: &str) -> Result<Caller, Ap
         return Err(ApiError::UnknownKey);
     }
     match stored.usable(time::OffsetDateTime::now_utc()) {
-        Ok(()) => Ok(Caller { key_id: stored.id, role: stored.role, user: stored.user }),
+        Ok(()) => {
+            // Only an authenticated key spends its own budget: a stranger cannot use up another's.
+            if let Some(limiter) = &state.limiter
+                && let Err(not_until) = limiter.check_key(&stored.id)
+            {
+                let wait =
+                    not_until.wait_time_from(governor::clock::Clock::now(&governor::clock::DefaultClock::default()));
+                return Err(ApiError::RateLimited { retry_after_s: wait.as_secs() + 1 });
+            }
+            Ok(Caller { key_id: stored.id, role: stored.role, user: stored.user })
+        }
         Err(keys::KeyRefusal::Revoked) => Err(ApiError::KeyRevoked),
         Err(keys::KeyRefusal::Expired) => Err(ApiError::KeyExpired),
     }

@@ -50,6 +50,12 @@ pub enum ApiError {
     /// A bearer token that is not a key of this service.
     #[error("the key is not a key of this service (unknown, revoked or mistyped)")]
     UnknownKey,
+    /// The key sent more requests than its rate limit allows.
+    #[error("this key has sent more requests than its limit allows; retry after {retry_after_s} s")]
+    RateLimited {
+        /// Seconds until a request is allowed again.
+        retry_after_s: u64,
+    },
     /// A key that was revoked.
     #[error("this key was revoked; ask for a new one")]
     KeyRevoked,
@@ -153,6 +159,7 @@ impl ApiError {
             ApiError::MalformedAuthorization => unauthorized("malformed_authorization"),
             ApiError::UnknownKey => unauthorized("unknown_key"),
             ApiError::KeyRevoked => unauthorized("key_revoked"),
+            ApiError::RateLimited { .. } => Problem::new(429, "rate_limited", "Too many requests", self.to_string()),
             ApiError::KeyExpired => unauthorized("key_expired"),
             ApiError::NotFound(_) => Problem::new(404, "not_found", "Not found", self.to_string()),
             ApiError::NotReady(_) => Problem::new(
@@ -194,6 +201,17 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let problem = self.problem();
         let mut resp = problem_response(&problem);
+        let retry_after = match &self {
+            ApiError::RateLimited { retry_after_s } => Some(*retry_after_s),
+            // The store may be back in a moment: storage failures say when to retry.
+            ApiError::Service(ServiceError::Store(_)) | ApiError::NotReady(_) => Some(1),
+            _ => None,
+        };
+        if let Some(s) = retry_after
+            && let Ok(v) = HeaderValue::from_str(&s.to_string())
+        {
+            resp.headers_mut().insert(header::RETRY_AFTER, v);
+        }
         if problem.status >= 500 {
             let cause = match &self {
                 ApiError::Service(ServiceError::Store(e)) => e.to_string(),

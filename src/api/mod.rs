@@ -47,12 +47,30 @@ pub struct ServiceConfig {
     pub body_limit_bytes: usize,
     /// Longest a request may take.
     pub request_timeout: Duration,
+    /// Served over TLS (the pages then send `Strict-Transport-Security`).
+    pub tls: bool,
+    /// Requests per minute allowed to each key (on this replica), if limited.
+    pub rate_limit_per_minute: Option<std::num::NonZeroU32>,
 }
 
 impl Default for ServiceConfig {
     fn default() -> Self {
-        Self { body_limit_bytes: 2 * 1024 * 1024, request_timeout: Duration::from_secs(10) }
+        Self {
+            body_limit_bytes: 2 * 1024 * 1024,
+            request_timeout: Duration::from_secs(10),
+            tls: false,
+            rate_limit_per_minute: None,
+        }
     }
+}
+
+/// The per-key rate limit (governor's GCRA, keyed by the key's id): `per_minute` requests a
+/// minute, a burst of up to a tenth of that (at least 1). Counted per replica.
+pub type KeyLimiter = governor::DefaultKeyedRateLimiter<String>;
+
+fn key_limiter(per_minute: std::num::NonZeroU32) -> KeyLimiter {
+    let burst = std::num::NonZeroU32::new((per_minute.get() / 10).max(1)).unwrap_or(std::num::NonZeroU32::MIN);
+    governor::RateLimiter::keyed(governor::Quota::per_minute(per_minute).allow_burst(burst))
 }
 
 /// Shared state: cheap to clone.
@@ -73,6 +91,8 @@ pub struct Inner {
     pub config: ServiceConfig,
     /// CDS Hooks, when clients are configured (else its endpoints answer 404).
     pub cds: Option<CdsConfig>,
+    /// The per-key rate limit, when configured.
+    pub limiter: Option<KeyLimiter>,
 }
 
 /// The CDS Hooks facade's configuration.
@@ -105,7 +125,15 @@ impl AppState {
     pub async fn with_cds(service: Service, config: ServiceConfig, cds: Option<CdsConfig>) -> Result<Self, ApiError> {
         let read = std::time::Instant::now();
         let keys = service.store().keys().await?.into_iter().map(|k| (k.id.clone(), (k, read))).collect();
-        Ok(AppState(Arc::new(Inner { service, keys: RwLock::new(keys), metrics: Metrics::default(), config, cds })))
+        let limiter = config.rate_limit_per_minute.map(key_limiter);
+        Ok(AppState(Arc::new(Inner {
+            service,
+            keys: RwLock::new(keys),
+            metrics: Metrics::default(),
+            config,
+            cds,
+            limiter,
+        })))
     }
 
     /// Creates one key per role when there is none yet; returns `(role, key)` to show once.
@@ -203,7 +231,7 @@ pub fn router(state: AppState) -> Router {
             _ => (path, handler),
         })
         .fold(Router::new(), |router, (path, handler)| router.route(path, handler))
-        .merge(crate::ui::routes())
+        .merge(crate::ui::routes(state.config.tls))
         .fallback(middleware::route_not_found)
         .method_not_allowed_fallback(middleware::method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))
@@ -286,6 +314,43 @@ async fn openapi() -> Response {
     let mut r = OPENAPI_YAML.into_response();
     r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/yaml"));
     r
+}
+
+/// The certificate chain and private key files (PEM) of the TLS listener.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TlsFiles {
+    /// The certificate chain (PEM).
+    pub cert: std::path::PathBuf,
+    /// The private key (PEM: PKCS#8, PKCS#1 or SEC1).
+    pub key: std::path::PathBuf,
+}
+
+/// Reads the TLS listener's certificate chain and key; an error names the files.
+pub async fn load_tls(files: &TlsFiles) -> std::io::Result<axum_server::tls_rustls::RustlsConfig> {
+    axum_server::tls_rustls::RustlsConfig::from_pem_file(&files.cert, &files.key).await.map_err(|e| {
+        std::io::Error::new(
+            e.kind(),
+            format!("TLS certificate {} or key {}: {e}", files.cert.display(), files.key.display()),
+        )
+    })
+}
+
+/// [`serve`] over TLS (rustls): HTTPS on `listener` until `shutdown` resolves, finishing
+/// in-flight requests (at most 30 s).
+pub async fn serve_tls(
+    listener: std::net::TcpListener,
+    state: AppState,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+    config: axum_server::tls_rustls::RustlsConfig,
+) -> std::io::Result<()> {
+    let handle = axum_server::Handle::new();
+    let stopper = handle.clone();
+    tokio::spawn(async move {
+        shutdown.await;
+        stopper.graceful_shutdown(Some(Duration::from_secs(30)));
+    });
+    let app = axum::ServiceExt::<axum::extract::Request>::into_make_service(app(state));
+    axum_server::from_tcp_rustls(listener, config)?.handle(handle).serve(app).await
 }
 
 /// Serves `router` on `listener` until `shutdown` resolves, finishing in-flight requests.

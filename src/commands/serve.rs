@@ -39,6 +39,10 @@ pub struct ServeOptions {
     pub formulas: crate::fhir::Formulas,
     /// CDS Hooks: the client file, the public base URL and the chart (all three or none).
     pub cds: Option<crate::api::CdsConfig>,
+    /// HTTPS with these files; plain HTTP without.
+    pub tls: Option<crate::api::TlsFiles>,
+    /// Requests per minute per key (per replica), if limited.
+    pub rate_limit_per_minute: Option<std::num::NonZeroU32>,
 }
 
 /// Writes `text` to a new file readable by its owner only.
@@ -60,9 +64,18 @@ pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
         cds.clients.fetch_key_sets(&cds.fetcher).await?;
     }
     let charts = super::load_charts(opts.protocols.as_deref())?;
+    let tls = match &opts.tls {
+        Some(files) => Some(api::load_tls(files).await?),
+        None => None,
+    };
     let (store, writer) = store::open(&opts.database).await.context("opening the audit database")?;
     println!("audit database: {} ({})", store.location(), if store.created() { "created new" } else { "existing" });
-    let config = ServiceConfig { body_limit_bytes: opts.body_limit_bytes, request_timeout: opts.request_timeout };
+    let config = ServiceConfig {
+        body_limit_bytes: opts.body_limit_bytes,
+        request_timeout: opts.request_timeout,
+        tls: opts.tls.is_some(),
+        rate_limit_per_minute: opts.rate_limit_per_minute,
+    };
     let service = Service::new(store, Engine { charts, settings: opts.settings, formulas: opts.formulas.clone() });
     let cds_on = opts.cds.is_some();
     let state = AppState::with_cds(service, config, opts.cds).await.map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -85,9 +98,18 @@ pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
     }
     let listener = tokio::net::TcpListener::bind(opts.bind).await.with_context(|| format!("binding {}", opts.bind))?;
     let addr = listener.local_addr()?;
-    println!("listening on http://{addr}");
-    tracing::info!(%addr, "listening");
-    api::serve(listener, state, shutdown_signal()).await?;
+    match tls {
+        Some(config) => {
+            println!("listening on https://{addr}");
+            tracing::info!(%addr, "listening (TLS)");
+            api::serve_tls(listener.into_std()?, state, shutdown_signal(), config).await?;
+        }
+        None => {
+            println!("listening on http://{addr}");
+            tracing::info!(%addr, "listening");
+            api::serve(listener, state, shutdown_signal()).await?;
+        }
+    }
     tracing::info!("stopped accepting requests; draining the audit writer");
     // Every store clone is dropped with the router: the writer commits what is queued and ends.
     writer.await.ok();

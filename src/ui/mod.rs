@@ -111,8 +111,9 @@ fn sentence(s: &str) -> String {
     out
 }
 
-/// The pages' routes (merged into the service's router, under its request pipeline).
-pub fn routes() -> Router<AppState> {
+/// The pages' routes (merged into the service's router, under its request pipeline); `tls`:
+/// the service is served over TLS, so pages also send `Strict-Transport-Security`.
+pub fn routes(tls: bool) -> Router<AppState> {
     Router::new()
         .route("/ui", get(home))
         .route("/ui/login", get(login_page).post(login))
@@ -126,12 +127,15 @@ pub fn routes() -> Router<AppState> {
         .route("/ui/audit.csv", get(audit_csv))
         .route("/ui/audit/verify", get(verify))
         .route("/ui/access", get(access))
-        .layer(axum::middleware::map_response(security_headers))
+        .layer(axum::middleware::map_response(move |r: Response| security_headers(r, tls)))
 }
 
 /// The headers of every page response.
-async fn security_headers(mut r: Response) -> Response {
+async fn security_headers(mut r: Response, tls: bool) -> Response {
     let h = r.headers_mut();
+    if tls {
+        h.insert(header::STRICT_TRANSPORT_SECURITY, HeaderValue::from_static("max-age=31536000"));
+    }
     h.insert(header::CONTENT_SECURITY_POLICY, HeaderValue::from_static(CSP));
     h.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
     h.insert(header::REFERRER_POLICY, HeaderValue::from_static("no-referrer"));
@@ -202,6 +206,10 @@ async fn login(State(state): State<AppState>, headers: HeaderMap, body: Bytes) -
         Err(crate::api::ApiError::Service(e)) => return Err(e.into()),
         Err(crate::api::ApiError::KeyRevoked) => {
             return login_form(StatusCode::UNAUTHORIZED, None, Some("This key was revoked. Ask for a new one."));
+        }
+        Err(crate::api::ApiError::RateLimited { retry_after_s }) => {
+            let text = format!("Too many attempts with this key. Try again in {retry_after_s} s.");
+            return login_form(StatusCode::TOO_MANY_REQUESTS, None, Some(&text));
         }
         Err(crate::api::ApiError::KeyExpired) => {
             return login_form(StatusCode::UNAUTHORIZED, None, Some("This key has expired. Ask for a new one."));

@@ -16,10 +16,16 @@ pub struct Server {
 
 /// Starts `glycemic-cds serve` on 127.0.0.1 with a free port and the database in `dir`.
 pub fn start(dir: &Path, run: usize) -> Server {
+    start_with(dir, run, &[])
+}
+
+/// [`start`] with more arguments for `serve`.
+pub fn start_with(dir: &Path, run: usize, args: &[&str]) -> Server {
     let stderr_path = dir.join(format!("stderr-{run}.log"));
     let mut child = Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))
         .args(["serve", "--bind", "127.0.0.1:0", "--database"])
         .arg(format!("sqlite://{}", dir.join("audit.db").display()))
+        .args(args)
         .env("GLYCEMIC_CDS_LOG", "debug")
         .stdout(Stdio::piped())
         .stderr(std::fs::File::create(&stderr_path).unwrap())
