@@ -13,7 +13,7 @@ use glycemic_cds::service::Engine;
 /// Every environment variable the commands read, for `--help`.
 const ENVIRONMENT: &str = "Environment variables (each flag's own is shown beside it):
   GLYCEMIC_CDS_LOG                   log filter (tracing's EnvFilter syntax), default info; logs go to standard error as JSON
-  GLYCEMIC_CDS_DATABASE              audit database URL (serve, keys), default sqlite://glycemic-cds.db
+  GLYCEMIC_CDS_DATABASE              audit database URL (serve, keys, audit), default sqlite://glycemic-cds.db
   GLYCEMIC_CDS_BIND                  address serve listens on (serve; healthcheck asks it)
   GLYCEMIC_CDS_PROTOCOLS             directory of extra chart files *.toml (serve, recommend, evaluate, simulate)
   GLYCEMIC_CDS_BODY_LIMIT_BYTES      largest request body (serve)
@@ -26,7 +26,10 @@ const ENVIRONMENT: &str = "Environment variables (each flag's own is shown besid
   GLYCEMIC_CDS_FORMULAS              formula table (TOML) for FHIR NutritionOrders (serve, recommend)
   GLYCEMIC_CDS_CDS_CLIENTS           CDS Hooks client file, JSON (serve)
   GLYCEMIC_CDS_PUBLIC_URL            the service's public base URL, the JWT audience's prefix (serve)
-  GLYCEMIC_CDS_CDS_PROTOCOL          the chart beside the CDS advice, default A (serve)";
+  GLYCEMIC_CDS_CDS_PROTOCOL          the chart beside the CDS advice, default A (serve)
+  GLYCEMIC_CDS_TLS_CERT              certificate chain (PEM) for HTTPS (serve)
+  GLYCEMIC_CDS_TLS_KEY               private key (PEM) of the certificate (serve)
+  GLYCEMIC_CDS_RATE_LIMIT_PER_MINUTE requests per minute per key, off by default (serve)";
 
 /// The controller that chooses the model's rate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
