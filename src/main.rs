@@ -135,6 +135,13 @@ enum AuditAction {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Create or update the database schema (PostgreSQL; run it as the role that owns the
+    /// tables). SQLite databases are migrated by `serve` itself.
+    Migrate {
+        /// Database URL: postgres://OWNER@HOST/DB (sqlite://PATH also works).
+        #[arg(long, env = "GLYCEMIC_CDS_DATABASE")]
+        database: String,
+    },
     /// Export, verify and checkpoint the audit log.
     Audit {
         #[command(subcommand)]
@@ -341,6 +348,12 @@ fn threads(n: Option<usize>) -> anyhow::Result<()> {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Migrate { database } => {
+            let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
+            rt.block_on(glycemic_cds::store::migrate(&database))?;
+            println!("the schema is up to date");
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Audit { action } => {
             use glycemic_cds::commands::audit;
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;

@@ -82,7 +82,13 @@ pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
     if cds_on {
         println!("CDS Hooks: discovery at /cds-services");
     }
-    let shown = state.bootstrap_keys().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    // PostgreSQL: no first-start keys (two replicas starting at once would both make them);
+    // keys are made with `keys create`.
+    let shown = if store::is_postgres(&opts.database) {
+        Vec::new()
+    } else {
+        state.bootstrap_keys().await.map_err(|e| anyhow::anyhow!("{e}"))?
+    };
     if !shown.is_empty() {
         let mut text = String::new();
         for (role, key) in &shown {

@@ -14,6 +14,7 @@
 
 pub mod chain;
 pub mod keys;
+pub mod postgres;
 pub mod sqlite;
 
 use std::future::Future;
@@ -350,6 +351,38 @@ pub trait AuditStore: Send + Sync + std::fmt::Debug {
     fn created(&self) -> bool;
 }
 
+/// What a backend's writer task is asked to write: an audit record, or an access-log line
+/// (which shares the group commit, so that page views never wait on a lock against the writer).
+pub(crate) enum Work {
+    Record(NewRecord),
+    Access { entry: AccessEntry, session_sha256: Option<String>, now_ms: i64 },
+}
+
+/// A write and where its outcome goes (`None` for an access-log line).
+pub(crate) struct Job {
+    pub(crate) work: Work,
+    pub(crate) reply: tokio::sync::oneshot::Sender<Result<Option<Appended>, String>>,
+}
+
+/// Creates or updates the schema of the database a URL names (PostgreSQL: as the owner role;
+/// SQLite is migrated on open).
+pub async fn migrate(url: &str) -> Result<(), StoreError> {
+    match url.split_once(':').map(|(s, _)| s.to_ascii_lowercase()).as_deref() {
+        Some("postgres" | "postgresql") => postgres::PgStore::migrate(url).await,
+        _ => {
+            let (store, writer) = open(url).await?;
+            drop(store);
+            writer.await.ok();
+            Ok(())
+        }
+    }
+}
+
+/// True when the URL names a PostgreSQL database (no first-start keys there: replicas would race).
+pub fn is_postgres(url: &str) -> bool {
+    matches!(url.split_once(':').map(|(s, _)| s.to_ascii_lowercase()).as_deref(), Some("postgres" | "postgresql"))
+}
+
 /// Opens the store a URL names. `sqlite://PATH` (or `sqlite:PATH`) is a SQLite file, created
 /// and migrated if needed. Returns the store and the writer's handle, which ends once every
 /// clone of the store is dropped and the queue is drained.
@@ -360,13 +393,17 @@ pub async fn open(url: &str) -> Result<(Store, tokio::task::JoinHandle<()>), Sto
             let (store, handle) = sqlite::SqliteStore::open(url).await?;
             Ok((Arc::new(store), handle))
         }
+        Some("postgres" | "postgresql") => {
+            let (store, handle) = postgres::PgStore::open(url).await?;
+            Ok((Arc::new(store), handle))
+        }
         Some(other) => Err(StoreError::UnsupportedUrl {
-            url: url.to_string(),
-            reason: format!("the {other:?} scheme is not supported by this version; use sqlite://PATH"),
+            url: "(not shown)".to_string(),
+            reason: format!("the {other:?} scheme is not supported; use sqlite://PATH or postgres://..."),
         }),
         None => Err(StoreError::UnsupportedUrl {
             url: url.to_string(),
-            reason: "a database URL needs a scheme; use sqlite://PATH".into(),
+            reason: "a database URL needs a scheme; use sqlite://PATH or postgres://...".into(),
         }),
     }
 }

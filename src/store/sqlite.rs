@@ -1,4 +1,4 @@
-//! The SQLite backend of the audit log (through sqlx and `migrations/`).
+//! The SQLite backend of the audit log (through sqlx and `migrations/sqlite/`).
 //!
 //! # Durability and throughput
 //!
@@ -26,8 +26,8 @@ use tokio::sync::{mpsc, oneshot};
 use super::chain::{self, ChainRow, GENESIS, Verifier};
 use super::keys::{Role, StoredKey};
 use super::{
-    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, ListFilter, NewRecord, OutcomeCount,
-    Precondition, StoreError, StoredRecord, StoredSession, Verification,
+    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, Job, ListFilter, NewRecord, OutcomeCount,
+    Precondition, StoreError, StoredRecord, StoredSession, Verification, Work,
 };
 
 /// A query over the columns of [`StoredRecord`]: `select_records!("WHERE ...")`, so that every
@@ -90,19 +90,6 @@ pub const MAX_BATCH: usize = 512;
 /// Records waiting for the writer before callers queue.
 const QUEUE: usize = 4096;
 
-/// What the writer is asked to write: an audit record, or an access-log line (which shares the
-/// group commit, so that page views never wait on SQLite's lock against the writer).
-enum Work {
-    Record(NewRecord),
-    Access { entry: AccessEntry, session_sha256: Option<String>, now_ms: i64 },
-}
-
-struct Job {
-    work: Work,
-    /// The record's outcome; `None` for an access-log line.
-    reply: oneshot::Sender<Result<Option<Appended>, String>>,
-}
-
 /// The SQLite audit store: a read pool and the writer's queue.
 #[derive(Debug, Clone)]
 pub struct SqliteStore {
@@ -152,7 +139,7 @@ impl SqliteStore {
         let opts = options(url).map_err(|e| named(&e))?;
         let read =
             SqlitePoolOptions::new().max_connections(4).connect_with(opts.clone()).await.map_err(|e| named(&e))?;
-        sqlx::migrate!("./migrations").run(&read).await.map_err(|e| named(&e))?;
+        sqlx::migrate!("./migrations/sqlite").run(&read).await.map_err(|e| named(&e))?;
         let mut conn = opts.connect().await.map_err(|e| named(&e))?;
         let head = load_head(&mut conn).await?;
         let (tx, rx) = mpsc::channel(QUEUE);

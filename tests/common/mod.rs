@@ -5,4 +5,5 @@ pub mod app;
 pub mod fhir;
 pub mod fhir_server;
 pub mod msg_sim;
+pub mod postgres;
 pub mod server;

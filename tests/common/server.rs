@@ -21,10 +21,14 @@ pub fn start(dir: &Path, run: usize) -> Server {
 
 /// [`start`] with more arguments for `serve`.
 pub fn start_with(dir: &Path, run: usize, args: &[&str]) -> Server {
+    start_on(&format!("sqlite://{}", dir.join("audit.db").display()), dir, run, args)
+}
+
+/// [`start_with`] on any database URL (its log still goes to `dir`).
+pub fn start_on(database: &str, dir: &Path, run: usize, args: &[&str]) -> Server {
     let stderr_path = dir.join(format!("stderr-{run}.log"));
     let mut child = Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))
-        .args(["serve", "--bind", "127.0.0.1:0", "--database"])
-        .arg(format!("sqlite://{}", dir.join("audit.db").display()))
+        .args(["serve", "--bind", "127.0.0.1:0", "--database", database])
         .args(args)
         .env("GLYCEMIC_CDS_LOG", "debug")
         .stdout(Stdio::piped())

@@ -1,0 +1,102 @@
+//! A real PostgreSQL server for the tests: Debian's `postgresql` binaries (`initdb`, `pg_ctl`)
+//! run in a fresh temporary directory on a free port, as an unprivileged user when the tests
+//! run as root (the `postgres` user the package creates). Stopped and removed on drop.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+pub struct Pg {
+    pub url: String,
+    pub port: u16,
+    dir: PathBuf,
+    bin: PathBuf,
+}
+
+fn bin_dir() -> PathBuf {
+    let mut found: Vec<PathBuf> = std::fs::read_dir("/usr/lib/postgresql")
+        .map(|d| d.filter_map(Result::ok).map(|e| e.path().join("bin")).filter(|p| p.join("initdb").exists()).collect())
+        .unwrap_or_default();
+    found.sort();
+    found.pop().expect(
+        "these tests need a PostgreSQL server: apt-get install -y postgresql (.ci/run installs it); no initdb under /usr/lib/postgresql/*/bin",
+    )
+}
+
+fn is_root() -> bool {
+    Command::new("id").arg("-u").output().map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0").unwrap_or(false)
+}
+
+/// Runs a PostgreSQL binary, as `postgres` when we are root.
+fn run(bin: &Path, args: &[&str]) -> std::process::Output {
+    let mut cmd = if is_root() {
+        let mut c = Command::new("runuser");
+        c.args(["-u", "postgres", "--"]).arg(bin);
+        c
+    } else {
+        Command::new(bin)
+    };
+    cmd.args(args).output().unwrap()
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+impl Pg {
+    /// A new, empty server.
+    pub fn start() -> Pg {
+        let bin = bin_dir();
+        static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        let dir = std::env::temp_dir().join(format!("gcds-pg-{}-{n}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        if is_root() {
+            let uid = Command::new("id").args(["-u", "postgres"]).output().unwrap();
+            let uid: u32 = String::from_utf8_lossy(&uid.stdout).trim().parse().expect("a postgres user");
+            std::os::unix::fs::chown(&dir, Some(uid), Some(uid)).unwrap();
+        }
+        let data = dir.join("data");
+        let out = run(&bin.join("initdb"), &["-D", data.to_str().unwrap(), "-U", "gcds", "--auth=trust", "-E", "UTF8"]);
+        assert!(out.status.success(), "initdb: {}", String::from_utf8_lossy(&out.stderr));
+        let port = free_port();
+        let pg = Pg { url: format!("postgres://gcds@127.0.0.1:{port}/postgres"), port, dir, bin };
+        pg.start_again();
+        pg
+    }
+
+    /// Starts the stopped server again (same data, same port).
+    pub fn start_again(&self) {
+        let opts = format!("-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=on", self.port, self.dir.display());
+        let out = run(
+            &self.bin.join("pg_ctl"),
+            &[
+                "-D",
+                self.dir.join("data").to_str().unwrap(),
+                "-o",
+                &opts,
+                "-l",
+                self.dir.join("log").to_str().unwrap(),
+                "-w",
+                "start",
+            ],
+        );
+        assert!(out.status.success(), "pg_ctl start: {}", String::from_utf8_lossy(&out.stderr));
+    }
+
+    /// Stops the server at once, as a crash would (`pg_ctl stop -m immediate`).
+    pub fn stop_immediately(&self) {
+        let out = run(
+            &self.bin.join("pg_ctl"),
+            &["-D", self.dir.join("data").to_str().unwrap(), "-m", "immediate", "-w", "stop"],
+        );
+        assert!(out.status.success(), "pg_ctl stop: {}", String::from_utf8_lossy(&out.stderr));
+    }
+}
+
+impl Drop for Pg {
+    fn drop(&mut self) {
+        let _ =
+            run(&self.bin.join("pg_ctl"), &["-D", self.dir.join("data").to_str().unwrap(), "-m", "immediate", "stop"]);
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}

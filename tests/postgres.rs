@@ -1,0 +1,158 @@
+//! The PostgreSQL backend against a real server (tests/common/postgres.rs): one contiguous
+//! chain from two replicas appending at once, idempotency across replicas, append-only
+//! triggers, a schema check on start, and an outage (the server stopped immediately and started
+//! again) that gives 503 with Retry-After and heals without restarting the service.
+
+mod common;
+
+use axum::body::Body;
+use axum::http::{Request, StatusCode};
+use common::app::example;
+use common::postgres::Pg;
+use glycemic_cds::advice::AdviceSettings;
+use glycemic_cds::api::{self, AppState, ServiceConfig};
+use glycemic_cds::protocol::Charts;
+use glycemic_cds::service::{Caller, Engine, RequestContext, Service};
+use glycemic_cds::store::keys::{self, Role};
+use glycemic_cds::store::postgres::PgStore;
+use glycemic_cds::store::{self, Store};
+use http_body_util::BodyExt;
+use tower::ServiceExt;
+
+async fn replica(url: &str) -> Store {
+    store::open(url).await.unwrap().0
+}
+
+fn service(store: Store) -> Service {
+    Service::new(store, Engine::new(Charts::shipped(), AdviceSettings::default()))
+}
+
+fn integration() -> Caller {
+    Caller { key_id: "replica-test".into(), role: Role::Integration, user: None }
+}
+
+fn ctx(idempotency_key: Option<&str>) -> RequestContext {
+    RequestContext {
+        request_id: uuid::Uuid::new_v4().to_string(),
+        idempotency_key: idempotency_key.map(str::to_string),
+    }
+}
+
+fn window() -> Vec<u8> {
+    serde_json::to_vec(&example("window-typical.json")).unwrap()
+}
+
+async fn migrated() -> Pg {
+    let pg = Pg::start();
+    PgStore::migrate(&pg.url).await.unwrap();
+    pg
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_replicas_appending_at_once_make_one_contiguous_chain() {
+    let pg = migrated().await;
+    let (a, b) = (service(replica(&pg.url).await), service(replica(&pg.url).await));
+    let now = time::OffsetDateTime::now_utc();
+    let mut tasks = Vec::new();
+    for k in 0..120 {
+        let s = if k % 2 == 0 { a.clone() } else { b.clone() };
+        tasks.push(tokio::spawn(async move { s.recommend(&integration(), ctx(None), window(), now).await.unwrap() }));
+    }
+    let mut sequences = Vec::new();
+    for t in tasks {
+        let stored = t.await.unwrap();
+        assert!(stored.new);
+        sequences.push(stored.value.audit.sequence);
+    }
+    sequences.sort();
+    assert_eq!(sequences, (1..=120).collect::<Vec<i64>>(), "every acknowledged record once, contiguous");
+    let v = a.store().verify().await.unwrap();
+    assert!(v.broken.is_none(), "{v:?}");
+    assert_eq!(v.records, 120);
+    assert_eq!(b.store().count().await.unwrap(), 120);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_same_idempotency_key_sent_to_two_replicas_at_once_stores_one_record() {
+    let pg = migrated().await;
+    let (a, b) = (service(replica(&pg.url).await), service(replica(&pg.url).await));
+    let now = time::OffsetDateTime::now_utc();
+    for round in 0..10 {
+        let key = format!("race-{round}");
+        let (ka, kb) = (key.clone(), key.clone());
+        let (sa, sb) = (a.clone(), b.clone());
+        let ta =
+            tokio::spawn(async move { sa.recommend(&integration(), ctx(Some(&ka)), window(), now).await.unwrap() });
+        let tb =
+            tokio::spawn(async move { sb.recommend(&integration(), ctx(Some(&kb)), window(), now).await.unwrap() });
+        let (ra, rb) = (ta.await.unwrap(), tb.await.unwrap());
+        assert_eq!(ra.value.id, rb.value.id, "both answers are the one record");
+        assert!(ra.new ^ rb.new, "exactly one request stored it");
+    }
+    assert_eq!(a.store().count().await.unwrap(), 10);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn update_delete_and_truncate_are_refused_and_an_unmigrated_database_is_not_opened() {
+    let pg = Pg::start();
+    let err = store::open(&pg.url).await.unwrap_err().to_string();
+    assert!(err.contains("glycemic-cds migrate"), "{err}");
+    assert!(!err.contains("password"), "{err}");
+    PgStore::migrate(&pg.url).await.unwrap();
+    let s = service(replica(&pg.url).await);
+    s.recommend(&integration(), ctx(None), window(), time::OffsetDateTime::now_utc()).await.unwrap();
+    let pool = sqlx::PgPool::connect(&pg.url).await.unwrap();
+    for sql in ["UPDATE audit_log SET created_at = 'x'", "DELETE FROM audit_log", "TRUNCATE audit_log"] {
+        let e = sqlx::query(sql).execute(&pool).await.unwrap_err().to_string();
+        assert!(e.contains("append-only"), "{sql}: {e}");
+    }
+    assert_eq!(s.store().count().await.unwrap(), 1);
+}
+
+async fn post(
+    router: &tower_http::normalize_path::NormalizePath<axum::Router>,
+    key: &str,
+) -> (StatusCode, axum::http::HeaderMap) {
+    let req = Request::builder()
+        .method("POST")
+        .uri("/v1/recommendations")
+        .header("authorization", format!("Bearer {key}"))
+        .header("content-type", "application/json")
+        .body(Body::from(window()))
+        .unwrap();
+    let resp = router.clone().oneshot(req).await.unwrap();
+    let (status, headers) = (resp.status(), resp.headers().clone());
+    let _ = resp.into_body().collect().await;
+    (status, headers)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_outage_gives_503_with_retry_after_and_the_service_recovers_by_itself() {
+    let pg = migrated().await;
+    let s = service(replica(&pg.url).await);
+    let (token, key) = keys::generate(Role::Integration, None).unwrap();
+    s.store().add_keys(&[key], "2026-12-12T00:00:00Z").await.unwrap();
+    let state = AppState::new(s.clone(), ServiceConfig::default()).await.unwrap();
+    let router = api::app(state);
+    assert_eq!(post(&router, &token).await.0, StatusCode::CREATED);
+
+    pg.stop_immediately();
+    let (status, headers) = post(&router, &token).await;
+    assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(headers["retry-after"], "1");
+    assert!(!s.store().ready().await, "not ready while the database is down");
+
+    pg.start_again();
+    let mut healed = false;
+    for _ in 0..50 {
+        if post(&router, &token).await.0 == StatusCode::CREATED {
+            healed = true;
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    }
+    assert!(healed, "the service recovered without a restart");
+    assert!(s.store().ready().await);
+    let v = s.store().verify().await.unwrap();
+    assert!(v.broken.is_none() && v.records == 2, "only acknowledged records, one chain: {v:?}");
+}
