@@ -156,3 +156,72 @@ async fn an_outage_gives_503_with_retry_after_and_the_service_recovers_by_itself
     let v = s.store().verify().await.unwrap();
     assert!(v.broken.is_none() && v.records == 2, "only acknowledged records, one chain: {v:?}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn postgres_stopped_and_restarted_under_load_loses_no_acknowledged_record() {
+    let pg = migrated().await;
+    let s = service(replica(&pg.url).await);
+    let (token, key) = keys::generate(Role::Integration, None).unwrap();
+    s.store().add_keys(&[key], "2026-12-12T00:00:00Z").await.unwrap();
+    let router = api::app(AppState::new(s.clone(), ServiceConfig::default()).await.unwrap());
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut workers = Vec::new();
+    for _ in 0..6 {
+        let (router, token, stop) = (router.clone(), token.clone(), stop.clone());
+        workers.push(tokio::spawn(async move {
+            let mut seen = Vec::new();
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let req = Request::builder()
+                    .method("POST")
+                    .uri("/v1/recommendations")
+                    .header("authorization", format!("Bearer {token}"))
+                    .header("content-type", "application/json")
+                    .body(Body::from(window()))
+                    .unwrap();
+                let resp = router.clone().oneshot(req).await.unwrap();
+                let (status, retry) = (resp.status(), resp.headers().get("retry-after").is_some());
+                let body = resp.into_body().collect().await.unwrap().to_bytes();
+                let id = serde_json::from_slice::<serde_json::Value>(&body)
+                    .ok()
+                    .and_then(|v| v["id"].as_str().map(str::to_string));
+                seen.push((status, retry, id));
+            }
+            seen
+        }));
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(700)).await;
+    pg.stop_immediately();
+    tokio::time::sleep(std::time::Duration::from_millis(700)).await;
+    pg.start_again();
+    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let mut all = Vec::new();
+    for w in workers {
+        all.extend(w.await.unwrap());
+    }
+    let created: Vec<&String> =
+        all.iter().filter(|r| r.0 == StatusCode::CREATED).filter_map(|r| r.2.as_ref()).collect();
+    let unavailable = all.iter().filter(|r| r.0 == StatusCode::SERVICE_UNAVAILABLE).count();
+    assert!(
+        all.iter().all(|r| r.0 == StatusCode::CREATED || (r.0 == StatusCode::SERVICE_UNAVAILABLE && r.1)),
+        "only 201s and 503s with Retry-After: {:?}",
+        all.iter().map(|r| r.0).collect::<std::collections::BTreeSet<_>>()
+    );
+    assert!(unavailable > 0, "the outage was seen");
+    let after_restart = all.iter().rev().take_while(|r| r.0 == StatusCode::CREATED).count();
+    assert!(after_restart > 0, "writes succeed again without a restart");
+    let v = s.store().verify().await.unwrap();
+    assert!(v.broken.is_none(), "{v:?}");
+    let pool = sqlx::PgPool::connect(&pg.url).await.unwrap();
+    let ids: Vec<String> = sqlx::query_scalar("SELECT record_id FROM audit_log").fetch_all(&pool).await.unwrap();
+    for id in &created {
+        assert_eq!(ids.iter().filter(|i| i == id).count(), 1, "acknowledged {id} stored once");
+    }
+    println!(
+        "{} requests: {} acknowledged, {} answered 503, {} stored, chain verified",
+        all.len(),
+        created.len(),
+        unavailable,
+        ids.len()
+    );
+}
