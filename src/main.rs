@@ -13,7 +13,8 @@ use glycemic_cds::service::Engine;
 /// Every environment variable the commands read, for `--help`.
 const ENVIRONMENT: &str = "Environment variables (each flag's own is shown beside it):
   GLYCEMIC_CDS_LOG                   log filter (tracing's EnvFilter syntax), default info; logs go to standard error as JSON
-  GLYCEMIC_CDS_DATABASE              audit database URL (serve, keys, audit), default sqlite://glycemic-cds.db
+  GLYCEMIC_CDS_DATABASE              audit database URL (serve, keys, audit, migrate), default sqlite://glycemic-cds.db
+  GLYCEMIC_CDS_DATABASE_PASSWORD_FILE  file holding the PostgreSQL password (serve, keys, audit, migrate)
   GLYCEMIC_CDS_BIND                  address serve listens on (serve; healthcheck asks it)
   GLYCEMIC_CDS_PROTOCOLS             directory of extra chart files *.toml (serve, recommend, evaluate, simulate)
   GLYCEMIC_CDS_BODY_LIMIT_BYTES      largest request body (serve)
@@ -346,11 +347,39 @@ fn threads(n: Option<usize>) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The database URL with the password of `GLYCEMIC_CDS_DATABASE_PASSWORD_FILE` put in, when
+/// that variable names a file (so that the password is never on a command line). The file
+/// holds the password alone; surrounding whitespace is ignored.
+fn with_password(url: &str) -> anyhow::Result<String> {
+    let Some(path) = std::env::var_os("GLYCEMIC_CDS_DATABASE_PASSWORD_FILE") else { return Ok(url.to_string()) };
+    let password = std::fs::read_to_string(&path)
+        .with_context(|| format!("reading the database password file {}", std::path::Path::new(&path).display()))?;
+    let password = password.trim();
+    let (scheme, rest) = url.split_once("://").context("the database URL has no scheme://")?;
+    anyhow::ensure!(
+        matches!(scheme, "postgres" | "postgresql"),
+        "GLYCEMIC_CDS_DATABASE_PASSWORD_FILE is for PostgreSQL URLs"
+    );
+    let (creds, host) = rest.split_once('@').context("a password needs a user: postgres://USER@HOST/DB")?;
+    anyhow::ensure!(!creds.contains(':'), "the URL already holds a password; give it in the file only");
+    let encoded: String = password
+        .bytes()
+        .map(|b| {
+            if b.is_ascii_alphanumeric() || b"-._~".contains(&b) {
+                (b as char).to_string()
+            } else {
+                format!("%{b:02X}")
+            }
+        })
+        .collect();
+    Ok(format!("{scheme}://{creds}:{encoded}@{host}"))
+}
+
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Migrate { database } => {
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
-            rt.block_on(glycemic_cds::store::migrate(&database))?;
+            rt.block_on(glycemic_cds::store::migrate(&with_password(&database)?))?;
             println!("the schema is up to date");
             Ok(ExitCode::SUCCESS)
         }
@@ -359,20 +388,22 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
             match action {
                 AuditAction::Export { out, database } => {
-                    let n = rt.block_on(audit::export(&database, &out))?;
+                    let n = rt.block_on(audit::export(&with_password(&database)?, &out))?;
                     println!("{n} records written to {}", out.display());
                     Ok(ExitCode::SUCCESS)
                 }
                 AuditAction::Verify { file, expect_head, database } => {
                     let outcome = match file {
                         Some(f) => audit::verify_file(&f, expect_head.as_ref())?,
-                        None => rt.block_on(audit::verify_database(&database, expect_head.as_ref()))?,
+                        None => {
+                            rt.block_on(audit::verify_database(&with_password(&database)?, expect_head.as_ref()))?
+                        }
                     };
                     println!("{}", outcome.text());
                     Ok(if outcome.broken.is_none() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
                 }
                 AuditAction::Checkpoint { database } => {
-                    println!("{}", rt.block_on(audit::checkpoint(&database))?);
+                    println!("{}", rt.block_on(audit::checkpoint(&with_password(&database)?))?);
                     Ok(ExitCode::SUCCESS)
                 }
             }
@@ -381,16 +412,23 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
             match action {
                 KeysAction::Create { role, user, expires_in, database } => {
-                    let (id, key) =
-                        rt.block_on(commands::keys::create(&database, role, user, expires_in.as_deref()))?;
+                    let (id, key) = rt.block_on(commands::keys::create(
+                        &with_password(&database)?,
+                        role,
+                        user,
+                        expires_in.as_deref(),
+                    ))?;
                     println!("{} key {id} created. It is shown only now; store it safely.", role.as_str());
                     println!("{key}");
                 }
                 KeysAction::List { database } => {
-                    print!("{}", commands::keys::listing(&rt.block_on(commands::keys::list(&database))?));
+                    print!(
+                        "{}",
+                        commands::keys::listing(&rt.block_on(commands::keys::list(&with_password(&database)?))?)
+                    );
                 }
                 KeysAction::Revoke { id, database } => {
-                    rt.block_on(commands::keys::revoke(&database, &id))?;
+                    rt.block_on(commands::keys::revoke(&with_password(&database)?, &id))?;
                     println!("key {id} revoked: refused from now on (within a second by a running service)");
                 }
             }
@@ -479,6 +517,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 }),
                 _ => None,
             };
+            let database = with_password(&database)?;
             let opts = commands::serve::ServeOptions {
                 cds,
                 settings: controller.settings(),

@@ -225,3 +225,28 @@ async fn postgres_stopped_and_restarted_under_load_loses_no_acknowledged_record(
         ids.len()
     );
 }
+
+#[test]
+fn the_password_comes_from_a_file_and_never_shows() {
+    let secret = "s3cret pass/word";
+    let pg = Pg::start_with_password(secret);
+    let dir = common::app::temp_dir("pgpass");
+    let file = dir.0.join("password");
+    std::fs::write(&file, format!("{secret}\n")).unwrap();
+    let migrate = |with_file: bool| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_glycemic-cds"));
+        c.args(["migrate", "--database", &pg.url]);
+        if with_file {
+            c.env("GLYCEMIC_CDS_DATABASE_PASSWORD_FILE", &file);
+        }
+        c.output().unwrap()
+    };
+    let without = migrate(false);
+    assert!(!without.status.success(), "a password is required");
+    let with = migrate(true);
+    assert!(with.status.success(), "{}", String::from_utf8_lossy(&with.stderr));
+    for out in [&without, &with] {
+        let all = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(!all.contains("s3cret"), "the password is never printed: {all}");
+    }
+}

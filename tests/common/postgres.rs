@@ -43,8 +43,17 @@ fn free_port() -> u16 {
 }
 
 impl Pg {
-    /// A new, empty server.
+    /// A new, empty server that trusts local connections.
     pub fn start() -> Pg {
+        Pg::start_inner(None)
+    }
+
+    /// A new, empty server whose user `gcds` must give `password` (SCRAM).
+    pub fn start_with_password(password: &str) -> Pg {
+        Pg::start_inner(Some(password))
+    }
+
+    fn start_inner(password: Option<&str>) -> Pg {
         let bin = bin_dir();
         static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
         let n = N.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
@@ -56,7 +65,29 @@ impl Pg {
             std::os::unix::fs::chown(&dir, Some(uid), Some(uid)).unwrap();
         }
         let data = dir.join("data");
-        let out = run(&bin.join("initdb"), &["-D", data.to_str().unwrap(), "-U", "gcds", "--auth=trust", "-E", "UTF8"]);
+        let mut args = vec![
+            "-D".to_string(),
+            data.to_str().unwrap().to_string(),
+            "-U".into(),
+            "gcds".into(),
+            "-E".into(),
+            "UTF8".into(),
+        ];
+        match password {
+            None => args.push("--auth=trust".into()),
+            Some(p) => {
+                let file = dir.join("pwfile");
+                std::fs::write(&file, p).unwrap();
+                if is_root() {
+                    let uid = Command::new("id").args(["-u", "postgres"]).output().unwrap();
+                    let uid: u32 = String::from_utf8_lossy(&uid.stdout).trim().parse().unwrap();
+                    std::os::unix::fs::chown(&file, Some(uid), Some(uid)).unwrap();
+                }
+                args.extend(["--auth=scram-sha-256".into(), format!("--pwfile={}", file.display())]);
+            }
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = run(&bin.join("initdb"), &args);
         assert!(out.status.success(), "initdb: {}", String::from_utf8_lossy(&out.stderr));
         let port = free_port();
         let pg = Pg { url: format!("postgres://gcds@127.0.0.1:{port}/postgres"), port, dir, bin };
