@@ -325,7 +325,6 @@ async fn the_auditor_filters_counts_verifies_and_exports_with_formulas_neutralis
     let r =
         app.send(Method::POST, &format!("/v1/recommendations/{a}/feedback"), Some(Role::Clinician), Some(&fb)).await;
     assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
-    let _ = b;
 
     let mut c = Client::new(&app);
     c.login(&app.keys[&Role::Auditor]).await;
