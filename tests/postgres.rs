@@ -250,3 +250,67 @@ fn the_password_comes_from_a_file_and_never_shows() {
         assert!(!all.contains("s3cret"), "the password is never printed: {all}");
     }
 }
+
+/// The GRANTs of the README's "Deploying with PostgreSQL", read from the README itself.
+fn readme_grants() -> Vec<String> {
+    let readme = std::fs::read_to_string(format!("{}/README.md", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let grants: Vec<String> =
+        readme.lines().filter(|l| l.starts_with("GRANT ") && l.contains("gcds_app")).map(str::to_string).collect();
+    assert!(grants.len() >= 4, "the README shows the GRANTs: {grants:?}");
+    grants
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_service_runs_with_the_readmes_grants_and_that_role_cannot_change_the_log_or_mint_keys() {
+    let pg = Pg::start();
+    let admin = sqlx::PgPool::connect(&pg.url).await.unwrap();
+    sqlx::query("CREATE ROLE gcds_app LOGIN").execute(&admin).await.unwrap();
+    PgStore::migrate(&pg.url).await.unwrap();
+    for g in readme_grants() {
+        sqlx::query(sqlx::AssertSqlSafe(g.trim_end_matches(';').to_string())).execute(&admin).await.unwrap();
+    }
+    // Keys are made with the owner's URL; the service runs as gcds_app.
+    let owner = service(replica(&pg.url).await);
+    let (token, key) = keys::generate(Role::Clinician, Some("RN Grant".into())).unwrap();
+    owner.store().add_keys(&[key], "2026-12-12T00:00:00Z").await.unwrap();
+    let app_url = pg.url.replace("gcds@", "gcds_app@");
+    let s = service(replica(&app_url).await);
+    let now = time::OffsetDateTime::now_utc();
+    let rec = s.recommend(&integration(), ctx(Some("grant-1")), window(), now).await.unwrap();
+    let clinician =
+        Caller { key_id: keys::key_id(&token).unwrap().into(), role: Role::Clinician, user: Some("RN Grant".into()) };
+    let fb = br#"{"outcome": "accepted", "arm": "protocol"}"#;
+    s.feedback(&clinician, ctx(None), &rec.value.id, fb, now).await.unwrap();
+    let session = s.start_session(&clinician, now).await.unwrap();
+    assert!(s.session(&session.cookie, now).await.unwrap().is_ok());
+    s.record_access(&clinician, "view_recommendation", &rec.value.id, Some(&session.session), now).await.unwrap();
+    s.logout(&session.session, now).await.unwrap();
+    let auditor = Caller { key_id: "a".into(), role: Role::Auditor, user: None };
+    assert!(s.verify(&auditor).await.unwrap().ok);
+    let (page, current) = s
+        .list_with_feedback(&auditor, glycemic_cds::store::ListFilter { limit: 10, ..Default::default() })
+        .await
+        .unwrap();
+    assert_eq!(page.items.len(), 1);
+    assert_eq!(current[0].as_ref().map(|f| f.outcome.as_str()), Some("accepted"));
+    assert_eq!(
+        s.access_log(&auditor, glycemic_cds::store::AccessFilter { limit: 10, ..Default::default() })
+            .await
+            .unwrap()
+            .len(),
+        3
+    );
+
+    // As gcds_app: no UPDATE, DELETE or TRUNCATE on the log, no new keys.
+    let app = sqlx::PgPool::connect(&app_url).await.unwrap();
+    for sql in [
+        "UPDATE audit_log SET created_at = 'x'",
+        "DELETE FROM audit_log",
+        "TRUNCATE audit_log",
+        "INSERT INTO api_keys (id, role, secret_sha256, created_at) VALUES ('x', 'auditor', 'y', 'z')",
+        "UPDATE api_keys SET revoked_at = NULL",
+    ] {
+        let e = sqlx::query(sql).execute(&app).await.unwrap_err().to_string();
+        assert!(e.contains("permission denied"), "{sql}: {e}");
+    }
+}
