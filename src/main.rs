@@ -362,17 +362,7 @@ fn with_password(url: &str) -> anyhow::Result<String> {
     );
     let (creds, host) = rest.split_once('@').context("a password needs a user: postgres://USER@HOST/DB")?;
     anyhow::ensure!(!creds.contains(':'), "the URL already holds a password; give it in the file only");
-    let encoded: String = password
-        .bytes()
-        .map(|b| {
-            if b.is_ascii_alphanumeric() || b"-._~".contains(&b) {
-                (b as char).to_string()
-            } else {
-                format!("%{b:02X}")
-            }
-        })
-        .collect();
-    Ok(format!("{scheme}://{creds}:{encoded}@{host}"))
+    Ok(format!("{scheme}://{creds}:{}@{host}", glycemic_cds::units::percent_encode(password)))
 }
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {

@@ -79,6 +79,20 @@ pub fn round_down_to_increment(value: f64, increment: f64) -> f64 {
     ((steps * increment) * 1e9).round() / 1e9
 }
 
+/// `s` percent-encoded for a URL path segment, query value or userinfo: every byte but the
+/// unreserved ones (RFC 3986: letters, digits, `-._~`) as `%XX`.
+pub fn percent_encode(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for b in s.bytes() {
+        if b.is_ascii_alphanumeric() || b"-._~".contains(&b) {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -104,15 +104,5 @@ impl Fetcher {
 /// The search of a prefetch key for a patient (the template with `{{context.patientId}}`
 /// filled in, the id percent-encoded).
 pub fn search_for(template: &str, patient_id: &str) -> String {
-    let encoded: String = patient_id
-        .bytes()
-        .map(|b| {
-            if b.is_ascii_alphanumeric() || b"-._~".contains(&b) {
-                (b as char).to_string()
-            } else {
-                format!("%{b:02X}")
-            }
-        })
-        .collect();
-    template.replace("{{context.patientId}}", &encoded)
+    template.replace("{{context.patientId}}", &crate::units::percent_encode(patient_id))
 }

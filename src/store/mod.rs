@@ -305,8 +305,27 @@ pub trait AuditStore: Send + Sync + std::fmt::Debug {
     ) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>>;
     /// Recommendations matching the filter, newest first, at most `filter.limit`.
     fn list<'a>(&'a self, filter: &'a ListFilter) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>>;
-    /// Recomputes the whole chain.
-    fn verify(&self) -> BoxFuture<'_, Result<Verification, StoreError>>;
+    /// Recomputes the whole chain, a thousand rows at a time, with [`chain::Verifier`].
+    fn verify(&self) -> BoxFuture<'_, Result<Verification, StoreError>> {
+        Box::pin(async move {
+            let mut v = chain::Verifier::default();
+            let mut after = 0i64;
+            loop {
+                let rows = self.chain_rows(after, 1000).await?;
+                if rows.is_empty() {
+                    let (records, head) = v.head();
+                    return Ok(Verification { records, head, broken: None });
+                }
+                for row in &rows {
+                    after = row.seq;
+                    if let Err(b) = v.check(row) {
+                        let (records, head) = v.head();
+                        return Ok(Verification { records, head, broken: Some(b) });
+                    }
+                }
+            }
+        })
+    }
     /// Up to `limit` rows of the chain after sequence number `after`, in order (for exports).
     fn chain_rows(&self, after: i64, limit: i64) -> BoxFuture<'_, Result<Vec<chain::ChainRow>, StoreError>>;
     /// True when the database answers and the writer runs.

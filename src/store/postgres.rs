@@ -25,11 +25,11 @@ use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::{ConnectOptions, Postgres, Row, Transaction};
 use tokio::sync::{mpsc, oneshot};
 
-use super::chain::{self, ChainRow, GENESIS, Verifier};
+use super::chain::{self, ChainRow, GENESIS};
 use super::keys::{Role, StoredKey};
 use super::{
     AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, Job, ListFilter, NewRecord, OutcomeCount,
-    Precondition, StoreError, StoredRecord, StoredSession, Verification, Work,
+    Precondition, StoreError, StoredRecord, StoredSession, Work,
 };
 
 /// The advisory lock that orders every append (an arbitrary constant: "gcds").
@@ -232,27 +232,6 @@ impl AuditStore for PgStore {
             .bind(f.limit)
             .fetch_all(&self.pool)
             .await?)
-        })
-    }
-
-    fn verify(&self) -> BoxFuture<'_, Result<Verification, StoreError>> {
-        Box::pin(async move {
-            let mut v = Verifier::default();
-            let mut after = 0i64;
-            loop {
-                let rows = self.chain_rows(after, 1000).await?;
-                if rows.is_empty() {
-                    let (records, head) = v.head();
-                    return Ok(Verification { records, head, broken: None });
-                }
-                for row in &rows {
-                    after = row.seq;
-                    if let Err(b) = v.check(row) {
-                        let (records, head) = v.head();
-                        return Ok(Verification { records, head, broken: Some(b) });
-                    }
-                }
-            }
         })
     }
 

@@ -23,11 +23,11 @@ use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePo
 use sqlx::{ConnectOptions, Connection, Row, SqliteConnection};
 use tokio::sync::{mpsc, oneshot};
 
-use super::chain::{self, ChainRow, GENESIS, Verifier};
+use super::chain::{self, ChainRow, GENESIS};
 use super::keys::{Role, StoredKey};
 use super::{
     AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, Job, ListFilter, NewRecord, OutcomeCount,
-    Precondition, StoreError, StoredRecord, StoredSession, Verification, Work,
+    Precondition, StoreError, StoredRecord, StoredSession, Work,
 };
 
 /// A query over the columns of [`StoredRecord`]: `select_records!("WHERE ...")`, so that every
@@ -235,27 +235,6 @@ impl AuditStore for SqliteStore {
             .bind(ids)
             .fetch_all(&self.read)
             .await?)
-        })
-    }
-
-    fn verify(&self) -> BoxFuture<'_, Result<Verification, StoreError>> {
-        Box::pin(async move {
-            let mut v = Verifier::default();
-            let mut after = 0i64;
-            loop {
-                let rows = self.chain_rows(after, 1000).await?;
-                if rows.is_empty() {
-                    let (records, head) = v.head();
-                    return Ok(Verification { records, head, broken: None });
-                }
-                for row in &rows {
-                    after = row.seq;
-                    if let Err(b) = v.check(row) {
-                        let (records, head) = v.head();
-                        return Ok(Verification { records, head, broken: Some(b) });
-                    }
-                }
-            }
         })
     }
 

@@ -52,15 +52,7 @@ pub fn patient(
 
 /// Percent-encodes a path segment.
 pub fn encode(s: &str) -> String {
-    let mut out = String::with_capacity(s.len());
-    for b in s.bytes() {
-        if b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.' | b'~') {
-            out.push(b as char);
-        } else {
-            out.push_str(&format!("%{b:02X}"));
-        }
-    }
-    out
+    crate::units::percent_encode(s)
 }
 
 fn model_rate(r: &Recommendation) -> String {
