@@ -9,7 +9,6 @@ use std::path::Path;
 use std::process::Command;
 
 use common::app::{example, spawn_app};
-use sqlx::{Connection, SqliteConnection};
 
 fn audit(args: &[&str]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_glycemic-cds")).arg("audit").args(args).output().unwrap();
@@ -30,7 +29,7 @@ async fn seeded() -> (common::app::TestApp, String, common::app::TempDir) {
     for _ in 0..5 {
         assert_eq!(app.post_window(&example("window-typical.json")).await.status, 201);
     }
-    let url = format!("sqlite://{}", app.db_path.display());
+    let url = app.db.url.clone();
     (app, url, common::app::temp_dir("export"))
 }
 
@@ -91,15 +90,16 @@ async fn an_untouched_export_verifies_and_each_kind_of_tampering_is_found_at_its
 
 #[tokio::test]
 async fn a_tampered_database_exports_a_file_that_fails_at_the_tampered_record() {
-    let (_app, url, dir) = seeded().await;
-    let mut conn = SqliteConnection::connect(&url).await.unwrap();
-    sqlx::query("DROP TRIGGER audit_log_no_update").execute(&mut conn).await.unwrap();
-    sqlx::query(
-        "UPDATE audit_log SET content = replace(content, '\"rate_u_per_h\":5.0', '\"rate_u_per_h\":9.0') WHERE seq = 4",
-    )
-    .execute(&mut conn)
-    .await
-    .unwrap();
+    let (app, url, dir) = seeded().await;
+    app.db.lift_append_only_guard("UPDATE").await;
+    let changed = app
+        .db
+        .execute(
+            "UPDATE audit_log SET content = replace(content, '\"rate_u_per_h\":5.0', '\"rate_u_per_h\":9.0') WHERE seq = 4",
+        )
+        .await
+        .unwrap();
+    assert_eq!(changed, 1);
     let file = dir.0.join("log.jsonl");
     assert!(audit(&["export", "--out", file.to_str().unwrap(), "--database", &url]).0);
     let (ok, text) = audit(&["verify", "--file", file.to_str().unwrap()]);

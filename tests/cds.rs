@@ -10,6 +10,7 @@ use axum::body::Body;
 use axum::http::{Method, Request};
 use base64::Engine as _;
 use common::app::{Reply, TestApp, captured_logs, example, is_problem, spawn_app, spawn_app_full, temp_dir};
+use common::db::Backend;
 use common::fhir::bundle_of;
 use glycemic_cds::api::{CdsConfig, ServiceConfig};
 use glycemic_cds::cds::auth::Clients;
@@ -72,6 +73,7 @@ struct Fixture {
     rs384: Key,
     es256: Key,
     other: Key,
+    client_file: Value,
     _dir: common::app::TempDir,
 }
 
@@ -88,10 +90,13 @@ async fn fixture_with(fhir_servers: &[&str]) -> Fixture {
     let other = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
     let file = json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [es384.jwk, es256.jwk, rs384.jwk] },
                                      "fhir_servers": fhir_servers }] });
-    let clients = Clients::from_json(&file.to_string(), "test").unwrap();
-    let cds = CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into(), fetcher: Fetcher::new(true) };
-    let app = spawn_app_full(ServiceConfig::default(), Some(cds)).await;
-    Fixture { app, es384, rs384, es256, other, _dir: dir }
+    let app = spawn_app_full(ServiceConfig::default(), Some(cds_config(&file))).await;
+    Fixture { app, es384, rs384, es256, other, client_file: file, _dir: dir }
+}
+
+fn cds_config(client_file: &Value) -> CdsConfig {
+    let clients = Clients::from_json(&client_file.to_string(), "test").unwrap();
+    CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into(), fetcher: Fetcher::new(true) }
 }
 
 fn now() -> i64 {
@@ -334,13 +339,70 @@ async fn patient_view_answers_a_card_from_the_prefetch_idempotently_and_audits_i
     let detail = as_auditor(&f.app, &format!("/v1/recommendations/{id}")).await;
     assert_eq!(detail.status, 200);
     assert!(!detail.text.contains("secret-access-token"));
-    // The database and its write-ahead log, where the latest records are until a checkpoint.
-    let mut db = std::fs::read(&f.app.db_path).unwrap();
-    db.extend(std::fs::read(f.app.db_path.with_extension("db-wal")).unwrap_or_default());
-    assert!(!String::from_utf8_lossy(&db).contains("secret-access-token"));
+    // Everything the database holds (on SQLite its file and write-ahead log, where the latest
+    // records are until a checkpoint).
+    let stored = f.app.db.everything_stored();
+    assert!(!stored.contains("secret-access-token"));
     // The call itself is in the record, without its fhirAuthorization.
-    assert!(String::from_utf8_lossy(&db).contains(body["hookInstance"].as_str().unwrap()), "the request is stored");
+    assert!(stored.contains(body["hookInstance"].as_str().unwrap()), "the request is stored");
     assert!(!captured_logs().contains("secret-access-token"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_token_is_accepted_once_across_replicas_and_restarts() {
+    let Fixture { app, es384, client_file, _dir, .. } = fixture().await;
+    let path = "/cds-services";
+    let token = sign(&es384, &claims(path));
+    assert_eq!(call(&app, Method::GET, path, Some(&token), None).await.status, 200);
+    is_problem(&call(&app, Method::GET, path, Some(&token), None).await, 401, "jwt_replayed");
+    // A record after the call: once it is stored, so is the claim (SQLite queues claims to its
+    // writer, first in, first out, without waiting).
+    assert_eq!(app.post_window(&example("window-typical.json")).await.status, 201);
+    // SQLite: the service restarted (one process owns the file). PostgreSQL: a second replica
+    // beside the first.
+    let other = app.reopen_full(ServiceConfig::default(), Some(cds_config(&client_file))).await;
+    let first = match app.db.backend {
+        Backend::Sqlite => {
+            drop(app);
+            None
+        }
+        Backend::Postgres => Some(app),
+    };
+    is_problem(&call(&other, Method::GET, path, Some(&token), None).await, 401, "jwt_replayed");
+    // The same new token sent twice at once (to both replicas on PostgreSQL): one acceptance.
+    let second = first.as_ref().unwrap_or(&other);
+    for _ in 0..10 {
+        let token = sign(&es384, &claims(path));
+        let (a, b) = tokio::join!(
+            call(second, Method::GET, path, Some(&token), None),
+            call(&other, Method::GET, path, Some(&token), None)
+        );
+        let mut codes = [a.status.as_u16(), b.status.as_u16()];
+        codes.sort();
+        assert_eq!(codes, [200, 401], "{} / {}", a.text, b.text);
+        is_problem(if a.status == 401 { &a } else { &b }, 401, "jwt_replayed");
+    }
+    // Neither the token nor its jti is stored, only a hash of the issuer and jti.
+    let jti = claims_of(&token)["jti"].as_str().unwrap().to_string();
+    let stored = other.db.everything_stored();
+    assert!(!stored.contains(&jti) && !stored.contains(&token), "the jti is stored hashed");
+    // The store's rule: a live claim refuses, a stale one is replaced, and claims are forgotten
+    // once their token's life is over.
+    let store = other.service.store();
+    assert!(store.claim_once("sha256:one", 1_000, 900).await.unwrap());
+    assert!(!store.claim_once("sha256:one", 1_000, 999).await.unwrap());
+    assert!(store.claim_once("sha256:one", 2_000, 1_001).await.unwrap(), "stale at 1,001");
+    assert!(store.claim_once("sha256:two", 9_000_000_000, 8_000_000_000).await.unwrap());
+    // A record after the claims: once it is stored, so are they (SQLite's claims are queued to
+    // its writer without waiting, ahead of the record).
+    assert_eq!(other.post_window(&example("window-typical.json")).await.status, 201);
+    let kept = other.db.texts("SELECT id_sha256 FROM cds_replay").await;
+    assert_eq!(kept, vec!["sha256:two".to_string()], "claims older than now are forgotten");
+}
+
+fn claims_of(token: &str) -> Value {
+    let part = token.split('.').nth(1).unwrap();
+    serde_json::from_slice(&base64::engine::general_purpose::URL_SAFE_NO_PAD.decode(part).unwrap()).unwrap()
 }
 
 #[tokio::test]

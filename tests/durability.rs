@@ -1,21 +1,23 @@
 //! An acknowledged recommendation is never lost: a burst of concurrent posts, SIGKILL in the
 //! middle of it, a restart on the same database, and every 201 must be there, with the chain
-//! intact. The logs of both runs must hold no patient id, BG value or key.
+//! intact. The logs of both runs must hold no patient id, BG value or key. On SQLite here and
+//! on PostgreSQL in `durability_on_postgres.rs`.
 
 mod common;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use common::app::{example, temp_dir};
+use common::app::example;
+use common::db::{Backend, TestDb};
 use common::server;
 use serde_json::{Value, json};
 use tokio::sync::Mutex;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn every_acknowledged_recommendation_survives_sigkill_mid_burst() {
-    let dir = temp_dir("durability");
-    let mut first = server::start(&dir.0, 1);
+    let db = TestDb::new("durability").await;
+    let mut first = server::start_db(&db, 1, &[]);
     let integration = first.keys["integration"].clone();
     let auditor = first.keys["auditor"].clone();
     let client = reqwest::Client::new();
@@ -57,8 +59,11 @@ async fn every_acknowledged_recommendation_survives_sigkill_mid_burst() {
     let acknowledged = acknowledged.lock().await.clone();
     assert!(acknowledged.len() >= 300);
 
-    let second = server::start(&dir.0, 2);
+    let second = server::start_db(&db, 2, &[]);
     assert!(second.keys.is_empty(), "a restart creates no new keys");
+    if db.backend == Backend::Sqlite {
+        assert_eq!(first.keys.len(), 3, "the first start printed one key per role");
+    }
     let clinician = first.keys["clinician"].clone();
     for id in &acknowledged {
         let r = client
@@ -83,7 +88,7 @@ async fn every_acknowledged_recommendation_survives_sigkill_mid_burst() {
 
     drop(second);
     for run in [1, 2] {
-        let logs = std::fs::read_to_string(dir.0.join(format!("stderr-{run}.log"))).unwrap();
+        let logs = std::fs::read_to_string(db.dir.0.join(format!("stderr-{run}.log"))).unwrap();
         assert!(logs.contains("\"request\""), "run {run} logged its requests");
         assert!(!logs.contains("durable-"), "patient id in the logs of run {run}");
         assert!(!logs.contains("187.37"), "a BG value in the logs of run {run}");
@@ -95,8 +100,8 @@ async fn every_acknowledged_recommendation_survives_sigkill_mid_burst() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn sigterm_finishes_in_flight_requests_and_exits_cleanly() {
-    let dir = temp_dir("shutdown");
-    let mut srv = server::start(&dir.0, 1);
+    let db = TestDb::new("shutdown").await;
+    let mut srv = server::start_db(&db, 1, &[]);
     let key = srv.keys["integration"].clone();
     let clinician = srv.keys["clinician"].clone();
     let client = reqwest::Client::new();
@@ -142,7 +147,7 @@ async fn sigterm_finishes_in_flight_requests_and_exits_cleanly() {
         acknowledged.extend(t.await.unwrap());
     }
     assert!(!acknowledged.is_empty());
-    let again = server::start(&dir.0, 2);
+    let again = server::start_db(&db, 2, &[]);
     for id in &acknowledged {
         let r =
             client.get(format!("{}/v1/recommendations/{id}", again.base)).bearer_auth(&clinician).send().await.unwrap();

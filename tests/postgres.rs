@@ -285,6 +285,11 @@ async fn the_service_runs_with_the_readmes_grants_and_that_role_cannot_change_th
     assert!(s.session(&session.cookie, now).await.unwrap().is_ok());
     s.record_access(&clinician, "view_recommendation", &rec.value.id, Some(&session.session), now).await.unwrap();
     s.logout(&session.session, now).await.unwrap();
+    // A CDS token's one use, claimed and refused again, then forgotten after its life.
+    let t = now.unix_timestamp();
+    assert!(s.store().claim_once("sha256:grant-jti", t + 10, t).await.unwrap());
+    assert!(!s.store().claim_once("sha256:grant-jti", t + 10, t).await.unwrap());
+    assert!(s.store().claim_once("sha256:grant-jti", t + 30, t + 20).await.unwrap(), "a stale claim is replaced");
     let auditor = Caller { key_id: "a".into(), role: Role::Auditor, user: None };
     assert!(s.verify(&auditor).await.unwrap().ok);
     let (page, current) = s

@@ -1,17 +1,13 @@
 //! The audit log is append-only and tamper-evident: SQL cannot update or delete a record, and
 //! an edit or deletion made behind the service's back (triggers dropped by hand) is reported by
-//! `verify` at the first broken sequence number.
+//! `verify` at the first broken sequence number. On SQLite here and on PostgreSQL in
+//! `tamper_on_postgres.rs`.
 
 mod common;
 
 use axum::http::Method;
 use common::app::{example, spawn_app};
 use glycemic_cds::store::keys::Role;
-use sqlx::{Connection, SqliteConnection};
-
-async fn tampering_connection(path: &std::path::Path) -> SqliteConnection {
-    SqliteConnection::connect(&format!("sqlite://{}", path.display())).await.unwrap()
-}
 
 async fn seeded_app() -> common::app::TestApp {
     let app = spawn_app().await;
@@ -24,26 +20,27 @@ async fn seeded_app() -> common::app::TestApp {
 #[tokio::test]
 async fn update_and_delete_through_sql_are_refused() {
     let app = seeded_app().await;
-    let mut conn = tampering_connection(&app.db_path).await;
-    let e = sqlx::query("UPDATE audit_log SET created_at = 'x' WHERE seq = 2").execute(&mut conn).await.unwrap_err();
-    assert!(e.to_string().contains("append-only"), "{e}");
-    let e = sqlx::query("DELETE FROM audit_log WHERE seq = 4").execute(&mut conn).await.unwrap_err();
-    assert!(e.to_string().contains("append-only"), "{e}");
+    let e = app.db.execute("UPDATE audit_log SET created_at = 'x' WHERE seq = 2").await.unwrap_err();
+    assert!(e.contains("append-only"), "{e}");
+    let e = app.db.execute("DELETE FROM audit_log WHERE seq = 4").await.unwrap_err();
+    assert!(e.contains("append-only"), "{e}");
+    let e = app.db.execute("DELETE FROM audit_log").await.unwrap_err();
+    assert!(e.contains("append-only"), "{e}");
     assert_eq!(app.audit_count().await, 4);
 }
 
 #[tokio::test]
 async fn an_edit_behind_the_services_back_is_found_at_its_sequence_number() {
     let app = seeded_app().await;
-    let mut conn = tampering_connection(&app.db_path).await;
-    sqlx::query("DROP TRIGGER audit_log_no_update").execute(&mut conn).await.unwrap();
-    let changed = sqlx::query(
-        "UPDATE audit_log SET content = replace(content, '\"rate_u_per_h\":5.0', '\"rate_u_per_h\":9.0') WHERE seq = 3",
-    )
-    .execute(&mut conn)
-    .await
-    .unwrap();
-    assert_eq!(changed.rows_affected(), 1);
+    app.db.lift_append_only_guard("UPDATE").await;
+    let changed = app
+        .db
+        .execute(
+            "UPDATE audit_log SET content = replace(content, '\"rate_u_per_h\":5.0', '\"rate_u_per_h\":9.0') WHERE seq = 3",
+        )
+        .await
+        .unwrap();
+    assert_eq!(changed, 1);
     let v = app.send(Method::GET, "/v1/audit/verify", Some(Role::Auditor), None).await;
     assert_eq!(v.json["ok"], false, "{}", v.text);
     assert_eq!(v.json["first_broken_sequence"], 3);
@@ -54,9 +51,8 @@ async fn an_edit_behind_the_services_back_is_found_at_its_sequence_number() {
 #[tokio::test]
 async fn a_deletion_behind_the_services_back_is_found_at_its_sequence_number() {
     let app = seeded_app().await;
-    let mut conn = tampering_connection(&app.db_path).await;
-    sqlx::query("DROP TRIGGER audit_log_no_delete").execute(&mut conn).await.unwrap();
-    sqlx::query("DELETE FROM audit_log WHERE seq = 2").execute(&mut conn).await.unwrap();
+    app.db.lift_append_only_guard("DELETE").await;
+    assert_eq!(app.db.execute("DELETE FROM audit_log WHERE seq = 2").await.unwrap(), 1);
     let v = app.send(Method::GET, "/v1/audit/verify", Some(Role::Auditor), None).await;
     assert_eq!(v.json["ok"], false);
     assert_eq!(v.json["first_broken_sequence"], 2);
@@ -64,11 +60,9 @@ async fn a_deletion_behind_the_services_back_is_found_at_its_sequence_number() {
 
 #[tokio::test]
 async fn every_recommendation_record_holds_the_controller_and_its_settings() {
-    use sqlx::Row;
     let app = seeded_app().await;
-    let mut conn = tampering_connection(&app.db_path).await;
-    let row = sqlx::query("SELECT content FROM audit_log WHERE seq = 1").fetch_one(&mut conn).await.unwrap();
-    let content: serde_json::Value = serde_json::from_str(row.get::<&str, _>("content")).unwrap();
+    let row = app.db.texts("SELECT content FROM audit_log WHERE seq = 1").await;
+    let content: serde_json::Value = serde_json::from_str(&row[0]).unwrap();
     let record = &content["record"];
     let controller = &record["settings"]["controller"];
     assert_eq!(controller["name"], "risk-bounded", "{record}");

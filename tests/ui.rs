@@ -118,11 +118,10 @@ async fn a_clinician_logs_in_reads_a_recommendation_and_logs_out() {
     assert!(page.text.contains("<svg class=\"advice-chart\""), "the picture is inline");
     assert!(page.text.contains("data-field=\"lqg.rate_u_per_h\""));
     // Only the hash of the session id is stored.
-    let db = std::fs::read(&app.db_path).unwrap();
-    let wal = std::fs::read(app.db_path.with_extension("db-wal")).unwrap_or_default();
-    for bytes in [&db, &wal] {
-        assert!(!String::from_utf8_lossy(bytes).contains(&cookie), "the session id is not stored in clear");
-    }
+    let stored = app.db.everything_stored();
+    let hashed = glycemic_cds::store::chain::sha256(cookie.as_bytes());
+    assert!(stored.contains(&hashed), "its hash is, so the search looked where sessions are kept");
+    assert!(!stored.contains(&cookie), "the session id is not stored in clear");
 
     let home = c.get("/ui").await;
     let token = form_token(&home.text);
@@ -187,15 +186,9 @@ async fn a_forged_an_idle_and_an_expired_cookie_are_refused() {
         c.login(&app.keys[&Role::Clinician]).await;
         assert_eq!(c.get("/ui").await.status, StatusCode::OK);
         // Move the session's clock back, as if the time had passed.
-        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", app.db_path.display())).await.unwrap();
         let shift = minutes * 60 * 1000 + if column == "expires_at_ms" { 12 * 3600 * 1000 } else { 0 };
-        let sql = if column == "last_seen_ms" {
-            "UPDATE ui_sessions SET last_seen_ms = last_seen_ms - ?1"
-        } else {
-            "UPDATE ui_sessions SET expires_at_ms = expires_at_ms - ?1"
-        };
-        sqlx::query(sql).bind(shift).execute(&pool).await.unwrap();
-        pool.close().await;
+        let changed = app.db.execute(&format!("UPDATE ui_sessions SET {column} = {column} - {shift}")).await.unwrap();
+        assert!(changed >= 1, "{column}");
         let r = c.get("/ui").await;
         assert_eq!(r.status, StatusCode::UNAUTHORIZED, "{column}");
         assert!(r.text.contains(words), "{column}: {}", r.text);

@@ -28,19 +28,25 @@ fn config<'a>(state: &'a AppState, headers: &HeaderMap) -> Result<&'a CdsConfig,
     state.cds.as_ref().ok_or(ApiError::NotFound("CDS Hooks service (no CDS clients are configured)"))
 }
 
-/// Checks the call's JWT for the URL called.
-fn verify(cfg: &CdsConfig, headers: &HeaderMap, uri: &Uri) -> Result<Verified, ApiError> {
+/// Checks the call's JWT for the URL called, then claims its jti in the database, so that no
+/// replica accepts the token again.
+async fn verify(state: &AppState, cfg: &CdsConfig, headers: &HeaderMap, uri: &Uri) -> Result<Verified, ApiError> {
     let header = headers.get(header::AUTHORIZATION).ok_or(ApiError::CdsToken(TokenRejection::Missing))?;
     let token =
         super::auth::bearer_token(header.as_bytes()).map_err(|_| ApiError::CdsToken(TokenRejection::Malformed))?;
     let audience = format!("{}{}", cfg.public_url.trim_end_matches('/'), uri.path());
-    cfg.clients.verify(token, &audience, OffsetDateTime::now_utc().unix_timestamp()).map_err(ApiError::CdsToken)
+    let now = OffsetDateTime::now_utc().unix_timestamp();
+    let verified = cfg.clients.verify(token, &audience, now).map_err(ApiError::CdsToken)?;
+    if !state.service.store().claim_once(&verified.replay_id(), verified.acceptable_until, now).await? {
+        return Err(ApiError::CdsToken(TokenRejection::Replayed));
+    }
+    Ok(verified)
 }
 
 /// `GET /cds-services`.
 pub async fn discovery(State(state): State<AppState>, headers: HeaderMap, uri: Uri) -> Result<Response, ApiError> {
     let cfg = config(&state, &headers)?;
-    verify(cfg, &headers, &uri)?;
+    verify(&state, cfg, &headers, &uri).await?;
     Ok(Json(cds::discovery()).into_response())
 }
 
@@ -59,7 +65,7 @@ pub async fn call(
         ORDER_SERVICE => "order-sign",
         _ => return Err(ApiError::NotFound("CDS service")),
     };
-    let verified = verify(cfg, &headers, &uri)?;
+    let verified = verify(&state, cfg, &headers, &uri).await?;
     let raw: Value =
         serde_json::from_slice(&body).map_err(|e| ApiError::BadHookRequest(format!("the body is not JSON: {e}")))?;
     let request = HookRequest::deserialize(&raw)
@@ -138,7 +144,7 @@ pub async fn feedback(
     if id != ADVICE_SERVICE && id != ORDER_SERVICE {
         return Err(ApiError::NotFound("CDS service"));
     }
-    let verified = verify(cfg, &headers, &uri)?;
+    let verified = verify(&state, cfg, &headers, &uri).await?;
     #[derive(serde::Deserialize)]
     struct Body {
         feedback: Vec<crate::service::CdsFeedback>,

@@ -3,9 +3,7 @@
 //! client's keys. Each failed check has its own reason code; the token itself never appears in
 //! an error or a log line.
 
-use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Mutex;
 
 use base64::Engine as _;
 use jsonwebtoken::jwk::{Jwk, JwkSet};
@@ -74,8 +72,6 @@ pub struct ClientFileError {
 #[derive(Debug, Default)]
 pub struct Clients {
     clients: Vec<Client>,
-    /// `jti` values seen, with their expiry (Unix s): a replay within the token's life is refused.
-    seen: Mutex<HashMap<String, i64>>,
 }
 
 /// Why a call was refused: each a distinct reason code of the 401.
@@ -146,6 +142,16 @@ pub struct Verified {
     pub iss: String,
     /// The token's `jti`.
     pub jti: String,
+    /// Until when (Unix s) this token could be accepted: its `jti` must stay claimed that long.
+    pub acceptable_until: i64,
+}
+
+impl Verified {
+    /// The id under which the token's one use is claimed: the SHA-256 of its issuer and `jti`
+    /// (the store never sees either).
+    pub fn replay_id(&self) -> String {
+        crate::store::chain::sha256(format!("cds jti\n{}\n{}", self.iss, self.jti).as_bytes())
+    }
 }
 
 #[derive(Deserialize)]
@@ -199,7 +205,7 @@ impl Clients {
                 _ => check_keys(&c.iss, &c.jwks, path)?,
             }
         }
-        Ok(Clients { clients: file.clients, seen: Mutex::new(HashMap::new()) })
+        Ok(Clients { clients: file.clients })
     }
 
     /// Reads a client file from disk.
@@ -233,7 +239,8 @@ impl Clients {
         self.clients.iter().find(|c| c.iss == iss)
     }
 
-    /// Verifies a bearer token for a call to `audience` (the exact URL called) at `now` (Unix s).
+    /// Verifies a bearer token for a call to `audience` (the exact URL called) at `now` (Unix s):
+    /// everything but a replay, which needs the store ([`Verified::replay_id`]).
     pub fn verify(&self, token: &str, audience: &str, now: i64) -> Result<Verified, TokenRejection> {
         let mut parts = token.split('.');
         let (Some(h), Some(c), Some(_), None) = (parts.next(), parts.next(), parts.next(), parts.next()) else {
@@ -287,13 +294,9 @@ impl Clients {
         if claims.jti.is_empty() {
             return Err(TokenRejection::MissingClaim);
         }
-        let mut seen = self.seen.lock().unwrap_or_else(|p| p.into_inner());
-        seen.retain(|_, exp| *exp + LEEWAY_S >= now);
-        let key = format!("{}\u{0}{}", claims.iss, claims.jti);
-        if seen.contains_key(&key) {
-            return Err(TokenRejection::Replayed);
-        }
-        seen.insert(key, claims.exp.max(claims.iat + MAX_IAT_AGE_S));
-        Ok(Verified { iss: claims.iss, jti: claims.jti })
+        // A replay is refused by the caller, which claims the jti in the database (shared by
+        // every replica) once everything else about the token holds.
+        let acceptable_until = claims.exp.max(claims.iat + MAX_IAT_AGE_S) + LEEWAY_S;
+        Ok(Verified { iss: claims.iss, jti: claims.jti, acceptable_until })
     }
 }

@@ -364,23 +364,61 @@ pub trait AuditStore: Send + Sync + std::fmt::Debug {
     ) -> BoxFuture<'a, Result<(), StoreError>>;
     /// Access-log lines matching the filter, newest first.
     fn access_log<'a>(&'a self, filter: &'a AccessFilter) -> BoxFuture<'a, Result<Vec<AccessRow>, StoreError>>;
+    /// Claims a one-time id (a CDS token's issuer and jti, hashed) until `until_s` (Unix s):
+    /// true the first time, false while an earlier claim is live, on every replica.
+    fn claim_once<'a>(
+        &'a self,
+        id_sha256: &'a str,
+        until_s: i64,
+        now_s: i64,
+    ) -> BoxFuture<'a, Result<bool, StoreError>>;
     /// Where the data lives, for the operator (an absolute path for SQLite).
     fn location(&self) -> String;
     /// True when opening created a new, empty database.
     fn created(&self) -> bool;
 }
 
-/// What a backend's writer task is asked to write: an audit record, or an access-log line
-/// (which shares the group commit, so that page views never wait on a lock against the writer).
+/// What a backend's writer task is asked to write: an audit record, an access-log line, or a
+/// CDS token's replay id. The last two share the group commit, so that page views and CDS calls
+/// never wait on a lock against the writer.
 pub(crate) enum Work {
     Record(NewRecord),
-    Access { entry: AccessEntry, session_sha256: Option<String>, now_ms: i64 },
+    Access {
+        entry: AccessEntry,
+        session_sha256: Option<String>,
+        now_ms: i64,
+    },
+    /// Stores the claim of `id_sha256` (a token's issuer and jti, hashed) until `until_s`, and
+    /// forgets claims that ended before `now_s` (SQLite; its store decides claims in memory).
+    Claim {
+        id_sha256: String,
+        until_s: i64,
+        now_s: i64,
+    },
 }
 
-/// A write and where its outcome goes (`None` for an access-log line).
+/// What a write came to.
+pub(crate) enum Outcome {
+    Appended(Appended),
+    /// An access-log line or a claim, written.
+    Written,
+}
+
+/// A write and where its outcome goes.
 pub(crate) struct Job {
     pub(crate) work: Work,
-    pub(crate) reply: tokio::sync::oneshot::Sender<Result<Option<Appended>, String>>,
+    pub(crate) reply: tokio::sync::oneshot::Sender<Result<Outcome, String>>,
+}
+
+/// Sends a write to a backend's writer and waits for its outcome.
+pub(crate) async fn queue(writer: &tokio::sync::mpsc::Sender<Job>, work: Work) -> Result<Outcome, StoreError> {
+    let (reply, answer) = tokio::sync::oneshot::channel();
+    writer.send(Job { work, reply }).await.map_err(|_| StoreError::WriterGone)?;
+    match answer.await {
+        Ok(Ok(outcome)) => Ok(outcome),
+        Ok(Err(e)) => Err(StoreError::BatchFailed(e)),
+        Err(_) => Err(StoreError::WriterGone),
+    }
 }
 
 /// Creates or updates the schema of the database a URL names (PostgreSQL: as the owner role;

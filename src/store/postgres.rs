@@ -23,13 +23,13 @@ use std::time::Duration;
 
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::{ConnectOptions, Postgres, Row, Transaction};
-use tokio::sync::{mpsc, oneshot};
+use tokio::sync::mpsc;
 
 use super::chain::{self, ChainRow, GENESIS};
 use super::keys::{Role, StoredKey};
 use super::{
-    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, Job, ListFilter, NewRecord, OutcomeCount,
-    Precondition, StoreError, StoredRecord, StoredSession, Work,
+    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, Job, ListFilter, NewRecord, Outcome,
+    OutcomeCount, Precondition, StoreError, StoredRecord, StoredSession, Work, queue,
 };
 
 /// The advisory lock that orders every append (an arbitrary constant: "gcds").
@@ -93,6 +93,32 @@ pub struct PgStore {
     pool: PgPool,
     writer: mpsc::Sender<Job>,
     location: String,
+    /// When (Unix s) this replica last forgot the expired one-time claims.
+    last_sweep_s: std::sync::Arc<std::sync::atomic::AtomicI64>,
+}
+
+/// Seconds between two sweeps of the expired one-time claims.
+const SWEEP_EVERY_S: i64 = 60;
+
+/// Claims a one-time id, or finds it live: one statement, so concurrent claims on any replica
+/// are decided by the primary key (a stale claim is replaced, a live one refuses).
+async fn claim<'e>(
+    db: impl sqlx::PgExecutor<'e>,
+    id_sha256: &str,
+    until_s: i64,
+    now_s: i64,
+) -> Result<bool, sqlx::Error> {
+    let done = sqlx::query(
+        "INSERT INTO cds_replay (id_sha256, expires_at_s) VALUES ($1, $2)
+         ON CONFLICT (id_sha256) DO UPDATE SET expires_at_s = excluded.expires_at_s
+         WHERE cds_replay.expires_at_s < $3",
+    )
+    .bind(id_sha256)
+    .bind(until_s)
+    .bind(now_s)
+    .execute(db)
+    .await?;
+    Ok(done.rows_affected() == 1)
 }
 
 fn connect_options(url: &str) -> Result<PgConnectOptions, StoreError> {
@@ -145,26 +171,18 @@ impl PgStore {
         }
         let (tx, rx) = mpsc::channel(QUEUE);
         let handle = tokio::spawn(writer(pool.clone(), rx));
-        Ok((PgStore { pool, writer: tx, location: redacted(url) }, handle))
-    }
-
-    async fn queue(&self, work: Work) -> Result<Option<Appended>, StoreError> {
-        let (reply, answer) = oneshot::channel();
-        self.writer.send(Job { work, reply }).await.map_err(|_| StoreError::WriterGone)?;
-        match answer.await {
-            Ok(Ok(a)) => Ok(a),
-            Ok(Err(e)) => Err(StoreError::BatchFailed(e)),
-            Err(_) => Err(StoreError::WriterGone),
-        }
+        let last_sweep_s = std::sync::Arc::new(std::sync::atomic::AtomicI64::new(0));
+        Ok((PgStore { pool, writer: tx, location: redacted(url), last_sweep_s }, handle))
     }
 }
 
 impl AuditStore for PgStore {
     fn append(&self, record: NewRecord) -> BoxFuture<'_, Result<Appended, StoreError>> {
         Box::pin(async move {
-            self.queue(Work::Record(record))
-                .await?
-                .ok_or_else(|| StoreError::BatchFailed("the writer answered an append without its outcome".into()))
+            match queue(&self.writer, Work::Record(record)).await? {
+                Outcome::Appended(a) => Ok(a),
+                _ => Err(StoreError::BatchFailed("the writer answered an append without its outcome".into())),
+            }
         })
     }
 
@@ -414,7 +432,27 @@ impl AuditStore for PgStore {
     ) -> BoxFuture<'a, Result<(), StoreError>> {
         Box::pin(async move {
             let work = Work::Access { entry: e.clone(), session_sha256: session_sha256.map(str::to_string), now_ms };
-            self.queue(work).await.map(|_| ())
+            queue(&self.writer, work).await.map(|_| ())
+        })
+    }
+
+    fn claim_once<'a>(
+        &'a self,
+        id_sha256: &'a str,
+        until_s: i64,
+        now_s: i64,
+    ) -> BoxFuture<'a, Result<bool, StoreError>> {
+        Box::pin(async move {
+            // Straight to the pool, not the writer: a claim needs no chain lock, and the
+            // primary key orders claims from every replica.
+            use std::sync::atomic::Ordering;
+            let last = self.last_sweep_s.load(Ordering::Relaxed);
+            if now_s - last >= SWEEP_EVERY_S
+                && self.last_sweep_s.compare_exchange(last, now_s, Ordering::Relaxed, Ordering::Relaxed).is_ok()
+            {
+                sqlx::query("DELETE FROM cds_replay WHERE expires_at_s < $1").bind(now_s).execute(&self.pool).await?;
+            }
+            Ok(claim(&self.pool, id_sha256, until_s, now_s).await?)
         })
     }
 
@@ -484,7 +522,7 @@ async fn writer(pool: PgPool, mut rx: mpsc::Receiver<Job>) {
     }
 }
 
-async fn write_batch(pool: &PgPool, batch: &[Job]) -> Result<Vec<Option<Appended>>, sqlx::Error> {
+async fn write_batch(pool: &PgPool, batch: &[Job]) -> Result<Vec<Outcome>, sqlx::Error> {
     let mut tx: Transaction<'_, Postgres> = pool.begin().await?;
     sqlx::query("SELECT pg_advisory_xact_lock($1)").bind(CHAIN_LOCK).execute(&mut *tx).await?;
     // The head under the lock: another replica may have appended since this one last did.
@@ -513,7 +551,13 @@ async fn write_batch(pool: &PgPool, batch: &[Job]) -> Result<Vec<Option<Appended
                         .execute(&mut *tx)
                         .await?;
                 }
-                outcomes.push(None);
+                outcomes.push(Outcome::Written);
+                continue;
+            }
+            // Not queued on PostgreSQL (see `claim_once`), but handled the same way if it is.
+            Work::Claim { id_sha256, until_s, now_s } => {
+                claim(&mut *tx, id_sha256, *until_s, *now_s).await?;
+                outcomes.push(Outcome::Written);
                 continue;
             }
         };
@@ -525,7 +569,7 @@ async fn write_batch(pool: &PgPool, batch: &[Job]) -> Result<Vec<Option<Appended
                     .fetch_optional(&mut *tx)
                     .await?;
             if let Some(existing) = existing {
-                outcomes.push(Some(Appended::Existing(existing)));
+                outcomes.push(Outcome::Appended(Appended::Existing(existing)));
                 continue;
             }
         }
@@ -537,7 +581,7 @@ async fn write_batch(pool: &PgPool, batch: &[Job]) -> Result<Vec<Option<Appended
             .fetch_optional(&mut *tx)
             .await?;
             if &latest != expected {
-                outcomes.push(Some(Appended::PreconditionFailed { latest_feedback: latest }));
+                outcomes.push(Outcome::Appended(Appended::PreconditionFailed { latest_feedback: latest }));
                 continue;
             }
         }
@@ -566,7 +610,7 @@ async fn write_batch(pool: &PgPool, batch: &[Job]) -> Result<Vec<Option<Appended
         .bind(&hash)
         .execute(&mut *tx)
         .await?;
-        outcomes.push(Some(Appended::New { sequence: seq, hash: hash.clone() }));
+        outcomes.push(Outcome::Appended(Appended::New { sequence: seq, hash: hash.clone() }));
         prev = hash;
     }
     tx.commit().await?;

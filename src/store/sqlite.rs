@@ -15,19 +15,20 @@
 //! fork; idempotency keys are checked inside its transaction, so two concurrent requests with
 //! one key cannot both be stored.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{ConnectOptions, Connection, Row, SqliteConnection};
-use tokio::sync::{mpsc, oneshot};
+use tokio::sync::mpsc;
 
 use super::chain::{self, ChainRow, GENESIS};
 use super::keys::{Role, StoredKey};
 use super::{
-    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, Job, ListFilter, NewRecord, OutcomeCount,
-    Precondition, StoreError, StoredRecord, StoredSession, Work,
+    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, Job, ListFilter, NewRecord, Outcome,
+    OutcomeCount, Precondition, StoreError, StoredRecord, StoredSession, Work, queue,
 };
 
 /// A query over the columns of [`StoredRecord`]: `select_records!("WHERE ...")`, so that every
@@ -89,6 +90,8 @@ fn key_of(r: &sqlx::sqlite::SqliteRow) -> Result<Option<StoredKey>, sqlx::Error>
 pub const MAX_BATCH: usize = 512;
 /// Records waiting for the writer before callers queue.
 const QUEUE: usize = 4096;
+/// Claims made between two sweeps of the expired ones from memory.
+const CLAIMS_BETWEEN_SWEEPS: usize = 1024;
 
 /// The SQLite audit store: a read pool and the writer's queue.
 #[derive(Debug, Clone)]
@@ -97,6 +100,17 @@ pub struct SqliteStore {
     writer: mpsc::Sender<Job>,
     path: PathBuf,
     created: bool,
+    /// The live one-time claims (CDS token ids) with their expiry (Unix s). One process owns a
+    /// SQLite file, so this map decides; each claim is also queued to the writer (not awaited),
+    /// which stores it before any record queued after it, and the map is reloaded on open.
+    claims: std::sync::Arc<std::sync::Mutex<Claims>>,
+}
+
+/// Live one-time claims, and how many were made since expired ones were last swept.
+#[derive(Debug, Default)]
+struct Claims {
+    until: HashMap<String, i64>,
+    since_sweep: usize,
 }
 
 /// Connection options for every connection: WAL, `synchronous = FULL`, foreign keys, a busy
@@ -142,24 +156,28 @@ impl SqliteStore {
         sqlx::migrate!("./migrations/sqlite").run(&read).await.map_err(|e| named(&e))?;
         let mut conn = opts.connect().await.map_err(|e| named(&e))?;
         let head = load_head(&mut conn).await?;
+        let now_s =
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs() as i64);
+        let live: Vec<(String, i64)> =
+            sqlx::query_as("SELECT id_sha256, expires_at_s FROM cds_replay WHERE expires_at_s >= ?1")
+                .bind(now_s)
+                .fetch_all(&mut conn)
+                .await
+                .map_err(|e| named(&e))?;
         let (tx, rx) = mpsc::channel(QUEUE);
         let handle = tokio::spawn(writer(conn, rx, head));
-        Ok((SqliteStore { read, writer: tx, path, created }, handle))
+        let claims =
+            std::sync::Arc::new(std::sync::Mutex::new(Claims { until: live.into_iter().collect(), since_sweep: 0 }));
+        Ok((SqliteStore { read, writer: tx, path, created, claims }, handle))
     }
 }
 
 impl AuditStore for SqliteStore {
     fn append(&self, record: NewRecord) -> BoxFuture<'_, Result<Appended, StoreError>> {
         Box::pin(async move {
-            let (reply, answer) = oneshot::channel();
-            self.writer.send(Job { work: Work::Record(record), reply }).await.map_err(|_| StoreError::WriterGone)?;
-            match answer.await {
-                Ok(Ok(Some(appended))) => Ok(appended),
-                Ok(Ok(None)) => {
-                    Err(StoreError::BatchFailed("the writer answered an append without its outcome".into()))
-                }
-                Ok(Err(e)) => Err(StoreError::BatchFailed(e)),
-                Err(_) => Err(StoreError::WriterGone),
+            match queue(&self.writer, Work::Record(record)).await? {
+                Outcome::Appended(a) => Ok(a),
+                _ => Err(StoreError::BatchFailed("the writer answered an append without its outcome".into())),
             }
         })
     }
@@ -422,14 +440,35 @@ impl AuditStore for SqliteStore {
         now_ms: i64,
     ) -> BoxFuture<'a, Result<(), StoreError>> {
         Box::pin(async move {
-            let (reply, answer) = oneshot::channel();
             let work = Work::Access { entry: e.clone(), session_sha256: session_sha256.map(str::to_string), now_ms };
-            self.writer.send(Job { work, reply }).await.map_err(|_| StoreError::WriterGone)?;
-            match answer.await {
-                Ok(Ok(_)) => Ok(()),
-                Ok(Err(e)) => Err(StoreError::BatchFailed(e)),
-                Err(_) => Err(StoreError::WriterGone),
+            queue(&self.writer, work).await.map(|_| ())
+        })
+    }
+
+    fn claim_once<'a>(
+        &'a self,
+        id_sha256: &'a str,
+        until_s: i64,
+        now_s: i64,
+    ) -> BoxFuture<'a, Result<bool, StoreError>> {
+        Box::pin(async move {
+            {
+                let mut claims = self.claims.lock().unwrap_or_else(|p| p.into_inner());
+                if claims.until.get(id_sha256).is_some_and(|&until| until >= now_s) {
+                    return Ok(false);
+                }
+                claims.since_sweep += 1;
+                if claims.since_sweep >= CLAIMS_BETWEEN_SWEEPS {
+                    claims.until.retain(|_, until| *until >= now_s);
+                    claims.since_sweep = 0;
+                }
+                claims.until.insert(id_sha256.to_string(), until_s);
             }
+            // Stored for the next start; a record queued after this claim commits with or after it.
+            let (reply, _ignored) = tokio::sync::oneshot::channel();
+            let work = Work::Claim { id_sha256: id_sha256.to_string(), until_s, now_s };
+            self.writer.send(Job { work, reply }).await.map_err(|_| StoreError::WriterGone)?;
+            Ok(true)
         })
     }
 
@@ -513,9 +552,11 @@ async fn write_batch(
     conn: &mut SqliteConnection,
     batch: &[Job],
     head: &(i64, String),
-) -> Result<(Vec<Option<Appended>>, (i64, String)), sqlx::Error> {
+) -> Result<(Vec<Outcome>, (i64, String)), sqlx::Error> {
     let (mut seq, mut prev) = head.clone();
     let mut outcomes = Vec::with_capacity(batch.len());
+    // Claims that ended before the latest claim's time are forgotten at the end of the batch.
+    let mut forget_before: Option<i64> = None;
     let mut tx = conn.begin_with("BEGIN IMMEDIATE").await?;
     for job in batch {
         let r = match &job.work {
@@ -538,7 +579,22 @@ async fn write_batch(
                         .execute(&mut *tx)
                         .await?;
                 }
-                outcomes.push(None);
+                outcomes.push(Outcome::Written);
+                continue;
+            }
+            Work::Claim { id_sha256, until_s, now_s } => {
+                forget_before = forget_before.max(Some(*now_s));
+                sqlx::query(
+                    "INSERT INTO cds_replay (id_sha256, expires_at_s) VALUES (?1, ?2)
+                     ON CONFLICT (id_sha256) DO UPDATE SET expires_at_s = excluded.expires_at_s
+                     WHERE cds_replay.expires_at_s < ?3",
+                )
+                .bind(id_sha256)
+                .bind(until_s)
+                .bind(now_s)
+                .execute(&mut *tx)
+                .await?;
+                outcomes.push(Outcome::Written);
                 continue;
             }
         };
@@ -550,7 +606,7 @@ async fn write_batch(
                     .fetch_optional(&mut *tx)
                     .await?;
             if let Some(existing) = existing {
-                outcomes.push(Some(Appended::Existing(existing)));
+                outcomes.push(Outcome::Appended(Appended::Existing(existing)));
                 continue;
             }
         }
@@ -562,7 +618,7 @@ async fn write_batch(
             .fetch_optional(&mut *tx)
             .await?;
             if &latest != expected {
-                outcomes.push(Some(Appended::PreconditionFailed { latest_feedback: latest }));
+                outcomes.push(Outcome::Appended(Appended::PreconditionFailed { latest_feedback: latest }));
                 continue;
             }
         }
@@ -591,8 +647,11 @@ async fn write_batch(
         .bind(&hash)
         .execute(&mut *tx)
         .await?;
-        outcomes.push(Some(Appended::New { sequence: seq, hash: hash.clone() }));
+        outcomes.push(Outcome::Appended(Appended::New { sequence: seq, hash: hash.clone() }));
         prev = hash;
+    }
+    if let Some(now_s) = forget_before {
+        sqlx::query("DELETE FROM cds_replay WHERE expires_at_s < ?1").bind(now_s).execute(&mut *tx).await?;
     }
     tx.commit().await?;
     Ok((outcomes, (seq, prev)))

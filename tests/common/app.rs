@@ -1,5 +1,6 @@
-//! A fresh service per test: its own database file, the real router, one key per role, and
-//! every response checked against its schema in `openapi.yaml`.
+//! A fresh service per test: its own database (SQLite, or PostgreSQL for the `*_on_postgres`
+//! targets, see `db.rs`), the real router, one key per role, and every response checked
+//! against its schema in `openapi.yaml`.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, Once, OnceLock};
@@ -17,6 +18,8 @@ use http_body_util::BodyExt;
 use serde_json::Value;
 use tower::ServiceExt;
 use tower_http::normalize_path::NormalizePath;
+
+use super::db::TestDb;
 
 /// Everything the process logged, for the no-patient-data checks.
 pub fn captured_logs() -> String {
@@ -55,9 +58,8 @@ pub struct TestApp {
     pub router: NormalizePath<Router>,
     pub service: Service,
     pub keys: HashMap<Role, String>,
-    pub db_path: std::path::PathBuf,
-    /// The folder this app owns and removes (none for a reopened app).
-    _dir: Option<TempDir>,
+    /// The database, shared with apps reopened over it.
+    pub db: Arc<TestDb>,
 }
 
 /// A response, with its body parsed when it is JSON.
@@ -96,13 +98,12 @@ pub async fn spawn_app_with(config: ServiceConfig) -> TestApp {
 /// A test service with the CDS Hooks facade configured.
 pub async fn spawn_app_full(config: ServiceConfig, cds: Option<api::CdsConfig>) -> TestApp {
     init_logs();
-    let dir = temp_dir("api");
-    let db_path = dir.0.join("audit.db");
-    let (store, _writer) = store::open(&format!("sqlite://{}", db_path.display())).await.unwrap();
+    let db = Arc::new(TestDb::new("api").await);
+    let (store, _writer) = store::open(&db.url).await.unwrap();
     let service = Service::new(store, Engine::new(Charts::shipped(), AdviceSettings::default()));
     let state = AppState::with_cds(service.clone(), config, cds).await.unwrap();
     let keys = state.bootstrap_keys().await.unwrap().into_iter().collect();
-    TestApp { router: api::app(state), service, keys, db_path, _dir: Some(dir) }
+    TestApp { router: api::app(state), service, keys, db }
 }
 
 /// Asserts a problem+json answer with this status and code.
@@ -152,10 +153,16 @@ impl TestApp {
 
     /// A second service over the same database (and keys), with another configuration.
     pub async fn reopen(&self, config: ServiceConfig) -> TestApp {
-        let (store, _writer) = store::open(&format!("sqlite://{}", self.db_path.display())).await.unwrap();
+        self.reopen_full(config, None).await
+    }
+
+    /// [`TestApp::reopen`] with the CDS Hooks facade: another replica, or the same service
+    /// after a restart.
+    pub async fn reopen_full(&self, config: ServiceConfig, cds: Option<api::CdsConfig>) -> TestApp {
+        let (store, _writer) = store::open(&self.db.url).await.unwrap();
         let service = Service::new(store, Engine::new(Charts::shipped(), AdviceSettings::default()));
-        let state = AppState::new(service.clone(), config).await.unwrap();
-        TestApp { router: api::app(state), service, keys: self.keys.clone(), db_path: self.db_path.clone(), _dir: None }
+        let state = AppState::with_cds(service.clone(), config, cds).await.unwrap();
+        TestApp { router: api::app(state), service, keys: self.keys.clone(), db: self.db.clone() }
     }
 
     pub async fn audit_count(&self) -> i64 {

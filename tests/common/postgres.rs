@@ -95,9 +95,47 @@ impl Pg {
         pg
     }
 
+    /// A server for the whole test process (a shared suite's databases live on it). Statics are
+    /// never dropped, so a watchdog stops the server and removes its folder once this process
+    /// has ended, however it ended.
+    // The watchdog is never waited for: it must outlive this process.
+    #[allow(clippy::zombie_processes)]
+    pub fn start_for_this_process() -> Pg {
+        let pg = Pg::start();
+        let pg_ctl = pg.bin.join("pg_ctl");
+        let stop = format!(
+            "{}{} -D {} -m immediate stop",
+            if is_root() { "runuser -u postgres -- " } else { "" },
+            pg_ctl.display(),
+            pg.dir.join("data").display()
+        );
+        let script = format!(
+            "while kill -0 {pid} 2>/dev/null; do sleep 0.5; done; {stop} >/dev/null 2>&1; rm -rf {dir}",
+            pid = std::process::id(),
+            dir = pg.dir.display()
+        );
+        Command::new("sh")
+            .args(["-c", &script])
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        pg
+    }
+
+    /// One of the server's programs (`pg_dump`, `psql`).
+    pub fn bin_path(&self, name: &str) -> PathBuf {
+        self.bin.join(name)
+    }
+
     /// Starts the stopped server again (same data, same port).
     pub fn start_again(&self) {
-        let opts = format!("-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=on", self.port, self.dir.display());
+        let opts = format!(
+            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=on -c max_connections=200",
+            self.port,
+            self.dir.display()
+        );
         let out = run(
             &self.bin.join("pg_ctl"),
             &[

@@ -51,6 +51,27 @@ pub fn start_on(database: &str, dir: &Path, run: usize, args: &[&str]) -> Server
     Server { child, base, keys, stderr_path }
 }
 
+/// Starts the service on a test database (`db.rs`). SQLite prints its first-start keys; on
+/// PostgreSQL, which makes none, the harness makes one key per role with `keys create` before
+/// the first start, as an operator would, and hands them over in the same map.
+pub fn start_db(db: &super::db::TestDb, run: usize, args: &[&str]) -> Server {
+    let mut made = HashMap::new();
+    if db.backend == super::db::Backend::Postgres && !db.keys_made.swap(true, std::sync::atomic::Ordering::SeqCst) {
+        for role in ["integration", "clinician", "auditor"] {
+            let out = Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))
+                .args(["keys", "create", "--role", role, "--database", &db.url])
+                .output()
+                .unwrap();
+            assert!(out.status.success(), "keys create: {}", String::from_utf8_lossy(&out.stderr));
+            let printed = String::from_utf8(out.stdout).unwrap();
+            made.insert(role.to_string(), printed.lines().nth(1).unwrap().trim().to_string());
+        }
+    }
+    let mut server = start_on(&db.url, &db.dir.0, run, args);
+    server.keys.extend(made);
+    server
+}
+
 impl Drop for Server {
     fn drop(&mut self) {
         let _ = self.child.kill();

@@ -1,0 +1,138 @@
+//! The database a shared suite runs on. `tests/api.rs`, `ui.rs`, `cds.rs`, `tamper.rs`,
+//! `durability.rs` and `audit_export.rs` run on SQLite; the same files, compiled again as
+//! `tests/*_on_postgres.rs` (a `#[path]` module each), run on PostgreSQL. The test crate's name
+//! says which, so one `cargo test` runs both.
+//!
+//! On PostgreSQL every test gets a fresh, migrated database on one server per test process
+//! (started from Debian's binaries, see `postgres.rs`), which a watchdog stops and removes when
+//! the process ends.
+
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use sqlx::{Connection, PgConnection, Row, SqliteConnection};
+
+use super::app::{TempDir, temp_dir};
+use super::postgres::Pg;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// The backend of this test crate: PostgreSQL for the `*_on_postgres` targets.
+pub fn backend() -> Backend {
+    if env!("CARGO_CRATE_NAME").ends_with("_on_postgres") { Backend::Postgres } else { Backend::Sqlite }
+}
+
+/// One test's database, and a folder for its files (logs, exports).
+pub struct TestDb {
+    pub backend: Backend,
+    pub url: String,
+    pub dir: TempDir,
+    /// Whether the harness already made this database's keys (PostgreSQL has no first-start keys).
+    pub(crate) keys_made: AtomicBool,
+}
+
+fn shared_server() -> &'static Pg {
+    static SERVER: OnceLock<Pg> = OnceLock::new();
+    SERVER.get_or_init(Pg::start_for_this_process)
+}
+
+impl TestDb {
+    /// A fresh database on this crate's backend.
+    pub async fn new(tag: &str) -> TestDb {
+        let dir = temp_dir(tag);
+        let backend = backend();
+        let url = match backend {
+            Backend::Sqlite => format!("sqlite://{}", dir.0.join("audit.db").display()),
+            Backend::Postgres => {
+                static N: AtomicUsize = AtomicUsize::new(0);
+                let server = shared_server();
+                let name = format!("gcds_{}_{}", tag.replace('-', "_"), N.fetch_add(1, Ordering::SeqCst));
+                let mut conn = PgConnection::connect(&server.url).await.unwrap();
+                sqlx::raw_sql(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&mut conn).await.unwrap();
+                conn.close().await.unwrap();
+                let url = format!("postgres://gcds@127.0.0.1:{}/{name}", server.port);
+                glycemic_cds::store::migrate(&url).await.unwrap();
+                url
+            }
+        };
+        TestDb { backend, url, dir, keys_made: AtomicBool::new(false) }
+    }
+
+    /// Runs SQL as the database's owner, behind the service's back; the rows changed.
+    pub async fn execute(&self, sql: &str) -> Result<u64, String> {
+        match self.backend {
+            Backend::Sqlite => {
+                let mut conn = SqliteConnection::connect(&self.url).await.unwrap();
+                let r = sqlx::raw_sql(sqlx::AssertSqlSafe(sql.to_string()))
+                    .execute(&mut conn)
+                    .await
+                    .map(|r| r.rows_affected());
+                conn.close().await.unwrap();
+                r.map_err(|e| e.to_string())
+            }
+            Backend::Postgres => {
+                let mut conn = PgConnection::connect(&self.url).await.unwrap();
+                let r = sqlx::raw_sql(sqlx::AssertSqlSafe(sql.to_string()))
+                    .execute(&mut conn)
+                    .await
+                    .map(|r| r.rows_affected());
+                conn.close().await.unwrap();
+                r.map_err(|e| e.to_string())
+            }
+        }
+    }
+
+    /// The first column of a query's rows, as text.
+    pub async fn texts(&self, sql: &str) -> Vec<String> {
+        match self.backend {
+            Backend::Sqlite => {
+                let mut conn = SqliteConnection::connect(&self.url).await.unwrap();
+                let rows = sqlx::query(sqlx::AssertSqlSafe(sql.to_string())).fetch_all(&mut conn).await.unwrap();
+                rows.iter().map(|r| r.get::<String, _>(0)).collect()
+            }
+            Backend::Postgres => {
+                let mut conn = PgConnection::connect(&self.url).await.unwrap();
+                let rows = sqlx::query(sqlx::AssertSqlSafe(sql.to_string())).fetch_all(&mut conn).await.unwrap();
+                rows.iter().map(|r| r.get::<String, _>(0)).collect()
+            }
+        }
+    }
+
+    /// Lets `op` (UPDATE or DELETE) through the audit log's append-only guard, as someone with
+    /// the owner's rights could: the guard is a trigger on both backends.
+    pub async fn lift_append_only_guard(&self, op: &str) {
+        let sql = match (self.backend, op) {
+            (Backend::Sqlite, "UPDATE") => "DROP TRIGGER audit_log_no_update",
+            (Backend::Sqlite, "DELETE") => "DROP TRIGGER audit_log_no_delete",
+            // One trigger refuses both on PostgreSQL.
+            (Backend::Postgres, "UPDATE" | "DELETE") => "ALTER TABLE audit_log DISABLE TRIGGER audit_log_no_update",
+            _ => panic!("no guard for {op}"),
+        };
+        self.execute(sql).await.unwrap();
+    }
+
+    /// Everything the database holds, as bytes to search: SQLite's file and its write-ahead log
+    /// (where the latest records stay until a checkpoint); PostgreSQL's `pg_dump` of the data.
+    pub fn everything_stored(&self) -> String {
+        match self.backend {
+            Backend::Sqlite => {
+                let path = self.dir.0.join("audit.db");
+                let mut bytes = std::fs::read(&path).unwrap();
+                bytes.extend(std::fs::read(path.with_extension("db-wal")).unwrap_or_default());
+                String::from_utf8_lossy(&bytes).into_owned()
+            }
+            Backend::Postgres => {
+                let out = std::process::Command::new(shared_server().bin_path("pg_dump"))
+                    .args(["--data-only", "--dbname", &self.url])
+                    .output()
+                    .unwrap();
+                assert!(out.status.success(), "pg_dump: {}", String::from_utf8_lossy(&out.stderr));
+                String::from_utf8_lossy(&out.stdout).into_owned()
+            }
+        }
+    }
+}

@@ -1,0 +1,5 @@
+//! The pages suite (`tests/ui.rs`) again, on PostgreSQL: each test gets a fresh database on a real
+//! server started for this process (`tests/common/db.rs`).
+
+#[path = "ui.rs"]
+mod suite;
