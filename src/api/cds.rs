@@ -111,18 +111,25 @@ pub async fn call(
     let now = OffsetDateTime::now_utc();
     let context = BundleContext { decision_time: crate::units::rfc3339(now), protocol: cfg.protocol.clone() };
     let bundle = serde_json::to_vec(&bundle).map_err(|e| ApiError::Internal(e.to_string()))?;
-    let facts = crate::fhir::to_window(&bundle, &context, &state.service.engine().formulas).ok();
     // The stored request and the idempotency fingerprint leave out the EHR's access token.
     let fingerprint =
         serde_json::to_vec(&cds::without_authorization(&raw)).map_err(|e| ApiError::Internal(e.to_string()))?;
+    // The Bundle is read once: the card needs the window's facts, the service its advice. A
+    // Bundle that does not read goes to the service as it is, which answers with its errors.
+    let (input, facts) = match crate::fhir::to_window(&bundle, &context, &state.service.engine().formulas) {
+        Ok(mapped) => {
+            let facts = cds::facts_of(&mapped.request);
+            (WindowInput::Mapped { mapped, fingerprint }, facts)
+        }
+        Err(_) => (WindowInput::Fhir { bundle, context, fingerprint: Some(fingerprint) }, (None, (0, 0, 0))),
+    };
     let caller = Caller { key_id: format!("cds:{}", verified.iss), role: Role::Integration, user: None };
     let ctx = RequestContext { request_id, idempotency_key: Some(format!("cds:{}", request.hook_instance)) };
-    let input = WindowInput::Fhir { bundle, context, fingerprint: Some(fingerprint) };
     let stored = state.service.recommend_input(&caller, ctx, input, now).await?;
     if stored.new {
         state.metrics.count_recommendation(&stored.value.recommendation);
     }
-    let (latest_bg, counts) = facts.as_ref().map_or((None, (0, 0, 0)), |m| cds::facts_of(&m.request));
+    let (latest_bg, counts) = facts;
     // The clinician's page of the recommendation (the EHR opens it; the clinician logs in there).
     let link = format!("{}/ui/recommendations/{}", cfg.public_url.trim_end_matches('/'), stored.value.id);
     let facts = CardFacts { latest_bg, counts, version: env!("CARGO_PKG_VERSION").into(), link: Some(link) };

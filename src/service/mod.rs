@@ -80,6 +80,14 @@ pub enum WindowInput {
         /// service's clock).
         fingerprint: Option<Vec<u8>>,
     },
+    /// A Bundle the caller has already read into the native window (a CDS call, which needs
+    /// the window's facts for its card), with what idempotency compares.
+    Mapped {
+        /// The window and the mapping's warnings.
+        mapped: fhir::Mapped,
+        /// As for [`WindowInput::Fhir`].
+        fingerprint: Vec<u8>,
+    },
 }
 
 impl WindowInput {
@@ -88,7 +96,7 @@ impl WindowInput {
     fn sha256(&self) -> String {
         match self {
             WindowInput::Json(b) => sha256(b),
-            WindowInput::Fhir { fingerprint: Some(f), .. } => sha256(f),
+            WindowInput::Fhir { fingerprint: Some(f), .. } | WindowInput::Mapped { fingerprint: f, .. } => sha256(f),
             WindowInput::Fhir { bundle, context, fingerprint: None } => {
                 let mut all = bundle.clone();
                 all.extend_from_slice(b"\n");
@@ -274,13 +282,22 @@ pub fn advise_input(
     match input {
         WindowInput::Json(body) => Ok((advise(engine, body, now)?, body.clone())),
         WindowInput::Fhir { bundle, context, .. } => {
-            let mapped = fhir::to_window(bundle, context, &engine.formulas)?;
-            let json = serde_json::to_vec(&mapped.request).map_err(|e| ServiceError::Corrupt(e.to_string()))?;
-            let mut window = Window::from_request(mapped.request, &engine.charts)?;
-            window.warnings.extend(mapped.warnings);
-            Ok((advise_window(engine, window, now)?, json))
+            advise_mapped(engine, fhir::to_window(bundle, context, &engine.formulas)?, now)
         }
+        WindowInput::Mapped { mapped, .. } => advise_mapped(engine, mapped.clone(), now),
     }
+}
+
+/// The advice on a window read from a Bundle, and the window's JSON as stored.
+fn advise_mapped(
+    engine: &Engine,
+    mapped: fhir::Mapped,
+    now: Option<OffsetDateTime>,
+) -> Result<(Advised, Vec<u8>), ServiceError> {
+    let json = serde_json::to_vec(&mapped.request).map_err(|e| ServiceError::Corrupt(e.to_string()))?;
+    let mut window = Window::from_request(mapped.request, &engine.charts)?;
+    window.warnings.extend(mapped.warnings);
+    Ok((advise_window(engine, window, now)?, json))
 }
 
 /// The one path from a validated window: clock check, decision, wire form.
@@ -387,7 +404,9 @@ impl Service {
             return Ok(Stored { value: replay(&existing, &body_sha)?, new: false });
         }
         let cds_request = match &input {
-            WindowInput::Fhir { fingerprint: Some(f), .. } => serde_json::from_slice(f).ok(),
+            WindowInput::Fhir { fingerprint: Some(f), .. } | WindowInput::Mapped { fingerprint: f, .. } => {
+                serde_json::from_slice(f).ok()
+            }
             _ => None,
         };
         // The fit is CPU work: off the async workers.
