@@ -28,7 +28,7 @@ use crate::protocol::Charts;
 use crate::store::chain::sha256;
 use crate::store::keys::Role;
 use crate::store::{Appended, Kind, ListFilter, NewRecord, OutcomeCount, Store, StoreError, StoredRecord};
-use crate::window::{FieldIssue, Warning, Window, WindowError, parse_request};
+use crate::window::{FieldIssue, Warning, Window, WindowError, WindowRequest, parse_request};
 use crate::wire::{
     AuditRef, Content, FeedbackView, Page, Recommendation, RecommendationDetail, RecommendationRecord,
     RecommendationResponse, VerifyResponse,
@@ -543,9 +543,18 @@ impl Service {
     }
 }
 
+/// The window request a stored recommendation was made from, read back.
+pub fn stored_request(record: &RecommendationRecord) -> Result<WindowRequest, ServiceError> {
+    parse_request(record.window_json.as_bytes()).map_err(|_| ServiceError::Corrupt(record.id.clone()))
+}
+
 /// The window a stored recommendation was made from, validated again (it was valid when
 /// stored) against the chart id it names, whether or not that chart is still loaded.
 pub fn stored_window(record: &RecommendationRecord) -> Result<Window, ServiceError> {
+    window_of(record, stored_request(record)?)
+}
+
+fn window_of(record: &RecommendationRecord, request: WindowRequest) -> Result<Window, ServiceError> {
     struct Named<'a>(&'a str);
     impl crate::window::KnownProtocols for Named<'_> {
         fn knows(&self, id: &str) -> bool {
@@ -555,14 +564,18 @@ pub fn stored_window(record: &RecommendationRecord) -> Result<Window, ServiceErr
             vec![self.0]
         }
     }
-    let corrupt = || ServiceError::Corrupt(record.id.clone());
-    let request = parse_request(record.window_json.as_bytes()).map_err(|_| corrupt())?;
-    Window::from_request(request, &Named(&record.recommendation.protocol.id)).map_err(|_| corrupt())
+    Window::from_request(request, &Named(&record.recommendation.protocol.id))
+        .map_err(|_| ServiceError::Corrupt(record.id.clone()))
 }
 
 /// The picture of a stored recommendation (SVG): its advice and its window, never recomputed.
 pub fn picture(record: &RecommendationRecord) -> Result<String, ServiceError> {
-    let window = stored_window(record)?;
+    picture_of(record, stored_request(record)?)
+}
+
+/// [`picture`] from the record's window request, already read back.
+pub fn picture_of(record: &RecommendationRecord, request: WindowRequest) -> Result<String, ServiceError> {
+    let window = window_of(record, request)?;
     crate::report::advice_chart::svg(&record.recommendation, &window)
         .map_err(|e| ServiceError::Corrupt(format!("{}: picture: {e}", record.id)))
 }

@@ -21,7 +21,9 @@ use axum::routing::{get, post};
 use time::OffsetDateTime;
 
 use crate::api::AppState;
-use crate::service::{RecordView, ServiceError, SessionEnded, csrf_matches, csrf_token, login_secret, picture};
+use crate::service::{
+    RecordView, ServiceError, SessionEnded, csrf_matches, csrf_token, login_secret, picture_of, stored_request,
+};
 use crate::store::keys::Role;
 use crate::store::{AccessFilter, ListFilter, OutcomeFilter};
 use pages::audit::AuditQuery;
@@ -328,9 +330,12 @@ async fn recommendation_page(
     form_error: Option<&str>,
 ) -> Result<Response, UiError> {
     let v: RecordView = state.service.record_view(&s.0.caller, id).await?;
-    let svg = picture(&v.record)?;
+    // The stored window is read once, for the picture and the page's data table.
+    let request = stored_request(&v.record)?;
+    let svg = picture_of(&v.record, request.clone())?;
     state.service.record_access(&s.0.caller, "view_recommendation", id, Some(&s.0), now()).await?;
-    Ok((status, Html(pages::advice::recommendation(&s.0, &v, svg, form_error).into_string())).into_response())
+    let html = pages::advice::recommendation(&s.0, &v, &request, svg, form_error).into_string();
+    Ok((status, Html(html)).into_response())
 }
 
 /// `GET /ui/recommendations/{id}`.

@@ -198,10 +198,15 @@ fn model_card(r: &Recommendation, o: UtcOffset) -> Markup {
 
 /// One recommendation: both advices, why, the picture, the data, the model, the audit record
 /// and the feedback form.
-pub fn recommendation(session: &Session, v: &RecordView, svg: String, form_error: Option<&str>) -> Markup {
+pub fn recommendation(
+    session: &Session,
+    v: &RecordView,
+    window: &WindowRequest,
+    svg: String,
+    form_error: Option<&str>,
+) -> Markup {
     let r = &v.record.recommendation;
     let o = r.decision_time.offset();
-    let window: Option<WindowRequest> = serde_json::from_str(&v.record.window_json).ok();
     html! {
         (shell(&format!("Advice for {}", r.patient_id), Some(session), html! {
             h1 {
@@ -220,7 +225,7 @@ pub fn recommendation(session: &Session, v: &RecordView, svg: String, form_error
             (why(r))
             h2 { "Picture" }
             div.chart { (trusted(svg)) }
-            (data_used(window.as_ref(), o))
+            (data_used(window, o))
             (model_section(r))
             (audit_section(v))
             (feedback_section(session, v, form_error))
@@ -248,45 +253,43 @@ fn why(r: &Recommendation) -> Markup {
     }
 }
 
-fn data_used(w: Option<&WindowRequest>, o: UtcOffset) -> Markup {
+fn data_used(w: &WindowRequest, o: UtcOffset) -> Markup {
     let t = |s: &str| parse_time(s).map_or_else(|| html! { (s) }, |t| date_time(t, o));
     html! {
         h2 { "Data used (the last 24 h as received)" }
-        @if let Some(w) = w {
-            div.columns {
-                div.scroll {
-                    table {
-                        caption { "Blood glucose" }
-                        thead { tr { th scope="col" { "Time" } th.num scope="col" { "Value" } th scope="col" { "Unit" } } }
-                        tbody { @for (k, g) in w.glucose.iter().enumerate() {
-                            tr { td { (t(&g.time)) } td.num { (field(&format!("window.glucose.{k}.value"), g.value)) } td { (g.unit) } }
-                        } }
-                    }
-                }
-                div.scroll {
-                    table {
-                        caption { "Insulin infusion" }
-                        thead { tr { th scope="col" { "From" } th.num scope="col" { "Rate (U/h)" } } }
-                        tbody { @for (k, i) in w.insulin.iter().enumerate() {
-                            tr { td { (t(&i.time)) } td.num { (field(&format!("window.insulin.{k}.rate_u_per_h"), i.rate_u_per_h)) } }
-                        } }
-                    }
-                }
-                div.scroll {
-                    table {
-                        caption { "Tube feed" }
-                        thead { tr { th scope="col" { "From" } th.num scope="col" { "Rate (mL/h)" } th.num scope="col" { "Carbohydrate (g/L)" } } }
-                        tbody { @for (k, n) in w.nutrition.iter().enumerate() {
-                            tr {
-                                td { (t(&n.time)) }
-                                td.num { (field(&format!("window.nutrition.{k}.rate_ml_per_h"), n.rate_ml_per_h)) }
-                                td.num { @if let Some(c) = n.carbs_g_per_l { (field(&format!("window.nutrition.{k}.carbs_g_per_l"), c)) } @else { "140 (default)" } }
-                            }
-                        } }
-                    }
+        div.columns {
+            div.scroll {
+                table {
+                    caption { "Blood glucose" }
+                    thead { tr { th scope="col" { "Time" } th.num scope="col" { "Value" } th scope="col" { "Unit" } } }
+                    tbody { @for (k, g) in w.glucose.iter().enumerate() {
+                        tr { td { (t(&g.time)) } td.num { (field(&format!("window.glucose.{k}.value"), g.value)) } td { (g.unit) } }
+                    } }
                 }
             }
-        } @else { p { "The stored window does not read back." } }
+            div.scroll {
+                table {
+                    caption { "Insulin infusion" }
+                    thead { tr { th scope="col" { "From" } th.num scope="col" { "Rate (U/h)" } } }
+                    tbody { @for (k, i) in w.insulin.iter().enumerate() {
+                        tr { td { (t(&i.time)) } td.num { (field(&format!("window.insulin.{k}.rate_u_per_h"), i.rate_u_per_h)) } }
+                    } }
+                }
+            }
+            div.scroll {
+                table {
+                    caption { "Tube feed" }
+                    thead { tr { th scope="col" { "From" } th.num scope="col" { "Rate (mL/h)" } th.num scope="col" { "Carbohydrate (g/L)" } } }
+                    tbody { @for (k, n) in w.nutrition.iter().enumerate() {
+                        tr {
+                            td { (t(&n.time)) }
+                            td.num { (field(&format!("window.nutrition.{k}.rate_ml_per_h"), n.rate_ml_per_h)) }
+                            td.num { @if let Some(c) = n.carbs_g_per_l { (field(&format!("window.nutrition.{k}.carbs_g_per_l"), c)) } @else { "140 (default)" } }
+                        }
+                    } }
+                }
+            }
+        }
     }
 }
 
