@@ -379,7 +379,8 @@ paths:
         `jwt_algorithm_not_allowed` (none, HMAC), `jwt_wrong_type`, `jwt_unknown_issuer`,
         `jwt_unknown_key`, `jwt_bad_signature`, `jwt_wrong_audience` (the exact URL called,
         from `--public-url`), `jwt_expired`, `jwt_iat_too_old` (over 5 min, 60 s leeway),
-        `jwt_missing_claim`, `jwt_replayed` (a `jti` seen before).
+        `jwt_missing_claim`, `jwt_replayed` (a `jti` that this service, or any replica on the
+        same database, already accepted within the token's life).
       security: [{ cdsJwt: [] }]
       responses:
         '200':
