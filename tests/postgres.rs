@@ -126,6 +126,11 @@ async fn post(
     (status, headers)
 }
 
+async fn readyz(router: &tower_http::normalize_path::NormalizePath<axum::Router>) -> StatusCode {
+    let req = Request::builder().uri("/readyz").body(Body::empty()).unwrap();
+    router.clone().oneshot(req).await.unwrap().status()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_outage_gives_503_with_retry_after_and_the_service_recovers_by_itself() {
     let pg = migrated().await;
@@ -141,6 +146,7 @@ async fn an_outage_gives_503_with_retry_after_and_the_service_recovers_by_itself
     assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
     assert_eq!(headers["retry-after"], "1");
     assert!(!s.store().ready().await, "not ready while the database is down");
+    assert_eq!(readyz(&router).await, StatusCode::SERVICE_UNAVAILABLE, "/readyz while the database is down");
 
     pg.start_again();
     let mut healed = false;
@@ -153,6 +159,7 @@ async fn an_outage_gives_503_with_retry_after_and_the_service_recovers_by_itself
     }
     assert!(healed, "the service recovered without a restart");
     assert!(s.store().ready().await);
+    assert_eq!(readyz(&router).await, StatusCode::OK);
     let v = s.store().verify().await.unwrap();
     assert!(v.broken.is_none() && v.records == 2, "only acknowledged records, one chain: {v:?}");
 }
@@ -191,7 +198,9 @@ async fn postgres_stopped_and_restarted_under_load_loses_no_acknowledged_record(
     }
     tokio::time::sleep(std::time::Duration::from_millis(700)).await;
     pg.stop_immediately();
-    tokio::time::sleep(std::time::Duration::from_millis(700)).await;
+    // Longer than the pool's 3 s acquire timeout: a shorter outage can pass unseen, every
+    // request waiting for a connection until the server is back (nothing is lost either way).
+    tokio::time::sleep(std::time::Duration::from_millis(3500)).await;
     pg.start_again();
     tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
