@@ -380,7 +380,8 @@ paths:
         `jwt_unknown_key`, `jwt_bad_signature`, `jwt_wrong_audience` (the exact URL called,
         from `--public-url`), `jwt_expired`, `jwt_iat_too_old` (over 5 min, 60 s leeway),
         `jwt_missing_claim`, `jwt_replayed` (a `jti` that this service, or any replica on the
-        same database, already accepted within the token's life).
+        same database, already accepted within the token's life). Since the `jti` is claimed in
+        the database, every CDS call, this one too, answers 503 while the database does not.
       security: [{ cdsJwt: [] }]
       responses:
         '200':
@@ -390,6 +391,7 @@ paths:
               schema: { $ref: '#/components/schemas/CdsDiscovery' }
         '401': { $ref: '#/components/responses/Unauthorized' }
         '404': { $ref: '#/components/responses/NotFound' }
+        '503': { $ref: '#/components/responses/Unavailable' }
 
   /cds-services/{id}:
     post:

@@ -164,6 +164,73 @@ async fn an_outage_gives_503_with_retry_after_and_the_service_recovers_by_itself
     assert!(v.broken.is_none() && v.records == 2, "only acknowledged records, one chain: {v:?}");
 }
 
+/// A CDS client with a P-256 key made by rcgen, and a signed token for `path`.
+fn cds_client() -> (glycemic_cds::api::CdsConfig, impl Fn(&str) -> String) {
+    use base64::Engine as _;
+    let key = rcgen::KeyPair::generate_for(&rcgen::PKCS_ECDSA_P256_SHA256).unwrap();
+    let point = key.public_key_raw();
+    assert_eq!((point.len(), point[0]), (65, 4), "an uncompressed P-256 point");
+    let b64 = |b: &[u8]| base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(b);
+    let file = serde_json::json!({ "clients": [{ "iss": "https://ehr.test", "jwks": { "keys": [{
+        "kty": "EC", "crv": "P-256", "x": b64(&point[1..33]), "y": b64(&point[33..]), "kid": "k1",
+        "alg": "ES256", "use": "sig" }] } }] });
+    let clients = glycemic_cds::cds::auth::Clients::from_json(&file.to_string(), "test").unwrap();
+    let cfg = glycemic_cds::api::CdsConfig {
+        clients,
+        public_url: "https://cds.test".into(),
+        protocol: "A".into(),
+        fetcher: glycemic_cds::cds::fetch::Fetcher::new(true),
+    };
+    let pem = key.serialize_pem();
+    let sign = move |path: &str| {
+        let now = time::OffsetDateTime::now_utc().unix_timestamp();
+        let claims = serde_json::json!({ "iss": "https://ehr.test", "aud": format!("https://cds.test{path}"),
+            "exp": now + 300, "iat": now, "jti": uuid::Uuid::new_v4().to_string() });
+        let mut header = jsonwebtoken::Header::new(jsonwebtoken::Algorithm::ES256);
+        header.kid = Some("k1".into());
+        jsonwebtoken::encode(&header, &claims, &jsonwebtoken::EncodingKey::from_ec_pem(pem.as_bytes()).unwrap())
+            .unwrap()
+    };
+    (cfg, sign)
+}
+
+/// CDS calls claim their token's jti in the database, so while it is down they answer 503 with
+/// Retry-After (discovery too), and they work again when it is back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cds_calls_answer_503_while_the_database_is_down_and_recover() {
+    let pg = migrated().await;
+    let s = service(replica(&pg.url).await);
+    let (cds, sign) = cds_client();
+    let router = api::app(AppState::with_cds(s, ServiceConfig::default(), Some(cds)).await.unwrap());
+    let discover = |token: String| {
+        let router = router.clone();
+        async move {
+            let req = Request::builder()
+                .uri("/cds-services")
+                .header("authorization", format!("Bearer {token}"))
+                .body(Body::empty())
+                .unwrap();
+            let resp = router.oneshot(req).await.unwrap();
+            (resp.status(), resp.headers().get("retry-after").cloned())
+        }
+    };
+    assert_eq!(discover(sign("/cds-services")).await.0, StatusCode::OK);
+    pg.stop_immediately();
+    let (status, retry) = discover(sign("/cds-services")).await;
+    assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
+    assert!(retry.is_some(), "Retry-After");
+    pg.start_again();
+    let mut healed = false;
+    for _ in 0..50 {
+        if discover(sign("/cds-services")).await.0 == StatusCode::OK {
+            healed = true;
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    }
+    assert!(healed, "CDS calls work again without a restart");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn postgres_stopped_and_restarted_under_load_loses_no_acknowledged_record() {
     let pg = migrated().await;
