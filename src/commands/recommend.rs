@@ -94,7 +94,7 @@ fn recommend_one(
         None => service::advise(engine, bytes, now),
         Some(context) => {
             let input = WindowInput::Fhir { bundle: bytes.to_vec(), context: context.clone(), fingerprint: None };
-            service::advise_input(engine, &input, now).map(|(a, _)| a)
+            service::advise_input(engine, input, now).map(|(a, _)| a)
         }
     };
     match advised {

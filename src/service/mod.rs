@@ -276,15 +276,15 @@ fn fhir_hint(body: &[u8]) -> Option<WindowError> {
 /// Bundle for FHIR input.
 pub fn advise_input(
     engine: &Engine,
-    input: &WindowInput,
+    input: WindowInput,
     now: Option<OffsetDateTime>,
 ) -> Result<(Advised, Vec<u8>), ServiceError> {
     match input {
-        WindowInput::Json(body) => Ok((advise(engine, body, now)?, body.clone())),
+        WindowInput::Json(body) => Ok((advise(engine, &body, now)?, body)),
         WindowInput::Fhir { bundle, context, .. } => {
-            advise_mapped(engine, fhir::to_window(bundle, context, &engine.formulas)?, now)
+            advise_mapped(engine, fhir::to_window(&bundle, &context, &engine.formulas)?, now)
         }
-        WindowInput::Mapped { mapped, .. } => advise_mapped(engine, mapped.clone(), now),
+        WindowInput::Mapped { mapped, .. } => advise_mapped(engine, mapped, now),
     }
 }
 
@@ -411,7 +411,7 @@ impl Service {
         };
         // The fit is CPU work: off the async workers.
         let app = self.clone();
-        let advised = tokio::task::spawn_blocking(move || advise_input(app.engine(), &input, Some(now))).await?;
+        let advised = tokio::task::spawn_blocking(move || advise_input(app.engine(), input, Some(now))).await?;
         let (Advised { window, recommendation }, body) = advised?;
 
         let id = uuid::Uuid::new_v4().to_string();
