@@ -397,6 +397,10 @@ pub(crate) enum Work {
     },
 }
 
+/// Seconds between two sweeps of the expired one-time claims from the database (each
+/// SQLite writer and each PostgreSQL replica).
+pub(crate) const FORGET_CLAIMS_EVERY_S: i64 = 60;
+
 /// What a write came to.
 pub(crate) enum Outcome {
     Appended(Appended),

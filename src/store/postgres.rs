@@ -28,8 +28,8 @@ use tokio::sync::mpsc;
 use super::chain::{self, ChainRow, GENESIS};
 use super::keys::{Role, StoredKey};
 use super::{
-    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, Job, ListFilter, NewRecord, Outcome,
-    OutcomeCount, Precondition, StoreError, StoredRecord, StoredSession, Work, queue,
+    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, FORGET_CLAIMS_EVERY_S, Job, ListFilter,
+    NewRecord, Outcome, OutcomeCount, Precondition, StoreError, StoredRecord, StoredSession, Work, queue,
 };
 
 /// The advisory lock that orders every append (an arbitrary constant: "gcds").
@@ -96,9 +96,6 @@ pub struct PgStore {
     /// When (Unix s) this replica last forgot the expired one-time claims.
     last_sweep_s: std::sync::Arc<std::sync::atomic::AtomicI64>,
 }
-
-/// Seconds between two sweeps of the expired one-time claims.
-const SWEEP_EVERY_S: i64 = 60;
 
 /// Claims a one-time id, or finds it live: one statement, so concurrent claims on any replica
 /// are decided by the primary key (a stale claim is replaced, a live one refuses).
@@ -447,7 +444,7 @@ impl AuditStore for PgStore {
             // primary key orders claims from every replica.
             use std::sync::atomic::Ordering;
             let last = self.last_sweep_s.load(Ordering::Relaxed);
-            if now_s - last >= SWEEP_EVERY_S
+            if now_s - last >= FORGET_CLAIMS_EVERY_S
                 && self.last_sweep_s.compare_exchange(last, now_s, Ordering::Relaxed, Ordering::Relaxed).is_ok()
             {
                 sqlx::query("DELETE FROM cds_replay WHERE expires_at_s < $1").bind(now_s).execute(&self.pool).await?;

@@ -27,8 +27,8 @@ use tokio::sync::mpsc;
 use super::chain::{self, ChainRow, GENESIS};
 use super::keys::{Role, StoredKey};
 use super::{
-    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, Job, ListFilter, NewRecord, Outcome,
-    OutcomeCount, Precondition, StoreError, StoredRecord, StoredSession, Work, queue,
+    AccessEntry, AccessFilter, AccessRow, Appended, AuditStore, BoxFuture, FORGET_CLAIMS_EVERY_S, Job, ListFilter,
+    NewRecord, Outcome, OutcomeCount, Precondition, StoreError, StoredRecord, StoredSession, Work, queue,
 };
 
 /// A query over the columns of [`StoredRecord`]: `select_records!("WHERE ...")`, so that every
@@ -520,6 +520,8 @@ async fn load_head(conn: &mut SqliteConnection) -> Result<(i64, String), sqlx::E
 /// The writer task: group commits until every sender is gone.
 async fn writer(mut conn: SqliteConnection, mut rx: mpsc::Receiver<Job>, mut head: (i64, String)) {
     let mut batch = Vec::with_capacity(MAX_BATCH);
+    // When (Unix s, by the claims' clock) expired claims were last forgotten.
+    let mut forgot_at_s = i64::MIN;
     while let Some(first) = rx.recv().await {
         batch.push(first);
         while batch.len() < MAX_BATCH {
@@ -528,7 +530,7 @@ async fn writer(mut conn: SqliteConnection, mut rx: mpsc::Receiver<Job>, mut hea
                 Err(_) => break,
             }
         }
-        match write_batch(&mut conn, &batch, &head).await {
+        match write_batch(&mut conn, &batch, &head, &mut forgot_at_s).await {
             Ok((outcomes, new_head)) => {
                 head = new_head;
                 for (job, outcome) in batch.drain(..).zip(outcomes) {
@@ -552,10 +554,12 @@ async fn write_batch(
     conn: &mut SqliteConnection,
     batch: &[Job],
     head: &(i64, String),
+    forgot_at_s: &mut i64,
 ) -> Result<(Vec<Outcome>, (i64, String)), sqlx::Error> {
     let (mut seq, mut prev) = head.clone();
     let mut outcomes = Vec::with_capacity(batch.len());
-    // Claims that ended before the latest claim's time are forgotten at the end of the batch.
+    // Claims that ended before the latest claim's time are forgotten at the end of the batch,
+    // at most once a minute.
     let mut forget_before: Option<i64> = None;
     let mut tx = conn.begin_with("BEGIN IMMEDIATE").await?;
     for job in batch {
@@ -650,8 +654,9 @@ async fn write_batch(
         outcomes.push(Outcome::Appended(Appended::New { sequence: seq, hash: hash.clone() }));
         prev = hash;
     }
-    if let Some(now_s) = forget_before {
+    if let Some(now_s) = forget_before.filter(|now_s| now_s.saturating_sub(*forgot_at_s) >= FORGET_CLAIMS_EVERY_S) {
         sqlx::query("DELETE FROM cds_replay WHERE expires_at_s < ?1").bind(now_s).execute(&mut *tx).await?;
+        *forgot_at_s = now_s;
     }
     tx.commit().await?;
     Ok((outcomes, (seq, prev)))
