@@ -91,15 +91,7 @@ async fn an_untouched_export_verifies_and_each_kind_of_tampering_is_found_at_its
 #[tokio::test]
 async fn a_tampered_database_exports_a_file_that_fails_at_the_tampered_record() {
     let (app, url, dir) = seeded().await;
-    app.db.lift_append_only_guard("UPDATE").await;
-    let changed = app
-        .db
-        .execute(
-            "UPDATE audit_log SET content = replace(content, '\"rate_u_per_h\":5.0', '\"rate_u_per_h\":9.0') WHERE seq = 4",
-        )
-        .await
-        .unwrap();
-    assert_eq!(changed, 1);
+    app.db.edit_record(4).await;
     let file = dir.0.join("log.jsonl");
     assert!(audit(&["export", "--out", file.to_str().unwrap(), "--database", &url]).0);
     let (ok, text) = audit(&["verify", "--file", file.to_str().unwrap()]);

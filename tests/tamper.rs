@@ -32,15 +32,7 @@ async fn update_and_delete_through_sql_are_refused() {
 #[tokio::test]
 async fn an_edit_behind_the_services_back_is_found_at_its_sequence_number() {
     let app = seeded_app().await;
-    app.db.lift_append_only_guard("UPDATE").await;
-    let changed = app
-        .db
-        .execute(
-            "UPDATE audit_log SET content = replace(content, '\"rate_u_per_h\":5.0', '\"rate_u_per_h\":9.0') WHERE seq = 3",
-        )
-        .await
-        .unwrap();
-    assert_eq!(changed, 1);
+    app.db.edit_record(3).await;
     let v = app.send(Method::GET, "/v1/audit/verify", Some(Role::Auditor), None).await;
     assert_eq!(v.json["ok"], false, "{}", v.text);
     assert_eq!(v.json["first_broken_sequence"], 3);

@@ -35,6 +35,27 @@ pub struct TestDb {
     pub(crate) keys_made: AtomicBool,
 }
 
+/// Runs `$body` with `$conn`, a fresh connection to the test database as its owner, on either
+/// backend, and closes it.
+macro_rules! on_connection {
+    ($db:expr, $conn:ident => $body:expr) => {
+        match $db.backend {
+            Backend::Sqlite => {
+                let mut $conn = SqliteConnection::connect(&$db.url).await.unwrap();
+                let out = $body;
+                $conn.close().await.unwrap();
+                out
+            }
+            Backend::Postgres => {
+                let mut $conn = PgConnection::connect(&$db.url).await.unwrap();
+                let out = $body;
+                $conn.close().await.unwrap();
+                out
+            }
+        }
+    };
+}
+
 fn shared_server() -> &'static Pg {
     static SERVER: OnceLock<Pg> = OnceLock::new();
     SERVER.get_or_init(Pg::start_for_this_process)
@@ -64,42 +85,29 @@ impl TestDb {
 
     /// Runs SQL as the database's owner, behind the service's back; the rows changed.
     pub async fn execute(&self, sql: &str) -> Result<u64, String> {
-        match self.backend {
-            Backend::Sqlite => {
-                let mut conn = SqliteConnection::connect(&self.url).await.unwrap();
-                let r = sqlx::raw_sql(sqlx::AssertSqlSafe(sql.to_string()))
-                    .execute(&mut conn)
-                    .await
-                    .map(|r| r.rows_affected());
-                conn.close().await.unwrap();
-                r.map_err(|e| e.to_string())
-            }
-            Backend::Postgres => {
-                let mut conn = PgConnection::connect(&self.url).await.unwrap();
-                let r = sqlx::raw_sql(sqlx::AssertSqlSafe(sql.to_string()))
-                    .execute(&mut conn)
-                    .await
-                    .map(|r| r.rows_affected());
-                conn.close().await.unwrap();
-                r.map_err(|e| e.to_string())
-            }
-        }
+        on_connection!(self, conn => sqlx::raw_sql(sqlx::AssertSqlSafe(sql.to_string()))
+            .execute(&mut conn)
+            .await
+            .map(|r| r.rows_affected())
+            .map_err(|e| e.to_string()))
     }
 
     /// The first column of a query's rows, as text.
     pub async fn texts(&self, sql: &str) -> Vec<String> {
-        match self.backend {
-            Backend::Sqlite => {
-                let mut conn = SqliteConnection::connect(&self.url).await.unwrap();
-                let rows = sqlx::query(sqlx::AssertSqlSafe(sql.to_string())).fetch_all(&mut conn).await.unwrap();
-                rows.iter().map(|r| r.get::<String, _>(0)).collect()
-            }
-            Backend::Postgres => {
-                let mut conn = PgConnection::connect(&self.url).await.unwrap();
-                let rows = sqlx::query(sqlx::AssertSqlSafe(sql.to_string())).fetch_all(&mut conn).await.unwrap();
-                rows.iter().map(|r| r.get::<String, _>(0)).collect()
-            }
-        }
+        on_connection!(self, conn => {
+            let rows = sqlx::query(sqlx::AssertSqlSafe(sql.to_string())).fetch_all(&mut conn).await.unwrap();
+            rows.iter().map(|r| r.get::<String, _>(0)).collect()
+        })
+    }
+
+    /// Edits a stored recommendation behind the service's back, through the lifted guard: its
+    /// LQG rate 5.0 becomes 9.0 in the record at `seq` (the tamper and export suites' edit).
+    pub async fn edit_record(&self, seq: i64) {
+        self.lift_append_only_guard("UPDATE").await;
+        let sql = format!(
+            "UPDATE audit_log SET content = replace(content, '\"rate_u_per_h\":5.0', '\"rate_u_per_h\":9.0') WHERE seq = {seq}"
+        );
+        assert_eq!(self.execute(&sql).await.unwrap(), 1, "record {seq} edited");
     }
 
     /// Lets `op` (UPDATE or DELETE) through the audit log's append-only guard, as someone with
