@@ -74,15 +74,7 @@ async fn every_acknowledged_recommendation_survives_sigkill_mid_burst() {
             .unwrap();
         assert_eq!(r.status(), reqwest::StatusCode::OK, "acknowledged recommendation {id} was lost");
     }
-    let v: Value = client
-        .get(format!("{}/v1/audit/verify", second.base))
-        .bearer_auth(&auditor)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let v = second.verify(&auditor).await;
     assert_eq!(v["ok"], true, "{v}");
     assert!(v["records"].as_i64().unwrap() >= acknowledged.len() as i64);
 

@@ -71,15 +71,7 @@ async fn a_replica_killed_mid_burst_loses_no_acknowledged_record_and_revocation_
     for id in &acknowledged {
         assert_eq!(rows.iter().filter(|r| &r.1 == id).count(), 1, "acknowledged {id} is stored once");
     }
-    let v: serde_json::Value = client
-        .get(format!("{}/v1/audit/verify", a.base))
-        .bearer_auth(&auditor)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let v = a.verify(&auditor).await;
     assert_eq!(v["ok"], true, "{v}");
     assert_eq!(v["records"], rows.len());
     println!("300 posted, {} acknowledged, {} stored, chain verified", acknowledged.len(), rows.len());

@@ -72,6 +72,19 @@ pub fn start_db(db: &super::db::TestDb, run: usize, args: &[&str]) -> Server {
     server
 }
 
+impl Server {
+    /// `GET /v1/audit/verify` with an auditor's key, as JSON.
+    pub async fn verify(&self, auditor: &str) -> serde_json::Value {
+        let r = reqwest::Client::new()
+            .get(format!("{}/v1/audit/verify", self.base))
+            .bearer_auth(auditor)
+            .send()
+            .await
+            .unwrap();
+        r.json().await.unwrap()
+    }
+}
+
 impl Drop for Server {
     fn drop(&mut self) {
         let _ = self.child.kill();
