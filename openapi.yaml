@@ -19,8 +19,8 @@ info:
 
     Numbers are rounded once, to a precision that means something clinically, and the response
     and the audit record carry the same values: glucose (mg/dL) to 0.1, rates (U/h), boluses and
-    dextrose to 0.01, the gain to 1e-5, hours to 0.001, gamma to 1e-4, beta to 1e-3, the
-    negative log-likelihood to 0.001.
+    dextrose to 0.01, the gain to 1e-5, hours to 0.001, the fitted parameters to 4 significant
+    digits, the negative log-likelihood to 0.001.
 
     Paths with a trailing slash are served as without it.
 
@@ -44,6 +44,16 @@ info:
     FHIR R4 input: `POST /v1/recommendations` also takes a Bundle as `application/fhir+json`
     (query parameters `decision_time` and `protocol`); window records gain the optional
     `source`.
+
+    Engine msg-lqg 4 (real EHR traffic): the fitted parameters are given to 4 significant digits
+    (were fixed decimals), so that the recorded negative log-likelihood is reproduced from them;
+    new unavailable reason `too_little_data` (under 12 h between the first and last BG, or
+    fewer than 6 values: the chart's advice stands); new warnings `short_window` (12-20 h of
+    data), `failed_readings_skipped` and `fhir_server_message` (FHIR input); new optional fields
+    `glucose_span_h` and `order` (CDS order-sign); the window takes `dextrose` records; a FHIR
+    post takes an optional `patient_id`, and then, as every CDS call does, refuses any resource
+    of another patient (422 `patient_mismatch`, naming the resource). Guard texts give their
+    limits in numbers. Nothing was removed or renamed.
 
     Research software: not validated clinically.
   license:
@@ -87,7 +97,13 @@ paths:
         `invalid_window` whose `errors` point into the Bundle (`/entry/3/resource/valueQuantity/code`)
         and name the resource (`Observation/bg-3`). Feeds read from NutritionOrder add the warning
         `feeds_as_ordered`; a formula missing from the formula table (`--formulas`) adds
-        `formula_carbs_assumed`.
+        `formula_carbs_assumed`. Entries that are not data are skipped: search outcomes
+        (`search.mode: outcome`) and informational OperationOutcomes (their text in the warning
+        `fhir_server_message`); an OperationOutcome with an error is a refusal. Failed readings
+        (no value with a `dataAbsentReason`, or `cancelled`) are skipped and counted in
+        `failed_readings_skipped`. Dextrose `MedicationAdministration`s (RxNorm 4850, SNOMED
+        387319002, or a text naming dextrose or glucose with a strength such as D50 or 10%) become
+        the window's `dextrose` records, in grams.
       parameters:
         - $ref: '#/components/parameters/IdempotencyKey'
         - name: decision_time
@@ -99,6 +115,13 @@ paths:
           in: query
           required: false
           description: FHIR input only (then required). The chart's id.
+          schema: { type: string }
+        - name: patient_id
+          in: query
+          required: false
+          description: |
+            FHIR input only, optional: the patient the Bundle must be about. Every resource read must
+            then name `Patient/{patient_id}`, else 422 with `patient_mismatch` naming the resource.
           schema: { type: string }
       requestBody:
         required: true
@@ -686,6 +709,26 @@ components:
               rate_ml_per_h: { type: number, minimum: 0, maximum: 500 }
               carbs_g_per_l: { type: number, minimum: 0, maximum: 500, description: 140 g/L assumed when absent (reported). }
               source: { $ref: '#/components/schemas/RecordSource' }
+        dextrose:
+          type: array
+          maxItems: 5000
+          description: |
+            Dextrose given, as glucose input to the model (msg-lqg 4): a bolus (`time`, `grams`, e.g. 25 g
+            for 50 mL of D50) or an infusion (`start`, `grams_per_h`, and `end` once stopped; e.g. 5 g/h
+            for D10 at 50 mL/h). A bolus enters the model spread over one minute.
+          items:
+            type: object
+            additionalProperties: false
+            oneOf:
+              - required: [time, grams]
+              - required: [start, grams_per_h]
+            properties:
+              time: { $ref: '#/components/schemas/Instant' }
+              grams: { type: number, exclusiveMinimum: 0, maximum: 100 }
+              start: { $ref: '#/components/schemas/Instant' }
+              end: { $ref: '#/components/schemas/Instant' }
+              grams_per_h: { type: number, exclusiveMinimum: 0, maximum: 60 }
+              source: { $ref: '#/components/schemas/RecordSource' }
 
     RecordSource:
       type: object
@@ -841,7 +884,7 @@ components:
           properties:
             status: { const: unavailable }
             controller: { type: string, enum: [paper, risk-bounded], description: The configured controller (msg-lqg 3). }
-            reason: { type: string, enum: [no_insulin_in_window, too_few_glucose_values, stale_glucose, fit_not_converged, insulin_effect_not_identified] }
+            reason: { type: string, enum: [no_insulin_in_window, too_few_glucose_values, too_little_data, stale_glucose, fit_not_converged, insulin_effect_not_identified] }
             message: { type: string }
 
     Model:
@@ -902,6 +945,20 @@ components:
         warnings:
           type: array
           items: { $ref: '#/components/schemas/Coded' }
+        glucose_span_h:
+          type: number
+          minimum: 0
+          description: Hours between the first and last BG of the 24 h window the fit saw (msg-lqg 4; absent in older records).
+        order:
+          type: object
+          additionalProperties: false
+          required: [rate_u_per_h]
+          description: |
+            CDS Hooks order-sign only: the rate of the draft insulin order being signed and its risk,
+            from the same forecast as the advice (absent when the model is unavailable). msg-lqg 4.
+          properties:
+            rate_u_per_h: { type: number, minimum: 0 }
+            risk: { $ref: '#/components/schemas/RiskOfRate' }
         audit: { $ref: '#/components/schemas/Audit' }
 
     Recommendation:

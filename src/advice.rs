@@ -22,7 +22,7 @@ use crate::window::{Warning, Window};
 /// The engine's version, reported with every recommendation; the number after `msg-lqg` changes
 /// whenever the method's numbers can change.
 pub fn engine_version() -> String {
-    format!("glycemic-cds {} (msg-lqg 3)", env!("CARGO_PKG_VERSION"))
+    format!("glycemic-cds {} (msg-lqg 4)", env!("CARGO_PKG_VERSION"))
 }
 
 /// Settings of the whole recommendation; recorded with every audit record.
@@ -79,6 +79,8 @@ pub struct RiskReport {
     pub controller: RiskFigures,
     /// Under the chart's rate (and hold).
     pub protocol: RiskFigures,
+    /// Under the rate of an order being signed (CDS Hooks order-sign), when one was given.
+    pub order: Option<RiskFigures>,
 }
 
 impl Decision {
@@ -107,6 +109,10 @@ pub struct Advice {
     pub forecast: Option<Forecasts>,
     /// The window's warnings and the engine's.
     pub warnings: Vec<Warning>,
+    /// The rate of the order being signed, when one was given (its risk is in the decision's).
+    pub ordered_rate_u_per_h: Option<f64>,
+    /// Hours between the first and last BG the fit saw.
+    pub glucose_span_h: f64,
 }
 
 /// Forecasts under each rate, on the decision's hour axis.
@@ -118,6 +124,14 @@ pub struct Forecasts {
     pub protocol: Vec<ForecastPoint>,
 }
 
+/// Hours between the first and the last BG of the window (0 with fewer than two).
+pub fn glucose_span_h(window: &Window) -> f64 {
+    match (window.data.glucose.first(), window.data.glucose.last()) {
+        (Some(a), Some(b)) => b.t_h - a.t_h,
+        _ => 0.0,
+    }
+}
+
 /// True when the fit put the insulin effect at its lower bound.
 fn beta_at_lower_bound(fit: &Fit, settings: &FitSettings) -> bool {
     fit.warnings.iter().any(|w| {
@@ -127,16 +141,18 @@ fn beta_at_lower_bound(fit: &Fit, settings: &FitSettings) -> bool {
 
 /// Works out the chart's and the controller's advice for a window.
 pub fn decide(window: &Window, chart: &Chart, settings: &AdviceSettings) -> Result<Decision, AdviceError> {
-    decide_with_hold(window, chart, settings, None)
+    decide_with_hold(window, chart, settings, None, None)
 }
 
 /// [`decide`], with the LQR's hold interval given (h) when the next intervention is known in
-/// advance (the trial knows its next intervention; the service uses the chart's next check).
+/// advance (the trial knows its next intervention; the service uses the chart's next check),
+/// and the rate of an order being signed, whose risk is then worked out beside the others.
 pub fn decide_with_hold(
     window: &Window,
     chart: &Chart,
     settings: &AdviceSettings,
     hold_override_h: Option<f64>,
+    ordered_rate_u_per_h: Option<f64>,
 ) -> Result<Decision, AdviceError> {
     let data = &window.data;
     let (start_h, decision_h) = (window.start_h(), 0.0);
@@ -154,6 +170,9 @@ pub fn decide_with_hold(
     }
     if data.glucose.len() < 3 {
         reasons.push(Unavailable::TooFewGlucoseValues);
+    }
+    if data.glucose.len() < envelope.min_glucose_values || glucose_span_h(window) < envelope.min_glucose_span_h {
+        reasons.push(Unavailable::TooLittleData);
     }
     if decision_h - latest.t_h > envelope.stale_after_h {
         reasons.push(Unavailable::StaleGlucose);
@@ -201,7 +220,7 @@ pub fn decide_with_hold(
                 weight_kg: window.weight_kg,
             };
             let advice = settings.controller.advise(&inputs, envelope);
-            let risk = risk_report(&inputs, &advice, &chart_advice, &settings.controller);
+            let risk = risk_report(&inputs, &advice, &chart_advice, &settings.controller, ordered_rate_u_per_h);
             (Ok(advice), Some(estimate), Some(se_ln_beta), Some(risk))
         }
         (Some(reason), _) => (Err(reason), None, None, None),
@@ -229,6 +248,7 @@ fn risk_report(
     advice: &ControlAdvice,
     chart_advice: &ChartAdvice,
     controller: &Controller,
+    ordered_rate_u_per_h: Option<f64>,
 ) -> RiskReport {
     let risk = controller.risk_settings();
     let mut start = inputs.estimate;
@@ -242,6 +262,7 @@ fn risk_report(
     RiskReport {
         controller: figures(&StepFunction::constant(advice.rate_u_per_h)),
         protocol: figures(&protocol_schedule(chart_advice)),
+        order: ordered_rate_u_per_h.map(|u| figures(&StepFunction::constant(u))),
     }
 }
 
@@ -260,7 +281,18 @@ fn risk_report(
 /// assert!(a.decision.controller.is_ok() && a.forecast.is_some());
 /// ```
 pub fn advise(window: &Window, chart: &Chart, settings: &AdviceSettings) -> Result<Advice, AdviceError> {
-    let decision = decide(window, chart, settings)?;
+    advise_with_order(window, chart, settings, None)
+}
+
+/// [`advise`], with the rate (U/h) of an order being signed, whose risk is worked out beside
+/// the controller's and the chart's.
+pub fn advise_with_order(
+    window: &Window,
+    chart: &Chart,
+    settings: &AdviceSettings,
+    ordered_rate_u_per_h: Option<f64>,
+) -> Result<Advice, AdviceError> {
+    let decision = decide_with_hold(window, chart, settings, None, ordered_rate_u_per_h)?;
     let chart_advice = &decision.chart;
     let mut warnings = window.warnings.clone();
     let at_bound = decision.parameters_at_bound(settings);
@@ -271,6 +303,16 @@ pub fn advise(window: &Window, chart: &Chart, settings: &AdviceSettings) -> Resu
             message: format!(
                 "the fit ended at a bound ({}): that parameter is poorly determined by the last 24 h; read the model's advice with care",
                 list.join(", ")
+            ),
+        });
+    }
+    let span_h = glucose_span_h(window);
+    if decision.controller.is_ok() && span_h < settings.envelope.short_window_below_h {
+        warnings.push(Warning {
+            code: "short_window",
+            message: format!(
+                "the fit saw {span_h:.1} h of glucose data, under the {:.0} h the model is meant to learn from: read its advice with care",
+                settings.envelope.short_window_below_h
             ),
         });
     }
@@ -308,7 +350,7 @@ pub fn advise(window: &Window, chart: &Chart, settings: &AdviceSettings) -> Resu
             None
         }
     };
-    Ok(Advice { decision, forecast, warnings })
+    Ok(Advice { decision, forecast, warnings, ordered_rate_u_per_h, glucose_span_h: span_h })
 }
 
 /// Every 30 min up to `max(next check, 2 h)`, plus the next check itself when it falls between.

@@ -22,6 +22,7 @@
 //! | [`advice`] | one window in, one decision out: fit + controller + chart, forecasts in hours |
 //! | [`sim`] | ICUMM virtual patients, cohorts and the in-silico trial |
 //! | [`evaluation`] | statistics (paired t, Kolmogorov-Smirnov), regions, the trial's summary, the retrospective evaluation |
+//! | [`local_time`] | the ward's time zone: every time a person reads, on the ward's clock |
 //! | [`report`] | SVG figures (plotters), the picture of one recommendation, and Markdown tables |
 //! | [`wire`] | the boundary's serializable types: the recommendation, audit records, feedback |
 //! | [`problem`] | RFC 9457 problem documents for every refusal |
@@ -46,6 +47,7 @@ pub mod commands;
 pub mod control;
 pub mod evaluation;
 pub mod fhir;
+pub mod local_time;
 pub mod model;
 pub mod problem;
 pub mod protocol;

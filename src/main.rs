@@ -30,7 +30,8 @@ const ENVIRONMENT: &str = "Environment variables (each flag's own is shown besid
   GLYCEMIC_CDS_CDS_PROTOCOL          the chart beside the CDS advice, default A (serve)
   GLYCEMIC_CDS_TLS_CERT              certificate chain (PEM) for HTTPS (serve)
   GLYCEMIC_CDS_TLS_KEY               private key (PEM) of the certificate (serve)
-  GLYCEMIC_CDS_RATE_LIMIT_PER_MINUTE requests per minute per key, off by default (serve)";
+  GLYCEMIC_CDS_RATE_LIMIT_PER_MINUTE requests per minute per key, off by default (serve)
+  GLYCEMIC_CDS_TIME_ZONE             the ward's time zone, an IANA name, default the machine's (serve)";
 
 /// The controller that chooses the model's rate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -275,6 +276,10 @@ enum Command {
         /// Default: no limit.
         #[arg(long, env = "GLYCEMIC_CDS_RATE_LIMIT_PER_MINUTE")]
         rate_limit_per_minute: Option<std::num::NonZeroU32>,
+        /// The ward's time zone (an IANA name such as America/Chicago): every time a person
+        /// reads (cards, pages, the picture) is on this clock. Default: the machine's.
+        #[arg(long, env = "GLYCEMIC_CDS_TIME_ZONE")]
+        time_zone: Option<String>,
     },
     /// Exit 0 when the service at --bind answers /healthz (for container health checks).
     Healthcheck {
@@ -497,6 +502,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             tls_cert,
             tls_key,
             rate_limit_per_minute,
+            time_zone,
         } => {
             let cds = match (cds_clients, public_url) {
                 (Some(path), Some(public_url)) => Some(glycemic_cds::api::CdsConfig {
@@ -520,6 +526,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 keys_file,
                 tls: tls_cert.zip(tls_key).map(|(cert, key)| glycemic_cds::api::TlsFiles { cert, key }),
                 rate_limit_per_minute,
+                zone: match time_zone {
+                    Some(name) => glycemic_cds::local_time::WardZone::named(&name)?,
+                    None => glycemic_cds::local_time::WardZone::system(),
+                },
             };
             tokio::runtime::Runtime::new().context("starting the runtime")?.block_on(commands::serve::run(opts))?;
             Ok(ExitCode::SUCCESS)
@@ -533,9 +543,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let charts = commands::load_charts(protocols.as_deref())?;
             let engine =
                 Engine { formulas: load_formulas(formulas.as_deref())?, ..Engine::new(charts, controller.settings()) };
-            let bundle = decision_time
-                .zip(protocol)
-                .map(|(decision_time, protocol)| glycemic_cds::fhir::BundleContext { decision_time, protocol });
+            let bundle = decision_time.zip(protocol).map(|(decision_time, protocol)| {
+                glycemic_cds::fhir::BundleContext { decision_time, protocol, patient_id: None, fhir_server: None }
+            });
             let reader: Box<dyn std::io::BufRead> = match input.as_deref() {
                 None => Box::new(std::io::stdin().lock()),
                 Some(p) if p.as_os_str() == "-" => Box::new(std::io::stdin().lock()),

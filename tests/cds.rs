@@ -677,14 +677,19 @@ async fn a_client_may_publish_its_keys_at_a_jwks_url_fetched_once_at_start() {
     }
 }
 
+/// `interop.md`, "Decisions, round 2": `info` for routine advice, also when a bound merely
+/// shaped the rate; `warning` when the model is unavailable or limited, or the order differs;
+/// `critical` for BG < 70, dextrose, or an ordered rate with a high risk.
 #[test]
-fn the_cards_indicator_is_critical_for_a_low_or_dextrose_warning_for_a_guard_or_no_model_else_info() {
-    use glycemic_cds::cds::{CardFacts, card};
+fn the_cards_indicator_is_info_for_routine_advice_even_when_a_bound_shaped_it() {
+    use glycemic_cds::cds::{CardFacts, DraftOrder, card};
+    use glycemic_cds::local_time::WardZone;
     use glycemic_cds::service::{Engine, advise};
-    use glycemic_cds::wire::{AuditRef, LqgSection, RecommendationResponse};
+    use glycemic_cds::wire::{AuditRef, Coded, LqgSection, OrderSection, RecommendationResponse, RiskOut};
     let engine = Engine::new(glycemic_cds::protocol::Charts::shipped(), Default::default());
     let body = serde_json::to_vec(&example("window-typical.json")).unwrap();
     let recommendation = advise(&engine, &body, None).unwrap().recommendation;
+    assert!(recommendation.guard_codes().next().is_some(), "the typical window's bounds fire");
     let response = |edit: &dyn Fn(&mut glycemic_cds::wire::Recommendation)| {
         let mut r = recommendation.clone();
         edit(&mut r);
@@ -696,37 +701,405 @@ fn the_cards_indicator_is_critical_for_a_low_or_dextrose_warning_for_a_guard_or_
         }
     };
     let facts = |bg: f64| CardFacts {
-        latest_bg: Some((bg, "2026-03-02T13:54:00Z".into())),
+        latest_bg: Some((bg, time::macros::datetime!(2026-03-02 13:54 UTC))),
+        first_bg_at: Some(time::macros::datetime!(2026-03-01 14:30 UTC)),
         counts: (19, 7, 4),
         version: "t".into(),
         link: None,
+        patient_id: "example-typical-001".into(),
+        late_margin_min: 30.0,
     };
-    let no_guards = |r: &mut glycemic_cds::wire::Recommendation| {
-        if let LqgSection::Available { guards, .. } = &mut r.lqg {
-            guards.clear();
+    let zone = WardZone::default();
+    let indicator = |r: &RecommendationResponse, bg: f64| {
+        card(r, &facts(bg), &zone, None)["indicator"].as_str().unwrap().to_string()
+    };
+    assert_eq!(indicator(&response(&|_| {}), 187.0), "info", "a bound shaped the rate: still routine");
+    assert_eq!(indicator(&response(&|_| {}), 65.0), "critical", "BG below 70");
+    assert_eq!(indicator(&response(&|r| r.protocol.dextrose_g = Some(12.5)), 120.0), "critical", "dextrose");
+    for limited in ["short_window", "bg_fell_faster_than_model", "parameter_at_bound"] {
+        let w = |r: &mut glycemic_cds::wire::Recommendation| {
+            r.warnings.push(Coded { code: limited.into(), message: "limited".into() })
+        };
+        assert_eq!(indicator(&response(&w), 187.0), "warning", "{limited}");
+    }
+    let advised = match &recommendation.lqg {
+        LqgSection::Available { rate_u_per_h, .. } => *rate_u_per_h,
+        LqgSection::Unavailable { .. } => unreachable!(),
+    };
+    let risk = |p70: f64| RiskOut {
+        p_below_70_before_next_check: p70,
+        p_below_80_before_next_check: p70,
+        p_above_250_at_next_check: 0.0,
+    };
+    let ordered = |rate: f64, p70: f64| {
+        move |r: &mut glycemic_cds::wire::Recommendation| {
+            r.order = Some(OrderSection { rate_u_per_h: rate, risk: Some(risk(p70)) })
         }
     };
-    let indicator =
-        |r: &RecommendationResponse, bg: f64| card(r, &facts(bg), None)["indicator"].as_str().unwrap().to_string();
-    assert_eq!(indicator(&response(&no_guards), 187.0), "info");
-    assert_eq!(indicator(&response(&|_| {}), 187.0), "warning", "the typical window's bounds fired");
-    assert_eq!(indicator(&response(&no_guards), 65.0), "critical", "BG below 70");
-    assert_eq!(
-        indicator(
-            &response(&|r| {
-                no_guards(r);
-                r.protocol.dextrose_g = Some(12.5);
-            }),
-            120.0
-        ),
-        "critical",
-        "dextrose"
+    let order =
+        |rate: f64| DraftOrder { resource: json!({ "resourceType": "MedicationRequest" }), rate_u_per_h: Ok(rate) };
+    let with_order =
+        |rate: f64, p70: f64| card(&response(&ordered(rate, p70)), &facts(187.0), &zone, Some(&order(rate)));
+    assert_eq!(with_order(advised, 0.0)["indicator"], "info", "the order equals the advice");
+    assert_eq!(with_order(advised + 0.9, 0.0)["indicator"], "info", "within 1 U/h");
+    assert_eq!(with_order(advised + 5.0, 0.01)["indicator"], "warning", "differs by more than 1 U/h and 25%");
+    assert_eq!(with_order(advised + 5.0, 0.2)["indicator"], "critical", "the ordered rate's risk of a low is high");
+    let c = with_order(advised + 5.0, 0.01);
+    let summary = c["summary"].as_str().unwrap();
+    assert!(
+        summary.starts_with(&format!("Ordered {:.1} U/h - advised {advised:.1} U/h (model)", advised + 5.0)),
+        "{summary}"
     );
     let unavailable = |r: &mut glycemic_cds::wire::Recommendation| {
         r.lqg = LqgSection::Unavailable { controller: None, reason: "stale_glucose".into(), message: "old".into() };
     };
-    let c = card(&response(&unavailable), &facts(187.0), None);
+    let c = card(&response(&unavailable), &facts(187.0), &zone, None);
     assert_eq!(c["indicator"], "warning");
     assert!(c["summary"].as_str().unwrap().starts_with("Model unavailable (stale glucose)"));
     conforms("response", &json!({ "cards": [c] }));
+}
+
+// ---- Decisions, round 2 (`interop.md`): what real EHR traffic brings ----
+
+async fn fixture_in(zone: glycemic_cds::local_time::WardZone) -> Fixture {
+    let dir = temp_dir("cds-keys");
+    let es384 = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
+    let es256 = ec_key(&dir.0, "ec256", "prime256v1", Algorithm::ES256);
+    let rs384 = rsa_key(&dir.0, "rsa384");
+    let other = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
+    let file = json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [es384.jwk, es256.jwk, rs384.jwk] } }] });
+    let engine = glycemic_cds::service::Engine {
+        zone,
+        ..glycemic_cds::service::Engine::new(
+            glycemic_cds::protocol::Charts::shipped(),
+            glycemic_cds::advice::AdviceSettings::default(),
+        )
+    };
+    let app = common::app::spawn_app_engine(ServiceConfig::default(), Some(cds_config(&file)), engine).await;
+    Fixture { app, es384, rs384, es256, other, client_file: file, _dir: dir }
+}
+
+/// Every date-time string in `v` rewritten in `offset` (the same instants).
+fn in_offset(v: &mut Value, offset: time::UtcOffset) {
+    match v {
+        Value::String(s) if s.len() >= 20 && s.as_bytes()[10] == b'T' => {
+            if let Ok(t) = OffsetDateTime::parse(s, &Rfc3339) {
+                *s = t.to_offset(offset).format(&Rfc3339).unwrap();
+            }
+        }
+        Value::Array(a) => a.iter_mut().for_each(|x| in_offset(x, offset)),
+        Value::Object(o) => o.values_mut().for_each(|x| in_offset(x, offset)),
+        _ => {}
+    }
+}
+
+fn stored_next_check(detail: &Reply) -> OffsetDateTime {
+    let rec = &detail.json;
+    let t = rec["lqg"]["next_check_at"].as_str().or(rec["next_check_at"].as_str()).unwrap();
+    OffsetDateTime::parse(t, &Rfc3339).unwrap()
+}
+
+#[tokio::test]
+async fn the_card_reads_the_wards_clock_in_three_zones_whatever_offset_the_ehr_sends() {
+    use glycemic_cds::local_time::WardZone;
+    let path = "/cds-services/icu-insulin-advice";
+    let sent_in = [(-5, 0), (2, 0), (5, 30)];
+    for (zone_name, abbreviations) in
+        [("America/Chicago", ["CST", "CDT"]), ("Europe/Berlin", ["CET", "CEST"]), ("Asia/Kolkata", ["IST", "IST"])]
+    {
+        let zone = WardZone::named(zone_name).unwrap();
+        let f = fixture_in(zone.clone()).await;
+        let mut summaries = Vec::new();
+        for (h, m) in sent_in {
+            let (_, mut prefetch) = prefetch_now();
+            in_offset(&mut prefetch, time::UtcOffset::from_hms(h, m, 0).unwrap());
+            let r = call(
+                &f.app,
+                Method::POST,
+                path,
+                Some(&sign(&f.es384, &claims(path))),
+                Some(&hook_call("patient-view", &prefetch)),
+            )
+            .await;
+            assert_eq!(r.status, 200, "{}", r.text);
+            let card = &r.json["cards"][0];
+            check_card(card);
+            let detail = as_auditor(&f.app, &format!("/v1/recommendations/{}", card["uuid"].as_str().unwrap())).await;
+            let next = stored_next_check(&detail);
+            let summary = card["summary"].as_str().unwrap().to_string();
+            assert!(summary.contains(&format!("next BG {}", zone.clock(next))), "{zone_name}: {summary}");
+            assert!(abbreviations.iter().any(|a| summary.contains(a)), "{zone_name}: {summary}");
+            let text = card["detail"].as_str().unwrap();
+            assert!(text.contains(&zone.describe(next)), "{zone_name}: the zone is named in the detail");
+            // The UTC clock time of the check appears nowhere (these zones are never at UTC).
+            let utc = format!("{:02}:{:02} ", next.hour(), next.minute());
+            assert!(!summary.contains(&utc), "{zone_name}: {summary} has the UTC time {utc}");
+            summaries.push(summary.replace(char::is_numeric, "#"));
+        }
+        summaries.dedup();
+        assert_eq!(summaries.len(), 1, "{zone_name}: the offset the EHR sent in changes nothing: {summaries:?}");
+    }
+}
+
+#[test]
+fn across_a_daylight_saving_change_each_time_has_the_offset_in_force_at_it() {
+    use glycemic_cds::cds::{CardFacts, card};
+    use glycemic_cds::local_time::WardZone;
+    use glycemic_cds::service::{Engine, advise};
+    use glycemic_cds::wire::{AuditRef, RecommendationResponse};
+    // US clocks go from 02:00 CST to 03:00 CDT at 08:00 UTC on 2026-03-08; decide at 01:40 CST.
+    let mut w = example("window-typical.json");
+    let decided = OffsetDateTime::parse(w["decision_time"].as_str().unwrap(), &Rfc3339).unwrap();
+    let shift = time::macros::datetime!(2026-03-08 07:40 UTC) - decided;
+    let move_time = |v: &mut Value| {
+        *v = json!((OffsetDateTime::parse(v.as_str().unwrap(), &Rfc3339).unwrap() + shift).format(&Rfc3339).unwrap())
+    };
+    move_time(&mut w["decision_time"]);
+    for key in ["glucose", "insulin", "nutrition"] {
+        w[key].as_array_mut().unwrap().iter_mut().for_each(|r| move_time(&mut r["time"]));
+    }
+    let engine = Engine::new(glycemic_cds::protocol::Charts::shipped(), Default::default());
+    let rec = advise(&engine, &serde_json::to_vec(&w).unwrap(), None).unwrap().recommendation;
+    let next = match &rec.lqg {
+        glycemic_cds::wire::LqgSection::Available { next_check_at: Some(t), .. } => *t,
+        _ => rec.next_check_at,
+    };
+    assert!(next > time::macros::datetime!(2026-03-08 08:00 UTC), "the check falls after the change");
+    let last = w["glucose"].as_array().unwrap().last().unwrap();
+    let last_at = OffsetDateTime::parse(last["time"].as_str().unwrap(), &Rfc3339).unwrap();
+    let facts = CardFacts {
+        latest_bg: Some((last["value"].as_f64().unwrap(), last_at)),
+        first_bg_at: None,
+        counts: (19, 7, 4),
+        version: "t".into(),
+        link: None,
+        patient_id: "example-typical-001".into(),
+        late_margin_min: 30.0,
+    };
+    let response = RecommendationResponse {
+        id: uuid::Uuid::new_v4().to_string(),
+        created_at: "2026-03-08T07:40:01Z".into(),
+        recommendation: rec,
+        audit: AuditRef { sequence: 1, hash: format!("sha256:{}", "0".repeat(64)) },
+    };
+    let zone = WardZone::named("America/Chicago").unwrap();
+    let c = card(&response, &facts, &zone, None);
+    let summary = c["summary"].as_str().unwrap();
+    assert!(summary.contains(&format!("next BG {}", zone.clock(next))) && summary.contains("CDT"), "{summary}");
+    let detail = c["detail"].as_str().unwrap();
+    assert!(detail.contains(&format!(
+        "last BG {:.0} mg/dL at {}",
+        last["value"].as_f64().unwrap(),
+        zone.date_clock(last_at)
+    )));
+    assert!(detail.contains("CST") && detail.contains("CDT"), "both sides of the change: {detail}");
+}
+
+#[tokio::test]
+async fn advice_is_refused_when_a_resource_belongs_to_another_patient_and_nothing_is_stored() {
+    let f = fixture().await;
+    let path = "/cds-services/icu-insulin-advice";
+    let (_, prefetch) = prefetch_now();
+    let mut body = hook_call("patient-view", &prefetch);
+    body["context"]["patientId"] = json!("other-patient-999");
+    let r = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&body)).await;
+    assert_eq!(r.status, 422, "{}", r.text);
+    let errors = r.json["errors"].as_array().unwrap();
+    assert!(errors.iter().all(|e| e["code"] == "patient_mismatch"), "{}", r.text);
+    assert_eq!(errors[0]["pointer"], "/entry/0/resource/subject");
+    assert!(errors[0]["message"].as_str().unwrap().contains("Patient/other-patient-999"));
+    assert!(errors.iter().any(|e| e["message"].as_str().unwrap().contains("Observation/bg-0")));
+    assert!(errors.iter().any(|e| e["message"].as_str().unwrap().contains("NutritionOrder/feed")));
+    assert_eq!(f.app.audit_count().await, 0, "no record under another patient's id");
+    // One resource of another patient among the right ones: refused, naming that resource.
+    let mut mixed = prefetch.clone();
+    mixed["glucose"]["entry"][3]["resource"]["subject"]["reference"] = json!("Patient/someone-else");
+    let r = call(
+        &f.app,
+        Method::POST,
+        path,
+        Some(&sign(&f.es384, &claims(path))),
+        Some(&hook_call("patient-view", &mixed)),
+    )
+    .await;
+    assert_eq!(r.status, 422, "{}", r.text);
+    assert_eq!(r.json["errors"].as_array().unwrap().len(), 1);
+    assert!(r.text.contains("Observation/bg-3") && r.text.contains("Patient/someone-else"));
+    assert_eq!(f.app.audit_count().await, 0);
+    // The card names the patient it advised on.
+    let r = call(
+        &f.app,
+        Method::POST,
+        path,
+        Some(&sign(&f.es384, &claims(path))),
+        Some(&hook_call("patient-view", &prefetch)),
+    )
+    .await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    assert!(r.json["cards"][0]["detail"].as_str().unwrap().contains("Patient/example-typical-001"));
+}
+
+#[tokio::test]
+async fn an_export_with_a_search_outcome_failed_readings_and_a_dextrose_rescue_gets_advice() {
+    let f = fixture().await;
+    let path = "/cds-services/icu-insulin-advice";
+    let (_, mut prefetch) = prefetch_now();
+    let entries = prefetch["glucose"]["entry"].as_array_mut().unwrap();
+    let last_time = entries.last().unwrap()["resource"]["effectiveDateTime"].clone();
+    for e in entries.iter_mut() {
+        e["search"] = json!({ "mode": "match" });
+    }
+    // HAPI's informational outcome, and two failed readings (valid FHIR, no value).
+    entries.push(json!({ "search": { "mode": "outcome" }, "resource": { "resourceType": "OperationOutcome",
+        "issue": [{ "severity": "information", "code": "informational", "diagnostics": "This search was run against the read replica" }] } }));
+    for k in 0..2 {
+        entries.push(json!({ "resource": {
+            "resourceType": "Observation", "id": format!("failed-{k}"), "status": "final",
+            "code": { "coding": [{ "system": "http://loinc.org", "code": "41653-7" }] },
+            "subject": { "reference": "Patient/example-typical-001" }, "effectiveDateTime": last_time,
+            "dataAbsentReason": { "coding": [{ "system": "http://terminology.hl7.org/CodeSystem/data-absent-reason", "code": "error" }] } } }));
+    }
+    // A D50 rescue two hours ago, as a real export writes it: a contained Medication, a dose in mL.
+    let rescue_at = (OffsetDateTime::now_utc() - time::Duration::hours(2)).format(&Rfc3339).unwrap();
+    prefetch["insulin"]["entry"].as_array_mut().unwrap().push(json!({ "resource": {
+        "resourceType": "MedicationAdministration", "id": "d50-1", "status": "completed",
+        "medicationReference": { "reference": "#d50" },
+        "contained": [{ "resourceType": "Medication", "id": "d50", "code": { "text": "Dextrose 50% in water (D50W) 50 mL syringe" } }],
+        "subject": { "reference": "Patient/example-typical-001" }, "effectiveDateTime": rescue_at,
+        "dosage": { "dose": { "value": 50, "unit": "mL", "system": "http://unitsofmeasure.org", "code": "mL" } } } }));
+    let r = call(
+        &f.app,
+        Method::POST,
+        path,
+        Some(&sign(&f.es384, &claims(path))),
+        Some(&hook_call("patient-view", &prefetch)),
+    )
+    .await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    let card = &r.json["cards"][0];
+    check_card(card);
+    let detail = card["detail"].as_str().unwrap();
+    assert!(detail.contains("This search was run against the read replica"), "{detail}");
+    assert!(detail.contains("2 glucose or weight reading(s) recorded as failed"), "{detail}");
+    let stored = as_auditor(&f.app, &format!("/v1/recommendations/{}", card["uuid"].as_str().unwrap())).await;
+    let dextrose = &stored.json["window"]["dextrose"];
+    assert_eq!(dextrose.as_array().map(Vec::len), Some(1), "{}", stored.text);
+    assert_eq!(dextrose[0]["grams"], 25.0);
+    assert_eq!(dextrose[0]["source"]["resource"], "MedicationAdministration/d50-1");
+}
+
+fn insulin_draft(rate: Option<f64>) -> Value {
+    let mut order = json!({
+        "resourceType": "MedicationRequest", "id": "draft-1", "status": "draft", "intent": "order",
+        "medicationCodeableConcept": { "coding": [{ "system": "http://www.nlm.nih.gov/research/umls/rxnorm", "code": "253182" }], "text": "insulin regular IV infusion" },
+        "subject": { "reference": "Patient/example-typical-001" }
+    });
+    if let Some(rate) = rate {
+        order["dosageInstruction"] = json!([{ "doseAndRate": [{ "rateRatio": {
+            "numerator": { "value": rate, "unit": "U", "system": "http://unitsofmeasure.org", "code": "U" },
+            "denominator": { "value": 1, "unit": "h", "system": "http://unitsofmeasure.org", "code": "h" } } }] }]);
+    }
+    json!({ "resourceType": "Bundle", "type": "collection", "entry": [{ "resource": order }] })
+}
+
+#[tokio::test]
+async fn order_sign_compares_the_order_with_the_advice_and_says_nothing_without_an_insulin_order() {
+    let f = fixture().await;
+    let path = "/cds-services/icu-insulin-order";
+    let (_, prefetch) = prefetch_now();
+    let sign_with = |draft: Value| {
+        let mut body = hook_call("order-sign", &prefetch);
+        body["context"]["draftOrders"] = draft;
+        body
+    };
+    // Above the advice: the summary gives both, the card is not routine, the suggestion sets the advice.
+    let r = call(
+        &f.app,
+        Method::POST,
+        path,
+        Some(&sign(&f.es384, &claims(path))),
+        Some(&sign_with(insulin_draft(Some(8.0)))),
+    )
+    .await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    let card = &r.json["cards"][0];
+    check_card(card);
+    let stored = as_auditor(&f.app, &format!("/v1/recommendations/{}", card["uuid"].as_str().unwrap())).await;
+    let advised = stored.json["lqg"]["rate_u_per_h"].as_f64().unwrap();
+    assert!(8.0 - advised > 1.0 && 8.0 - advised > 0.25 * advised, "the typical window advises well below 8 U/h");
+    let summary = card["summary"].as_str().unwrap();
+    assert!(summary.starts_with(&format!("Ordered 8.0 U/h - advised {advised:.1} U/h (model)")), "{summary}");
+    assert_eq!(stored.json["order"]["rate_u_per_h"], 8.0);
+    let p70 = stored.json["order"]["risk"]["p_below_70_before_next_check"].as_f64().unwrap();
+    let want = if p70 > 0.05 { "critical" } else { "warning" };
+    assert_eq!(card["indicator"], want, "P(BG < 70) at the ordered rate {p70}");
+    assert!(
+        p70 >= stored.json["lqg"]["risk"]["lqg"]["p_below_70_before_next_check"].as_f64().unwrap(),
+        "more insulin, more risk"
+    );
+    let set = card["suggestions"][0]["actions"][0]["resource"]["dosageInstruction"][0]["doseAndRate"][0]["rateQuantity"]["value"].as_f64();
+    assert_eq!(set, Some((advised * 10.0).round() / 10.0));
+    // Equal to the advice: routine, nothing to suggest.
+    let r = call(
+        &f.app,
+        Method::POST,
+        path,
+        Some(&sign(&f.es384, &claims(path))),
+        Some(&sign_with(insulin_draft(Some(advised)))),
+    )
+    .await;
+    let card = &r.json["cards"][0];
+    assert_eq!(card["indicator"], "info", "{}", card);
+    assert!(card.get("suggestions").is_none(), "the order already has the advised rate");
+    assert!(
+        card["summary"].as_str().unwrap().starts_with(&format!("Ordered {advised:.1} U/h - advised {advised:.1} U/h"))
+    );
+    // No insulin among the drafts, or no drafts at all: no card, and nothing stored.
+    let before = f.app.audit_count().await;
+    let heparin = json!({ "resourceType": "Bundle", "type": "collection", "entry": [{ "resource": {
+        "resourceType": "MedicationRequest", "id": "h1", "status": "draft", "intent": "order",
+        "medicationCodeableConcept": { "text": "heparin 25,000 units in 250 mL" } } }] });
+    for draft in [heparin, json!({ "resourceType": "Bundle", "type": "collection", "entry": [] })] {
+        let r = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&sign_with(draft))).await;
+        assert_eq!(r.status, 200);
+        assert_eq!(r.json, json!({ "cards": [] }));
+    }
+    let mut no_drafts = hook_call("order-sign", &prefetch);
+    no_drafts["context"].as_object_mut().unwrap().remove("draftOrders");
+    let r = call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&no_drafts)).await;
+    assert_eq!(r.status, 200);
+    assert_eq!(r.json, json!({ "cards": [] }));
+    assert_eq!(f.app.audit_count().await, before);
+}
+
+#[tokio::test]
+async fn three_hours_of_data_give_the_charts_advice_with_a_warning_that_says_so() {
+    let f = fixture().await;
+    let path = "/cds-services/icu-insulin-advice";
+    let (_, mut prefetch) = prefetch_now();
+    let cut = OffsetDateTime::now_utc() - time::Duration::hours(3) - time::Duration::minutes(5);
+    let recent = |e: &Value| {
+        let t = e["resource"]["effectiveDateTime"].as_str().unwrap_or("9999-01-01T00:00:00Z");
+        OffsetDateTime::parse(t, &Rfc3339).map_or(true, |t| t >= cut)
+    };
+    prefetch["glucose"]["entry"].as_array_mut().unwrap().retain(recent);
+    let r = call(
+        &f.app,
+        Method::POST,
+        path,
+        Some(&sign(&f.es384, &claims(path))),
+        Some(&hook_call("patient-view", &prefetch)),
+    )
+    .await;
+    assert_eq!(r.status, 200, "{}", r.text);
+    let card = &r.json["cards"][0];
+    check_card(card);
+    assert_eq!(card["indicator"], "warning");
+    let summary = card["summary"].as_str().unwrap();
+    assert!(summary.starts_with("Model unavailable (too little data)"), "{summary}");
+    // The data reach back about 3 h (the first reading kept is at most 3 h 5 min old).
+    let reach = summary.split("from the last ").nth(1).and_then(|r| r.strip_suffix(" h of data")).unwrap();
+    let reach: f64 = reach.parse().unwrap();
+    assert!((2.0..=3.1).contains(&reach), "{summary}");
+    assert!(card["detail"].as_str().unwrap().contains("under 12 h of glucose data or fewer than 6 values"));
 }

@@ -33,6 +33,8 @@ fn a_window_turned_into_a_bundle_and_read_back_is_the_same_window() {
         let context = BundleContext {
             decision_time: native["decision_time"].as_str().unwrap().into(),
             protocol: native["protocol"].as_str().unwrap().into(),
+            patient_id: Some(native["patient_id"].as_str().unwrap().into()),
+            fhir_server: None,
         };
         let bundle = serde_json::to_vec(&bundle_of(&native)).unwrap();
         let mapped = to_window(&bundle, &context, &table).unwrap();

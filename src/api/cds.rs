@@ -79,6 +79,12 @@ pub async fn call(
     if request.context.patient_id.is_empty() || request.context.user_id.is_empty() {
         return Err(ApiError::BadHookRequest("context.userId and context.patientId are required".into()));
     }
+    // order-sign looks at the order: with no insulin order among the drafts the service has
+    // nothing to say, and answers with no card (CDS Hooks: an empty `cards` list).
+    let order = request.context.draft_orders.as_ref().and_then(cds::insulin_order);
+    if hook == "order-sign" && order.is_none() {
+        return Ok(Json(serde_json::json!({ "cards": [] })).into_response());
+    }
     let mut prefetch = request.prefetch.clone().unwrap_or_default();
     let gaps = cds::gaps(Some(&prefetch));
     if !gaps.is_empty() {
@@ -109,7 +115,13 @@ pub async fn call(
         }
     };
     let now = OffsetDateTime::now_utc();
-    let context = BundleContext { decision_time: crate::units::rfc3339(now), protocol: cfg.protocol.clone() };
+    let context = BundleContext {
+        decision_time: crate::units::rfc3339(now),
+        protocol: cfg.protocol.clone(),
+        // Every resource must be about the patient asked about (`patient_mismatch`).
+        patient_id: Some(request.context.patient_id.clone()),
+        fhir_server: request.fhir_server.clone(),
+    };
     let bundle = serde_json::to_vec(&bundle).map_err(|e| ApiError::Internal(e.to_string()))?;
     // The stored request and the idempotency fingerprint leave out the EHR's access token.
     let fingerprint =
@@ -119,9 +131,10 @@ pub async fn call(
     let (input, facts) = match crate::fhir::to_window(&bundle, &context, &state.service.engine().formulas) {
         Ok(mapped) => {
             let facts = cds::facts_of(&mapped.request);
-            (WindowInput::Mapped { mapped, fingerprint }, facts)
+            let ordered_rate_u_per_h = order.as_ref().and_then(|o| o.rate_u_per_h.as_ref().ok().copied());
+            (WindowInput::Mapped { mapped, fingerprint, ordered_rate_u_per_h }, facts)
         }
-        Err(_) => (WindowInput::Fhir { bundle, context, fingerprint: Some(fingerprint) }, (None, (0, 0, 0))),
+        Err(_) => (WindowInput::Fhir { bundle, context, fingerprint: Some(fingerprint) }, cds::WindowFacts::default()),
     };
     let caller = Caller { key_id: format!("cds:{}", verified.iss), role: Role::Integration, user: None };
     let ctx = RequestContext { request_id, idempotency_key: Some(format!("cds:{}", request.hook_instance)) };
@@ -129,11 +142,19 @@ pub async fn call(
     if stored.new {
         state.metrics.count_recommendation(&stored.value.recommendation);
     }
-    let (latest_bg, counts) = facts;
     // The clinician's page of the recommendation (the EHR opens it; the clinician logs in there).
     let link = format!("{}/ui/recommendations/{}", cfg.public_url.trim_end_matches('/'), stored.value.id);
-    let facts = CardFacts { latest_bg, counts, version: env!("CARGO_PKG_VERSION").into(), link: Some(link) };
-    let card = cds::card(&stored.value, &facts, request.context.draft_orders.as_ref());
+    let engine = state.service.engine();
+    let facts = CardFacts {
+        latest_bg: facts.latest_bg,
+        first_bg_at: facts.first_bg_at,
+        counts: facts.counts,
+        version: env!("CARGO_PKG_VERSION").into(),
+        link: Some(link),
+        patient_id: request.context.patient_id.clone(),
+        late_margin_min: engine.settings.controller.risk_settings().late_margin_h * 60.0,
+    };
+    let card = cds::card(&stored.value, &facts, &engine.zone, order.as_ref());
     Ok(Json(serde_json::json!({ "cards": [card] })).into_response())
 }
 

@@ -94,16 +94,17 @@ fn query_pairs(query: Option<&str>) -> Result<Vec<(String, String)>, ApiError> {
 
 /// `decision_time` and `protocol` of a FHIR post, both required, nothing else allowed.
 fn bundle_context(query: Option<&str>) -> Result<BundleContext, ApiError> {
-    let (mut decision_time, mut protocol) = (None, None);
+    let (mut decision_time, mut protocol, mut patient_id) = (None, None, None);
     for (k, v) in query_pairs(query)? {
         let slot = match k.as_str() {
             "decision_time" => &mut decision_time,
             "protocol" => &mut protocol,
+            "patient_id" => &mut patient_id,
             _ => {
                 return Err(ApiError::bad_parameter(
                     &k,
                     "unknown_parameter",
-                    "a FHIR post takes only decision_time and protocol",
+                    "a FHIR post takes only decision_time, protocol and patient_id",
                 ));
             }
         };
@@ -117,6 +118,9 @@ fn bundle_context(query: Option<&str>) -> Result<BundleContext, ApiError> {
     Ok(BundleContext {
         decision_time: required(decision_time, "decision_time", "RFC 3339 with an offset")?,
         protocol: required(protocol, "protocol", "the chart's id, e.g. A")?,
+        // When given, every resource must be about this patient (`patient_mismatch`).
+        patient_id: patient_id.filter(|p| !p.is_empty()),
+        fhir_server: None,
     })
 }
 

@@ -10,8 +10,11 @@ pub mod fetch;
 use serde::Deserialize;
 use serde_json::{Map, Value, json};
 
-use crate::fhir::mapping::{GLUCOSE_CODES, LOINC, UCUM};
-use crate::wire::{LqgSection, RecommendationResponse};
+use time::OffsetDateTime;
+
+use crate::fhir::mapping::{ATC, GLUCOSE_CODES, INSULIN_ATC, INSULIN_RXNORM, LOINC, RXNORM, UCUM};
+use crate::local_time::WardZone;
+use crate::wire::{LqgSection, Recommendation, RecommendationResponse};
 
 /// The patient-view service.
 pub const ADVICE_SERVICE: &str = "icu-insulin-advice";
@@ -142,75 +145,136 @@ pub fn prefetch_bundle(prefetch: Option<&Map<String, Value>>) -> Result<Value, P
 #[derive(Debug, Clone, PartialEq)]
 pub struct CardFacts {
     /// The latest BG (mg/dL) and its time.
-    pub latest_bg: Option<(f64, String)>,
+    pub latest_bg: Option<(f64, OffsetDateTime)>,
+    /// The time of the window's first BG.
+    pub first_bg_at: Option<OffsetDateTime>,
     /// Glucose values, insulin changes and feed changes read.
     pub counts: (usize, usize, usize),
     /// The service's version text for `source.label`.
     pub version: String,
     /// The clinician page of the recommendation, when there is one.
     pub link: Option<String>,
+    /// The patient the call was about (`context.patientId`).
+    pub patient_id: String,
+    /// How late a check may come and still be covered by the risk figures (min).
+    pub late_margin_min: f64,
 }
 
-fn hhmm(rfc3339: &str) -> String {
-    rfc3339.get(11..16).unwrap_or(rfc3339).to_string()
+/// An order-sign call's draft insulin order: the resource, and its rate when it can be read.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DraftOrder {
+    /// The draft `MedicationRequest`.
+    pub resource: Value,
+    /// Its rate (U/h), or why it cannot be read.
+    pub rate_u_per_h: Result<f64, String>,
+}
+
+/// The order differs from the advice when the rates differ by more than this (U/h) ...
+pub const ORDER_DIFFERS_U_PER_H: f64 = 1.0;
+/// ... and by more than this share of the advised rate.
+pub const ORDER_DIFFERS_SHARE: f64 = 0.25;
+/// An ordered rate whose chance of BG < 70 mg/dL before the next check is above this makes
+/// the card `critical`.
+pub const ORDER_CRITICAL_P_BELOW_70: f64 = 0.05;
+/// Warnings that make the model's advice "limited": the card is then a `warning`.
+pub const LIMITING_WARNINGS: [&str; 3] = ["short_window", "bg_fell_faster_than_model", "parameter_at_bound"];
+
+/// How a card is marked: `info` for routine advice (also when a bound merely shaped the rate),
+/// `warning` when the model is unavailable or limited, or the order differs from the advice,
+/// `critical` for a BG below 70, a dextrose advice, or an ordered rate with a high risk.
+pub fn indicator(r: &Recommendation, latest_bg_mg_dl: Option<f64>, order_readable: bool) -> &'static str {
+    let advised = advised_rate(r);
+    let order_risky =
+        r.order.and_then(|o| o.risk).is_some_and(|k| k.p_below_70_before_next_check > ORDER_CRITICAL_P_BELOW_70);
+    if latest_bg_mg_dl.is_some_and(|g| g < 70.0) || r.protocol.dextrose_g.is_some() || order_risky {
+        return "critical";
+    }
+    let unavailable = matches!(r.lqg, LqgSection::Unavailable { .. });
+    let limited = r.warnings.iter().any(|w| LIMITING_WARNINGS.contains(&w.code.as_str()));
+    let differs = r.order.is_some_and(|o| order_differs(o.rate_u_per_h, advised.0));
+    if unavailable || limited || differs || !order_readable { "warning" } else { "info" }
+}
+
+/// True when an ordered rate differs from the advised one by more than 1 U/h and 25%.
+pub fn order_differs(ordered: f64, advised: f64) -> bool {
+    let gap = (ordered - advised).abs();
+    gap > ORDER_DIFFERS_U_PER_H && gap > ORDER_DIFFERS_SHARE * advised
+}
+
+/// The rate the card advises: the model's, or the chart's when the model is unavailable, with
+/// its source's name.
+fn advised_rate(r: &Recommendation) -> (f64, &'static str) {
+    match &r.lqg {
+        LqgSection::Available { rate_u_per_h, .. } => (*rate_u_per_h, "model"),
+        LqgSection::Unavailable { .. } => (r.protocol.rate_u_per_h, "chart"),
+    }
+}
+
+fn percent(p: f64) -> String {
+    format!("{:.1}%", 100.0 * p)
 }
 
 /// The card for a recommendation: summary, indicator, detail, and for order-sign a suggestion
-/// updating the draft MedicationRequest to the advised rate. Empty optional fields are omitted.
-pub fn card(r: &RecommendationResponse, facts: &CardFacts, draft: Option<&Value>) -> Value {
+/// updating the draft MedicationRequest to the advised rate. Every time is on the ward's clock;
+/// empty optional fields are omitted.
+pub fn card(r: &RecommendationResponse, facts: &CardFacts, zone: &WardZone, order: Option<&DraftOrder>) -> Value {
     let rec = &r.recommendation;
     let chart = rec.protocol.rate_u_per_h;
-    let next = crate::units::rfc3339(rec.next_check_at);
-    let (model_text, advised, risk_text) = match &rec.lqg {
-        LqgSection::Available { rate_u_per_h, next_check_at, risk, .. } => {
-            let next = next_check_at.map(crate::units::rfc3339).unwrap_or(next.clone());
-            (
-                format!("Insulin {rate_u_per_h:.1} U/h (model) - chart {chart:.1} U/h; next BG {}", hhmm(&next)),
-                Some(*rate_u_per_h),
-                risk.map(|k| {
-                    format!(
-                        "Chance of BG < 70 mg/dL before the next check: {:.1}% at the model's rate, {:.1}% at the chart's.",
-                        100.0 * k.lqg.p_below_70_before_next_check,
-                        100.0 * k.protocol.p_below_70_before_next_check
-                    )
-                }),
+    let next = match &rec.lqg {
+        LqgSection::Available { next_check_at: Some(t), .. } => *t,
+        _ => rec.next_check_at,
+    };
+    let span_h = rec.glucose_span_h;
+    // "From the last 3 h": the hours from the first BG to the decision, said when the data do
+    // not reach back most of the 24 h (an hourly BG from 23 h before is a whole day's data).
+    let reach_h = facts.first_bg_at.map(|t| (rec.decision_time - t).as_seconds_f64() / 3600.0);
+    let data = reach_h.filter(|h| *h < 23.0).map(|h| format!("; from the last {} of data", hours_text(h)));
+    let (advised, source) = advised_rate(rec);
+    let mut summary = match (&rec.lqg, order.map(|o| &o.rate_u_per_h)) {
+        (LqgSection::Available { .. }, Some(Ok(o))) => {
+            format!(
+                "Ordered {o:.1} U/h - advised {advised:.1} U/h (model); chart {chart:.1} U/h; next BG {}",
+                zone.clock(next)
             )
         }
-        LqgSection::Unavailable { reason, .. } => (
-            format!("Model unavailable ({}) - chart {chart:.1} U/h; next BG {}", reason.replace('_', " "), hhmm(&next)),
-            None,
-            None,
+        (LqgSection::Unavailable { .. }, Some(Ok(o))) => {
+            format!("Ordered {o:.1} U/h - chart {chart:.1} U/h (model unavailable); next BG {}", zone.clock(next))
+        }
+        (_, Some(Err(_))) => {
+            format!("Order's rate unreadable - advised {advised:.1} U/h ({source}); next BG {}", zone.clock(next))
+        }
+        (LqgSection::Available { rate_u_per_h, .. }, None) => {
+            format!("Insulin {rate_u_per_h:.1} U/h (model) - chart {chart:.1} U/h; next BG {}", zone.clock(next))
+        }
+        (LqgSection::Unavailable { reason, .. }, None) => format!(
+            "Model unavailable ({}) - chart {chart:.1} U/h; next BG {}",
+            reason.replace('_', " "),
+            zone.clock(next)
         ),
     };
-    let mut summary = model_text;
+    summary += data.as_deref().unwrap_or("");
     if summary.chars().count() > MAX_SUMMARY_CHARS {
         summary = summary.chars().take(MAX_SUMMARY_CHARS - 1).collect::<String>() + "…";
     }
-    let low = facts.latest_bg.as_ref().is_some_and(|(g, _)| *g < 70.0);
+    let indicator = indicator(rec, facts.latest_bg.map(|b| b.0), order.is_none_or(|o| o.rate_u_per_h.is_ok()));
     let guards = match &rec.lqg {
         LqgSection::Available { guards, .. } => guards.iter().map(|g| g.message.clone()).collect::<Vec<_>>(),
         LqgSection::Unavailable { .. } => Vec::new(),
     };
-    let indicator = if low || rec.protocol.dextrose_g.is_some() {
-        "critical"
-    } else if !guards.is_empty() || advised.is_none() {
-        "warning"
-    } else {
-        "info"
-    };
-    let mut detail = String::new();
+    let mut detail = format!("**Patient.** Patient/{} (the patient this advice is for).\n\n", facts.patient_id);
+    let over = span_h.map_or("the last 24 h".to_string(), |h| format!("{} of the last 24 h", hours_text(h)));
     detail += &format!(
-        "**Basis.** {} glucose values, {} insulin rate changes and {} feed changes from the last 24 h",
+        "**Basis.** {} glucose values over {over}, {} insulin rate changes and {} feed changes",
         facts.counts.0, facts.counts.1, facts.counts.2
     );
     if let Some((g, t)) = &facts.latest_bg {
-        detail += &format!("; last BG {g:.0} mg/dL at {t}");
+        detail += &format!("; last BG {g:.0} mg/dL at {}", zone.date_clock(*t));
     }
     detail += ".\n\n";
     if let Some(m) = &rec.model {
         let p = &m.params;
         detail += &format!(
-            "**Model (MSG).** G_b {:.0} mg/dL, gamma {:.3}/h, sigma {:.1} mg/dL, beta {:.2} mg/dL per U.\n\n",
+            "**Model (MSG).** Basal glucose {} mg/dL, relaxation rate {}/h, variability {} mg/dL, insulin effect {} mg/dL per U.\n\n",
             p.basal_glucose_mg_dl, p.gamma_per_h, p.sigma_mg_dl, p.beta_mg_dl_per_u
         );
     }
@@ -227,8 +291,41 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, draft: Option<&Value>
         }
         LqgSection::Unavailable { message, .. } => detail += &format!("**Model unavailable.** {message}\n\n"),
     }
-    if let Some(t) = risk_text {
-        detail += &format!("**Risk.** {t}\n\n");
+    if let Some(o) = order {
+        detail += &match (&o.rate_u_per_h, rec.order) {
+            (Ok(rate), Some(section)) => {
+                let verdict = if order_differs(*rate, advised) {
+                    format!(
+                        "differs from the {source}'s {advised:.1} U/h by more than {ORDER_DIFFERS_U_PER_H:.0} U/h and {:.0}%",
+                        ORDER_DIFFERS_SHARE * 100.0
+                    )
+                } else {
+                    format!("is close to the {source}'s {advised:.1} U/h")
+                };
+                let risk = section.risk.map_or(String::new(), |k| {
+                    format!(
+                        "; its chance of BG below 70 mg/dL before the next check is {}",
+                        percent(k.p_below_70_before_next_check)
+                    )
+                });
+                format!("**Order being signed.** {rate:.1} U/h, which {verdict}{risk}.\n\n")
+            }
+            (Err(why), _) => {
+                format!("**Order being signed.** Its rate could not be read ({why}): check it by hand.\n\n")
+            }
+            _ => String::new(),
+        };
+    }
+    if let LqgSection::Available { risk: Some(k), .. } = &rec.lqg {
+        detail += &format!(
+            "**Risk.** Chance of BG below 70 mg/dL before the next check ({}), taken as the largest chance at any time up to it and {:.0} min after, in case the check is late: {} at the model's rate, {} at the chart's. Below 80 mg/dL: {} and {}.\n\n",
+            zone.clock(next),
+            facts.late_margin_min,
+            percent(k.lqg.p_below_70_before_next_check),
+            percent(k.protocol.p_below_70_before_next_check),
+            percent(k.lqg.p_below_80_before_next_check),
+            percent(k.protocol.p_below_80_before_next_check),
+        );
     }
     if let (Some(first), Some(last)) = (rec.forecast.lqg.first(), rec.forecast.lqg.last()) {
         detail += &format!(
@@ -236,11 +333,11 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, draft: Option<&Value>
             first.mean_mg_dl,
             first.low_mg_dl,
             first.high_mg_dl,
-            hhmm(&crate::units::rfc3339(first.time)),
+            zone.clock(first.time),
             last.mean_mg_dl,
             last.low_mg_dl,
             last.high_mg_dl,
-            hhmm(&crate::units::rfc3339(last.time))
+            zone.clock(last.time)
         );
     }
     if !guards.is_empty() {
@@ -250,7 +347,10 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, draft: Option<&Value>
     if !warnings.is_empty() {
         detail += &format!("**Assumptions and warnings.** {}\n\n", warnings.join("; "));
     }
-    detail += "Research software, not validated clinically; the clinician decides.";
+    detail += &format!(
+        "Times are {}. Research software, not validated clinically; the clinician decides.",
+        zone.describe(next)
+    );
     let mut card = json!({
         "uuid": r.id,
         "summary": summary,
@@ -264,14 +364,18 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, draft: Option<&Value>
     if let Some(url) = &facts.link {
         card["links"] = json!([{ "label": "Open the recommendation", "url": url, "type": "absolute" }]);
     }
-    if let (Some(rate), Some(order)) = (advised, draft.and_then(insulin_order)) {
+    // A suggestion to set the model's rate, unless the order already has it; an order whose
+    // rate cannot be read gets it too (the nurse sees both).
+    let suggest = matches!(rec.lqg, LqgSection::Available { .. })
+        && order.is_some_and(|o| o.rate_u_per_h.as_ref().map_or(true, |u| (u - advised).abs() >= 0.05));
+    if let (true, Some(o)) = (suggest, order) {
         card["suggestions"] = json!([{
-            "label": format!("Set the infusion to {rate:.1} U/h"),
+            "label": format!("Set the infusion to {advised:.1} U/h"),
             "uuid": suggestion_uuid(&r.id),
             "actions": [{
                 "type": "update",
-                "description": format!("Set the insulin infusion rate to {rate:.1} U/h, the model's advice"),
-                "resource": with_rate(&order, rate),
+                "description": format!("Set the insulin infusion rate to {advised:.1} U/h, the model's advice"),
+                "resource": with_rate(&o.resource, advised),
             }]
         }]);
         card["selectionBehavior"] = json!("at-most-one");
@@ -284,6 +388,17 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, draft: Option<&Value>
     card
 }
 
+/// `3 h`, `3.5 h`, `45 min`.
+fn hours_text(h: f64) -> String {
+    if h < 1.0 {
+        format!("{:.0} min", h * 60.0)
+    } else if (h - h.round()).abs() < 0.05 {
+        format!("{:.0} h", h)
+    } else {
+        format!("{h:.1} h")
+    }
+}
+
 /// The suggestion's uuid: derived from the recommendation's (UUID v5), so that a replayed card
 /// carries the same one.
 pub fn suggestion_uuid(recommendation_id: &str) -> String {
@@ -291,14 +406,138 @@ pub fn suggestion_uuid(recommendation_id: &str) -> String {
     uuid::Uuid::new_v5(&namespace, b"set-rate").to_string()
 }
 
-/// The draft insulin-infusion MedicationRequest among the draft orders.
-pub fn insulin_order(draft_orders: &Value) -> Option<Value> {
+/// The draft insulin MedicationRequest among the draft orders (coded as regular insulin, or
+/// a drug text naming insulin), with its rate; `None` when there is no insulin order.
+pub fn insulin_order(draft_orders: &Value) -> Option<DraftOrder> {
     let entries = draft_orders.get("entry")?.as_array()?;
-    entries
+    let resource = entries
         .iter()
         .filter_map(|e| e.get("resource"))
-        .find(|r| r.get("resourceType").and_then(Value::as_str) == Some("MedicationRequest"))
-        .cloned()
+        .filter(|r| r.get("resourceType").and_then(Value::as_str) == Some("MedicationRequest"))
+        .find(|r| is_insulin_request(r))?
+        .clone();
+    let rate_u_per_h = order_rate(&resource);
+    Some(DraftOrder { resource, rate_u_per_h })
+}
+
+fn is_insulin_request(r: &Value) -> bool {
+    let concept = |c: &Value| {
+        let coded = c["coding"].as_array().is_some_and(|cs| {
+            cs.iter().any(|x| {
+                let (system, code) = (x["system"].as_str(), x["code"].as_str().unwrap_or(""));
+                (system == Some(RXNORM) && INSULIN_RXNORM.contains(&code))
+                    || (system == Some(ATC) && code == INSULIN_ATC)
+            })
+        });
+        let texts = c["text"]
+            .as_str()
+            .into_iter()
+            .chain(c["coding"].as_array().into_iter().flatten().filter_map(|x| x["display"].as_str()));
+        coded || texts.into_iter().any(|t| t.to_lowercase().contains("insulin"))
+    };
+    if concept(&r["medicationCodeableConcept"]) {
+        return true;
+    }
+    let target = r["medicationReference"]["reference"].as_str().and_then(|s| s.strip_prefix('#'));
+    r["contained"].as_array().into_iter().flatten().any(|m| {
+        m["resourceType"].as_str() == Some("Medication")
+            && target.is_some_and(|t| m["id"].as_str() == Some(t))
+            && (concept(&m["code"])
+                || m["ingredient"].as_array().into_iter().flatten().any(|i| concept(&i["itemCodeableConcept"])))
+    })
+}
+
+/// The rate (U/h) of a MedicationRequest's first dose: `rateQuantity` in U/h (or mL/h with the
+/// strength of a contained Medication, in units per mL), or `rateRatio` of units (or mL) over
+/// hours or minutes.
+fn order_rate(r: &Value) -> Result<f64, String> {
+    let dr = &r["dosageInstruction"][0]["doseAndRate"][0];
+    let unit = |q: &Value| q["code"].as_str().or(q["unit"].as_str()).unwrap_or("").to_string();
+    let value = |q: &Value| q["value"].as_f64().filter(|v| v.is_finite() && *v >= 0.0);
+    // Units per mL of the order's contained Medication, for rates in mL.
+    let strength = || -> Option<f64> {
+        let target = r["medicationReference"]["reference"].as_str()?.strip_prefix('#')?;
+        let med = r["contained"].as_array()?.iter().find(|m| m["id"].as_str() == Some(target))?;
+        med["ingredient"].as_array()?.iter().find_map(|i| {
+            let (n, d) = (&i["strength"]["numerator"], &i["strength"]["denominator"]);
+            let units = matches!(unit(n).as_str(), "U" | "[IU]" | "[iU]" | "units");
+            (units && unit(d) == "mL").then(|| Some(value(n)? / value(d).filter(|v| *v > 0.0)?)).flatten()
+        })
+    };
+    let in_units = |amount: f64, u: &str, element: &str| -> Result<f64, String> {
+        match u {
+            "U" | "[IU]" | "[iU]" | "units" => Ok(amount),
+            "mL" | "ml" => strength().map(|s| amount * s).ok_or_else(|| {
+                format!("{element} is in mL but the order's Medication gives no strength in units per mL")
+            }),
+            other => Err(format!("{element} is in {other:?}, not units or mL")),
+        }
+    };
+    if dr["rateQuantity"].is_object() {
+        let q = &dr["rateQuantity"];
+        let u = unit(q);
+        let Some(v) = value(q) else { return Err("dosageInstruction.doseAndRate.rateQuantity has no value".into()) };
+        let per_hour = u.strip_suffix("/h").or_else(|| u.strip_suffix("/hr")).unwrap_or("");
+        return in_units(v, per_hour, "dosageInstruction.doseAndRate.rateQuantity").map_err(|_| {
+            format!("dosageInstruction.doseAndRate.rateQuantity is in {u:?}, not U/h (or mL/h with a strength)")
+        });
+    }
+    if dr["rateRatio"].is_object() {
+        let (n, d) = (&dr["rateRatio"]["numerator"], &dr["rateRatio"]["denominator"]);
+        let hours = match (unit(d).as_str(), value(d)) {
+            ("h", Some(v)) if v > 0.0 => v,
+            ("min", Some(v)) if v > 0.0 => v / 60.0,
+            _ => return Err("dosageInstruction.doseAndRate.rateRatio.denominator is not a time in h or min".into()),
+        };
+        let Some(v) = value(n) else {
+            return Err("dosageInstruction.doseAndRate.rateRatio.numerator has no value".into());
+        };
+        return in_units(v, &unit(n), "dosageInstruction.doseAndRate.rateRatio.numerator").map(|u| u / hours);
+    }
+    Err("the order has no dosageInstruction.doseAndRate rate".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn order(dose_and_rate: Value, contained: Value) -> Value {
+        json!({ "resourceType": "MedicationRequest", "medicationReference": { "reference": "#m" },
+                "contained": contained, "dosageInstruction": [{ "doseAndRate": [dose_and_rate] }] })
+    }
+
+    #[test]
+    fn an_orders_rate_is_read_in_u_per_h_from_quantities_ratios_and_ml_with_a_strength() {
+        let insulin = json!([{ "resourceType": "Medication", "id": "m",
+            "ingredient": [{ "itemCodeableConcept": { "text": "insulin regular" },
+                             "strength": { "numerator": { "value": 100, "code": "U" }, "denominator": { "value": 100, "code": "mL" } } }] }]);
+        let cases = [
+            (json!({ "rateQuantity": { "value": 8, "code": "U/h" } }), Ok(8.0)),
+            (json!({ "rateQuantity": { "value": 4, "unit": "units/hr" } }), Ok(4.0)),
+            (
+                json!({ "rateRatio": { "numerator": { "value": 1, "code": "U" }, "denominator": { "value": 10, "code": "min" } } }),
+                Ok(6.0),
+            ),
+            (
+                json!({ "rateRatio": { "numerator": { "value": 5, "code": "mL" }, "denominator": { "value": 1, "code": "h" } } }),
+                Ok(5.0),
+            ),
+            (json!({ "rateQuantity": { "value": 3, "code": "mL/h" } }), Ok(3.0)),
+        ];
+        for (dr, want) in cases {
+            assert_eq!(order_rate(&order(dr.clone(), insulin.clone())), want, "{dr}");
+        }
+        assert!(order_rate(&order(json!({ "rateQuantity": { "value": 3, "code": "mL/h" } }), json!([]))).is_err());
+        assert!(order_rate(&order(json!({ "rateQuantity": { "value": 3, "code": "mg/h" } }), insulin)).is_err());
+        assert!(order_rate(&json!({ "resourceType": "MedicationRequest" })).is_err());
+        assert!(is_insulin_request(&order(
+            json!({}),
+            json!([{ "resourceType": "Medication", "id": "m",
+            "ingredient": [{ "itemCodeableConcept": { "text": "Insulin regular (human)" } }] }])
+        )));
+        assert!(!is_insulin_request(&json!({ "resourceType": "MedicationRequest",
+            "medicationCodeableConcept": { "text": "heparin 25000 units in 250 mL" } })));
+    }
 }
 
 /// The order with its first dose's rate set to `rate` U/h.
@@ -322,11 +561,28 @@ pub fn with_rate(order: &Value, rate: f64) -> Value {
     o
 }
 
-/// The latest glucose (mg/dL, time) and the counts of a window read from a Bundle.
-pub fn facts_of(window: &crate::window::WindowRequest) -> (Option<(f64, String)>, (usize, usize, usize)) {
-    let latest = window.glucose.last().map(|g| {
+/// What a card tells of a window read from a Bundle: the latest glucose (mg/dL, time), the
+/// first glucose's time, and the counts of glucose values, insulin and feed changes.
+pub fn facts_of(window: &crate::window::WindowRequest) -> WindowFacts {
+    let at = |s: &str| OffsetDateTime::parse(s, &time::format_description::well_known::Rfc3339).ok();
+    let latest = window.glucose.last().and_then(|g| {
         let mg = if g.unit == "mmol/L" { crate::units::mmol_l_to_mg_dl(g.value) } else { g.value };
-        (mg, g.time.clone())
+        Some((mg, at(&g.time)?))
     });
-    (latest, (window.glucose.len(), window.insulin.len(), window.nutrition.len()))
+    WindowFacts {
+        latest_bg: latest,
+        first_bg_at: window.glucose.first().and_then(|g| at(&g.time)),
+        counts: (window.glucose.len(), window.insulin.len(), window.nutrition.len()),
+    }
+}
+
+/// See [`facts_of`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct WindowFacts {
+    /// The latest BG (mg/dL) and its time.
+    pub latest_bg: Option<(f64, OffsetDateTime)>,
+    /// The first BG's time.
+    pub first_bg_at: Option<OffsetDateTime>,
+    /// Glucose values, insulin changes and feed changes.
+    pub counts: (usize, usize, usize),
 }

@@ -43,6 +43,8 @@ pub struct ServeOptions {
     pub tls: Option<crate::api::TlsFiles>,
     /// Requests per minute per key (per replica), if limited.
     pub rate_limit_per_minute: Option<std::num::NonZeroU32>,
+    /// The ward's time zone, for every time a person reads.
+    pub zone: crate::local_time::WardZone,
 }
 
 /// Writes `text` to a new file readable by its owner only.
@@ -76,7 +78,10 @@ pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
         tls: opts.tls.is_some(),
         rate_limit_per_minute: opts.rate_limit_per_minute,
     };
-    let service = Service::new(store, Engine { charts, settings: opts.settings, formulas: opts.formulas.clone() });
+    let service = Service::new(
+        store,
+        Engine { charts, settings: opts.settings, formulas: opts.formulas.clone(), zone: opts.zone.clone() },
+    );
     let cds_on = opts.cds.is_some();
     let state = AppState::with_cds(service, config, opts.cds).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     if cds_on {

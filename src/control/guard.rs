@@ -28,6 +28,14 @@ pub struct Envelope {
     pub stale_after_h: f64,
     /// Hold interval used when the next check is unknown (h).
     pub default_hold_h: f64,
+    /// Fewer hours than this between the window's first and last BG make the model advice
+    /// unavailable (`too_little_data`, `spec/risk-aware.md` R7).
+    pub min_glucose_span_h: f64,
+    /// Fewer BG values than this in the window make the model advice unavailable
+    /// (`too_little_data`).
+    pub min_glucose_values: usize,
+    /// Under this many hours of BG data the advice carries the warning `short_window`.
+    pub short_window_below_h: f64,
     /// Measurement-noise variance of the starting BG in the Kalman estimate ((mg/dL)^2); 0 as in
     /// the MSG fit.
     pub measurement_var_mg2_dl2: f64,
@@ -40,6 +48,9 @@ impl Default for Envelope {
             pump_increment_u_per_h: 0.1,
             stale_after_h: 4.0,
             default_hold_h: 1.0,
+            min_glucose_span_h: 12.0,
+            min_glucose_values: 6,
+            short_window_below_h: 20.0,
             measurement_var_mg2_dl2: 0.0,
         }
     }
@@ -54,6 +65,9 @@ pub enum Unavailable {
     NoInsulinInWindow,
     /// Fewer than three BG values in the window.
     TooFewGlucoseValues,
+    /// Too little BG data for the fit to be trusted: under the envelope's hours between the
+    /// first and last BG, or under its count of values (`spec/risk-aware.md` R7).
+    TooLittleData,
     /// The last BG is older than the staleness limit.
     StaleGlucose,
     /// The fit did not converge.
@@ -69,6 +83,7 @@ impl Unavailable {
         match self {
             Unavailable::NoInsulinInWindow => "no_insulin_in_window",
             Unavailable::TooFewGlucoseValues => "too_few_glucose_values",
+            Unavailable::TooLittleData => "too_little_data",
             Unavailable::StaleGlucose => "stale_glucose",
             Unavailable::FitNotConverged => "fit_not_converged",
             Unavailable::InsulinEffectNotIdentified => "insulin_effect_not_identified",
@@ -82,6 +97,10 @@ impl Unavailable {
                 "no insulin was given in the last 24 h, so the insulin effect cannot be estimated; follow the protocol until its first dose".into()
             }
             Unavailable::TooFewGlucoseValues => "fewer than 3 glucose values in the last 24 h; follow the protocol".into(),
+            Unavailable::TooLittleData => format!(
+                "the last 24 h hold under {:.0} h of glucose data or fewer than {} values: too little to fit the model; follow the protocol",
+                envelope.min_glucose_span_h, envelope.min_glucose_values
+            ),
             Unavailable::StaleGlucose => format!(
                 "the last glucose value is more than {} h old; measure glucose and ask again",
                 envelope.stale_after_h
@@ -130,30 +149,51 @@ pub enum Guard {
         u_max_u_per_h: f64,
         /// The low limit (mg/dL).
         low_mg_dl: f64,
+        /// The accepted chance (alpha).
+        alpha: f64,
     },
 }
 
-/// The bounds of the risk-bounded controller (`spec/risk-aware.md`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// The bounds of the risk-bounded controller (`spec/risk-aware.md`), each with the limits it
+/// keeps, so that its text gives numbers, not names.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum BoundKind {
     /// `u_max`: the chance of BG below the low limit before the next check is at most alpha.
-    HypoglycaemiaRiskCap,
+    HypoglycaemiaRiskCap {
+        /// alpha.
+        alpha: f64,
+        /// The low limit (mg/dL).
+        low_mg_dl: f64,
+        /// How late a check may come and still be covered (h).
+        late_margin_h: f64,
+    },
     /// `u_eq`: the equilibrium under the rate stays at or above the floor.
-    EquilibriumCap,
+    EquilibriumCap {
+        /// The floor (mg/dL).
+        floor_mg_dl: f64,
+    },
     /// At most the step limit above the rate in force.
-    StepLimit,
+    StepLimit {
+        /// The largest rise per decision (U/h).
+        step_u_per_h: f64,
+    },
     /// `u_hi`: the chance of BG above the high limit at the next check is at most 10%.
-    HyperglycaemiaFloor,
+    HyperglycaemiaFloor {
+        /// The high limit (mg/dL).
+        high_mg_dl: f64,
+        /// The accepted chance above it.
+        probability: f64,
+    },
 }
 
 impl BoundKind {
     /// Stable machine code.
     pub fn code(self) -> &'static str {
         match self {
-            BoundKind::HypoglycaemiaRiskCap => "hypoglycaemia_risk_cap",
-            BoundKind::EquilibriumCap => "equilibrium_cap",
-            BoundKind::StepLimit => "step_limit",
-            BoundKind::HyperglycaemiaFloor => "hyperglycaemia_floor",
+            BoundKind::HypoglycaemiaRiskCap { .. } => "hypoglycaemia_risk_cap",
+            BoundKind::EquilibriumCap { .. } => "equilibrium_cap",
+            BoundKind::StepLimit { .. } => "step_limit",
+            BoundKind::HyperglycaemiaFloor { .. } => "hyperglycaemia_floor",
         }
     }
 }
@@ -185,23 +225,29 @@ impl Guard {
             }
             Guard::DextroseFromProtocol { grams } => format!("give {grams} g D50 as the protocol prescribes"),
             Guard::Bound { kind, value_u_per_h, binding } => {
-                let what = match kind {
-                    BoundKind::HypoglycaemiaRiskCap => {
-                        "the chance of BG below the low limit before the next check (with the late margin) stays at most alpha up to"
+                let what = match *kind {
+                    BoundKind::HypoglycaemiaRiskCap { alpha, low_mg_dl, late_margin_h } => format!(
+                        "the chance of BG below {low_mg_dl:.0} mg/dL at any time up to the next check (and {:.0} min after it, in case the check is late) stays at most {:.0}% up to",
+                        late_margin_h * 60.0,
+                        alpha * 100.0
+                    ),
+                    BoundKind::EquilibriumCap { floor_mg_dl } => format!(
+                        "if the next check never came, BG would settle at or above {floor_mg_dl:.0} mg/dL only up to"
+                    ),
+                    BoundKind::StepLimit { step_u_per_h } => {
+                        format!("the rate may rise by at most {step_u_per_h:.1} U/h per decision, to")
                     }
-                    BoundKind::EquilibriumCap => {
-                        "if the next check never came, BG would settle at or above the floor only up to"
-                    }
-                    BoundKind::StepLimit => "the rate may rise by at most the step limit per decision, to",
-                    BoundKind::HyperglycaemiaFloor => {
-                        "keeping the chance of BG above the high limit at the next check at most 10% needs at least"
-                    }
+                    BoundKind::HyperglycaemiaFloor { high_mg_dl, probability } => format!(
+                        "keeping the chance of BG above {high_mg_dl:.0} mg/dL at the next check at most {:.0}% needs at least",
+                        probability * 100.0
+                    ),
                 };
                 let role = if *binding { "; this bound set the rate" } else { "" };
                 format!("{what} {value_u_per_h:.2} U/h{role}")
             }
-            Guard::RiskAtZeroInsulin { u_max_u_per_h: _, low_mg_dl } => format!(
-                "even with no insulin the forecast gives more than the accepted chance of BG below {low_mg_dl:.0} mg/dL: 0 U/h, check BG in 15 minutes"
+            Guard::RiskAtZeroInsulin { u_max_u_per_h: _, low_mg_dl, alpha } => format!(
+                "even with no insulin the forecast gives more than a {:.0}% chance of BG below {low_mg_dl:.0} mg/dL before the next check: 0 U/h, check BG in 15 minutes",
+                alpha * 100.0
             ),
         }
     }

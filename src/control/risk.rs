@@ -343,10 +343,14 @@ pub fn risk_bounded_lqg(
     };
     let mut guards = Vec::new();
     let (raw, forced_check) = if bounds.u_max < 0.0 || !bounds.u_max.is_finite() {
-        guards.push(Guard::RiskAtZeroInsulin { u_max_u_per_h: bounds.u_max, low_mg_dl: risk.low_mg_dl });
+        guards.push(Guard::RiskAtZeroInsulin {
+            u_max_u_per_h: bounds.u_max,
+            low_mg_dl: risk.low_mg_dl,
+            alpha: risk.alpha,
+        });
         (0.0, Some(CHECK_CANDIDATES_H[0]))
     } else {
-        (bounded(u_lqg, &bounds, &mut guards), None)
+        (bounded(u_lqg, &bounds, risk, &mut guards), None)
     };
     let rate = hold_in_envelope(raw, inputs, envelope, round_down_to_increment, &mut guards);
     let next_check_after_h = forced_check.unwrap_or_else(|| next_check(&outlook, rate, h, surprise, risk));
@@ -379,18 +383,25 @@ fn start_with_dextrose(inputs: &ControlInputs) -> StateEstimate {
 
 /// `min(max(u_lqg, u_hi), u_max, u_eq, u_prev + step)`, recording every bound that moved the
 /// rate and which one set it.
-fn bounded(u_lqg: f64, b: &RiskBounds, guards: &mut Vec<Guard>) -> f64 {
+fn bounded(u_lqg: f64, b: &RiskBounds, risk: &RiskSettings, guards: &mut Vec<Guard>) -> f64 {
     let raised = b.u_hi > u_lqg;
     let floor = u_lqg.max(b.u_hi);
     let caps = [
-        (BoundKind::HypoglycaemiaRiskCap, b.u_max),
-        (BoundKind::EquilibriumCap, b.u_eq),
-        (BoundKind::StepLimit, b.u_step),
+        (
+            BoundKind::HypoglycaemiaRiskCap {
+                alpha: risk.alpha,
+                low_mg_dl: risk.low_mg_dl,
+                late_margin_h: risk.late_margin_h,
+            },
+            b.u_max,
+        ),
+        (BoundKind::EquilibriumCap { floor_mg_dl: risk.equilibrium_floor_mg_dl }, b.u_eq),
+        (BoundKind::StepLimit { step_u_per_h: risk.step_limit_u_per_h }, b.u_step),
     ];
     let lowest = caps.iter().copied().filter(|c| c.1 < floor).min_by(|a, b| a.1.total_cmp(&b.1));
     if raised {
         guards.push(Guard::Bound {
-            kind: BoundKind::HyperglycaemiaFloor,
+            kind: BoundKind::HyperglycaemiaFloor { high_mg_dl: risk.high_mg_dl, probability: risk.high_probability },
             value_u_per_h: b.u_hi,
             binding: lowest.is_none(),
         });

@@ -15,8 +15,8 @@ use super::resources::{
     Period, Quantity, Ratio, Reference,
 };
 use crate::window::{
-    FieldIssue, GlucoseRecord, InsulinRecord, NutritionRecord, RecordSource, Warning, WindowError, WindowRequest,
-    deserialize_with_pointer,
+    DextroseRecord, FieldIssue, GlucoseRecord, InsulinRecord, NutritionRecord, RecordSource, Warning, WindowError,
+    WindowRequest, deserialize_with_pointer,
 };
 
 /// LOINC's system URI.
@@ -55,6 +55,12 @@ pub const CLOCK_SKEW_MIN: i64 = 5;
 pub const INSULIN_RXNORM: [&str; 2] = ["253182", "2179744"];
 /// Regular (human) insulin, fast-acting, in ATC.
 pub const INSULIN_ATC: &str = "A10AB01";
+/// SNOMED CT's system URI.
+pub const SNOMED: &str = "http://snomed.info/sct";
+/// Glucose (dextrose) in RxNorm.
+pub const DEXTROSE_RXNORM: &str = "4850";
+/// Glucose (substance) in SNOMED CT.
+pub const DEXTROSE_SNOMED: &str = "387319002";
 
 /// The window read from a Bundle, with what was assumed on the way.
 #[derive(Debug, Clone, PartialEq)]
@@ -72,6 +78,11 @@ pub struct BundleContext {
     pub decision_time: String,
     /// The chart's id.
     pub protocol: String,
+    /// The patient the call is about (CDS Hooks `context.patientId`): when given, every
+    /// resource read must name this patient, or the Bundle is refused (`patient_mismatch`).
+    pub patient_id: Option<String>,
+    /// The EHR's FHIR base URL: an absolute reference to the patient on it matches too.
+    pub fhir_server: Option<String>,
 }
 
 struct Mapper<'a> {
@@ -79,7 +90,11 @@ struct Mapper<'a> {
     warnings: Vec<Warning>,
     patients: BTreeSet<String>,
     skipped: usize,
+    /// Observations that record a failed reading (no value with a `dataAbsentReason`, or
+    /// `cancelled`).
+    failed_readings: usize,
     formulas: &'a Formulas,
+    context: &'a BundleContext,
 }
 
 /// `/entry/{k}/resource` and below.
@@ -152,10 +167,31 @@ impl Mapper<'_> {
         }
     }
 
-    fn patient(&mut self, r: &Option<Reference>) {
-        if let Some(id) = r.as_ref().and_then(|r| r.reference.as_deref()).and_then(|s| s.strip_prefix("Patient/")) {
+    /// Notes the patient a resource names. When the call names its patient, a resource about
+    /// anyone else (or about no one) is refused: advice on another patient's data must never
+    /// be given. Returns false then.
+    fn patient(&mut self, k: usize, who: &str, element: &str, r: &Option<Reference>) -> bool {
+        let reference = r.as_ref().and_then(|r| r.reference.as_deref());
+        if let Some(expected) = &self.context.patient_id {
+            let relative = format!("Patient/{expected}");
+            let absolute =
+                self.context.fhir_server.as_deref().map(|base| format!("{}/{relative}", base.trim_end_matches('/')));
+            if reference.is_some_and(|s| s == relative || absolute.as_deref() == Some(s)) {
+                self.patients.insert(expected.clone());
+                return true;
+            }
+            let named = reference.map_or("no patient".to_string(), |s| format!("{s:?}"));
+            self.refuse(
+                at(k, element),
+                "patient_mismatch",
+                format!("{who} is about {named}, not {relative}, the patient this call is about: no advice is given on another patient's data"),
+            );
+            return false;
+        }
+        if let Some((_, id)) = reference.and_then(|s| s.rsplit_once("Patient/")) {
             self.patients.insert(id.to_string());
         }
+        true
     }
 
     /// The time of an element that must be a dateTime with an offset.
@@ -191,16 +227,24 @@ impl Mapper<'_> {
         if glucose_code.is_none() && !is_weight {
             return; // another observation: not ours
         }
+        if !self.patient(k, &who, "subject", &o.subject) {
+            return;
+        }
+        // A failed reading is valid FHIR: skipped and counted, never a refusal of the call.
+        let no_value = o.value_quantity.as_ref().is_none_or(|q| q.value.is_none());
+        if o.status.as_deref() == Some("cancelled") || (no_value && o.data_absent_reason.is_some()) {
+            self.failed_readings += 1;
+            return;
+        }
         if !self.status_used(
             k,
             &who,
             o.status.as_deref(),
             &["final", "amended", "corrected"],
-            &["entered-in-error", "cancelled", "preliminary", "registered"],
+            &["entered-in-error", "preliminary", "registered"],
         ) {
             return;
         }
-        self.patient(&o.subject);
         let (element, when) = match (&o.effective_date_time, &o.effective_period) {
             (Some(t), _) => ("effectiveDateTime", Some(t.as_str())),
             (None, Some(p)) => ("effectivePeriod.start", p.start.as_deref()),
@@ -314,9 +358,18 @@ impl Mapper<'_> {
         k: usize,
         m: MedicationAdministration,
         changes: &mut Vec<(Change<f64>, Option<OffsetDateTime>)>,
+        dextrose: &mut Vec<(OffsetDateTime, DextroseRecord)>,
     ) {
         let who = name("MedicationAdministration", &m.id);
-        let Some(strength) = self.insulin_kind(k, &who, &m) else { return };
+        let Some(strength) = self.insulin_kind(k, &who, &m) else {
+            if let Some(percent) = dextrose_kind(&m) {
+                self.dextrose(k, &who, m, percent, dextrose);
+            }
+            return;
+        };
+        if !self.patient(k, &who, "subject", &m.subject) {
+            return;
+        }
         if !self.status_used(
             k,
             &who,
@@ -326,7 +379,6 @@ impl Mapper<'_> {
         ) {
             return;
         }
-        self.patient(&m.subject);
         let (start, end) = match (&m.effective_period, &m.effective_date_time) {
             (Some(Period { start, end }), _) => (
                 self.time(k, &who, "effectivePeriod.start", start.as_deref()),
@@ -419,8 +471,106 @@ impl Mapper<'_> {
         }
     }
 
+    /// A dextrose administration (`percent`: its strength in g per 100 mL, when known) as a
+    /// bolus (a dose at a time) or an infusion (a rate over a period), in grams.
+    fn dextrose(
+        &mut self,
+        k: usize,
+        who: &str,
+        m: MedicationAdministration,
+        percent: Option<f64>,
+        out: &mut Vec<(OffsetDateTime, DextroseRecord)>,
+    ) {
+        if !self.patient(k, who, "subject", &m.subject) {
+            return;
+        }
+        if !self.status_used(
+            k,
+            who,
+            m.status.as_deref(),
+            &["in-progress", "completed", "on-hold", "stopped"],
+            &["entered-in-error", "not-done"],
+        ) {
+            return;
+        }
+        let dosage = m.dosage.clone().unwrap_or_default();
+        let source = Some(RecordSource { resource: who.to_string(), code: None });
+        let grams_of = |q: &Quantity, per_hour: bool| -> Option<f64> {
+            let unit = unit_of(q);
+            let v = q.value.filter(|v| v.is_finite() && *v > 0.0)?;
+            let base = if per_hour { unit.strip_suffix("/h").or_else(|| unit.strip_suffix("/hr"))? } else { &unit };
+            match base {
+                "g" => Some(v),
+                "mL" | "ml" => percent.map(|p| v * p / 100.0),
+                _ => None,
+            }
+        };
+        let unreadable = |m: &mut Self, element: &str| {
+            m.refuse(
+                at(k, element),
+                "fhir_unreadable_dextrose",
+                format!("{who}: dextrose needs a dose in g, or in mL with the strength (D50, 50%, or the Medication's ingredient), or a rate in g/h or mL/h"),
+            );
+        };
+        let rate = dosage.rate_quantity.as_ref().map(|q| grams_of(q, true));
+        match (rate, &m.effective_period) {
+            (Some(rate), Some(period)) => {
+                let Some(rate) = rate else { return unreadable(self, "dosage.rateQuantity") };
+                let Some((t0, start)) = self.time(k, who, "effectivePeriod.start", period.start.as_deref()) else {
+                    return;
+                };
+                let end = match period.end.as_deref() {
+                    Some(e) => match self.time(k, who, "effectivePeriod.end", Some(e)) {
+                        Some((t1, _)) if t1 < t0 => {
+                            self.refuse(
+                                at(k, "effectivePeriod.end"),
+                                "fhir_contradictory_period",
+                                format!("{who}: effectivePeriod ends before it starts"),
+                            );
+                            return;
+                        }
+                        Some((_, s)) => Some(s),
+                        None => return,
+                    },
+                    None => None,
+                };
+                let record = DextroseRecord {
+                    time: None,
+                    grams: None,
+                    start: Some(start),
+                    end,
+                    grams_per_h: Some(rate),
+                    source,
+                };
+                out.push((t0, record));
+            }
+            _ => {
+                let when =
+                    m.effective_date_time.clone().or_else(|| m.effective_period.as_ref().and_then(|p| p.start.clone()));
+                let element =
+                    if m.effective_date_time.is_some() { "effectiveDateTime" } else { "effectivePeriod.start" };
+                let Some((t, time)) = self.time(k, who, element, when.as_deref()) else { return };
+                let Some(grams) = dosage.dose.as_ref().and_then(|q| grams_of(q, false)) else {
+                    return unreadable(self, "dosage.dose");
+                };
+                let record = DextroseRecord {
+                    time: Some(time),
+                    grams: Some(grams),
+                    start: None,
+                    end: None,
+                    grams_per_h: None,
+                    source,
+                };
+                out.push((t, record));
+            }
+        }
+    }
+
     fn nutrition_order(&mut self, k: usize, n: NutritionOrder, changes: &mut Changes<(f64, Option<f64>)>) {
         let who = name("NutritionOrder", &n.id);
+        if !self.patient(k, &who, "patient", &n.patient) {
+            return;
+        }
         if !self.status_used(
             k,
             &who,
@@ -430,7 +580,6 @@ impl Mapper<'_> {
         ) {
             return;
         }
-        self.patient(&n.patient);
         let Some(f) = n.enteral_formula else { return };
         let codes: Vec<String> =
             f.base_formula_type.iter().flat_map(|c| c.coding.iter().filter_map(|c| c.code.clone())).collect();
@@ -513,6 +662,80 @@ impl Mapper<'_> {
     }
 }
 
+/// `Some(strength in g per 100 mL, when it can be told)` when the administration is of
+/// dextrose: RxNorm 4850 or SNOMED 387319002 on the drug or a contained Medication's
+/// ingredient, or a drug text naming dextrose or glucose with a strength ("D50", "10%").
+fn dextrose_kind(m: &MedicationAdministration) -> Option<Option<f64>> {
+    let coded = |c: &CodeableConcept| {
+        c.codes(RXNORM).any(|x| x == DEXTROSE_RXNORM) || c.codes(SNOMED).any(|x| x == DEXTROSE_SNOMED)
+    };
+    let texts = |c: &CodeableConcept| -> Vec<String> {
+        c.text.iter().cloned().chain(c.coding.iter().filter_map(|x| x.display.clone())).collect()
+    };
+    let mut concepts: Vec<CodeableConcept> = m.medication_codeable_concept.iter().cloned().collect();
+    let mut strength = None;
+    let target = m.medication_reference.as_ref().and_then(|r| r.reference.as_deref()).and_then(|r| r.strip_prefix('#'));
+    if let Some(target) = target {
+        let med = m
+            .contained
+            .iter()
+            .filter(|v| v.get("resourceType").and_then(|t| t.as_str()) == Some("Medication"))
+            .filter_map(|v| Medication::deserialize(v).ok())
+            .find(|med| med.id.as_deref() == Some(target));
+        if let Some(med) = med {
+            concepts.push(med.code.clone());
+            for ing in &med.ingredient {
+                if let Some(c) = &ing.item_codeable_concept {
+                    concepts.push(c.clone());
+                    if coded(c) || texts(c).iter().any(|t| names_dextrose(t)) {
+                        strength = strength.or(ing.strength.as_ref().and_then(grams_per_100_ml));
+                    }
+                }
+            }
+        }
+    }
+    let all_text: Vec<String> =
+        concepts.iter().flat_map(texts).chain(m.dosage.iter().filter_map(|d| d.text.clone())).collect();
+    let by_code = concepts.iter().any(coded);
+    let by_text = all_text.iter().any(|t| names_dextrose(t));
+    if !by_code && !by_text {
+        return None;
+    }
+    Some(strength.or_else(|| all_text.iter().find_map(|t| percent_in_text(t))))
+}
+
+fn names_dextrose(text: &str) -> bool {
+    let t = text.to_lowercase();
+    t.contains("dextrose") || t.contains("glucose") || percent_in_text(text).is_some() && t.starts_with('d')
+}
+
+/// The strength of a dextrose text: "D50", "D10W" (50 and 10 g per 100 mL), "dextrose 10%".
+fn percent_in_text(text: &str) -> Option<f64> {
+    let t = text.to_lowercase();
+    let digits_after = |s: &str| -> Option<f64> {
+        let n: String = s.chars().take_while(|c| c.is_ascii_digit() || *c == '.').collect();
+        n.parse::<f64>().ok().filter(|v| *v > 0.0 && *v <= 70.0)
+    };
+    if let Some(i) = t.find('%') {
+        let before: String = t[..i].trim_end().chars().rev().take_while(|c| c.is_ascii_digit() || *c == '.').collect();
+        let n: String = before.chars().rev().collect();
+        if let Some(v) = n.parse::<f64>().ok().filter(|v| *v > 0.0 && *v <= 70.0) {
+            return Some(v);
+        }
+    }
+    t.split(|c: char| !c.is_ascii_alphanumeric()).filter_map(|w| w.strip_prefix('d')).find_map(|rest| {
+        let rest = rest.strip_suffix('w').unwrap_or(rest);
+        if rest.chars().all(|c| c.is_ascii_digit()) { digits_after(rest) } else { None }
+    })
+}
+
+/// A strength `Ratio` in g per mL (or per 100 mL) as g per 100 mL.
+fn grams_per_100_ml(r: &Ratio) -> Option<f64> {
+    let (n, d) = (r.numerator.as_ref()?, r.denominator.as_ref()?);
+    let (a, b) = (n.value?, d.value?);
+    (unit_of(n) == "g" && unit_of(d) == "mL" && a > 0.0 && b > 0.0).then(|| 100.0 * a / b)
+}
+
 fn unit_of(q: &Quantity) -> String {
     q.code.clone().or_else(|| q.unit.clone()).unwrap_or_default()
 }
@@ -545,12 +768,43 @@ pub fn to_window(bytes: &[u8], context: &BundleContext, formulas: &Formulas) -> 
             format!("Bundle.type {:?} is not searchset, collection or batch-response", bundle.kind),
         ));
     }
-    let mut m = Mapper { issues: Vec::new(), warnings: Vec::new(), patients: BTreeSet::new(), skipped: 0, formulas };
+    let mut m = Mapper {
+        issues: Vec::new(),
+        warnings: Vec::new(),
+        patients: BTreeSet::new(),
+        skipped: 0,
+        failed_readings: 0,
+        formulas,
+        context,
+    };
     let (mut glucose, mut weights, mut insulin, mut feeds) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut dextrose = Vec::new();
     let mut any_feed = false;
     for (k, entry) in bundle.entry.iter().enumerate() {
         let Some(resource) = &entry.resource else { continue };
-        match resource.get("resourceType").and_then(|t| t.as_str()) {
+        let kind = resource.get("resourceType").and_then(|t| t.as_str());
+        // A search's own messages (HAPI adds one to a Bundle) are not data: their text is
+        // passed on as a warning, the entry skipped.
+        let outcome_entry = entry.search.as_ref().and_then(|s| s.mode.as_deref()) == Some("outcome");
+        if outcome_entry || kind == Some("OperationOutcome") {
+            let o = OperationOutcome::deserialize(resource).unwrap_or_default();
+            let severe = o.issue.iter().any(|i| matches!(i.severity.as_deref(), Some("error" | "fatal")));
+            let text: Vec<String> = o.issue.iter().filter_map(|i| i.diagnostics.clone().or(i.code.clone())).collect();
+            if severe && !outcome_entry {
+                m.refuse(
+                    at(k, ""),
+                    "fhir_operation_outcome",
+                    format!("the Bundle holds an OperationOutcome with an error in place of data: {}", text.join("; ")),
+                );
+            } else if !text.is_empty() {
+                m.warnings.push(Warning {
+                    code: "fhir_server_message",
+                    message: format!("the FHIR server said: {}", text.join("; ")),
+                });
+            }
+            continue;
+        }
+        match kind {
             Some("Observation") => {
                 if let Some(o) = m.read::<Observation>(k, "Observation", resource) {
                     m.observation(k, o, &mut glucose, &mut weights);
@@ -558,7 +812,7 @@ pub fn to_window(bytes: &[u8], context: &BundleContext, formulas: &Formulas) -> 
             }
             Some("MedicationAdministration") => {
                 if let Some(a) = m.read::<MedicationAdministration>(k, "MedicationAdministration", resource) {
-                    m.administration(k, a, &mut insulin);
+                    m.administration(k, a, &mut insulin, &mut dextrose);
                 }
             }
             Some("NutritionOrder") => {
@@ -566,16 +820,6 @@ pub fn to_window(bytes: &[u8], context: &BundleContext, formulas: &Formulas) -> 
                     any_feed = true;
                     m.nutrition_order(k, n, &mut feeds);
                 }
-            }
-            Some("OperationOutcome") => {
-                let o = m.read::<OperationOutcome>(k, "OperationOutcome", resource).unwrap_or_default();
-                let text: Vec<String> =
-                    o.issue.iter().filter_map(|i| i.diagnostics.clone().or(i.code.clone())).collect();
-                m.refuse(
-                    at(k, ""),
-                    "fhir_operation_outcome",
-                    format!("the Bundle holds an OperationOutcome in place of data: {}", text.join("; ")),
-                );
             }
             _ => {}
         }
@@ -609,10 +853,22 @@ pub fn to_window(bytes: &[u8], context: &BundleContext, formulas: &Formulas) -> 
             "no glucose, insulin or feed resource names its patient (subject or patient: Patient/<id>)",
         ));
     };
+    if m.failed_readings > 0 {
+        m.warnings.push(Warning {
+            code: "failed_readings_skipped",
+            message: format!(
+                "{} glucose or weight reading(s) recorded as failed (no value, or cancelled) were skipped",
+                m.failed_readings
+            ),
+        });
+    }
     if m.skipped > 0 {
         m.warnings.push(Warning {
             code: "fhir_records_skipped",
-            message: format!("{} resource(s) skipped by status (entered-in-error, cancelled, preliminary, registered, not-done, draft)", m.skipped),
+            message: format!(
+                "{} resource(s) skipped by status (entered-in-error, preliminary, registered, not-done, draft)",
+                m.skipped
+            ),
         });
     }
     if any_feed {
@@ -651,6 +907,16 @@ pub fn to_window(bytes: &[u8], context: &BundleContext, formulas: &Formulas) -> 
             source: Some(c.source),
         })
         .collect();
+    dextrose.sort_by_key(|d: &(OffsetDateTime, DextroseRecord)| d.0);
+    let dextrose: Vec<DextroseRecord> = dextrose
+        .into_iter()
+        .map(|(_, mut d)| {
+            if let Some(t) = d.time.take() {
+                d.time = Some(parse_time(&t).map_or(t.clone(), |at| at_decision(at, t)));
+            }
+            d
+        })
+        .collect();
     if moved > 0 {
         m.warnings.push(Warning {
             code: "records_after_decision_time",
@@ -668,6 +934,7 @@ pub fn to_window(bytes: &[u8], context: &BundleContext, formulas: &Formulas) -> 
         glucose,
         insulin,
         nutrition,
+        dextrose,
     };
     Ok(Mapped { request, warnings: m.warnings })
 }

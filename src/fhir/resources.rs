@@ -89,6 +89,8 @@ pub struct Observation {
     pub effective_period: Option<Period>,
     /// The result.
     pub value_quantity: Option<Quantity>,
+    /// Why there is no value (a failed reading).
+    pub data_absent_reason: Option<CodeableConcept>,
 }
 
 /// `MedicationAdministration.dosage`.
@@ -99,6 +101,10 @@ pub struct Dosage {
     pub rate_quantity: Option<Quantity>,
     /// Rate as a ratio (`5 U / 1 h`).
     pub rate_ratio: Option<Ratio>,
+    /// The amount given (`50 mL`, `25 g`): a bolus.
+    pub dose: Option<Quantity>,
+    /// Free text (`50 mL of D50`).
+    pub text: Option<String>,
 }
 
 /// `Medication`, contained or referenced.
@@ -241,4 +247,13 @@ pub struct Bundle {
 pub struct Entry {
     /// The resource, read by its `resourceType`.
     pub resource: Option<serde_json::Value>,
+    /// Why a search put it there (`match`, `include`, `outcome`).
+    pub search: Option<EntrySearch>,
+}
+
+/// `Bundle.entry.search`.
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct EntrySearch {
+    /// `match`, `include` or `outcome`.
+    pub mode: Option<String>,
 }

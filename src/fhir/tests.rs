@@ -4,7 +4,12 @@ use super::mapping::GLUCOSE_CODES;
 use super::*;
 
 fn ctx() -> BundleContext {
-    BundleContext { decision_time: "2026-03-02T14:00:00Z".into(), protocol: "A".into() }
+    BundleContext {
+        decision_time: "2026-03-02T14:00:00Z".into(),
+        protocol: "A".into(),
+        patient_id: None,
+        fhir_server: None,
+    }
 }
 
 fn bundle(resources: Vec<Value>) -> Vec<u8> {
@@ -99,7 +104,9 @@ fn observation_statuses_are_used_skipped_or_refused() {
         let other = glucose("h", "41653-7", 160.0, "mg/dL", "2026-03-02T12:00:00Z");
         let m = map(vec![o, other]).unwrap();
         assert_eq!(m.request.glucose.len(), 1, "{status} skipped");
-        assert!(m.warnings.iter().any(|w| w.code == "fhir_records_skipped"));
+        // A cancelled reading is a failed one (round 2); the others are skipped by status.
+        let code = if status == "cancelled" { "failed_readings_skipped" } else { "fhir_records_skipped" };
+        assert!(m.warnings.iter().any(|w| w.code == code), "{status}: {:?}", m.warnings);
     }
     let mut o = glucose("g", "41653-7", 150.0, "mg/dL", "2026-03-02T13:00:00Z");
     o["status"] = json!("unknown-thing");
@@ -369,4 +376,141 @@ fn records_up_to_5_minutes_after_the_decision_count_as_at_it_and_later_ones_are_
     let m = map(vec![early, late]).unwrap();
     assert_eq!(m.request.glucose[1].time, "2026-03-02T14:06:00Z", "left as is: validation refuses it");
     assert!(!m.warnings.iter().any(|w| w.code == "records_after_decision_time"));
+}
+
+fn map_for(patient: &str, server: Option<&str>, resources: Vec<Value>) -> Result<Mapped, WindowError> {
+    let context = BundleContext { patient_id: Some(patient.into()), fhir_server: server.map(str::to_string), ..ctx() };
+    to_window(&bundle(resources), &context, &Formulas::default())
+}
+
+#[test]
+fn a_resource_of_another_patient_is_refused_by_name_when_the_call_names_its_patient() {
+    let mine = glucose("g1", "41653-7", 150.0, "mg/dL", "2026-03-02T12:00:00Z");
+    let mut theirs = glucose("g2", "41653-7", 160.0, "mg/dL", "2026-03-02T13:00:00Z");
+    theirs["subject"] = json!({ "reference": "Patient/other-999" });
+    let Err(WindowError::Invalid(issues)) = map_for("p1", None, vec![mine.clone(), theirs]) else { panic!() };
+    assert_eq!(issues.len(), 1, "{issues:?}");
+    assert_eq!(issues[0].code, "patient_mismatch");
+    assert_eq!(issues[0].pointer, "/entry/1/resource/subject");
+    assert!(issues[0].message.contains("Observation/g2") && issues[0].message.contains("Patient/other-999"));
+    // Every kind of resource read is checked, and one that names no patient is refused too.
+    let mut feed_of_other = feed("n1", "active", "Jevity", &[("2026-03-02T00:00:00Z", None, 50.0)]);
+    feed_of_other["patient"] = json!({ "reference": "Patient/other-999" });
+    let mut insulin_of_no_one = insulin("m1", "2026-03-02T00:00:00Z", None, u_per_h(2.0, "U/h"));
+    insulin_of_no_one.as_object_mut().unwrap().remove("subject");
+    let Err(WindowError::Invalid(issues)) = map_for("p1", None, vec![mine.clone(), feed_of_other, insulin_of_no_one])
+    else {
+        panic!()
+    };
+    let named: Vec<(&str, &str)> = issues.iter().map(|i| (i.code, i.pointer.as_str())).collect();
+    assert_eq!(
+        named,
+        vec![("patient_mismatch", "/entry/1/resource/patient"), ("patient_mismatch", "/entry/2/resource/subject")]
+    );
+    // The whole Bundle of another patient is refused; the right one is read under the call's id.
+    let Err(WindowError::Invalid(_)) = map_for("other-999", None, vec![mine.clone()]) else { panic!() };
+    assert_eq!(map_for("p1", None, vec![mine.clone()]).unwrap().request.patient_id, "p1");
+    // An absolute reference on the call's FHIR server names the same patient.
+    let mut absolute = mine;
+    absolute["subject"] = json!({ "reference": "https://ehr.example.org/fhir/Patient/p1" });
+    assert!(map_for("p1", Some("https://ehr.example.org/fhir/"), vec![absolute.clone()]).is_ok());
+    assert!(map_for("p1", Some("https://elsewhere.example.org/fhir"), vec![absolute]).is_err());
+}
+
+#[test]
+fn search_outcomes_and_informational_operation_outcomes_are_skipped_with_their_text() {
+    let g = glucose("g1", "41653-7", 150.0, "mg/dL", "2026-03-02T12:00:00Z");
+    let info = json!({ "resourceType": "OperationOutcome",
+        "issue": [{ "severity": "information", "code": "informational", "diagnostics": "Results are sorted by date" }] });
+    let body = json!({ "resourceType": "Bundle", "type": "searchset", "entry": [
+        { "resource": g, "search": { "mode": "match" } },
+        { "resource": info, "search": { "mode": "outcome" } },
+        { "resource": { "resourceType": "Patient", "id": "p1" }, "search": { "mode": "include" } },
+        { "resource": { "resourceType": "Condition", "id": "c1", "subject": { "reference": "Patient/other" } } }
+    ]});
+    let m = to_window(&serde_json::to_vec(&body).unwrap(), &ctx(), &Formulas::default()).unwrap();
+    assert_eq!(m.request.glucose.len(), 1);
+    let w = m.warnings.iter().find(|w| w.code == "fhir_server_message").expect("the outcome's text is kept");
+    assert!(w.message.contains("Results are sorted by date"));
+    // An error inside the Bundle, not marked as a search outcome, still refuses it.
+    let error =
+        json!({ "resourceType": "OperationOutcome", "issue": [{ "severity": "error", "diagnostics": "timeout" }] });
+    assert_eq!(
+        refused(vec![glucose("g1", "41653-7", 150.0, "mg/dL", "2026-03-02T12:00:00Z"), error])[0].code,
+        "fhir_operation_outcome"
+    );
+}
+
+#[test]
+fn a_failed_reading_with_data_absent_reason_is_skipped_and_counted_not_refused() {
+    let mut failed = glucose("g2", "41653-7", 0.0, "mg/dL", "2026-03-02T13:00:00Z");
+    failed.as_object_mut().unwrap().remove("valueQuantity");
+    failed["dataAbsentReason"] = json!({ "coding": [{ "system": "http://terminology.hl7.org/CodeSystem/data-absent-reason", "code": "error" }] });
+    let m =
+        map(vec![glucose("g1", "41653-7", 150.0, "mg/dL", "2026-03-02T12:00:00Z"), failed.clone(), failed]).unwrap();
+    assert_eq!(m.request.glucose.len(), 1);
+    let w = m.warnings.iter().find(|w| w.code == "failed_readings_skipped").unwrap();
+    assert!(w.message.starts_with("2 "), "{}", w.message);
+}
+
+fn dextrose_ma(id: &str, medication: Value, when: Value, dosage: Value) -> Value {
+    let mut r = json!({
+        "resourceType": "MedicationAdministration", "id": id, "status": "completed",
+        "subject": { "reference": "Patient/p1" }, "dosage": dosage
+    });
+    for (k, v) in medication.as_object().unwrap().iter().chain(when.as_object().unwrap()) {
+        r[k] = v.clone();
+    }
+    r
+}
+
+#[test]
+fn dextrose_administrations_map_to_grams_from_dose_and_strength_or_rate() {
+    let ml = |v: f64| json!({ "value": v, "unit": "mL", "system": "http://unitsofmeasure.org", "code": "mL" });
+    // A D50 rescue by text: 50 mL of 50% is 25 g.
+    let d50 = dextrose_ma(
+        "d1",
+        json!({ "medicationCodeableConcept": { "text": "Dextrose 50% injection (D50)" } }),
+        json!({ "effectiveDateTime": "2026-03-02T13:45:00Z" }),
+        json!({ "dose": ml(50.0) }),
+    );
+    // By RxNorm code, dose in grams.
+    let coded = dextrose_ma(
+        "d2",
+        json!({ "medicationCodeableConcept": { "coding": [{ "system": "http://www.nlm.nih.gov/research/umls/rxnorm", "code": "4850" }] } }),
+        json!({ "effectiveDateTime": "2026-03-02T11:00:00Z" }),
+        json!({ "dose": { "value": 12.5, "unit": "g", "system": "http://unitsofmeasure.org", "code": "g" } }),
+    );
+    // A D10 carrier infusion from a contained Medication's strength, at 50 mL/h: 5 g/h.
+    let d10 = dextrose_ma(
+        "d3",
+        json!({ "medicationReference": { "reference": "#m" }, "contained": [{ "resourceType": "Medication", "id": "m",
+            "code": { "coding": [{ "system": "http://snomed.info/sct", "code": "387319002", "display": "Glucose" }] },
+            "ingredient": [{ "itemCodeableConcept": { "coding": [{ "system": "http://snomed.info/sct", "code": "387319002" }] },
+                             "strength": { "numerator": { "value": 10, "code": "g" }, "denominator": { "value": 100, "code": "mL" } } }] }] }),
+        json!({ "effectivePeriod": { "start": "2026-03-02T06:00:00Z", "end": "2026-03-02T10:00:00Z" } }),
+        json!({ "rateQuantity": { "value": 50, "unit": "mL/h", "system": "http://unitsofmeasure.org", "code": "mL/h" } }),
+    );
+    let m = map(vec![glucose("g1", "41653-7", 150.0, "mg/dL", "2026-03-02T12:00:00Z"), d50, coded, d10]).unwrap();
+    let d = &m.request.dextrose;
+    assert_eq!(d.len(), 3, "{d:?}");
+    assert_eq!(
+        (d[0].start.as_deref(), d[0].grams_per_h, d[0].end.as_deref()),
+        (Some("2026-03-02T06:00:00Z"), Some(5.0), Some("2026-03-02T10:00:00Z"))
+    );
+    assert_eq!((d[1].time.as_deref(), d[1].grams), (Some("2026-03-02T11:00:00Z"), Some(12.5)));
+    assert_eq!((d[2].time.as_deref(), d[2].grams), (Some("2026-03-02T13:45:00Z"), Some(25.0)));
+    assert_eq!(d[2].source.as_ref().unwrap().resource, "MedicationAdministration/d1");
+    // No strength and a dose in mL: refused, naming the element.
+    let unknown = dextrose_ma(
+        "d4",
+        json!({ "medicationCodeableConcept": { "text": "dextrose" } }),
+        json!({ "effectiveDateTime": "2026-03-02T13:00:00Z" }),
+        json!({ "dose": ml(50.0) }),
+    );
+    let issues = refused(vec![glucose("g1", "41653-7", 150.0, "mg/dL", "2026-03-02T12:00:00Z"), unknown]);
+    assert_eq!(
+        (issues[0].code, issues[0].pointer.as_str()),
+        ("fhir_unreadable_dextrose", "/entry/1/resource/dosage/dose")
+    );
 }

@@ -48,6 +48,27 @@ impl StepFunction {
         self.changes.splice(at..at, [(start_h, value), (end_h, resume)]);
     }
 
+    /// Adds `value` on `[start_h, end_h)` (an `end_h` of infinity: from `start_h` on), keeping
+    /// every other value; a start before every change adds to `initial` too.
+    pub fn add_between(&mut self, start_h: f64, end_h: f64, value: f64) {
+        for t in [start_h, end_h] {
+            if t.is_finite() && !self.changes.iter().any(|&(c, _)| (c - t).abs() < 1e-12) {
+                let v = self.value_at(t);
+                let at = self.changes.partition_point(|&(c, _)| c < t);
+                self.changes.insert(at, (t, v));
+            }
+        }
+        let inside = |t: f64| t >= start_h - 1e-12 && t < end_h - 1e-12;
+        if start_h == f64::NEG_INFINITY {
+            self.initial += value;
+        }
+        for (t, v) in &mut self.changes {
+            if inside(*t) {
+                *v += value;
+            }
+        }
+    }
+
     /// True when the function is non-zero anywhere on `[from_h, to_h)`.
     pub fn any_nonzero_on(&self, from_h: f64, to_h: f64) -> bool {
         self.value_at(from_h) > 0.0 || self.change_times_between(from_h, to_h).any(|t| self.value_at(t) > 0.0)
@@ -167,6 +188,20 @@ impl EventGrid {
 mod tests {
     use super::*;
     use approx::assert_abs_diff_eq;
+
+    #[test]
+    fn adding_a_pulse_raises_only_its_interval() {
+        let mut f = StepFunction { initial: 1.0, changes: vec![(2.0, 3.0), (5.0, 0.0)] };
+        f.add_between(1.0, 3.0, 10.0);
+        assert_abs_diff_eq!(f.value_at(0.5), 1.0);
+        assert_abs_diff_eq!(f.value_at(1.0), 11.0);
+        assert_abs_diff_eq!(f.value_at(2.5), 13.0);
+        assert_abs_diff_eq!(f.value_at(3.0), 3.0);
+        assert_abs_diff_eq!(f.value_at(5.5), 0.0);
+        f.add_between(4.0, f64::INFINITY, 2.0);
+        assert_abs_diff_eq!(f.value_at(4.5), 5.0);
+        assert_abs_diff_eq!(f.value_at(9.0), 2.0);
+    }
 
     #[test]
     fn a_change_is_in_force_from_its_own_time() {

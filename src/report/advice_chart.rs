@@ -17,7 +17,9 @@ use plotters::coord::Shift;
 use plotters::coord::ranged1d::{DefaultFormatting, KeyPointHint};
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
-use time::{Duration, OffsetDateTime, UtcOffset};
+use time::{Duration, OffsetDateTime};
+
+use crate::local_time::WardZone;
 
 use crate::model::StepFunction;
 use crate::window::Window;
@@ -82,6 +84,7 @@ impl Ranged for Keyed {
 struct Scene<'a> {
     rec: &'a Recommendation,
     window: &'a Window,
+    zone: &'a WardZone,
     /// Hours from the local whole hour at or before the decision to the decision.
     decision_x: f64,
     /// The clock's hour at x = 0.
@@ -102,19 +105,8 @@ impl Scene<'_> {
     }
 
     fn clock(&self, x: f64) -> String {
-        clock(self.origin + Duration::seconds_f64(x * 3600.0))
+        self.zone.hm(self.origin + Duration::seconds_f64(x * 3600.0))
     }
-}
-
-fn clock(t: OffsetDateTime) -> String {
-    format!("{:02}:{:02}", t.hour(), t.minute())
-}
-
-/// The offset as `UTC+01:00`.
-fn offset_text(o: UtcOffset) -> String {
-    let (h, m, _) = o.as_hms();
-    let sign = if o.is_negative() { '-' } else { '+' };
-    format!("UTC{sign}{:02}:{:02}", h.abs(), m.abs())
 }
 
 /// Whole-number ticks from 0 (or `from`) to `top`, with a step that gives at most `n` of them.
@@ -287,10 +279,12 @@ fn line_labels(s: &Scene, x_px: impl Fn(f64) -> i32) -> Vec<LineLabel> {
     v
 }
 
-fn scene<'a>(rec: &'a Recommendation, window: &'a Window) -> Scene<'a> {
+fn scene<'a>(rec: &'a Recommendation, window: &'a Window, zone: &'a WardZone) -> Scene<'a> {
     let decision = rec.decision_time;
-    let origin = decision.replace_minute(0).and_then(|t| t.replace_second(0)).and_then(|t| t.replace_nanosecond(0));
-    let origin = origin.unwrap_or(decision);
+    // The ward's whole hour at or before the decision.
+    let (_, minute, second) = zone.hms(decision);
+    let origin = decision.replace_nanosecond(0).unwrap_or(decision)
+        - Duration::seconds(i64::from(minute) * 60 + i64::from(second));
     let decision_x = (decision - origin).as_seconds_f64() / 3600.0;
     let hours = |t: OffsetDateTime| (t - decision).as_seconds_f64() / 3600.0;
     let (model_rate, model_next_h) = match &rec.lqg {
@@ -303,7 +297,17 @@ fn scene<'a>(rec: &'a Recommendation, window: &'a Window) -> Scene<'a> {
     let last_forecast =
         rec.forecast.lqg.iter().chain(&rec.forecast.protocol).map(|p| hours(p.time)).fold(0.0, f64::max);
     let end_h = (protocol_next_h.max(model_next_h.unwrap_or(0.0)) + 2.0).max(last_forecast);
-    Scene { rec, window, decision_x, origin, x_end: end_h + decision_x, model_rate, model_next_h, protocol_next_h }
+    Scene {
+        rec,
+        window,
+        zone,
+        decision_x,
+        origin,
+        x_end: end_h + decision_x,
+        model_rate,
+        model_next_h,
+        protocol_next_h,
+    }
 }
 
 /// The SVG of a stored recommendation and its window. The output is deterministic.
@@ -314,11 +318,11 @@ fn scene<'a>(rec: &'a Recommendation, window: &'a Window) -> Scene<'a> {
 /// use glycemic_cds::{protocol::Charts, service::{Engine, advise}, report::advice_chart::svg};
 /// let engine = Engine::new(Charts::shipped(), Default::default());
 /// let a = advise(&engine, &std::fs::read("examples/window-typical.json").unwrap(), None).unwrap();
-/// let picture = svg(&a.recommendation, &a.window).unwrap();
+/// let picture = svg(&a.recommendation, &a.window, &Default::default()).unwrap();
 /// assert!(picture.starts_with("<svg") && picture.contains("class=\"data-area\""));
 /// ```
-pub fn svg(rec: &Recommendation, window: &Window) -> Result<String, Error> {
-    let s = scene(rec, window);
+pub fn svg(rec: &Recommendation, window: &Window, zone: &WardZone) -> Result<String, Error> {
+    let s = scene(rec, window, zone);
     let items = legend_items(&s);
     let legend_rows = legend_layout(&items).last().map_or(1, |l| l.1 + 1);
     let legend_h = (legend_rows * ROW_H + 12) as u32;
@@ -379,7 +383,7 @@ where
     let w = s.window;
     let x0 = s.x_of_hours(w.start_h());
     let first_tick = (x0 / 3.0).ceil() as i64;
-    let hour0 = s.origin.hour() as i64;
+    let hour0 = i64::from(s.zone.hms(s.origin).0);
     // Ticks every 3 clock hours (00:00, 03:00, ...): x is hours from a whole clock hour.
     let x_keys: Vec<f64> = (first_tick * 3 - 3..=s.x_end.ceil() as i64)
         .filter(|k| (hour0 + k).rem_euclid(3) == 0)
@@ -481,7 +485,7 @@ where
         .configure_mesh()
         .light_line_style(TRANSPARENT)
         .bold_line_style(RGBColor(225, 225, 225))
-        .x_desc(format!("clock time ({})", offset_text(rec.decision_time.offset())))
+        .x_desc(format!("clock time ({})", s.zone.describe(rec.decision_time)))
         .y_desc("insulin (U/h)")
         .x_label_formatter(&clock_of)
         .y_label_formatter(&|v| format!("{v:.0}"))
@@ -616,7 +620,7 @@ mod tests {
         for name in ["typical", "dense", "low", "no-insulin", "insulin-effect-unknown"] {
             let body = std::fs::read(dir.join(format!("examples/window-{name}.json"))).unwrap();
             let a = crate::service::advise(&engine, &body, None).unwrap();
-            let picture = svg(&a.recommendation, &a.window).unwrap();
+            let picture = svg(&a.recommendation, &a.window, &Default::default()).unwrap();
             assert_eq!(picture.matches("class=\"data-area\"").count(), 2, "{name}");
             assert!(picture.contains("clock time (UTC"), "{name}");
             assert!(picture.contains("decision "), "{name}");
@@ -625,8 +629,16 @@ mod tests {
     }
 
     #[test]
-    fn the_offset_is_written_once_as_utc_plus_or_minus() {
-        assert_eq!(offset_text(UtcOffset::from_hms(1, 0, 0).unwrap()), "UTC+01:00");
-        assert_eq!(offset_text(UtcOffset::from_hms(-5, -30, 0).unwrap()), "UTC-05:30");
+    fn the_clock_is_the_wards_whatever_offset_the_window_was_sent_in() {
+        let engine = crate::service::Engine::new(crate::protocol::Charts::shipped(), Default::default());
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let body = std::fs::read(dir.join("examples/window-typical.json")).unwrap();
+        let a = crate::service::advise(&engine, &body, None).unwrap();
+        let zone = WardZone::named("Asia/Kolkata").unwrap();
+        let picture = svg(&a.recommendation, &a.window, &zone).unwrap();
+        assert!(picture.contains("clock time (Asia/Kolkata, IST = UTC+05:30)"), "the zone is named once");
+        // The decision's label reads the ward's clock, not UTC's.
+        let decision = zone.hm(a.recommendation.decision_time);
+        assert!(picture.contains(&format!("decision {decision}")), "decision {decision}");
     }
 }

@@ -24,6 +24,7 @@ use time::OffsetDateTime;
 
 use crate::advice::{self, AdviceError, AdviceSettings};
 use crate::fhir::{self, BundleContext, Formulas};
+use crate::local_time::WardZone;
 use crate::protocol::Charts;
 use crate::store::chain::sha256;
 use crate::store::keys::Role;
@@ -55,12 +56,14 @@ pub struct Engine {
     pub settings: AdviceSettings,
     /// Carbohydrate content of enteral formulas, for FHIR NutritionOrders.
     pub formulas: Formulas,
+    /// The ward's time zone, for every time a person reads (cards, pages, the picture).
+    pub zone: WardZone,
 }
 
 impl Engine {
-    /// The charts and settings, with an empty formula table.
+    /// The charts and settings, with an empty formula table, times read in UTC.
     pub fn new(charts: Charts, settings: AdviceSettings) -> Self {
-        Engine { charts, settings, formulas: Formulas::default() }
+        Engine { charts, settings, formulas: Formulas::default(), zone: WardZone::default() }
     }
 }
 
@@ -87,6 +90,9 @@ pub enum WindowInput {
         mapped: fhir::Mapped,
         /// As for [`WindowInput::Fhir`].
         fingerprint: Vec<u8>,
+        /// The rate of the order being signed (CDS Hooks order-sign), whose risk the
+        /// recommendation then gives beside the advice.
+        ordered_rate_u_per_h: Option<f64>,
     },
 }
 
@@ -249,7 +255,7 @@ pub fn check_clock(window: &mut Window, now: OffsetDateTime) -> Result<(), Windo
 /// ```
 pub fn advise(engine: &Engine, body: &[u8], now: Option<OffsetDateTime>) -> Result<Advised, ServiceError> {
     let request = parse_request(body).map_err(|e| fhir_hint(body).unwrap_or(e))?;
-    advise_window(engine, Window::from_request(request, &engine.charts)?, now)
+    advise_window(engine, Window::from_request(request, &engine.charts)?, now, None)
 }
 
 /// A FHIR resource sent as a native window gets a refusal that says how to send it.
@@ -282,9 +288,11 @@ pub fn advise_input(
     match input {
         WindowInput::Json(body) => Ok((advise(engine, &body, now)?, body)),
         WindowInput::Fhir { bundle, context, .. } => {
-            advise_mapped(engine, fhir::to_window(&bundle, &context, &engine.formulas)?, now)
+            advise_mapped(engine, fhir::to_window(&bundle, &context, &engine.formulas)?, now, None)
         }
-        WindowInput::Mapped { mapped, .. } => advise_mapped(engine, mapped, now),
+        WindowInput::Mapped { mapped, ordered_rate_u_per_h, .. } => {
+            advise_mapped(engine, mapped, now, ordered_rate_u_per_h)
+        }
     }
 }
 
@@ -293,15 +301,21 @@ fn advise_mapped(
     engine: &Engine,
     mapped: fhir::Mapped,
     now: Option<OffsetDateTime>,
+    ordered_rate_u_per_h: Option<f64>,
 ) -> Result<(Advised, Vec<u8>), ServiceError> {
     let json = serde_json::to_vec(&mapped.request).map_err(|e| ServiceError::Corrupt(e.to_string()))?;
     let mut window = Window::from_request(mapped.request, &engine.charts)?;
     window.warnings.extend(mapped.warnings);
-    Ok((advise_window(engine, window, now)?, json))
+    Ok((advise_window(engine, window, now, ordered_rate_u_per_h)?, json))
 }
 
 /// The one path from a validated window: clock check, decision, wire form.
-fn advise_window(engine: &Engine, mut window: Window, now: Option<OffsetDateTime>) -> Result<Advised, ServiceError> {
+fn advise_window(
+    engine: &Engine,
+    mut window: Window,
+    now: Option<OffsetDateTime>,
+    ordered_rate_u_per_h: Option<f64>,
+) -> Result<Advised, ServiceError> {
     if let Some(now) = now {
         check_clock(&mut window, now)?;
     }
@@ -309,7 +323,7 @@ fn advise_window(engine: &Engine, mut window: Window, now: Option<OffsetDateTime
     let chart = engine.charts.get(&window.protocol_id).ok_or_else(|| {
         WindowError::single("/protocol", "unknown_protocol", format!("unknown protocol {:?}", window.protocol_id))
     })?;
-    let advice = advice::advise(&window, chart, &engine.settings)?;
+    let advice = advice::advise_with_order(&window, chart, &engine.settings, ordered_rate_u_per_h)?;
     let recommendation = Recommendation::new(&window, chart, &advice, &engine.settings);
     Ok(Advised { window, recommendation })
 }
@@ -516,7 +530,7 @@ impl Service {
 
     /// The picture of a stored recommendation (SVG), drawn from its record and window.
     pub async fn chart(&self, caller: &Caller, id: &str) -> Result<String, ServiceError> {
-        picture(&self.record_view(caller, id).await?.record)
+        picture(&self.record_view(caller, id).await?.record, &self.engine().zone)
     }
 
     /// Counts of the current feedback's outcome per protocol over the filter (auditors).
@@ -569,14 +583,18 @@ fn window_of(record: &RecommendationRecord, request: WindowRequest) -> Result<Wi
 }
 
 /// The picture of a stored recommendation (SVG): its advice and its window, never recomputed.
-pub fn picture(record: &RecommendationRecord) -> Result<String, ServiceError> {
-    picture_of(record, stored_request(record)?)
+pub fn picture(record: &RecommendationRecord, zone: &WardZone) -> Result<String, ServiceError> {
+    picture_of(record, stored_request(record)?, zone)
 }
 
 /// [`picture`] from the record's window request, already read back.
-pub fn picture_of(record: &RecommendationRecord, request: WindowRequest) -> Result<String, ServiceError> {
+pub fn picture_of(
+    record: &RecommendationRecord,
+    request: WindowRequest,
+    zone: &WardZone,
+) -> Result<String, ServiceError> {
     let window = window_of(record, request)?;
-    crate::report::advice_chart::svg(&record.recommendation, &window)
+    crate::report::advice_chart::svg(&record.recommendation, &window, zone)
         .map_err(|e| ServiceError::Corrupt(format!("{}: picture: {e}", record.id)))
 }
 

@@ -376,7 +376,7 @@ fn controller_arm(
     loop {
         let scheduled = times.iter().copied().find(|&x| x > t + 1e-9).unwrap_or(final_h);
         let w = l.window(t);
-        let decision = decide_with_hold(&w, chart, settings, Some(scheduled - t))?;
+        let decision = decide_with_hold(&w, chart, settings, Some(scheduled - t), None)?;
         let mut asked = None;
         match &decision.controller {
             Ok(advice) => {

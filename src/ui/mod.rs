@@ -272,7 +272,7 @@ async fn home(State(state): State<AppState>, s: UiSession) -> Result<Response, U
     let (p, fb) =
         state.service.list_with_feedback(&s.0.caller, ListFilter { limit: 20, ..ListFilter::default() }).await?;
     state.service.record_access(&s.0.caller, "view_start_page", "-", Some(&s.0), now()).await?;
-    Ok(page(pages::advice::home(&s.0, &p.items.into_iter().zip(fb).collect::<Vec<_>>())))
+    Ok(page(pages::advice::home(&s.0, &state.service.engine().zone, &p.items.into_iter().zip(fb).collect::<Vec<_>>())))
 }
 
 /// `GET /ui/patients?patient_id=...`: to the patient's page.
@@ -319,7 +319,7 @@ async fn patient(
     let (p, fb) = state.service.list_with_feedback(&s.0.caller, filter).await?;
     state.service.record_access(&s.0.caller, "view_patient", &patient_id, Some(&s.0), now()).await?;
     let items: Vec<_> = p.items.into_iter().zip(fb).collect();
-    Ok(page(pages::advice::patient(&s.0, &patient_id, &items, p.next_cursor)))
+    Ok(page(pages::advice::patient(&s.0, &state.service.engine().zone, &patient_id, &items, p.next_cursor)))
 }
 
 async fn recommendation_page(
@@ -332,9 +332,10 @@ async fn recommendation_page(
     let v: RecordView = state.service.record_view(&s.0.caller, id).await?;
     // The stored window is read once, for the picture and the page's data table.
     let request = stored_request(&v.record)?;
-    let svg = picture_of(&v.record, request.clone())?;
+    let svg = picture_of(&v.record, request.clone(), &state.service.engine().zone)?;
     state.service.record_access(&s.0.caller, "view_recommendation", id, Some(&s.0), now()).await?;
-    let html = pages::advice::recommendation(&s.0, &v, &request, svg, form_error).into_string();
+    let html =
+        pages::advice::recommendation(&s.0, &state.service.engine().zone, &v, &request, svg, form_error).into_string();
     Ok((status, Html(html)).into_response())
 }
 
@@ -502,7 +503,7 @@ async fn audit(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQuer
         protocols,
     };
     let status = if view.error.is_some() { StatusCode::BAD_REQUEST } else { StatusCode::OK };
-    Ok((status, Html(pages::audit::audit(&s.0, &view).into_string())).into_response())
+    Ok((status, Html(pages::audit::audit(&s.0, &state.service.engine().zone, &view).into_string())).into_response())
 }
 
 /// `GET /ui/audit/verify` (auditors): recomputes the whole chain.
@@ -566,5 +567,5 @@ async fn access(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQue
     let more = rows.len() as i64 > PAGE_ROWS;
     rows.truncate(PAGE_ROWS as usize);
     let next = if more { rows.last().map(|r| r.seq) } else { None };
-    Ok(page(pages::audit::access(&s.0, &rows, &key_id, next)))
+    Ok(page(pages::audit::access(&s.0, &state.service.engine().zone, &rows, &key_id, next)))
 }

@@ -19,7 +19,9 @@ mod wire;
 
 pub use error::{FieldIssue, WindowError, pointer};
 
-pub use wire::{GlucoseRecord, InsulinRecord, NutritionRecord, RecordSource, TargetRequest, WindowRequest};
+pub use wire::{
+    DextroseRecord, GlucoseRecord, InsulinRecord, NutritionRecord, RecordSource, TargetRequest, WindowRequest,
+};
 
 use serde::Serialize;
 use time::OffsetDateTime;
@@ -40,6 +42,14 @@ pub const INSULIN_RANGE_U_PER_H: (f64, f64) = (0.0, 100.0);
 pub const FEED_RANGE_ML_PER_H: (f64, f64) = (0.0, 500.0);
 /// Accepted formula carbohydrate contents (g/L).
 pub const CARBS_RANGE_G_PER_L: (f64, f64) = (0.0, 500.0);
+/// Accepted dextrose boluses (g): a 25 g D50 rescue, up to four of them at once.
+pub const DEXTROSE_BOLUS_RANGE_G: (f64, f64) = (0.0, 100.0);
+/// Accepted dextrose infusion rates (g/h): D50 at 100 mL/h is 50 g/h.
+pub const DEXTROSE_INFUSION_RANGE_G_PER_H: (f64, f64) = (0.0, 60.0);
+/// A bolus enters the model as an infusion of its grams over this long (h): one minute, so
+/// that fit, forecast and risk see it through the nutrition term exactly as they see feeds
+/// (the rise it gives is within 1% of an instantaneous one for gamma up to 1/h).
+pub const DEXTROSE_BOLUS_SPREAD_H: f64 = 1.0 / 60.0;
 /// Accepted body weights (kg).
 pub const WEIGHT_RANGE_KG: (f64, f64) = (20.0, 350.0);
 /// Accepted patient-specific targets (mg/dL): both ends inside this range.
@@ -398,6 +408,7 @@ impl Validator {
                 None => carbs_defaulted += 1,
             }
         }
+        let dextrose = self.dextrose(&req.dextrose, decision);
         if carbs_defaulted > 0 {
             defaults.push(format!(
                 "carbs_g_per_l missing on {carbs_defaulted} nutrition record(s): {DEFAULT_CARBS_G_PER_L} g/L assumed"
@@ -434,6 +445,12 @@ impl Validator {
                 )
             }),
         );
+        let mut nutrition = nutrition;
+        for d in &dextrose {
+            // Glucose input as the feeds are: mg/dL per hour in the glucose volume.
+            let per_h = units::dextrose_rise_mg_dl(d.grams_per_h, weight_kg);
+            nutrition.add_between(d.start_h, d.end_h, per_h);
+        }
         let old_insulin = i_hours.iter().filter(|&&t| !in_window(t)).count().saturating_sub(1);
         let old_feed = n_hours.iter().filter(|&&t| !in_window(t)).count().saturating_sub(1);
         if old_glucose + old_insulin + old_feed > 0 {
@@ -584,6 +601,69 @@ impl Validator {
         out
     }
 
+    /// The dextrose records as glucose input on the window's axis: a bolus becomes its grams
+    /// over [`DEXTROSE_BOLUS_SPREAD_H`], an infusion its rate from start to end (or on past the
+    /// decision while it runs).
+    fn dextrose(&mut self, records: &[DextroseRecord], decision: Option<OffsetDateTime>) -> Vec<DextroseInput> {
+        if records.len() > MAX_RECORDS_PER_LIST {
+            self.issue(
+                "/dextrose".into(),
+                "too_many_records",
+                format!("more than {MAX_RECORDS_PER_LIST} dextrose records"),
+            );
+            return Vec::new();
+        }
+        let mut out = Vec::new();
+        for (k, r) in records.iter().enumerate() {
+            let at = |field: &str| format!("/dextrose/{k}/{field}");
+            let hours = |v: &mut Self, field: &str, text: &str| -> Option<f64> {
+                let t = v.time(at(field), text)?;
+                let d = decision?;
+                if t > d {
+                    v.issue(at(field), "after_decision_time", "dextrose record after decision_time");
+                    return None;
+                }
+                Some((t - d).as_seconds_f64() / 3600.0)
+            };
+            match (r, r.time.as_deref(), r.grams, r.start.as_deref(), r.grams_per_h) {
+                (DextroseRecord { end: None, .. }, Some(time), Some(g), None, None) => {
+                    if self.finite_nonneg(at("grams"), g) && !(g > DEXTROSE_BOLUS_RANGE_G.0 && g <= DEXTROSE_BOLUS_RANGE_G.1) {
+                        self.issue(at("grams"), "out_of_range", format!("a dextrose bolus of {g} g is outside 0-{} g (above 0)", DEXTROSE_BOLUS_RANGE_G.1));
+                    }
+                    if let Some(t) = hours(self, "time", time) {
+                        // A bolus at the decision itself is spread over the minute before it.
+                        let start_h = t.min(-DEXTROSE_BOLUS_SPREAD_H);
+                        out.push(DextroseInput { start_h, end_h: start_h + DEXTROSE_BOLUS_SPREAD_H, grams_per_h: g / DEXTROSE_BOLUS_SPREAD_H });
+                    }
+                }
+                (_, None, None, Some(start), Some(rate)) => {
+                    let (lo, hi) = DEXTROSE_INFUSION_RANGE_G_PER_H;
+                    if self.finite_nonneg(at("grams_per_h"), rate) && !(rate > lo && rate <= hi) {
+                        self.issue(at("grams_per_h"), "out_of_range", format!("a dextrose infusion of {rate} g/h is outside 0-{hi} g/h (above 0)"));
+                    }
+                    let s = hours(self, "start", start);
+                    let e = match r.end.as_deref() {
+                        Some(end) => hours(self, "end", end).map(Some),
+                        None => Some(None),
+                    };
+                    if let (Some(s), Some(e)) = (s, e) {
+                        if e.is_some_and(|e| e < s) {
+                            self.issue(at("end"), "end_before_start", "the infusion ends before it starts");
+                        } else {
+                            out.push(DextroseInput { start_h: s, end_h: e.unwrap_or(f64::INFINITY), grams_per_h: rate });
+                        }
+                    }
+                }
+                _ => self.issue(
+                    format!("/dextrose/{k}"),
+                    "dextrose_shape",
+                    "a dextrose record is either a bolus (time and grams) or an infusion (start, grams_per_h and, once stopped, end)",
+                ),
+            }
+        }
+        out
+    }
+
     fn finite_nonneg(&mut self, pointer: String, x: f64) -> bool {
         if !x.is_finite() {
             self.issue(pointer, "not_finite", "value is not a finite number");
@@ -652,6 +732,13 @@ impl UnitCheck {
         let (lo, hi) = self.mixed;
         if self.low { (lo..hi).contains(&v) } else { v > lo && v <= hi }
     }
+}
+
+/// Dextrose as glucose input on the window's axis.
+struct DextroseInput {
+    start_h: f64,
+    end_h: f64,
+    grams_per_h: f64,
 }
 
 /// A step function on the window's axis from records at `hours`: the last record before the

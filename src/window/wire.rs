@@ -30,6 +30,10 @@ pub struct WindowRequest {
     /// Tube-feed rate changes, in time order.
     #[serde(default)]
     pub nutrition: Vec<NutritionRecord>,
+    /// Dextrose given: boluses (`time`, `grams`) and infusions (`start`, `end`, `grams_per_h`),
+    /// in time order of their start (`spec/risk-aware.md` R6).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub dextrose: Vec<DextroseRecord>,
 }
 
 /// `{ "low": ..., "high": ... }` in mg/dL.
@@ -94,6 +98,31 @@ pub struct NutritionRecord {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub carbs_g_per_l: Option<f64>,
     /// Where the change came from (FHIR input), kept for the audit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<RecordSource>,
+}
+
+/// Dextrose given: a bolus (`time` and `grams`, e.g. a D50 rescue) or an infusion (`start`,
+/// optional `end`, and `grams_per_h`, e.g. a D10 carrier). The model takes it as glucose input.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct DextroseRecord {
+    /// A bolus: when it was given (RFC 3339 with an offset).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time: Option<String>,
+    /// A bolus: grams of dextrose (25 g for 50 mL of D50).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grams: Option<f64>,
+    /// An infusion: when it started.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start: Option<String>,
+    /// An infusion: when it stopped; absent while it runs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub end: Option<String>,
+    /// An infusion: grams of dextrose per hour (D10 at 50 mL/h is 5 g/h).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grams_per_h: Option<f64>,
+    /// Where the record came from (FHIR input), kept for the audit.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub source: Option<RecordSource>,
 }

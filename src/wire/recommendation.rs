@@ -26,14 +26,23 @@ pub mod precision {
     pub const GAIN: i32 = 5;
     /// Hours (hold intervals): 3 decimals is under 4 s.
     pub const HOURS: i32 = 3;
-    /// `gamma` (1/h).
-    pub const GAMMA_PER_H: i32 = 4;
-    /// `beta` (mg/dL per U).
-    pub const BETA_MG_DL_PER_U: i32 = 3;
     /// The negative log-likelihood.
     pub const NEG_LOG_LIKELIHOOD: i32 = 3;
     /// Probabilities: 3 decimals, a tenth of a percentage point.
     pub const PROBABILITY: i32 = 3;
+    /// The fitted parameters: significant digits, so that the recorded negative
+    /// log-likelihood is reproduced from the recorded parameters (a sigma of 1.4 mg/dL on a CGM
+    /// window is not enough: 1.423 is).
+    pub const PARAMETER_SIGNIFICANT_DIGITS: i32 = 4;
+}
+
+/// `x` rounded to `digits` significant digits.
+pub fn round_significant(x: f64, digits: i32) -> f64 {
+    if x == 0.0 || !x.is_finite() {
+        return x;
+    }
+    let magnitude = x.abs().log10().floor() as i32;
+    round_to(x, digits - 1 - magnitude)
 }
 
 /// `x` rounded to `decimals` places, with `-0` written as `0`.
@@ -88,6 +97,24 @@ pub struct Recommendation {
     pub next_check_at: OffsetDateTime,
     /// Defaults applied, records ignored, forecasts withheld, parameters at bounds.
     pub warnings: Vec<Coded>,
+    /// Hours between the first and last BG of the window the fit saw (absent in records made
+    /// before engine `msg-lqg 4`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub glucose_span_h: Option<f64>,
+    /// CDS Hooks order-sign: the rate of the draft order being signed and its risk, beside
+    /// the advice.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub order: Option<OrderSection>,
+}
+
+/// The order being signed (CDS Hooks order-sign).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OrderSection {
+    /// The draft order's rate (U/h).
+    pub rate_u_per_h: f64,
+    /// Its risk, from the same forecast as the advice's (absent when the model is unavailable).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub risk: Option<RiskOut>,
 }
 
 /// The chart's advice.
@@ -252,6 +279,29 @@ pub struct ParamsSection {
     pub beta_mg_dl_per_u: f64,
 }
 
+impl ParamsSection {
+    /// The parameters to [`precision::PARAMETER_SIGNIFICANT_DIGITS`] significant digits.
+    pub fn of(p: &crate::model::Params) -> Self {
+        let sig = |x: f64| round_significant(x, precision::PARAMETER_SIGNIFICANT_DIGITS);
+        ParamsSection {
+            basal_glucose_mg_dl: sig(p.basal_glucose_mg_dl),
+            gamma_per_h: sig(p.gamma_per_h),
+            sigma_mg_dl: sig(p.sigma_mg_dl),
+            beta_mg_dl_per_u: sig(p.beta_mg_dl_per_u),
+        }
+    }
+
+    /// The engine's parameters at these values.
+    pub fn params(&self) -> crate::model::Params {
+        crate::model::Params {
+            basal_glucose_mg_dl: self.basal_glucose_mg_dl,
+            gamma_per_h: self.gamma_per_h,
+            sigma_mg_dl: self.sigma_mg_dl,
+            beta_mg_dl_per_u: self.beta_mg_dl_per_u,
+        }
+    }
+}
+
 /// The fitted model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelSection {
@@ -349,12 +399,7 @@ impl Recommendation {
         };
         let model = decision.fit.as_ref().map(|f| ModelSection {
             name: "MSG".into(),
-            params: ParamsSection {
-                basal_glucose_mg_dl: glucose(f.params.basal_glucose_mg_dl),
-                gamma_per_h: round_to(f.params.gamma_per_h, precision::GAMMA_PER_H),
-                sigma_mg_dl: glucose(f.params.sigma_mg_dl),
-                beta_mg_dl_per_u: round_to(f.params.beta_mg_dl_per_u, precision::BETA_MG_DL_PER_U),
-            },
+            params: ParamsSection::of(&f.params),
             neg_log_likelihood: round_to(f.neg_log_likelihood, precision::NEG_LOG_LIKELIHOOD),
             bg_values_used: f.bg_values_used,
             converged: f.converged,
@@ -391,6 +436,11 @@ impl Recommendation {
             forecast,
             next_check_at,
             warnings: advice.warnings.iter().map(Coded::from).collect(),
+            glucose_span_h: Some(round_to(advice.glucose_span_h, precision::HOURS)),
+            order: advice.ordered_rate_u_per_h.map(|u| OrderSection {
+                rate_u_per_h: rate(u),
+                risk: decision.risk.and_then(|r| r.order).map(RiskOut::from),
+            }),
         }
     }
 
@@ -422,5 +472,9 @@ mod tests {
         assert_eq!(round_to(-0.0279563, precision::GAIN).to_string(), "-0.02796");
         assert_eq!(round_to(-0.04, 1).to_string(), "0");
         assert_eq!(round_to(187.3664, 1).to_string(), "187.4");
+        assert_eq!(round_significant(1.42349, 4).to_string(), "1.423");
+        assert_eq!(round_significant(143.2749, 4).to_string(), "143.3");
+        assert_eq!(round_significant(0.0482149, 4).to_string(), "0.04821");
+        assert_eq!(round_significant(0.0, 4).to_string(), "0");
     }
 }

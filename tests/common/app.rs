@@ -97,10 +97,15 @@ pub async fn spawn_app_with(config: ServiceConfig) -> TestApp {
 
 /// A test service with the CDS Hooks facade configured.
 pub async fn spawn_app_full(config: ServiceConfig, cds: Option<api::CdsConfig>) -> TestApp {
+    spawn_app_engine(config, cds, Engine::new(Charts::shipped(), AdviceSettings::default())).await
+}
+
+/// A test service with this engine (a ward's time zone, other settings).
+pub async fn spawn_app_engine(config: ServiceConfig, cds: Option<api::CdsConfig>, engine: Engine) -> TestApp {
     init_logs();
     let db = Arc::new(TestDb::new("api").await);
     let (store, _writer) = store::open(&db.url).await.unwrap();
-    let service = Service::new(store, Engine::new(Charts::shipped(), AdviceSettings::default()));
+    let service = Service::new(store, engine);
     let state = AppState::with_cds(service.clone(), config, cds).await.unwrap();
     let keys = state.bootstrap_keys().await.unwrap().into_iter().collect();
     TestApp { router: api::app(state), service, keys, db }

@@ -1,16 +1,16 @@
 //! The clinician's pages: the start page, a patient's recommendations, and one recommendation
 //! with both advices, its basis, its picture and the feedback form.
 
+use crate::local_time::WardZone;
 use maud::{Markup, html};
-use time::UtcOffset;
 
-use super::{clock, date_time, field, message, num, offset_text, parse_time, percent, shell, trusted};
+use super::{clock, date_time, field, message, num, parse_time, percent, shell, trusted};
 use crate::service::{RecordView, Session};
 use crate::window::WindowRequest;
 use crate::wire::{FeedbackView, GuardOut, HoldSection, LqgSection, Recommendation, RecommendationResponse, RiskOut};
 
 /// The start page: find a patient, and the latest recommendations.
-pub fn home(session: &Session, latest: &[(RecommendationResponse, Option<FeedbackView>)]) -> Markup {
+pub fn home(session: &Session, zone: &WardZone, latest: &[(RecommendationResponse, Option<FeedbackView>)]) -> Markup {
     shell(
         "Patients",
         Some(session),
@@ -24,7 +24,7 @@ pub fn home(session: &Session, latest: &[(RecommendationResponse, Option<Feedbac
                 div { button.primary type="submit" { "Open" } }
             }
             h2 { "Latest recommendations" }
-            (list_table(latest, true))
+            (list_table(latest, true, zone))
         },
     )
 }
@@ -32,6 +32,7 @@ pub fn home(session: &Session, latest: &[(RecommendationResponse, Option<Feedbac
 /// A patient's recommendations, newest first.
 pub fn patient(
     session: &Session,
+    zone: &WardZone,
     patient_id: &str,
     items: &[(RecommendationResponse, Option<FeedbackView>)],
     next: Option<String>,
@@ -42,7 +43,7 @@ pub fn patient(
         html! {
             h1 { "Patient " span #patient-id { (patient_id) } }
             @if items.is_empty() { p { "No recommendations for this patient id." } }
-            @else { (list_table(items, false)) }
+            @else { (list_table(items, false, zone)) }
             @if let Some(c) = next {
                 p.pager { a href=(format!("/ui/patients/{}?cursor={c}", encode(patient_id))) { "Older recommendations" } }
             }
@@ -83,7 +84,11 @@ pub fn feedback_state(f: Option<&FeedbackView>) -> String {
 }
 
 /// The list of recommendations (with the patient column on the start page).
-pub fn list_table(items: &[(RecommendationResponse, Option<FeedbackView>)], with_patient: bool) -> Markup {
+pub fn list_table(
+    items: &[(RecommendationResponse, Option<FeedbackView>)],
+    with_patient: bool,
+    zone: &WardZone,
+) -> Markup {
     html! {
         div.scroll {
             table {
@@ -100,7 +105,7 @@ pub fn list_table(items: &[(RecommendationResponse, Option<FeedbackView>)], with
                     @for (item, fb) in items {
                         @let r = &item.recommendation;
                         tr {
-                            td { a href=(format!("/ui/recommendations/{}", item.id)) { (date_time(r.decision_time, r.decision_time.offset())) } }
+                            td { a href=(format!("/ui/recommendations/{}", item.id)) { (date_time(r.decision_time, zone)) } }
                             @if with_patient {
                                 td { a href=(format!("/ui/patients/{}", encode(&r.patient_id))) { (r.patient_id) } }
                             }
@@ -128,7 +133,7 @@ fn risk_rows(prefix: &str, r: &RiskOut) -> Markup {
     }
 }
 
-fn protocol_card(r: &Recommendation, o: UtcOffset) -> Markup {
+fn protocol_card(r: &Recommendation, o: &WardZone) -> Markup {
     let p = &r.protocol;
     let risk = match &r.lqg {
         LqgSection::Available { risk: Some(risk), .. } => Some(risk.protocol),
@@ -162,7 +167,7 @@ fn protocol_card(r: &Recommendation, o: UtcOffset) -> Markup {
     }
 }
 
-fn model_card(r: &Recommendation, o: UtcOffset) -> Markup {
+fn model_card(r: &Recommendation, o: &WardZone) -> Markup {
     match &r.lqg {
         LqgSection::Available {
             controller, rate_u_per_h, paper_rate_u_per_h, next_check_at, dextrose_g, risk, ..
@@ -200,20 +205,21 @@ fn model_card(r: &Recommendation, o: UtcOffset) -> Markup {
 /// and the feedback form.
 pub fn recommendation(
     session: &Session,
+    zone: &WardZone,
     v: &RecordView,
     window: &WindowRequest,
     svg: String,
     form_error: Option<&str>,
 ) -> Markup {
     let r = &v.record.recommendation;
-    let o = r.decision_time.offset();
+    let o = zone;
     html! {
         (shell(&format!("Advice for {}", r.patient_id), Some(session), html! {
             h1 {
                 "Patient " a #patient-id href=(format!("/ui/patients/{}", super::advice::encode(&r.patient_id))) { (r.patient_id) }
                 ": advice at " (super::date_time_field(r.decision_time, o, "decision_time"))
             }
-            p.note { "Times are local clock times (" (offset_text(o)) "). Engine " (r.engine_version) ", protocol " (r.protocol.id) " version " (r.protocol.version) "." }
+            p.note { "Times are the ward's clock (" (o.describe(r.decision_time)) "). Engine " (r.engine_version) ", protocol " (r.protocol.id) " version " (r.protocol.version) "." }
             @if !r.warnings.is_empty() {
                 ul.guards aria-label="Warnings" {
                     @for (k, w) in r.warnings.iter().enumerate() {
@@ -253,7 +259,7 @@ fn why(r: &Recommendation) -> Markup {
     }
 }
 
-fn data_used(w: &WindowRequest, o: UtcOffset) -> Markup {
+fn data_used(w: &WindowRequest, o: &WardZone) -> Markup {
     let t = |s: &str| parse_time(s).map_or_else(|| html! { (s) }, |t| date_time(t, o));
     html! {
         h2 { "Data used (the last 24 h as received)" }

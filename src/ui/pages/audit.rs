@@ -62,7 +62,7 @@ pub struct AuditView<'a> {
 }
 
 /// The audit page.
-pub fn audit(session: &Session, v: &AuditView) -> Markup {
+pub fn audit(session: &Session, zone: &crate::local_time::WardZone, v: &AuditView) -> Markup {
     let q = v.query;
     let qs = q.query_string();
     let amp = if qs.is_empty() { String::new() } else { format!("{qs}&") };
@@ -106,7 +106,7 @@ pub fn audit(session: &Session, v: &AuditView) -> Markup {
             h2 { "Accepted and overridden, per protocol" }
             (counts_table(&v.counts))
             h2 { "Recommendations" }
-            @if v.items.is_empty() { p { "No recommendation matches." } } @else { (list_table(&v.items, true)) }
+            @if v.items.is_empty() { p { "No recommendation matches." } } @else { (list_table(&v.items, true, zone)) }
             @if let Some(c) = &v.next { p.pager { a href=(format!("/ui/audit?{amp}cursor={c}")) { "Older recommendations" } } }
         },
     )
@@ -158,7 +158,13 @@ pub fn verified(session: &Session, v: &VerifyResponse) -> Markup {
 }
 
 /// The access-log page.
-pub fn access(session: &Session, rows: &[AccessRow], key_id: &str, next: Option<i64>) -> Markup {
+pub fn access(
+    session: &Session,
+    zone: &crate::local_time::WardZone,
+    rows: &[AccessRow],
+    key_id: &str,
+    next: Option<i64>,
+) -> Markup {
     shell(
         "Access log",
         Some(session),
@@ -171,12 +177,12 @@ pub fn access(session: &Session, rows: &[AccessRow], key_id: &str, next: Option<
             }
             div.scroll { table {
                 thead { tr {
-                    th scope="col" { "When (UTC)" } th scope="col" { "Who" } th scope="col" { "Key" }
+                    th scope="col" { "When (" (zone.name()) ")" } th scope="col" { "Who" } th scope="col" { "Key" }
                     th scope="col" { "Action" } th scope="col" { "What" }
                 } }
                 tbody { @for r in rows {
                     tr {
-                        td { (r.entry.at) } td { (r.entry.user.as_deref().unwrap_or("-")) } td { code { (r.entry.key_id) } }
+                        td { (super::parse_time(&r.entry.at).map_or_else(|| html! { (r.entry.at) }, |t| super::date_time(t, zone))) } td { (r.entry.user.as_deref().unwrap_or("-")) } td { code { (r.entry.key_id) } }
                         td { (r.entry.action) } td { (r.entry.target) }
                     }
                 } }

@@ -10,7 +10,9 @@ pub mod advice;
 pub mod audit;
 
 use maud::{DOCTYPE, Markup, PreEscaped, html};
-use time::{OffsetDateTime, UtcOffset};
+use time::OffsetDateTime;
+
+use crate::local_time::WardZone;
 
 use crate::service::Session;
 use crate::store::keys::Role;
@@ -75,38 +77,26 @@ pub fn percent(path: &str, p: f64) -> Markup {
     html! { span data-field=(path) data-scale="100" { (format!("{:.1}", p * 100.0)) } "%" }
 }
 
-/// A time as clock time in `offset`, machine-readable in `datetime`.
-pub fn clock(t: OffsetDateTime, offset: UtcOffset, path: Option<&str>) -> Markup {
-    let local = t.to_offset(offset);
+/// A time as the ward's clock time with its zone ("03:52 CST"), machine-readable in
+/// `datetime`.
+pub fn clock(t: OffsetDateTime, zone: &WardZone, path: Option<&str>) -> Markup {
     html! {
-        time datetime=(crate::units::rfc3339(t)) data-field=[path] { (format!("{:02}:{:02}", local.hour(), local.minute())) }
+        time datetime=(crate::units::rfc3339(t)) data-field=[path] { (zone.clock(t)) }
     }
 }
 
-/// A record's time as date and clock time in `offset`, with its JSON path.
-pub fn date_time_field(t: OffsetDateTime, offset: UtcOffset, path: &str) -> Markup {
-    let l = t.to_offset(offset);
+/// A record's time as date and clock time on the ward's clock, with its JSON path.
+pub fn date_time_field(t: OffsetDateTime, zone: &WardZone, path: &str) -> Markup {
     html! {
-        time datetime=(crate::units::rfc3339(t)) data-field=(path) {
-            (format!("{}-{:02}-{:02} {:02}:{:02}", l.year(), l.month() as u8, l.day(), l.hour(), l.minute()))
-        }
+        time datetime=(crate::units::rfc3339(t)) data-field=(path) { (zone.date_clock(t)) }
     }
 }
 
-/// A time as date and clock time in `offset`.
-pub fn date_time(t: OffsetDateTime, offset: UtcOffset) -> Markup {
-    let l = t.to_offset(offset);
+/// A time as date and clock time on the ward's clock.
+pub fn date_time(t: OffsetDateTime, zone: &WardZone) -> Markup {
     html! {
-        time datetime=(crate::units::rfc3339(t)) {
-            (format!("{}-{:02}-{:02} {:02}:{:02}", l.year(), l.month() as u8, l.day(), l.hour(), l.minute()))
-        }
+        time datetime=(crate::units::rfc3339(t)) { (zone.date_clock(t)) }
     }
-}
-
-/// The offset as `UTC+01:00`.
-pub fn offset_text(o: UtcOffset) -> String {
-    let (h, m, _) = o.as_hms();
-    format!("UTC{}{:02}:{:02}", if o.is_negative() { '-' } else { '+' }, h.abs(), m.abs())
 }
 
 /// Parses an RFC 3339 time.
