@@ -19,7 +19,7 @@ info:
 
     Numbers are rounded once, to a precision that means something clinically, and the response
     and the audit record carry the same values: glucose (mg/dL) to 0.1, rates (U/h), boluses and
-    dextrose to 0.01, the gain to 1e-5, hours to 0.001, the fitted parameters to 4 significant
+    dextrose to 0.01, the gain to 1e-5, hours to 0.001, the fitted parameters to 5 significant
     digits, the negative log-likelihood to 0.001.
 
     Paths with a trailing slash are served as without it.
@@ -45,7 +45,7 @@ info:
     (query parameters `decision_time` and `protocol`); window records gain the optional
     `source`.
 
-    Engine msg-lqg 4 (real EHR traffic): the fitted parameters are given to 4 significant digits
+    Engine msg-lqg 4 (real EHR traffic): the fitted parameters are given to 5 significant digits
     (were fixed decimals), so that the recorded negative log-likelihood is reproduced from them;
     new unavailable reason `too_little_data` (under 12 h between the first and last BG, or
     fewer than 6 values: the chart's advice stands); new warnings `short_window` (12-20 h of

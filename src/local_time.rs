@@ -65,6 +65,14 @@ impl WardZone {
         ts.to_zoned_datetime(self.zone.clone())
     }
 
+    /// The ward's midnight that starts `date` (`2026-03-08`), the start of a day on a page's
+    /// filter; `None` for a text that is not a date.
+    pub fn start_of_day(&self, date: &str) -> Option<OffsetDateTime> {
+        let d: jiff::civil::Date = date.trim().parse().ok()?;
+        let z = d.to_zoned_datetime(self.zone.clone()).ok()?;
+        OffsetDateTime::from_unix_timestamp_nanos(z.timestamp().as_nanosecond()).ok()
+    }
+
     /// The ward's clock at `t`: hour, minute and second.
     pub fn hms(&self, t: OffsetDateTime) -> (i8, i8, i8) {
         let z = self.zoned(t);
@@ -134,6 +142,15 @@ mod tests {
         assert_eq!(chicago.clock(datetime!(2026-03-08 08:30 UTC)), "03:30 CDT");
         assert_eq!(chicago.describe(datetime!(2026-03-08 08:30 UTC)), "America/Chicago, CDT = UTC-05:00");
         assert_eq!(WardZone::default().describe(datetime!(2026-03-08 08:30 UTC)), "UTC");
+    }
+
+    #[test]
+    fn a_day_starts_at_the_wards_midnight() {
+        let chicago = WardZone::named("America/Chicago").unwrap();
+        assert_eq!(chicago.start_of_day("2026-03-02"), Some(datetime!(2026-03-02 06:00 UTC)));
+        assert_eq!(chicago.start_of_day("2026-07-02"), Some(datetime!(2026-07-02 05:00 UTC)));
+        assert_eq!(chicago.start_of_day("2026-13-02"), None);
+        assert_eq!(chicago.start_of_day("yesterday"), None);
     }
 
     #[test]

@@ -106,9 +106,12 @@ enum KeysAction {
 enum AuditAction {
     /// Write every record with its hash to a JSON Lines file, for verifying offline.
     Export {
-        /// The file to write.
-        #[arg(long)]
+        /// The file to write (refused when it exists, unless --force).
+        #[arg(long = "output", visible_alias = "out")]
         out: PathBuf,
+        /// Overwrite --output when it exists.
+        #[arg(long)]
+        force: bool,
         /// Audit database URL (the service's).
         #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
         database: String,
@@ -117,7 +120,7 @@ enum AuditAction {
     /// when it does not hold.
     Verify {
         /// An export written by `audit export`; without it the database is read.
-        #[arg(long)]
+        #[arg(long = "input", visible_alias = "file")]
         file: Option<PathBuf>,
         /// A checkpoint kept earlier (`audit checkpoint`): the log must still hold that record
         /// with that hash (finds a log whose newest records were cut off).
@@ -163,16 +166,16 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Output CSV file.
-        #[arg(long, default_value = "out/cohort/ward.csv")]
+        #[arg(long = "output", visible_alias = "out", default_value = "out/cohort/ward.csv")]
         out: PathBuf,
     },
     /// The retrospective evaluation of a dataset (CSV, or JSON Lines for .jsonl).
     Evaluate {
         /// The data file.
-        #[arg(long)]
+        #[arg(long = "input", visible_alias = "data")]
         data: PathBuf,
         /// Output folder.
-        #[arg(long, default_value = "out/evaluate")]
+        #[arg(long = "output", visible_alias = "out", default_value = "out/evaluate")]
         out: PathBuf,
         /// Directory of extra chart files (*.toml) to load beside A and B.
         #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
@@ -197,7 +200,7 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Output folder.
-        #[arg(long, default_value = "out/simulate")]
+        #[arg(long = "output", visible_alias = "out", default_value = "out/simulate")]
         out: PathBuf,
         /// Charts to compare, by id, comma-separated.
         #[arg(long, default_value = "A,B", value_delimiter = ',')]
@@ -382,7 +385,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             use glycemic_cds::commands::audit;
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
             match action {
-                AuditAction::Export { out, database } => {
+                AuditAction::Export { out, force, database } => {
+                    anyhow::ensure!(
+                        force || !out.exists(),
+                        "{} exists: give another --output, or --force to overwrite it",
+                        out.display()
+                    );
                     let n = rt.block_on(audit::export(&with_password(&database)?, &out))?;
                     println!("{n} records written to {}", out.display());
                     Ok(ExitCode::SUCCESS)
@@ -439,9 +447,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             threads(n)?;
             let charts = commands::load_charts(protocols.as_deref())?;
             let started = std::time::Instant::now();
-            let (_, text) = commands::evaluate::run(&data, &out, &charts, &controller.settings())?;
+            let (report, text) = commands::evaluate::run(&data, &out, &charts, &controller.settings())?;
             println!("{text}");
             println!("\nresults in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
+            // As `recommend`: 1 when some input was refused (the evaluation of the rest stands).
+            if report.rejected_rows > 0 {
+                eprintln!("{} row(s) refused: see {}", report.rejected_rows, out.join("rejected.csv").display());
+                return Ok(ExitCode::FAILURE);
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Simulate {

@@ -65,6 +65,12 @@ async fn bad_feedback_is_refused_and_changes_nothing() {
     assert_eq!(pointers, ["/rate_given_u_per_h", "/reason"]);
     let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&json!({ "outcome": "maybe" }))).await;
     is_problem(&r, 422, "invalid_feedback");
+    // A rate above the service's 25 U/h cap is refused, naming the field and the cap.
+    let over = json!({ "outcome": "overridden", "rate_given_u_per_h": 40.0, "reason": "typo" });
+    let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&over)).await;
+    is_problem(&r, 422, "invalid_feedback");
+    assert_eq!(r.json["errors"][0]["pointer"], "/rate_given_u_per_h");
+    assert!(r.json["errors"][0]["message"].as_str().unwrap().contains("0-25 U/h"), "{}", r.text);
     let r =
         app.send(Method::POST, &uri, Some(Role::Clinician), Some(&json!({ "outcome": "accepted", "mood": 1 }))).await;
     is_problem(&r, 422, "invalid_feedback");
@@ -211,6 +217,8 @@ async fn the_list_is_newest_first_with_cursor_paging_and_filters() {
         ("?cursor=42", "/cursor"),
         ("?from=monday", "/from"),
         ("?colour=red", "/colour"),
+        ("?from=2026-03-02T13:00:00Z&to=2026-03-02T11:00:00Z", "/to"),
+        ("?from=2026-03-02T13:00:00Z&to=2026-03-02T13:00:00Z", "/to"),
     ] {
         let r = list(q).await;
         assert_eq!(r.status, StatusCode::BAD_REQUEST, "{q}");

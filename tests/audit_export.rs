@@ -44,6 +44,15 @@ async fn an_untouched_export_verifies_and_each_kind_of_tampering_is_found_at_its
     let (ok, text) = audit(&["verify", "--file", f]);
     assert!(ok && text.starts_with("ok: 5 records"), "{text}");
     let original = lines(&file);
+    // An existing file is never overwritten by mistake: --force says so; --input and --output
+    // are the spellings of every command.
+    let (ok, text) = audit(&["export", "--output", f, "--database", &url]);
+    assert!(!ok && text.contains("--force"), "{text}");
+    assert_eq!(lines(&file), original, "the refused export left the file as it was");
+    let (ok, text) = audit(&["export", "--output", f, "--force", "--database", &url]);
+    assert!(ok, "{text}");
+    let (ok, text) = audit(&["verify", "--input", f]);
+    assert!(ok && text.starts_with("ok: 5 records"), "{text}");
 
     let cases: Vec<(&str, Vec<String>, i64)> = vec![
         (

@@ -225,3 +225,69 @@ fn recovery_statistics_over_300_datasets() {
     // The README reports 87%; the measurement holds it to at least 85%.
     assert!(within as f64 / n >= 0.85, "{within} of {n} within 10%");
 }
+
+/// The recorded fit is reproducible from the record: the negative log-likelihood at the
+/// recorded (rounded) parameters equals the recorded one within 1e-3 of its size, or 0.005.
+fn reproduced(recorded_nll: f64, recomputed: f64) -> bool {
+    (recorded_nll - recomputed).abs() <= (1e-3 * recorded_nll.abs()).max(0.005)
+}
+
+#[test]
+fn every_recorded_fit_of_the_corpus_is_reproduced_from_its_recorded_parameters() {
+    use glycemic_cds::service::{Engine, advise};
+    use glycemic_cds::wire::{ParamsSection, precision, round_to};
+    let engine = Engine::new(glycemic_cds::protocol::Charts::shipped(), Default::default());
+    // The example windows, through the service's own path: the record as stored.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples");
+    let mut bodies: Vec<Vec<u8>> = Vec::new();
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("json") => bodies.push(std::fs::read(&path).unwrap()),
+            Some("jsonl") => bodies.extend(
+                std::fs::read_to_string(&path)
+                    .unwrap()
+                    .lines()
+                    .filter(|l| !l.trim().is_empty())
+                    .map(|l| l.as_bytes().to_vec()),
+            ),
+            _ => {}
+        }
+    }
+    let mut checked = 0;
+    for body in &bodies {
+        // windows.jsonl holds refused windows too (for the command's exit codes).
+        let Ok(advised) = advise(&engine, body, None) else { continue };
+        let Some(model) = &advised.recommendation.model else { continue };
+        let grid = EventGrid::new(&advised.window.data);
+        let again = neg_log_likelihood(&grid, &model.params.params());
+        assert!(reproduced(model.neg_log_likelihood, again), "{} against {again}", model.neg_log_likelihood);
+        checked += 1;
+    }
+    assert!(checked >= 5, "{checked} example windows");
+    // Simulated days, hourly (ICU charts) and every 5 minutes with little noise (CGM), where
+    // rounding sigma to 0.1 mg/dL would not reproduce the fit.
+    let mut rng = ChaCha8Rng::seed_from_u64(18);
+    let mut worst: f64 = 0.0;
+    for k in 0..300 {
+        let mut p = random_params(&mut rng);
+        let data = if k % 2 == 0 {
+            random_day(&mut rng, &p)
+        } else {
+            p.sigma_mg_dl = rng.random_range(1.0..4.0);
+            let times: Vec<f64> = (0..288).map(|j| j as f64 / 12.0).collect();
+            let insulin = schedule(&mut rng, 24.0, (1.0, 5.0), insulin_value);
+            let nutrition = schedule(&mut rng, 24.0, (3.0, 10.0), nutrition_value);
+            simulate(&mut rng, &p, 160.0, &times, &insulin, &nutrition)
+        };
+        let grid = EventGrid::new(&data);
+        let Ok(f) = fit(&grid, &FitSettings::default()) else { continue };
+        let recorded_nll = round_to(f.neg_log_likelihood, precision::NEG_LOG_LIKELIHOOD);
+        let again = neg_log_likelihood(&grid, &ParamsSection::of(&f.params).params());
+        worst = worst.max((recorded_nll - again).abs() / recorded_nll.abs().max(1.0));
+        assert!(reproduced(recorded_nll, again), "day {k}: recorded {recorded_nll}, from the record {again}");
+        checked += 1;
+    }
+    assert!(checked > 250, "{checked} fits");
+    eprintln!("{checked} fits reproduced; worst relative gap {worst:.2e}");
+}

@@ -188,6 +188,30 @@ fn evaluate_refuses_a_wrong_header_and_a_file_of_refused_rows_with_a_non_zero_ex
 }
 
 #[test]
+fn evaluate_exits_1_when_it_refused_some_rows_and_takes_input_and_output_as_every_command_does() {
+    let dir = temp("evaluate-partial");
+    let data = dir.join("ward.csv");
+    let mut text =
+        std::fs::read_to_string(format!("{}/examples/synthetic-ward-30.csv", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    text.push_str("p1,yesterday,bg,150,mg/dL\n");
+    std::fs::write(&data, text).unwrap();
+    let out = bin()
+        .args(["evaluate", "--input", data.to_str().unwrap(), "--output", dir.join("o").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("1 row(s) refused"));
+    assert!(dir.join("o/summary.json").exists(), "the evaluation of the other rows stands");
+    // The old spellings still work.
+    let old = bin()
+        .args(["evaluate", "--data", data.to_str().unwrap(), "--out", dir.join("o2").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(old.status.code(), Some(1));
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
 fn simulate_takes_its_chart_directory_as_protocols_and_writes_its_table_and_progress_lines() {
     let dir = temp("simulate");
     let charts = dir.join("charts");

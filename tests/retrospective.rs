@@ -68,7 +68,8 @@ fn a_file_with_bad_rows_is_evaluated_with_the_rows_reported() {
     let data = dir.join("data.csv");
     std::fs::write(&data, "patient_id,time,kind,value,unit,carbs_g_per_l\np,2019-03-02T14:05:00-07:00,bg,150,mg/dL,\np,2019-03-02T15:05:00,bg,150,mg/dL,\n").unwrap();
     let run = bin().args(["evaluate", "--data"]).arg(&data).arg("--out").arg(dir.join("out")).output().unwrap();
-    assert!(run.status.success());
+    // The rest is evaluated, and the exit code says that rows were refused (as `recommend`'s).
+    assert_eq!(run.status.code(), Some(1));
     let rejected = std::fs::read_to_string(dir.join("out/rejected.csv")).unwrap();
     assert!(rejected.contains("3,") && rejected.contains("bad time"), "{rejected}");
     std::fs::remove_dir_all(dir).ok();

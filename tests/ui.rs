@@ -339,6 +339,11 @@ async fn the_auditor_filters_counts_verifies_and_exports_with_formulas_neutralis
     let bad = c.get("/ui/audit?from=yesterday").await;
     assert_eq!(bad.status, StatusCode::BAD_REQUEST);
     assert!(bad.text.contains("From must be a date"), "{}", bad.text);
+    // The page refuses what the API refuses: an empty range, a page link that is not one.
+    let empty = c.get("/ui/audit?from=2026-03-03&to=2026-03-02").await;
+    assert_eq!(empty.status, StatusCode::BAD_REQUEST);
+    assert!(empty.text.contains("From must be earlier than Before"), "{}", empty.text);
+    assert_eq!(c.get("/ui/audit?cursor=s0").await.status, StatusCode::BAD_REQUEST);
 
     let csv = c.get("/ui/audit.csv").await;
     assert_eq!(csv.status, StatusCode::OK);

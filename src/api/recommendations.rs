@@ -205,6 +205,9 @@ fn list_filter(query: Option<&str>) -> Result<ListFilter, ApiError> {
             _ => return Err(ApiError::bad_parameter(&k, "unknown_parameter", "not a parameter of this route")),
         }
     }
+    if let Some(why) = crate::service::time_range_issue(f.from_ms, f.to_ms) {
+        return Err(ApiError::bad_parameter("to", "invalid_query", why));
+    }
     Ok(f)
 }
 

@@ -15,24 +15,27 @@ use crate::wire::{Arm, AuditRef, FeedbackRecord, FeedbackRequest, FeedbackView, 
 const RATE_MATCH_U_PER_H: f64 = 0.05;
 /// Longest reason.
 const MAX_REASON_CHARS: usize = 1000;
-/// Highest rate a feedback may report (U/h): the window's own insulin limit.
-const MAX_RATE_U_PER_H: f64 = crate::window::INSULIN_RANGE_U_PER_H.1;
 
 fn issue(issues: &mut Vec<FieldIssue>, pointer: &str, code: &'static str, message: impl Into<String>) {
     issues.push(FieldIssue { pointer: pointer.into(), code, message: message.into() });
 }
 
-/// The checks that need no recommendation: outcome, rate range, reason.
-pub fn feedback_issues(req: &FeedbackRequest) -> Vec<FieldIssue> {
+/// The checks that need no recommendation: outcome, rate range (at most the service's cap,
+/// `max_rate_u_per_h`: a rate above it is a typo, and no advice of this service reaches it),
+/// reason.
+pub fn feedback_issues(req: &FeedbackRequest, max_rate_u_per_h: f64) -> Vec<FieldIssue> {
     let mut issues = Vec::new();
     match req.outcome.as_str() {
         "accepted" | "overridden" => {}
         _ => issue(&mut issues, "/outcome", "invalid_outcome", "outcome must be \"accepted\" or \"overridden\""),
     }
     match req.rate_given_u_per_h {
-        Some(r) if !(r.is_finite() && (0.0..=MAX_RATE_U_PER_H).contains(&r)) => {
-            issue(&mut issues, "/rate_given_u_per_h", "out_of_range", format!("rate must be 0-{MAX_RATE_U_PER_H} U/h"))
-        }
+        Some(r) if !(r.is_finite() && (0.0..=max_rate_u_per_h).contains(&r)) => issue(
+            &mut issues,
+            "/rate_given_u_per_h",
+            "out_of_range",
+            format!("the rate given must be 0-{max_rate_u_per_h} U/h, the service's cap"),
+        ),
         None if req.outcome == "overridden" => {
             issue(&mut issues, "/rate_given_u_per_h", "required", "an override needs the rate given")
         }
@@ -171,7 +174,7 @@ impl Service {
             WindowError::Invalid(issues) => invalid(issues),
             malformed => ServiceError::Window(malformed),
         })?;
-        let mut issues = feedback_issues(&req);
+        let mut issues = feedback_issues(&req, self.engine().settings.envelope.max_rate_u_per_h);
         let stored = recommendation_of(self.store().get(id).await?)?;
         let rec: RecommendationRecord = parse_content(&stored)?;
         let (arm, rate) = if req.outcome == "accepted" && issues.is_empty() {

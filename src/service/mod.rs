@@ -211,6 +211,15 @@ pub struct Advised {
     pub recommendation: Recommendation,
 }
 
+/// Why a list's time range is refused, if it is: `from` must come before `to` (the same rule
+/// for the API and the pages).
+pub fn time_range_issue(from_ms: Option<i64>, to_ms: Option<i64>) -> Option<&'static str> {
+    match (from_ms, to_ms) {
+        (Some(f), Some(t)) if f >= t => Some("the range is empty: from must be earlier than to"),
+        _ => None,
+    }
+}
+
 /// Checks `window.decision_time` against `now`: more than [`MAX_DECISION_AHEAD_MIN`] ahead is
 /// refused (`decision_time_in_future`), more than [`DECISION_BEHIND_WARNING_MIN`] behind gives
 /// the warning `decision_time_in_past`. The retrospective commands never call this.

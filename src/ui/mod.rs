@@ -21,6 +21,7 @@ use axum::routing::{get, post};
 use time::OffsetDateTime;
 
 use crate::api::AppState;
+use crate::local_time::WardZone;
 use crate::service::{
     RecordView, ServiceError, SessionEnded, csrf_matches, csrf_token, login_secret, picture_of, stored_request,
 };
@@ -432,13 +433,14 @@ async fn feedback(
 }
 
 /// Reads the audit filters; a refusal in words.
-fn audit_filter(q: &AuditQuery, protocols: &[String]) -> Result<ListFilter, String> {
+fn audit_filter(q: &AuditQuery, protocols: &[String], zone: &WardZone) -> Result<ListFilter, String> {
+    // A date is the ward's day: it starts at the ward's midnight.
     let time = |s: &str, name: &str| -> Result<Option<i64>, String> {
         let s = s.trim();
         if s.is_empty() {
             return Ok(None);
         }
-        let t = pages::parse_time(s).or_else(|| pages::parse_time(&format!("{s}T00:00:00Z")));
+        let t = pages::parse_time(s).or_else(|| zone.start_of_day(s));
         t.map(|t| Some(crate::service::unix_ms(t)))
             .ok_or_else(|| format!("{name} must be a date (2026-03-01) or an RFC 3339 time with an offset"))
     };
@@ -454,12 +456,21 @@ fn audit_filter(q: &AuditQuery, protocols: &[String]) -> Result<ListFilter, Stri
     }
     let before_seq = match q.cursor.as_str() {
         "" => None,
-        c => Some(c.strip_prefix('s').and_then(|n| n.parse::<i64>().ok()).ok_or("the page link is not valid")?),
+        c => Some(
+            c.strip_prefix('s')
+                .and_then(|n| n.parse::<i64>().ok())
+                .filter(|n| *n > 0)
+                .ok_or("the page link is not valid")?,
+        ),
     };
+    let (from_ms, to_ms) = (time(&q.from, "From")?, time(&q.to, "Before")?);
+    if let Some(why) = crate::service::time_range_issue(from_ms, to_ms) {
+        return Err(why.replace("from must be earlier than to", "From must be earlier than Before"));
+    }
     Ok(ListFilter {
         patient_id: Some(q.patient_id.trim().to_string()).filter(|p| !p.is_empty()),
-        from_ms: time(&q.from, "From")?,
-        to_ms: time(&q.to, "Before")?,
+        from_ms,
+        to_ms,
         protocol: Some(q.protocol.clone()).filter(|p| !p.is_empty()),
         before_seq,
         outcome,
@@ -480,7 +491,7 @@ async fn audit(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQuer
     s.0.caller.require(&[Role::Auditor], "open the audit pages")?;
     let query = audit_query(q.as_deref())?;
     let protocols = protocol_ids(&state);
-    let (filter, error) = match audit_filter(&query, &protocols) {
+    let (filter, error) = match audit_filter(&query, &protocols, &state.service.engine().zone) {
         Ok(f) => (f, None),
         Err(e) => (ListFilter { limit: PAGE_ROWS, ..ListFilter::default() }, Some(sentence(&e))),
     };
@@ -517,7 +528,8 @@ async fn verify(State(state): State<AppState>, s: UiSession) -> Result<Response,
 async fn audit_csv(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQuery) -> Result<Response, UiError> {
     s.0.caller.require(&[Role::Auditor], "export the audit log")?;
     let query = audit_query(q.as_deref())?;
-    let mut filter = audit_filter(&query, &protocol_ids(&state)).map_err(|e| UiError::BadForm(sentence(&e)))?;
+    let mut filter = audit_filter(&query, &protocol_ids(&state), &state.service.engine().zone)
+        .map_err(|e| UiError::BadForm(sentence(&e)))?;
     filter.limit = 500;
     state
         .service

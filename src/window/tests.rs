@@ -435,3 +435,99 @@ mod hostile_input {
         }
     }
 }
+
+#[test]
+fn dextrose_enters_the_model_as_glucose_input_in_the_glucose_volume() {
+    let mut v = good();
+    v["dextrose"] = json!([
+        { "time": "2026-03-02T11:00:00Z", "grams": 25 },
+        { "start": "2026-03-02T12:00:00Z", "grams_per_h": 5 }
+    ]);
+    let w = parse(&v).unwrap();
+    let plain = parse(&good()).unwrap();
+    let feed = plain.data.nutrition_mg_dl_per_h.value_at(-1.5);
+    let per_g = units::dextrose_rise_mg_dl(1.0, 82.0);
+    // The bolus: its 25 g over one minute, from 3 h before the decision.
+    assert_abs_diff_eq!(
+        w.data.nutrition_mg_dl_per_h.value_at(-3.0 + 0.5 / 60.0) - feed,
+        25.0 * per_g * 60.0,
+        epsilon = 1e-9
+    );
+    assert_abs_diff_eq!(w.data.nutrition_mg_dl_per_h.value_at(-3.0 + 1.5 / 60.0), feed, epsilon = 1e-9);
+    // The infusion runs on to the decision and past it: the controller's nutrition term has it.
+    assert_abs_diff_eq!(w.data.nutrition_mg_dl_per_h.value_at(0.0) - feed, 5.0 * per_g, epsilon = 1e-9);
+    // The feed itself is as recorded.
+    assert_eq!(w.feed_ml_per_h, plain.feed_ml_per_h);
+}
+
+#[test]
+fn a_dextrose_record_is_a_bolus_or_an_infusion_in_range_and_before_the_decision() {
+    refused(|v| v["dextrose"] = json!([{ "time": "2026-03-02T11:00:00Z" }]), "dextrose_shape", "/dextrose/0");
+    refused(
+        |v| v["dextrose"] = json!([{ "time": "2026-03-02T11:00:00Z", "grams": 25, "grams_per_h": 5 }]),
+        "dextrose_shape",
+        "/dextrose/0",
+    );
+    refused(
+        |v| v["dextrose"] = json!([{ "time": "2026-03-02T11:00:00Z", "grams": 250 }]),
+        "out_of_range",
+        "/dextrose/0/grams",
+    );
+    refused(
+        |v| v["dextrose"] = json!([{ "time": "2026-03-02T11:00:00Z", "grams": 0 }]),
+        "out_of_range",
+        "/dextrose/0/grams",
+    );
+    refused(
+        |v| v["dextrose"] = json!([{ "time": "2026-03-02T15:00:00Z", "grams": 25 }]),
+        "after_decision_time",
+        "/dextrose/0/time",
+    );
+    refused(
+        |v| {
+            v["dextrose"] =
+                json!([{ "start": "2026-03-02T12:00:00Z", "end": "2026-03-02T11:00:00Z", "grams_per_h": 5 }])
+        },
+        "end_before_start",
+        "/dextrose/0/end",
+    );
+    refused(
+        |v| v["dextrose"] = json!([{ "start": "2026-03-02T12:00:00", "grams_per_h": 5 }]),
+        "time_without_offset",
+        "/dextrose/0/start",
+    );
+    refused(
+        |v| v["dextrose"] = json!([{ "start": "2026-03-02T12:00:00Z", "grams_per_h": 500 }]),
+        "out_of_range",
+        "/dextrose/0/grams_per_h",
+    );
+}
+
+#[test]
+fn too_little_data_makes_the_model_unavailable_and_a_short_window_is_flagged() {
+    use crate::control::Unavailable;
+    let charts = Charts::shipped();
+    let chart = charts.get("A").unwrap();
+    // The typical example, its glucose cut to the last `hours` before the decision.
+    let cut_to = |hours: f64| {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/window-typical.json");
+        let mut v: Value = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+        let decision = OffsetDateTime::parse(v["decision_time"].as_str().unwrap(), &Rfc3339).unwrap();
+        v["glucose"].as_array_mut().unwrap().retain(|g| {
+            let t = OffsetDateTime::parse(g["time"].as_str().unwrap(), &Rfc3339).unwrap();
+            (decision - t).as_seconds_f64() <= hours * 3600.0
+        });
+        parse(&v).unwrap()
+    };
+    let hourly = |h: usize| cut_to(h as f64 + 0.2);
+    let three = crate::advice::advise(&hourly(3), chart, &Default::default()).unwrap();
+    assert_eq!(three.decision.controller.unwrap_err(), Unavailable::TooLittleData);
+    let eleven = crate::advice::advise(&hourly(11), chart, &Default::default()).unwrap();
+    assert_eq!(eleven.decision.controller.unwrap_err(), Unavailable::TooLittleData);
+    let thirteen = crate::advice::advise(&hourly(13), chart, &Default::default()).unwrap();
+    assert!(thirteen.decision.controller.is_ok(), "{:?}", thirteen.decision.controller);
+    assert!(thirteen.warnings.iter().any(|w| w.code == "short_window"), "{:?}", thirteen.warnings);
+    assert!((12.0..20.0).contains(&thirteen.glucose_span_h), "{}", thirteen.glucose_span_h);
+    let whole = crate::advice::advise(&cut_to(24.0), chart, &Default::default()).unwrap();
+    assert!(whole.decision.controller.is_ok() && !whole.warnings.iter().any(|w| w.code == "short_window"));
+}

@@ -31,9 +31,11 @@ pub mod precision {
     /// Probabilities: 3 decimals, a tenth of a percentage point.
     pub const PROBABILITY: i32 = 3;
     /// The fitted parameters: significant digits, so that the recorded negative
-    /// log-likelihood is reproduced from the recorded parameters (a sigma of 1.4 mg/dL on a CGM
-    /// window is not enough: 1.423 is).
-    pub const PARAMETER_SIGNIFICANT_DIGITS: i32 = 4;
+    /// log-likelihood is reproduced from the recorded parameters within 1e-3 of its size or
+    /// 0.005 (a sigma of 1.4 mg/dL on a CGM window is not enough). Four digits missed on one of
+    /// 300 simulated days (a 5-minute CGM day: 1.173 recorded, 1.181 from the record); five
+    /// reproduce all of them (`tests/model_numerics.rs`).
+    pub const PARAMETER_SIGNIFICANT_DIGITS: i32 = 5;
 }
 
 /// `x` rounded to `digits` significant digits.
