@@ -377,8 +377,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Migrate { database } => {
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
-            rt.block_on(glycemic_cds::store::migrate(&with_password(&database)?))?;
-            println!("the schema is up to date");
+            let applied = rt.block_on(glycemic_cds::store::migrate(&with_password(&database)?))?;
+            if applied.is_empty() {
+                println!("nothing to apply: the schema is up to date");
+            } else {
+                println!("applied {} migration(s): {}", applied.len(), applied.join(", "));
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Audit { action } => {

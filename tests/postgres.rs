@@ -327,6 +327,91 @@ fn the_password_comes_from_a_file_and_never_shows() {
     }
 }
 
+fn glycemic(args: &[&str]) -> (bool, String, std::time::Duration) {
+    let started = std::time::Instant::now();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_glycemic-cds")).args(args).output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    (out.status.success(), text, started.elapsed())
+}
+
+#[test]
+fn a_database_that_cannot_be_reached_is_named_with_its_cause_once_and_within_5_s() {
+    // Nothing listens on this port.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let url = format!("postgres://gcds@127.0.0.1:{port}/postgres");
+    for args in [vec!["migrate", "--database", &url], vec!["keys", "list", "--database", &url]] {
+        let (ok, text, took) = glycemic(&args);
+        assert!(!ok);
+        assert!(took < std::time::Duration::from_secs(8), "{args:?} took {took:?}");
+        assert!(text.contains(&format!("cannot connect to PostgreSQL at 127.0.0.1:{port}: connection refused")), "{text}");
+        assert_eq!(text.matches("connection refused").count(), 1, "said once: {text}");
+    }
+    // A wrong password: PostgreSQL's words, once, without its source file and line.
+    let pg = Pg::start_with_password("right");
+    let dir = common::app::temp_dir("pgpass-wrong");
+    let file = dir.0.join("password");
+    std::fs::write(&file, "wrong\n").unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))
+        .args(["migrate", "--database", &pg.url])
+        .env("GLYCEMIC_CDS_DATABASE_PASSWORD_FILE", &file)
+        .output()
+        .unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(!out.status.success());
+    let said = format!("cannot connect to PostgreSQL at 127.0.0.1:{}: password authentication failed for user \"gcds\"", pg.port);
+    assert!(text.contains(&said), "{text}");
+    assert_eq!(text.matches("password authentication failed").count(), 1, "said once: {text}");
+    assert!(!text.contains(".c:") && !text.contains("routine") && !text.contains("wrong"), "{text}");
+}
+
+#[test]
+fn migrate_says_what_it_applied_and_then_that_nothing_is_left() {
+    let pg = Pg::start();
+    let (ok, first, _) = glycemic(&["migrate", "--database", &pg.url]);
+    assert!(ok, "{first}");
+    let n = std::fs::read_dir(format!("{}/migrations/postgres", env!("CARGO_MANIFEST_DIR"))).unwrap().count();
+    assert!(first.starts_with(&format!("applied {n} migration(s): 0001 ")), "{first}");
+    let (ok, again, _) = glycemic(&["migrate", "--database", &pg.url]);
+    assert!(ok && again.starts_with("nothing to apply"), "{again}");
+    // SQLite too.
+    let dir = common::app::temp_dir("migrate-sqlite");
+    let url = format!("sqlite://{}", dir.0.join("a.db").display());
+    let (ok, first, _) = glycemic(&["migrate", "--database", &url]);
+    assert!(ok && first.starts_with("applied "), "{first}");
+    let (ok, again, _) = glycemic(&["migrate", "--database", &url]);
+    assert!(ok && again.starts_with("nothing to apply"), "{again}");
+}
+
+#[tokio::test]
+async fn postgres_over_tls_works_with_verify_full_and_refuses_a_certificate_it_cannot_verify() {
+    let ca = common::postgres::TestCa::new();
+    let pg = Pg::start_with_tls(&ca);
+    let dir = common::app::temp_dir("pg-tls");
+    let root = dir.0.join("root.crt");
+    std::fs::write(&root, &ca.ca_pem).unwrap();
+    let verified = format!("{}?sslmode=verify-full&sslrootcert={}", pg.url, root.display());
+    let (ok, text, _) = glycemic(&["migrate", "--database", &verified]);
+    assert!(ok, "{text}");
+    // The service's own path: open, append, verify, over TLS.
+    let store = replica(&verified).await;
+    let s = service(store);
+    s.recommend(&integration(), ctx(None), window(), time::OffsetDateTime::now_utc()).await.unwrap();
+    let auditor = Caller { key_id: "k".into(), role: Role::Auditor, user: None };
+    assert!(s.verify(&auditor).await.unwrap().ok);
+    // The server takes TLS only: a connection in clear is refused.
+    let (ok, text, _) = glycemic(&["keys", "list", "--database", &format!("{}?sslmode=disable", pg.url)]);
+    assert!(!ok && text.contains("cannot connect to PostgreSQL"), "{text}");
+    // `require` encrypts without checking the name; verify-full against another CA fails.
+    let (ok, text, _) = glycemic(&["keys", "list", "--database", &format!("{}?sslmode=require", pg.url)]);
+    assert!(ok, "{text}");
+    let other = common::postgres::TestCa::new();
+    let wrong_root = dir.0.join("other.crt");
+    std::fs::write(&wrong_root, &other.ca_pem).unwrap();
+    let wrong = format!("{}?sslmode=verify-full&sslrootcert={}", pg.url, wrong_root.display());
+    let (ok, text, _) = glycemic(&["keys", "list", "--database", &wrong]);
+    assert!(!ok && text.contains("TLS failed"), "{text}");
+}
+
 /// The GRANTs of the README's "Deploying with PostgreSQL", read from the README itself.
 fn readme_grants() -> Vec<String> {
     let readme = std::fs::read_to_string(format!("{}/README.md", env!("CARGO_MANIFEST_DIR"))).unwrap();

@@ -426,17 +426,28 @@ pub(crate) async fn queue(writer: &tokio::sync::mpsc::Sender<Job>, work: Work) -
 }
 
 /// Creates or updates the schema of the database a URL names (PostgreSQL: as the owner role;
-/// SQLite is migrated on open).
-pub async fn migrate(url: &str) -> Result<(), StoreError> {
+/// SQLite is migrated on open). Returns the migrations it applied, as `0002 pages`.
+pub async fn migrate(url: &str) -> Result<Vec<String>, StoreError> {
     match url.split_once(':').map(|(s, _)| s.to_ascii_lowercase()).as_deref() {
         Some("postgres" | "postgresql") => postgres::PgStore::migrate(url).await,
-        _ => {
-            let (store, writer) = open(url).await?;
+        Some("sqlite") => {
+            let (store, writer) = sqlite::SqliteStore::open(url).await?;
+            let applied = store.applied().to_vec();
             drop(store);
             writer.await.ok();
-            Ok(())
+            Ok(applied)
         }
+        _ => open(url).await.map(|_| Vec::new()),
     }
+}
+
+/// The migrations of `migrator` not among the versions applied `before`, as `0002 pages`.
+fn newly_applied(migrator: &sqlx::migrate::Migrator, before: &[i64]) -> Vec<String> {
+    migrator
+        .iter()
+        .filter(|m| !before.contains(&m.version))
+        .map(|m| format!("{:04} {}", m.version, m.description))
+        .collect()
 }
 
 /// True when the URL names a PostgreSQL database (no first-start keys there: replicas would race).

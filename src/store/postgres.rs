@@ -118,6 +118,57 @@ async fn claim<'e>(
     Ok(done.rows_affected() == 1)
 }
 
+/// How long the first connection may take before the operator is told why not.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// One connection attempt, within [`CONNECT_TIMEOUT`], so that a wrong port or password is
+/// said at once, once, with host, port and cause: a pool retries until its own timeout and
+/// then reports only that it timed out.
+async fn probe(opts: &PgConnectOptions) -> Result<(), StoreError> {
+    use sqlx::{ConnectOptions, Connection};
+    let at = format!("{}:{}", opts.get_host(), opts.get_port());
+    let why = match tokio::time::timeout(CONNECT_TIMEOUT, opts.connect()).await {
+        Ok(Ok(conn)) => {
+            conn.close().await.ok();
+            return Ok(());
+        }
+        Ok(Err(e)) => connect_cause(&e),
+        Err(_) => format!("no answer within {} s (the wrong host, or a firewall?)", CONNECT_TIMEOUT.as_secs()),
+    };
+    Err(StoreError::Open(format!("cannot connect to PostgreSQL at {at}: {why}")))
+}
+
+/// What went wrong with a connection, in the words an operator acts on (never the server's
+/// source lines, never a password).
+fn connect_cause(e: &sqlx::Error) -> String {
+    match e {
+        sqlx::Error::Database(db) => db.message().to_string(),
+        sqlx::Error::Io(io) if io.kind() == std::io::ErrorKind::ConnectionRefused => {
+            "connection refused (is the server running, and listening on this port?)".into()
+        }
+        // rustls' refusals of the server's certificate reach us as I/O errors.
+        sqlx::Error::Io(io) if io.to_string().contains("certificate") => {
+            format!("TLS failed: {io} (is sslrootcert the CA that signed the server's certificate, and the host its name?)")
+        }
+        sqlx::Error::Io(io) => io.to_string(),
+        sqlx::Error::Tls(t) => format!("TLS failed: {t}"),
+        sqlx::Error::Configuration(c) => format!("the database URL: {c}"),
+        other => other.to_string(),
+    }
+}
+
+/// A pool on `url`, after one probe that tells why a connection cannot be made.
+async fn pool(url: &str, max_connections: u32, acquire: Duration) -> Result<PgPool, StoreError> {
+    let opts = connect_options(url)?;
+    probe(&opts).await?;
+    PgPoolOptions::new()
+        .max_connections(max_connections)
+        .acquire_timeout(acquire)
+        .connect_with(opts)
+        .await
+        .map_err(|e| StoreError::Open(format!("PostgreSQL at {}: {}", redacted(url), connect_cause(&e))))
+}
+
 fn connect_options(url: &str) -> Result<PgConnectOptions, StoreError> {
     let opts = PgConnectOptions::from_str(url).map_err(|e| StoreError::Open(format!("database URL: {e}")))?;
     Ok(opts.options([("synchronous_commit", "on")]).log_statements(tracing::log::LevelFilter::Off))
@@ -136,23 +187,24 @@ fn redacted(url: &str) -> String {
 }
 
 impl PgStore {
-    /// Runs the migrations (as the owner role: `glycemic-cds migrate`).
-    pub async fn migrate(url: &str) -> Result<(), StoreError> {
-        let pool = PgPoolOptions::new().max_connections(1).connect_with(connect_options(url)?).await?;
-        sqlx::migrate!("./migrations/postgres").run(&pool).await?;
+    /// Runs the migrations (as the owner role: `glycemic-cds migrate`); returns those it
+    /// applied, as `0002 replay ids`.
+    pub async fn migrate(url: &str) -> Result<Vec<String>, StoreError> {
+        let pool = pool(url, 1, CONNECT_TIMEOUT).await?;
+        let before: Vec<i64> = sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success")
+            .fetch_all(&pool)
+            .await
+            .unwrap_or_default();
+        let migrator = sqlx::migrate!("./migrations/postgres");
+        migrator.run(&pool).await?;
         pool.close().await;
-        Ok(())
+        Ok(super::newly_applied(&migrator, &before))
     }
 
     /// Connects and starts this replica's writer; refuses a database whose schema is not this
     /// version's (run `glycemic-cds migrate` first).
     pub async fn open(url: &str) -> Result<(PgStore, tokio::task::JoinHandle<()>), StoreError> {
-        let pool = PgPoolOptions::new()
-            .max_connections(8)
-            .acquire_timeout(Duration::from_secs(3))
-            .connect_with(connect_options(url)?)
-            .await
-            .map_err(|e| StoreError::Open(format!("PostgreSQL at {}: {e}", redacted(url))))?;
+        let pool = pool(url, 8, Duration::from_secs(3)).await?;
         let migrator = sqlx::migrate!("./migrations/postgres");
         let latest = migrator.iter().map(|m| m.version).max().unwrap_or(0);
         let applied: Option<i64> = sqlx::query_scalar("SELECT MAX(version) FROM _sqlx_migrations WHERE success")

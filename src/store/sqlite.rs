@@ -104,6 +104,8 @@ pub struct SqliteStore {
     /// SQLite file, so this map decides; each claim is also queued to the writer (not awaited),
     /// which stores it before any record queued after it, and the map is reloaded on open.
     claims: std::sync::Arc<std::sync::Mutex<Claims>>,
+    /// The migrations this open applied, as `0002 pages`.
+    applied: Vec<String>,
 }
 
 /// Live one-time claims, and how many were made since expired ones were last swept.
@@ -153,7 +155,13 @@ impl SqliteStore {
         let opts = options(url).map_err(|e| named(&e))?;
         let read =
             SqlitePoolOptions::new().max_connections(4).connect_with(opts.clone()).await.map_err(|e| named(&e))?;
-        sqlx::migrate!("./migrations/sqlite").run(&read).await.map_err(|e| named(&e))?;
+        let before: Vec<i64> = sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success")
+            .fetch_all(&read)
+            .await
+            .unwrap_or_default();
+        let migrator = sqlx::migrate!("./migrations/sqlite");
+        migrator.run(&read).await.map_err(|e| named(&e))?;
+        let applied = super::newly_applied(&migrator, &before);
         let mut conn = opts.connect().await.map_err(|e| named(&e))?;
         let head = load_head(&mut conn).await?;
         let now_s =
@@ -168,7 +176,14 @@ impl SqliteStore {
         let handle = tokio::spawn(writer(conn, rx, head));
         let claims =
             std::sync::Arc::new(std::sync::Mutex::new(Claims { until: live.into_iter().collect(), since_sweep: 0 }));
-        Ok((SqliteStore { read, writer: tx, path, created, claims }, handle))
+        Ok((SqliteStore { read, writer: tx, path, created, claims, applied }, handle))
+    }
+}
+
+impl SqliteStore {
+    /// The migrations opening the file applied (none for a file already up to date).
+    pub fn applied(&self) -> &[String] {
+        &self.applied
     }
 }
 

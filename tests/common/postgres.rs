@@ -10,6 +10,31 @@ pub struct Pg {
     pub port: u16,
     dir: PathBuf,
     bin: PathBuf,
+    /// Extra `-c` settings of this server (TLS).
+    settings: String,
+}
+
+/// A certificate authority of the test's own and a server certificate it signed for
+/// `localhost` and 127.0.0.1, in PEM.
+pub struct TestCa {
+    pub ca_pem: String,
+    pub server_cert_pem: String,
+    pub server_key_pem: String,
+}
+
+impl TestCa {
+    pub fn new() -> TestCa {
+        use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair};
+        let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+        ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        ca_params.distinguished_name.push(DnType::CommonName, "glycemic-cds test CA");
+        let ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().unwrap()).unwrap();
+        let server_key = KeyPair::generate().unwrap();
+        let mut params = CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()]).unwrap();
+        params.distinguished_name.push(DnType::CommonName, "localhost");
+        let cert = params.signed_by(&server_key, &ca).unwrap();
+        TestCa { ca_pem: ca.pem(), server_cert_pem: cert.pem(), server_key_pem: server_key.serialize_pem() }
+    }
 }
 
 fn bin_dir() -> PathBuf {
@@ -53,6 +78,30 @@ impl Pg {
         Pg::start_inner(Some(password))
     }
 
+    /// A new server that takes TCP connections over TLS only (`hostssl`), with `ca`'s server
+    /// certificate; local socket connections stay trusted for the harness.
+    pub fn start_with_tls(ca: &TestCa) -> Pg {
+        let mut pg = Pg::start_inner(None);
+        pg.stop_immediately();
+        let data = pg.dir.join("data");
+        std::fs::write(data.join("server.crt"), &ca.server_cert_pem).unwrap();
+        std::fs::write(data.join("server.key"), &ca.server_key_pem).unwrap();
+        std::fs::write(data.join("pg_hba.conf"), "local all all trust\nhostssl all all 127.0.0.1/32 trust\n").unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(data.join("server.key"), std::fs::Permissions::from_mode(0o600)).unwrap();
+        if is_root() {
+            let uid = Command::new("id").args(["-u", "postgres"]).output().unwrap();
+            let uid: u32 = String::from_utf8_lossy(&uid.stdout).trim().parse().unwrap();
+            for f in ["server.crt", "server.key", "pg_hba.conf"] {
+                std::os::unix::fs::chown(data.join(f), Some(uid), Some(uid)).unwrap();
+            }
+        }
+        pg.settings = " -c ssl=on -c ssl_cert_file=server.crt -c ssl_key_file=server.key".into();
+        pg.url = format!("postgres://gcds@localhost:{}/postgres", pg.port);
+        pg.start_again();
+        pg
+    }
+
     fn start_inner(password: Option<&str>) -> Pg {
         let bin = bin_dir();
         static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
@@ -90,7 +139,7 @@ impl Pg {
         let out = run(&bin.join("initdb"), &args);
         assert!(out.status.success(), "initdb: {}", String::from_utf8_lossy(&out.stderr));
         let port = free_port();
-        let pg = Pg { url: format!("postgres://gcds@127.0.0.1:{port}/postgres"), port, dir, bin };
+        let pg = Pg { url: format!("postgres://gcds@127.0.0.1:{port}/postgres"), port, dir, bin, settings: String::new() };
         pg.start_again();
         pg
     }
@@ -132,9 +181,10 @@ impl Pg {
     /// Starts the stopped server again (same data, same port).
     pub fn start_again(&self) {
         let opts = format!(
-            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=on -c max_connections=200",
+            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=on -c max_connections=200{}",
             self.port,
-            self.dir.display()
+            self.dir.display(),
+            self.settings
         );
         let out = run(
             &self.bin.join("pg_ctl"),
