@@ -343,7 +343,10 @@ fn a_database_that_cannot_be_reached_is_named_with_its_cause_once_and_within_5_s
         let (ok, text, took) = glycemic(&args);
         assert!(!ok);
         assert!(took < std::time::Duration::from_secs(8), "{args:?} took {took:?}");
-        assert!(text.contains(&format!("cannot connect to PostgreSQL at 127.0.0.1:{port}: connection refused")), "{text}");
+        assert!(
+            text.contains(&format!("cannot connect to PostgreSQL at 127.0.0.1:{port}: connection refused")),
+            "{text}"
+        );
         assert_eq!(text.matches("connection refused").count(), 1, "said once: {text}");
     }
     // A wrong password: PostgreSQL's words, once, without its source file and line.
@@ -358,7 +361,10 @@ fn a_database_that_cannot_be_reached_is_named_with_its_cause_once_and_within_5_s
         .unwrap();
     let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(!out.status.success());
-    let said = format!("cannot connect to PostgreSQL at 127.0.0.1:{}: password authentication failed for user \"gcds\"", pg.port);
+    let said = format!(
+        "cannot connect to PostgreSQL at 127.0.0.1:{}: password authentication failed for user \"gcds\"",
+        pg.port
+    );
     assert!(text.contains(&said), "{text}");
     assert_eq!(text.matches("password authentication failed").count(), 1, "said once: {text}");
     assert!(!text.contains(".c:") && !text.contains("routine") && !text.contains("wrong"), "{text}");

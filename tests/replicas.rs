@@ -24,7 +24,7 @@ fn new_key(db: &str, role: &str) -> (String, String) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_replica_killed_mid_burst_loses_no_acknowledged_record_and_revocation_reaches_both() {
     let pg = Pg::start();
-    assert!(bin(&["migrate", "--database", &pg.url]).contains("up to date"));
+    assert!(bin(&["migrate", "--database", &pg.url]).starts_with("applied "), "a first migrate applies the schema");
     let (_, integration) = new_key(&pg.url, "integration");
     let (_, auditor) = new_key(&pg.url, "auditor");
     let dir = temp_dir("replicas");

@@ -135,3 +135,99 @@ fn the_papers_controller_reproduces_the_trial_tables_from_before_the_risk_bounde
     assert!(now[before.len()..].contains("| chart | arm | forecasts |"));
     std::fs::remove_dir_all(out).ok();
 }
+
+/// What each of the trial's decisions would show as a CDS card (`info`, `warning`,
+/// `critical`), and why: every decision of the risk-bounded arm (the service's default) put
+/// through the same path as a CDS call (advice, wire form, `cds::indicator`). The README's table
+/// is this test's output:
+/// `cargo test --release --test simulate card_indicators -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn card_indicators_over_the_trials_decisions() {
+    use rayon::prelude::*;
+    use std::collections::BTreeMap;
+    let charts = Charts::shipped();
+    let settings = AdviceSettings::default();
+    println!("| cohort | decisions | info | warning | critical | why warning (decisions) | why critical |");
+    println!("|---|---|---|---|---|---|---|");
+    for (name, meter_cv, si_drift) in [("nominal", 0.0, 0.0), ("si-drift 0.15, meter CV 5%", 0.05, 0.15)] {
+        let cohort = generate(CohortSettings { patients: 200, groups: 20, seed: 1, meter_cv, si_drift });
+        let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+        let mut warning_why: BTreeMap<String, usize> = BTreeMap::new();
+        let mut critical_why: BTreeMap<String, usize> = BTreeMap::new();
+        for id in ["A", "B"] {
+            let chart = charts.get(id).unwrap();
+            let cards: Vec<(&str, Vec<String>)> = cohort
+                .patients
+                .par_iter()
+                .flat_map_iter(|p| {
+                    let out = run_patient(
+                        p,
+                        &cohort.schedules[p.group],
+                        chart,
+                        &[settings],
+                        Measurement::with_noise(meter_cv),
+                    )
+                    .unwrap();
+                    let arm = out.controller_arm("risk-bounded").unwrap().clone();
+                    arm.windows
+                        .into_iter()
+                        .map(|w| {
+                            let a = glycemic_cds::advice::advise(&w, chart, &settings).unwrap();
+                            let rec = glycemic_cds::wire::Recommendation::new(&w, chart, &a, &settings);
+                            let bg = w.latest_glucose().map(|g| g.glucose_mg_dl);
+                            let indicator = glycemic_cds::cds::indicator(&rec, bg, true);
+                            let mut why = Vec::new();
+                            if bg.is_some_and(|g| g < 70.0) {
+                                why.push("BG < 70".to_string());
+                            }
+                            if rec.protocol.dextrose_g.is_some() {
+                                why.push("dextrose".to_string());
+                            }
+                            if let glycemic_cds::wire::LqgSection::Unavailable { reason, .. } = &rec.lqg {
+                                why.push(reason.clone());
+                            }
+                            for w in &rec.warnings {
+                                if w.code == "parameter_at_bound" {
+                                    // Which parameter: "... (gamma_per_h at 3) ...".
+                                    let at = w.message.split('(').nth(1).and_then(|r| r.split(')').next());
+                                    why.push(format!("parameter_at_bound ({})", at.unwrap_or("?")));
+                                } else if glycemic_cds::cds::LIMITING_WARNINGS.contains(&w.code.as_str()) {
+                                    why.push(w.code.clone());
+                                }
+                            }
+                            (indicator, why)
+                        })
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            for (indicator, why) in cards {
+                *counts.entry(indicator).or_default() += 1;
+                let table = if indicator == "critical" { &mut critical_why } else { &mut warning_why };
+                if indicator != "info" {
+                    for w in why {
+                        *table.entry(w).or_default() += 1;
+                    }
+                }
+            }
+        }
+        let total: usize = counts.values().sum();
+        let share = |k: &str| {
+            let n = counts.get(k).copied().unwrap_or(0);
+            format!("{n} ({:.1}%)", 100.0 * n as f64 / total as f64)
+        };
+        let list = |m: &BTreeMap<String, usize>| {
+            let mut v: Vec<_> = m.iter().collect();
+            v.sort_by(|a, b| b.1.cmp(a.1));
+            v.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(", ")
+        };
+        println!(
+            "| {name} | {total} | {} | {} | {} | {} | {} |",
+            share("info"),
+            share("warning"),
+            share("critical"),
+            list(&warning_why),
+            list(&critical_why)
+        );
+    }
+}

@@ -43,14 +43,14 @@ pub fn discovery() -> Value {
             "hook": "patient-view",
             "id": ADVICE_SERVICE,
             "title": "ICU insulin advice",
-            "description": "The IV insulin rate of a model fitted to the last 24 h (MSG + risk-bounded LQG) beside the ward's flow chart, with the chance of a low under each.",
+            "description": "The IV insulin rate of a model fitted to the last 24 h (MSG + risk-bounded LQG) beside the ward's flow chart, with the chance of a low under each; times on the ward's clock. Every resource must be about context.patientId (else 422 patient_mismatch); under 12 h of glucose data the chart's advice stands.",
             "prefetch": prefetch_templates(),
         },
         {
             "hook": "order-sign",
             "id": ORDER_SERVICE,
             "title": "ICU insulin infusion check",
-            "description": "When an insulin infusion order is signed, compares its rate with the advice and suggests the advised rate.",
+            "description": "When an insulin infusion order is signed, puts its rate beside the advice and its chance of a low, and suggests the advised rate; no card when no insulin order is among the drafts.",
             "prefetch": prefetch_templates(),
         }
     ]})

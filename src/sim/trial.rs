@@ -81,6 +81,11 @@ pub struct Arm {
     /// At each controller decision with a forecast: what the forecast said about the next
     /// measurement, and what it was (for calibration). Empty for the protocol arm.
     pub forecasts: Vec<CheckedForecast>,
+    /// The window each controller decision was made on, in order (empty for the protocol arm):
+    /// what a caller needs to put the trial's decisions through other mappings (the CDS card's
+    /// indicator, in `tests/cds.rs`). Not written to the trial's files.
+    #[serde(skip)]
+    pub windows: Vec<Window>,
 }
 
 /// A controller decision's forecast of the next measured BG, and the measurement.
@@ -304,6 +309,7 @@ pub fn run_patient(
             interventions: Vec::new(),
             insulin_u_per_h: StepFunction::default(),
             forecasts: Vec::new(),
+            windows: Vec::new(),
         },
     };
     course.glucose.push(Observation { t_h: 0.0, glucose_mg_dl: course.meter.read(spec.g0_mg_dl) });
@@ -377,6 +383,7 @@ fn controller_arm(
         let scheduled = times.iter().copied().find(|&x| x > t + 1e-9).unwrap_or(final_h);
         let w = l.window(t);
         let decision = decide_with_hold(&w, chart, settings, Some(scheduled - t), None)?;
+        l.arm.windows.push(w.clone());
         let mut asked = None;
         match &decision.controller {
             Ok(advice) => {

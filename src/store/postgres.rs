@@ -148,7 +148,9 @@ fn connect_cause(e: &sqlx::Error) -> String {
         }
         // rustls' refusals of the server's certificate reach us as I/O errors.
         sqlx::Error::Io(io) if io.to_string().contains("certificate") => {
-            format!("TLS failed: {io} (is sslrootcert the CA that signed the server's certificate, and the host its name?)")
+            format!(
+                "TLS failed: {io} (is sslrootcert the CA that signed the server's certificate, and the host its name?)"
+            )
         }
         sqlx::Error::Io(io) => io.to_string(),
         sqlx::Error::Tls(t) => format!("TLS failed: {t}"),

@@ -139,7 +139,8 @@ impl Pg {
         let out = run(&bin.join("initdb"), &args);
         assert!(out.status.success(), "initdb: {}", String::from_utf8_lossy(&out.stderr));
         let port = free_port();
-        let pg = Pg { url: format!("postgres://gcds@127.0.0.1:{port}/postgres"), port, dir, bin, settings: String::new() };
+        let pg =
+            Pg { url: format!("postgres://gcds@127.0.0.1:{port}/postgres"), port, dir, bin, settings: String::new() };
         pg.start_again();
         pg
     }
