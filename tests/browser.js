@@ -61,13 +61,17 @@ function lookup(json, dotted) {
   return dotted.split('.').reduce((v, k) => (v === undefined || v === null ? undefined : v[/^\d+$/.test(k) ? Number(k) : k]), json);
 }
 
-// "YYYY-MM-DD HH:MM" of an instant in the UTC offset of an RFC 3339 time such as
-// 2026-03-02T15:00:00+02:00.
-function localIn(instant, like) {
-  const m = /([+-])(\d\d):(\d\d)$/.exec(like);
-  const minutes = m ? (m[1] === '-' ? -1 : 1) * (Number(m[2]) * 60 + Number(m[3])) : 0;
-  const d = new Date(new Date(instant).getTime() + minutes * 60000);
-  return d.toISOString().slice(0, 16).replace('T', ' ');
+// The ward's zone the service was started with (tests/browser.sh: --time-zone).
+const ZONE = process.env.GCDS_TIME_ZONE;
+
+// "YYYY-MM-DD HH:MM CST": an instant on the ward's clock, by the browser's own time-zone
+// database (an independent one: the service uses jiff's).
+function localIn(instant) {
+  const parts = Object.fromEntries(new Intl.DateTimeFormat('en-US', {
+    timeZone: ZONE, year: 'numeric', month: '2-digit', day: '2-digit', hour: '2-digit', minute: '2-digit',
+    hourCycle: 'h23', timeZoneName: 'short',
+  }).formatToParts(new Date(instant)).map((p) => [p.type, p.value]));
+  return `${parts.year}-${parts.month}-${parts.day} ${parts.hour}:${parts.minute} ${parts.timeZoneName}`;
 }
 
 async function login(page, role) {
@@ -78,7 +82,8 @@ async function login(page, role) {
 }
 
 // Every [data-field] (a number or a time) and [data-text] (a text) on the page against the
-// record's JSON. A time is shown as the decision's local clock time, with the date or without.
+// record's JSON. A time is shown on the ward's clock with its zone, with the date or without,
+// whatever offset the window was sent in.
 async function compareNumbers(page, detail, label) {
   const fields = await page.$$eval('[data-field]', (els) =>
     els.map((e) => ({ path: e.dataset.field, scale: e.dataset.scale, text: e.textContent.trim(), datetime: e.getAttribute('datetime') })));
@@ -87,7 +92,7 @@ async function compareNumbers(page, detail, label) {
   for (const f of fields) {
     const want = lookup(detail, f.path);
     if (f.datetime !== null) {
-      const local = typeof want === 'string' ? localIn(want, detail.decision_time) : '';
+      const local = typeof want === 'string' ? localIn(want) : '';
       if (typeof want !== 'string' || new Date(f.datetime).getTime() !== new Date(want).getTime() || (f.text !== local && f.text !== local.slice(11))) {
         wrong.push({ ...f, want });
       }
@@ -186,7 +191,7 @@ async function axe(page, url, label) {
       'window.glucose.0.value', 'audit.sequence'];
     check(need.every((n) => paths.includes(n)), 'the page shows both rates, next checks, risks, parameters, the data and the sequence', need.filter((n) => !paths.includes(n)));
     const axisTitle = await page.$$eval('svg.advice-chart text', (ts) => ts.map((t) => t.textContent.trim()).find((t) => t.startsWith('clock time')));
-    check(axisTitle === 'clock time (UTC+02:00)', 'the picture shows local times with the offset once', axisTitle);
+    check(axisTitle === `clock time (${ZONE}, CST = UTC-06:00)`, 'the picture shows the ward\'s clock, its zone named once (the window was sent in +02:00)', axisTitle);
     await checkPicture(page, 'picture at 1440 px');
     await page.screenshot({ path: path.join(ROOT, 'docs/ui/recommendation-1440.png') });
     const chart = await page.$('.chart');

@@ -20,7 +20,9 @@ cargo build --release --locked --quiet
 work="$(mktemp -d)"
 port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 db="sqlite://$work/audit.db"
-target/release/glycemic-cds serve --bind "127.0.0.1:$port" --database "$db" >"$work/out.txt" 2>"$work/err.txt" &
+# The ward is in Chicago; the test posts a window in +02:00: every time must read CST.
+zone=America/Chicago
+target/release/glycemic-cds serve --bind "127.0.0.1:$port" --database "$db" --time-zone "$zone" >"$work/out.txt" 2>"$work/err.txt" &
 pid=$!
 trap 'kill $pid 2>/dev/null || true; wait $pid 2>/dev/null || true; rm -rf "$work"' EXIT
 for _ in $(seq 1 100); do grep -q '^listening on' "$work/out.txt" 2>/dev/null && break; sleep 0.1; done
@@ -29,7 +31,7 @@ nurse=$(target/release/glycemic-cds keys create --role clinician --user "RN Test
 mkdir -p docs/ui target/browser
 status=0
 GCDS_BASE="http://127.0.0.1:$port" GCDS_INTEGRATION="$(key integration)" GCDS_CLINICIAN="$nurse" \
-  GCDS_AUDITOR="$(key auditor)" GCDS_CHROMIUM="$chrome" GCDS_NODE_MODULES="$PWD/$dir/node_modules" \
+  GCDS_AUDITOR="$(key auditor)" GCDS_CHROMIUM="$chrome" GCDS_NODE_MODULES="$PWD/$dir/node_modules" GCDS_TIME_ZONE="$zone" \
   node tests/browser.js || status=1
 server_errors=$(grep -c '"status":5[0-9][0-9]' "$work/err.txt" || true)
 echo "server log: ${server_errors} responses with a 5xx status"

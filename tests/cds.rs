@@ -959,6 +959,21 @@ async fn an_export_with_a_search_outcome_failed_readings_and_a_dextrose_rescue_g
             "subject": { "reference": "Patient/example-typical-001" }, "effectiveDateTime": last_time,
             "dataAbsentReason": { "coding": [{ "system": "http://terminology.hl7.org/CodeSystem/data-absent-reason", "code": "error" }] } } }));
     }
+    // Every insulin administration as a real export writes it: a contained Medication with its
+    // strength (100 U in 100 mL), the rate as a ratio in mL per hour, the product as text.
+    let mut rates = Vec::new();
+    for e in prefetch["insulin"]["entry"].as_array_mut().unwrap() {
+        let r = &mut e["resource"];
+        let rate = r["dosage"]["rateQuantity"]["value"].as_f64().unwrap();
+        rates.push(rate);
+        r.as_object_mut().unwrap().remove("medicationCodeableConcept");
+        r["medicationReference"] = json!({ "reference": "#ins" });
+        r["contained"] = json!([{ "resourceType": "Medication", "id": "ins", "code": { "text": "insulin regular 100 units/100 mL NS" },
+            "ingredient": [{ "itemCodeableConcept": { "coding": [{ "system": "http://www.nlm.nih.gov/research/umls/rxnorm", "code": "253182" }] },
+                             "strength": { "numerator": { "value": 100, "unit": "units", "code": "U" }, "denominator": { "value": 100, "unit": "mL", "code": "mL" } } }] }]);
+        r["dosage"] = json!({ "rateRatio": { "numerator": { "value": rate, "unit": "mL", "system": "http://unitsofmeasure.org", "code": "mL" },
+                                             "denominator": { "value": 1, "unit": "h", "system": "http://unitsofmeasure.org", "code": "h" } } });
+    }
     // A D50 rescue two hours ago, as a real export writes it: a contained Medication, a dose in mL.
     let rescue_at = (OffsetDateTime::now_utc() - time::Duration::hours(2)).format(&Rfc3339).unwrap();
     prefetch["insulin"]["entry"].as_array_mut().unwrap().push(json!({ "resource": {
@@ -986,6 +1001,14 @@ async fn an_export_with_a_search_outcome_failed_readings_and_a_dextrose_rescue_g
     assert_eq!(dextrose.as_array().map(Vec::len), Some(1), "{}", stored.text);
     assert_eq!(dextrose[0]["grams"], 25.0);
     assert_eq!(dextrose[0]["source"]["resource"], "MedicationAdministration/d50-1");
+    let given: Vec<f64> = stored.json["window"]["insulin"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["rate_u_per_h"].as_f64().unwrap())
+        .filter(|r| *r > 0.0)
+        .collect();
+    assert_eq!(given, rates, "mL/h at 1 U/mL read as the same U/h");
 }
 
 fn insulin_draft(rate: Option<f64>) -> Value {

@@ -311,6 +311,9 @@ fn model_section(r: &Recommendation) -> Markup {
                     tr { th scope="row" { "Noise sigma" } td.num { (field("model.params.sigma_mg_dl", m.params.sigma_mg_dl)) " mg/dL" } }
                     tr { th scope="row" { "Insulin effect beta" } td.num { (field("model.params.beta_mg_dl_per_u", m.params.beta_mg_dl_per_u)) " mg/dL per U" } }
                     tr { th scope="row" { "BG values used" } td.num { (field("model.bg_values_used", m.bg_values_used as f64)) } }
+                    @if let Some(h) = r.glucose_span_h {
+                        tr { th scope="row" { "Hours of BG data the fit saw" } td.num { (field("glucose_span_h", h)) " h (first to last BG)" } }
+                    }
                     tr { th scope="row" { "Fit converged" } td.num { (if m.converged { "yes" } else { "no" }) } }
                     @if let LqgSection::Available { state_estimate_mg_dl, state_sd_mg_dl, target_mg_dl, steady_state_rate_u_per_h, gain, .. } = &r.lqg {
                         tr { th scope="row" { "BG estimate now" } td.num { (field("lqg.state_estimate_mg_dl", *state_estimate_mg_dl)) " ± " (field("lqg.state_sd_mg_dl", *state_sd_mg_dl)) " mg/dL" } }
