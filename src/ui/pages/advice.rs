@@ -213,6 +213,16 @@ pub fn recommendation(
 ) -> Markup {
     let r = &v.record.recommendation;
     let o = zone;
+    // The late margin the record's risk figures were computed with (the default under the
+    // paper's controller, which has no risk settings of its own).
+    let late_min = v
+        .record
+        .settings
+        .as_ref()
+        .and_then(|s| s.pointer("/controller/risk/late_margin_h"))
+        .and_then(serde_json::Value::as_f64)
+        .unwrap_or(crate::control::RiskSettings::default().late_margin_h)
+        * 60.0;
     html! {
         (shell(&format!("Advice for {}", r.patient_id), Some(session), html! {
             h1 {
@@ -228,6 +238,9 @@ pub fn recommendation(
                 }
             }
             div.advices { (protocol_card(r, o)) (model_card(r, o)) }
+            @if matches!(r.lqg, LqgSection::Available { risk: Some(_), .. }) {
+                p.note { "\u{201c}Before next check\u{201d} is the largest chance at any time from now to the model's next check and " (format!("{late_min:.0}")) " min after it, in case the check is late; \u{201c}at next check\u{201d} is the chance at that time." }
+            }
             (why(r))
             h2 { "Picture" }
             div.chart { (trusted(svg)) }
