@@ -831,6 +831,14 @@ components:
             first-passage probability. Includes the chart's dextrose when given.
         p_below_80_before_next_check: { type: number, minimum: 0, maximum: 1, description: The same below 80 mg/dL. }
         p_above_250_at_next_check: { type: number, minimum: 0, maximum: 1, description: "Chance of BG above 250 mg/dL at `lqg.next_check_at`." }
+        p_below_70_at_next_check:
+          type: number
+          minimum: 0
+          maximum: 1
+          description: |
+            Chance of BG below 70 mg/dL at `lqg.next_check_at` itself: what the reading then can confirm
+            (msg-lqg 4; absent in older records). Pages and cards show these at-check figures.
+        p_below_80_at_next_check: { type: number, minimum: 0, maximum: 1, description: The same below 80 mg/dL (msg-lqg 4). }
 
     Lqg:
       oneOf:

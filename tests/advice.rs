@@ -176,12 +176,19 @@ fn a_very_high_bg_with_little_insulin_effect_is_capped_at_25_u_per_h() {
     assert!(raw > 25.0, "raw {raw}");
     assert!((rate - 25.0).abs() < 1e-12 && capped && guards.contains(&"capped_at_max_rate"));
     // The risk-bounded controller on the same window: the step limit over the rate in force
-    // holds it, and it says so.
+    // holds the LQG's rise, the hyperglycaemia floor may pass it (R5), and then BG is checked
+    // within the hour; it says which bounds acted.
     let r = recommend(&v);
     let in_force = v["insulin"].as_array().unwrap().last().unwrap()["rate_u_per_h"].as_f64().unwrap();
     let (rate, _, _, guards) = lqg(&r);
     println!("risk-bounded: {rate} U/h after {in_force} U/h, guards {guards:?}");
-    assert!(rate <= in_force + 3.0 + 1e-9 && guards.contains(&"step_limit"), "{rate} {guards:?}");
+    assert!(guards.contains(&"step_limit"), "{rate} {guards:?}");
+    if rate > in_force + 3.0f64.max(0.5 * in_force) + 1e-9 {
+        assert!(guards.contains(&"hyperglycaemia_floor"), "{guards:?}");
+        let LqgSection::Available { next_check_at: Some(next), .. } = &r.lqg else { panic!("no next check") };
+        let decided = r.decision_time;
+        assert!(*next - decided <= time::Duration::hours(1), "past the step limit: a check within the hour");
+    }
 }
 
 #[test]

@@ -730,6 +730,8 @@ fn the_cards_indicator_is_info_for_routine_advice_even_when_a_bound_shaped_it() 
         p_below_70_before_next_check: p70,
         p_below_80_before_next_check: p70,
         p_above_250_at_next_check: 0.0,
+        p_below_70_at_next_check: Some(p70),
+        p_below_80_at_next_check: Some(p70),
     };
     let ordered = |rate: f64, p70: f64| {
         move |r: &mut glycemic_cds::wire::Recommendation| {

@@ -2,8 +2,8 @@
 //! exact Ornstein-Uhlenbeck paths, and its properties.
 
 use glycemic_cds::control::{
-    ControlInputs, Envelope, LqrWeights, Outlook, RiskSettings, gauss_hermite, grid, normal_quantile, risk_bounded_lqg,
-    risk_figures,
+    ControlInputs, Envelope, LqrWeights, Outlook, RATE_TOLERANCE_U_PER_H, RiskSettings, gauss_hermite, grid,
+    normal_quantile, risk_bounded_lqg, risk_figures,
 };
 use glycemic_cds::model::{Params, StateEstimate, StepFunction};
 use glycemic_cds::protocol::TargetRange;
@@ -96,8 +96,29 @@ fn monte_carlo_below(o: &Outlook, u: f64, h: f64, e: f64, limit: f64, n: usize, 
     below as f64 / n as f64
 }
 
+/// [`monte_carlo_below`] at time `t` with the outlook's own uncertainty: the start drawn from
+/// the estimate's variance, beta per path from `N(ln beta, e(t)^2)`.
+fn monte_carlo_below_from(o: &Outlook, u: f64, t: f64, limit: f64, n: usize, seed: u64) -> f64 {
+    let (p, d, e) = (&o.params, o.nutrition_mg_dl_per_h, o.e(t));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let steps = grid(t);
+    let mut below = 0usize;
+    for _ in 0..n {
+        let x0: f64 = StandardNormal.sample(&mut rng);
+        let xi: f64 = StandardNormal.sample(&mut rng);
+        let beta = p.beta_mg_dl_per_u * (e * xi).exp();
+        let (mut g, mut now) = (o.start.mean_mg_dl + o.start.var_mg2_dl2.sqrt() * x0, 0.0);
+        for &next in &steps {
+            g = exact_step(&mut rng, p, beta, g, d, u, next - now);
+            now = next;
+        }
+        below += usize::from(g < limit);
+    }
+    below as f64 / n as f64
+}
+
 #[test]
-fn monte_carlo_puts_the_chance_below_l_at_u_max_at_alpha_without_uncertainty_and_below_it_with() {
+fn monte_carlo_puts_the_chance_below_l_at_u_max_at_alpha_with_and_without_uncertainty() {
     let n = 100_000;
     // No uncertainty, no margin: the binding time is h (the mean falls monotonically here).
     let o = worked_outlook(20.0);
@@ -112,8 +133,52 @@ fn monte_carlo_puts_the_chance_below_l_at_u_max_at_alpha_without_uncertainty_and
         Outlook::new(worked_params(), StateEstimate { mean_mg_dl: 140.0, var_mg2_dl2: 0.0 }, 20.0, 0.2, false, &risk);
     let u = o.u_max(80.0, 0.05, 2.0);
     let p = monte_carlo_below(&o, u, 2.0, o.e(2.0), 80.0, n, 12);
-    println!("e(2 h) = {:.3}: u_max {u:.4}, P(BG(2 h) < 80) = {p:.4}", o.e(2.0));
-    assert!(u > 0.0 && p <= 0.05, "{p}");
+    let closed = o.u_max_closed_form(80.0, 0.05, 2.0);
+    let p_closed = monte_carlo_below(&o, closed, 2.0, o.e(2.0), 80.0, n, 12);
+    println!(
+        "e(2 h) = {:.3}: u_max {u:.4} (closed form {closed:.4}); P(BG(2 h) < 80) = {p:.4} (closed form {p_closed:.4})",
+        o.e(2.0)
+    );
+    assert!((0.04..=0.06).contains(&p), "R1: the quadrature's bound means what it says: {p}");
+    assert!(p_closed < 0.03, "the closed form stacks two worst cases: {p_closed}");
+}
+
+/// `risk-aware.md` Revision 2, R1, "Done when": on 20 random cases with sensitivity
+/// uncertainty, the realised chance of BG < L at `u_max`, at the time it binds, over 100,000
+/// exact paths with beta drawn from its distribution, lies in [0.04, 0.06]; the closed form's
+/// realised chance is printed beside it.
+#[test]
+fn on_20_random_cases_the_realised_chance_at_u_max_is_alpha_by_monte_carlo() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2019);
+    let risk = RiskSettings::default();
+    let mut done = 0;
+    while done < 20 {
+        let p = Params {
+            basal_glucose_mg_dl: rng.random_range(80.0..200.0),
+            gamma_per_h: rng.random_range(0.1..1.5),
+            sigma_mg_dl: rng.random_range(8.0..40.0),
+            beta_mg_dl_per_u: rng.random_range(2.0..30.0),
+        };
+        let start =
+            StateEstimate { mean_mg_dl: rng.random_range(120.0..300.0), var_mg2_dl2: rng.random_range(0.0..50.0) };
+        let d = rng.random_range(0.0..80.0);
+        let se = rng.random_range(0.05..0.4);
+        let hold = [1.0, 2.0, 3.0][rng.random_range(0..3)];
+        let o = Outlook::new(p, start, d, se, false, &risk);
+        let (u, t) = o.u_max_binding(80.0, 0.05, hold + risk.late_margin_h);
+        if !(0.5..=25.0).contains(&u) {
+            continue; // a case where the bound can matter at the bedside
+        }
+        let realised = monte_carlo_below_from(&o, u, t, 80.0, 100_000, 100 + done as u64);
+        let closed = o.u_max_closed_form(80.0, 0.05, hold + risk.late_margin_h);
+        let realised_closed = monte_carlo_below_from(&o, closed.max(0.0), t, 80.0, 100_000, 100 + done as u64);
+        println!(
+            "case {done:2}: e({t:.2} h) {:.3}, u_max {u:6.3} U/h binding at {t:.2} h: realised {realised:.4}; closed form {closed:6.3} U/h: {realised_closed:.4}",
+            o.e(t)
+        );
+        assert!((0.04..=0.06).contains(&realised), "case {done}: {realised}");
+        done += 1;
+    }
 }
 
 #[test]
@@ -211,6 +276,70 @@ fn arbitrary_inputs() -> impl Strategy<Value = ControlInputs> {
         })
 }
 
+/// The quadrature's `u_max` is a mixture over insulin sensitivity: where the sensitive nodes
+/// already put the mean below L, more noise pulls their chance back towards one half, so more
+/// noise can *raise* `u_max` a little. Measured here on 2,000 random cases where the cap can
+/// bind (u_max 1-50 U/h): 1.5 times sigma raised it in 411 cases (worst +0.65%), 1.5 times P0
+/// in 51 (worst +0.17%), 1.5 times omega in none. Held to: omega monotone, the other two never
+/// more than 1%. It also counts the cases where the closed form allows more than the quadrature
+/// (the spec calls the closed form a valid lower end; measured: 62 of 2,000, by up to 6.9%, all
+/// with a small noise beside a large sensitivity spread), which the root find's bracket
+/// handles.
+#[test]
+fn how_far_the_quadratures_u_max_departs_from_monotone_in_sigma_omega_and_p0() {
+    use proptest::strategy::ValueTree;
+    let mut runner = proptest::test_runner::TestRunner::new_with_rng(
+        ProptestConfig::default(),
+        proptest::test_runner::TestRng::from_seed(proptest::test_runner::RngAlgorithm::ChaCha, &[7; 32]),
+    );
+    let risk = RiskSettings::default();
+    let (mut cases, mut rises, mut worst) = (0, [0usize; 3], [0.0f64; 3]);
+    let (mut stricter, mut stricter_worst) = (0usize, 0.0f64);
+    while cases < 2000 {
+        let i = arbitrary_inputs().new_tree(&mut runner).unwrap().current();
+        let o = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, false, &risk);
+        let horizon = i.hold_h + risk.late_margin_h;
+        let base = o.u_max(risk.low_mg_dl, risk.alpha, horizon);
+        if !(1.0..=50.0).contains(&base) {
+            continue;
+        }
+        cases += 1;
+        // The spec calls the closed form a valid lower end of the root find; it is not always.
+        let closed = o.u_max_closed_form(risk.low_mg_dl, risk.alpha, horizon);
+        if closed > base + 2.0 * RATE_TOLERANCE_U_PER_H {
+            stricter += 1;
+            stricter_worst = stricter_worst.max((closed - base) / base);
+        }
+        let more_sigma = Outlook { params: Params { sigma_mg_dl: i.params.sigma_mg_dl * 1.5, ..i.params }, ..o };
+        let drift = RiskSettings { omega_per_sqrt_h: risk.omega_per_sqrt_h * 1.5, ..risk };
+        let more_drift = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, false, &drift);
+        let more_p0 =
+            Outlook { start: StateEstimate { var_mg2_dl2: i.estimate.var_mg2_dl2 * 1.5 + 1.0, ..i.estimate }, ..o };
+        for (k, other) in [more_sigma, more_drift, more_p0].iter().enumerate() {
+            let rise = (other.u_max(risk.low_mg_dl, risk.alpha, horizon) - base) / base;
+            if rise > 2.0 * RATE_TOLERANCE_U_PER_H / base {
+                rises[k] += 1;
+                worst[k] = worst[k].max(rise);
+            }
+        }
+    }
+    println!(
+        "over {cases} cases, u_max rose with 1.5x sigma in {} (worst +{:.2}%), 1.5x omega in {} (worst +{:.2}%), 1.5x P0 in {} (worst +{:.2}%)",
+        rises[0],
+        100.0 * worst[0],
+        rises[1],
+        100.0 * worst[1],
+        rises[2],
+        100.0 * worst[2]
+    );
+    println!(
+        "the quadrature is stricter than the closed form in {stricter} of {cases} cases (worst by {:.2}%)",
+        100.0 * stricter_worst
+    );
+    assert_eq!(rises[1], 0, "more drift never allows more insulin");
+    assert!(worst[0] <= 0.01 && worst[2] <= 0.01, "{rises:?} {worst:?}");
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 400, rng_seed: proptest::test_runner::RngSeed::Fixed(9), ..ProptestConfig::default() })]
 
@@ -220,7 +349,24 @@ proptest! {
     ) {
         let risk = RiskSettings::default();
         let o = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, false, &risk);
+        // The quadrature's u_max falls with L and rises with alpha, to its root tolerance. In
+        // sigma, omega and P0 it need not: see the next test. The closed form's monotonicity
+        // in all five is exact (the property after it).
         let cap = |o: &Outlook, l: f64, alpha: f64| o.u_max(l, alpha, horizon).max(0.0);
+        let base = cap(&o, risk.low_mg_dl, risk.alpha);
+        let tol = 2.0 * glycemic_cds::control::RATE_TOLERANCE_U_PER_H + 1e-3 * base.abs();
+        // L and alpha: exact in the mixture too.
+        prop_assert!(cap(&o, risk.low_mg_dl * factor.min(1.5), risk.alpha) <= base + tol);
+        prop_assert!(cap(&o, risk.low_mg_dl, (risk.alpha * factor).min(0.4)) >= base - tol);
+    }
+
+    #[test]
+    fn the_closed_form_falls_with_sigma_l_omega_and_p0_and_rises_with_alpha(
+        i in arbitrary_inputs(), factor in 1.05..3.0f64, horizon in 0.25..4.5f64,
+    ) {
+        let risk = RiskSettings::default();
+        let o = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, false, &risk);
+        let cap = |o: &Outlook, l: f64, alpha: f64| o.u_max_closed_form(l, alpha, horizon).max(0.0);
         let base = cap(&o, risk.low_mg_dl, risk.alpha);
         let tol = 1e-9 * (1.0 + base.abs());
         let more_sigma = Outlook { params: Params { sigma_mg_dl: i.params.sigma_mg_dl * factor, ..i.params }, ..o };
@@ -235,11 +381,19 @@ proptest! {
     }
 
     #[test]
-    fn the_advised_rate_rises_at_most_3_u_per_h_and_never_exceeds_u_eq_unless_0(i in arbitrary_inputs()) {
+    fn the_rate_rises_by_the_step_limit_unless_the_floor_sets_it_and_never_passes_the_caps(i in arbitrary_inputs()) {
         let risk = RiskSettings::default();
         let a = risk_bounded_lqg(&i, LqrWeights::default(), &risk, &Envelope::default());
-        prop_assert!(a.rate_u_per_h <= i.previous_rate_u_per_h + risk.step_limit_u_per_h + 1e-9,
-            "{} after {}", a.rate_u_per_h, i.previous_rate_u_per_h);
+        let u_prev = i.previous_rate_u_per_h;
+        // R5: u_prev + max(3, 0.5 u_prev), which only the hyperglycaemia floor may pass, and
+        // then the next check is within the hour.
+        if a.rate_u_per_h > u_prev + 3.0f64.max(0.5 * u_prev) + 1e-9 {
+            prop_assert!(a.guards.iter().any(|g| g.code() == "hyperglycaemia_floor"), "{} after {}", a.rate_u_per_h, u_prev);
+            prop_assert!(a.next_check_after_h <= 1.0 + 1e-9, "{}", a.next_check_after_h);
+        }
+        if let Some(b) = a.bounds {
+            prop_assert!(a.rate_u_per_h == 0.0 || a.rate_u_per_h <= b.u_max + 1e-9, "{} > u_max {}", a.rate_u_per_h, b.u_max);
+        }
         let surprise = i.innovation_z.is_some_and(|z| z < -risk.surprise_sd);
         let mut start = i.estimate;
         if let Some(g) = i.dextrose_g {

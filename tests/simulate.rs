@@ -50,8 +50,17 @@ fn a_small_trial_keeps_every_invariant() {
                         i.rate_u_per_h
                     );
                     if c.controller == "risk-bounded" {
+                        // R5: a rise of at most max(3, half the rate in force), which only the
+                        // hyperglycaemia floor may pass, and then BG is checked within the hour.
                         let before = arm.insulin_u_per_h.value_at(i.t_h - 1e-6);
-                        assert!(i.rate_u_per_h <= before + 3.0 + 1e-9, "step limit: {} after {before}", i.rate_u_per_h);
+                        if i.rate_u_per_h > before + 3.0f64.max(0.5 * before) + 1e-9 {
+                            let next = i.next_check_h.unwrap();
+                            assert!(
+                                next <= 1.0 + 1e-9,
+                                "past the step limit ({} after {before}) with a check in {next} h",
+                                i.rate_u_per_h
+                            );
+                        }
                     }
                 }
                 // Every arm ends at the same time; a controller arm intervenes at least where

@@ -271,11 +271,13 @@ impl Guard {
 /// The values of the risk-bounded controller's bounds at one decision (U/h).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RiskBounds {
-    /// `u_max`, the hypoglycaemia chance constraint.
+    /// `u_max`, the hypoglycaemia chance constraint (by quadrature, `risk-aware.md` R1).
     pub u_max: f64,
+    /// The first build's closed form of `u_max`, for comparison (never used for the rate).
+    pub u_max_closed_form: f64,
     /// `u_eq`, the equilibrium cap.
     pub u_eq: f64,
-    /// The rate in force plus the step limit.
+    /// The rate in force plus the step limit, `u_prev + max(3, 0.5 u_prev)` (R5).
     pub u_step: f64,
     /// `u_hi`, the hyperglycaemia floor.
     pub u_hi: f64,

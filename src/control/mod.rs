@@ -29,6 +29,6 @@ pub use controller::Controller;
 pub use guard::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, RiskBounds, Unavailable, paper_lqg};
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
 pub use risk::{
-    CHECK_CANDIDATES_H, Outlook, RiskFigures, RiskSettings, chance_below, gauss_hermite, grid, normal_quantile,
-    risk_bounded_lqg, risk_figures,
+    CHECK_CANDIDATES_H, Outlook, RATE_TOLERANCE_U_PER_H, RiskFigures, RiskSettings, chance_below, gauss_hermite, grid,
+    normal_quantile, risk_bounded_lqg, risk_figures,
 };

@@ -11,17 +11,21 @@
 //! ln beta_true ~ N(ln beta_hat, e(t)^2),   e(t)^2 = se^2 + omega^2 (T_eff + t)
 //! ```
 //!
-//! The bounds, each a closed form on that forecast ([`Outlook`]):
+//! The bounds on that forecast ([`Outlook`]), as revised (`risk-aware.md` "Revision 2"):
 //!
-//! - `u_max`: the largest rate with `P(BG < L) <= alpha` at every 15-minute grid time up to the
-//!   hold plus the late margin, taking `beta` at its upper `z`-quantile;
+//! - `u_max` (R1): the largest rate with `P_GH(BG(t) < L) <= alpha` at every 15-minute grid
+//!   time up to the hold plus the late margin, where `P_GH` is the forecast averaged over
+//!   `ln beta` by 20-node Gauss-Hermite quadrature, the very figure the recommendation shows.
+//!   The first build's closed form (beta at its `z`-quantile *and* the noise at `z`) realised
+//!   0.013 for alpha = 0.05; it is kept as `u_max_closed_form` for comparison;
 //! - `u_eq`: the rate whose equilibrium stays at or above `L_eq` with `beta` one `e` high;
-//! - the step limit `u_prev + 3`;
+//! - the step limit (R5) `u_prev + max(3, 0.5 u_prev)`, relative to the rate in force as
+//!   rate-banded charts step;
 //! - `u_hi`: the smallest rate with `P(BG(h) > 250) <= 0.10`, `beta` at its lower quantile;
-//!   it raises the rate only up to the lower caps.
+//!   it may pass the step limit (then the next check is within the hour), never the caps.
 //!
-//! The risk figures of a schedule ([`risk_figures`]) are the same forecast averaged over
-//! `ln beta` by 20-node Gauss-Hermite quadrature.
+//! The next check (R2) comes from the same probabilities. The risk figures of a schedule
+//! ([`risk_figures`]) are the same forecast averaged the same way.
 
 use std::sync::OnceLock;
 
@@ -47,8 +51,11 @@ pub struct RiskSettings {
     pub effective_age_h: f64,
     /// How late a check may come and still be covered by the constraint (h).
     pub late_margin_h: f64,
-    /// Largest increase over the rate in force, per decision (U/h).
+    /// Largest increase over the rate in force, per decision, at low rates (U/h); above
+    /// `step_limit_u_per_h / step_limit_share` the limit is that share of the rate (R5).
     pub step_limit_u_per_h: f64,
+    /// The step limit as a share of the rate in force: `u_prev + max(3, 0.5 u_prev)` (R5).
+    pub step_limit_share: f64,
     /// The equilibrium under the advised rate stays at or above this (mg/dL) (`L_eq`).
     pub equilibrium_floor_mg_dl: f64,
     /// The high limit of the upper side (mg/dL).
@@ -68,6 +75,7 @@ impl Default for RiskSettings {
             effective_age_h: 8.0,
             late_margin_h: 0.5,
             step_limit_u_per_h: 3.0,
+            step_limit_share: 0.5,
             equilibrium_floor_mg_dl: 100.0,
             high_mg_dl: 250.0,
             high_probability: 0.10,
@@ -95,6 +103,14 @@ pub fn normal_quantile(p: f64) -> f64 {
 fn normal_cdf(x: f64) -> f64 {
     standard_normal().cdf(x)
 }
+
+fn normal_pdf(x: f64) -> f64 {
+    (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt()
+}
+
+/// The root find of `u_max` stops when its bracket is this narrow (U/h): a tenth of the pump's
+/// 0.1 U/h increment.
+pub const RATE_TOLERANCE_U_PER_H: f64 = 0.001;
 
 fn standard_normal() -> &'static Normal {
     static N: OnceLock<Normal> = OnceLock::new();
@@ -168,15 +184,124 @@ impl Outlook {
         (self.se2 + self.omega2 * (self.effective_age_h + t)).max(0.0).sqrt()
     }
 
-    /// `u_max`: the largest rate with `P(BG(t) < low) <= alpha` at every grid time up to
-    /// `horizon_h`, with `beta` at `exp(z e(t))` times its estimate. Negative when even no
+    /// The closed form of the first build (`risk-aware.md` item 1): the largest rate with
+    /// `P(BG(t) < low) <= alpha` at every grid time up to `horizon_h` when `beta` sits at
+    /// `exp(z e(t))` times its estimate *and* the noise at its `z`-quantile. Two worst cases
+    /// stacked: its realised chance is far below alpha (0.013 for 0.05 in the project's Monte
+    /// Carlo). Kept for comparison (`u_max_closed_form` in the record) and as a lower end of
+    /// the quadrature's root find.
+    pub fn u_max_closed_form(&self, low_mg_dl: f64, alpha: f64, horizon_h: f64) -> f64 {
+        grid(horizon_h).into_iter().map(|t| self.closed_form_at(t, low_mg_dl, alpha)).fold(f64::INFINITY, f64::min)
+    }
+
+    fn closed_form_at(&self, t: f64, low_mg_dl: f64, alpha: f64) -> f64 {
+        let z = normal_quantile(1.0 - alpha);
+        (self.m0(t) - low_mg_dl - z * self.sd(t)) / (self.k(t) * (z * self.e(t)).exp())
+    }
+
+    /// `P(BG(t) < limit)` under a constant rate `u` held from the decision, averaged over ln
+    /// beta by the 20-node Gauss-Hermite rule (`risk-aware.md` R1): the same figure the
+    /// recommendation shows.
+    pub fn p_below(&self, t: f64, u: f64, limit: f64) -> f64 {
+        self.p_below_and_slope(t, u, limit).0
+    }
+
+    /// `P(BG(t) > limit)` under a constant rate `u`, by the same quadrature.
+    pub fn p_above(&self, t: f64, u: f64, limit: f64) -> f64 {
+        let (m0, k, sd, e) = (self.m0(t), self.k(t), self.sd(t).max(1e-9), self.e(t));
+        gauss_hermite()
+            .iter()
+            .map(|&(x, w)| w * normal_cdf((m0 - k * (e * x).exp() * u - limit) / sd))
+            .sum::<f64>()
+            .clamp(0.0, 1.0)
+    }
+
+    /// [`Outlook::p_below`] and its derivative in `u` (per U/h).
+    fn p_below_and_slope(&self, t: f64, u: f64, limit: f64) -> (f64, f64) {
+        let (m0, k, sd, e) = (self.m0(t), self.k(t), self.sd(t).max(1e-9), self.e(t));
+        let (mut p, mut dp) = (0.0, 0.0);
+        for &(x, w) in gauss_hermite() {
+            let kb = k * (e * x).exp();
+            let z = (limit - m0 + kb * u) / sd;
+            p += w * normal_cdf(z);
+            dp += w * normal_pdf(z) * kb / sd;
+        }
+        (p.clamp(0.0, 1.0), dp)
+    }
+
+    /// `u_max` (`risk-aware.md` R1): the largest rate with `P_GH(BG(t) < low) <= alpha` at
+    /// every grid time up to `horizon_h`, to [`RATE_TOLERANCE_U_PER_H`]. Negative when even no
     /// insulin breaks the constraint.
     pub fn u_max(&self, low_mg_dl: f64, alpha: f64, horizon_h: f64) -> f64 {
-        let z = normal_quantile(1.0 - alpha);
-        grid(horizon_h)
+        self.u_max_binding(low_mg_dl, alpha, horizon_h).0
+    }
+
+    /// [`Outlook::u_max`] and the grid time at which it binds (h).
+    ///
+    /// `P_GH` rises with `u` at every `t`, so `u_max = min_t u_t` where `P_GH(t, u_t) = alpha`.
+    /// The times are taken in the order of their closed-form roots (the likely binding time
+    /// first); a later time needs its own root only when the rate found so far breaks it there.
+    /// Each root: Newton's method on the exact derivative, safeguarded by a bracket.
+    pub fn u_max_binding(&self, low_mg_dl: f64, alpha: f64, horizon_h: f64) -> (f64, f64) {
+        let mut times: Vec<(f64, f64)> =
+            grid(horizon_h).into_iter().map(|t| (self.closed_form_at(t, low_mg_dl, alpha), t)).collect();
+        times.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut best = (f64::INFINITY, horizon_h);
+        for (closed, t) in times {
+            if best.0.is_finite() && self.p_below(t, best.0, low_mg_dl) <= alpha {
+                continue;
+            }
+            let u = self.root(t, low_mg_dl, alpha, if closed.is_finite() { closed } else { 0.0 });
+            if u < best.0 {
+                best = (u, t);
+            }
+        }
+        best
+    }
+
+    /// The rate `u` with `P_GH(t, u) = alpha`, from `start`.
+    fn root(&self, t: f64, limit: f64, alpha: f64, start: f64) -> f64 {
+        let f = |u: f64| {
+            let (p, dp) = self.p_below_and_slope(t, u, limit);
+            (p - alpha, dp)
+        };
+        // A bracket [lo, hi] with f(lo) <= 0 < f(hi), widened from the start in doubling steps.
+        let (mut lo, mut hi) = (start, start);
+        let mut step = 1.0;
+        while f(lo).0 > 0.0 && step < 1e6 {
+            lo -= step;
+            step *= 2.0;
+        }
+        step = 1.0;
+        while f(hi).0 <= 0.0 && step < 1e6 {
+            hi += step;
+            step *= 2.0;
+        }
+        let mut u = start.clamp(lo, hi);
+        for _ in 0..100 {
+            let (fu, du) = f(u);
+            if fu > 0.0 {
+                hi = u;
+            } else {
+                lo = u;
+            }
+            // Newton has converged: the root, or the nearest rate below it that keeps the
+            // constraint (the root's own value may sit a rounding error above alpha).
+            if fu.abs() < 1e-10 || hi - lo < RATE_TOLERANCE_U_PER_H {
+                break;
+            }
+            let newton = u - fu / du;
+            u = if du > 0.0 && newton > lo && newton < hi { newton } else { 0.5 * (lo + hi) };
+        }
+        // `lo` always keeps the constraint; `u` does when its chance is at most alpha.
+        if f(u).0 <= 0.0 {
+            return u;
+        }
+        [1e-9, 1e-6, RATE_TOLERANCE_U_PER_H]
             .into_iter()
-            .map(|t| (self.m0(t) - low_mg_dl - z * self.sd(t)) / (self.k(t) * (z * self.e(t)).exp()))
-            .fold(f64::INFINITY, f64::min)
+            .map(|d| lo.max(u - d * u.abs().max(1.0)))
+            .find(|&v| f(v).0 <= 0.0)
+            .unwrap_or(lo)
     }
 
     /// `u_eq`: the rate whose equilibrium is `floor_mg_dl` with `beta` one `e(h)` above its
@@ -250,6 +375,10 @@ pub struct RiskFigures {
     pub p_below_80: f64,
     /// Chance of BG above 250 mg/dL at the next check.
     pub p_above_250: f64,
+    /// Chance of BG below 70 mg/dL at the next check itself: what a reading can confirm (R4).
+    pub p_below_70_at_check: f64,
+    /// The same below 80 mg/dL.
+    pub p_below_80_at_check: f64,
 }
 
 /// The forecast at `t` under a schedule, split the way the quadrature needs it: the mean
@@ -302,6 +431,8 @@ pub fn risk_figures(
         p_below_70: p70,
         p_below_80: p80,
         p_above_250: 1.0 - chance_from_moments(outlook, at_check, next_check_h, 250.0),
+        p_below_70_at_check: chance_from_moments(outlook, at_check, next_check_h, 70.0),
+        p_below_80_at_check: chance_from_moments(outlook, at_check, next_check_h, 80.0),
     }
 }
 
@@ -309,9 +440,9 @@ pub fn risk_figures(
 pub const CHECK_CANDIDATES_H: [f64; 4] = [0.25, 0.5, 1.0, 2.0];
 /// After a surprise the next check is at most this far away (h).
 pub const SURPRISE_CHECK_H: f64 = 1.0;
-/// The percentile the next check keeps inside the limits (5th above the low limit, 95th below
-/// the high one).
-pub const NEXT_CHECK_QUANTILE: f64 = 0.05;
+/// While the mean rises, the next check comes no later than where the chance of BG above the
+/// high limit reaches this (R2).
+pub const NEXT_CHECK_HIGH_PROBABILITY: f64 = 0.05;
 
 /// The risk-bounded LQG: the LQG aimed at the middle of the target range, held inside the
 /// bounds of the module docs, rounded down to the pump increment, guarded like the paper's; the
@@ -335,10 +466,12 @@ pub fn risk_bounded_lqg(
         risk,
     );
     let h = inputs.hold_h;
+    let u_prev = inputs.previous_rate_u_per_h;
     let bounds = RiskBounds {
         u_max: outlook.u_max(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h),
+        u_max_closed_form: outlook.u_max_closed_form(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h),
         u_eq: outlook.u_eq(risk.equilibrium_floor_mg_dl, h),
-        u_step: inputs.previous_rate_u_per_h + risk.step_limit_u_per_h,
+        u_step: u_prev + risk.step_limit_u_per_h.max(risk.step_limit_share * u_prev),
         u_hi: outlook.u_hi(risk, h),
     };
     let mut guards = Vec::new();
@@ -350,10 +483,16 @@ pub fn risk_bounded_lqg(
         });
         (0.0, Some(CHECK_CANDIDATES_H[0]))
     } else {
-        (bounded(u_lqg, &bounds, risk, &mut guards), None)
+        (bounded(u_lqg, &bounds, risk, u_prev, &mut guards), None)
     };
     let rate = hold_in_envelope(raw, inputs, envelope, round_down_to_increment, &mut guards);
-    let next_check_after_h = forced_check.unwrap_or_else(|| next_check(&outlook, rate, h, surprise, risk));
+    // R5: when the hyperglycaemia floor lifted the rate past the step limit (whether it or a
+    // cap then set it), check within the hour.
+    let floor_passed_step =
+        guards.iter().any(|g| matches!(g, Guard::Bound { kind: BoundKind::HyperglycaemiaFloor { .. }, .. }))
+            && raw > bounds.u_step + 1e-9;
+    let latest = if surprise || floor_passed_step { h.min(SURPRISE_CHECK_H) } else { h };
+    let next_check_after_h = forced_check.unwrap_or_else(|| next_check(&outlook, rate, latest, risk));
     ControlAdvice {
         controller: "risk-bounded",
         rate_u_per_h: rate,
@@ -381,50 +520,63 @@ fn start_with_dextrose(inputs: &ControlInputs) -> StateEstimate {
     start
 }
 
-/// `min(max(u_lqg, u_hi), u_max, u_eq, u_prev + step)`, recording every bound that moved the
-/// rate and which one set it.
-fn bounded(u_lqg: f64, b: &RiskBounds, risk: &RiskSettings, guards: &mut Vec<Guard>) -> f64 {
-    let raised = b.u_hi > u_lqg;
-    let floor = u_lqg.max(b.u_hi);
-    let caps = [
-        (
-            BoundKind::HypoglycaemiaRiskCap {
-                alpha: risk.alpha,
-                low_mg_dl: risk.low_mg_dl,
-                late_margin_h: risk.late_margin_h,
-            },
-            b.u_max,
-        ),
-        (BoundKind::EquilibriumCap { floor_mg_dl: risk.equilibrium_floor_mg_dl }, b.u_eq),
-        (BoundKind::StepLimit { step_u_per_h: risk.step_limit_u_per_h }, b.u_step),
-    ];
-    let lowest = caps.iter().copied().filter(|c| c.1 < floor).min_by(|a, b| a.1.total_cmp(&b.1));
-    if raised {
-        guards.push(Guard::Bound {
-            kind: BoundKind::HyperglycaemiaFloor { high_mg_dl: risk.high_mg_dl, probability: risk.high_probability },
-            value_u_per_h: b.u_hi,
-            binding: lowest.is_none(),
-        });
+/// `min(max(min(u_lqg, u_step), u_hi), u_max, u_eq)` (`risk-aware.md` R5): the step limit
+/// holds the LQG's rise, the hyperglycaemia floor may pass it, and neither passes the
+/// hypoglycaemia caps. Records every bound that moved the rate and which one set it.
+fn bounded(u_lqg: f64, b: &RiskBounds, risk: &RiskSettings, u_prev: f64, guards: &mut Vec<Guard>) -> f64 {
+    let hypo = BoundKind::HypoglycaemiaRiskCap {
+        alpha: risk.alpha,
+        low_mg_dl: risk.low_mg_dl,
+        late_margin_h: risk.late_margin_h,
+    };
+    let equilibrium = BoundKind::EquilibriumCap { floor_mg_dl: risk.equilibrium_floor_mg_dl };
+    let step = BoundKind::StepLimit { step_u_per_h: b.u_step - u_prev };
+    let floor = BoundKind::HyperglycaemiaFloor { high_mg_dl: risk.high_mg_dl, probability: risk.high_probability };
+    // Each stage in order, with the bound that set the rate at it.
+    let mut rate = u_lqg;
+    let mut setter = None;
+    let mut moved: Vec<(BoundKind, f64)> = Vec::new();
+    if b.u_step < rate {
+        rate = b.u_step;
+        setter = Some(0);
+        moved.push((step, b.u_step));
     }
-    for (kind, value) in caps.into_iter().filter(|c| c.1 < floor) {
-        guards.push(Guard::Bound { kind, value_u_per_h: value, binding: lowest.is_some_and(|l| l.0 == kind) });
+    if b.u_hi > rate {
+        rate = b.u_hi;
+        setter = Some(moved.len());
+        moved.push((floor, b.u_hi));
     }
-    lowest.map_or(floor, |l| l.1)
+    let caps = [(hypo, b.u_max), (equilibrium, b.u_eq)];
+    let lowest = caps.iter().copied().filter(|c| c.1 < rate).min_by(|x, y| x.1.total_cmp(&y.1));
+    for (kind, value) in caps.into_iter().filter(|c| c.1 < rate) {
+        if lowest.is_some_and(|l| l.0 == kind) {
+            setter = Some(moved.len());
+        }
+        moved.push((kind, value));
+    }
+    if let Some(l) = lowest {
+        rate = l.1;
+    }
+    for (k, (kind, value)) in moved.into_iter().enumerate() {
+        guards.push(Guard::Bound { kind, value_u_per_h: value, binding: setter == Some(k) });
+    }
+    rate
 }
 
-/// The latest candidate check (never after the chart's, at most 1 h after a surprise) at which
-/// `rate` keeps the 5th percentile at or above the low limit up to that time plus the late
-/// margin, and, while the mean is rising, the 95th percentile at or below the high limit at it.
-fn next_check(outlook: &Outlook, rate: f64, chart_h: f64, surprise: bool, risk: &RiskSettings) -> f64 {
-    let latest = if surprise { chart_h.min(SURPRISE_CHECK_H) } else { chart_h };
-    let mut candidates: Vec<f64> = CHECK_CANDIDATES_H.iter().map(|&c| c.min(latest)).collect();
+/// The latest candidate check, never after `latest_h` (the chart's, or 1 h after a surprise
+/// or when the floor passed the step limit), at which `rate` keeps `P_GH(BG(t) < low) <=
+/// alpha` at every grid time up to it plus the late margin and, while the mean rises,
+/// `P_GH(BG(c) > high) <= 5%` at it (`risk-aware.md` R2): the same probabilities as the chance
+/// constraint and the shown risk, no quantile shortcut.
+fn next_check(outlook: &Outlook, rate: f64, latest_h: f64, risk: &RiskSettings) -> f64 {
+    let mut candidates: Vec<f64> = CHECK_CANDIDATES_H.iter().map(|&c| c.min(latest_h)).collect();
     candidates.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
     let rising = outlook.rising(rate);
     let safe = |c: f64| {
         let low_ok = grid(c + risk.late_margin_h)
             .into_iter()
-            .all(|t| outlook.low_quantile(t, rate, NEXT_CHECK_QUANTILE) >= risk.low_mg_dl);
-        let high_ok = !rising || outlook.high_quantile(c, rate, 1.0 - NEXT_CHECK_QUANTILE) <= risk.high_mg_dl;
+            .all(|t| outlook.p_below(t, rate, risk.low_mg_dl) <= risk.alpha + 1e-9);
+        let high_ok = !rising || outlook.p_above(c, rate, risk.high_mg_dl) <= NEXT_CHECK_HIGH_PROBABILITY;
         low_ok && high_ok
     };
     candidates.iter().rev().copied().find(|&c| safe(c)).unwrap_or(candidates[0])

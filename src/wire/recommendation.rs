@@ -168,6 +168,9 @@ pub enum HoldSection {
 /// The controller's section (`lqg` on the wire).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "status", rename_all = "snake_case")]
+// The available section is the common case and is read in place everywhere; boxing it would
+// change every match for no measured gain.
+#[allow(clippy::large_enum_variant)]
 pub enum LqgSection {
     /// The advice, with its basis.
     Available {
@@ -255,6 +258,13 @@ pub struct RiskOut {
     pub p_below_80_before_next_check: f64,
     /// Chance of BG above 250 mg/dL at the controller's next check.
     pub p_above_250_at_next_check: f64,
+    /// Chance of BG below 70 mg/dL at the controller's next check itself: what the reading
+    /// then can confirm (absent in records made before engine `msg-lqg 4`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p_below_70_at_next_check: Option<f64>,
+    /// The same below 80 mg/dL.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p_below_80_at_next_check: Option<f64>,
 }
 
 impl From<crate::control::RiskFigures> for RiskOut {
@@ -264,6 +274,8 @@ impl From<crate::control::RiskFigures> for RiskOut {
             p_below_70_before_next_check: p(r.p_below_70),
             p_below_80_before_next_check: p(r.p_below_80),
             p_above_250_at_next_check: p(r.p_above_250),
+            p_below_70_at_next_check: Some(p(r.p_below_70_at_check)),
+            p_below_80_at_next_check: Some(p(r.p_below_80_at_check)),
         }
     }
 }
