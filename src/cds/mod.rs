@@ -317,9 +317,24 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, zone: &WardZone, orde
         };
     }
     if let LqgSection::Available { risk: Some(k), .. } = &rec.lqg {
+        // What the next reading can confirm first (R4), then the largest chance before it.
+        if let (Some(a), Some(b), Some(c), Some(d)) = (
+            k.lqg.p_below_70_at_next_check,
+            k.protocol.p_below_70_at_next_check,
+            k.lqg.p_below_80_at_next_check,
+            k.protocol.p_below_80_at_next_check,
+        ) {
+            detail += &format!(
+                "**Risk at the next check ({}).** Chance of BG below 70 mg/dL: {} at the model's rate, {} at the chart's; below 80 mg/dL: {} and {}.\n\n",
+                zone.clock(next),
+                percent(a),
+                percent(b),
+                percent(c),
+                percent(d),
+            );
+        }
         detail += &format!(
-            "**Risk.** Chance of BG below 70 mg/dL before the next check ({}), taken as the largest chance at any time up to it and {:.0} min after, in case the check is late: {} at the model's rate, {} at the chart's. Below 80 mg/dL: {} and {}.\n\n",
-            zone.clock(next),
+            "**Risk before the next check**, taken as the largest chance at any time up to it and {:.0} min after, in case the check is late: BG below 70 mg/dL {} at the model's rate, {} at the chart's; below 80 mg/dL {} and {}.\n\n",
             facts.late_margin_min,
             percent(k.lqg.p_below_70_before_next_check),
             percent(k.protocol.p_below_70_before_next_check),

@@ -124,6 +124,15 @@ pub fn list_table(
 
 fn risk_rows(prefix: &str, r: &RiskOut) -> Markup {
     html! {
+        // What the next reading can confirm first (R4), then the largest chance before it.
+        @if let Some(p) = r.p_below_70_at_next_check {
+            dt { "Chance of BG < 70 at next check" }
+            dd { (percent(&format!("{prefix}.p_below_70_at_next_check"), p)) }
+        }
+        @if let Some(p) = r.p_below_80_at_next_check {
+            dt { "Chance of BG < 80 at next check" }
+            dd { (percent(&format!("{prefix}.p_below_80_at_next_check"), p)) }
+        }
         dt { "Chance of BG < 70 before next check" }
         dd { (percent(&format!("{prefix}.p_below_70_before_next_check"), r.p_below_70_before_next_check)) }
         dt { "Chance of BG < 80 before next check" }
