@@ -191,6 +191,9 @@ struct Course<'a> {
     nutrition: StepFunction,
     meter: Meter,
     arm: Arm,
+    /// Whether later windows see the dextrose given (R6); off for the paper's controller, so
+    /// that `--controller paper` stays the paper's method and reproduces its tables.
+    dextrose_in_windows: bool,
 }
 
 impl Course<'_> {
@@ -210,6 +213,7 @@ impl Course<'_> {
                 rng: ChaCha8Rng::seed_from_u64(self.spec.noise_seed.wrapping_add(k)),
             },
             arm: self.arm.clone(),
+            dextrose_in_windows: self.dextrose_in_windows,
         }
     }
 
@@ -248,7 +252,7 @@ impl Course<'_> {
         if let Some(Hold::Timed { minutes, then_rate_u_per_h }) = advice.hold {
             self.insulin.set_from(t_h + minutes / 60.0, then_rate_u_per_h);
         }
-        self.give_dextrose(advice.dextrose_g);
+        self.give_dextrose(t_h, advice.dextrose_g);
         self.arm.interventions.push(Intervention {
             t_h,
             rate_u_per_h: advice.rate_u_per_h,
@@ -260,9 +264,19 @@ impl Course<'_> {
         });
     }
 
-    fn give_dextrose(&mut self, grams: Option<f64>) {
+    /// Gives the chart's dextrose at `t_h`, and records it as the service's windows do
+    /// (`risk-aware.md` R6): later decisions see it as glucose input (its grams over a minute,
+    /// in the model's glucose volume), so a BG read soon after a rescue is not taken as a
+    /// steady state. The decision that gives it already starts its forecast from the rise.
+    fn give_dextrose(&mut self, t_h: f64, grams: Option<f64>) {
         if let Some(g) = grams {
             self.patient.give_dextrose(g);
+            if !self.dextrose_in_windows {
+                return;
+            }
+            let spread = crate::window::DEXTROSE_BOLUS_SPREAD_H;
+            let per_h = crate::units::dextrose_rise_mg_dl(g, self.spec.params.weight_kg) / spread;
+            self.nutrition.add_between(t_h, t_h + spread, per_h);
         }
     }
 }
@@ -303,6 +317,7 @@ pub fn run_patient(
         insulin: training_insulin,
         nutrition,
         meter: Meter { cv: measurement.meter_cv, bias: measurement.meter_bias, rng: stream(spec.noise_seed, 0, 0) },
+        dextrose_in_windows: false,
         arm: Arm {
             eval_times_h: Vec::new(),
             eval_bg_mg_dl: Vec::new(),
@@ -348,7 +363,9 @@ pub fn run_patient(
             let name = settings.controller.name();
             // Each controller has its own meter stream, whichever others run.
             let stream = if name == "paper" { 2 } else { 3 };
-            let arm = controller_arm(course.fork(stream), chart, settings, &times, final_h, measurement.late_check)?;
+            let mut fork = course.fork(stream);
+            fork.dextrose_in_windows = !matches!(settings.controller, crate::control::Controller::Paper { .. });
+            let arm = controller_arm(fork, chart, settings, &times, final_h, measurement.late_check)?;
             Ok(ControllerArm { controller: name, arm })
         })
         .collect::<Result<Vec<_>, TrialError>>()?;
@@ -388,7 +405,7 @@ fn controller_arm(
         match &decision.controller {
             Ok(advice) => {
                 l.set_rate(t, advice.rate_u_per_h);
-                l.give_dextrose(decision.chart.dextrose_g);
+                l.give_dextrose(t, decision.chart.dextrose_g);
                 l.arm.interventions.push(Intervention {
                     t_h: t,
                     rate_u_per_h: advice.rate_u_per_h,
