@@ -82,6 +82,15 @@ async fn fixture() -> Fixture {
 }
 
 async fn fixture_with(fhir_servers: &[&str]) -> Fixture {
+    let engine = glycemic_cds::service::Engine::new(
+        glycemic_cds::protocol::Charts::shipped(),
+        glycemic_cds::advice::AdviceSettings::default(),
+    );
+    fixture_of(fhir_servers, engine).await
+}
+
+/// A CDS fixture on this engine (a ward's time zone).
+async fn fixture_of(fhir_servers: &[&str], engine: glycemic_cds::service::Engine) -> Fixture {
     let dir = temp_dir("cds-keys");
     let es384 = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
     let es256 = ec_key(&dir.0, "ec256", "prime256v1", Algorithm::ES256);
@@ -90,7 +99,7 @@ async fn fixture_with(fhir_servers: &[&str]) -> Fixture {
     let other = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
     let file = json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [es384.jwk, es256.jwk, rs384.jwk] },
                                      "fhir_servers": fhir_servers }] });
-    let app = spawn_app_full(ServiceConfig::default(), Some(cds_config(&file))).await;
+    let app = common::app::spawn_app_engine(ServiceConfig::default(), Some(cds_config(&file)), engine).await;
     Fixture { app, es384, rs384, es256, other, client_file: file, _dir: dir }
 }
 
@@ -764,21 +773,18 @@ fn the_cards_indicator_is_info_for_routine_advice_even_when_a_bound_shaped_it() 
 // ---- Decisions, round 2 (`interop.md`): what real EHR traffic brings ----
 
 async fn fixture_in(zone: glycemic_cds::local_time::WardZone) -> Fixture {
-    let dir = temp_dir("cds-keys");
-    let es384 = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
-    let es256 = ec_key(&dir.0, "ec256", "prime256v1", Algorithm::ES256);
-    let rs384 = rsa_key(&dir.0, "rsa384");
-    let other = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
-    let file = json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [es384.jwk, es256.jwk, rs384.jwk] } }] });
-    let engine = glycemic_cds::service::Engine {
-        zone,
-        ..glycemic_cds::service::Engine::new(
-            glycemic_cds::protocol::Charts::shipped(),
-            glycemic_cds::advice::AdviceSettings::default(),
-        )
-    };
-    let app = common::app::spawn_app_engine(ServiceConfig::default(), Some(cds_config(&file)), engine).await;
-    Fixture { app, es384, rs384, es256, other, client_file: file, _dir: dir }
+    let engine = glycemic_cds::service::Engine::new(
+        glycemic_cds::protocol::Charts::shipped(),
+        glycemic_cds::advice::AdviceSettings::default(),
+    );
+    fixture_of(&[], glycemic_cds::service::Engine { zone, ..engine }).await
+}
+
+/// A patient-view call with this prefetch and a fresh ES384 token.
+async fn patient_view(f: &Fixture, prefetch: &Value) -> Reply {
+    let path = "/cds-services/icu-insulin-advice";
+    call(&f.app, Method::POST, path, Some(&sign(&f.es384, &claims(path))), Some(&hook_call("patient-view", prefetch)))
+        .await
 }
 
 /// Every date-time string in `v` rewritten in `offset` (the same instants).
@@ -929,14 +935,7 @@ async fn advice_is_refused_when_a_resource_belongs_to_another_patient_and_nothin
     assert!(r.text.contains("Observation/bg-3") && r.text.contains("Patient/someone-else"));
     assert_eq!(f.app.audit_count().await, 0);
     // The card names the patient it advised on.
-    let r = call(
-        &f.app,
-        Method::POST,
-        path,
-        Some(&sign(&f.es384, &claims(path))),
-        Some(&hook_call("patient-view", &prefetch)),
-    )
-    .await;
+    let r = patient_view(&f, &prefetch).await;
     assert_eq!(r.status, 200, "{}", r.text);
     assert!(r.json["cards"][0]["detail"].as_str().unwrap().contains("Patient/example-typical-001"));
 }
@@ -944,7 +943,6 @@ async fn advice_is_refused_when_a_resource_belongs_to_another_patient_and_nothin
 #[tokio::test]
 async fn an_export_with_a_search_outcome_failed_readings_and_a_dextrose_rescue_gets_advice() {
     let f = fixture().await;
-    let path = "/cds-services/icu-insulin-advice";
     let (_, mut prefetch) = prefetch_now();
     let entries = prefetch["glucose"]["entry"].as_array_mut().unwrap();
     let last_time = entries.last().unwrap()["resource"]["effectiveDateTime"].clone();
@@ -984,14 +982,7 @@ async fn an_export_with_a_search_outcome_failed_readings_and_a_dextrose_rescue_g
         "contained": [{ "resourceType": "Medication", "id": "d50", "code": { "text": "Dextrose 50% in water (D50W) 50 mL syringe" } }],
         "subject": { "reference": "Patient/example-typical-001" }, "effectiveDateTime": rescue_at,
         "dosage": { "dose": { "value": 50, "unit": "mL", "system": "http://unitsofmeasure.org", "code": "mL" } } } }));
-    let r = call(
-        &f.app,
-        Method::POST,
-        path,
-        Some(&sign(&f.es384, &claims(path))),
-        Some(&hook_call("patient-view", &prefetch)),
-    )
-    .await;
+    let r = patient_view(&f, &prefetch).await;
     assert_eq!(r.status, 200, "{}", r.text);
     let card = &r.json["cards"][0];
     check_card(card);
@@ -1100,7 +1091,6 @@ async fn order_sign_compares_the_order_with_the_advice_and_says_nothing_without_
 #[tokio::test]
 async fn three_hours_of_data_give_the_charts_advice_with_a_warning_that_says_so() {
     let f = fixture().await;
-    let path = "/cds-services/icu-insulin-advice";
     let (_, mut prefetch) = prefetch_now();
     let cut = OffsetDateTime::now_utc() - time::Duration::hours(3) - time::Duration::minutes(5);
     let recent = |e: &Value| {
@@ -1108,14 +1098,7 @@ async fn three_hours_of_data_give_the_charts_advice_with_a_warning_that_says_so(
         OffsetDateTime::parse(t, &Rfc3339).map_or(true, |t| t >= cut)
     };
     prefetch["glucose"]["entry"].as_array_mut().unwrap().retain(recent);
-    let r = call(
-        &f.app,
-        Method::POST,
-        path,
-        Some(&sign(&f.es384, &claims(path))),
-        Some(&hook_call("patient-view", &prefetch)),
-    )
-    .await;
+    let r = patient_view(&f, &prefetch).await;
     assert_eq!(r.status, 200, "{}", r.text);
     let card = &r.json["cards"][0];
     check_card(card);
