@@ -203,7 +203,13 @@ impl Outlook {
     /// beta by the 20-node Gauss-Hermite rule (`risk-aware.md` R1): the same figure the
     /// recommendation shows.
     pub fn p_below(&self, t: f64, u: f64, limit: f64) -> f64 {
-        self.p_below_and_slope(t, u, limit).0
+        // Without the slope: the root find needs it, the checks of a rate do not.
+        let (m0, k, sd, e) = (self.m0(t), self.k(t), self.sd(t).max(1e-9), self.e(t));
+        gauss_hermite()
+            .iter()
+            .map(|&(x, w)| w * normal_cdf((limit - m0 + k * (e * x).exp() * u) / sd))
+            .sum::<f64>()
+            .clamp(0.0, 1.0)
     }
 
     /// `P(BG(t) > limit)` under a constant rate `u`, by the same quadrature.
