@@ -77,16 +77,19 @@ fn exact_step(rng: &mut ChaCha8Rng, p: &Params, beta: f64, g: f64, d: f64, u: f6
 }
 
 /// Share of exact paths (15-minute steps) below `limit` at `h` hours, under rate `u`, with
-/// beta drawn per path as `beta exp(e xi)`.
+/// beta drawn per path as `beta exp(e xi)` and the start from the outlook's estimate.
 fn monte_carlo_below(o: &Outlook, u: f64, h: f64, e: f64, limit: f64, n: usize, seed: u64) -> f64 {
-    let (p, start, d) = (&o.params, o.start.mean_mg_dl, o.nutrition_mg_dl_per_h);
+    let (p, d) = (&o.params, o.nutrition_mg_dl_per_h);
+    let start_sd = o.start.var_mg2_dl2.sqrt();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let steps = grid(h);
     let mut below = 0usize;
     for _ in 0..n {
+        // The start is drawn only when it is uncertain (the worked cases' draws stay as they were).
+        let x0: f64 = if start_sd > 0.0 { StandardNormal.sample(&mut rng) } else { 0.0 };
         let xi: f64 = StandardNormal.sample(&mut rng);
         let beta = p.beta_mg_dl_per_u * (e * xi).exp();
-        let (mut g, mut t) = (start, 0.0);
+        let (mut g, mut t) = (o.start.mean_mg_dl + start_sd * x0, 0.0);
         for &next in &steps {
             g = exact_step(&mut rng, p, beta, g, d, u, next - t);
             t = next;
@@ -96,25 +99,9 @@ fn monte_carlo_below(o: &Outlook, u: f64, h: f64, e: f64, limit: f64, n: usize, 
     below as f64 / n as f64
 }
 
-/// [`monte_carlo_below`] at time `t` with the outlook's own uncertainty: the start drawn from
-/// the estimate's variance, beta per path from `N(ln beta, e(t)^2)`.
+/// [`monte_carlo_below`] at time `t` with the outlook's own uncertainty of beta, `e(t)`.
 fn monte_carlo_below_from(o: &Outlook, u: f64, t: f64, limit: f64, n: usize, seed: u64) -> f64 {
-    let (p, d, e) = (&o.params, o.nutrition_mg_dl_per_h, o.e(t));
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let steps = grid(t);
-    let mut below = 0usize;
-    for _ in 0..n {
-        let x0: f64 = StandardNormal.sample(&mut rng);
-        let xi: f64 = StandardNormal.sample(&mut rng);
-        let beta = p.beta_mg_dl_per_u * (e * xi).exp();
-        let (mut g, mut now) = (o.start.mean_mg_dl + o.start.var_mg2_dl2.sqrt() * x0, 0.0);
-        for &next in &steps {
-            g = exact_step(&mut rng, p, beta, g, d, u, next - now);
-            now = next;
-        }
-        below += usize::from(g < limit);
-    }
-    below as f64 / n as f64
+    monte_carlo_below(o, u, t, o.e(t), limit, n, seed)
 }
 
 #[test]
