@@ -175,7 +175,7 @@ fn card_indicators_over_the_trials_decisions() {
                         &cohort.schedules[p.group],
                         chart,
                         &[settings],
-                        Measurement::with_noise(meter_cv),
+                        Measurement { keep_windows: true, ..Measurement::with_noise(meter_cv) },
                     )
                     .unwrap();
                     let arm = out.controller_arm("risk-bounded").unwrap().clone();
@@ -221,6 +221,7 @@ fn card_indicators_over_the_trials_decisions() {
             }
         }
         let total: usize = counts.values().sum();
+        assert!(total > 1000, "{total} decisions: the trial kept its windows");
         let share = |k: &str| {
             let n = counts.get(k).copied().unwrap_or(0);
             format!("{n} ({:.1}%)", 100.0 * n as f64 / total as f64)

@@ -81,9 +81,10 @@ pub struct Arm {
     /// At each controller decision with a forecast: what the forecast said about the next
     /// measurement, and what it was (for calibration). Empty for the protocol arm.
     pub forecasts: Vec<CheckedForecast>,
-    /// The window each controller decision was made on, in order (empty for the protocol arm):
+    /// The window each controller decision was made on, in order, when
+    /// [`Measurement::keep_windows`] asks for them (empty otherwise, and for the protocol arm):
     /// what a caller needs to put the trial's decisions through other mappings (the CDS card's
-    /// indicator, in `tests/cds.rs`). Not written to the trial's files.
+    /// indicator, in `tests/simulate.rs`). Not written to the trial's files.
     #[serde(skip)]
     pub windows: Vec<Window>,
 }
@@ -157,12 +158,16 @@ pub struct Measurement {
     /// In the controller arms, the first check due after `.0` h (from the start of the training
     /// window) is taken `.1` h late, the rate running on meanwhile.
     pub late_check: Option<(f64, f64)>,
+    /// Keep the window of each controller decision in [`Arm::windows`], for putting the
+    /// trial's decisions through other mappings. Off by default: a 10,000-patient trial would
+    /// hold about half a million windows.
+    pub keep_windows: bool,
 }
 
 impl Measurement {
-    /// An unbiased meter with noise `cv`, checks on time.
+    /// An unbiased meter with noise `cv`, checks on time, no windows kept.
     pub fn with_noise(meter_cv: f64) -> Self {
-        Self { meter_cv, meter_bias: 1.0, late_check: None }
+        Self { meter_cv, meter_bias: 1.0, late_check: None, keep_windows: false }
     }
 }
 
@@ -365,7 +370,7 @@ pub fn run_patient(
             let stream = if name == "paper" { 2 } else { 3 };
             let mut fork = course.fork(stream);
             fork.dextrose_in_windows = !matches!(settings.controller, crate::control::Controller::Paper { .. });
-            let arm = controller_arm(fork, chart, settings, &times, final_h, measurement.late_check)?;
+            let arm = controller_arm(fork, chart, settings, &times, final_h, measurement)?;
             Ok(ControllerArm { controller: name, arm })
         })
         .collect::<Result<Vec<_>, TrialError>>()?;
@@ -389,8 +394,9 @@ fn controller_arm(
     settings: &AdviceSettings,
     times: &[f64],
     final_h: f64,
-    mut late_check: Option<(f64, f64)>,
+    measurement: Measurement,
 ) -> Result<Arm, TrialError> {
+    let mut late_check = measurement.late_check;
     let Some(&first) = times.first() else {
         l.arm.insulin_u_per_h = l.insulin.clone();
         return Ok(l.arm);
@@ -400,7 +406,9 @@ fn controller_arm(
         let scheduled = times.iter().copied().find(|&x| x > t + 1e-9).unwrap_or(final_h);
         let w = l.window(t);
         let decision = decide_with_hold(&w, chart, settings, Some(scheduled - t), None)?;
-        l.arm.windows.push(w.clone());
+        if measurement.keep_windows {
+            l.arm.windows.push(w.clone());
+        }
         let mut asked = None;
         match &decision.controller {
             Ok(advice) => {
