@@ -22,7 +22,7 @@ use crate::window::{Warning, Window};
 /// The engine's version, reported with every recommendation; the number after `msg-lqg` changes
 /// whenever the method's numbers can change.
 pub fn engine_version() -> String {
-    format!("glycemic-cds {} (msg-lqg 4)", env!("CARGO_PKG_VERSION"))
+    format!("glycemic-cds {} (msg-lqg 5)", env!("CARGO_PKG_VERSION"))
 }
 
 /// Settings of the whole recommendation; recorded with every audit record.

@@ -31,7 +31,8 @@ const ENVIRONMENT: &str = "Environment variables (each flag's own is shown besid
   GLYCEMIC_CDS_TLS_CERT              certificate chain (PEM) for HTTPS (serve)
   GLYCEMIC_CDS_TLS_KEY               private key (PEM) of the certificate (serve)
   GLYCEMIC_CDS_RATE_LIMIT_PER_MINUTE requests per minute per key, off by default (serve)
-  GLYCEMIC_CDS_TIME_ZONE             the ward's time zone, an IANA name, default the machine's (serve)";
+  GLYCEMIC_CDS_TIME_ZONE             the ward's time zone, an IANA name, default the machine's (serve)
+  GLYCEMIC_CDS_RISK_SETTINGS         risk settings file written by calibrate (serve, recommend, simulate, evaluate, calibrate)";
 
 /// The controller that chooses the model's rate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -44,18 +45,24 @@ enum ControllerArg {
 }
 
 impl ControllerArg {
-    fn controller(self, weights: glycemic_cds::control::LqrWeights) -> glycemic_cds::control::Controller {
-        use glycemic_cds::control::{Controller, RiskSettings};
+    fn controller(
+        self,
+        weights: glycemic_cds::control::LqrWeights,
+        risk: glycemic_cds::control::RiskSettings,
+    ) -> glycemic_cds::control::Controller {
+        use glycemic_cds::control::Controller;
         match self {
             ControllerArg::Paper => Controller::Paper { weights },
-            ControllerArg::RiskBounded => Controller::RiskBounded { weights, risk: RiskSettings::default() },
+            ControllerArg::RiskBounded => Controller::RiskBounded { weights, risk },
         }
     }
 
-    fn settings(self) -> AdviceSettings {
-        AdviceSettings { controller: self.controller(Default::default()), ..AdviceSettings::default() }
+    fn settings(self, risk: glycemic_cds::control::RiskSettings) -> AdviceSettings {
+        AdviceSettings { controller: self.controller(Default::default(), risk), ..AdviceSettings::default() }
     }
 }
+
+
 
 /// Clinical decision support for ICU glucose management: MSG model + capped LQG insulin advice,
 /// next to the flow-chart protocol.
@@ -187,6 +194,10 @@ enum Command {
         /// adds its own column.
         #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
         controller: ControllerArg,
+        /// Risk settings file written by `calibrate`: the risk-bounded controller's settings
+        /// (the drift omega and the bounds) with their provenance. Default: the shipped ones.
+        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
+        risk_settings: Option<PathBuf>,
     },
     /// The in-silico trial: virtual ICU patients under each chart and under the controller.
     Simulate {
@@ -226,6 +237,43 @@ enum Command {
         /// The LQG arms to run beside the chart, comma-separated.
         #[arg(long, value_enum, default_value = "paper,risk-bounded", value_delimiter = ',')]
         controller: Vec<ControllerArg>,
+        /// Risk settings file written by `calibrate`: the risk-bounded controller's settings
+        /// (the drift omega and the bounds) with their provenance. Default: the shipped ones.
+        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
+        risk_settings: Option<PathBuf>,
+        /// Also write every controller decision's window, as the service receives it, to
+        /// windows.jsonl in the output folder (one course per patient, chart and arm): what
+        /// `calibrate --input` reads.
+        #[arg(long)]
+        write_windows: bool,
+    },
+    /// Learn the drift of insulin sensitivity (omega) from (window, next BG) pairs: a trial's
+    /// windows (--input) or the audit log's recommendations (--database). Prints the PIT
+    /// histogram and the reliability tables before and after, and writes a settings file for
+    /// --risk-settings.
+    Calibrate {
+        /// JSON Lines file of windows (`simulate --write-windows` writes windows.jsonl); may be
+        /// given more than once (each file's patients are its own).
+        #[arg(long, conflicts_with = "database", required_unless_present = "database")]
+        input: Vec<PathBuf>,
+        /// Audit database URL: calibrate on the windows of its recommendations (read only).
+        #[arg(long)]
+        database: Option<String>,
+        /// The settings file to write (refused when it exists, unless --force).
+        #[arg(long = "output", visible_alias = "out", default_value = "risk-settings.json")]
+        out: PathBuf,
+        /// Overwrite --output when it exists.
+        #[arg(long)]
+        force: bool,
+        /// The settings in force before (their omega is the "before"; the others are kept).
+        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
+        risk_settings: Option<PathBuf>,
+        /// Directory of extra chart files (*.toml) to load beside A and B.
+        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
+        protocols: Option<PathBuf>,
+        /// Worker threads (default: one per core).
+        #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
+        threads: Option<usize>,
     },
     /// Run the HTTP service (SQLite audit log, created and migrated on first start).
     Serve {
@@ -250,6 +298,10 @@ enum Command {
         /// The controller that chooses the model's rate.
         #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
         controller: ControllerArg,
+        /// Risk settings file written by `calibrate`: the risk-bounded controller's settings
+        /// (the drift omega and the bounds) with their provenance. Default: the shipped ones.
+        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
+        risk_settings: Option<PathBuf>,
         /// Formula table (TOML) for the carbohydrate content of FHIR NutritionOrders.
         #[arg(long, env = "GLYCEMIC_CDS_FORMULAS")]
         formulas: Option<PathBuf>,
@@ -311,6 +363,10 @@ enum Command {
         /// The controller that chooses the model's rate.
         #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
         controller: ControllerArg,
+        /// Risk settings file written by `calibrate`: the risk-bounded controller's settings
+        /// (the drift omega and the bounds) with their provenance. Default: the shipped ones.
+        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
+        risk_settings: Option<PathBuf>,
         /// Read every input document as a FHIR R4 Bundle advised at this decision time (RFC 3339
         /// with an offset); needs --protocol.
         #[arg(long, requires = "protocol")]
@@ -447,11 +503,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{n} records of {patients} synthetic patients written to {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Evaluate { data, out, protocols, threads: n, controller } => {
+        Command::Evaluate { data, out, protocols, threads: n, controller, risk_settings } => {
             threads(n)?;
             let charts = commands::load_charts(protocols.as_deref())?;
+            let (risk, _) = commands::load_risk_settings(risk_settings.as_deref())?;
             let started = std::time::Instant::now();
-            let (report, text) = commands::evaluate::run(&data, &out, &charts, &controller.settings())?;
+            let (report, text) = commands::evaluate::run(&data, &out, &charts, &controller.settings(risk))?;
             println!("{text}");
             println!("\nresults in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
             // As `recommend`: 1 when some input was refused (the evaluation of the rest stands).
@@ -474,6 +531,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             lqr_q,
             lqr_r,
             controller,
+            risk_settings,
+            write_windows,
         } => {
             anyhow::ensure!(
                 lqr_q > 0.0 && lqr_r > 0.0 && lqr_q.is_finite() && lqr_r.is_finite(),
@@ -484,6 +543,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             anyhow::ensure!((0.0..=0.9).contains(&si_drift), "--si-drift must be in [0, 0.9]");
             threads(n)?;
             let charts = commands::load_charts(protocols.as_deref())?;
+            let (risk, _) = commands::load_risk_settings(risk_settings.as_deref())?;
             let cohort = glycemic_cds::sim::cohort::CohortSettings { patients, groups, seed, meter_cv, si_drift };
             let opts = commands::simulate::SimulateOptions {
                 cohort,
@@ -492,10 +552,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 weights: glycemic_cds::control::LqrWeights { q: lqr_q, r: lqr_r },
                 controllers: {
                     let weights = glycemic_cds::control::LqrWeights { q: lqr_q, r: lqr_r };
-                    let mut chosen: Vec<_> = controller.iter().map(|c| c.controller(weights)).collect();
+                    let mut chosen: Vec<_> = controller.iter().map(|c| c.controller(weights, risk)).collect();
                     chosen.dedup();
                     chosen
                 },
+                write_windows,
             };
             let started = std::time::Instant::now();
             let summaries = commands::simulate::run(&opts, &charts)?;
@@ -511,6 +572,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             request_timeout_secs,
             keys_file,
             controller,
+            risk_settings,
             formulas,
             cds_clients,
             public_url,
@@ -531,9 +593,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 _ => None,
             };
             let database = with_password(&database)?;
+            let (risk, risk_provenance) = commands::load_risk_settings(risk_settings.as_deref())?;
             let opts = commands::serve::ServeOptions {
                 cds,
-                settings: controller.settings(),
+                settings: controller.settings(risk),
+                risk_provenance,
                 formulas: load_formulas(formulas.as_deref())?,
                 bind,
                 database,
@@ -551,15 +615,81 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             tokio::runtime::Runtime::new().context("starting the runtime")?.block_on(commands::serve::run(opts))?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Calibrate { input, database, out, force, risk_settings, protocols, threads: n } => {
+            anyhow::ensure!(
+                force || !out.exists(),
+                "{} exists: give another --output, or --force to overwrite it",
+                out.display()
+            );
+            threads(n)?;
+            let charts = commands::load_charts(protocols.as_deref())?;
+            let (risk, _) = commands::load_risk_settings(risk_settings.as_deref())?;
+            let settings = ControllerArg::RiskBounded.settings(risk);
+            let (windows, source) = match (input.is_empty(), database) {
+                (false, _) => {
+                    let mut windows = Vec::new();
+                    let mut names = Vec::new();
+                    for (k, path) in input.iter().enumerate() {
+                        let mut w = commands::calibrate::read_windows(path, &charts)?;
+                        if input.len() > 1 {
+                            // Each file's patients are its own.
+                            w.iter_mut().for_each(|w| w.patient_id = format!("{k}:{}", w.patient_id));
+                        }
+                        windows.extend(w);
+                        names.push(path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+                    }
+                    let files = if names.len() > 1 { "windows files" } else { "windows file" };
+                    (windows, format!("{files} {}", names.join(", ")))
+                }
+                (true, Some(database)) => {
+                    let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
+                    let (w, skipped) =
+                        rt.block_on(commands::calibrate::audit_windows(&with_password(&database)?))?;
+                    if skipped > 0 {
+                        eprintln!("{skipped} recommendation record(s) skipped: their window could not be read back");
+                    }
+                    (w, "audit log".to_string())
+                }
+                (true, None) => anyhow::bail!("give --input FILE or --database URL"),
+            };
+            let created = glycemic_cds::units::rfc3339(time::OffsetDateTime::now_utc());
+            let (file, text) = commands::calibrate::run(&windows, &source, &charts, &settings, &created)?;
+            println!("{text}");
+            let mut json = serde_json::to_string_pretty(&file)?;
+            json.push('\n');
+            std::fs::write(&out, json).with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "omega {:.4} per sqrt(h) (was {:.4}) from {} pairs: written to {}",
+                file.risk.omega_per_sqrt_h,
+                risk.omega_per_sqrt_h,
+                file.provenance.pairs,
+                out.display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Healthcheck { bind, timeout_secs } => {
             commands::healthcheck::run(bind, std::time::Duration::from_secs(timeout_secs))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Recommend { input, output, protocols, threads: n, controller, decision_time, protocol, formulas } => {
+        Command::Recommend {
+            input,
+            output,
+            protocols,
+            threads: n,
+            controller,
+            risk_settings,
+            decision_time,
+            protocol,
+            formulas,
+        } => {
             threads(n)?;
             let charts = commands::load_charts(protocols.as_deref())?;
-            let engine =
-                Engine { formulas: load_formulas(formulas.as_deref())?, ..Engine::new(charts, controller.settings()) };
+            let (risk, risk_provenance) = commands::load_risk_settings(risk_settings.as_deref())?;
+            let engine = Engine {
+                formulas: load_formulas(formulas.as_deref())?,
+                risk_provenance,
+                ..Engine::new(charts, controller.settings(risk))
+            };
             let bundle = decision_time.zip(protocol).map(|(decision_time, protocol)| {
                 glycemic_cds::fhir::BundleContext { decision_time, protocol, patient_id: None, fhir_server: None }
             });

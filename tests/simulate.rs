@@ -241,3 +241,141 @@ fn card_indicators_over_the_trials_decisions() {
         );
     }
 }
+
+/// `risk-aware.md` R3: `calibrate` learns the same omega from a trial's windows file as from
+/// the audit log of a service that was sent those windows; and the windows the trial writes
+/// are, once validated, the windows its decisions were made on.
+#[test]
+fn calibrate_reads_the_same_pairs_from_a_windows_file_and_from_the_audit_log() {
+    let dir = std::env::temp_dir().join(format!("glycemic-cds-calibrate-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let bin = env!("CARGO_BIN_EXE_glycemic-cds");
+    let run = |args: &[&str]| {
+        let out = Command::new(bin).args(args).output().unwrap();
+        assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let trial = dir.join("trial");
+    run(&[
+        "simulate",
+        "--patients",
+        "12",
+        "--groups",
+        "3",
+        "--seed",
+        "5",
+        "--si-drift",
+        "0.3",
+        "--charts",
+        "A",
+        "--controller",
+        "risk-bounded",
+        "--write-windows",
+        "--output",
+        trial.to_str().unwrap(),
+    ]);
+    let windows = trial.join("windows.jsonl");
+    let from_file = dir.join("from-file.json");
+    let printed = run(&["calibrate", "--input", windows.to_str().unwrap(), "--output", from_file.to_str().unwrap()]);
+    assert!(printed.contains("PIT histogram") && printed.contains("Reliability of P(BG < 80)"), "{printed}");
+
+    // The same windows through the service, into a SQLite audit log.
+    let db = format!("sqlite://{}", dir.join("audit.db").display());
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let text = std::fs::read_to_string(&windows).unwrap();
+    rt.block_on(async {
+        glycemic_cds::store::migrate(&db).await.unwrap();
+        let (store, writer) = glycemic_cds::store::open(&db).await.unwrap();
+        let service = glycemic_cds::service::Service::new(
+            store,
+            glycemic_cds::service::Engine::new(Charts::shipped(), AdviceSettings::default()),
+        );
+        let caller = glycemic_cds::service::Caller {
+            key_id: "test".into(),
+            role: glycemic_cds::store::keys::Role::Integration,
+            user: None,
+        };
+        for (k, line) in text.lines().enumerate() {
+            let request: serde_json::Value = serde_json::from_str(line).unwrap();
+            let at = time::OffsetDateTime::parse(
+                request["decision_time"].as_str().unwrap(),
+                &time::format_description::well_known::Rfc3339,
+            )
+            .unwrap();
+            let ctx = glycemic_cds::service::RequestContext { request_id: format!("r{k}"), idempotency_key: None };
+            service.recommend(&caller, ctx, line.as_bytes().to_vec(), at + time::Duration::minutes(1)).await.unwrap();
+        }
+        drop(service);
+        writer.await.ok();
+    });
+    let from_log = dir.join("from-log.json");
+    run(&["calibrate", "--database", &db, "--output", from_log.to_str().unwrap()]);
+
+    let read = |p: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let (a, b) = (read(&from_file), read(&from_log));
+    let omega = |v: &serde_json::Value| v["risk"]["omega_per_sqrt_h"].as_f64().unwrap();
+    assert!(a["provenance"]["pairs"].as_u64().unwrap() >= 100, "{}", a["provenance"]);
+    assert_eq!(a["provenance"]["pairs"], b["provenance"]["pairs"]);
+    assert_eq!(a["provenance"]["source"], "windows file windows.jsonl");
+    assert_eq!(b["provenance"]["source"], "audit log");
+    assert!((omega(&a) - omega(&b)).abs() <= 0.1 * omega(&a).max(1e-3), "{} vs {}", omega(&a), omega(&b));
+
+    // The file loads as --risk-settings; a second calibrate refuses to overwrite it.
+    let out = Command::new(bin)
+        .args(["calibrate", "--input", windows.to_str().unwrap(), "--output", from_file.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--force"));
+    let again = dir.join("again.json");
+    run(&[
+        "calibrate",
+        "--input",
+        windows.to_str().unwrap(),
+        "--risk-settings",
+        from_file.to_str().unwrap(),
+        "--output",
+        again.to_str().unwrap(),
+    ]);
+    let c = read(&again);
+    let before = c["calibration"]["before"]["omega_per_sqrt_h"].as_f64().unwrap();
+    assert!((before - omega(&a)).abs() < 1e-12, "the loaded omega is the one assessed before");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_trials_windows_validate_to_the_windows_it_decided_on() {
+    let cohort = generate(CohortSettings { patients: 6, groups: 2, seed: 3, meter_cv: 0.05, si_drift: 0.15 });
+    let charts = Charts::shipped();
+    let settings = [AdviceSettings::default()];
+    let measurement = Measurement { keep_windows: true, ..Measurement::with_noise(0.05) };
+    let mut compared = 0;
+    let mut with_dextrose = 0;
+    for p in &cohort.patients {
+        for id in ["A", "B"] {
+            let o = run_patient(p, &cohort.schedules[p.group], charts.get(id).unwrap(), &settings, measurement).unwrap();
+            let arm = &o.controller_arms[0].arm;
+            assert_eq!(arm.windows.len(), arm.requests.len());
+            for (w, r) in arm.windows.iter().zip(&arm.requests) {
+                let v = glycemic_cds::window::Window::from_request(r.clone(), &charts).unwrap();
+                with_dextrose += usize::from(!r.dextrose.is_empty());
+                assert_eq!(v.decision_time, w.decision_time);
+                assert_eq!(v.data.glucose.len(), w.data.glucose.len());
+                for (x, y) in v.data.glucose.iter().zip(&w.data.glucose) {
+                    assert!((x.t_h - y.t_h).abs() < 1e-3 && (x.glucose_mg_dl - y.glucose_mg_dl).abs() < 1e-9);
+                }
+                for k in 0..=96 {
+                    let t = -24.0 + 0.25 * k as f64 + 0.01;
+                    let (a, b) = (v.data.insulin_u_per_h.value_at(t), w.data.insulin_u_per_h.value_at(t));
+                    assert!((a - b).abs() < 1e-9, "insulin at {t}: {a} vs {b}");
+                    let (a, b) = (v.data.nutrition_mg_dl_per_h.value_at(t), w.data.nutrition_mg_dl_per_h.value_at(t));
+                    assert!((a - b).abs() < 1e-6, "nutrition at {t}: {a} vs {b}");
+                }
+                compared += 1;
+            }
+        }
+    }
+    assert!(compared > 100, "{compared}");
+    let _ = with_dextrose;
+}

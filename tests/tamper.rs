@@ -62,12 +62,18 @@ async fn every_recommendation_record_holds_the_controller_and_its_settings() {
     for (key, value) in [
         ("alpha", 0.05),
         ("low_mg_dl", 80.0),
-        ("omega_per_sqrt_h", 0.15),
+        // The shipped calibration (`risk-aware.md` R3; 0.15 before it).
+        ("omega_per_sqrt_h", 0.0286),
         ("late_margin_h", 0.5),
         ("step_limit_u_per_h", 3.0),
     ] {
         assert_eq!(risk[key].as_f64(), Some(value), "settings.controller.risk.{key}");
     }
+    // With where those settings came from (R3).
+    let provenance = &record["settings"]["risk_settings_provenance"];
+    assert!(provenance["source"].as_str().unwrap().contains("icumm-drift"), "{provenance}");
+    assert!(provenance["pairs"].as_u64().unwrap() > 1000, "{provenance}");
+    assert!(provenance["created"].is_string() && provenance["engine_version"].is_string(), "{provenance}");
     // And every bound that moved the rate, with its value, is in the stored answer.
     let guards = record["recommendation"]["lqg"]["guards"].as_array().unwrap();
     assert!(guards.iter().any(|g| g["binding"] == true && g["value_u_per_h"].is_number()), "{guards:?}");

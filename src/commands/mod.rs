@@ -1,6 +1,7 @@
 //! The command-line jobs. `main` parses the arguments and calls one of these.
 
 pub mod audit;
+pub mod calibrate;
 pub mod cohort;
 pub mod evaluate;
 pub mod healthcheck;
@@ -79,4 +80,19 @@ impl Progress {
     pub fn finish(&self) {
         self.bar.finish_and_clear();
     }
+}
+
+/// The risk settings of a `--risk-settings` file, or the shipped defaults, with where they came
+/// from. A file that does not parse or holds an unusable value stops the command, naming the
+/// field.
+pub fn load_risk_settings(
+    path: Option<&Path>,
+) -> anyhow::Result<(crate::control::RiskSettings, crate::control::Provenance)> {
+    let Some(path) = path else {
+        return Ok((crate::control::RiskSettings::default(), crate::control::shipped_provenance()));
+    };
+    let bytes = std::fs::read(path).with_context(|| format!("reading the risk settings file {}", path.display()))?;
+    let file = crate::control::RiskSettingsFile::parse(&bytes)
+        .map_err(|e| anyhow::anyhow!("the risk settings file {}: {e}", path.display()))?;
+    Ok((file.risk, file.provenance))
 }

@@ -35,6 +35,8 @@ pub struct ServeOptions {
     pub keys_file: Option<PathBuf>,
     /// The engine's settings (the controller).
     pub settings: AdviceSettings,
+    /// Where the risk settings came from (recorded with every audit record).
+    pub risk_provenance: crate::control::Provenance,
     /// The formula table for FHIR NutritionOrders.
     pub formulas: crate::fhir::Formulas,
     /// CDS Hooks: the client file, the public base URL and the chart (all three or none).
@@ -80,7 +82,13 @@ pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
     };
     let service = Service::new(
         store,
-        Engine { charts, settings: opts.settings, formulas: opts.formulas.clone(), zone: opts.zone.clone() },
+        Engine {
+            charts,
+            settings: opts.settings,
+            formulas: opts.formulas.clone(),
+            zone: opts.zone.clone(),
+            risk_provenance: opts.risk_provenance.clone(),
+        },
     );
     let cds_on = opts.cds.is_some();
     let state = AppState::with_cds(service, config, opts.cds).await.map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -36,6 +36,8 @@ pub struct SimulateOptions {
     pub weights: crate::control::LqrWeights,
     /// The controller arms to run beside the chart.
     pub controllers: Vec<Controller>,
+    /// Also write every controller decision's window to `windows.jsonl`.
+    pub write_windows: bool,
 }
 
 #[derive(Serialize)]
@@ -73,7 +75,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
                 &cohort.schedules[spec.group],
                 chosen[c],
                 &settings,
-                Measurement::with_noise(opts.cohort.meter_cv),
+                Measurement { keep_windows: opts.write_windows, ..Measurement::with_noise(opts.cohort.meter_cv) },
             );
             let n = done.fetch_add(1, Ordering::Relaxed) + 1;
             if n.is_multiple_of(16) || n == jobs.len() as u64 {
@@ -149,6 +151,18 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         summaries.push(summarise(chart.id(), target, &mine, &names));
     }
     csv.flush()?;
+    if opts.write_windows {
+        let mut w = std::io::BufWriter::new(std::fs::File::create(opts.out.join("windows.jsonl"))?);
+        for o in &outcomes {
+            for a in &o.controller_arms {
+                for r in &a.arm.requests {
+                    serde_json::to_writer(&mut w, r)?;
+                    w.write_all(b"\n")?;
+                }
+            }
+        }
+        w.flush()?;
+    }
     let summary =
         Summary { engine_version: engine_version(), cohort: opts.cohort, advice: &settings, protocols: &summaries };
     let mut f = std::fs::File::create(opts.out.join("summary.json"))?;

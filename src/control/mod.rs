@@ -24,6 +24,7 @@ mod controller;
 mod guard;
 mod lqr;
 mod risk;
+mod settings_file;
 
 pub use controller::Controller;
 pub use guard::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, RiskBounds, Unavailable, paper_lqg};
@@ -32,3 +33,4 @@ pub use risk::{
     CHECK_CANDIDATES_H, Outlook, RATE_TOLERANCE_U_PER_H, RiskFigures, RiskSettings, chance_below, gauss_hermite, grid,
     normal_quantile, risk_bounded_lqg, risk_figures,
 };
+pub use settings_file::{Provenance, RiskSettingsFile, SETTINGS_FORMAT, shipped_provenance};

@@ -30,7 +30,7 @@
 use std::sync::OnceLock;
 
 use nalgebra::DMatrix;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use statrs::distribution::{ContinuousCDF, Normal};
 
 use super::guard::{hold_in_envelope, lqg_rate};
@@ -38,14 +38,19 @@ use super::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, LqrWeights
 use crate::model::{Params, StateEstimate, StepFunction, predict_state};
 use crate::units::{dextrose_rise_mg_dl, round_down_to_increment};
 
-/// The risk-bounded controller's settings; recorded with every audit record.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// The risk-bounded controller's settings; recorded with every audit record. Read from a
+/// settings file field by field, each missing one keeping its default
+/// ([`super::RiskSettingsFile`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct RiskSettings {
     /// Largest accepted chance of BG below `low_mg_dl` at any grid time (alpha).
     pub alpha: f64,
     /// The low limit `L` of the chance constraint (mg/dL).
     pub low_mg_dl: f64,
-    /// Drift of ln(insulin sensitivity), per sqrt(hour) (omega).
+    /// Drift of ln(insulin sensitivity), per sqrt(hour) (omega). The default is `calibrate`'s
+    /// fit on the developers' ICUMM cohorts with drift (`docs/calibration/`); the first
+    /// build's 0.15 over-stated the observed spread of the next BG.
     pub omega_per_sqrt_h: f64,
     /// Mean age of the fit's information, as a random-walk variance factor (h): `W / 3`.
     pub effective_age_h: f64,
@@ -71,7 +76,7 @@ impl Default for RiskSettings {
         Self {
             alpha: 0.05,
             low_mg_dl: 80.0,
-            omega_per_sqrt_h: 0.15,
+            omega_per_sqrt_h: 0.0286,
             effective_age_h: 8.0,
             late_margin_h: 0.5,
             step_limit_u_per_h: 3.0,

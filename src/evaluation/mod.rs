@@ -3,4 +3,5 @@
 pub mod regions;
 pub mod retrospective;
 pub mod stats;
+pub mod calibration;
 pub mod trial_summary;

@@ -385,6 +385,7 @@ mod tests {
             insulin_u_per_h: StepFunction { initial: 1.0, changes: vec![(24.0, 2.0 + offset / 10.0)] },
             forecasts: Vec::new(),
             windows: Vec::new(),
+            requests: Vec::new(),
         };
         PatientOutcome {
             id,

@@ -23,6 +23,7 @@ use std::sync::Arc;
 use time::OffsetDateTime;
 
 use crate::advice::{self, AdviceError, AdviceSettings};
+use crate::control::{Provenance, shipped_provenance};
 use crate::fhir::{self, BundleContext, Formulas};
 use crate::local_time::WardZone;
 use crate::protocol::Charts;
@@ -58,12 +59,32 @@ pub struct Engine {
     pub formulas: Formulas,
     /// The ward's time zone, for every time a person reads (cards, pages, the picture).
     pub zone: WardZone,
+    /// Where the risk settings in force came from (`--risk-settings`, or the shipped default);
+    /// recorded with every audit record.
+    pub risk_provenance: Provenance,
 }
 
 impl Engine {
-    /// The charts and settings, with an empty formula table, times read in UTC.
+    /// The charts and settings, with an empty formula table, times read in UTC, the risk
+    /// settings' provenance the shipped default's.
     pub fn new(charts: Charts, settings: AdviceSettings) -> Self {
-        Engine { charts, settings, formulas: Formulas::default(), zone: WardZone::default() }
+        Engine {
+            charts,
+            settings,
+            formulas: Formulas::default(),
+            zone: WardZone::default(),
+            risk_provenance: shipped_provenance(),
+        }
+    }
+
+    /// The settings as the audit record keeps them: fit, controller (with its risk settings)
+    /// and envelope, and the risk settings' provenance.
+    pub fn settings_record(&self) -> Option<serde_json::Value> {
+        let mut value = serde_json::to_value(self.settings).ok()?;
+        if let Some(map) = value.as_object_mut() {
+            map.insert("risk_settings_provenance".into(), serde_json::to_value(&self.risk_provenance).ok()?);
+        }
+        Some(value)
     }
 }
 
@@ -449,7 +470,7 @@ impl Service {
             // The body parsed as JSON (or was written as JSON), so it is UTF-8.
             window_json: String::from_utf8(body).map_err(|_| ServiceError::Corrupt(id.clone()))?,
             recommendation,
-            settings: serde_json::to_value(self.engine().settings).ok(),
+            settings: self.engine().settings_record(),
             cds_request,
         };
         let appended = self

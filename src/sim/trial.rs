@@ -31,7 +31,8 @@ use crate::control::{Outlook, chance_below};
 use crate::model::{Observation, StepFunction};
 use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, NoRuleMatched};
 use crate::units::nutrition_mg_dl_per_h;
-use crate::window::Window;
+use crate::units::rfc3339;
+use crate::window::{DextroseRecord, GlucoseRecord, InsulinRecord, NutritionRecord, Window, WindowRequest};
 
 /// What a meter reads (outside that, "LO" or "HI"): the range the service accepts.
 const METER_RANGE_MG_DL: (f64, f64) = crate::units::GLUCOSE_RANGE_MG_DL;
@@ -87,6 +88,11 @@ pub struct Arm {
     /// indicator, in `tests/simulate.rs`). Not written to the trial's files.
     #[serde(skip)]
     pub windows: Vec<Window>,
+    /// The same decisions' windows as the service receives them (the native JSON request,
+    /// with the dextrose given in the arm), kept with [`Arm::windows`]: what `simulate
+    /// --write-windows` writes and `calibrate` reads. Not written to the trial's files.
+    #[serde(skip)]
+    pub requests: Vec<WindowRequest>,
 }
 
 /// A controller decision's forecast of the next measured BG, and the measurement.
@@ -199,6 +205,8 @@ struct Course<'a> {
     /// Whether later windows see the dextrose given (R6); off for the paper's controller, so
     /// that `--controller paper` stays the paper's method and reproduces its tables.
     dextrose_in_windows: bool,
+    /// The dextrose boluses given, `(t_h, grams)`, for the windows' requests.
+    dextrose: Vec<(f64, f64)>,
 }
 
 impl Course<'_> {
@@ -219,15 +227,20 @@ impl Course<'_> {
             },
             arm: self.arm.clone(),
             dextrose_in_windows: self.dextrose_in_windows,
+            dextrose: self.dextrose.clone(),
         }
     }
 
+    /// The clock time of `t_h` on the trial's axis (the trial starts at the Unix epoch).
+    fn at(t_h: f64) -> OffsetDateTime {
+        OffsetDateTime::UNIX_EPOCH + time::Duration::seconds_f64((t_h * 3600.0).round())
+    }
+
     fn window(&self, t_h: f64) -> Window {
-        let at = OffsetDateTime::UNIX_EPOCH + time::Duration::seconds_f64((t_h * 3600.0).round());
         Window::from_history(
             &format!("virtual-{}", self.spec.id),
             self.chart.id(),
-            at,
+            Self::at(t_h),
             t_h,
             self.spec.params.weight_kg,
             &self.glucose,
@@ -235,6 +248,67 @@ impl Course<'_> {
             &self.nutrition,
             &self.schedule.feed_ml_per_h,
         )
+    }
+
+    /// The window at `t_h` as a caller would send it: the last 24 h of BG, the insulin and feed
+    /// rates in force at the window's start and their changes, and, when this arm records it,
+    /// the dextrose given. `patient_id` names the patient's course (one per chart and arm).
+    fn request(&self, t_h: f64, patient_id: String) -> WindowRequest {
+        let start = t_h - crate::sim::cohort::WINDOW_H;
+        let time = |t: f64| rfc3339(Self::at(t));
+        // The value in force at the start, then each change; two that fall in one second of
+        // the clock (a change at the window's start) are one record, the later value.
+        let records = |f: &StepFunction| -> Vec<(f64, f64)> {
+            let mut out: Vec<(f64, f64)> = Vec::new();
+            for (t, v) in std::iter::once((start, f.value_at(start)))
+                .chain(f.changes.iter().copied().filter(|&(t, _)| t > start && t <= t_h))
+            {
+                match out.last_mut() {
+                    Some(last) if Self::at(last.0) == Self::at(t) => last.1 = v,
+                    _ => out.push((t, v)),
+                }
+            }
+            out
+        };
+        WindowRequest {
+            patient_id,
+            decision_time: time(t_h),
+            protocol: self.chart.id().to_string(),
+            weight_kg: Some(self.spec.params.weight_kg),
+            target_mg_dl: None,
+            glucose: self
+                .glucose
+                .iter()
+                .filter(|o| o.t_h >= start && o.t_h <= t_h)
+                .map(|o| GlucoseRecord { time: time(o.t_h), value: o.glucose_mg_dl, unit: "mg/dL".into(), source: None })
+                .collect(),
+            insulin: records(&self.insulin)
+                .into_iter()
+                .map(|(t, rate_u_per_h)| InsulinRecord { time: time(t), rate_u_per_h, source: None })
+                .collect(),
+            nutrition: records(&self.schedule.feed_ml_per_h)
+                .into_iter()
+                .map(|(t, rate_ml_per_h)| NutritionRecord {
+                    time: time(t),
+                    rate_ml_per_h,
+                    carbs_g_per_l: Some(self.schedule.carbs_g_per_l),
+                    source: None,
+                })
+                .collect(),
+            dextrose: self
+                .dextrose
+                .iter()
+                .filter(|&&(t, _)| t >= start && t <= t_h)
+                .map(|&(t, grams)| DextroseRecord {
+                    time: Some(time(t)),
+                    grams: Some(grams),
+                    start: None,
+                    end: None,
+                    grams_per_h: None,
+                    source: None,
+                })
+                .collect(),
+        }
     }
 
     fn measure(&mut self, t_h: f64, evaluation: bool) {
@@ -279,6 +353,7 @@ impl Course<'_> {
             if !self.dextrose_in_windows {
                 return;
             }
+            self.dextrose.push((t_h, g));
             let spread = crate::window::DEXTROSE_BOLUS_SPREAD_H;
             let per_h = crate::units::dextrose_rise_mg_dl(g, self.spec.params.weight_kg) / spread;
             self.nutrition.add_between(t_h, t_h + spread, per_h);
@@ -323,6 +398,7 @@ pub fn run_patient(
         nutrition,
         meter: Meter { cv: measurement.meter_cv, bias: measurement.meter_bias, rng: stream(spec.noise_seed, 0, 0) },
         dextrose_in_windows: false,
+        dextrose: Vec::new(),
         arm: Arm {
             eval_times_h: Vec::new(),
             eval_bg_mg_dl: Vec::new(),
@@ -330,6 +406,7 @@ pub fn run_patient(
             insulin_u_per_h: StepFunction::default(),
             forecasts: Vec::new(),
             windows: Vec::new(),
+            requests: Vec::new(),
         },
     };
     course.glucose.push(Observation { t_h: 0.0, glucose_mg_dl: course.meter.read(spec.g0_mg_dl) });
@@ -408,6 +485,8 @@ fn controller_arm(
         let decision = decide_with_hold(&w, chart, settings, Some(scheduled - t), None)?;
         if measurement.keep_windows {
             l.arm.windows.push(w.clone());
+            let course = format!("virtual-{}-{}-{}", l.spec.id, chart.id(), settings.controller.name());
+            l.arm.requests.push(l.request(t, course));
         }
         let mut asked = None;
         match &decision.controller {

@@ -1,0 +1,177 @@
+//! `glycemic-cds calibrate`: the drift of insulin sensitivity learned from (window, next BG)
+//! pairs (`risk-aware.md` R3), from a file of windows (`simulate --write-windows` writes one)
+//! or from the audit log's own recommendations. Prints the assessment before and after and
+//! writes a settings file for `--risk-settings`.
+
+use std::io::BufRead;
+use std::path::Path;
+
+use anyhow::Context;
+use serde::Serialize;
+
+use crate::advice::{AdviceSettings, engine_version};
+use crate::control::{Provenance, RiskSettingsFile, SETTINGS_FORMAT};
+use crate::evaluation::calibration::{Assessment, Calibration, ReliabilityRow, calibrate};
+use crate::protocol::Charts;
+use crate::store::{self, Kind};
+use crate::window::{Window, parse_request};
+use crate::wire::RecommendationRecord;
+
+/// Where the pairs come from.
+#[derive(Debug, Clone)]
+pub enum Source<'a> {
+    /// A JSON Lines file of native windows.
+    Windows(&'a Path),
+    /// The audit log at this database URL: every recommendation's window.
+    AuditLog(&'a str),
+}
+
+/// The windows of a JSON Lines file of native window requests; a refused line stops with its
+/// line number and the first issue.
+pub fn read_windows(path: &Path, charts: &Charts) -> anyhow::Result<Vec<Window>> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut out = Vec::new();
+    for (k, line) in std::io::BufReader::new(file).lines().enumerate() {
+        let line = line.with_context(|| format!("reading {}", path.display()))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let window = parse_request(line.as_bytes())
+            .and_then(|r| Window::from_request(r, charts))
+            .map_err(|e| anyhow::anyhow!("{} line {}: {}", path.display(), k + 1, e))?;
+        out.push(window);
+    }
+    Ok(out)
+}
+
+/// The windows of every recommendation in the audit log, in the log's order, and how many
+/// records were not recommendations with a readable window.
+pub async fn audit_windows(database: &str) -> anyhow::Result<(Vec<Window>, usize)> {
+    let (store, writer) = store::open(database).await.context("opening the audit database")?;
+    let (mut after, mut windows, mut skipped) = (0, Vec::new(), 0);
+    loop {
+        let rows = store.chain_rows(after, 1000).await?;
+        if rows.is_empty() {
+            break;
+        }
+        for r in rows {
+            after = r.seq;
+            // The chain's content is `{"sequence": n, "record": ...}`.
+            #[derive(serde::Deserialize)]
+            struct Content {
+                record: serde_json::Value,
+            }
+            let Some(record) = serde_json::from_str::<Content>(&r.content)
+                .ok()
+                .map(|c| c.record)
+                .filter(|c| c["kind"] == Kind::Recommendation.as_str())
+            else {
+                continue;
+            };
+            match serde_json::from_value::<RecommendationRecord>(record)
+                .ok()
+                .and_then(|rec| crate::service::stored_window(&rec).ok())
+            {
+                Some(w) => windows.push(w),
+                None => skipped += 1,
+            }
+        }
+    }
+    drop(store);
+    writer.await.ok();
+    Ok((windows, skipped))
+}
+
+#[derive(Serialize)]
+struct Measured<'a> {
+    before: &'a Assessment,
+    after: &'a Assessment,
+    counts: crate::evaluation::calibration::PairCounts,
+}
+
+/// Calibrates on `windows` and returns the settings file (provenance dated `created`) and the
+/// report printed.
+pub fn run(
+    windows: &[Window],
+    source: &str,
+    charts: &Charts,
+    settings: &AdviceSettings,
+    created: &str,
+) -> anyhow::Result<(RiskSettingsFile, String)> {
+    let c = calibrate(windows, charts, settings);
+    anyhow::ensure!(
+        c.counts.pairs >= 30,
+        "only {} (window, next BG) pair(s) from {} window(s) of {} patient(s): at least 30 are needed",
+        c.counts.pairs,
+        c.counts.windows,
+        c.counts.patients
+    );
+    let file = RiskSettingsFile {
+        format: SETTINGS_FORMAT.into(),
+        risk: c.after,
+        provenance: Provenance {
+            source: source.into(),
+            pairs: c.counts.pairs,
+            patients: c.counts.patients,
+            created: created.into(),
+            engine_version: engine_version(),
+        },
+        calibration: serde_json::to_value(Measured {
+            before: &c.assessment_before,
+            after: &c.assessment_after,
+            counts: c.counts,
+        })
+        .ok(),
+    };
+    Ok((file, report(&c)))
+}
+
+/// The text `calibrate` prints.
+pub fn report(c: &Calibration) -> String {
+    let k = &c.counts;
+    let mut out = format!(
+        "{} window(s) of {} patient(s): {} pair(s); {} without a next reading within {} h, {} without model advice\n\n",
+        k.windows,
+        k.patients,
+        k.pairs,
+        k.no_next_reading,
+        crate::evaluation::calibration::MAX_PAIR_GAP_H,
+        k.no_advice
+    );
+    out += "| | omega (per sqrt h) | mean log-likelihood | KS statistic | KS p-value | PIT histogram (tenths) |\n|---|---|---|---|---|---|\n";
+    for (name, a) in [("before", &c.assessment_before), ("after", &c.assessment_after)] {
+        let hist: Vec<String> = a.pit_histogram.iter().map(|h| format!("{:.3}", h)).collect();
+        out += &format!(
+            "| {name} | {:.4} | {:.4} | {:.4} | {:.3} | {} |\n",
+            a.omega_per_sqrt_h,
+            a.mean_log_likelihood,
+            a.ks_statistic,
+            a.ks_p_value,
+            hist.join(" ")
+        );
+    }
+    for (name, a) in [("before", &c.assessment_before), ("after", &c.assessment_after)] {
+        for (limit, rows) in [(70, &a.reliability_70), (80, &a.reliability_80)] {
+            out += &format!("\nReliability of P(BG < {limit}) at the next reading, {name} (omega {:.4}):\n\n", a.omega_per_sqrt_h);
+            out += &table(rows);
+        }
+    }
+    out
+}
+
+fn table(rows: &[ReliabilityRow]) -> String {
+    let mut out = String::from("| decile | n | predicted | observed | 95% interval | inside |\n|---|---|---|---|---|---|\n");
+    for (k, r) in rows.iter().enumerate() {
+        out += &format!(
+            "| {} | {} | {:.4} | {:.4} | {:.4}-{:.4} | {} |\n",
+            k + 1,
+            r.n,
+            r.predicted,
+            r.observed,
+            r.interval.0,
+            r.interval.1,
+            if r.inside() { "yes" } else { "no" }
+        );
+    }
+    out
+}

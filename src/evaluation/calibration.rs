@@ -1,0 +1,503 @@
+//! Learning the drift of insulin sensitivity from the ward's own data (`risk-aware.md` R3).
+//!
+//! The risk figures and the chance constraint average the forecast over ln beta with variance
+//! `e(t)^2 = se^2 + omega^2 (T_eff + t)` ([`crate::control::Outlook`]). `omega` is a belief
+//! about how fast sensitivity moves; here it is chosen from data.
+//!
+//! A *pair* is a decision's window and the next BG read of the same patient after it, with the
+//! insulin and feed actually given in between, read from a later window of that patient
+//! ([`pairs`]). For each pair the forecast mixture at the reading's time is built once
+//! ([`PairForecast`]): 20 normal components, one per Gauss-Hermite node of ln beta. Its
+//! predictive log-likelihood is then a cheap function of `omega` alone, maximised by a grid
+//! and golden-section search ([`fit_omega`]). [`assess`] gives what a reader checks: the
+//! probability-integral-transform histogram with its Kolmogorov-Smirnov test against the
+//! uniform, and the at-check reliability tables of P(BG < 70) and P(BG < 80) with 95% binomial
+//! intervals.
+//!
+//! Everything here is arithmetic on windows: no files, no store, no clock.
+
+use std::collections::BTreeMap;
+
+use rayon::prelude::*;
+use serde::Serialize;
+use statrs::distribution::{Binomial, ContinuousCDF, DiscreteCDF, Normal};
+
+use super::stats::kolmogorov_cdf;
+use crate::advice::{AdviceSettings, decide};
+use crate::control::{RiskSettings, gauss_hermite};
+use crate::model::{Params, StateEstimate, predict_state};
+use crate::protocol::Charts;
+use crate::window::Window;
+
+/// A next reading further than this after the decision does not make a pair (h): the forecast
+/// is about the next check, and a gap this long means the record is incomplete.
+pub const MAX_PAIR_GAP_H: f64 = 6.0;
+
+/// The omegas the search considers (per sqrt(hour)).
+pub const OMEGA_RANGE: (f64, f64) = (0.0, 1.0);
+
+/// One decision's forecast of the next BG, ready to be evaluated for any `omega`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PairForecast {
+    /// Hours from the decision to the reading.
+    pub t_h: f64,
+    /// The reading (mg/dL).
+    pub measured_mg_dl: f64,
+    /// The mean without insulin at the reading (mg/dL).
+    m0: f64,
+    /// The fall of the mean per unit of beta under the insulin given.
+    j: f64,
+    /// The standard deviation for a known beta (mg/dL).
+    sd: f64,
+    /// The fitted beta.
+    beta: f64,
+    /// `se^2` of ln beta.
+    se2: f64,
+    /// 2 after a surprise (the controller doubles the variance of ln beta), else 1.
+    factor: f64,
+}
+
+impl PairForecast {
+    /// The standard deviation of ln beta at the reading.
+    fn e(&self, omega: f64, effective_age_h: f64) -> f64 {
+        (self.factor * (self.se2 + omega * omega * (effective_age_h + self.t_h))).max(0.0).sqrt()
+    }
+
+    fn component_mean(&self, e: f64, x: f64) -> f64 {
+        self.m0 - self.beta * (e * x).exp() * self.j
+    }
+
+    /// The forecast's `P(BG < y)` at the reading.
+    pub fn cdf(&self, y: f64, omega: f64, effective_age_h: f64) -> f64 {
+        let e = self.e(omega, effective_age_h);
+        let sd = self.sd.max(1e-9);
+        gauss_hermite()
+            .iter()
+            .map(|&(x, w)| w * standard_normal().cdf((y - self.component_mean(e, x)) / sd))
+            .sum::<f64>()
+            .clamp(0.0, 1.0)
+    }
+
+    /// The log of the forecast's density at the measured value.
+    ///
+    /// The average over ln beta is taken on a fine rule ([`density_rule`]), not the 20 nodes
+    /// of the risk figures: where the nodes' means lie further apart than the forecast's
+    /// standard deviation, 20 normals make a comb whose density is near zero between its
+    /// teeth, and a likelihood on it would prefer a too-small omega (it did, in this module's
+    /// recovery test). The figures themselves are cumulative chances, which the 20 nodes give
+    /// well.
+    pub fn log_density(&self, omega: f64, effective_age_h: f64) -> f64 {
+        let e = self.e(omega, effective_age_h);
+        let sd = self.sd.max(1e-9);
+        // log-sum-exp over the nodes, so that a reading far in a tail still counts.
+        let terms: Vec<f64> = density_rule()
+            .iter()
+            .map(|&(x, w)| {
+                let z = (self.measured_mg_dl - self.component_mean(e, x)) / sd;
+                w.ln() - 0.5 * z * z
+            })
+            .collect();
+        let top = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let sum: f64 = terms.iter().map(|t| (t - top).exp()).sum();
+        top + sum.ln() - sd.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln()
+    }
+}
+
+/// A trapezoid rule for `E[f(xi)]`, `xi ~ N(0, 1)`, on 321 points over [-8, 8], weights summing
+/// to 1: fine enough that the mixture's density is smooth for any omega the search tries.
+fn density_rule() -> &'static [(f64, f64)] {
+    static RULE: std::sync::OnceLock<Vec<(f64, f64)>> = std::sync::OnceLock::new();
+    RULE.get_or_init(|| {
+        const K: usize = 320;
+        let points: Vec<(f64, f64)> = (0..=K)
+            .map(|k| {
+                let x = -8.0 + 16.0 * k as f64 / K as f64;
+                (x, (-0.5 * x * x).exp())
+            })
+            .collect();
+        let total: f64 = points.iter().map(|p| p.1).sum();
+        points.into_iter().map(|(x, w)| (x, w / total)).collect()
+    })
+}
+
+fn standard_normal() -> &'static Normal {
+    static N: std::sync::OnceLock<Normal> = std::sync::OnceLock::new();
+    N.get_or_init(Normal::standard)
+}
+
+/// How the windows turned into pairs.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct PairCounts {
+    /// Windows read.
+    pub windows: usize,
+    /// Patients among them.
+    pub patients: usize,
+    /// Pairs made.
+    pub pairs: usize,
+    /// Windows with no later reading of the same patient within [`MAX_PAIR_GAP_H`].
+    pub no_next_reading: usize,
+    /// Windows on which the controller gave no advice (no forecast to check).
+    pub no_advice: usize,
+}
+
+/// The pairs of `windows` (any order, any patients), with each decision made again under
+/// `settings`: for each window, the first BG of the same patient read after its decision time,
+/// found in the first later window that holds one; the insulin and nutrition between come from
+/// that later window. Windows whose chart is not in `charts` count as without advice.
+pub fn pairs(windows: &[Window], charts: &Charts, settings: &AdviceSettings) -> (Vec<PairForecast>, PairCounts) {
+    let mut by_patient: BTreeMap<&str, Vec<&Window>> = BTreeMap::new();
+    for w in windows {
+        by_patient.entry(&w.patient_id).or_default().push(w);
+    }
+    let mut jobs: Vec<(&Window, &Window, f64, f64)> = Vec::new();
+    let mut counts = PairCounts { windows: windows.len(), patients: by_patient.len(), ..PairCounts::default() };
+    for course in by_patient.values_mut() {
+        course.sort_by_key(|w| w.decision_time);
+        for (k, a) in course.iter().enumerate() {
+            let next = course[k + 1..].iter().find_map(|b| {
+                let shift = (b.decision_time - a.decision_time).as_seconds_f64() / 3600.0;
+                b.data
+                    .glucose
+                    .iter()
+                    .map(|o| o.t_h + shift)
+                    .zip(&b.data.glucose)
+                    .find(|(t, _)| *t > 1e-9)
+                    .map(|(t, o)| (*b, shift, t, o.glucose_mg_dl))
+            });
+            match next {
+                Some((b, shift, t, y)) if t <= MAX_PAIR_GAP_H && shift <= crate::window::WINDOW_H => {
+                    jobs.push((a, b, t, y));
+                }
+                _ => counts.no_next_reading += 1,
+            }
+        }
+    }
+    let made: Vec<Option<PairForecast>> =
+        jobs.par_iter().map(|&(a, b, t, y)| pair_forecast(a, b, t, y, charts, settings)).collect();
+    counts.no_advice = made.iter().filter(|p| p.is_none()).count();
+    let out: Vec<PairForecast> = made.into_iter().flatten().collect();
+    counts.pairs = out.len();
+    (out, counts)
+}
+
+/// The forecast of decision `a` for the reading `y` at `t_h` after it, under the inputs that
+/// window `b` (a later window of the same patient) records between.
+fn pair_forecast(
+    a: &Window,
+    b: &Window,
+    t_h: f64,
+    y: f64,
+    charts: &Charts,
+    settings: &AdviceSettings,
+) -> Option<PairForecast> {
+    let chart = charts.get(&a.protocol_id)?;
+    let decision = decide(a, chart, settings).ok()?;
+    let advice = decision.controller.as_ref().ok()?;
+    let (fit, estimate, se) = (decision.fit.as_ref()?, decision.estimate?, decision.se_ln_beta?);
+    let shift = (b.decision_time - a.decision_time).as_seconds_f64() / 3600.0;
+    // On b's axis, a's decision is at -shift and the reading at t_h - shift. The chart's
+    // dextrose given at the decision is in b's nutrition when the record holds it.
+    let (from, to) = (-shift, t_h - shift);
+    let at = |p: &Params| predict_state(p, estimate, from, to, &b.data.insulin_u_per_h, &b.data.nutrition_mg_dl_per_h);
+    let p = fit.params;
+    let m0 = at(&Params { beta_mg_dl_per_u: 0.0, ..p });
+    let m1 = at(&Params { beta_mg_dl_per_u: 1.0, ..p });
+    Some(PairForecast {
+        t_h,
+        measured_mg_dl: y,
+        m0: m0.mean_mg_dl,
+        j: m0.mean_mg_dl - m1.mean_mg_dl,
+        sd: StateEstimate::sd_mg_dl(&m0),
+        beta: p.beta_mg_dl_per_u,
+        se2: se * se,
+        factor: if advice.surprise { 2.0 } else { 1.0 },
+    })
+}
+
+/// The predictive log-likelihood of the pairs under `omega` (per sqrt(hour)).
+pub fn log_likelihood(pairs: &[PairForecast], omega: f64, effective_age_h: f64) -> f64 {
+    pairs.par_iter().map(|p| p.log_density(omega, effective_age_h)).sum()
+}
+
+/// The `omega` in [`OMEGA_RANGE`] with the largest predictive log-likelihood: a grid of 0.05,
+/// then golden-section search between its best point's neighbours, to 1e-4.
+pub fn fit_omega(pairs: &[PairForecast], effective_age_h: f64) -> f64 {
+    let ll = |w: f64| log_likelihood(pairs, w, effective_age_h);
+    let (lo, hi) = OMEGA_RANGE;
+    let steps = ((hi - lo) / 0.05).round() as usize;
+    let grid: Vec<f64> = (0..=steps).map(|k| lo + (hi - lo) * k as f64 / steps as f64).collect();
+    let best = grid.iter().copied().map(|w| (w, ll(w))).max_by(|a, b| a.1.total_cmp(&b.1)).map_or(lo, |b| b.0);
+    let (mut a, mut b) = ((best - 0.05).max(lo), (best + 0.05).min(hi));
+    let phi = 0.5 * (5f64.sqrt() - 1.0);
+    let (mut c, mut d) = (b - phi * (b - a), a + phi * (b - a));
+    let (mut fc, mut fd) = (ll(c), ll(d));
+    while b - a > 1e-4 {
+        if fc > fd {
+            (b, d, fd) = (d, c, fc);
+            c = b - phi * (b - a);
+            fc = ll(c);
+        } else {
+            (a, c, fc) = (c, d, fd);
+            d = a + phi * (b - a);
+            fd = ll(d);
+        }
+    }
+    0.5 * (a + b)
+}
+
+/// One row of a reliability table: pairs whose predicted chance falls in one decile.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ReliabilityRow {
+    /// Smallest and largest predicted chance in the decile.
+    pub from: f64,
+    /// See `from`.
+    pub to: f64,
+    /// Pairs in it.
+    pub n: usize,
+    /// The mean predicted chance.
+    pub predicted: f64,
+    /// The share observed below the limit.
+    pub observed: f64,
+    /// The 95% binomial interval of the observed share if the predictions were right
+    /// (`Binomial(n, predicted)`'s 2.5% and 97.5% quantiles, over `n`).
+    pub interval: (f64, f64),
+}
+
+impl ReliabilityRow {
+    /// True when the observed share lies inside the interval.
+    pub fn inside(&self) -> bool {
+        self.observed >= self.interval.0 - 1e-12 && self.observed <= self.interval.1 + 1e-12
+    }
+}
+
+/// Deciles (by rank) of `(predicted chance, observed)` and their reliability rows.
+pub fn reliability(mut cases: Vec<(f64, bool)>) -> Vec<ReliabilityRow> {
+    cases.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let n = cases.len();
+    (0..10)
+        .filter_map(|k| {
+            let bin = &cases[k * n / 10..(k + 1) * n / 10];
+            let m = bin.len();
+            (m > 0).then(|| {
+                let predicted = bin.iter().map(|c| c.0).sum::<f64>() / m as f64;
+                let observed = bin.iter().filter(|c| c.1).count() as f64 / m as f64;
+                ReliabilityRow {
+                    from: bin[0].0,
+                    to: bin[m - 1].0,
+                    n: m,
+                    predicted,
+                    observed,
+                    interval: binomial_interval(m, predicted),
+                }
+            })
+        })
+        .collect()
+}
+
+/// The 2.5% and 97.5% quantiles of `Binomial(n, p)`, as shares of `n`.
+pub fn binomial_interval(n: usize, p: f64) -> (f64, f64) {
+    let p = p.clamp(0.0, 1.0);
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let Ok(b) = Binomial::new(p, n as u64) else {
+        return (0.0, 1.0);
+    };
+    // The smallest count whose CDF reaches q, by bisection on the monotone CDF.
+    let quantile = |q: f64| {
+        let (mut lo, mut hi) = (0u64, n as u64);
+        while lo < hi {
+            let mid = lo + (hi - lo) / 2;
+            if b.cdf(mid) >= q { hi = mid } else { lo = mid + 1 }
+        }
+        lo as f64 / n as f64
+    };
+    (quantile(0.025), quantile(0.975))
+}
+
+/// What a reader checks of one `omega`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Assessment {
+    /// The drift assessed (per sqrt(hour)).
+    pub omega_per_sqrt_h: f64,
+    /// Mean predictive log-likelihood per pair.
+    pub mean_log_likelihood: f64,
+    /// Share of the PIT values in each tenth of [0, 1].
+    pub pit_histogram: [f64; 10],
+    /// Kolmogorov-Smirnov statistic of the PIT values against the uniform.
+    pub ks_statistic: f64,
+    /// Its p-value.
+    pub ks_p_value: f64,
+    /// Reliability of P(BG < 70) at the reading.
+    pub reliability_70: Vec<ReliabilityRow>,
+    /// Reliability of P(BG < 80) at the reading.
+    pub reliability_80: Vec<ReliabilityRow>,
+}
+
+impl Assessment {
+    /// True when every decile with at least `min_cases` pairs of both tables lies inside its
+    /// interval.
+    pub fn reliable(&self, min_cases: usize) -> bool {
+        self.reliability_70.iter().chain(&self.reliability_80).filter(|r| r.n >= min_cases).all(|r| r.inside())
+    }
+}
+
+/// The PIT histogram, the KS test and the reliability tables of `pairs` under `omega`.
+pub fn assess(pairs: &[PairForecast], omega: f64, effective_age_h: f64) -> Assessment {
+    let n = pairs.len();
+    let pit: Vec<f64> = pairs.par_iter().map(|p| p.cdf(p.measured_mg_dl, omega, effective_age_h)).collect();
+    let mut histogram = [0.0; 10];
+    for &u in &pit {
+        histogram[((u * 10.0) as usize).min(9)] += 1.0 / n.max(1) as f64;
+    }
+    let (ks_statistic, ks_p_value) = ks_uniform(pit);
+    let table = |limit: f64| {
+        reliability(pairs.iter().map(|p| (p.cdf(limit, omega, effective_age_h), p.measured_mg_dl < limit)).collect())
+    };
+    Assessment {
+        omega_per_sqrt_h: omega,
+        mean_log_likelihood: log_likelihood(pairs, omega, effective_age_h) / n.max(1) as f64,
+        pit_histogram: histogram,
+        ks_statistic,
+        ks_p_value,
+        reliability_70: table(70.0),
+        reliability_80: table(80.0),
+    }
+}
+
+/// Kolmogorov-Smirnov statistic and p-value of `u` against the uniform on [0, 1].
+pub fn ks_uniform(mut u: Vec<f64>) -> (f64, f64) {
+    let n = u.len();
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    u.sort_by(f64::total_cmp);
+    let nf = n as f64;
+    let d = u
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| (v - i as f64 / nf).abs().max(((i + 1) as f64 / nf - v).abs()))
+        .fold(0.0, f64::max);
+    let root = nf.sqrt();
+    (d, 1.0 - kolmogorov_cdf((root + 0.12 + 0.11 / root) * d))
+}
+
+/// The result of calibrating: the settings before and after, and both assessments.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Calibration {
+    /// How the windows became pairs.
+    pub counts: PairCounts,
+    /// The settings in force before.
+    pub before: RiskSettings,
+    /// The same with the fitted omega.
+    pub after: RiskSettings,
+    /// The pairs under the old omega.
+    pub assessment_before: Assessment,
+    /// The pairs under the fitted omega.
+    pub assessment_after: Assessment,
+}
+
+/// Pairs the windows, fits omega with `T_eff` held, and assesses both. The decisions are made
+/// again under `settings` (whose controller's risk settings are the "before").
+pub fn calibrate(windows: &[Window], charts: &Charts, settings: &AdviceSettings) -> Calibration {
+    let before = settings.controller.risk_settings();
+    let (pairs, counts) = pairs(windows, charts, settings);
+    let t_eff = before.effective_age_h;
+    let omega = fit_omega(&pairs, t_eff);
+    let after = RiskSettings { omega_per_sqrt_h: (omega * 1e4).round() / 1e4, ..before };
+    Calibration {
+        counts,
+        before,
+        after,
+        assessment_before: assess(&pairs, before.omega_per_sqrt_h, t_eff),
+        assessment_after: assess(&pairs, after.omega_per_sqrt_h, t_eff),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn case(m0: f64, j: f64, sd: f64, beta: f64, se: f64, t_h: f64, y: f64) -> PairForecast {
+        PairForecast { t_h, measured_mg_dl: y, m0, j, sd, beta, se2: se * se, factor: 1.0 }
+    }
+
+    #[test]
+    fn the_mixture_is_a_distribution() {
+        let p = case(180.0, 20.0, 12.0, 2.0, 0.2, 1.0, 150.0);
+        // The density integrates to 1 and its integral up to y is the CDF (trapezoid rule).
+        let omega = 0.1;
+        let (lo, hi, n) = (-3000.0, 500.0, 35_000);
+        let h = (hi - lo) / n as f64;
+        let mut total = 0.0;
+        let mut below = 0.0;
+        for k in 0..=n {
+            let y = lo + k as f64 * h;
+            let f = PairForecast { measured_mg_dl: y, ..p }.log_density(omega, 8.0).exp();
+            let wt = if k == 0 || k == n { 0.5 } else { 1.0 };
+            total += wt * f * h;
+            if y <= 150.0 {
+                below += wt * f * h;
+            }
+        }
+        assert!((total - 1.0).abs() < 1e-6, "{total}");
+        assert!((below - p.cdf(150.0, omega, 8.0)).abs() < 1e-3, "{below}");
+    }
+
+    #[test]
+    fn with_beta_known_the_forecast_is_normal() {
+        // se = 0 and omega = 0: one normal, mean m0 - beta J.
+        let p = case(180.0, 20.0, 10.0, 2.0, 0.0, 1.0, 150.0);
+        assert!((p.cdf(140.0, 0.0, 8.0) - 0.5).abs() < 1e-12);
+        assert!((p.cdf(150.0, 0.0, 8.0) - standard_normal().cdf(1.0)).abs() < 1e-12);
+        let expected = -0.5 * 1.0 - 10f64.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        assert!((p.log_density(0.0, 8.0) - expected).abs() < 1e-9);
+    }
+
+    #[test]
+    fn omega_is_recovered_from_draws_of_its_own_model() {
+        // Readings drawn from the mixture with a known omega: the fit finds it again.
+        use rand::{Rng, SeedableRng};
+        use rand_distr::{Distribution, StandardNormal};
+        let truth = 0.25;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let pairs: Vec<PairForecast> = (0..2500)
+            .map(|_| {
+                let t_h = [0.5, 1.0, 2.0][rng.random_range(0..3)];
+                let beta = rng.random_range(1.0..6.0);
+                let j = rng.random_range(2.0..12.0) * t_h;
+                let se: f64 = rng.random_range(0.05..0.3);
+                let sd = 6.0 + 6.0 * t_h;
+                let mut p = case(200.0, j, sd, beta, se, t_h, 0.0);
+                let e = p.e(truth, 8.0);
+                let xi: f64 = StandardNormal.sample(&mut rng);
+                let noise: f64 = StandardNormal.sample(&mut rng);
+                p.measured_mg_dl = p.m0 - beta * (e * xi).exp() * j + sd * noise;
+                p
+            })
+            .collect();
+        let fitted = fit_omega(&pairs, 8.0);
+        assert!((fitted - truth).abs() < 0.03, "fitted {fitted}");
+        let a = assess(&pairs, fitted, 8.0);
+        assert!(a.ks_p_value > 0.01, "{a:?}");
+        assert!(a.reliable(30), "{a:?}");
+        // A much smaller omega is detectably wrong.
+        assert!(assess(&pairs, 0.0, 8.0).ks_p_value < a.ks_p_value);
+    }
+
+    #[test]
+    fn binomial_intervals_hold_the_mean() {
+        let (lo, hi) = binomial_interval(1000, 0.05);
+        assert!(lo < 0.05 && hi > 0.05 && lo > 0.03 && hi < 0.07, "{lo} {hi}");
+        assert_eq!(binomial_interval(100, 0.0), (0.0, 0.0));
+    }
+
+    #[test]
+    fn ks_of_a_uniform_grid_is_small() {
+        let u: Vec<f64> = (0..1000).map(|k| (k as f64 + 0.5) / 1000.0).collect();
+        let (d, p) = ks_uniform(u);
+        assert!(d < 0.001 && p > 0.99);
+        let (_, p) = ks_uniform((0..1000).map(|k| (k as f64 / 1000.0).powi(2)).collect());
+        assert!(p < 1e-6);
+    }
+}
