@@ -62,8 +62,6 @@ impl ControllerArg {
     }
 }
 
-
-
 /// Clinical decision support for ICU glucose management: MSG model + capped LQG insulin advice,
 /// next to the flow-chart protocol.
 #[derive(Parser)]
@@ -247,7 +245,8 @@ enum Command {
         #[arg(long)]
         write_windows: bool,
     },
-    /// Learn the drift of insulin sensitivity (omega) from (window, next BG) pairs: a trial's
+    /// Learn the drift of insulin sensitivity (omega) and the share of the fit's uncertainty
+    /// about it that a forecast shows (kappa) from (window, next BG) pairs: a trial's
     /// windows (--input) or the audit log's recommendations (--database). Prints the PIT
     /// histogram and the reliability tables before and after, and writes a settings file for
     /// --risk-settings.
@@ -643,8 +642,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
                 (true, Some(database)) => {
                     let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
-                    let (w, skipped) =
-                        rt.block_on(commands::calibrate::audit_windows(&with_password(&database)?))?;
+                    let (w, skipped) = rt.block_on(commands::calibrate::audit_windows(&with_password(&database)?))?;
                     if skipped > 0 {
                         eprintln!("{skipped} recommendation record(s) skipped: their window could not be read back");
                     }
@@ -659,9 +657,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             json.push('\n');
             std::fs::write(&out, json).with_context(|| format!("writing {}", out.display()))?;
             println!(
-                "omega {:.4} per sqrt(h) (was {:.4}) from {} pairs: written to {}",
+                "omega {:.4} per sqrt(h) (was {:.4}), kappa {:.4} (was {:.4}) from {} pairs: written to {}",
                 file.risk.omega_per_sqrt_h,
                 risk.omega_per_sqrt_h,
+                file.risk.se_scale,
+                risk.se_scale,
                 file.provenance.pairs,
                 out.display()
             );

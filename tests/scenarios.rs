@@ -226,3 +226,143 @@ fn a_feed_restarted_after_hours_off_is_met_with_insulin_at_the_restart_itself() 
     assert!(2 * raised >= decided, "{raised} of {decided}");
     assert!(rb.0 <= paper.0);
 }
+
+/// `risk-aware.md` R6: a 25 g rescue at about 60 mg/dL, then a decision 15 minutes later. With
+/// the dextrose record the model knows the BG it reads then is lifted by the rescue; without
+/// it, the jump is unexplained. Built on ICUMM patients of the scenarios' cohort: 24 h of the
+/// schedule, insulin pushed up until BG falls to 60 mg/dL, insulin stopped and 25 g given, a
+/// reading 15 minutes later.
+#[test]
+fn a_dextrose_rescue_in_the_window() {
+    use glycemic_cds::sim::icumm::VirtualPatient;
+    use glycemic_cds::window::{DextroseRecord, GlucoseRecord, InsulinRecord, NutritionRecord, Window, WindowRequest};
+    let cohort = generate(CohortSettings { patients: 20, groups: 5, seed: 41, meter_cv: 0.0, si_drift: 0.0 });
+    let charts = Charts::shipped();
+    let chart = charts.get("A").unwrap();
+    let settings = AdviceSettings::default();
+    let time = |t_h: f64| {
+        glycemic_cds::units::rfc3339(
+            time::macros::datetime!(2026-03-02 00:00 UTC) + time::Duration::seconds_f64((t_h * 3600.0).round()),
+        )
+    };
+    let (mut lower, mut strictly, mut below_without, mut falling, mut cases) = (0, 0, 0, 0, 0);
+    println!(
+        "| patient | BG at rescue | BG 15 min later | rate with record | without | forecast at +2 h with | without |"
+    );
+    for p in &cohort.patients {
+        let s = &cohort.schedules[p.group];
+        let mut v = VirtualPatient::new(p.params, p.g0_mg_dl);
+        let mut glucose = vec![(0.0, p.g0_mg_dl)];
+        let mut insulin: Vec<(f64, f64)> = vec![(0.0, s.insulin_u_per_h.value_at(0.0))];
+        insulin.extend(s.insulin_u_per_h.changes.iter().copied().filter(|&(t, _)| t < 24.0));
+        let mut t = 0.0;
+        while t < 24.0 {
+            t += 1.0;
+            v.advance_through(
+                t,
+                &StepFunction { initial: insulin[0].1, changes: insulin[1..].to_vec() },
+                &s.feed_ml_per_h,
+                s.carbs_g_per_l,
+            );
+            glucose.push((t, v.glucose_mg_dl()));
+        }
+        let set = |insulin: &mut Vec<(f64, f64)>, t: f64, rate: f64| {
+            insulin.retain(|&(x, _)| x < t - 1e-9);
+            insulin.push((t, rate));
+        };
+        // Insulin pushed up until BG reaches 60 mg/dL (read every 15 min), within 12 h.
+        set(&mut insulin, t, 20.0);
+        while v.glucose_mg_dl() > 60.0 && t < 36.0 {
+            t += 0.25;
+            v.advance(t, 20.0, s.feed_ml_per_h.value_at(t), s.carbs_g_per_l);
+            glucose.push((t, v.glucose_mg_dl()));
+        }
+        if v.glucose_mg_dl() > 60.0 {
+            continue;
+        }
+        let rescue_h = t;
+        set(&mut insulin, t, 0.0);
+        v.give_dextrose(25.0);
+        let decision_h = t + 0.25;
+        v.advance(decision_h, 0.0, s.feed_ml_per_h.value_at(t), s.carbs_g_per_l);
+        glucose.push((decision_h, v.glucose_mg_dl()));
+        let start = decision_h - 24.0;
+        let request = |with_dextrose: bool| WindowRequest {
+            patient_id: format!("rescue-{}", p.id),
+            decision_time: time(decision_h),
+            protocol: "A".into(),
+            weight_kg: Some(p.params.weight_kg),
+            target_mg_dl: None,
+            glucose: glucose
+                .iter()
+                .filter(|g| g.0 >= start)
+                .map(|&(t, value)| GlucoseRecord { time: time(t), value, unit: "mg/dL".into(), source: None })
+                .collect(),
+            insulin: std::iter::once((
+                start,
+                StepFunction { initial: insulin[0].1, changes: insulin[1..].to_vec() }.value_at(start),
+            ))
+            .chain(insulin.iter().copied().filter(|&(t, _)| t > start))
+            .map(|(t, rate_u_per_h)| InsulinRecord { time: time(t), rate_u_per_h, source: None })
+            .collect(),
+            nutrition: std::iter::once((start, s.feed_ml_per_h.value_at(start)))
+                .chain(s.feed_ml_per_h.changes.iter().copied().filter(|&(t, _)| t > start && t <= decision_h))
+                .map(|(t, rate_ml_per_h)| NutritionRecord {
+                    time: time(t),
+                    rate_ml_per_h,
+                    carbs_g_per_l: Some(s.carbs_g_per_l),
+                    source: None,
+                })
+                .collect(),
+            dextrose: if with_dextrose {
+                vec![DextroseRecord {
+                    time: Some(time(rescue_h)),
+                    grams: Some(25.0),
+                    start: None,
+                    end: None,
+                    grams_per_h: None,
+                    source: None,
+                }]
+            } else {
+                Vec::new()
+            },
+        };
+        let advise = |with: bool| {
+            let w = Window::from_request(request(with), &charts).unwrap();
+            glycemic_cds::advice::advise(&w, chart, &settings).unwrap()
+        };
+        let (with, without) = (advise(true), advise(false));
+        let (Ok(a), Ok(b)) = (&with.decision.controller, &without.decision.controller) else {
+            continue;
+        };
+        let at_2h = |x: &glycemic_cds::advice::Advice| {
+            x.forecast.as_ref().unwrap().controller.iter().find(|f| (f.t_h - 2.0).abs() < 1e-9).unwrap().mean_mg_dl
+        };
+        let latest = glucose.last().unwrap().1;
+        println!(
+            "| {} | {:.0} | {:.0} | {:.1} | {:.1} | {:.0} | {:.0} |",
+            p.id,
+            glucose[glucose.len() - 2].1,
+            latest,
+            a.rate_u_per_h,
+            b.rate_u_per_h,
+            at_2h(&with),
+            at_2h(&without)
+        );
+        cases += 1;
+        lower += usize::from(a.rate_u_per_h <= b.rate_u_per_h);
+        strictly += usize::from(a.rate_u_per_h < b.rate_u_per_h - 1e-9);
+        below_without += usize::from(at_2h(&with) < at_2h(&without));
+        falling += usize::from(at_2h(&with) < latest);
+    }
+    println!(
+        "{cases} rescues: with the record, the rate is at most the one without in {lower} (below it in {strictly}); \
+         the forecast at +2 h is below the one without in {below_without} and below the reading in {falling}"
+    );
+    assert!(cases >= 10, "{cases}");
+    assert_eq!(lower, cases, "the rate with the record is never above the one without");
+    assert!(2 * strictly >= cases, "and below it in at least half the rescues: {strictly} of {cases}");
+    assert_eq!(below_without, cases, "the model expects the lift to wear off: forecast below the no-record one");
+    // Where the fitted equilibrium lies above the reading the forecast rises even so (3 of 17).
+    assert!(5 * falling >= 4 * cases, "the forecast falls back from the reading in {falling} of {cases}");
+}

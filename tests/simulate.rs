@@ -354,15 +354,25 @@ fn the_trials_windows_validate_to_the_windows_it_decided_on() {
     let mut with_dextrose = 0;
     for p in &cohort.patients {
         for id in ["A", "B"] {
-            let o = run_patient(p, &cohort.schedules[p.group], charts.get(id).unwrap(), &settings, measurement).unwrap();
+            let o =
+                run_patient(p, &cohort.schedules[p.group], charts.get(id).unwrap(), &settings, measurement).unwrap();
             let arm = &o.controller_arms[0].arm;
             assert_eq!(arm.windows.len(), arm.requests.len());
             for (w, r) in arm.windows.iter().zip(&arm.requests) {
                 let v = glycemic_cds::window::Window::from_request(r.clone(), &charts).unwrap();
                 with_dextrose += usize::from(!r.dextrose.is_empty());
                 assert_eq!(v.decision_time, w.decision_time);
-                assert_eq!(v.data.glucose.len(), w.data.glucose.len());
-                for (x, y) in v.data.glucose.iter().zip(&w.data.glucose) {
+                // Readings within one second of each other are one record, the later.
+                let mut g = w.data.glucose.clone();
+                g.dedup_by(|later, earlier| {
+                    let same = (later.t_h - earlier.t_h).abs() < 1.0 / 3600.0;
+                    if same {
+                        *earlier = *later;
+                    }
+                    same
+                });
+                assert_eq!(v.data.glucose.len(), g.len());
+                for (x, y) in v.data.glucose.iter().zip(&g) {
                     assert!((x.t_h - y.t_h).abs() < 1e-3 && (x.glucose_mg_dl - y.glucose_mg_dl).abs() < 1e-9);
                 }
                 for k in 0..=96 {

@@ -138,12 +138,13 @@ pub fn report(c: &Calibration) -> String {
         crate::evaluation::calibration::MAX_PAIR_GAP_H,
         k.no_advice
     );
-    out += "| | omega (per sqrt h) | mean log-likelihood | KS statistic | KS p-value | PIT histogram (tenths) |\n|---|---|---|---|---|---|\n";
+    out += "| | omega (per sqrt h) | kappa (share of se^2) | mean log-likelihood | KS statistic | KS p-value | PIT histogram (tenths) |\n|---|---|---|---|---|---|---|\n";
     for (name, a) in [("before", &c.assessment_before), ("after", &c.assessment_after)] {
         let hist: Vec<String> = a.pit_histogram.iter().map(|h| format!("{:.3}", h)).collect();
         out += &format!(
-            "| {name} | {:.4} | {:.4} | {:.4} | {:.3} | {} |\n",
+            "| {name} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} | {} |\n",
             a.omega_per_sqrt_h,
+            a.se_scale,
             a.mean_log_likelihood,
             a.ks_statistic,
             a.ks_p_value,
@@ -152,7 +153,10 @@ pub fn report(c: &Calibration) -> String {
     }
     for (name, a) in [("before", &c.assessment_before), ("after", &c.assessment_after)] {
         for (limit, rows) in [(70, &a.reliability_70), (80, &a.reliability_80)] {
-            out += &format!("\nReliability of P(BG < {limit}) at the next reading, {name} (omega {:.4}):\n\n", a.omega_per_sqrt_h);
+            out += &format!(
+                "\nReliability of P(BG < {limit}) at the next reading, {name} (omega {:.4}, kappa {:.4}):\n\n",
+                a.omega_per_sqrt_h, a.se_scale
+            );
             out += &table(rows);
         }
     }
@@ -160,7 +164,8 @@ pub fn report(c: &Calibration) -> String {
 }
 
 fn table(rows: &[ReliabilityRow]) -> String {
-    let mut out = String::from("| decile | n | predicted | observed | 95% interval | inside |\n|---|---|---|---|---|---|\n");
+    let mut out =
+        String::from("| decile | n | predicted | observed | 95% interval | inside |\n|---|---|---|---|---|---|\n");
     for (k, r) in rows.iter().enumerate() {
         out += &format!(
             "| {} | {} | {:.4} | {:.4} | {:.4}-{:.4} | {} |\n",

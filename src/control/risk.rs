@@ -54,6 +54,12 @@ pub struct RiskSettings {
     pub omega_per_sqrt_h: f64,
     /// Mean age of the fit's information, as a random-walk variance factor (h): `W / 3`.
     pub effective_age_h: f64,
+    /// The share of the fit's variance of ln beta (`se^2`) that the forecast carries (kappa):
+    /// `e(t)^2 = kappa se^2 + omega^2 (T_eff + t)`. The fit's `se` is the profile likelihood's,
+    /// the uncertainty of beta when the other parameters move with it; the forecast varies
+    /// beta alone with the others held at their fit, and there the data show a far smaller
+    /// spread (`calibrate` learns kappa with omega; `docs/calibration/`).
+    pub se_scale: f64,
     /// How late a check may come and still be covered by the constraint (h).
     pub late_margin_h: f64,
     /// Largest increase over the rate in force, per decision, at low rates (U/h); above
@@ -78,6 +84,7 @@ impl Default for RiskSettings {
             low_mg_dl: 80.0,
             omega_per_sqrt_h: 0.0286,
             effective_age_h: 8.0,
+            se_scale: 1.0,
             late_margin_h: 0.5,
             step_limit_u_per_h: 3.0,
             step_limit_share: 0.5,
@@ -131,7 +138,7 @@ pub struct Outlook {
     pub start: StateEstimate,
     /// Nutrition now (mg/dL/h), held.
     pub nutrition_mg_dl_per_h: f64,
-    /// `se^2` of ln beta, times the surprise factor.
+    /// `kappa se^2` of ln beta, times the surprise factor.
     pub se2: f64,
     /// `omega^2` (per hour), times the surprise factor.
     pub omega2: f64,
@@ -155,7 +162,7 @@ impl Outlook {
             params,
             start,
             nutrition_mg_dl_per_h,
-            se2: factor * se_ln_beta * se_ln_beta,
+            se2: factor * settings.se_scale * se_ln_beta * se_ln_beta,
             omega2: factor * settings.omega_per_sqrt_h * settings.omega_per_sqrt_h,
             effective_age_h: settings.effective_age_h,
         }

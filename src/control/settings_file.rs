@@ -48,7 +48,8 @@ pub fn shipped_provenance() -> Provenance {
 
 /// See [`shipped_provenance`]; `docs/calibration/shipped-risk-settings.json` is the file
 /// `calibrate` wrote, and a test holds the compiled default to it.
-pub const SHIPPED_SOURCE: &str = "windows files icumm-drift-0.15-meter-0.05-seed-901.jsonl, icumm-drift-0.30-meter-0.05-seed-902.jsonl";
+pub const SHIPPED_SOURCE: &str =
+    "windows files icumm-drift-0.15-meter-0.05-seed-901.jsonl, icumm-drift-0.30-meter-0.05-seed-902.jsonl";
 const SHIPPED_PAIRS: usize = 22818;
 const SHIPPED_PATIENTS: usize = 800;
 const SHIPPED_CREATED: &str = "2026-12-18T12:26:44.171505377Z";
@@ -89,11 +90,12 @@ impl RiskSettingsFile {
 impl RiskSettings {
     /// Refuses values the controller cannot use, naming the field.
     pub fn check(&self) -> Result<(), String> {
-        let fields: [(&str, f64, (f64, f64)); 11] = [
+        let fields: [(&str, f64, (f64, f64)); 12] = [
             ("alpha", self.alpha, (1e-4, 0.5)),
             ("low_mg_dl", self.low_mg_dl, (40.0, 150.0)),
             ("omega_per_sqrt_h", self.omega_per_sqrt_h, (0.0, 2.0)),
             ("effective_age_h", self.effective_age_h, (0.0, 48.0)),
+            ("se_scale", self.se_scale, (0.0, 2.0)),
             ("late_margin_h", self.late_margin_h, (0.0, 2.0)),
             ("step_limit_u_per_h", self.step_limit_u_per_h, (0.0, 25.0)),
             ("step_limit_share", self.step_limit_share, (0.0, 2.0)),
@@ -141,10 +143,9 @@ mod tests {
         assert!(e.contains("risk.alpha"), "{e}");
         let e = RiskSettingsFile::parse(b"{}").unwrap_err();
         assert!(e.contains("format"), "{e}");
-        let e = RiskSettingsFile::parse(
-            String::from_utf8(file("{}")).unwrap().replace(SETTINGS_FORMAT, "v0").as_bytes(),
-        )
-        .unwrap_err();
+        let e =
+            RiskSettingsFile::parse(String::from_utf8(file("{}")).unwrap().replace(SETTINGS_FORMAT, "v0").as_bytes())
+                .unwrap_err();
         assert!(e.starts_with("format"), "{e}");
     }
 
@@ -155,8 +156,8 @@ mod tests {
 
     #[test]
     fn the_compiled_default_is_the_shipped_calibration() {
-        let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/calibration/shipped-risk-settings.json"))
-            .unwrap();
+        let bytes =
+            std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/calibration/shipped-risk-settings.json")).unwrap();
         let file = RiskSettingsFile::parse(&bytes).unwrap();
         assert_eq!(file.risk, RiskSettings::default());
         assert_eq!(file.provenance, shipped_provenance());

@@ -1,15 +1,16 @@
 //! Learning the drift of insulin sensitivity from the ward's own data (`risk-aware.md` R3).
 //!
 //! The risk figures and the chance constraint average the forecast over ln beta with variance
-//! `e(t)^2 = se^2 + omega^2 (T_eff + t)` ([`crate::control::Outlook`]). `omega` is a belief
-//! about how fast sensitivity moves; here it is chosen from data.
+//! `e(t)^2 = kappa se^2 + omega^2 (T_eff + t)` ([`crate::control::Outlook`]). `omega` is a
+//! belief about how fast sensitivity moves, `kappa` how much of the fit's uncertainty about
+//! beta shows in a forecast that varies beta alone; here both are chosen from data ([`Spread`]).
 //!
 //! A *pair* is a decision's window and the next BG read of the same patient after it, with the
 //! insulin and feed actually given in between, read from a later window of that patient
 //! ([`pairs`]). For each pair the forecast mixture at the reading's time is built once
 //! ([`PairForecast`]): 20 normal components, one per Gauss-Hermite node of ln beta. Its
-//! predictive log-likelihood is then a cheap function of `omega` alone, maximised by a grid
-//! and golden-section search ([`fit_omega`]). [`assess`] gives what a reader checks: the
+//! predictive log-likelihood is then a cheap function of `(omega, kappa)`, maximised by grids
+//! and golden-section searches ([`fit_spread`]). [`assess`] gives what a reader checks: the
 //! probability-integral-transform histogram with its Kolmogorov-Smirnov test against the
 //! uniform, and the at-check reliability tables of P(BG < 70) and P(BG < 80) with 95% binomial
 //! intervals.
@@ -36,7 +37,32 @@ pub const MAX_PAIR_GAP_H: f64 = 6.0;
 /// The omegas the search considers (per sqrt(hour)).
 pub const OMEGA_RANGE: (f64, f64) = (0.0, 1.0);
 
-/// One decision's forecast of the next BG, ready to be evaluated for any `omega`.
+/// The settings that spread the forecast over ln beta, as `calibrate` fits them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Spread {
+    /// omega (per sqrt(hour)).
+    pub omega_per_sqrt_h: f64,
+    /// kappa.
+    pub se_scale: f64,
+    /// `T_eff` (h), held.
+    pub effective_age_h: f64,
+}
+
+impl Spread {
+    /// The spread of `settings`.
+    pub fn of(settings: &RiskSettings) -> Self {
+        Spread {
+            omega_per_sqrt_h: settings.omega_per_sqrt_h,
+            se_scale: settings.se_scale,
+            effective_age_h: settings.effective_age_h,
+        }
+    }
+}
+
+/// The kappas the search considers.
+pub const SE_SCALE_RANGE: (f64, f64) = (0.0, 2.0);
+
+/// One decision's forecast of the next BG, ready to be evaluated for any spread.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct PairForecast {
     /// Hours from the decision to the reading.
@@ -51,7 +77,7 @@ pub struct PairForecast {
     sd: f64,
     /// The fitted beta.
     beta: f64,
-    /// `se^2` of ln beta.
+    /// `se^2` of ln beta, as the fit gave it.
     se2: f64,
     /// 2 after a surprise (the controller doubles the variance of ln beta), else 1.
     factor: f64,
@@ -59,8 +85,9 @@ pub struct PairForecast {
 
 impl PairForecast {
     /// The standard deviation of ln beta at the reading.
-    fn e(&self, omega: f64, effective_age_h: f64) -> f64 {
-        (self.factor * (self.se2 + omega * omega * (effective_age_h + self.t_h))).max(0.0).sqrt()
+    fn e(&self, s: Spread) -> f64 {
+        let w = s.omega_per_sqrt_h;
+        (self.factor * (s.se_scale * self.se2 + w * w * (s.effective_age_h + self.t_h))).max(0.0).sqrt()
     }
 
     fn component_mean(&self, e: f64, x: f64) -> f64 {
@@ -68,8 +95,8 @@ impl PairForecast {
     }
 
     /// The forecast's `P(BG < y)` at the reading.
-    pub fn cdf(&self, y: f64, omega: f64, effective_age_h: f64) -> f64 {
-        let e = self.e(omega, effective_age_h);
+    pub fn cdf(&self, y: f64, spread: Spread) -> f64 {
+        let e = self.e(spread);
         let sd = self.sd.max(1e-9);
         gauss_hermite()
             .iter()
@@ -86,8 +113,8 @@ impl PairForecast {
     /// teeth, and a likelihood on it would prefer a too-small omega (it did, in this module's
     /// recovery test). The figures themselves are cumulative chances, which the 20 nodes give
     /// well.
-    pub fn log_density(&self, omega: f64, effective_age_h: f64) -> f64 {
-        let e = self.e(omega, effective_age_h);
+    pub fn log_density(&self, spread: Spread) -> f64 {
+        let e = self.e(spread);
         let sd = self.sd.max(1e-9);
         // log-sum-exp over the nodes, so that a reading far in a tail still counts.
         let terms: Vec<f64> = density_rule()
@@ -103,15 +130,16 @@ impl PairForecast {
     }
 }
 
-/// A trapezoid rule for `E[f(xi)]`, `xi ~ N(0, 1)`, on 321 points over [-8, 8], weights summing
-/// to 1: fine enough that the mixture's density is smooth for any omega the search tries.
+/// A trapezoid rule for `E[f(xi)]`, `xi ~ N(0, 1)`, on 241 points over [-6, 6] (the mass
+/// beyond is 2e-9), weights summing to 1: fine enough that the mixture's density is smooth for
+/// any spread the search tries.
 fn density_rule() -> &'static [(f64, f64)] {
     static RULE: std::sync::OnceLock<Vec<(f64, f64)>> = std::sync::OnceLock::new();
     RULE.get_or_init(|| {
-        const K: usize = 320;
+        const K: usize = 240;
         let points: Vec<(f64, f64)> = (0..=K)
             .map(|k| {
-                let x = -8.0 + 16.0 * k as f64 / K as f64;
+                let x = -6.0 + 12.0 * k as f64 / K as f64;
                 (x, (-0.5 * x * x).exp())
             })
             .collect();
@@ -214,35 +242,56 @@ fn pair_forecast(
     })
 }
 
-/// The predictive log-likelihood of the pairs under `omega` (per sqrt(hour)).
-pub fn log_likelihood(pairs: &[PairForecast], omega: f64, effective_age_h: f64) -> f64 {
-    pairs.par_iter().map(|p| p.log_density(omega, effective_age_h)).sum()
+/// The predictive log-likelihood of the pairs under a spread.
+pub fn log_likelihood(pairs: &[PairForecast], spread: Spread) -> f64 {
+    pairs.par_iter().map(|p| p.log_density(spread)).sum()
 }
 
-/// The `omega` in [`OMEGA_RANGE`] with the largest predictive log-likelihood: a grid of 0.05,
-/// then golden-section search between its best point's neighbours, to 1e-4.
-pub fn fit_omega(pairs: &[PairForecast], effective_age_h: f64) -> f64 {
-    let ll = |w: f64| log_likelihood(pairs, w, effective_age_h);
-    let (lo, hi) = OMEGA_RANGE;
-    let steps = ((hi - lo) / 0.05).round() as usize;
-    let grid: Vec<f64> = (0..=steps).map(|k| lo + (hi - lo) * k as f64 / steps as f64).collect();
-    let best = grid.iter().copied().map(|w| (w, ll(w))).max_by(|a, b| a.1.total_cmp(&b.1)).map_or(lo, |b| b.0);
-    let (mut a, mut b) = ((best - 0.05).max(lo), (best + 0.05).min(hi));
+/// The maximum of `f` on `[lo, hi]`: the best point of a grid of `steps`, then golden-section
+/// search between its neighbours, to `tolerance`. Returns the point and its value.
+fn maximise(f: impl Fn(f64) -> f64, lo: f64, hi: f64, steps: usize, tolerance: f64) -> (f64, f64) {
+    let h = (hi - lo) / steps as f64;
+    let best = (0..=steps).map(|k| lo + h * k as f64).map(|x| (x, f(x))).max_by(|a, b| a.1.total_cmp(&b.1));
+    let (best, best_value) = best.unwrap_or((lo, f(lo)));
+    let (mut a, mut b) = ((best - h).max(lo), (best + h).min(hi));
     let phi = 0.5 * (5f64.sqrt() - 1.0);
     let (mut c, mut d) = (b - phi * (b - a), a + phi * (b - a));
-    let (mut fc, mut fd) = (ll(c), ll(d));
-    while b - a > 1e-4 {
+    let (mut fc, mut fd) = (f(c), f(d));
+    while b - a > tolerance {
         if fc > fd {
             (b, d, fd) = (d, c, fc);
             c = b - phi * (b - a);
-            fc = ll(c);
+            fc = f(c);
         } else {
             (a, c, fc) = (c, d, fd);
             d = a + phi * (b - a);
-            fd = ll(d);
+            fd = f(d);
         }
     }
-    0.5 * (a + b)
+    let x = 0.5 * (a + b);
+    let v = f(x);
+    // The grid's best point stands when the search found nothing better (a maximum at an end).
+    if v >= best_value { (x, v) } else { (best, best_value) }
+}
+
+/// The `omega` in [`OMEGA_RANGE`] with the largest predictive log-likelihood, kappa and `T_eff`
+/// held: a grid of 0.1, then golden-section search, to 1e-4.
+pub fn fit_omega(pairs: &[PairForecast], held: Spread) -> f64 {
+    let ll = |w: f64| log_likelihood(pairs, Spread { omega_per_sqrt_h: w, ..held });
+    maximise(ll, OMEGA_RANGE.0, OMEGA_RANGE.1, 10, 1e-4).0
+}
+
+/// `omega` and kappa with the largest predictive log-likelihood, `T_eff` held: for each kappa
+/// the best omega ([`fit_omega`]); kappa by a grid of 0.2 on [`SE_SCALE_RANGE`], then
+/// golden-section search, to 0.005.
+pub fn fit_spread(pairs: &[PairForecast], effective_age_h: f64) -> Spread {
+    let held = |k: f64| Spread { omega_per_sqrt_h: 0.0, se_scale: k, effective_age_h };
+    let profile = |k: f64| {
+        let w = fit_omega(pairs, held(k));
+        log_likelihood(pairs, Spread { omega_per_sqrt_h: w, ..held(k) })
+    };
+    let (k, _) = maximise(profile, SE_SCALE_RANGE.0, SE_SCALE_RANGE.1, 10, 0.005);
+    Spread { omega_per_sqrt_h: fit_omega(pairs, held(k)), ..held(k) }
 }
 
 /// One row of a reliability table: pairs whose predicted chance falls in one decile.
@@ -320,6 +369,8 @@ pub fn binomial_interval(n: usize, p: f64) -> (f64, f64) {
 pub struct Assessment {
     /// The drift assessed (per sqrt(hour)).
     pub omega_per_sqrt_h: f64,
+    /// The share of the fit's se^2 assessed (kappa).
+    pub se_scale: f64,
     /// Mean predictive log-likelihood per pair.
     pub mean_log_likelihood: f64,
     /// Share of the PIT values in each tenth of [0, 1].
@@ -342,21 +393,21 @@ impl Assessment {
     }
 }
 
-/// The PIT histogram, the KS test and the reliability tables of `pairs` under `omega`.
-pub fn assess(pairs: &[PairForecast], omega: f64, effective_age_h: f64) -> Assessment {
+/// The PIT histogram, the KS test and the reliability tables of `pairs` under a spread.
+pub fn assess(pairs: &[PairForecast], spread: Spread) -> Assessment {
     let n = pairs.len();
-    let pit: Vec<f64> = pairs.par_iter().map(|p| p.cdf(p.measured_mg_dl, omega, effective_age_h)).collect();
+    let pit: Vec<f64> = pairs.par_iter().map(|p| p.cdf(p.measured_mg_dl, spread)).collect();
     let mut histogram = [0.0; 10];
     for &u in &pit {
         histogram[((u * 10.0) as usize).min(9)] += 1.0 / n.max(1) as f64;
     }
     let (ks_statistic, ks_p_value) = ks_uniform(pit);
-    let table = |limit: f64| {
-        reliability(pairs.iter().map(|p| (p.cdf(limit, omega, effective_age_h), p.measured_mg_dl < limit)).collect())
-    };
+    let table =
+        |limit: f64| reliability(pairs.iter().map(|p| (p.cdf(limit, spread), p.measured_mg_dl < limit)).collect());
     Assessment {
-        omega_per_sqrt_h: omega,
-        mean_log_likelihood: log_likelihood(pairs, omega, effective_age_h) / n.max(1) as f64,
+        omega_per_sqrt_h: spread.omega_per_sqrt_h,
+        se_scale: spread.se_scale,
+        mean_log_likelihood: log_likelihood(pairs, spread) / n.max(1) as f64,
         pit_histogram: histogram,
         ks_statistic,
         ks_p_value,
@@ -389,28 +440,30 @@ pub struct Calibration {
     pub counts: PairCounts,
     /// The settings in force before.
     pub before: RiskSettings,
-    /// The same with the fitted omega.
+    /// The same with the fitted omega and kappa.
     pub after: RiskSettings,
-    /// The pairs under the old omega.
+    /// The pairs under the old spread.
     pub assessment_before: Assessment,
-    /// The pairs under the fitted omega.
+    /// The pairs under the fitted spread.
     pub assessment_after: Assessment,
 }
 
-/// Pairs the windows, fits omega with `T_eff` held, and assesses both. The decisions are made
-/// again under `settings` (whose controller's risk settings are the "before").
+/// Pairs the windows, fits omega and kappa with `T_eff` held, and assesses both. The
+/// decisions are made again under `settings` (whose controller's risk settings are the
+/// "before").
 pub fn calibrate(windows: &[Window], charts: &Charts, settings: &AdviceSettings) -> Calibration {
     let before = settings.controller.risk_settings();
     let (pairs, counts) = pairs(windows, charts, settings);
-    let t_eff = before.effective_age_h;
-    let omega = fit_omega(&pairs, t_eff);
-    let after = RiskSettings { omega_per_sqrt_h: (omega * 1e4).round() / 1e4, ..before };
+    let fitted = fit_spread(&pairs, before.effective_age_h);
+    let round = |x: f64| (x * 1e4).round() / 1e4;
+    let after =
+        RiskSettings { omega_per_sqrt_h: round(fitted.omega_per_sqrt_h), se_scale: round(fitted.se_scale), ..before };
     Calibration {
         counts,
         before,
         after,
-        assessment_before: assess(&pairs, before.omega_per_sqrt_h, t_eff),
-        assessment_after: assess(&pairs, after.omega_per_sqrt_h, t_eff),
+        assessment_before: assess(&pairs, Spread::of(&before)),
+        assessment_after: assess(&pairs, Spread::of(&after)),
     }
 }
 
@@ -426,14 +479,14 @@ mod tests {
     fn the_mixture_is_a_distribution() {
         let p = case(180.0, 20.0, 12.0, 2.0, 0.2, 1.0, 150.0);
         // The density integrates to 1 and its integral up to y is the CDF (trapezoid rule).
-        let omega = 0.1;
-        let (lo, hi, n) = (-3000.0, 500.0, 35_000);
+        let spread = Spread { omega_per_sqrt_h: 0.1, se_scale: 1.0, effective_age_h: 8.0 };
+        let (lo, hi, n) = (-1500.0, 500.0, 20_000);
         let h = (hi - lo) / n as f64;
         let mut total = 0.0;
         let mut below = 0.0;
         for k in 0..=n {
             let y = lo + k as f64 * h;
-            let f = PairForecast { measured_mg_dl: y, ..p }.log_density(omega, 8.0).exp();
+            let f = PairForecast { measured_mg_dl: y, ..p }.log_density(spread).exp();
             let wt = if k == 0 || k == n { 0.5 } else { 1.0 };
             total += wt * f * h;
             if y <= 150.0 {
@@ -441,48 +494,55 @@ mod tests {
             }
         }
         assert!((total - 1.0).abs() < 1e-6, "{total}");
-        assert!((below - p.cdf(150.0, omega, 8.0)).abs() < 1e-3, "{below}");
+        assert!((below - p.cdf(150.0, spread)).abs() < 1e-3, "{below}");
     }
 
     #[test]
     fn with_beta_known_the_forecast_is_normal() {
         // se = 0 and omega = 0: one normal, mean m0 - beta J.
         let p = case(180.0, 20.0, 10.0, 2.0, 0.0, 1.0, 150.0);
-        assert!((p.cdf(140.0, 0.0, 8.0) - 0.5).abs() < 1e-12);
-        assert!((p.cdf(150.0, 0.0, 8.0) - standard_normal().cdf(1.0)).abs() < 1e-12);
+        let s = Spread { omega_per_sqrt_h: 0.0, se_scale: 1.0, effective_age_h: 8.0 };
+        assert!((p.cdf(140.0, s) - 0.5).abs() < 1e-12);
+        assert!((p.cdf(150.0, s) - standard_normal().cdf(1.0)).abs() < 1e-12);
         let expected = -0.5 * 1.0 - 10f64.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
-        assert!((p.log_density(0.0, 8.0) - expected).abs() < 1e-9);
+        assert!((p.log_density(s) - expected).abs() < 1e-9);
+        // kappa = 0 with omega = 0 leaves beta known whatever se is.
+        let q = case(180.0, 20.0, 10.0, 2.0, 0.4, 1.0, 150.0);
+        let known = Spread { se_scale: 0.0, ..s };
+        assert!((q.cdf(150.0, known) - p.cdf(150.0, s)).abs() < 1e-12);
     }
 
     #[test]
-    fn omega_is_recovered_from_draws_of_its_own_model() {
-        // Readings drawn from the mixture with a known omega: the fit finds it again.
+    fn omega_and_kappa_are_recovered_from_draws_of_their_own_model() {
+        // Readings drawn from the mixture with a known spread: the fit finds it again.
         use rand::{Rng, SeedableRng};
         use rand_distr::{Distribution, StandardNormal};
-        let truth = 0.25;
+        let truth = Spread { omega_per_sqrt_h: 0.25, se_scale: 0.5, effective_age_h: 8.0 };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let pairs: Vec<PairForecast> = (0..2500)
+        let pairs: Vec<PairForecast> = (0..1500)
             .map(|_| {
                 let t_h = [0.5, 1.0, 2.0][rng.random_range(0..3)];
                 let beta = rng.random_range(1.0..6.0);
                 let j = rng.random_range(2.0..12.0) * t_h;
-                let se: f64 = rng.random_range(0.05..0.3);
+                let se: f64 = rng.random_range(0.1..0.8);
                 let sd = 6.0 + 6.0 * t_h;
                 let mut p = case(200.0, j, sd, beta, se, t_h, 0.0);
-                let e = p.e(truth, 8.0);
+                let e = p.e(truth);
                 let xi: f64 = StandardNormal.sample(&mut rng);
                 let noise: f64 = StandardNormal.sample(&mut rng);
                 p.measured_mg_dl = p.m0 - beta * (e * xi).exp() * j + sd * noise;
                 p
             })
             .collect();
-        let fitted = fit_omega(&pairs, 8.0);
-        assert!((fitted - truth).abs() < 0.03, "fitted {fitted}");
-        let a = assess(&pairs, fitted, 8.0);
+        let fitted = fit_spread(&pairs, 8.0);
+        assert!((fitted.omega_per_sqrt_h - truth.omega_per_sqrt_h).abs() < 0.04, "fitted {fitted:?}");
+        assert!((fitted.se_scale - truth.se_scale).abs() < 0.25, "fitted {fitted:?}");
+        let a = assess(&pairs, fitted);
         assert!(a.ks_p_value > 0.01, "{a:?}");
         assert!(a.reliable(30), "{a:?}");
-        // A much smaller omega is detectably wrong.
-        assert!(assess(&pairs, 0.0, 8.0).ks_p_value < a.ks_p_value);
+        // Far too little spread is detectably wrong.
+        let none = Spread { omega_per_sqrt_h: 0.0, se_scale: 0.0, effective_age_h: 8.0 };
+        assert!(assess(&pairs, none).ks_p_value < a.ks_p_value);
     }
 
     #[test]

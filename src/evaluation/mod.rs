@@ -1,7 +1,7 @@
 //! Evaluation: statistics, the region table, and the trial's summary.
 
+pub mod calibration;
 pub mod regions;
 pub mod retrospective;
 pub mod stats;
-pub mod calibration;
 pub mod trial_summary;

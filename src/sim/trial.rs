@@ -276,12 +276,25 @@ impl Course<'_> {
             protocol: self.chart.id().to_string(),
             weight_kg: Some(self.spec.params.weight_kg),
             target_mg_dl: None,
-            glucose: self
-                .glucose
-                .iter()
-                .filter(|o| o.t_h >= start && o.t_h <= t_h)
-                .map(|o| GlucoseRecord { time: time(o.t_h), value: o.glucose_mg_dl, unit: "mg/dL".into(), source: None })
-                .collect(),
+            glucose: {
+                // Two readings in one second of the clock (a training sample at the end of the
+                // training window) are one record, the later, as a meter's interface would send.
+                let mut kept: Vec<&Observation> = Vec::new();
+                for o in self.glucose.iter().filter(|o| o.t_h >= start && o.t_h <= t_h) {
+                    match kept.last_mut() {
+                        Some(last) if Self::at(last.t_h) == Self::at(o.t_h) => *last = o,
+                        _ => kept.push(o),
+                    }
+                }
+                kept.into_iter()
+                    .map(|o| GlucoseRecord {
+                        time: time(o.t_h),
+                        value: o.glucose_mg_dl,
+                        unit: "mg/dL".into(),
+                        source: None,
+                    })
+                    .collect()
+            },
             insulin: records(&self.insulin)
                 .into_iter()
                 .map(|(t, rate_u_per_h)| InsulinRecord { time: time(t), rate_u_per_h, source: None })
