@@ -395,6 +395,24 @@ proptest! {
         prop_assert!(a.next_check_after_h <= i.hold_h + 1e-9 && a.next_check_after_h >= 0.25 - 1e-9);
         if surprise { prop_assert!(a.next_check_after_h <= 1.0 + 1e-9); }
         if i.latest_bg_mg_dl < 100.0 { prop_assert!(a.rate_u_per_h == 0.0); }
+        // R2 by brute force: the check chosen keeps the low side at every grid time up to it
+        // plus the margin (and the high side while the mean rises), and no later candidate
+        // up to the one chosen from does.
+        if a.bounds.is_some_and(|b| b.u_max >= 0.0) {
+            let keeps = |c: f64| {
+                grid(c + risk.late_margin_h).into_iter().all(|t| o.p_below(t, a.rate_u_per_h, risk.low_mg_dl) <= risk.alpha + 1e-9)
+                    && (!o.rising(a.rate_u_per_h) || o.p_above(c, a.rate_u_per_h, risk.high_mg_dl) <= 0.05)
+            };
+            let c = a.next_check_after_h;
+            if c > 0.25 + 1e-9 {
+                prop_assert!(keeps(c), "the check at {c} h breaks the constraint");
+            }
+            for later in [0.25, 0.5, 1.0, 2.0].into_iter().filter(|&x| x > c + 1e-9 && x <= a.hold_interval_h.min(if surprise { 1.0 } else { f64::INFINITY }) + 1e-9) {
+                if a.guards.iter().all(|g| g.code() != "hyperglycaemia_floor") {
+                    prop_assert!(!keeps(later), "a later check at {later} h keeps the constraint, {c} h chosen");
+                }
+            }
+        }
     }
 }
 

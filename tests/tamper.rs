@@ -63,7 +63,8 @@ async fn every_recommendation_record_holds_the_controller_and_its_settings() {
         ("alpha", 0.05),
         ("low_mg_dl", 80.0),
         // The shipped calibration (`risk-aware.md` R3; 0.15 before it).
-        ("omega_per_sqrt_h", 0.0286),
+        ("omega_per_sqrt_h", 0.0381),
+        ("se_scale", 0.1151),
         ("late_margin_h", 0.5),
         ("step_limit_u_per_h", 3.0),
     ] {

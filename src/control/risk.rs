@@ -82,9 +82,9 @@ impl Default for RiskSettings {
         Self {
             alpha: 0.05,
             low_mg_dl: 80.0,
-            omega_per_sqrt_h: 0.0286,
+            omega_per_sqrt_h: 0.0381,
             effective_age_h: 8.0,
-            se_scale: 1.0,
+            se_scale: 0.1151,
             late_margin_h: 0.5,
             step_limit_u_per_h: 3.0,
             step_limit_share: 0.5,
@@ -404,6 +404,15 @@ pub struct RiskFigures {
 /// and the standard deviation for a known beta.
 fn moments(outlook: &Outlook, insulin_u_per_h: &StepFunction, t: f64) -> (f64, f64, f64) {
     let p = outlook.params;
+    if insulin_u_per_h.changes.is_empty() {
+        // A constant rate (every advised rate): the outlook's closed forms, `J = k u / beta`.
+        let j = if p.beta_mg_dl_per_u > 0.0 {
+            outlook.k(t) * insulin_u_per_h.initial / p.beta_mg_dl_per_u
+        } else {
+            -(-p.gamma_per_h * t).exp_m1() / p.gamma_per_h * insulin_u_per_h.initial
+        };
+        return (outlook.m0(t), j, outlook.sd(t));
+    }
     let nutrition = StepFunction::constant(outlook.nutrition_mg_dl_per_h);
     let no_insulin = Params { beta_mg_dl_per_u: 0.0, ..p };
     let unit_insulin = Params { beta_mg_dl_per_u: 1.0, ..p };
@@ -590,10 +599,23 @@ fn next_check(outlook: &Outlook, rate: f64, latest_h: f64, risk: &RiskSettings) 
     let mut candidates: Vec<f64> = CHECK_CANDIDATES_H.iter().map(|&c| c.min(latest_h)).collect();
     candidates.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
     let rising = outlook.rising(rate);
+    // The low side, once per grid time: the earliest time where the chance passes alpha (the
+    // grid of a candidate `c` is every 15 min to `c` plus the margin, and `c` plus the margin
+    // itself).
+    let first_breach = |horizon: f64| {
+        grid(horizon).into_iter().find(|&t| outlook.p_below(t, rate, risk.low_mg_dl) > risk.alpha + 1e-9)
+    };
+    let last = candidates[candidates.len() - 1] + risk.late_margin_h;
+    let on_quarter = |x: f64| ((x / 0.25).round() * 0.25 - x).abs() < 1e-9;
+    let breach = first_breach(last);
     let safe = |c: f64| {
-        let low_ok = grid(c + risk.late_margin_h)
-            .into_iter()
-            .all(|t| outlook.p_below(t, rate, risk.low_mg_dl) <= risk.alpha + 1e-9);
+        let horizon = c + risk.late_margin_h;
+        let low_ok = if on_quarter(horizon) {
+            breach.is_none_or(|t| t > horizon + 1e-9)
+        } else {
+            // An off-grid candidate (a chart's latest check) has its own end point.
+            first_breach(horizon).is_none()
+        };
         let high_ok = !rising || outlook.p_above(c, rate, risk.high_mg_dl) <= NEXT_CHECK_HIGH_PROBABILITY;
         low_ok && high_ok
     };

@@ -50,10 +50,10 @@ pub fn shipped_provenance() -> Provenance {
 /// `calibrate` wrote, and a test holds the compiled default to it.
 pub const SHIPPED_SOURCE: &str =
     "windows files icumm-drift-0.15-meter-0.05-seed-901.jsonl, icumm-drift-0.30-meter-0.05-seed-902.jsonl";
-const SHIPPED_PAIRS: usize = 22818;
+const SHIPPED_PAIRS: usize = 22523;
 const SHIPPED_PATIENTS: usize = 800;
-const SHIPPED_CREATED: &str = "2026-12-18T12:26:44.171505377Z";
-const SHIPPED_ENGINE: &str = "glycemic-cds 0.1.0 (msg-lqg 4)";
+const SHIPPED_CREATED: &str = "2026-12-18T12:57:40.772117567Z";
+const SHIPPED_ENGINE: &str = "glycemic-cds 0.1.0 (msg-lqg 5)";
 
 /// A settings file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
