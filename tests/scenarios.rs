@@ -151,7 +151,7 @@ fn sensitivity_doubled_mid_course_gives_no_more_lows_and_the_surprise_fires_with
 }
 
 #[test]
-fn sensitivity_halved_gives_no_low_and_a_median_maximum_within_20_mg_dl_of_the_papers() {
+fn sensitivity_halved_gives_no_low_and_the_median_patients_highest_bg_no_higher_than_the_papers() {
     let halved = |p: &mut PatientSpec| p.params.si_step = Some((CHANGE_H * 60.0, 0.5));
     let outcomes = run(halved, |_| {}, Measurement::with_noise(0.0));
     let [paper, rb] = report("insulin sensitivity halved at 30 h", &outcomes, 1.0, CHANGE_H);
@@ -171,7 +171,9 @@ fn sensitivity_halved_gives_no_low_and_a_median_maximum_within_20_mg_dl_of_the_p
     gaps.sort_by(f64::total_cmp);
     let median = 0.5 * (gaps[9] + gaps[10]);
     println!("  median gap {median:+.1} mg/dL, largest {:+.1}; cohort highest {:.1} vs {:.1}", gaps[19], rb.3, paper.3);
-    assert!(median <= 20.0, "the median patient's highest BG within 20 mg/dL of the paper's: {median:+.1}");
+    // R5 dropped the first build's "within 20 mg/dL"; with the relative step and the calibrated
+    // spread the median patient's highest BG is below the paper's (-9.0 mg/dL when written).
+    assert!(median <= 0.0, "the median patient's highest BG no higher than the paper's: {median:+.1}");
 }
 
 #[test]
