@@ -55,6 +55,16 @@ info:
     of another patient (422 `patient_mismatch`, naming the resource). Guard texts give their
     limits in numbers. Nothing was removed or renamed.
 
+    Engine msg-lqg 5 (calibrated risk, `spec/risk-aware.md` Revision 2): the risk figures, the
+    chance constraint and the next check average the forecast over insulin sensitivity with a
+    spread learned from data by `glycemic-cds calibrate` (omega, the drift per sqrt(hour), and
+    kappa, the share of the fit's variance of ln beta a forecast shows) and loaded with
+    `--risk-settings`; the shipped settings are in `docs/calibration/`. The same fields, with
+    figures that now match observed frequencies far more closely (the README measures how
+    closely). Every audit record holds the settings in force with their provenance (source,
+    pairs, patients, date, engine) under `settings.risk_settings_provenance`. No field of this
+    API was added, removed or renamed.
+
     Research software: not validated clinically.
   license:
     name: MIT OR Apache-2.0

@@ -473,3 +473,36 @@ async fn revoking_a_key_ends_its_sessions_and_a_revoked_key_cannot_log_in() {
     assert!(r.text.contains("This key was revoked"), "{}", r.text);
     assert!(again.session().is_none());
 }
+
+#[tokio::test]
+async fn the_advice_page_lists_dextrose_and_says_where_the_risk_settings_were_learned() {
+    let app = spawn_app().await;
+    let mut w = example("window-typical.json");
+    w["patient_id"] = json!("ward-2-bed-4");
+    let decision = glycemic_cds::window::Window::from_json(
+        &serde_json::to_vec(&w).unwrap(),
+        &glycemic_cds::protocol::Charts::shipped(),
+    )
+    .unwrap()
+    .decision_time;
+    let at = |min: i64| glycemic_cds::units::rfc3339(decision - time::Duration::minutes(min));
+    w["dextrose"] = json!([
+        {"time": at(200), "grams": 25.0},
+        {"start": at(120), "end": at(60), "grams_per_h": 5.0}
+    ]);
+    let r = app.post_window(&w).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    let id = r.json["id"].as_str().unwrap().to_string();
+    let mut c = Client::new(&app);
+    c.login(&app.keys[&Role::Clinician]).await;
+    let page = c.get(&format!("/ui/recommendations/{id}")).await;
+    assert_eq!(page.status, StatusCode::OK);
+    assert!(page.text.contains("Dextrose (glucose input to the model)"), "{}", page.text);
+    assert!(page.text.contains("data-field=\"window.dextrose.0.grams\""), "the bolus");
+    assert!(page.text.contains("data-field=\"window.dextrose.1.grams_per_h\""), "the infusion");
+    assert!(page.text.contains("(infusion)") && page.text.contains("(bolus)"));
+    // R3: where the spread over insulin sensitivity was learned, from the stored record.
+    let note = page.text.split("id=\"risk-provenance\"").nth(1).expect("the provenance note");
+    let pairs = glycemic_cds::control::shipped_provenance().pairs.to_string();
+    assert!(note.contains(&pairs) && note.contains("icumm-drift"), "{note}");
+}

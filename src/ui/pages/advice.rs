@@ -249,6 +249,9 @@ pub fn recommendation(
             div.advices { (protocol_card(r, o)) (model_card(r, o)) }
             @if matches!(r.lqg, LqgSection::Available { risk: Some(_), .. }) {
                 p.note { "\u{201c}Before next check\u{201d} is the largest chance at any time from now to the model's next check and " (format!("{late_min:.0}")) " min after it, in case the check is late; \u{201c}at next check\u{201d} is the chance at that time." }
+                @if let Some(p) = provenance(v) {
+                    p.note #risk-provenance { (p) }
+                }
             }
             (why(r))
             h2 { "Picture" }
@@ -279,6 +282,27 @@ fn why(r: &Recommendation) -> Markup {
             }
         }
     }
+}
+
+/// Where the record's risk settings came from, in words: what a clinician needs to know to
+/// trust "5% chance" (`risk-aware.md` R3).
+fn provenance(v: &RecordView) -> Option<String> {
+    let settings = v.record.settings.as_ref()?;
+    let p = settings.get("risk_settings_provenance")?;
+    let risk = settings.pointer("/controller/risk");
+    let number = |k: &str| risk.and_then(|r| r.get(k)).and_then(serde_json::Value::as_f64);
+    let day = p["created"].as_str().map(|c| c.get(..10).unwrap_or(c)).unwrap_or("an unknown date");
+    Some(format!(
+        "The spread of these chances over insulin sensitivity was learned from {} pairs of a decision and the next BG, of {} patients ({}; {}){}.",
+        p["pairs"].as_u64().unwrap_or(0),
+        p["patients"].as_u64().unwrap_or(0),
+        p["source"].as_str().unwrap_or("unknown source"),
+        day,
+        match (number("omega_per_sqrt_h"), number("se_scale")) {
+            (Some(w), Some(k)) => format!(": drift {w} per \u{221a}h, {:.0}% of the fit's uncertainty", 100.0 * k),
+            _ => String::new(),
+        }
+    ))
 }
 
 fn data_used(w: &WindowRequest, o: &WardZone) -> Markup {
@@ -315,6 +339,33 @@ fn data_used(w: &WindowRequest, o: &WardZone) -> Markup {
                             td.num { @if let Some(c) = n.carbs_g_per_l { (field(&format!("window.nutrition.{k}.carbs_g_per_l"), c)) } @else { "140 (default)" } }
                         }
                     } }
+                }
+            }
+            @if !w.dextrose.is_empty() {
+                div.scroll {
+                    table {
+                        caption { "Dextrose (glucose input to the model)" }
+                        thead { tr { th scope="col" { "Given" } th.num scope="col" { "Amount" } } }
+                        tbody { @for (k, d) in w.dextrose.iter().enumerate() {
+                            tr {
+                                @if let (Some(time), Some(g)) = (&d.time, d.grams) {
+                                    td { (t(time)) " (bolus)" }
+                                    td.num { (field(&format!("window.dextrose.{k}.grams"), g)) " g" }
+                                } @else {
+                                    td {
+                                        @if let Some(start) = &d.start { (t(start)) }
+                                        " to "
+                                        @if let Some(end) = &d.end { (t(end)) } @else { "now" }
+                                        " (infusion)"
+                                    }
+                                    td.num {
+                                        @if let Some(r) = d.grams_per_h { (field(&format!("window.dextrose.{k}.grams_per_h"), r)) }
+                                        " g/h"
+                                    }
+                                }
+                            }
+                        } }
+                    }
                 }
             }
         }
