@@ -223,12 +223,18 @@ fn the_risk_bounded_advice_carries_its_bounds_risk_and_next_check() {
     assert!(*rate_u_per_h <= binding.value_u_per_h.unwrap() + 1e-9, "rounded down to the binding bound");
     // The next check is the chart's or earlier.
     assert!(next_check_at.unwrap() <= r.next_check_at);
-    // The risk figures: the advised rate carries no more risk of a low than the paper's here.
+    // The risk figures: the advised rate keeps the chance constraint, and the two rates' risks
+    // are ordered as the rates are. (With the first build's wide spread this case advised less
+    // than the paper's rate; with the calibrated one, R3, it advises more: 6.2 against 5.3 U/h.)
     let risk = risk.unwrap();
     let LqgSection::Available { risk: paper_risk, .. } = &paper.lqg else { unreachable!() };
     assert!(risk.lqg.p_below_80_before_next_check <= 0.05 + 1e-3, "{risk:?}");
     assert!(risk.lqg.p_below_70_before_next_check <= risk.lqg.p_below_80_before_next_check);
-    assert!(risk.lqg.p_below_80_before_next_check <= paper_risk.unwrap().lqg.p_below_80_before_next_check);
+    let (ours, theirs) = (risk.lqg.p_below_80_before_next_check, paper_risk.unwrap().lqg.p_below_80_before_next_check);
+    // The paper's figures run to the chart's check; here the risk-bounded check is the same.
+    assert_eq!(next_check_at.unwrap(), paper.next_check_at);
+    assert!(*rate_u_per_h > paper_rate);
+    assert!(ours >= theirs, "more insulin, no less risk: {ours} vs {theirs}");
     // Both controllers report the chart's rate's risk the same way when the next check is the same.
     if next_check_at == &paper_next_check(&paper) {
         assert_eq!(risk.protocol, paper_risk.unwrap().protocol);
