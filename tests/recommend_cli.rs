@@ -259,3 +259,42 @@ fn every_environment_variable_is_in_the_help() {
         assert!(help.contains(n), "{n} missing from --help");
     }
 }
+
+#[test]
+fn a_risk_settings_file_changes_the_risk_figures_and_a_bad_one_stops_the_command_naming_the_field() {
+    let dir = std::env::temp_dir().join(format!("glycemic-cds-risk-settings-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let window = std::fs::read(example("window-typical.json")).unwrap();
+    let run = |settings: Option<&std::path::Path>| {
+        let mut cmd = bin();
+        cmd.arg("recommend");
+        if let Some(s) = settings {
+            cmd.arg("--risk-settings").arg(s);
+        }
+        with_stdin(cmd, &window)
+    };
+    let shipped = run(None);
+    assert!(shipped.status.success(), "{}", String::from_utf8_lossy(&shipped.stderr));
+    // The first build's wide spread: a valid file, a different advice or risk.
+    let wide = run(Some(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/docs/calibration/first-build-risk-settings.json"
+    ))));
+    assert!(wide.status.success(), "{}", String::from_utf8_lossy(&wide.stderr));
+    let (a, b) = (&lines(&shipped)[0]["lqg"], &lines(&wide)[0]["lqg"]);
+    assert_ne!((&a["rate_u_per_h"], &a["risk"]), (&b["rate_u_per_h"], &b["risk"]), "the file is in force");
+
+    let bad = dir.join("bad.json");
+    std::fs::write(
+        &bad,
+        br#"{"format": "glycemic-cds risk settings 1", "risk": {"omega_per_sqrt_h": -1},
+            "provenance": {"source": "x", "pairs": 1, "patients": 1, "created": "2026-12-18T00:00:00Z", "engine_version": "x"}}"#,
+    )
+    .unwrap();
+    let out = run(Some(&bad));
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.json") && err.contains("risk.omega_per_sqrt_h") && err.contains("outside"), "{err}");
+    assert!(out.stdout.is_empty(), "nothing advised under a refused file");
+    let _ = std::fs::remove_dir_all(&dir);
+}
