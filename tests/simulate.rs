@@ -351,7 +351,6 @@ fn the_trials_windows_validate_to_the_windows_it_decided_on() {
     let settings = [AdviceSettings::default()];
     let measurement = Measurement { keep_windows: true, ..Measurement::with_noise(0.05) };
     let mut compared = 0;
-    let mut with_dextrose = 0;
     for p in &cohort.patients {
         for id in ["A", "B"] {
             let o =
@@ -360,7 +359,6 @@ fn the_trials_windows_validate_to_the_windows_it_decided_on() {
             assert_eq!(arm.windows.len(), arm.requests.len());
             for (w, r) in arm.windows.iter().zip(&arm.requests) {
                 let v = glycemic_cds::window::Window::from_request(r.clone(), &charts).unwrap();
-                with_dextrose += usize::from(!r.dextrose.is_empty());
                 assert_eq!(v.decision_time, w.decision_time);
                 // Readings within one second of each other are one record, the later.
                 let mut g = w.data.glucose.clone();
@@ -387,5 +385,4 @@ fn the_trials_windows_validate_to_the_windows_it_decided_on() {
         }
     }
     assert!(compared > 100, "{compared}");
-    let _ = with_dextrose;
 }

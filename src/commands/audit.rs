@@ -79,31 +79,36 @@ async fn open(database: &str) -> anyhow::Result<(Store, tokio::task::JoinHandle<
     store::open(database).await.context("opening the audit database")
 }
 
+/// Hands every row of the chain to `each`, in order, a page of 1,000 at a time.
+pub async fn each_row(store: &Store, mut each: impl FnMut(ChainRow) -> anyhow::Result<()>) -> anyhow::Result<()> {
+    let mut after = 0;
+    loop {
+        let rows = store.chain_rows(after, 1000).await?;
+        if rows.is_empty() {
+            return Ok(());
+        }
+        for r in rows {
+            after = r.seq;
+            each(r)?;
+        }
+    }
+}
+
 /// Writes every record to `out`; returns how many.
 pub async fn export(database: &str, out: &Path) -> anyhow::Result<i64> {
     let (store, writer) = open(database).await?;
     let file = std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?;
     let mut w = std::io::BufWriter::new(file);
-    let (mut after, mut n) = (0, 0);
-    loop {
-        let rows = store.chain_rows(after, 1000).await?;
-        if rows.is_empty() {
-            break;
-        }
-        for r in rows {
-            after = r.seq;
-            let line = Line {
-                sequence: r.seq,
-                record_id: r.record_id,
-                prev_hash: r.prev_hash,
-                hash: r.hash,
-                content: r.content,
-            };
-            serde_json::to_writer(&mut w, &line)?;
-            w.write_all(b"\n")?;
-            n += 1;
-        }
-    }
+    let mut n = 0;
+    each_row(&store, |r| {
+        let line =
+            Line { sequence: r.seq, record_id: r.record_id, prev_hash: r.prev_hash, hash: r.hash, content: r.content };
+        serde_json::to_writer(&mut w, &line)?;
+        w.write_all(b"\n")?;
+        n += 1;
+        Ok(())
+    })
+    .await?;
     w.flush()?;
     w.get_ref().sync_all().with_context(|| format!("writing {}", out.display()))?;
     drop(store);

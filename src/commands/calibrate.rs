@@ -48,35 +48,30 @@ pub fn read_windows(path: &Path, charts: &Charts) -> anyhow::Result<Vec<Window>>
 /// records were not recommendations with a readable window.
 pub async fn audit_windows(database: &str) -> anyhow::Result<(Vec<Window>, usize)> {
     let (store, writer) = store::open(database).await.context("opening the audit database")?;
-    let (mut after, mut windows, mut skipped) = (0, Vec::new(), 0);
-    loop {
-        let rows = store.chain_rows(after, 1000).await?;
-        if rows.is_empty() {
-            break;
-        }
-        for r in rows {
-            after = r.seq;
-            // The chain's content is `{"sequence": n, "record": ...}`.
-            #[derive(serde::Deserialize)]
-            struct Content {
-                record: serde_json::Value,
-            }
-            let Some(record) = serde_json::from_str::<Content>(&r.content)
-                .ok()
-                .map(|c| c.record)
-                .filter(|c| c["kind"] == Kind::Recommendation.as_str())
-            else {
-                continue;
-            };
-            match serde_json::from_value::<RecommendationRecord>(record)
-                .ok()
-                .and_then(|rec| crate::service::stored_window(&rec).ok())
-            {
-                Some(w) => windows.push(w),
-                None => skipped += 1,
-            }
-        }
+    let (mut windows, mut skipped) = (Vec::new(), 0);
+    // The chain's content is `{"sequence": n, "record": ...}`.
+    #[derive(serde::Deserialize)]
+    struct Content {
+        record: serde_json::Value,
     }
+    super::audit::each_row(&store, |r| {
+        let Some(record) = serde_json::from_str::<Content>(&r.content)
+            .ok()
+            .map(|c| c.record)
+            .filter(|c| c["kind"] == Kind::Recommendation.as_str())
+        else {
+            return Ok(());
+        };
+        match serde_json::from_value::<RecommendationRecord>(record)
+            .ok()
+            .and_then(|rec| crate::service::stored_window(&rec).ok())
+        {
+            Some(w) => windows.push(w),
+            None => skipped += 1,
+        }
+        Ok(())
+    })
+    .await?;
     drop(store);
     writer.await.ok();
     Ok((windows, skipped))
