@@ -3,7 +3,7 @@
 
 use glycemic_cds::control::{
     ControlInputs, Envelope, LqrWeights, Outlook, RATE_TOLERANCE_U_PER_H, RiskSettings, gauss_hermite, grid,
-    normal_quantile, risk_bounded_lqg, risk_figures,
+    normal_cdf, normal_quantile, risk_bounded_lqg, risk_figures,
 };
 use glycemic_cds::model::{Params, StateEstimate, StepFunction};
 use glycemic_cds::protocol::TargetRange;
@@ -166,6 +166,35 @@ fn on_20_random_cases_the_realised_chance_at_u_max_is_alpha_by_monte_carlo() {
         assert!((0.04..=0.06).contains(&realised), "case {done}: {realised}");
         done += 1;
     }
+}
+
+#[test]
+fn the_normal_cdf_agrees_with_statrs_and_with_its_own_symmetry_into_the_tails() {
+    use statrs::distribution::{ContinuousCDF, Normal};
+    let reference = Normal::standard();
+    for k in -1200..=1200 {
+        let x = k as f64 / 100.0;
+        let (ours, theirs) = (normal_cdf(x), reference.cdf(x));
+        // Absolute agreement everywhere; relative agreement where the chance is not negligible
+        // (statrs is good to about 1e-10: at -2 it is 4.5e-11 off glibc in relative terms, at -3.66 8e-11).
+        assert!((ours - theirs).abs() < 1e-10, "x {x}: {ours} against {theirs}");
+        if x > -8.5 {
+            assert!((ours / theirs - 1.0).abs() < 1e-9, "x {x}: {ours} against {theirs}");
+        }
+        assert!((ours + normal_cdf(-x) - 1.0).abs() < 1e-15, "x {x}");
+    }
+    assert_eq!(normal_cdf(-9.0), 0.0);
+    assert_eq!(normal_cdf(9.0), 1.0);
+    // Tail values from the C library's erfc (glibc), a third implementation.
+    for (x, p) in [
+        (-2.0, 0.02275013194817922),
+        (-4.0, 3.1671241833119965e-05),
+        (-6.0, 9.865876450377012e-10),
+        (-8.49, 1.0331854986168661e-17),
+    ] {
+        assert!((normal_cdf(x) / p - 1.0).abs() < 1e-13, "x {x}: {}", normal_cdf(x));
+    }
+    assert!((normal_cdf(1.0) - 0.841_344_746_068_542_9).abs() < 1e-15);
 }
 
 #[test]

@@ -31,6 +31,6 @@ pub use guard::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, RiskBo
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
 pub use risk::{
     CHECK_CANDIDATES_H, Outlook, RATE_TOLERANCE_U_PER_H, RiskFigures, RiskSettings, chance_below, gauss_hermite, grid,
-    normal_quantile, risk_bounded_lqg, risk_figures,
+    normal_cdf, normal_quantile, risk_bounded_lqg, risk_figures,
 };
 pub use settings_file::{Provenance, RiskSettingsFile, SETTINGS_FORMAT, shipped_provenance};

@@ -112,8 +112,20 @@ pub fn normal_quantile(p: f64) -> f64 {
     standard_normal().inverse_cdf(p)
 }
 
-fn normal_cdf(x: f64) -> f64 {
-    standard_normal().cdf(x)
+/// `Phi(x)` of the standard normal, as `erfc(-x / sqrt 2) / 2` (the `libm` crate's erfc, a
+/// port of musl's, accurate to about an ulp: the risk figures call it 20 times per grid point
+/// and root-find step, and it is 3-4 times quicker than `statrs`'s series).
+///
+/// Beyond 8.5 standard deviations the answer is 0 or 1 to within 1e-17 (`Phi(-8.5)` is
+/// 9.5e-18), and is returned without the erfc: many Gauss-Hermite nodes sit that far out.
+pub fn normal_cdf(x: f64) -> f64 {
+    if x < -8.5 {
+        0.0
+    } else if x > 8.5 {
+        1.0
+    } else {
+        0.5 * libm::erfc(-x * std::f64::consts::FRAC_1_SQRT_2)
+    }
 }
 
 fn normal_pdf(x: f64) -> f64 {

@@ -21,11 +21,11 @@ use std::collections::BTreeMap;
 
 use rayon::prelude::*;
 use serde::Serialize;
-use statrs::distribution::{Binomial, ContinuousCDF, DiscreteCDF, Normal};
+use statrs::distribution::{Binomial, DiscreteCDF};
 
 use super::stats::kolmogorov_cdf;
 use crate::advice::{AdviceSettings, decide};
-use crate::control::{RiskSettings, gauss_hermite};
+use crate::control::{RiskSettings, gauss_hermite, normal_cdf};
 use crate::model::{Params, StateEstimate, predict_state};
 use crate::protocol::Charts;
 use crate::window::Window;
@@ -100,7 +100,7 @@ impl PairForecast {
         let sd = self.sd.max(1e-9);
         gauss_hermite()
             .iter()
-            .map(|&(x, w)| w * standard_normal().cdf((y - self.component_mean(e, x)) / sd))
+            .map(|&(x, w)| w * normal_cdf((y - self.component_mean(e, x)) / sd))
             .sum::<f64>()
             .clamp(0.0, 1.0)
     }
@@ -146,11 +146,6 @@ fn density_rule() -> &'static [(f64, f64)] {
         let total: f64 = points.iter().map(|p| p.1).sum();
         points.into_iter().map(|(x, w)| (x, w / total)).collect()
     })
-}
-
-fn standard_normal() -> &'static Normal {
-    static N: std::sync::OnceLock<Normal> = std::sync::OnceLock::new();
-    N.get_or_init(Normal::standard)
 }
 
 /// How the windows turned into pairs.
@@ -503,7 +498,7 @@ mod tests {
         let p = case(180.0, 20.0, 10.0, 2.0, 0.0, 1.0, 150.0);
         let s = Spread { omega_per_sqrt_h: 0.0, se_scale: 1.0, effective_age_h: 8.0 };
         assert!((p.cdf(140.0, s) - 0.5).abs() < 1e-12);
-        assert!((p.cdf(150.0, s) - standard_normal().cdf(1.0)).abs() < 1e-12);
+        assert!((p.cdf(150.0, s) - 0.841_344_746_068_542_9).abs() < 1e-12);
         let expected = -0.5 * 1.0 - 10f64.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
         assert!((p.log_density(s) - expected).abs() < 1e-9);
         // kappa = 0 with omega = 0 leaves beta known whatever se is.

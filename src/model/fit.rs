@@ -397,6 +397,10 @@ impl Profile<'_> {
     fn sums(&self, gamma: f64) -> Sums {
         let ln_2pi = (2.0 * std::f64::consts::PI).ln();
         let mut out = Sums { half_ln_2pi_w: 0.0, m: [0.0; 3], b: [0.0; 2], zz: 0.0, k: 0.0 };
+        // `sum ln w` as the ln of a running product, folded into `ln_w` before it could
+        // underflow: one ln per many intervals instead of one each (the ln was a fifth of a
+        // recommendation's time). Each w is in (0, 2], so the product only falls.
+        let (mut ln_w, mut product) = (0.0f64, 1.0f64);
         for interval in &self.grid.intervals {
             // One exp per segment: 1 - A is accumulated as a product of the segments' a, and
             // w = 1 - A^2 = (1 - A)(1 + A).
@@ -414,7 +418,15 @@ impl Profile<'_> {
             let w = one_minus_a_total * (1.0 + a_total);
             let z = interval.to_mg_dl - a_total * interval.from_mg_dl - cd;
             let (x1, x2) = (one_minus_a_total, -ci);
-            out.half_ln_2pi_w += 0.5 * (ln_2pi + w.ln());
+            if w < 1e-100 {
+                ln_w += w.ln();
+            } else {
+                if product < 1e-200 {
+                    ln_w += product.ln();
+                    product = 1.0;
+                }
+                product *= w;
+            }
             out.m[0] += x1 * x1 / w;
             out.m[1] += x1 * x2 / w;
             out.m[2] += x2 * x2 / w;
@@ -423,6 +435,7 @@ impl Profile<'_> {
             out.zz += z * z / w;
             out.k += 1.0;
         }
+        out.half_ln_2pi_w = 0.5 * (out.k * ln_2pi + ln_w + product.ln());
         out
     }
 
