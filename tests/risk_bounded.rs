@@ -183,8 +183,8 @@ fn the_normal_cdf_agrees_with_statrs_and_with_its_own_symmetry_into_the_tails() 
         }
         assert!((ours + normal_cdf(-x) - 1.0).abs() < 1e-15, "x {x}");
     }
-    assert_eq!(normal_cdf(-9.0), 0.0);
-    assert_eq!(normal_cdf(9.0), 1.0);
+    assert!(normal_cdf(-9.0).abs() < f64::MIN_POSITIVE);
+    assert!((normal_cdf(9.0) - 1.0).abs() < f64::EPSILON);
     // Tail values from the C library's erfc (glibc), a third implementation.
     for (x, p) in [
         (-2.0, 0.02275013194817922),
