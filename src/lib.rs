@@ -59,3 +59,6 @@ pub mod ui;
 pub mod units;
 pub mod window;
 pub mod wire;
+
+#[cfg(test)]
+mod layering;
