@@ -273,6 +273,10 @@ enum Command {
         /// Worker threads (default: one per core).
         #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
         threads: Option<usize>,
+        /// Also measure candidate corrections of the forecast's mean (a constant offset; a
+        /// rebound below 130 or 150 mg/dL) for the at-check reliability; the file is unchanged.
+        #[arg(long)]
+        candidates: bool,
     },
     /// Run the HTTP service (SQLite audit log, created and migrated on first start).
     Serve {
@@ -614,7 +618,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             tokio::runtime::Runtime::new().context("starting the runtime")?.block_on(commands::serve::run(opts))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Calibrate { input, database, out, force, risk_settings, protocols, threads: n } => {
+        Command::Calibrate { input, database, out, force, risk_settings, protocols, threads: n, candidates } => {
             anyhow::ensure!(
                 force || !out.exists(),
                 "{} exists: give another --output, or --force to overwrite it",
@@ -651,7 +655,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 (true, None) => anyhow::bail!("give --input FILE or --database URL"),
             };
             let created = glycemic_cds::units::rfc3339(time::OffsetDateTime::now_utc());
-            let (file, text) = commands::calibrate::run(&windows, &source, &charts, &settings, &created)?;
+            let (file, text) = commands::calibrate::run(&windows, &source, &charts, &settings, &created, candidates)?;
             println!("{text}");
             let mut json = serde_json::to_string_pretty(&file)?;
             json.push('\n');

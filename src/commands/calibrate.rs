@@ -11,7 +11,9 @@ use serde::Serialize;
 
 use crate::advice::{AdviceSettings, engine_version};
 use crate::control::{Provenance, RiskSettingsFile, SETTINGS_FORMAT};
-use crate::evaluation::calibration::{Assessment, Calibration, ReliabilityRow, calibrate};
+use crate::evaluation::calibration::{
+    Assessment, Calibration, CandidateReport, ReliabilityRow, calibrate, measure_candidates,
+};
 use crate::protocol::Charts;
 use crate::store::{self, Kind};
 use crate::window::{Window, parse_request};
@@ -85,13 +87,15 @@ struct Measured<'a> {
 }
 
 /// Calibrates on `windows` and returns the settings file (provenance dated `created`) and the
-/// report printed.
+/// report printed; with `candidates`, the report ends with the measurement of the candidate
+/// mean corrections (which change nothing in the file).
 pub fn run(
     windows: &[Window],
     source: &str,
     charts: &Charts,
     settings: &AdviceSettings,
     created: &str,
+    candidates: bool,
 ) -> anyhow::Result<(RiskSettingsFile, String)> {
     let c = calibrate(windows, charts, settings);
     anyhow::ensure!(
@@ -118,7 +122,57 @@ pub fn run(
         })
         .ok(),
     };
-    Ok((file, report(&c)))
+    let mut text = report(&c);
+    if candidates {
+        text += &candidate_table(&measure_candidates(&c.pairs, c.before.effective_age_h));
+    }
+    Ok((file, text))
+}
+
+/// The candidates' table: parameter, spread, fit, and the top two deciles of each reliability
+/// table with the count of deciles outside.
+fn candidate_table(reports: &[CandidateReport]) -> String {
+    let mut out = String::from(
+        "\nCandidate mean corrections (measured for a decision on R4; the controller uses none of them; \
+         fitted and assessed on these pairs):\n\n\
+         | correction | parameter | omega | kappa | mean log-likelihood | KS statistic | PIT top tenth | \
+         P(<70) decile 10: predicted / observed (interval) | P(<80) decile 9 | P(<80) decile 10 | deciles outside (70 / 80) |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let cell = |r: &ReliabilityRow| {
+        format!(
+            "{:.4} / {:.4} ({:.4}-{:.4}){}",
+            r.predicted,
+            r.observed,
+            r.interval.0,
+            r.interval.1,
+            if r.inside() { "" } else { " out" }
+        )
+    };
+    for c in reports {
+        let a = &c.assessment;
+        let (Some(d70), Some(d9), Some(d10)) =
+            (a.reliability_70.last(), a.reliability_80.iter().rev().nth(1), a.reliability_80.last())
+        else {
+            continue;
+        };
+        out += &format!(
+            "| {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} | {} | {} | {} | {} / {} |\n",
+            c.correction.label(),
+            c.parameter,
+            a.omega_per_sqrt_h,
+            a.se_scale,
+            a.mean_log_likelihood,
+            a.ks_statistic,
+            a.pit_histogram[9],
+            cell(d70),
+            cell(d9),
+            cell(d10),
+            c.outside.0,
+            c.outside.1
+        );
+    }
+    out
 }
 
 /// The text `calibrate` prints.

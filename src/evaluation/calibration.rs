@@ -441,6 +441,9 @@ pub struct Calibration {
     pub assessment_before: Assessment,
     /// The pairs under the fitted spread.
     pub assessment_after: Assessment,
+    /// The pairs themselves, for further measurement ([`measure_candidates`]).
+    #[serde(skip)]
+    pub pairs: Vec<PairForecast>,
 }
 
 /// Pairs the windows, fits omega and kappa with `T_eff` held, and assesses both. The
@@ -459,12 +462,117 @@ pub fn calibrate(windows: &[Window], charts: &Charts, settings: &AdviceSettings)
         after,
         assessment_before: assess(&pairs, Spread::of(&before)),
         assessment_after: assess(&pairs, Spread::of(&after)),
+        pairs,
     }
+}
+
+/// A change to the forecast's mean that `calibrate --candidates` measures for a spec decision
+/// on R4 (the at-check reliability): none of these is used by the controller or the figures.
+///
+/// Measured on the trial's cohorts, the forecast's mean sits a few mg/dL low exactly where the
+/// low figures come from: a forecast of 90-130 mg/dL after the insulin was cut is followed by a
+/// reading about 5-6 mg/dL higher (MSG has no counter-regulation), while the same forecasts
+/// under much insulin are about 2 mg/dL high. These candidates ask whether a correction learned
+/// like omega would bring the top deciles inside their intervals.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum MeanCorrection {
+    /// The forecast as the controller makes it.
+    None,
+    /// A constant `b` mg/dL added to every component's mean.
+    Offset,
+    /// `c (pivot - mean)` mg/dL added where the central mean is below `pivot` mg/dL: a rebound
+    /// that grows as the forecast falls.
+    Rebound {
+        /// The pivot (mg/dL).
+        below_mg_dl: f64,
+    },
+}
+
+impl MeanCorrection {
+    /// The candidates `calibrate --candidates` measures.
+    pub const MEASURED: [MeanCorrection; 4] = [
+        MeanCorrection::None,
+        MeanCorrection::Offset,
+        MeanCorrection::Rebound { below_mg_dl: 130.0 },
+        MeanCorrection::Rebound { below_mg_dl: 150.0 },
+    ];
+
+    /// A short name for the report.
+    pub fn label(&self) -> String {
+        match self {
+            MeanCorrection::None => "none".into(),
+            MeanCorrection::Offset => "constant offset b".into(),
+            MeanCorrection::Rebound { below_mg_dl } => format!("rebound c (below {below_mg_dl:.0} mg/dL)"),
+        }
+    }
+
+    /// The search range of the correction's parameter.
+    fn range(&self) -> (f64, f64) {
+        match self {
+            MeanCorrection::None => (0.0, 0.0),
+            MeanCorrection::Offset => (-10.0, 10.0),
+            MeanCorrection::Rebound { .. } => (0.0, 0.5),
+        }
+    }
+
+    /// `pair` with its mean moved by the correction of parameter `x`.
+    fn apply(&self, pair: &PairForecast, x: f64) -> PairForecast {
+        let shift = match self {
+            MeanCorrection::None => 0.0,
+            MeanCorrection::Offset => x,
+            MeanCorrection::Rebound { below_mg_dl } => x * (below_mg_dl - (pair.m0 - pair.beta * pair.j)).max(0.0),
+        };
+        PairForecast { m0: pair.m0 + shift, ..*pair }
+    }
+}
+
+/// One candidate's measurement: its parameter, the spread refitted under it, and the
+/// assessment of the corrected pairs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CandidateReport {
+    /// The candidate.
+    pub correction: MeanCorrection,
+    /// Its fitted parameter (`b` in mg/dL, `c` per mg/dL; 0 for none).
+    pub parameter: f64,
+    /// The assessment under the corrected mean and the spread refitted with it.
+    pub assessment: Assessment,
+    /// Deciles with at least 30 cases outside their interval, P(BG < 70) and P(BG < 80).
+    pub outside: (usize, usize),
+}
+
+/// The parameter of `correction` with the largest predictive log-likelihood under `held`: a
+/// grid of 20 over its range, then golden-section search, to 1e-3.
+pub fn fit_correction(pairs: &[PairForecast], correction: MeanCorrection, held: Spread) -> f64 {
+    let (lo, hi) = correction.range();
+    if hi <= lo {
+        return 0.0;
+    }
+    let moved = |x: f64| pairs.iter().map(|p| correction.apply(p, x)).collect::<Vec<_>>();
+    maximise(|x| log_likelihood(&moved(x), held), lo, hi, 20, 1e-3).0
+}
+
+/// Each of [`MeanCorrection::MEASURED`] fitted to `pairs` by predictive log-likelihood (its
+/// parameter first, under the spread fitted without it; then the spread again under it) and
+/// assessed on the same pairs: in-sample, one or two parameters on thousands of pairs.
+pub fn measure_candidates(pairs: &[PairForecast], effective_age_h: f64) -> Vec<CandidateReport> {
+    let plain = fit_spread(pairs, effective_age_h);
+    MeanCorrection::MEASURED
+        .iter()
+        .map(|&correction| {
+            let parameter = fit_correction(pairs, correction, plain);
+            let corrected: Vec<PairForecast> = pairs.iter().map(|p| correction.apply(p, parameter)).collect();
+            let assessment = assess(&corrected, fit_spread(&corrected, effective_age_h));
+            let out = |rows: &[ReliabilityRow]| rows.iter().filter(|r| r.n >= 30 && !r.inside()).count();
+            let outside = (out(&assessment.reliability_70), out(&assessment.reliability_80));
+            CandidateReport { correction, parameter, assessment, outside }
+        })
+        .collect()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
 
     fn case(m0: f64, j: f64, sd: f64, beta: f64, se: f64, t_h: f64, y: f64) -> PairForecast {
         PairForecast { t_h, measured_mg_dl: y, m0, j, sd, beta, se2: se * se, factor: 1.0 }
@@ -538,6 +646,33 @@ mod tests {
         // Far too little spread is detectably wrong.
         let none = Spread { omega_per_sqrt_h: 0.0, se_scale: 0.0, effective_age_h: 8.0 };
         assert!(assess(&pairs, none).ks_p_value < a.ks_p_value);
+    }
+
+    #[test]
+    fn a_planted_offset_is_found_and_the_rebound_moves_only_low_forecasts() {
+        // Draws from the forecast itself (beta known), then readings moved 4 mg/dL up: the
+        // offset candidate finds about 4 (the standard error of a mean of 800 draws of sd 8 is
+        // 0.28), and the moved pairs fit better.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let normal = rand_distr::Normal::new(0.0, 1.0).unwrap();
+        let pairs: Vec<PairForecast> = (0..800)
+            .map(|k| {
+                let m0 = 110.0 + (k % 7) as f64 * 10.0;
+                let y = m0 - 20.0 + 8.0 * rand_distr::Distribution::sample(&normal, &mut rng) + 4.0;
+                case(m0, 10.0, 8.0, 2.0, 0.0, 1.0, y)
+            })
+            .collect();
+        let known = Spread { omega_per_sqrt_h: 0.0, se_scale: 1.0, effective_age_h: 0.0 };
+        let b = fit_correction(&pairs, MeanCorrection::Offset, known);
+        assert!((b - 4.0).abs() < 0.8, "{b}");
+        assert!(fit_correction(&pairs, MeanCorrection::None, known).abs() < 1e-12);
+        let moved: Vec<PairForecast> = pairs.iter().map(|p| MeanCorrection::Offset.apply(p, b)).collect();
+        assert!(log_likelihood(&moved, known) > log_likelihood(&pairs, known));
+        let rebound = MeanCorrection::Rebound { below_mg_dl: 130.0 };
+        let high = case(200.0, 10.0, 8.0, 2.0, 0.1, 1.0, 180.0);
+        let low = case(120.0, 10.0, 8.0, 2.0, 0.1, 1.0, 100.0);
+        assert_eq!(rebound.apply(&high, 0.2), high);
+        assert!((rebound.apply(&low, 0.2).m0 - (120.0 + 0.2 * 30.0)).abs() < 1e-12);
     }
 
     #[test]
