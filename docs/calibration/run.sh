@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Reproduces docs/calibration/README.md: calibrate on ICUMM cohorts with drift 0, 0.15 and 0.3
 # (training seeds 921-923, exact meter and a 5% meter), then assess the fitted omega on a
-# held-out cohort of the same drift (seeds 931-933) run under it.
+# held-out cohort of the same drift (seeds 931-933) run under it, with the candidate mean
+# corrections measured there (`calibrate --candidates`).
 # Usage: docs/calibration/run.sh [OUT_DIR]   (needs `cargo build --release`)
 set -euo pipefail
 B="${GLYCEMIC_CDS_BIN:-target/release/glycemic-cds}"
@@ -22,7 +23,7 @@ for meter in 0 0.05; do
       --output "$OUT/$name-held-out" > /dev/null 2>&1
     # The held-out pairs assessed under the trained omega: the "before" of this run.
     "$B" calibrate --input "$OUT/$name-held-out/windows.jsonl" --risk-settings "$OUT/$name.json" \
-      --output "$OUT/$name-held-out.json" --force > "$OUT/$name-held-out.md"
+      --output "$OUT/$name-held-out.json" --force --candidates > "$OUT/$name-held-out.md"
     echo "$name: trained $(grep -o '"omega_per_sqrt_h": [0-9.e-]*' "$OUT/$name.json" | head -1) $(grep -o '"se_scale": [0-9.e-]*' "$OUT/$name.json" | head -1)"
   done
 done

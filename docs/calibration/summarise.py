@@ -26,3 +26,20 @@ for meter in ("0", "0.05"):
             cells.append(f"{top[3].strip()} / {top[4].strip()} [{top[5].strip()}]")
             outside.append(str(sum(1 for r in rows if int(r[2]) >= 30 and r[6].strip() == "no")))
         print(f"| {drift}, {meter} | {risk['omega_per_sqrt_h']} | {risk['se_scale']} | {pairs} | {ks} ({p}) | {hist} | {cells[0]} | {cells[1]} | {'; '.join(outside)} of 10 |")
+
+# The candidate mean corrections (`calibrate --candidates`), when the held-out runs measured them.
+rows = []
+for meter in ("0", "0.05"):
+    for drift in ("0", "0.15", "0.3"):
+        text = (out / f"drift-{drift}-meter-{meter}-held-out.md").read_text()
+        block = re.search(r"Candidate mean corrections.*?\n\n(.*?)(\n\n|$)", text, re.S)
+        if not block:
+            continue
+        for line in block.group(1).splitlines()[2:]:
+            c = [x.strip() for x in line.split("|")[1:-1]]
+            rows.append(f"| {drift}, {meter} | {c[0]} | {c[1]} | {c[4]} | {c[5]} | {c[6]} | {c[7]} | {c[9]} | {c[10]} |")
+if rows:
+    print()
+    print("| cohort (drift, meter CV) | correction | parameter | mean log-likelihood | KS statistic | PIT top tenth | P(BG < 70) top decile | P(BG < 80) top decile | deciles outside (70 / 80) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
