@@ -26,17 +26,21 @@
 //! | [`report`] | SVG figures (plotters), the picture of one recommendation, and Markdown tables |
 //! | [`wire`] | the boundary's serializable types: the recommendation, audit records, feedback |
 //! | [`problem`] | RFC 9457 problem documents for every refusal |
+//! | [`fhir`] | FHIR R4 resources (a Bundle, prefetch) read into the native window; MedicationRequest suggestions |
 //! | [`service`] | the application layer every entry point calls: validate, decide, audit, answer |
-//! | [`store`] | the audit log behind the `AuditStore` trait; SQLite with hash chain and group commit |
+//! | [`store`] | the audit log behind the `AuditStore` trait: SQLite or PostgreSQL, hash chain, group commit |
 //! | [`api`] | the HTTP facade: routes, errors as problem+json, API keys, metrics |
+//! | [`cds`] | the CDS Hooks 2.0.1 service: discovery, JWT checks, prefetch, cards |
 //! | [`ui`] | the pages for clinicians and auditors: sessions, CSRF, maud templates, the access log's views |
-//! | [`commands`] | the command-line jobs (`serve`, `recommend`, `simulate`, `evaluate`, `cohort`, `keys`, `healthcheck`) |
+//! | [`commands`] | the command-line jobs (`serve`, `recommend`, `simulate`, `calibrate`, `evaluate`, `cohort`, `audit`, `keys`, `healthcheck`) |
 //!
-//! Data flows one way. The facades (`api`, `ui`, `commands`) call `service` (or, for the trial and
-//! the evaluation, `sim` and `evaluation`), which call `advice`, which calls `model`, `control`
-//! and `protocol`. `wire` is built from engine types at the boundary; `store` is called by
-//! `service` only. The engine (`units` to `evaluation`) never touches HTTP, SQL, clocks or the
-//! network: "now" is always an argument.
+//! Data flows one way. The facades (`api`, `cds`, `ui`, `commands`) call `service` (or, for the
+//! trial and the evaluation, `sim` and `evaluation`), which call `advice`, which calls `model`,
+//! `control` and `protocol`. `wire` is built from engine types at the boundary. The engine
+//! (`units` to `evaluation`, with `report`, `wire`, `problem` and `fhir`) never touches HTTP,
+//! SQL, clocks or the network: "now" is always an argument, and a test on the source holds it
+//! to that. Not yet so: the facades still name `store` types (keys, sessions, the access log,
+//! the export's chain walk), and `api` and `ui` import each other.
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
 

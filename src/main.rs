@@ -712,7 +712,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             };
             // Advice is for now: decision times are checked against this clock.
             let now = time::OffsetDateTime::now_utc();
-            let summary = commands::recommend::run_with(reader, writer, &engine, Some(now), bundle.as_ref())?;
+            let summary = commands::recommend::run(reader, writer, &engine, Some(now), bundle.as_ref())?;
             tracing::info!(ok = summary.ok, failed = summary.failed, "recommend finished");
             Ok(if summary.failed == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }

@@ -1,4 +1,5 @@
-//! The API's one error type: every refusal, and the only place HTTP statuses are chosen.
+//! The API's one error type: every refusal of the REST routes and the place their HTTP statuses
+//! are chosen (the middleware's own refusals and the pages choose theirs where they are made).
 
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -105,7 +106,7 @@ impl ApiError {
         }
     }
 
-    /// The problem document: the only place statuses are chosen.
+    /// The problem document, with the status of the refusal.
     pub fn problem(&self) -> Problem {
         let unauthorized = |code: &str| Problem::new(401, code, "Authentication required", self.to_string());
         match self {

@@ -143,18 +143,9 @@ fn trim_newline(mut line: &[u8]) -> &[u8] {
 }
 
 /// Reads windows from `input` and writes recommendations to `output`. `now` is the clock the
-/// decision times are checked against (`None`: no check).
+/// decision times are checked against (`None`: no check); with `bundle`, every document is read
+/// as a FHIR Bundle.
 pub fn run(
-    input: impl BufRead,
-    output: impl Write,
-    engine: &Engine,
-    now: Option<OffsetDateTime>,
-) -> Result<Summary, RecommendError> {
-    run_with(input, output, engine, now, None)
-}
-
-/// [`run`], reading every document as a FHIR Bundle when `bundle` is given.
-pub fn run_with(
     mut input: impl BufRead,
     mut output: impl Write,
     engine: &Engine,

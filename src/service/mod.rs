@@ -1,7 +1,8 @@
 //! The application layer: every entry point hands it a request and the caller, and it
 //! validates, decides, audits through the [`AuditStore`](crate::store::AuditStore) and returns a
-//! typed answer. Facades (the REST handlers in [`crate::api`], the `recommend` command, and
-//! next CDS Hooks and FHIR) translate to and from it; they never decide.
+//! typed answer. Facades (the REST handlers in [`crate::api`], the CDS Hooks service in
+//! [`crate::cds`], the pages in [`crate::ui`] and the `recommend` command) translate to and from
+//! it; they never decide.
 //!
 //! A window's path, from any entry point:
 //!

@@ -114,18 +114,18 @@ impl Verifier {
     }
 }
 
-/// Checks a whole chain: `(records, head hash)` or the first break.
-pub fn verify<'a>(rows: impl IntoIterator<Item = &'a ChainRow>) -> Result<(i64, String), Break> {
-    let mut v = Verifier::default();
-    for row in rows {
-        v.check(row)?;
-    }
-    Ok(v.head())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A whole chain through one [`Verifier`]: `(records, head hash)` or the first break.
+    fn verify<'a>(rows: impl IntoIterator<Item = &'a ChainRow>) -> Result<(i64, String), Break> {
+        let mut v = Verifier::default();
+        for row in rows {
+            v.check(row)?;
+        }
+        Ok(v.head())
+    }
 
     fn chain(n: i64) -> Vec<ChainRow> {
         let mut prev = GENESIS.to_string();

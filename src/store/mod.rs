@@ -1,8 +1,10 @@
 //! The audit log: append-only, hash-chained, committed before the caller is answered.
 //!
 //! [`AuditStore`] is what the application layer ([`crate::service`]) needs of a backend; the
-//! service never learns which one it has. [`sqlite::SqliteStore`] is the one backend today
-//! (through sqlx and `migrations/`); [`open`] picks the backend from the database URL.
+//! service never learns which one it has. Two backends implement it through sqlx:
+//! [`sqlite::SqliteStore`] (`migrations/sqlite/`, the default, embedded) and
+//! [`postgres::PgStore`] (`migrations/postgres/`, for replicas sharing one database); [`open`]
+//! picks one from the database URL.
 //!
 //! Every backend keeps the same promises:
 //! - records are only ever appended; sequence numbers run 1, 2, 3, ... without gaps;
