@@ -164,7 +164,7 @@ pub fn app(state: AppState) -> NormalizePath<Router> {
     NormalizePath::trim_trailing_slash(router(state))
 }
 
-/// Every path the service routes, in the order of [`handlers`]. The router is built from this
+/// Every path the service routes, in the order of `handlers`. The router is built from this
 /// list, so a path cannot be served without being in it; a test checks it against
 /// `openapi.yaml` both ways (paths and methods).
 pub const PATHS: [&str; 14] = [

@@ -10,7 +10,7 @@
 //! u_r = (d - gamma (x_r - G_b)) / beta
 //! ```
 //!
-//! and the LQR with stage cost `q dx^2 + r du^2` has the scalar Riccati solution of [`lqr`].
+//! and the LQR with stage cost `q dx^2 + r du^2` has the scalar Riccati solution of `lqr`.
 //! The advice is `u = u_r - K (x_hat - x_r)`, then clipped to [0, 25] U/h and rounded to the
 //! pump increment. By the separation principle the estimate `x_hat` comes from the Kalman
 //! predictor of the fitted model ([`crate::model::predict_state`]).

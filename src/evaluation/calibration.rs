@@ -107,7 +107,7 @@ impl PairForecast {
 
     /// The log of the forecast's density at the measured value.
     ///
-    /// The average over ln beta is taken on a fine rule ([`density_rule`]), not the 20 nodes
+    /// The average over ln beta is taken on a fine rule (`density_rule`), not the 20 nodes
     /// of the risk figures: where the nodes' means lie further apart than the forecast's
     /// standard deviation, 20 normals make a comb whose density is near zero between its
     /// teeth, and a likelihood on it would prefer a too-small omega (it did, in this module's
