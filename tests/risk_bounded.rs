@@ -64,7 +64,7 @@ fn a_full_recommendation_on_the_worked_case_is_set_by_the_equilibrium_cap() {
         let binding: Vec<_> = a.guards.iter().filter(|g| g.binding()).map(|g| g.code()).collect();
         assert_eq!(binding, ["equilibrium_cap"]);
         assert!(a.guards.iter().any(|g| g.code() == "equilibrium_cap" && g.value_u_per_h() == Some(expected)));
-        assert_eq!(a.controller, "risk-bounded");
+        assert_eq!(a.controller.name(), "risk-bounded");
     }
 }
 

@@ -4,7 +4,7 @@
 //! the risk-bounded design is for.
 
 use glycemic_cds::advice::AdviceSettings;
-use glycemic_cds::control::Controller;
+use glycemic_cds::control::{Controller, ControllerKind};
 use glycemic_cds::model::StepFunction;
 use glycemic_cds::protocol::Charts;
 use glycemic_cds::sim::cohort::{CohortSettings, PatientSpec, Schedule, generate};
@@ -15,9 +15,9 @@ use glycemic_cds::sim::trial::{Arm, Measurement, PatientOutcome, run_patient};
 const CHANGE_H: f64 = 30.0;
 
 fn controllers() -> Vec<AdviceSettings> {
-    ["paper", "risk-bounded"]
-        .iter()
-        .map(|n| AdviceSettings { controller: Controller::named(n).unwrap(), ..AdviceSettings::default() })
+    ControllerKind::ALL
+        .into_iter()
+        .map(|k| AdviceSettings { controller: Controller::of_kind(k), ..AdviceSettings::default() })
         .collect()
 }
 
@@ -52,7 +52,7 @@ fn true_bg(arm: &Arm, bias: f64, from_h: f64) -> Vec<f64> {
 
 /// `(readings below 70, patients with one, lowest, highest)` of one controller over the cohort,
 /// from `from_h` on.
-fn tally(outcomes: &[PatientOutcome], controller: &str, bias: f64, from_h: f64) -> (usize, usize, f64, f64) {
+fn tally(outcomes: &[PatientOutcome], controller: ControllerKind, bias: f64, from_h: f64) -> (usize, usize, f64, f64) {
     let mut out = (0, 0, f64::INFINITY, f64::NEG_INFINITY);
     for o in outcomes {
         let bg = true_bg(o.controller_arm(controller).unwrap(), bias, from_h);
@@ -68,13 +68,15 @@ fn tally(outcomes: &[PatientOutcome], controller: &str, bias: f64, from_h: f64) 
 /// Prints the whole evaluation window and the part after `from_h`; returns the latter for
 /// (paper, risk-bounded).
 fn report(name: &str, outcomes: &[PatientOutcome], bias: f64, from_h: f64) -> [(usize, usize, f64, f64); 2] {
-    let checks = |c: &str| outcomes.iter().map(|o| o.controller_arm(c).unwrap().eval_bg_mg_dl.len()).sum::<usize>();
+    let checks =
+        |c: ControllerKind| outcomes.iter().map(|o| o.controller_arm(c).unwrap().eval_bg_mg_dl.len()).sum::<usize>();
     println!("{name}: BG < 70 readings (patients), lowest, highest; whole evaluation window | after {from_h} h");
-    for c in ["paper", "risk-bounded"] {
+    for c in ControllerKind::ALL {
         let all = tally(outcomes, c, bias, 0.0);
         let late = tally(outcomes, c, bias, from_h);
         println!(
-            "  {c:>12}: {} ({}), {:.1}, {:.1} | {} ({}), {:.1}, {:.1}; {} checks",
+            "  {:>12}: {} ({}), {:.1}, {:.1} | {} ({}), {:.1}, {:.1}; {} checks",
+            c.name(),
             all.0,
             all.1,
             all.2,
@@ -86,7 +88,7 @@ fn report(name: &str, outcomes: &[PatientOutcome], bias: f64, from_h: f64) -> [(
             checks(c)
         );
     }
-    [tally(outcomes, "paper", bias, from_h), tally(outcomes, "risk-bounded", bias, from_h)]
+    [tally(outcomes, ControllerKind::Paper, bias, from_h), tally(outcomes, ControllerKind::RiskBounded, bias, from_h)]
 }
 
 #[test]
@@ -98,10 +100,10 @@ fn a_feed_stopped_without_an_insulin_change_brings_the_rate_to_at_most_u_eq_at_o
     let [paper, rb] = report("feed stopped at 30 h", &outcomes, 1.0, CHANGE_H);
     let mut checked = 0;
     for o in &outcomes {
-        let arm = o.controller_arm("risk-bounded").unwrap();
+        let arm = o.controller_arm(ControllerKind::RiskBounded).unwrap();
         let Some(first) = arm.interventions.iter().find(|i| i.t_h >= CHANGE_H - 1e-9) else { continue };
         let paper_rate = o
-            .controller_arm("paper")
+            .controller_arm(ControllerKind::Paper)
             .unwrap()
             .interventions
             .iter()
@@ -131,7 +133,7 @@ fn sensitivity_doubled_mid_course_gives_no_more_lows_and_the_surprise_fires_with
     // before it), the surprise rule fires at one of the first two decisions after the change.
     let (mut shown, mut fired) = (0, 0);
     for o in &outcomes {
-        let arm = o.controller_arm("risk-bounded").unwrap();
+        let arm = o.controller_arm(ControllerKind::RiskBounded).unwrap();
         let after: Vec<_> =
             arm.interventions.iter().filter(|i| i.t_h > CHANGE_H + 1e-9 && !i.fallback).take(2).collect();
         let before = arm.eval_times_h.iter().zip(&arm.eval_bg_mg_dl).rfind(|(t, _)| **t <= CHANGE_H).map(|x| *x.1);
@@ -160,10 +162,10 @@ fn sensitivity_halved_gives_no_low_and_the_median_patients_highest_bg_no_higher_
     let mut gaps: Vec<f64> = outcomes
         .iter()
         .map(|o| {
-            let top = |c: &str| {
+            let top = |c: ControllerKind| {
                 true_bg(o.controller_arm(c).unwrap(), 1.0, CHANGE_H).into_iter().fold(f64::NEG_INFINITY, f64::max)
             };
-            let (p, r) = (top("paper"), top("risk-bounded"));
+            let (p, r) = (top(ControllerKind::Paper), top(ControllerKind::RiskBounded));
             println!("  patient {}: highest after the change: paper {p:.1}, risk-bounded {r:.1} ({:+.1})", o.id, r - p);
             r - p
         })
@@ -213,7 +215,7 @@ fn a_feed_restarted_after_hours_off_is_met_with_insulin_at_the_restart_itself() 
     let [paper, rb] = report("feed restarted at 32 h after 12 h off", &outcomes, 1.0, restart_h);
     let (mut raised, mut decided) = (0, 0);
     for o in &outcomes {
-        let arm = o.controller_arm("risk-bounded").unwrap();
+        let arm = o.controller_arm(ControllerKind::RiskBounded).unwrap();
         let before = arm.interventions.iter().rfind(|i| i.t_h < restart_h - 1e-9).map(|i| i.rate_u_per_h);
         let at = arm.interventions.iter().find(|i| (i.t_h - restart_h).abs() < 1e-9 && !i.fallback);
         if let (Some(b), Some(i)) = (before, at) {

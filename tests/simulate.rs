@@ -4,7 +4,7 @@
 use std::process::Command;
 
 use glycemic_cds::advice::AdviceSettings;
-use glycemic_cds::control::Controller;
+use glycemic_cds::control::{Controller, ControllerKind};
 use glycemic_cds::evaluation::trial_summary::summarise;
 use glycemic_cds::protocol::Charts;
 use glycemic_cds::sim::cohort::{CohortSettings, WINDOW_H, generate};
@@ -14,9 +14,9 @@ use glycemic_cds::sim::trial::{Measurement, run_patient};
 fn a_small_trial_keeps_every_invariant() {
     let cohort = generate(CohortSettings { patients: 20, groups: 4, seed: 11, meter_cv: 0.05, si_drift: 0.3 });
     let charts = Charts::shipped();
-    let controllers: Vec<AdviceSettings> = ["paper", "risk-bounded"]
-        .iter()
-        .map(|n| AdviceSettings { controller: Controller::named(n).unwrap(), ..AdviceSettings::default() })
+    let controllers: Vec<AdviceSettings> = ControllerKind::ALL
+        .into_iter()
+        .map(|k| AdviceSettings { controller: Controller::of_kind(k), ..AdviceSettings::default() })
         .collect();
     for id in ["A", "B"] {
         let chart = charts.get(id).unwrap();
@@ -49,7 +49,7 @@ fn a_small_trial_keeps_every_invariant() {
                         c.controller,
                         i.rate_u_per_h
                     );
-                    if c.controller == "risk-bounded" {
+                    if c.controller == ControllerKind::RiskBounded {
                         // R5: a rise of at most max(3, half the rate in force), which only the
                         // hyperglycaemia floor may pass, and then BG is checked within the hour.
                         let before = arm.insulin_u_per_h.value_at(i.t_h - 1e-6);
@@ -85,7 +85,7 @@ fn a_small_trial_keeps_every_invariant() {
             }
         }
         let refs: Vec<_> = outcomes.iter().collect();
-        let s = summarise(id, chart.target_mg_dl(), &refs, &["paper", "risk-bounded"]);
+        let s = summarise(id, chart.target_mg_dl(), &refs, &ControllerKind::ALL);
         assert_eq!(s.patients, 20);
         for c in &s.controllers {
             assert!(c.minimum.ci95_low <= c.minimum.mean && c.minimum.mean <= c.minimum.ci95_high);
@@ -178,7 +178,7 @@ fn card_indicators_over_the_trials_decisions() {
                         Measurement { keep_windows: true, ..Measurement::with_noise(meter_cv) },
                     )
                     .unwrap();
-                    let arm = out.controller_arm("risk-bounded").unwrap().clone();
+                    let arm = out.controller_arm(ControllerKind::RiskBounded).unwrap().clone();
                     arm.windows
                         .into_iter()
                         .map(|w| {

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::advice::{AdviceSettings, engine_version};
-use crate::control::Controller;
+use crate::control::{Controller, ControllerKind};
 use crate::evaluation::trial_summary::{ProtocolSummary, summarise};
 use crate::protocol::Charts;
 use crate::report::{figures, tables};
@@ -53,7 +53,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
     anyhow::ensure!(!opts.controllers.is_empty(), "--controller must name at least one controller");
     let settings: Vec<AdviceSettings> =
         opts.controllers.iter().map(|&controller| AdviceSettings { controller, ..AdviceSettings::default() }).collect();
-    let names: Vec<&str> = settings.iter().map(|s| s.controller.name()).collect();
+    let names: Vec<ControllerKind> = settings.iter().map(|s| s.controller.kind()).collect();
     let cohort = generate(opts.cohort);
     let chosen: Vec<_> = opts
         .protocols
@@ -105,9 +105,8 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
     for chart in &chosen {
         let mine: Vec<&PatientOutcome> = outcomes.iter().filter(|o| o.protocol == chart.id()).collect();
         for o in &mine {
-            let arms = std::iter::once(("protocol", &o.protocol_arm)).chain(
-                o.controller_arms.iter().map(|a| (if a.controller == "paper" { "lqg" } else { a.controller }, &a.arm)),
-            );
+            let arms = std::iter::once(("protocol", &o.protocol_arm))
+                .chain(o.controller_arms.iter().map(|a| (a.controller.column(), &a.arm)));
             for (name, arm) in arms {
                 let (lo, hi, mean) = arm.min_max_mean().unwrap_or((f64::NAN, f64::NAN, f64::NAN));
                 csv.write_record([
@@ -129,7 +128,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         let title = format!(
             "Protocol {} vs {}: {} virtual patients (seed {})",
             chart.id(),
-            names.iter().map(|n| tables::arm_label(n)).collect::<Vec<_>>().join(" and "),
+            names.iter().map(|n| n.label()).collect::<Vec<_>>().join(" and "),
             mine.len(),
             opts.cohort.seed
         );

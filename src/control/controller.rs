@@ -8,7 +8,9 @@
 
 use serde::Serialize;
 
-use super::{ControlAdvice, ControlInputs, Envelope, LqrWeights, RiskSettings, paper_lqg, risk_bounded_lqg};
+use super::{
+    ControlAdvice, ControlInputs, ControllerKind, Envelope, LqrWeights, RiskSettings, paper_lqg, risk_bounded_lqg,
+};
 
 /// A configured controller.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -37,21 +39,30 @@ impl Default for Controller {
 }
 
 impl Controller {
+    /// Which controller this is.
+    pub fn kind(&self) -> ControllerKind {
+        match self {
+            Controller::Paper { .. } => ControllerKind::Paper,
+            Controller::RiskBounded { .. } => ControllerKind::RiskBounded,
+        }
+    }
+
     /// The stable name, as the command line's `--controller` spells it.
     pub fn name(&self) -> &'static str {
-        match self {
-            Controller::Paper { .. } => "paper",
-            Controller::RiskBounded { .. } => "risk-bounded",
+        self.kind().name()
+    }
+
+    /// The controller of that kind with default settings.
+    pub fn of_kind(kind: ControllerKind) -> Self {
+        match kind {
+            ControllerKind::Paper => Controller::Paper { weights: LqrWeights::default() },
+            ControllerKind::RiskBounded => Controller::default(),
         }
     }
 
     /// The controller of that name with default settings: `paper` or `risk-bounded`.
     pub fn named(name: &str) -> Option<Self> {
-        match name {
-            "paper" => Some(Controller::Paper { weights: LqrWeights::default() }),
-            "risk-bounded" => Some(Controller::default()),
-            _ => None,
-        }
+        ControllerKind::parse(name).map(Self::of_kind)
     }
 
     /// The settings the risk figures are computed with: this controller's, or the defaults

@@ -323,8 +323,8 @@ pub struct ControlAdvice {
     pub raw_rate_u_per_h: f64,
     /// True when clipping to `[0, max]` changed the raw rate.
     pub capped: bool,
-    /// The configured controller's name (`paper`, `risk-bounded`).
-    pub controller: &'static str,
+    /// The configured controller.
+    pub controller: super::ControllerKind,
     /// The paper controller's capped, rounded, guarded rate (U/h); equal to `rate_u_per_h`
     /// under the paper's controller.
     pub paper_rate_u_per_h: f64,
@@ -416,7 +416,7 @@ pub fn paper_lqg(inputs: &ControlInputs, weights: LqrWeights, settings: &Envelop
     let mut guards = Vec::new();
     let rate = hold_in_envelope(raw, inputs, settings, round_to_increment, &mut guards);
     ControlAdvice {
-        controller: "paper",
+        controller: super::ControllerKind::Paper,
         rate_u_per_h: rate,
         paper_rate_u_per_h: rate,
         next_check_after_h: inputs.hold_h,

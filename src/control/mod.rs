@@ -22,12 +22,14 @@
 
 mod controller;
 mod guard;
+mod kind;
 mod lqr;
 mod risk;
 mod settings_file;
 
 pub use controller::Controller;
 pub use guard::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, RiskBounds, Unavailable, paper_lqg};
+pub use kind::ControllerKind;
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
 pub use risk::{
     CHECK_CANDIDATES_H, Outlook, RATE_TOLERANCE_U_PER_H, RiskFigures, RiskSettings, chance_below, gauss_hermite, grid,

@@ -533,7 +533,7 @@ pub fn risk_bounded_lqg(
     let latest = if surprise || floor_passed_step { h.min(SURPRISE_CHECK_H) } else { h };
     let next_check_after_h = forced_check.unwrap_or_else(|| next_check(&outlook, rate, latest, risk));
     ControlAdvice {
-        controller: "risk-bounded",
+        controller: super::ControllerKind::RiskBounded,
         rate_u_per_h: rate,
         paper_rate_u_per_h: paper.rate_u_per_h,
         next_check_after_h,

@@ -7,6 +7,7 @@ use serde::Serialize;
 
 use super::regions::Region;
 use super::stats::{PairedTest, paired};
+use crate::control::ControllerKind;
 use crate::protocol::TargetRange;
 use crate::sim::trial::PatientOutcome;
 
@@ -53,8 +54,8 @@ pub struct ArmRegions {
 /// One controller arm against the chart.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ControllerSummary {
-    /// The controller (`paper`, `risk-bounded`).
-    pub controller: String,
+    /// The controller.
+    pub controller: ControllerKind,
     /// Controller minus protocol: per-patient minimum.
     pub minimum: PairedTest,
     /// ... maximum.
@@ -184,12 +185,12 @@ pub fn calibration<'a>(arms: impl Iterator<Item = &'a crate::sim::trial::Arm>) -
 /// `(minimum, maximum, mean)` of one arm (mg/dL).
 type MinMaxMean = (f64, f64, f64);
 
-/// Summarises the outcomes of one chart, for each controller in `controllers` (names).
+/// Summarises the outcomes of one chart, for each controller in `controllers`.
 pub fn summarise(
     protocol: &str,
     target: TargetRange,
     outcomes: &[&PatientOutcome],
-    controllers: &[&str],
+    controllers: &[ControllerKind],
 ) -> ProtocolSummary {
     let per_controller = controllers
         .iter()
@@ -203,7 +204,7 @@ pub fn summarise(
             (
                 pairs.len(),
                 ControllerSummary {
-                    controller: name.to_string(),
+                    controller: name,
                     minimum: paired(&diff(|x| x.0)),
                     maximum: paired(&diff(|x| x.1)),
                     mean: paired(&diff(|x| x.2)),

@@ -8,6 +8,7 @@ use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
+use crate::control::ControllerKind;
 use crate::evaluation::regions::Region;
 use crate::protocol::TargetRange;
 use crate::sim::trial::{Arm, PatientOutcome};
@@ -27,8 +28,8 @@ pub struct ArmStyle {
     pub label: &'static str,
     /// Line and box colour.
     pub colour: RGBColor,
-    /// Which arm: `None` for the chart's, else the controller's name.
-    pub controller: Option<&'static str>,
+    /// Which arm: `None` for the chart's, else the controller's.
+    pub controller: Option<ControllerKind>,
 }
 
 impl ArmStyle {
@@ -36,20 +37,17 @@ impl ArmStyle {
     pub fn of<'a>(&self, o: &'a PatientOutcome) -> Option<&'a Arm> {
         match self.controller {
             None => Some(&o.protocol_arm),
-            Some(name) => o.controller_arm(name),
+            Some(kind) => o.controller_arm(kind),
         }
     }
 }
 
-/// The arms of a trial: the chart alone, then each controller's, by name.
-pub fn trial_arms(controllers: &[&str]) -> Vec<ArmStyle> {
+/// The arms of a trial: the chart alone, then each controller's.
+pub fn trial_arms(controllers: &[ControllerKind]) -> Vec<ArmStyle> {
     let mut arms = vec![ArmStyle { label: "protocol", colour: RGBColor(31, 90, 200), controller: None }];
-    for &name in controllers {
-        let (label, colour, name) = match name {
-            "paper" => ("LQG", RGBColor(200, 80, 0), "paper"),
-            _ => ("risk-bounded", RGBColor(20, 140, 90), "risk-bounded"),
-        };
-        arms.push(ArmStyle { label, colour, controller: Some(name) });
+    for &kind in controllers {
+        let (r, g, b) = kind.colour();
+        arms.push(ArmStyle { label: kind.legend(), colour: RGBColor(r, g, b), controller: Some(kind) });
     }
     arms
 }
@@ -394,8 +392,8 @@ mod tests {
             training_bg: (0..=12).map(|k| Observation { t_h: 2.0 * k as f64, glucose_mg_dl: 150.0 + shift }).collect(),
             protocol_arm: arm(0.0),
             controller_arms: vec![
-                crate::sim::trial::ControllerArm { controller: "paper", arm: arm(10.0) },
-                crate::sim::trial::ControllerArm { controller: "risk-bounded", arm: arm(-10.0) },
+                crate::sim::trial::ControllerArm { controller: ControllerKind::Paper, arm: arm(10.0) },
+                crate::sim::trial::ControllerArm { controller: ControllerKind::RiskBounded, arm: arm(-10.0) },
             ],
         }
     }
@@ -430,9 +428,8 @@ mod tests {
         let refs: Vec<&PatientOutcome> = outcomes.iter().collect();
         let feed = StepFunction { initial: 50.0, changes: vec![(30.0, 0.0)] };
         let t = TargetRange { low: 120.0, high: 150.0 };
-        let boxes = box_plots(&refs, &trial_arms(&["paper", "risk-bounded"]), t, "box plots").unwrap();
-        let traces =
-            traces(&refs, &trial_arms(&["paper", "risk-bounded"]), &[&feed, &feed, &feed], t, "traces").unwrap();
+        let boxes = box_plots(&refs, &trial_arms(&ControllerKind::ALL), t, "box plots").unwrap();
+        let traces = traces(&refs, &trial_arms(&ControllerKind::ALL), &[&feed, &feed, &feed], t, "traces").unwrap();
         for (svg, legend) in [
             (
                 &boxes,
@@ -473,7 +470,7 @@ mod tests {
             assert!(numbers.iter().all(|s| !s.contains('.')), "{numbers:?}");
         }
         // Every arm is named under the boxes of each of the four panels.
-        for arm in trial_arms(&["paper", "risk-bounded"]) {
+        for arm in trial_arms(&ControllerKind::ALL) {
             assert_eq!(texts(&boxes).iter().filter(|t| t.3 == arm.label).count(), 4, "{}", arm.label);
         }
     }

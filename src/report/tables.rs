@@ -1,17 +1,8 @@
 //! Text tables for the terminal and the README.
 
+use crate::control::ControllerKind;
 use crate::evaluation::stats::PairedTest;
 use crate::evaluation::trial_summary::{ArmRegions, ControllerSummary, ProtocolSummary};
-
-/// How a controller's arm is named in tables and figures: the paper's controller is "LQG", as
-/// in the paper.
-pub fn arm_label(controller: &str) -> &'static str {
-    match controller {
-        "paper" => "LQG",
-        "risk-bounded" => "risk-bounded LQG",
-        _ => "controller",
-    }
-}
 
 /// A p-value as text; below double precision it is "< 1e-15", not 0.
 pub fn p(value: f64) -> String {
@@ -27,16 +18,16 @@ type Row = (&'static str, fn(&ControllerSummary) -> &PairedTest, usize);
 
 /// The paper's Table 4 with ours beside it, one table per controller arm (Markdown).
 pub fn table4(summaries: &[ProtocolSummary]) -> String {
-    let controllers: Vec<&str> =
-        summaries.first().map(|s| s.controllers.iter().map(|c| c.controller.as_str()).collect()).unwrap_or_default();
-    controllers.iter().map(|c| table4_of(summaries, c)).collect::<Vec<_>>().join("\n")
+    let controllers: Vec<ControllerKind> =
+        summaries.first().map(|s| s.controllers.iter().map(|c| c.controller).collect()).unwrap_or_default();
+    controllers.iter().map(|&c| table4_of(summaries, c)).collect::<Vec<_>>().join("\n")
 }
 
-fn table4_of(summaries: &[ProtocolSummary], controller: &str) -> String {
-    fn arm<'a>(s: &'a ProtocolSummary, controller: &str) -> Option<&'a ControllerSummary> {
+fn table4_of(summaries: &[ProtocolSummary], controller: ControllerKind) -> String {
+    fn arm(s: &ProtocolSummary, controller: ControllerKind) -> Option<&ControllerSummary> {
         s.controllers.iter().find(|c| c.controller == controller)
     }
-    let mut out = format!("| {} minus protocol, 95% CI (mg/dL) |", arm_label(controller));
+    let mut out = format!("| {} minus protocol, 95% CI (mg/dL) |", controller.label());
     for s in summaries {
         out += &format!(" ours vs {} | paper vs {} |", s.protocol, s.protocol);
     }
@@ -69,7 +60,7 @@ pub fn safety(summaries: &[ProtocolSummary]) -> String {
     );
     for s in summaries {
         let arms = std::iter::once(("protocol", &s.protocol_arm))
-            .chain(s.controllers.iter().map(|c| (arm_label(&c.controller), &c.regions)));
+            .chain(s.controllers.iter().map(|c| (c.controller.label(), &c.regions)));
         for (arm, r) in arms {
             let below70 = r.minimum["moderate_hypoglycaemia"] + r.minimum["severe_hypoglycaemia"];
             let above250 = r.maximum["moderate_hyperglycaemia"] + r.maximum["severe_hyperglycaemia"];
@@ -96,8 +87,11 @@ pub fn tests(summaries: &[ProtocolSummary]) -> String {
     for s in summaries {
         for c in &s.controllers {
             // The paper's controller keeps the historical row names.
-            let suffix =
-                if c.controller == "paper" { String::new() } else { format!(" ({})", arm_label(&c.controller)) };
+            let suffix = if c.controller == ControllerKind::Paper {
+                String::new()
+            } else {
+                format!(" ({})", c.controller.label())
+            };
             for (name, t) in [("minimum", &c.minimum), ("maximum", &c.maximum), ("mean", &c.mean)] {
                 out += &format!(
                     "| {} | {name}{suffix} | {:+.2} | {} | {:.2} |\n",
@@ -133,7 +127,7 @@ pub fn arms(summaries: &[ProtocolSummary]) -> String {
         out += &row(&s.protocol, "protocol", &s.protocol_arm, "—".into());
         for c in &s.controllers {
             let vs = format!("{}, {}, {}", ci(&c.minimum), ci(&c.maximum), ci(&c.mean));
-            out += &row(&s.protocol, arm_label(&c.controller), &c.regions, vs);
+            out += &row(&s.protocol, c.controller.label(), &c.regions, vs);
         }
     }
     out
@@ -153,7 +147,7 @@ pub fn calibration(summaries: &[ProtocolSummary]) -> String {
             out += &format!(
                 "| {} | {} | {} | {:.1}% | {} |\n",
                 s.protocol,
-                arm_label(&c.controller),
+                c.controller.label(),
                 k.forecasts,
                 100.0 * k.inside_5_95,
                 bins.join("; ")

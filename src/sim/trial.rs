@@ -27,7 +27,7 @@ use time::OffsetDateTime;
 use super::cohort::{PatientSpec, Schedule, WINDOW_H, stream};
 use super::icumm::VirtualPatient;
 use crate::advice::{AdviceError, AdviceSettings, Decision, decide_with_hold};
-use crate::control::{Outlook, chance_below};
+use crate::control::{ControllerKind, Outlook, chance_below};
 use crate::model::{Observation, StepFunction};
 use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, NoRuleMatched};
 use crate::units::nutrition_mg_dl_per_h;
@@ -111,8 +111,8 @@ pub struct CheckedForecast {
 /// One controller's arm.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ControllerArm {
-    /// The controller's name (`paper`, `risk-bounded`).
-    pub controller: &'static str,
+    /// The controller.
+    pub controller: ControllerKind,
     /// The course.
     pub arm: Arm,
 }
@@ -148,9 +148,9 @@ pub struct PatientOutcome {
 }
 
 impl PatientOutcome {
-    /// The arm of the named controller.
-    pub fn controller_arm(&self, name: &str) -> Option<&Arm> {
-        self.controller_arms.iter().find(|a| a.controller == name).map(|a| &a.arm)
+    /// The arm of that controller.
+    pub fn controller_arm(&self, kind: ControllerKind) -> Option<&Arm> {
+        self.controller_arms.iter().find(|a| a.controller == kind).map(|a| &a.arm)
     }
 }
 
@@ -455,13 +455,12 @@ pub fn run_patient(
     let controller_arms = controllers
         .iter()
         .map(|settings| {
-            let name = settings.controller.name();
+            let kind = settings.controller.kind();
             // Each controller has its own meter stream, whichever others run.
-            let stream = if name == "paper" { 2 } else { 3 };
-            let mut fork = course.fork(stream);
-            fork.dextrose_in_windows = !matches!(settings.controller, crate::control::Controller::Paper { .. });
+            let mut fork = course.fork(kind.stream());
+            fork.dextrose_in_windows = kind.sees_dextrose();
             let arm = controller_arm(fork, chart, settings, &times, final_h, measurement)?;
-            Ok(ControllerArm { controller: name, arm })
+            Ok(ControllerArm { controller: kind, arm })
         })
         .collect::<Result<Vec<_>, TrialError>>()?;
 

@@ -265,8 +265,12 @@ pub fn judge_patient(
                 }
                 Err(u) => (None, None, Some(u.code())),
             };
-            let i_risk_bounded =
-                d.controller.as_ref().ok().filter(|a| a.controller == "risk-bounded").map(|a| round(a.rate_u_per_h));
+            let i_risk_bounded = d
+                .controller
+                .as_ref()
+                .ok()
+                .filter(|a| a.controller == crate::control::ControllerKind::RiskBounded)
+                .map(|a| round(a.rate_u_per_h));
             let outcome_risk_bounded = i_risk_bounded.map(|r| classify(ev.event_type, r, i_protocol, i_real));
             out.push(Judged {
                 event: ev.clone(),
