@@ -21,16 +21,18 @@
 //! - K. J. Astrom, *Introduction to Stochastic Control Theory* (2012).
 
 mod controller;
-mod guard;
+mod envelope;
 mod kind;
 mod lqr;
+mod paper;
 mod risk;
 mod settings_file;
 
 pub use controller::Controller;
-pub use guard::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, RiskBounds, Unavailable, paper_lqg};
+pub use envelope::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, RiskBounds, Unavailable};
 pub use kind::ControllerKind;
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
+pub use paper::paper_lqg;
 pub use risk::{
     CHECK_CANDIDATES_H, Outlook, RATE_TOLERANCE_U_PER_H, RiskFigures, RiskSettings, chance_below, gauss_hermite, grid,
     normal_cdf, normal_quantile, risk_bounded_lqg, risk_figures,

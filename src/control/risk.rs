@@ -33,7 +33,8 @@ use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 use statrs::distribution::{ContinuousCDF, Normal};
 
-use super::guard::{hold_in_envelope, lqg_rate};
+use super::envelope::hold_in_envelope;
+use super::paper::lqg_rate;
 use super::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, LqrWeights, RiskBounds, paper_lqg};
 use crate::model::{Params, StateEstimate, StepFunction, predict_state};
 use crate::units::{dextrose_rise_mg_dl, round_down_to_increment};
