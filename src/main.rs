@@ -10,29 +10,61 @@ use glycemic_cds::advice::AdviceSettings;
 use glycemic_cds::commands;
 use glycemic_cds::service::Engine;
 
-/// Every environment variable the commands read, for `--help`.
-const ENVIRONMENT: &str = "Environment variables (each flag's own is shown beside it):
-  GLYCEMIC_CDS_LOG                   log filter (tracing's EnvFilter syntax), default info; logs go to standard error as JSON
-  GLYCEMIC_CDS_DATABASE              audit database URL (serve, keys, audit, migrate), default sqlite://glycemic-cds.db
-  GLYCEMIC_CDS_DATABASE_PASSWORD_FILE  file holding the PostgreSQL password (serve, keys, audit, migrate)
-  GLYCEMIC_CDS_BIND                  address serve listens on (serve; healthcheck asks it)
-  GLYCEMIC_CDS_PROTOCOLS             directory of extra chart files *.toml (serve, recommend, evaluate, simulate)
-  GLYCEMIC_CDS_BODY_LIMIT_BYTES      largest request body (serve)
-  GLYCEMIC_CDS_REQUEST_TIMEOUT_SECS  request timeout (serve)
-  GLYCEMIC_CDS_KEYS_FILE             file for the first start's keys, mode 0600 (serve)
-  GLYCEMIC_CDS_INPUT                 input file (recommend)
-  GLYCEMIC_CDS_OUTPUT                output file (recommend)
-  GLYCEMIC_CDS_THREADS               worker threads (recommend, simulate, evaluate)
-  GLYCEMIC_CDS_CONTROLLER            controller, paper or risk-bounded (serve, recommend, evaluate), default risk-bounded
-  GLYCEMIC_CDS_FORMULAS              formula table (TOML) for FHIR NutritionOrders (serve, recommend)
-  GLYCEMIC_CDS_CDS_CLIENTS           CDS Hooks client file, JSON (serve)
-  GLYCEMIC_CDS_PUBLIC_URL            the service's public base URL, the JWT audience's prefix (serve)
-  GLYCEMIC_CDS_CDS_PROTOCOL          the chart beside the CDS advice, default A (serve)
-  GLYCEMIC_CDS_TLS_CERT              certificate chain (PEM) for HTTPS (serve)
-  GLYCEMIC_CDS_TLS_KEY               private key (PEM) of the certificate (serve)
-  GLYCEMIC_CDS_RATE_LIMIT_PER_MINUTE requests per minute per key, off by default (serve)
-  GLYCEMIC_CDS_TIME_ZONE             the ward's time zone, an IANA name, default the machine's (serve)
-  GLYCEMIC_CDS_RISK_SETTINGS         risk settings file written by calibrate (serve, recommend, simulate, evaluate, calibrate)";
+/// The environment variables read by hand (not through a flag), for `--help`.
+const READ_BY_HAND: [(&str, &str, &str); 2] = [
+    (
+        "GLYCEMIC_CDS_LOG",
+        "log filter (tracing's EnvFilter syntax), default info; logs go to standard error as JSON",
+        "all",
+    ),
+    (
+        "GLYCEMIC_CDS_DATABASE_PASSWORD_FILE",
+        "file holding the PostgreSQL password, put into the database URL",
+        "the commands with --database",
+    ),
+];
+
+/// The `--help` text on the environment: every flag's variable from the flags' own definitions
+/// (the first sentence of its help, the most common one when commands word it differently, and
+/// the commands that read it), then the variables read by hand.
+fn environment_help(cli: &clap::Command) -> String {
+    type Vars = std::collections::BTreeMap<String, Vec<(String, String)>>;
+    fn first_sentence(help: &str) -> &str {
+        let cut = help
+            .match_indices(". ")
+            .map(|(k, _)| k)
+            .find(|&k| help[k + 2..].chars().next().is_some_and(|c| c.is_uppercase() || c == '`'));
+        cut.map_or(help, |k| &help[..k]).trim_end_matches('.')
+    }
+    fn walk(cmd: &clap::Command, path: &str, out: &mut Vars) {
+        for sub in cmd.get_subcommands() {
+            let name = if path.is_empty() { sub.get_name().to_string() } else { format!("{path} {}", sub.get_name()) };
+            for arg in sub.get_arguments() {
+                let Some(env) = arg.get_env() else { continue };
+                let help = arg.get_help().map(|h| h.to_string()).unwrap_or_default();
+                let entry = out.entry(env.to_string_lossy().into_owned()).or_default();
+                entry.push((first_sentence(&help).to_string(), name.clone()));
+            }
+            walk(sub, &name, out);
+        }
+    }
+    let mut vars = Vars::new();
+    walk(cli, "", &mut vars);
+    let mut out = String::from("Environment variables (each flag's own is shown beside it):\n");
+    let rows = vars
+        .into_iter()
+        .map(|(name, uses)| {
+            let count = |h: &str| uses.iter().filter(|(x, _)| x == h).count();
+            let help = uses.iter().map(|(h, _)| h).max_by_key(|h| count(h)).cloned().unwrap_or_default();
+            let commands: Vec<&str> = uses.iter().map(|(_, c)| c.as_str()).collect();
+            (name, help, commands.join(", "))
+        })
+        .chain(READ_BY_HAND.iter().map(|(n, h, c)| (n.to_string(), h.to_string(), c.to_string())));
+    for (name, help, commands) in rows {
+        out += &format!("  {name:<36} {help} ({commands})\n");
+    }
+    out
+}
 
 /// The controller that chooses the model's rate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -65,13 +97,93 @@ impl ControllerArg {
 /// Clinical decision support for ICU glucose management: MSG model + capped LQG insulin advice,
 /// next to the flow-chart protocol.
 #[derive(Parser)]
-#[command(name = "glycemic-cds", version, about, after_help = ENVIRONMENT)]
+#[command(name = "glycemic-cds", version, about)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
 }
 
 const DEFAULT_DATABASE: &str = "sqlite://glycemic-cds.db";
+
+/// The audit database, for every command that opens it.
+#[derive(clap::Args, Debug, Clone)]
+struct DatabaseArgs {
+    /// Audit database URL: sqlite://PATH (relative to the working directory) or
+    /// postgres://USER@HOST/DB (the service's).
+    #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
+    database: String,
+}
+
+impl DatabaseArgs {
+    /// The URL with the password file's password put in.
+    fn url(&self) -> anyhow::Result<String> {
+        with_password(&self.database)
+    }
+}
+
+/// What the engine is set up with, for every command that advises.
+#[derive(clap::Args, Debug, Clone)]
+struct EngineArgs {
+    /// Directory of extra chart files (*.toml) to load beside A and B.
+    #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
+    protocols: Option<PathBuf>,
+    /// Risk settings file written by `calibrate`: the risk-bounded controller's settings (the
+    /// drift omega and the bounds) with their provenance. Default: the shipped ones.
+    #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
+    risk_settings: Option<PathBuf>,
+}
+
+impl EngineArgs {
+    fn charts(&self) -> anyhow::Result<glycemic_cds::protocol::Charts> {
+        commands::load_charts(self.protocols.as_deref())
+    }
+
+    fn risk(&self) -> anyhow::Result<(glycemic_cds::control::RiskSettings, glycemic_cds::control::Provenance)> {
+        commands::load_risk_settings(self.risk_settings.as_deref())
+    }
+}
+
+/// The worker threads of the batch commands.
+#[derive(clap::Args, Debug, Clone)]
+struct ThreadsArgs {
+    /// Worker threads (default: one per core).
+    #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
+    threads: Option<usize>,
+}
+
+impl ThreadsArgs {
+    fn start(&self) -> anyhow::Result<()> {
+        if let Some(n) = self.threads {
+            rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting the thread pool")?;
+        }
+        Ok(())
+    }
+}
+
+/// The one controller of a command that advises.
+#[derive(clap::Args, Debug, Clone)]
+struct ControllerChoice {
+    /// The controller that chooses the model's rate.
+    #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
+    controller: ControllerArg,
+}
+
+/// The formula table for FHIR input.
+#[derive(clap::Args, Debug, Clone)]
+struct FormulasArgs {
+    /// Formula table (TOML) for the carbohydrate content of FHIR NutritionOrders.
+    #[arg(long, env = "GLYCEMIC_CDS_FORMULAS")]
+    formulas: Option<PathBuf>,
+}
+
+impl FormulasArgs {
+    fn load(&self) -> anyhow::Result<glycemic_cds::fhir::Formulas> {
+        Ok(match &self.formulas {
+            Some(p) => glycemic_cds::fhir::Formulas::load(p)?,
+            None => glycemic_cds::fhir::Formulas::default(),
+        })
+    }
+}
 
 #[derive(Subcommand)]
 enum KeysAction {
@@ -87,23 +199,20 @@ enum KeysAction {
         /// How long the key works: 90d, 12h or 30m (default: until revoked).
         #[arg(long)]
         expires_in: Option<String>,
-        /// Audit database URL (the service's).
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
-        database: String,
+        #[command(flatten)]
+        database: DatabaseArgs,
     },
     /// List the keys: id, role, user label, creation, expiry and revocation (never the keys).
     List {
-        /// Audit database URL (the service's).
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
-        database: String,
+        #[command(flatten)]
+        database: DatabaseArgs,
     },
     /// Revoke a key by its id: refused by every replica within a second, its sessions ended.
     Revoke {
         /// The key's id (`keys list`).
         id: String,
-        /// Audit database URL (the service's).
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
-        database: String,
+        #[command(flatten)]
+        database: DatabaseArgs,
     },
 }
 
@@ -117,9 +226,8 @@ enum AuditAction {
         /// Overwrite --output when it exists.
         #[arg(long)]
         force: bool,
-        /// Audit database URL (the service's).
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
-        database: String,
+        #[command(flatten)]
+        database: DatabaseArgs,
     },
     /// Recompute the chain of an export (--file) or of the database, without the server; exit 1
     /// when it does not hold.
@@ -131,15 +239,14 @@ enum AuditAction {
         /// with that hash (finds a log whose newest records were cut off).
         #[arg(long)]
         expect_head: Option<glycemic_cds::commands::audit::Checkpoint>,
-        /// Audit database URL (the service's), when no --file is given.
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
-        database: String,
+        /// The database (read when no --file is given).
+        #[command(flatten)]
+        database: DatabaseArgs,
     },
     /// Print the head of the verified chain as SEQ:HASH, to keep somewhere else.
     Checkpoint {
-        /// Audit database URL (the service's).
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
-        database: String,
+        #[command(flatten)]
+        database: DatabaseArgs,
     },
 }
 
@@ -182,20 +289,14 @@ enum Command {
         /// Output folder.
         #[arg(long = "output", visible_alias = "out", default_value = "out/evaluate")]
         out: PathBuf,
-        /// Directory of extra chart files (*.toml) to load beside A and B.
-        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
-        protocols: Option<PathBuf>,
-        /// Worker threads (default: one per core).
-        #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
-        threads: Option<usize>,
-        /// The controller; `I_lqg` is always the paper's rate, and the risk-bounded controller
-        /// adds its own column.
-        #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
-        controller: ControllerArg,
-        /// Risk settings file written by `calibrate`: the risk-bounded controller's settings
-        /// (the drift omega and the bounds) with their provenance. Default: the shipped ones.
-        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
-        risk_settings: Option<PathBuf>,
+        #[command(flatten)]
+        engine: EngineArgs,
+        #[command(flatten)]
+        threads: ThreadsArgs,
+        /// The controller (`I_lqg` is always the paper's rate; the risk-bounded controller adds
+        /// its own column).
+        #[command(flatten)]
+        controller: ControllerChoice,
     },
     /// The in-silico trial: virtual ICU patients under each chart and under the controller.
     Simulate {
@@ -220,12 +321,8 @@ enum Command {
         /// Relative daily swing of insulin sensitivity (0 = constant, as in the paper).
         #[arg(long, default_value_t = 0.0)]
         si_drift: f64,
-        /// Worker threads (default: one per core).
-        #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
-        threads: Option<usize>,
-        /// Directory of extra chart files (*.toml) to load beside A and B.
-        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
-        protocols: Option<PathBuf>,
+        #[command(flatten)]
+        threads: ThreadsArgs,
         /// LQR weight on the glucose deviation, per (mg/dL)^2.
         #[arg(long, default_value_t = 1.0)]
         lqr_q: f64,
@@ -235,10 +332,8 @@ enum Command {
         /// The LQG arms to run beside the chart, comma-separated.
         #[arg(long, value_enum, default_value = "paper,risk-bounded", value_delimiter = ',')]
         controller: Vec<ControllerArg>,
-        /// Risk settings file written by `calibrate`: the risk-bounded controller's settings
-        /// (the drift omega and the bounds) with their provenance. Default: the shipped ones.
-        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
-        risk_settings: Option<PathBuf>,
+        #[command(flatten)]
+        engine: EngineArgs,
         /// Also write every controller decision's window, as the service receives it, to
         /// windows.jsonl in the output folder (one course per patient, chart and arm): what
         /// `calibrate --input` reads.
@@ -264,15 +359,11 @@ enum Command {
         /// Overwrite --output when it exists.
         #[arg(long)]
         force: bool,
-        /// The settings in force before (their omega is the "before"; the others are kept).
-        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
-        risk_settings: Option<PathBuf>,
-        /// Directory of extra chart files (*.toml) to load beside A and B.
-        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
-        protocols: Option<PathBuf>,
-        /// Worker threads (default: one per core).
-        #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
-        threads: Option<usize>,
+        /// The engine (its risk settings are the "before"; the others are kept).
+        #[command(flatten)]
+        engine: EngineArgs,
+        #[command(flatten)]
+        threads: ThreadsArgs,
         /// Also measure candidate corrections of the forecast's mean (a constant offset; a
         /// rebound below 130 or 150 mg/dL) for the at-check reliability; the file is unchanged.
         #[arg(long)]
@@ -283,12 +374,10 @@ enum Command {
         /// Address to listen on.
         #[arg(long, env = "GLYCEMIC_CDS_BIND", default_value = "127.0.0.1:8080")]
         bind: std::net::SocketAddr,
-        /// Audit database URL: sqlite://PATH (PATH relative to the working directory).
-        #[arg(long, env = "GLYCEMIC_CDS_DATABASE", default_value = DEFAULT_DATABASE)]
-        database: String,
-        /// Directory of extra chart files (*.toml) to load beside A and B.
-        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
-        protocols: Option<PathBuf>,
+        #[command(flatten)]
+        database: DatabaseArgs,
+        #[command(flatten)]
+        engine: EngineArgs,
         /// Largest request body, bytes.
         #[arg(long, env = "GLYCEMIC_CDS_BODY_LIMIT_BYTES", default_value_t = 2 * 1024 * 1024)]
         body_limit_bytes: usize,
@@ -298,16 +387,10 @@ enum Command {
         /// Also write the first start's keys to this new file, readable by its owner only.
         #[arg(long, env = "GLYCEMIC_CDS_KEYS_FILE")]
         keys_file: Option<PathBuf>,
-        /// The controller that chooses the model's rate.
-        #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
-        controller: ControllerArg,
-        /// Risk settings file written by `calibrate`: the risk-bounded controller's settings
-        /// (the drift omega and the bounds) with their provenance. Default: the shipped ones.
-        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
-        risk_settings: Option<PathBuf>,
-        /// Formula table (TOML) for the carbohydrate content of FHIR NutritionOrders.
-        #[arg(long, env = "GLYCEMIC_CDS_FORMULAS")]
-        formulas: Option<PathBuf>,
+        #[command(flatten)]
+        controller: ControllerChoice,
+        #[command(flatten)]
+        formulas: FormulasArgs,
         /// CDS Hooks client file (JSON: each client's iss and JWKS); without it the CDS
         /// endpoints answer 404. Needs --public-url.
         #[arg(long, env = "GLYCEMIC_CDS_CDS_CLIENTS", requires = "public_url")]
@@ -357,19 +440,12 @@ enum Command {
         /// Output file; absent for standard output.
         #[arg(long, short, env = "GLYCEMIC_CDS_OUTPUT")]
         output: Option<PathBuf>,
-        /// Directory of extra chart files (*.toml) to load beside A and B.
-        #[arg(long, env = "GLYCEMIC_CDS_PROTOCOLS")]
-        protocols: Option<PathBuf>,
-        /// Worker threads (default: one per core).
-        #[arg(long, env = "GLYCEMIC_CDS_THREADS")]
-        threads: Option<usize>,
-        /// The controller that chooses the model's rate.
-        #[arg(long, value_enum, env = "GLYCEMIC_CDS_CONTROLLER", default_value = "risk-bounded")]
-        controller: ControllerArg,
-        /// Risk settings file written by `calibrate`: the risk-bounded controller's settings
-        /// (the drift omega and the bounds) with their provenance. Default: the shipped ones.
-        #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
-        risk_settings: Option<PathBuf>,
+        #[command(flatten)]
+        engine: EngineArgs,
+        #[command(flatten)]
+        threads: ThreadsArgs,
+        #[command(flatten)]
+        controller: ControllerChoice,
         /// Read every input document as a FHIR R4 Bundle advised at this decision time (RFC 3339
         /// with an offset); needs --protocol.
         #[arg(long, requires = "protocol")]
@@ -377,9 +453,8 @@ enum Command {
         /// The chart for FHIR Bundle input (A, B or a loaded chart's id); needs --decision-time.
         #[arg(long, requires = "decision_time")]
         protocol: Option<String>,
-        /// Formula table (TOML) for the carbohydrate content of FHIR NutritionOrders.
-        #[arg(long, env = "GLYCEMIC_CDS_FORMULAS")]
-        formulas: Option<PathBuf>,
+        #[command(flatten)]
+        formulas: FormulasArgs,
     },
 }
 
@@ -391,27 +466,20 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .json()
         .init();
-    match run(Cli::parse()) {
+    use clap::{CommandFactory, FromArgMatches};
+    let command = Cli::command();
+    let help = environment_help(&command);
+    let cli = match Cli::from_arg_matches(&command.after_help(help).get_matches()) {
+        Ok(cli) => cli,
+        Err(e) => e.exit(),
+    };
+    match run(cli) {
         Ok(code) => code,
         Err(e) => {
             eprintln!("glycemic-cds: {e:#}");
             ExitCode::from(2)
         }
     }
-}
-
-fn load_formulas(path: Option<&std::path::Path>) -> anyhow::Result<glycemic_cds::fhir::Formulas> {
-    Ok(match path {
-        Some(p) => glycemic_cds::fhir::Formulas::load(p)?,
-        None => glycemic_cds::fhir::Formulas::default(),
-    })
-}
-
-fn threads(n: Option<usize>) -> anyhow::Result<()> {
-    if let Some(n) = n {
-        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting the thread pool")?;
-    }
-    Ok(())
 }
 
 /// The database URL with the password of `GLYCEMIC_CDS_DATABASE_PASSWORD_FILE` put in, when
@@ -454,22 +522,20 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         "{} exists: give another --output, or --force to overwrite it",
                         out.display()
                     );
-                    let n = rt.block_on(audit::export(&with_password(&database)?, &out))?;
+                    let n = rt.block_on(audit::export(&database.url()?, &out))?;
                     println!("{n} records written to {}", out.display());
                     Ok(ExitCode::SUCCESS)
                 }
                 AuditAction::Verify { file, expect_head, database } => {
                     let outcome = match file {
                         Some(f) => audit::verify_file(&f, expect_head.as_ref())?,
-                        None => {
-                            rt.block_on(audit::verify_database(&with_password(&database)?, expect_head.as_ref()))?
-                        }
+                        None => rt.block_on(audit::verify_database(&database.url()?, expect_head.as_ref()))?,
                     };
                     println!("{}", outcome.text());
                     Ok(if outcome.broken.is_none() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
                 }
                 AuditAction::Checkpoint { database } => {
-                    println!("{}", rt.block_on(audit::checkpoint(&with_password(&database)?))?);
+                    println!("{}", rt.block_on(audit::checkpoint(&database.url()?))?);
                     Ok(ExitCode::SUCCESS)
                 }
             }
@@ -478,23 +544,16 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
             match action {
                 KeysAction::Create { role, user, expires_in, database } => {
-                    let (id, key) = rt.block_on(commands::keys::create(
-                        &with_password(&database)?,
-                        role,
-                        user,
-                        expires_in.as_deref(),
-                    ))?;
+                    let (id, key) =
+                        rt.block_on(commands::keys::create(&database.url()?, role, user, expires_in.as_deref()))?;
                     println!("{} key {id} created. It is shown only now; store it safely.", role.as_str());
                     println!("{key}");
                 }
                 KeysAction::List { database } => {
-                    print!(
-                        "{}",
-                        commands::keys::listing(&rt.block_on(commands::keys::list(&with_password(&database)?))?)
-                    );
+                    print!("{}", commands::keys::listing(&rt.block_on(commands::keys::list(&database.url()?))?));
                 }
                 KeysAction::Revoke { id, database } => {
-                    rt.block_on(commands::keys::revoke(&with_password(&database)?, &id))?;
+                    rt.block_on(commands::keys::revoke(&database.url()?, &id))?;
                     println!("key {id} revoked: refused from now on (within a second by a running service)");
                 }
             }
@@ -506,12 +565,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{n} records of {patients} synthetic patients written to {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Evaluate { data, out, protocols, threads: n, controller, risk_settings } => {
-            threads(n)?;
-            let charts = commands::load_charts(protocols.as_deref())?;
-            let (risk, _) = commands::load_risk_settings(risk_settings.as_deref())?;
+        Command::Evaluate { data, out, engine, threads, controller } => {
+            threads.start()?;
+            let charts = engine.charts()?;
+            let (risk, _) = engine.risk()?;
             let started = std::time::Instant::now();
-            let (report, text) = commands::evaluate::run(&data, &out, &charts, &controller.settings(risk))?;
+            let (report, text) = commands::evaluate::run(&data, &out, &charts, &controller.controller.settings(risk))?;
             println!("{text}");
             println!("\nresults in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
             // As `recommend`: 1 when some input was refused (the evaluation of the rest stands).
@@ -529,12 +588,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             charts: chosen,
             meter_cv,
             si_drift,
-            threads: n,
-            protocols,
+            threads,
             lqr_q,
             lqr_r,
             controller,
-            risk_settings,
+            engine,
             write_windows,
         } => {
             anyhow::ensure!(
@@ -544,9 +602,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             anyhow::ensure!(patients > 0 && groups > 0, "--patients and --groups must be positive");
             anyhow::ensure!((0.0..=0.5).contains(&meter_cv), "--meter-cv must be in [0, 0.5]");
             anyhow::ensure!((0.0..=0.9).contains(&si_drift), "--si-drift must be in [0, 0.9]");
-            threads(n)?;
-            let charts = commands::load_charts(protocols.as_deref())?;
-            let (risk, _) = commands::load_risk_settings(risk_settings.as_deref())?;
+            threads.start()?;
+            let charts = engine.charts()?;
+            let (risk, _) = engine.risk()?;
             let cohort = glycemic_cds::sim::cohort::CohortSettings { patients, groups, seed, meter_cv, si_drift };
             let opts = commands::simulate::SimulateOptions {
                 cohort,
@@ -570,12 +628,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Serve {
             bind,
             database,
-            protocols,
+            engine,
             body_limit_bytes,
             request_timeout_secs,
             keys_file,
             controller,
-            risk_settings,
             formulas,
             cds_clients,
             public_url,
@@ -595,16 +652,16 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 }),
                 _ => None,
             };
-            let database = with_password(&database)?;
-            let (risk, risk_provenance) = commands::load_risk_settings(risk_settings.as_deref())?;
+            let database = database.url()?;
+            let (risk, risk_provenance) = engine.risk()?;
             let opts = commands::serve::ServeOptions {
                 cds,
-                settings: controller.settings(risk),
+                settings: controller.controller.settings(risk),
                 risk_provenance,
-                formulas: load_formulas(formulas.as_deref())?,
+                formulas: formulas.load()?,
                 bind,
                 database,
-                protocols,
+                protocols: engine.protocols,
                 body_limit_bytes,
                 request_timeout: std::time::Duration::from_secs(request_timeout_secs),
                 keys_file,
@@ -618,15 +675,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             tokio::runtime::Runtime::new().context("starting the runtime")?.block_on(commands::serve::run(opts))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Calibrate { input, database, out, force, risk_settings, protocols, threads: n, candidates } => {
+        Command::Calibrate { input, database, out, force, engine, threads, candidates } => {
             anyhow::ensure!(
                 force || !out.exists(),
                 "{} exists: give another --output, or --force to overwrite it",
                 out.display()
             );
-            threads(n)?;
-            let charts = commands::load_charts(protocols.as_deref())?;
-            let (risk, _) = commands::load_risk_settings(risk_settings.as_deref())?;
+            threads.start()?;
+            let charts = engine.charts()?;
+            let (risk, _) = engine.risk()?;
             let settings = ControllerArg::RiskBounded.settings(risk);
             let (windows, source) = match (input.is_empty(), database) {
                 (false, _) => {
@@ -675,24 +732,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             commands::healthcheck::run(bind, std::time::Duration::from_secs(timeout_secs))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Recommend {
-            input,
-            output,
-            protocols,
-            threads: n,
-            controller,
-            risk_settings,
-            decision_time,
-            protocol,
-            formulas,
-        } => {
-            threads(n)?;
-            let charts = commands::load_charts(protocols.as_deref())?;
-            let (risk, risk_provenance) = commands::load_risk_settings(risk_settings.as_deref())?;
+        Command::Recommend { input, output, engine, threads, controller, decision_time, protocol, formulas } => {
+            threads.start()?;
+            let charts = engine.charts()?;
+            let (risk, risk_provenance) = engine.risk()?;
             let engine = Engine {
-                formulas: load_formulas(formulas.as_deref())?,
+                formulas: formulas.load()?,
                 risk_provenance,
-                ..Engine::new(charts, controller.settings(risk))
+                ..Engine::new(charts, controller.controller.settings(risk))
             };
             let bundle = decision_time.zip(protocol).map(|(decision_time, protocol)| {
                 glycemic_cds::fhir::BundleContext { decision_time, protocol, patient_id: None, fhir_server: None }

@@ -255,8 +255,17 @@ fn every_environment_variable_is_in_the_help() {
     names.sort();
     names.dedup();
     assert!(names.len() >= 10, "{names:?}");
+    let section = help.split("Environment variables").nth(1).expect("an environment section in --help");
     for n in names {
-        assert!(help.contains(n), "{n} missing from --help");
+        // Once each, at the start of its line, with the commands that read it.
+        let lines: Vec<&str> = section.lines().filter(|l| l.trim_start().starts_with(&format!("{n} "))).collect();
+        assert_eq!(lines.len(), 1, "{n} in --help: {lines:?}");
+        assert!(lines[0].trim_end().ends_with(')'), "{n} without its commands: {}", lines[0]);
+    }
+    // A variable shared by several commands names each of them.
+    let threads = section.lines().find(|l| l.contains("GLYCEMIC_CDS_THREADS ")).unwrap();
+    for command in ["evaluate", "simulate", "calibrate", "recommend"] {
+        assert!(threads.contains(command), "{threads}");
     }
 }
 
