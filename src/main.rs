@@ -185,6 +185,96 @@ impl FormulasArgs {
     }
 }
 
+/// Everything `serve` is configured with: one place for the service's flags and their
+/// environment variables.
+#[derive(clap::Args, Debug, Clone)]
+struct ServeConfig {
+    /// Address to listen on.
+    #[arg(long, env = "GLYCEMIC_CDS_BIND", default_value = "127.0.0.1:8080")]
+    bind: std::net::SocketAddr,
+    #[command(flatten)]
+    database: DatabaseArgs,
+    #[command(flatten)]
+    engine: EngineArgs,
+    /// Largest request body, bytes.
+    #[arg(long, env = "GLYCEMIC_CDS_BODY_LIMIT_BYTES", default_value_t = 2 * 1024 * 1024)]
+    body_limit_bytes: usize,
+    /// Request timeout, seconds.
+    #[arg(long, env = "GLYCEMIC_CDS_REQUEST_TIMEOUT_SECS", default_value_t = 10)]
+    request_timeout_secs: u64,
+    /// Also write the first start's keys to this new file, readable by its owner only.
+    #[arg(long, env = "GLYCEMIC_CDS_KEYS_FILE")]
+    keys_file: Option<PathBuf>,
+    #[command(flatten)]
+    controller: ControllerChoice,
+    #[command(flatten)]
+    formulas: FormulasArgs,
+    /// CDS Hooks client file (JSON: each client's iss and JWKS); without it the CDS
+    /// endpoints answer 404. Needs --public-url.
+    #[arg(long, env = "GLYCEMIC_CDS_CDS_CLIENTS", requires = "public_url")]
+    cds_clients: Option<PathBuf>,
+    /// The service's public base URL, e.g. https://cds.example.org (the JWT's aud is this
+    /// plus the path called).
+    #[arg(long, env = "GLYCEMIC_CDS_PUBLIC_URL")]
+    public_url: Option<String>,
+    /// The chart the CDS advice is given beside.
+    #[arg(long, env = "GLYCEMIC_CDS_CDS_PROTOCOL", default_value = "A")]
+    cds_protocol: String,
+    /// Allow plain-HTTP FHIR servers for missing prefetch (for tests on loopback only).
+    #[arg(long)]
+    allow_http_fhir: bool,
+    /// Serve HTTPS with this certificate chain (PEM); plain HTTP without (then put the
+    /// service behind a TLS proxy).
+    #[arg(long, env = "GLYCEMIC_CDS_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, env = "GLYCEMIC_CDS_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Requests per minute allowed to each key, with bursts of a tenth of it; over it the
+    /// answer is 429 with Retry-After. Counted per replica (limits add up across replicas).
+    /// Default: no limit.
+    #[arg(long, env = "GLYCEMIC_CDS_RATE_LIMIT_PER_MINUTE")]
+    rate_limit_per_minute: Option<std::num::NonZeroU32>,
+    /// The ward's time zone (an IANA name such as America/Chicago): every time a person
+    /// reads (cards, pages, the picture) is on this clock. Default: the machine's.
+    #[arg(long, env = "GLYCEMIC_CDS_TIME_ZONE")]
+    time_zone: Option<String>,
+}
+
+impl ServeConfig {
+    /// The service's options: files read, the database URL completed, the zone resolved.
+    fn options(self) -> anyhow::Result<commands::serve::ServeOptions> {
+        let cds = match (self.cds_clients, self.public_url) {
+            (Some(path), Some(public_url)) => Some(glycemic_cds::api::CdsConfig {
+                clients: glycemic_cds::cds::auth::Clients::load(&path)?,
+                public_url,
+                protocol: self.cds_protocol,
+                fetcher: glycemic_cds::cds::fetch::Fetcher::new(self.allow_http_fhir),
+            }),
+            _ => None,
+        };
+        let (risk, risk_provenance) = self.engine.risk()?;
+        Ok(commands::serve::ServeOptions {
+            cds,
+            settings: self.controller.controller.settings(risk),
+            risk_provenance,
+            formulas: self.formulas.load()?,
+            bind: self.bind,
+            database: self.database.url()?,
+            protocols: self.engine.protocols,
+            body_limit_bytes: self.body_limit_bytes,
+            request_timeout: std::time::Duration::from_secs(self.request_timeout_secs),
+            keys_file: self.keys_file,
+            tls: self.tls_cert.zip(self.tls_key).map(|(cert, key)| glycemic_cds::api::TlsFiles { cert, key }),
+            rate_limit_per_minute: self.rate_limit_per_minute,
+            zone: match self.time_zone {
+                Some(name) => glycemic_cds::local_time::WardZone::named(&name)?,
+                None => glycemic_cds::local_time::WardZone::system(),
+            },
+        })
+    }
+}
+
 #[derive(Subcommand)]
 enum KeysAction {
     /// Create a key for a role; it is printed once, and only its hash is stored.
@@ -369,59 +459,9 @@ enum Command {
         #[arg(long)]
         candidates: bool,
     },
-    /// Run the HTTP service (SQLite audit log, created and migrated on first start).
-    Serve {
-        /// Address to listen on.
-        #[arg(long, env = "GLYCEMIC_CDS_BIND", default_value = "127.0.0.1:8080")]
-        bind: std::net::SocketAddr,
-        #[command(flatten)]
-        database: DatabaseArgs,
-        #[command(flatten)]
-        engine: EngineArgs,
-        /// Largest request body, bytes.
-        #[arg(long, env = "GLYCEMIC_CDS_BODY_LIMIT_BYTES", default_value_t = 2 * 1024 * 1024)]
-        body_limit_bytes: usize,
-        /// Request timeout, seconds.
-        #[arg(long, env = "GLYCEMIC_CDS_REQUEST_TIMEOUT_SECS", default_value_t = 10)]
-        request_timeout_secs: u64,
-        /// Also write the first start's keys to this new file, readable by its owner only.
-        #[arg(long, env = "GLYCEMIC_CDS_KEYS_FILE")]
-        keys_file: Option<PathBuf>,
-        #[command(flatten)]
-        controller: ControllerChoice,
-        #[command(flatten)]
-        formulas: FormulasArgs,
-        /// CDS Hooks client file (JSON: each client's iss and JWKS); without it the CDS
-        /// endpoints answer 404. Needs --public-url.
-        #[arg(long, env = "GLYCEMIC_CDS_CDS_CLIENTS", requires = "public_url")]
-        cds_clients: Option<PathBuf>,
-        /// The service's public base URL, e.g. https://cds.example.org (the JWT's aud is this
-        /// plus the path called).
-        #[arg(long, env = "GLYCEMIC_CDS_PUBLIC_URL")]
-        public_url: Option<String>,
-        /// The chart the CDS advice is given beside.
-        #[arg(long, env = "GLYCEMIC_CDS_CDS_PROTOCOL", default_value = "A")]
-        cds_protocol: String,
-        /// Allow plain-HTTP FHIR servers for missing prefetch (for tests on loopback only).
-        #[arg(long)]
-        allow_http_fhir: bool,
-        /// Serve HTTPS with this certificate chain (PEM); plain HTTP without (then put the
-        /// service behind a TLS proxy).
-        #[arg(long, env = "GLYCEMIC_CDS_TLS_CERT", requires = "tls_key")]
-        tls_cert: Option<PathBuf>,
-        /// The private key of --tls-cert (PEM).
-        #[arg(long, env = "GLYCEMIC_CDS_TLS_KEY", requires = "tls_cert")]
-        tls_key: Option<PathBuf>,
-        /// Requests per minute allowed to each key, with bursts of a tenth of it; over it the
-        /// answer is 429 with Retry-After. Counted per replica (limits add up across replicas).
-        /// Default: no limit.
-        #[arg(long, env = "GLYCEMIC_CDS_RATE_LIMIT_PER_MINUTE")]
-        rate_limit_per_minute: Option<std::num::NonZeroU32>,
-        /// The ward's time zone (an IANA name such as America/Chicago): every time a person
-        /// reads (cards, pages, the picture) is on this clock. Default: the machine's.
-        #[arg(long, env = "GLYCEMIC_CDS_TIME_ZONE")]
-        time_zone: Option<String>,
-    },
+    /// Run the HTTP service (audit log in SQLite, created and migrated on first start, or in
+    /// PostgreSQL, migrated with `migrate`).
+    Serve(ServeConfig),
     /// Exit 0 when the service at --bind answers /healthz (for container health checks).
     Healthcheck {
         /// The service's address.
@@ -625,53 +665,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("results in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Serve {
-            bind,
-            database,
-            engine,
-            body_limit_bytes,
-            request_timeout_secs,
-            keys_file,
-            controller,
-            formulas,
-            cds_clients,
-            public_url,
-            cds_protocol,
-            allow_http_fhir,
-            tls_cert,
-            tls_key,
-            rate_limit_per_minute,
-            time_zone,
-        } => {
-            let cds = match (cds_clients, public_url) {
-                (Some(path), Some(public_url)) => Some(glycemic_cds::api::CdsConfig {
-                    clients: glycemic_cds::cds::auth::Clients::load(&path)?,
-                    public_url,
-                    protocol: cds_protocol,
-                    fetcher: glycemic_cds::cds::fetch::Fetcher::new(allow_http_fhir),
-                }),
-                _ => None,
-            };
-            let database = database.url()?;
-            let (risk, risk_provenance) = engine.risk()?;
-            let opts = commands::serve::ServeOptions {
-                cds,
-                settings: controller.controller.settings(risk),
-                risk_provenance,
-                formulas: formulas.load()?,
-                bind,
-                database,
-                protocols: engine.protocols,
-                body_limit_bytes,
-                request_timeout: std::time::Duration::from_secs(request_timeout_secs),
-                keys_file,
-                tls: tls_cert.zip(tls_key).map(|(cert, key)| glycemic_cds::api::TlsFiles { cert, key }),
-                rate_limit_per_minute,
-                zone: match time_zone {
-                    Some(name) => glycemic_cds::local_time::WardZone::named(&name)?,
-                    None => glycemic_cds::local_time::WardZone::system(),
-                },
-            };
+        Command::Serve(config) => {
+            let opts = config.options()?;
             tokio::runtime::Runtime::new().context("starting the runtime")?.block_on(commands::serve::run(opts))?;
             Ok(ExitCode::SUCCESS)
         }
