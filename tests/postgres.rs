@@ -19,6 +19,43 @@ use glycemic_cds::store::{self, Store};
 use http_body_util::BodyExt;
 use tower::ServiceExt;
 
+/// Everything this test binary logs, as the service's JSON lines.
+#[derive(Clone, Default)]
+struct Captured(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for Captured {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Captured {
+    type Writer = Captured;
+    fn make_writer(&'a self) -> Captured {
+        self.clone()
+    }
+}
+
+fn logs() -> &'static Captured {
+    static LOGS: std::sync::OnceLock<Captured> = std::sync::OnceLock::new();
+    LOGS.get_or_init(|| {
+        let captured = Captured::default();
+        let subscriber = tracing_subscriber::fmt().json().with_writer(captured.clone()).finish();
+        tracing::subscriber::set_global_default(subscriber).expect("one subscriber per test binary");
+        captured
+    })
+}
+
+impl Captured {
+    fn text(&self) -> String {
+        String::from_utf8_lossy(&self.0.lock().unwrap()).into_owned()
+    }
+}
+
 async fn replica(url: &str) -> Store {
     store::open(url).await.unwrap().0
 }
@@ -141,10 +178,18 @@ async fn an_outage_gives_503_with_retry_after_and_the_service_recovers_by_itself
     let router = api::app(state);
     assert_eq!(post(&router, &token).await.0, StatusCode::CREATED);
 
+    let logs = logs();
     pg.stop_immediately();
     let (status, headers) = post(&router, &token).await;
     assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
     assert_eq!(headers["retry-after"], "1");
+    // The writer's log line of the failed batch names this request, which the 503 carries.
+    let id = headers["x-request-id"].to_str().unwrap().to_string();
+    let text = logs.text();
+    let failed: Vec<&str> =
+        text.lines().filter(|l| l.contains("audit batch failed; nothing in it was acknowledged")).collect();
+    assert!(failed.iter().any(|l| l.contains(&id)), "request {id} not in the failed batches: {failed:?}");
+    assert!(!text.contains("example-typical-001"), "a patient id in the logs");
     assert!(!s.store().ready().await, "not ready while the database is down");
     assert_eq!(readyz(&router).await, StatusCode::SERVICE_UNAVAILABLE, "/readyz while the database is down");
 

@@ -1,6 +1,8 @@
-//! The request pipeline around every handler: a fresh request id, one log line (and the cause
-//! of any 5xx, which error responses carry as an extension), metrics, and problem+json for every
-//! error response that a layer (not a handler) produced.
+//! The request pipeline around every handler: a fresh request id, a span carrying it over
+//! everything the handler logs, one log line (and the cause of any 5xx, which error responses
+//! carry as an extension), metrics, and problem+json for every error response that a layer (not
+//! a handler) produced. The store's writer runs on its own task, outside any request's span: a
+//! failed batch names the request ids it failed instead.
 
 use std::time::Instant;
 
@@ -33,7 +35,9 @@ pub async fn pipeline(State(state): State<AppState>, mut req: Request, next: Nex
     let route =
         req.extensions().get::<MatchedPath>().map_or_else(|| "unmatched".to_string(), |m| m.as_str().to_string());
 
-    let mut resp = next.run(req).await;
+    // Everything logged while the request is handled carries its id and route.
+    let span = tracing::info_span!("request", request_id = %id, %method, %route);
+    let mut resp = tracing::Instrument::instrument(next.run(req), span).await;
     let status = resp.status();
     // Pages answer their errors as pages.
     if status.as_u16() >= 400 && !is_problem(&resp) && !is_html(&resp) {

@@ -416,6 +416,20 @@ pub(crate) struct Job {
     pub(crate) reply: tokio::sync::oneshot::Sender<Result<Outcome, String>>,
 }
 
+/// The request ids of a batch's records and access-log lines, comma-separated: a failed
+/// batch's log line names the requests it failed, so that each one's own "request" line (with
+/// its 503) can be found.
+pub(crate) fn request_ids(batch: &[Job]) -> String {
+    let ids: Vec<&str> = batch
+        .iter()
+        .filter_map(|job| match &job.work {
+            Work::Record(r) => Some(r.request_id.as_str()),
+            Work::Access { .. } | Work::Claim { .. } => None,
+        })
+        .collect();
+    ids.join(",")
+}
+
 /// Sends a write to a backend's writer and waits for its outcome.
 pub(crate) async fn queue(writer: &tokio::sync::mpsc::Sender<Job>, work: Work) -> Result<Outcome, StoreError> {
     let (reply, answer) = tokio::sync::oneshot::channel();

@@ -564,7 +564,12 @@ async fn writer(pool: PgPool, mut rx: mpsc::Receiver<Job>) {
                 }
             }
             Err(e) => {
-                tracing::error!(error = %e, records = batch.len(), "audit batch failed; nothing in it was acknowledged");
+                tracing::error!(
+                    error = %e,
+                    records = batch.len(),
+                    request_ids = %super::request_ids(&batch),
+                    "audit batch failed; nothing in it was acknowledged"
+                );
                 for job in batch.drain(..) {
                     let _ = job.reply.send(Err(e.to_string()));
                 }

@@ -553,7 +553,12 @@ async fn writer(mut conn: SqliteConnection, mut rx: mpsc::Receiver<Job>, mut hea
                 }
             }
             Err(e) => {
-                tracing::error!(error = %e, records = batch.len(), "audit batch failed; nothing in it was acknowledged");
+                tracing::error!(
+                    error = %e,
+                    records = batch.len(),
+                    request_ids = %super::request_ids(&batch),
+                    "audit batch failed; nothing in it was acknowledged"
+                );
                 for job in batch.drain(..) {
                     let _ = job.reply.send(Err(e.to_string()));
                 }
