@@ -6,6 +6,17 @@
 use time::OffsetDateTime;
 use time::format_description::well_known::Rfc3339;
 
+/// A target range of glucose (mg/dL): a chart's, or a window's override of it. It lives here,
+/// below both, so that the window and the charts share it without importing each other.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetRange {
+    /// Lower end (mg/dL).
+    pub low: f64,
+    /// Upper end (mg/dL).
+    pub high: f64,
+}
+
 /// mg/dL per mmol/L for glucose (molar mass of glucose 180.16 g/mol).
 pub const MG_DL_PER_MMOL_L: f64 = 18.016;
 

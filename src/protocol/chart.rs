@@ -13,6 +13,7 @@
 use serde::Deserialize;
 
 use super::interval::Interval;
+pub use crate::units::TargetRange;
 
 /// The infusion state a rule applies to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
@@ -168,16 +169,6 @@ pub enum SingleReading {
     ChangeZero,
     /// The previous BG is taken to be the current one (Protocol B).
     PreviousIsCurrent,
-}
-
-/// A target range (mg/dL).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct TargetRange {
-    /// Lower end (mg/dL).
-    pub low: f64,
-    /// Upper end (mg/dL).
-    pub high: f64,
 }
 
 /// A loaded, validated chart. Only [`Chart::from_toml`] builds one.

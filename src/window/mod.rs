@@ -28,7 +28,7 @@ use time::OffsetDateTime;
 use time::format_description::well_known::Rfc3339;
 
 use crate::model::{Observation, PatientData, StepFunction};
-use crate::protocol::TargetRange;
+use crate::units::TargetRange;
 use crate::units::{self, DEFAULT_CARBS_G_PER_L, DEFAULT_WEIGHT_KG};
 
 /// Length of the window used for the fit (h): the paper's training window.
