@@ -7,7 +7,7 @@ mod common;
 
 use axum::body::Body;
 use axum::http::{Request, StatusCode};
-use common::app::example;
+use common::app::{captured_logs, example, init_logs};
 use common::postgres::Pg;
 use glycemic_cds::advice::AdviceSettings;
 use glycemic_cds::api::{self, AppState, ServiceConfig};
@@ -18,43 +18,6 @@ use glycemic_cds::store::postgres::PgStore;
 use glycemic_cds::store::{self, Store};
 use http_body_util::BodyExt;
 use tower::ServiceExt;
-
-/// Everything this test binary logs, as the service's JSON lines.
-#[derive(Clone, Default)]
-struct Captured(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
-
-impl std::io::Write for Captured {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.0.lock().unwrap().extend_from_slice(buf);
-        Ok(buf.len())
-    }
-    fn flush(&mut self) -> std::io::Result<()> {
-        Ok(())
-    }
-}
-
-impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Captured {
-    type Writer = Captured;
-    fn make_writer(&'a self) -> Captured {
-        self.clone()
-    }
-}
-
-fn logs() -> &'static Captured {
-    static LOGS: std::sync::OnceLock<Captured> = std::sync::OnceLock::new();
-    LOGS.get_or_init(|| {
-        let captured = Captured::default();
-        let subscriber = tracing_subscriber::fmt().json().with_writer(captured.clone()).finish();
-        tracing::subscriber::set_global_default(subscriber).expect("one subscriber per test binary");
-        captured
-    })
-}
-
-impl Captured {
-    fn text(&self) -> String {
-        String::from_utf8_lossy(&self.0.lock().unwrap()).into_owned()
-    }
-}
 
 async fn replica(url: &str) -> Store {
     store::open(url).await.unwrap().0
@@ -178,14 +141,14 @@ async fn an_outage_gives_503_with_retry_after_and_the_service_recovers_by_itself
     let router = api::app(state);
     assert_eq!(post(&router, &token).await.0, StatusCode::CREATED);
 
-    let logs = logs();
+    init_logs();
     pg.stop_immediately();
     let (status, headers) = post(&router, &token).await;
     assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
     assert_eq!(headers["retry-after"], "1");
     // The writer's log line of the failed batch names this request, which the 503 carries.
     let id = headers["x-request-id"].to_str().unwrap().to_string();
-    let text = logs.text();
+    let text = captured_logs();
     let failed: Vec<&str> =
         text.lines().filter(|l| l.contains("audit batch failed; nothing in it was acknowledged")).collect();
     assert!(failed.iter().any(|l| l.contains(&id)), "request {id} not in the failed batches: {failed:?}");

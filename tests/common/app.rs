@@ -42,7 +42,8 @@ impl std::io::Write for Capture {
     }
 }
 
-fn init_logs() {
+/// Sends this process's logs to [`captured_logs`] (once; later calls do nothing).
+pub fn init_logs() {
     INIT.call_once(|| {
         let buf = LOGS.get_or_init(Default::default).clone();
         tracing_subscriber::fmt()
