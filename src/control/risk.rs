@@ -113,9 +113,10 @@ pub fn normal_quantile(p: f64) -> f64 {
     standard_normal().inverse_cdf(p)
 }
 
-/// `Phi(x)` of the standard normal, as `erfc(-x / sqrt 2) / 2` (the `libm` crate's erfc, a
-/// port of musl's, accurate to about an ulp: the risk figures call it 20 times per grid point
-/// and root-find step, and it is 3-4 times quicker than `statrs`'s series).
+/// `Phi(x)` of the standard normal, as `erfc(-x / sqrt 2) / 2` with the `libm` crate's erfc (a
+/// port of musl's; it agrees with glibc's to 1e-13 relative in the tails, and is more accurate
+/// than `statrs`'s CDF, which is good to about 1e-10). The risk figures call it 20 times per
+/// grid point and root-find step; with it, `recommend/typical` went from 190 to 174 µs.
 ///
 /// Beyond 8.5 standard deviations the answer is 0 or 1 to within 1e-17 (`Phi(-8.5)` is
 /// 9.5e-18), and is returned without the erfc: many Gauss-Hermite nodes sit that far out.

@@ -399,7 +399,7 @@ impl Profile<'_> {
         let mut out = Sums { half_ln_2pi_w: 0.0, m: [0.0; 3], b: [0.0; 2], zz: 0.0, k: 0.0 };
         // `sum ln w` as the ln of a running product, folded into `ln_w` before it could
         // underflow: one ln per many intervals instead of one each (the ln was a fifth of a
-        // recommendation's time). Each w is in (0, 2], so the product only falls.
+        // recommendation's time). Each w = 1 - A^2 is in (0, 1], so the product only falls.
         let (mut ln_w, mut product) = (0.0f64, 1.0f64);
         for interval in &self.grid.intervals {
             // One exp per segment: 1 - A is accumulated as a product of the segments' a, and
