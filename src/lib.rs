@@ -28,7 +28,9 @@
 //! | [`problem`] | RFC 9457 problem documents for every refusal |
 //! | [`fhir`] | FHIR R4 resources (a Bundle, prefetch) read into the native window; MedicationRequest suggestions |
 //! | [`service`] | the application layer every entry point calls: validate, decide, audit, answer |
-//! | [`store`] | the audit log behind the `AuditStore` trait: SQLite or PostgreSQL, hash chain, group commit |
+//! | [`digest`] | SHA-256 as the service writes it (`sha256:` and hex) |
+//! | [`keys`] | roles and API keys: generation, parsing, the stored hash |
+//! | [`store`] | the audit log behind five narrow ports: one SQL store for SQLite and PostgreSQL, hash chain, group commit |
 //! | [`api`] | the HTTP facade: routes, errors as problem+json, API keys, metrics |
 //! | [`cds`] | the CDS Hooks 2.0.1 service: discovery, JWT checks, prefetch, cards |
 //! | [`ui`] | the pages for clinicians and auditors: sessions, CSRF, maud templates, the access log's views |
@@ -49,8 +51,10 @@ pub mod api;
 pub mod cds;
 pub mod commands;
 pub mod control;
+pub mod digest;
 pub mod evaluation;
 pub mod fhir;
+pub mod keys;
 pub mod local_time;
 pub mod model;
 pub mod problem;

@@ -281,7 +281,7 @@ enum KeysAction {
     Create {
         /// The key's role: integration, clinician or auditor.
         #[arg(long)]
-        role: glycemic_cds::store::keys::Role,
+        role: glycemic_cds::keys::Role,
         /// The person the key is for ("RN J. Smith"): their sessions, feedback and page views
         /// carry this label. Prefer one key per person to shared role keys.
         #[arg(long)]

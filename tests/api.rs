@@ -7,7 +7,7 @@ use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
 use common::app::{Reply, TestApp, captured_logs, example, is_problem, spawn_app, spawn_app_with, spec};
 use glycemic_cds::api::ServiceConfig;
-use glycemic_cds::store::keys::Role;
+use glycemic_cds::keys::Role;
 use serde_json::{Value, json};
 
 #[tokio::test]

@@ -3,6 +3,7 @@
 //! with its own code; no token in any log line.
 
 mod common;
+use glycemic_cds::store::ports::*;
 
 use std::process::Command;
 
@@ -147,7 +148,7 @@ fn conforms(name: &str, body: &Value) {
 
 /// A GET with the auditor's API key.
 async fn as_auditor(app: &TestApp, path: &str) -> Reply {
-    let key = &app.keys[&glycemic_cds::store::keys::Role::Auditor];
+    let key = &app.keys[&glycemic_cds::keys::Role::Auditor];
     app.raw(Request::builder().uri(path).header("authorization", format!("Bearer {key}")).body(Body::empty()).unwrap())
         .await
 }

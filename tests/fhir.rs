@@ -9,7 +9,7 @@ use axum::http::{Method, Request, StatusCode};
 use common::app::{TestApp, example, is_problem, spawn_app};
 use common::fhir::{TEST_FORMULA, bundle_of};
 use glycemic_cds::fhir::{BundleContext, Formulas, to_window};
-use glycemic_cds::store::keys::Role;
+use glycemic_cds::keys::Role;
 use glycemic_cds::window::WindowRequest;
 use serde_json::{Value, json};
 

@@ -4,6 +4,7 @@
 //! again) that gives 503 with Retry-After and heals without restarting the service.
 
 mod common;
+use glycemic_cds::store::ports::*;
 
 use axum::body::Body;
 use axum::http::{Request, StatusCode};
@@ -11,10 +12,9 @@ use common::app::{captured_logs, example, init_logs};
 use common::postgres::Pg;
 use glycemic_cds::advice::AdviceSettings;
 use glycemic_cds::api::{self, AppState, ServiceConfig};
+use glycemic_cds::keys::{self, Role};
 use glycemic_cds::protocol::Charts;
 use glycemic_cds::service::{Caller, Engine, RequestContext, Service};
-use glycemic_cds::store::keys::{self, Role};
-use glycemic_cds::store::postgres::PgStore;
 use glycemic_cds::store::{self, Store};
 use http_body_util::BodyExt;
 use tower::ServiceExt;
@@ -44,7 +44,7 @@ fn window() -> Vec<u8> {
 
 async fn migrated() -> Pg {
     let pg = Pg::start();
-    PgStore::migrate(&pg.url).await.unwrap();
+    glycemic_cds::store::postgres::migrate(&pg.url).await.unwrap();
     pg
 }
 
@@ -98,7 +98,7 @@ async fn update_delete_and_truncate_are_refused_and_an_unmigrated_database_is_no
     let err = store::open(&pg.url).await.unwrap_err().to_string();
     assert!(err.contains("glycemic-cds migrate"), "{err}");
     assert!(!err.contains("password"), "{err}");
-    PgStore::migrate(&pg.url).await.unwrap();
+    glycemic_cds::store::postgres::migrate(&pg.url).await.unwrap();
     let s = service(replica(&pg.url).await);
     s.recommend(&integration(), ctx(None), window(), time::OffsetDateTime::now_utc()).await.unwrap();
     let pool = sqlx::PgPool::connect(&pg.url).await.unwrap();
@@ -440,7 +440,7 @@ async fn the_service_runs_with_the_readmes_grants_and_that_role_cannot_change_th
     let pg = Pg::start();
     let admin = sqlx::PgPool::connect(&pg.url).await.unwrap();
     sqlx::query("CREATE ROLE gcds_app LOGIN").execute(&admin).await.unwrap();
-    PgStore::migrate(&pg.url).await.unwrap();
+    glycemic_cds::store::postgres::migrate(&pg.url).await.unwrap();
     for g in readme_grants() {
         sqlx::query(sqlx::AssertSqlSafe(g.trim_end_matches(';').to_string())).execute(&admin).await.unwrap();
     }

@@ -292,7 +292,7 @@ fn calibrate_reads_the_same_pairs_from_a_windows_file_and_from_the_audit_log() {
         );
         let caller = glycemic_cds::service::Caller {
             key_id: "test".into(),
-            role: glycemic_cds::store::keys::Role::Integration,
+            role: glycemic_cds::keys::Role::Integration,
             user: None,
         };
         for (k, line) in text.lines().enumerate() {

@@ -4,10 +4,11 @@
 //! `tamper_on_postgres.rs`.
 
 mod common;
+use glycemic_cds::store::ports::*;
 
 use axum::http::Method;
 use common::app::{example, spawn_app};
-use glycemic_cds::store::keys::Role;
+use glycemic_cds::keys::Role;
 
 async fn seeded_app() -> common::app::TestApp {
     let app = spawn_app().await;
@@ -79,4 +80,67 @@ async fn every_recommendation_record_holds_the_controller_and_its_settings() {
     let guards = record["recommendation"]["lqg"]["guards"].as_array().unwrap();
     assert!(guards.iter().any(|g| g["binding"] == true && g["value_u_per_h"].is_number()), "{guards:?}");
     assert_eq!(record["recommendation"]["lqg"]["controller"], "risk-bounded");
+}
+
+/// A database written before feedback outcomes had their own column: the migration fills the
+/// column from the stored records, the chain still verifies (with the copies checked), and the
+/// auditor's outcome filter finds them.
+#[tokio::test]
+async fn the_outcome_column_is_filled_from_the_records_stored_before_it() {
+    use glycemic_cds::store::chain::{GENESIS, content, link};
+    use glycemic_cds::store::{FeedbackOutcome, ListFilter, OutcomeFilter};
+
+    let db = common::db::TestDb::unmigrated("outcome-column").await;
+    db.migrate_before("feedback_outcome").await;
+    let records = [
+        ("rec-1", "rec-1", r#"{"id":"rec-1","kind":"recommendation"}"#),
+        ("rec-2", "rec-2", r#"{"id":"rec-2","kind":"recommendation"}"#),
+        ("fb-1", "rec-1", r#"{"id":"fb-1","kind":"feedback","outcome":"accepted"}"#),
+        ("fb-2", "rec-2", r#"{"id":"fb-2","kind":"feedback","outcome":"overridden"}"#),
+        ("fb-3", "rec-2", r#"{"id":"fb-3","kind":"feedback","outcome":"accepted"}"#),
+    ];
+    let mut prev = GENESIS.to_string();
+    for (k, (id, rec, json)) in records.iter().enumerate() {
+        let seq = k as i64 + 1;
+        let kind = if id.starts_with("rec") { "recommendation" } else { "feedback" };
+        let (body, hash) = (content(seq, json), link(&prev, &content(seq, json)));
+        let protocol = if kind == "recommendation" { "'yale'" } else { "NULL" };
+        db.execute(&format!(
+            "INSERT INTO audit_log (seq, kind, record_id, recommendation_id, protocol, created_at, key_id, request_id, content, prev_hash, hash)
+             VALUES ({seq}, '{kind}', '{id}', '{rec}', {protocol}, '2026-12-01T00:00:00Z', 'k', 'r{seq}', '{body}', '{prev}', '{hash}')"
+        ))
+        .await
+        .unwrap();
+        prev = hash;
+    }
+
+    glycemic_cds::store::migrate(&db.url).await.unwrap();
+    let outcomes = db.texts("SELECT COALESCE(outcome, '-') FROM audit_log ORDER BY seq").await;
+    assert_eq!(outcomes, ["-", "-", "accepted", "overridden", "accepted"]);
+    let e = db.execute("UPDATE audit_log SET outcome = 'overridden' WHERE seq = 3").await.unwrap_err();
+    assert!(e.contains("append-only"), "the guard is back after the migration: {e}");
+
+    let (store, _writer) = glycemic_cds::store::open(&db.url).await.unwrap();
+    let v = store.verify().await.unwrap();
+    assert_eq!((v.records, v.broken), (5, None));
+    let current = |outcome| ListFilter { outcome: Some(outcome), limit: 10, ..Default::default() };
+    let ids = |rows: Vec<glycemic_cds::store::StoredRecord>| rows.into_iter().map(|r| r.record_id).collect::<Vec<_>>();
+    // rec-2's current feedback (fb-3) accepted, though an earlier one overrode.
+    let accepted = store.list(&current(OutcomeFilter::Is(FeedbackOutcome::Accepted))).await.unwrap();
+    assert_eq!(ids(accepted), ["rec-2", "rec-1"]);
+    let overridden = store.list(&current(OutcomeFilter::Is(FeedbackOutcome::Overridden))).await.unwrap();
+    assert!(overridden.is_empty());
+    let counts = store.outcome_counts(&ListFilter { limit: 10, ..Default::default() }).await.unwrap();
+    assert_eq!(counts.len(), 1, "{counts:?}");
+    assert_eq!(
+        (counts[0].protocol.as_str(), counts[0].outcome.as_deref(), counts[0].count),
+        ("yale", Some("accepted"), 2)
+    );
+
+    // An outcome copied wrong behind the service's back is a break, at its record.
+    db.lift_append_only_guard("UPDATE").await;
+    db.execute("UPDATE audit_log SET outcome = 'overridden' WHERE seq = 5").await.unwrap();
+    let v = store.verify().await.unwrap();
+    let broken = v.broken.unwrap();
+    assert_eq!((broken.sequence, broken.reason.as_str()), (5, "the row's outcome disagrees with its content"));
 }

@@ -4,11 +4,12 @@
 //! same pages in Chromium.)
 
 mod common;
+use glycemic_cds::store::ports::*;
 
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
 use common::app::{Reply, TestApp, example, spawn_app};
-use glycemic_cds::store::keys::Role;
+use glycemic_cds::keys::Role;
 use serde_json::{Value, json};
 
 /// A browser in miniature: it keeps the cookies the service sets.
@@ -119,7 +120,7 @@ async fn a_clinician_logs_in_reads_a_recommendation_and_logs_out() {
     assert!(page.text.contains("data-field=\"lqg.rate_u_per_h\""));
     // Only the hash of the session id is stored.
     let stored = app.db.everything_stored();
-    let hashed = glycemic_cds::store::chain::sha256(cookie.as_bytes());
+    let hashed = glycemic_cds::digest::sha256(cookie.as_bytes());
     assert!(stored.contains(&hashed), "its hash is, so the search looked where sessions are kept");
     assert!(!stored.contains(&cookie), "the session id is not stored in clear");
 
@@ -248,7 +249,7 @@ async fn feedback_from_the_form_is_audited_with_the_person_and_needs_its_token()
     let app = spawn_app().await;
     let id = post_example(&app, "p-feedback").await;
     // A key labelled with a person.
-    let (token, key) = glycemic_cds::store::keys::generate(Role::Clinician, Some("RN J. Smith".into())).unwrap();
+    let (token, key) = glycemic_cds::keys::generate(Role::Clinician, Some("RN J. Smith".into())).unwrap();
     app.service.store().add_keys(&[key], "2026-03-02T00:00:00Z").await.unwrap();
     let mut c = Client::new(&app);
     assert_eq!(c.login(&token).await.status, StatusCode::SEE_OTHER);
@@ -460,7 +461,7 @@ async fn revoking_a_key_ends_its_sessions_and_a_revoked_key_cannot_log_in() {
     let mut c = Client::new(&app);
     c.login(&app.keys[&Role::Clinician]).await;
     assert_eq!(c.get("/ui").await.status, StatusCode::OK);
-    let id = glycemic_cds::store::keys::key_id(&app.keys[&Role::Clinician]).unwrap().to_string();
+    let id = glycemic_cds::keys::key_id(&app.keys[&Role::Clinician]).unwrap().to_string();
     assert!(app.service.store().revoke_key(&id, "2026-12-12T08:00:00Z").await.unwrap());
     let r = c.get("/ui").await;
     assert_eq!(r.status, StatusCode::UNAUTHORIZED);

@@ -7,8 +7,9 @@ use axum::http::header::AUTHORIZATION;
 use axum::http::request::Parts;
 
 use super::{ApiError, AppState};
+use crate::keys;
 use crate::service::Caller;
-use crate::store::keys;
+use crate::store::KeyStore;
 
 /// The token of an `Authorization` header value: `Bearer <token>`, the scheme in any case.
 pub fn bearer_token(value: &[u8]) -> Result<&str, ApiError> {

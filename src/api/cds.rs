@@ -16,8 +16,9 @@ use super::{ApiError, AppState, CdsConfig};
 use crate::cds::auth::{TokenRejection, Verified};
 use crate::cds::{self, ADVICE_SERVICE, CardFacts, HookRequest, ORDER_SERVICE, PrefetchGap};
 use crate::fhir::BundleContext;
+use crate::keys::Role;
 use crate::service::{Caller, RequestContext, WindowInput};
-use crate::store::keys::Role;
+use crate::store::ReplayGuard;
 
 /// The CDS configuration; a call without a token is a 401 even when CDS Hooks is off (a 404
 /// needs a token), so that no unauthenticated request is answered as if accepted.

@@ -16,6 +16,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
+use crate::store::KeyStore;
 use axum::extract::{DefaultBodyLimit, Path, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -31,8 +32,8 @@ pub use error::{ApiError, ErrorCause, PROBLEM_JSON};
 pub use metrics::Metrics;
 pub use middleware::REQUEST_ID;
 
+use crate::keys::{Role, StoredKey};
 use crate::service::{Caller, Service, rfc3339};
-use crate::store::keys::{Role, StoredKey};
 
 /// The OpenAPI document, served at `/openapi.yaml`.
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
@@ -144,7 +145,7 @@ impl AppState {
         let mut shown = Vec::new();
         let mut stored = Vec::new();
         for role in Role::ALL {
-            let (token, key) = crate::store::keys::generate(role, None)
+            let (token, key) = crate::keys::generate(role, None)
                 .map_err(|e| ApiError::Internal(format!("the system's random generator failed: {e}")))?;
             shown.push((role, token));
             stored.push(key);

@@ -150,7 +150,7 @@ impl Verified {
     /// The id under which the token's one use is claimed: the SHA-256 of its issuer and `jti`
     /// (the store never sees either).
     pub fn replay_id(&self) -> String {
-        crate::store::chain::sha256(format!("cds jti\n{}\n{}", self.iss, self.jti).as_bytes())
+        crate::digest::sha256(format!("cds jti\n{}\n{}", self.iss, self.jti).as_bytes())
     }
 }
 

@@ -15,6 +15,7 @@ use std::path::Path;
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
+use crate::store::AuditLog;
 use crate::store::chain::{Break, ChainRow, Verifier};
 use crate::store::{self, Store};
 
@@ -161,6 +162,9 @@ pub fn verify_file(path: &Path, expect: Option<&Checkpoint>) -> anyhow::Result<O
         })?;
         Ok(ChainRow {
             seq: l.sequence,
+            // An export line carries the record and its links, no copied columns.
+            kind: None,
+            outcome: None,
             record_id: l.record_id,
             content: l.content,
             prev_hash: l.prev_hash,

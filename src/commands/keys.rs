@@ -3,8 +3,9 @@
 
 use anyhow::Context;
 
+use crate::keys::{self, Role};
 use crate::store;
-use crate::store::keys::{self, Role};
+use crate::store::KeyStore;
 
 /// Creates a key for `role`, labelled with the person it belongs to, valid for `lifetime` if
 /// given; returns `(key id, key)`.

@@ -5,11 +5,15 @@
 use time::OffsetDateTime;
 
 use super::{Caller, RequestContext, Service, ServiceError, audit_ref, parse_content, recommendation_of, rfc3339};
-use crate::store::chain::sha256;
-use crate::store::keys::Role;
+use crate::digest::sha256;
+use crate::keys::Role;
+use crate::store::AuditLog;
 use crate::store::{Appended, Kind, NewRecord, Precondition, StoredRecord};
 use crate::window::{FieldIssue, WindowError, deserialize_with_pointer};
-use crate::wire::{Arm, AuditRef, FeedbackRecord, FeedbackRequest, FeedbackView, LqgSection, RecommendationRecord};
+use crate::wire::{
+    Arm, AuditRef, FeedbackOutcome, FeedbackRecord, FeedbackRequest, FeedbackView, LqgSection, RecommendationRecord,
+    Via,
+};
 
 /// Rates within this of an advised rate match it (U/h): half the finest pump increment.
 const RATE_MATCH_U_PER_H: f64 = 0.05;
@@ -25,9 +29,10 @@ fn issue(issues: &mut Vec<FieldIssue>, pointer: &str, code: &'static str, messag
 /// reason.
 pub fn feedback_issues(req: &FeedbackRequest, max_rate_u_per_h: f64) -> Vec<FieldIssue> {
     let mut issues = Vec::new();
-    match req.outcome.as_str() {
-        "accepted" | "overridden" => {}
-        _ => issue(&mut issues, "/outcome", "invalid_outcome", "outcome must be \"accepted\" or \"overridden\""),
+    let outcome = FeedbackOutcome::parse(&req.outcome);
+    let overridden = outcome == Some(FeedbackOutcome::Overridden);
+    if outcome.is_none() {
+        issue(&mut issues, "/outcome", "invalid_outcome", "outcome must be \"accepted\" or \"overridden\"");
     }
     match req.rate_given_u_per_h {
         Some(r) if !(r.is_finite() && (0.0..=max_rate_u_per_h).contains(&r)) => issue(
@@ -36,19 +41,17 @@ pub fn feedback_issues(req: &FeedbackRequest, max_rate_u_per_h: f64) -> Vec<Fiel
             "out_of_range",
             format!("the rate given must be 0-{max_rate_u_per_h} U/h, the service's cap"),
         ),
-        None if req.outcome == "overridden" => {
-            issue(&mut issues, "/rate_given_u_per_h", "required", "an override needs the rate given")
-        }
+        None if overridden => issue(&mut issues, "/rate_given_u_per_h", "required", "an override needs the rate given"),
         _ => {}
     }
     match req.reason.as_deref().map(str::trim) {
         Some(r) if r.is_empty() || r.chars().count() > MAX_REASON_CHARS => {
             issue(&mut issues, "/reason", "invalid_reason", format!("reason must be 1-{MAX_REASON_CHARS} characters"))
         }
-        None if req.outcome == "overridden" => issue(&mut issues, "/reason", "required", "an override needs a reason"),
+        None if overridden => issue(&mut issues, "/reason", "required", "an override needs a reason"),
         _ => {}
     }
-    if req.outcome == "overridden" && req.arm.is_some() {
+    if overridden && req.arm.is_some() {
         issue(&mut issues, "/arm", "arm_with_override", "an override follows neither advice; leave out arm");
     }
     issues
@@ -166,7 +169,7 @@ impl Service {
         id: &str,
         body: &[u8],
         now: OffsetDateTime,
-        via: Option<&str>,
+        via: Option<Via>,
     ) -> Result<FeedbackView, ServiceError> {
         caller.require(&[Role::Clinician], "give feedback")?;
         super::valid_uuid(id)?;
@@ -177,7 +180,8 @@ impl Service {
         let mut issues = feedback_issues(&req, self.engine().settings.envelope.max_rate_u_per_h);
         let stored = recommendation_of(self.store().get(id).await?)?;
         let rec: RecommendationRecord = parse_content(&stored)?;
-        let (arm, rate) = if req.outcome == "accepted" && issues.is_empty() {
+        let outcome = FeedbackOutcome::parse(&req.outcome);
+        let (arm, rate) = if outcome == Some(FeedbackOutcome::Accepted) && issues.is_empty() {
             accepted_arm(&req, &rec, &mut issues)
         } else {
             (None, req.rate_given_u_per_h)
@@ -186,9 +190,9 @@ impl Service {
         if current.is_none() && req.corrects.is_some() {
             issue(&mut issues, "/corrects", "nothing_to_correct", "this recommendation has no feedback to correct");
         }
-        if !issues.is_empty() {
+        let Some(outcome) = outcome.filter(|_| issues.is_empty()) else {
             return Err(invalid(issues));
-        }
+        };
         if current.is_some() && req.corrects != current {
             return Err(ServiceError::FeedbackConflict { current });
         }
@@ -200,12 +204,12 @@ impl Service {
             key_id: caller.key_id.clone(),
             user: caller.user.clone(),
             request_id: ctx.request_id.clone(),
-            outcome: req.outcome,
+            outcome,
             arm,
             rate_given_u_per_h: rate,
             reason: req.reason.map(|r| r.trim().to_string()),
             corrects: req.corrects,
-            via: via.map(str::to_string),
+            via,
             outcome_timestamp: None,
             accepted_suggestions: Vec::new(),
         };
@@ -232,6 +236,7 @@ impl Service {
                 patient_id: None,
                 protocol: None,
                 decision_time_ms: None,
+                outcome: Some(record.outcome),
                 created_at: record.created_at.clone(),
                 key_id: record.key_id.clone(),
                 request_id: ctx.request_id,
@@ -303,23 +308,24 @@ impl Service {
         caller.require(&[Role::Integration], "send CDS feedback")?;
         super::valid_uuid(&f.card)?;
         let mut issues = Vec::new();
-        if f.outcome != "accepted" && f.outcome != "overridden" {
+        let outcome = FeedbackOutcome::parse(&f.outcome);
+        if outcome.is_none() {
             issue(&mut issues, "/outcome", "invalid_outcome", "outcome must be \"accepted\" or \"overridden\"");
         }
         if OffsetDateTime::parse(&f.outcome_timestamp, &time::format_description::well_known::Rfc3339).is_err() {
             issue(&mut issues, "/outcomeTimestamp", "invalid_time", "outcomeTimestamp must be RFC 3339 with an offset");
         }
-        if !issues.is_empty() {
+        let Some(outcome) = outcome.filter(|_| issues.is_empty()) else {
             return Err(invalid(issues));
-        }
+        };
         let stored = recommendation_of(self.store().get(&f.card).await?)?;
         let rec: RecommendationRecord = parse_content(&stored)?;
         let accepted: Vec<String> = f.accepted_suggestions.iter().map(|s| s.id.clone()).collect();
         let history = self.store().feedback_for(&f.card).await?;
         for (k, s) in history.iter().enumerate() {
             let r: FeedbackRecord = parse_content(s)?;
-            if r.via.as_deref() == Some("cds-hooks")
-                && r.outcome == f.outcome
+            if r.via == Some(Via::CdsHooks)
+                && r.outcome == outcome
                 && r.outcome_timestamp.as_deref() == Some(f.outcome_timestamp.as_str())
                 && r.accepted_suggestions == accepted
             {
@@ -334,8 +340,11 @@ impl Service {
             LqgSection::Available { rate_u_per_h, .. } => Some(*rate_u_per_h),
             LqgSection::Unavailable { .. } => None,
         };
-        let (arm, rate) =
-            if f.outcome == "accepted" && !accepted.is_empty() { (Some(Arm::Lqg), lqg) } else { (None, None) };
+        let (arm, rate) = if outcome == FeedbackOutcome::Accepted && !accepted.is_empty() {
+            (Some(Arm::Lqg), lqg)
+        } else {
+            (None, None)
+        };
         let reason = f.override_reason.as_ref().map(|o| {
             let coded = o.reason.as_ref().and_then(|r| r.get("display").or(r.get("code"))).and_then(|v| v.as_str());
             [coded, o.user_comment.as_deref()].into_iter().flatten().collect::<Vec<_>>().join(": ")
@@ -348,14 +357,14 @@ impl Service {
             key_id: caller.key_id.clone(),
             user: caller.user.clone(),
             request_id: ctx.request_id.clone(),
-            outcome: f.outcome.clone(),
+            outcome,
             arm,
             rate_given_u_per_h: rate,
             reason: reason
                 .filter(|r| !r.is_empty())
-                .or_else(|| (f.outcome == "overridden").then(|| "overridden in the EHR".into())),
+                .or_else(|| (outcome == FeedbackOutcome::Overridden).then(|| "overridden in the EHR".into())),
             corrects: current.clone(),
-            via: Some("cds-hooks".into()),
+            via: Some(Via::CdsHooks),
             outcome_timestamp: Some(f.outcome_timestamp.clone()),
             accepted_suggestions: accepted,
         };

@@ -1,5 +1,6 @@
 //! The application layer: every entry point hands it a request and the caller, and it
-//! validates, decides, audits through the [`AuditStore`](crate::store::AuditStore) and returns a
+//! validates, decides, audits through the store's ports ([`crate::store::AuditLog`] and the
+//! others) and returns a
 //! typed answer. Facades (the REST handlers in [`crate::api`], the CDS Hooks service in
 //! [`crate::cds`], the pages in [`crate::ui`] and the `recommend` command) translate to and from
 //! it; they never decide.
@@ -11,7 +12,7 @@
 //!    clock when there is one ([`check_clock`]), decide ([`advice::advise`]) and build the wire
 //!    form ([`Recommendation::new`]). No I/O: `recommend` calls it directly.
 //! 2. [`Service::recommend`] — the service's use of it: idempotency, [`advise`] off the async
-//!    runtime, the typed audit record, [`AuditStore::append`](crate::store::AuditStore::append),
+//!    runtime, the typed audit record, [`AuditLog::append`](crate::store::AuditLog::append),
 //!    the typed response.
 //!
 //! "Now" is an argument, never read here, so tests can pin it.
@@ -25,11 +26,12 @@ use time::OffsetDateTime;
 
 use crate::advice::{self, AdviceError, AdviceSettings};
 use crate::control::{Provenance, shipped_provenance};
+use crate::digest::sha256;
 use crate::fhir::{self, BundleContext, Formulas};
+use crate::keys::Role;
 use crate::local_time::WardZone;
 use crate::protocol::Charts;
-use crate::store::chain::sha256;
-use crate::store::keys::Role;
+use crate::store::AuditLog;
 use crate::store::{Appended, Kind, ListFilter, NewRecord, OutcomeCount, Store, StoreError, StoredRecord};
 use crate::window::{FieldIssue, Warning, Window, WindowError, WindowRequest, parse_request};
 use crate::wire::{
@@ -483,6 +485,7 @@ impl Service {
                 patient_id: Some(window.patient_id.clone()),
                 protocol: Some(window.protocol_id.clone()),
                 decision_time_ms: Some(unix_ms(window.decision_time)),
+                outcome: None,
                 created_at: record.created_at.clone(),
                 key_id: caller.key_id.clone(),
                 request_id: ctx.request_id,

@@ -13,9 +13,10 @@
 use time::OffsetDateTime;
 
 use super::{Caller, Service, ServiceError, rfc3339, unix_ms};
-use crate::store::chain::sha256;
-use crate::store::keys::{self, Role};
+use crate::digest::sha256;
+use crate::keys::{self, Role};
 use crate::store::{AccessEntry, AccessFilter, AccessRow};
+use crate::store::{AccessLog, SessionStore};
 
 /// Longest a session lives (ms): 12 h.
 pub const SESSION_MAX_MS: i64 = 12 * 3600 * 1000;

@@ -6,24 +6,10 @@
 
 use sha2::{Digest, Sha256};
 
+use crate::digest::hex;
+
 /// The `prev_hash` of the first record.
 pub const GENESIS: &str = "sha256:0000000000000000000000000000000000000000000000000000000000000000";
-
-/// Lower-case hex of bytes.
-pub fn hex(bytes: &[u8]) -> String {
-    const DIGITS: &[u8; 16] = b"0123456789abcdef";
-    let mut out = String::with_capacity(2 * bytes.len());
-    for &b in bytes {
-        out.push(DIGITS[usize::from(b >> 4)] as char);
-        out.push(DIGITS[usize::from(b & 0xf)] as char);
-    }
-    out
-}
-
-/// `sha256:` + hex SHA-256 of `data`.
-pub fn sha256(data: &[u8]) -> String {
-    format!("sha256:{}", hex(&Sha256::digest(data)))
-}
 
 /// The hash of a record with `content` following a record whose hash is `prev_hash`.
 pub fn link(prev_hash: &str, content: &str) -> String {
@@ -40,12 +26,17 @@ pub fn content(sequence: i64, record_json: &str) -> String {
 }
 
 /// One stored row, as `verify` reads it.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
 pub struct ChainRow {
     /// Stored sequence number.
     pub seq: i64,
+    /// Stored kind (`recommendation` or `feedback`); `None` where no column copies the record
+    /// (an export line), and then neither kind nor outcome is checked against the content.
+    pub kind: Option<String>,
     /// Stored record id.
     pub record_id: String,
+    /// Stored copy of a feedback's outcome (`None` for a recommendation).
+    pub outcome: Option<String>,
     /// Stored content.
     pub content: String,
     /// Stored previous hash.
@@ -97,11 +88,22 @@ impl Verifier {
             return fail("hash does not match the content (the record was edited)".into());
         }
         let parsed: Result<serde_json::Value, _> = serde_json::from_str(&row.content);
-        let agrees = parsed.is_ok_and(|v| {
-            v["sequence"].as_i64() == Some(row.seq) && v["record"]["id"].as_str() == Some(row.record_id.as_str())
-        });
-        if !agrees {
+        let Ok(v) = parsed else {
+            return fail("the content is not JSON".into());
+        };
+        let record = &v["record"];
+        if v["sequence"].as_i64() != Some(row.seq) || record["id"].as_str() != Some(row.record_id.as_str()) {
             return fail("the row's sequence or id disagrees with its content".into());
+        }
+        if let Some(kind) = &row.kind {
+            if record["kind"].as_str() != Some(kind.as_str()) {
+                return fail("the row's kind disagrees with its content".into());
+            }
+            // The outcome column is what the auditor's filters and counts read.
+            let outcome = if kind == "feedback" { record["outcome"].as_str() } else { None };
+            if row.outcome.as_deref() != outcome {
+                return fail("the row's outcome disagrees with its content".into());
+            }
         }
         self.expected_prev = row.hash.clone();
         self.expected_seq += 1;
@@ -127,14 +129,27 @@ mod tests {
         Ok(v.head())
     }
 
+    /// `n` records: recommendations at odd sequence numbers, feedback at even ones.
     fn chain(n: i64) -> Vec<ChainRow> {
         let mut prev = GENESIS.to_string();
         (1..=n)
             .map(|seq| {
                 let id = format!("id-{seq}");
-                let content = content(seq, &format!("{{\"id\":\"{id}\",\"x\":{seq}}}"));
+                let (kind, outcome) =
+                    if seq % 2 == 0 { ("feedback", Some("accepted")) } else { ("recommendation", None) };
+                let outcome_field = outcome.map(|o| format!(",\"outcome\":\"{o}\"")).unwrap_or_default();
+                let body = format!("{{\"id\":\"{id}\",\"kind\":\"{kind}\"{outcome_field},\"x\":{seq}}}");
+                let content = content(seq, &body);
                 let hash = link(&prev, &content);
-                let row = ChainRow { seq, record_id: id, content, prev_hash: prev.clone(), hash: hash.clone() };
+                let row = ChainRow {
+                    seq,
+                    kind: Some(kind.into()),
+                    record_id: id,
+                    outcome: outcome.map(str::to_string),
+                    content,
+                    prev_hash: prev.clone(),
+                    hash: hash.clone(),
+                };
                 prev = hash;
                 row
             })
@@ -142,8 +157,19 @@ mod tests {
     }
 
     #[test]
-    fn sha256_of_abc_is_the_standard_vector() {
-        assert_eq!(sha256(b"abc"), "sha256:ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+    fn a_copied_column_that_disagrees_with_the_content_is_a_break() {
+        let mut relabelled = chain(4);
+        relabelled[1].outcome = Some("overridden".into());
+        let b = verify(&relabelled).unwrap_err();
+        assert_eq!((b.sequence, b.reason.as_str()), (2, "the row's outcome disagrees with its content"));
+
+        let mut kind = chain(4);
+        kind[2].kind = Some("feedback".into());
+        assert_eq!(verify(&kind).unwrap_err().sequence, 3);
+
+        let mut outcome_on_a_recommendation = chain(4);
+        outcome_on_a_recommendation[0].outcome = Some("accepted".into());
+        assert_eq!(verify(&outcome_on_a_recommendation).unwrap_err().sequence, 1);
     }
 
     #[test]

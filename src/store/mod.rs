@@ -1,10 +1,11 @@
 //! The audit log: append-only, hash-chained, committed before the caller is answered.
 //!
-//! [`AuditStore`] is what the application layer ([`crate::service`]) needs of a backend; the
-//! service never learns which one it has. Two backends implement it through sqlx:
-//! [`sqlite::SqliteStore`] (`migrations/sqlite/`, the default, embedded) and
-//! [`postgres::PgStore`] (`migrations/postgres/`, for replicas sharing one database); [`open`]
-//! picks one from the database URL.
+//! What the application layer ([`crate::service`]) needs of storage is five narrow ports:
+//! [`AuditLog`], [`KeyStore`], [`SessionStore`], [`AccessLog`] and [`ReplayGuard`];
+//! [`sql::SqlStore`] implements them all, with each statement written once for both backends: SQLite (`migrations/sqlite/`, the default,
+//! embedded; [`sqlite`]) and PostgreSQL (`migrations/postgres/`, for replicas sharing one
+//! database; [`postgres`]). [`open`] picks one from the database URL; the service never learns
+//! which one it has.
 //!
 //! Every backend keeps the same promises:
 //! - records are only ever appended; sequence numbers run 1, 2, 3, ... without gaps;
@@ -15,21 +16,17 @@
 //!   the record, so two concurrent requests cannot both pass the check.
 
 pub mod chain;
-pub mod keys;
 pub mod postgres;
+pub mod sql;
 pub mod sqlite;
 
 use std::future::Future;
-use std::pin::Pin;
 use std::sync::Arc;
 
-use keys::StoredKey;
+use crate::keys::StoredKey;
 
-/// A boxed future, so that [`AuditStore`] can be used as a trait object.
-pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
-
-/// The store the service runs on.
-pub type Store = Arc<dyn AuditStore>;
+/// The store the service runs on: either backend, behind every port.
+pub type Store = Arc<sql::SqlStore>;
 
 /// A storage failure (HTTP 503: the caller may retry; nothing was acknowledged).
 #[derive(Debug, thiserror::Error)]
@@ -57,6 +54,9 @@ pub enum StoreError {
     /// A batch failed after the record was queued; nothing in it was acknowledged.
     #[error("the audit batch failed: {0}")]
     BatchFailed(String),
+    /// A stored row cannot be read as what it should be (a key with an unknown role).
+    #[error("unreadable stored data: {0}")]
+    Unreadable(String),
 }
 
 /// Record kinds.
@@ -77,6 +77,8 @@ impl Kind {
         }
     }
 }
+
+pub use crate::wire::FeedbackOutcome;
 
 /// A condition checked inside the transaction that appends a record.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -101,6 +103,8 @@ pub struct NewRecord {
     pub protocol: Option<String>,
     /// Recommendations: decision time, Unix ms.
     pub decision_time_ms: Option<i64>,
+    /// Feedback: its outcome, for queries.
+    pub outcome: Option<FeedbackOutcome>,
     /// RFC 3339, UTC.
     pub created_at: String,
     /// Caller's key id.
@@ -190,10 +194,8 @@ pub struct ListFilter {
 /// The state of a recommendation's current (latest) feedback.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum OutcomeFilter {
-    /// Its current feedback accepted an advice.
-    Accepted,
-    /// Its current feedback overrode both.
-    Overridden,
+    /// Its current feedback has this outcome.
+    Is(FeedbackOutcome),
     /// No feedback yet.
     NoFeedback,
 }
@@ -205,25 +207,22 @@ impl OutcomeFilter {
     /// Parses a query parameter's value.
     pub fn parse(s: &str) -> Option<OutcomeFilter> {
         match s {
-            "accepted" => Some(OutcomeFilter::Accepted),
-            "overridden" => Some(OutcomeFilter::Overridden),
             "none" => Some(OutcomeFilter::NoFeedback),
-            _ => None,
+            _ => FeedbackOutcome::parse(s).map(OutcomeFilter::Is),
         }
     }
 
     /// The name as a query parameter.
     pub fn as_str(self) -> &'static str {
         match self {
-            OutcomeFilter::Accepted => "accepted",
-            OutcomeFilter::Overridden => "overridden",
+            OutcomeFilter::Is(o) => o.as_str(),
             OutcomeFilter::NoFeedback => "none",
         }
     }
 }
 
 /// How many recommendations of a protocol have a current feedback of an outcome.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
 pub struct OutcomeCount {
     /// Protocol id.
     pub protocol: String,
@@ -249,13 +248,14 @@ pub struct StoredSession {
 }
 
 /// One line of the access log: who saw what, and when.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, sqlx::FromRow)]
 pub struct AccessEntry {
     /// RFC 3339, UTC.
     pub at: String,
     /// The key's id.
     pub key_id: String,
     /// The key's user label.
+    #[sqlx(rename = "user_label")]
     pub user: Option<String>,
     /// What was done (`view_recommendation`, `export_csv`, ...).
     pub action: String,
@@ -264,12 +264,13 @@ pub struct AccessEntry {
 }
 
 /// A stored access-log line.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, sqlx::FromRow)]
 pub struct AccessRow {
     /// Sequence number.
     pub seq: i64,
     /// The entry.
     #[serde(flatten)]
+    #[sqlx(flatten)]
     pub entry: AccessEntry,
 }
 
@@ -286,30 +287,39 @@ pub struct AccessFilter {
     pub limit: i64,
 }
 
-/// What the application layer needs of an audit backend.
-pub trait AuditStore: Send + Sync + std::fmt::Debug {
+/// Every port, to bring their methods into scope at once (`use crate::store::ports::*`).
+pub mod ports {
+    pub use super::{AccessLog, AuditLog, KeyStore, ReplayGuard, SessionStore};
+}
+
+/// The result of a port's call: a future the server's tasks can move between threads.
+pub trait Answer<T>: Future<Output = Result<T, StoreError>> + Send {}
+impl<T, F: Future<Output = Result<T, StoreError>> + Send> Answer<T> for F {}
+
+/// The audit log: append-only records and the queries auditors and pages run on them.
+pub trait AuditLog: Sync {
     /// Appends a record and waits until its transaction has committed.
-    fn append(&self, record: NewRecord) -> BoxFuture<'_, Result<Appended, StoreError>>;
+    fn append(&self, record: NewRecord) -> impl Answer<Appended>;
     /// The record with this id.
-    fn get<'a>(&'a self, record_id: &'a str) -> BoxFuture<'a, Result<Option<StoredRecord>, StoreError>>;
+    fn get(&self, record_id: &str) -> impl Answer<Option<StoredRecord>>;
     /// The record stored under a caller's idempotency key.
-    fn find_idempotent<'a>(
-        &'a self,
-        key_id: &'a str,
-        idempotency_key: &'a str,
-    ) -> BoxFuture<'a, Result<Option<StoredRecord>, StoreError>>;
+    fn find_idempotent(&self, key_id: &str, idempotency_key: &str) -> impl Answer<Option<StoredRecord>>;
     /// Feedback records on a recommendation, oldest first.
-    fn feedback_for<'a>(&'a self, recommendation_id: &'a str) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>>;
+    fn feedback_for(&self, recommendation_id: &str) -> impl Answer<Vec<StoredRecord>>;
     /// Feedback records on any of these recommendations, oldest first.
-    fn feedback_for_all<'a>(
-        &'a self,
-        recommendation_ids: &'a [String],
-    ) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>>;
+    fn feedback_for_all(&self, recommendation_ids: &[String]) -> impl Answer<Vec<StoredRecord>>;
     /// Recommendations matching the filter, newest first, at most `filter.limit`.
-    fn list<'a>(&'a self, filter: &'a ListFilter) -> BoxFuture<'a, Result<Vec<StoredRecord>, StoreError>>;
+    fn list(&self, filter: &ListFilter) -> impl Answer<Vec<StoredRecord>>;
+    /// Counts of current-feedback outcomes per protocol over the recommendations matching
+    /// `filter` (its cursor and limit ignored).
+    fn outcome_counts(&self, filter: &ListFilter) -> impl Answer<Vec<OutcomeCount>>;
+    /// Up to `limit` rows of the chain after sequence number `after`, in order (for exports).
+    fn chain_rows(&self, after: i64, limit: i64) -> impl Answer<Vec<chain::ChainRow>>;
+    /// Number of records.
+    fn count(&self) -> impl Answer<i64>;
     /// Recomputes the whole chain, a thousand rows at a time, with [`chain::Verifier`].
-    fn verify(&self) -> BoxFuture<'_, Result<Verification, StoreError>> {
-        Box::pin(async move {
+    fn verify(&self) -> impl Answer<Verification> {
+        async move {
             let mut v = chain::Verifier::default();
             let mut after = 0i64;
             loop {
@@ -326,129 +336,54 @@ pub trait AuditStore: Send + Sync + std::fmt::Debug {
                     }
                 }
             }
-        })
+        }
     }
-    /// Up to `limit` rows of the chain after sequence number `after`, in order (for exports).
-    fn chain_rows(&self, after: i64, limit: i64) -> BoxFuture<'_, Result<Vec<chain::ChainRow>, StoreError>>;
-    /// True when the database answers and the writer runs.
-    fn ready(&self) -> BoxFuture<'_, bool>;
-    /// Number of records.
-    fn count(&self) -> BoxFuture<'_, Result<i64, StoreError>>;
+}
+
+/// API keys (their hashes).
+pub trait KeyStore {
     /// Every API key.
-    fn keys(&self) -> BoxFuture<'_, Result<Vec<StoredKey>, StoreError>>;
+    fn keys(&self) -> impl Answer<Vec<StoredKey>>;
     /// The key with this id, if stored.
-    fn key<'a>(&'a self, id: &'a str) -> BoxFuture<'a, Result<Option<StoredKey>, StoreError>>;
+    fn key(&self, id: &str) -> impl Answer<Option<StoredKey>>;
     /// Stores new keys (their hashes).
-    fn add_keys<'a>(&'a self, keys: &'a [StoredKey], created_at: &'a str) -> BoxFuture<'a, Result<(), StoreError>>;
+    fn add_keys(&self, keys: &[StoredKey], created_at: &str) -> impl Answer<()>;
     /// Revokes a key; false when there is no such key or it was already revoked.
-    fn revoke_key<'a>(&'a self, id: &'a str, at: &'a str) -> BoxFuture<'a, Result<bool, StoreError>>;
-    /// Counts of current-feedback outcomes per protocol over the recommendations matching
-    /// `filter` (its cursor and limit ignored).
-    fn outcome_counts<'a>(&'a self, filter: &'a ListFilter) -> BoxFuture<'a, Result<Vec<OutcomeCount>, StoreError>>;
-    /// Stores a new session (the SHA-256 of its id) for a key.
-    fn create_session<'a>(
-        &'a self,
-        id_sha256: &'a str,
-        key_id: &'a str,
-        now_ms: i64,
-        expires_at_ms: i64,
-    ) -> BoxFuture<'a, Result<(), StoreError>>;
+    fn revoke_key(&self, id: &str, at: &str) -> impl Answer<bool>;
+}
+
+/// The pages' browser sessions (the SHA-256 of each id).
+pub trait SessionStore {
+    /// Stores a new session for a key, until `expires_at_ms`.
+    fn create_session(&self, id_sha256: &str, key_id: &str, now_ms: i64, expires_at_ms: i64) -> impl Answer<()>;
     /// The session with this id hash, with its key; `None` when unknown or its key is gone.
-    fn session<'a>(&'a self, id_sha256: &'a str) -> BoxFuture<'a, Result<Option<StoredSession>, StoreError>>;
+    fn session(&self, id_sha256: &str) -> impl Answer<Option<StoredSession>>;
     /// Ends a session (logout).
-    fn end_session<'a>(&'a self, id_sha256: &'a str, now_ms: i64) -> BoxFuture<'a, Result<(), StoreError>>;
+    fn end_session(&self, id_sha256: &str, now_ms: i64) -> impl Answer<()>;
+}
+
+/// The append-only log of who saw what.
+pub trait AccessLog {
     /// Appends an access-log line and, in the same transaction, marks the session seen now.
-    fn record_access<'a>(
-        &'a self,
-        entry: &'a AccessEntry,
-        session_sha256: Option<&'a str>,
-        now_ms: i64,
-    ) -> BoxFuture<'a, Result<(), StoreError>>;
+    fn record_access(&self, entry: &AccessEntry, session_sha256: Option<&str>, now_ms: i64) -> impl Answer<()>;
     /// Access-log lines matching the filter, newest first.
-    fn access_log<'a>(&'a self, filter: &'a AccessFilter) -> BoxFuture<'a, Result<Vec<AccessRow>, StoreError>>;
+    fn access_log(&self, filter: &AccessFilter) -> impl Answer<Vec<AccessRow>>;
+}
+
+/// One-time ids (CDS tokens), refused a second time on every replica.
+pub trait ReplayGuard {
     /// Claims a one-time id (a CDS token's issuer and jti, hashed) until `until_s` (Unix s):
     /// true the first time, false while an earlier claim is live, on every replica.
-    fn claim_once<'a>(
-        &'a self,
-        id_sha256: &'a str,
-        until_s: i64,
-        now_s: i64,
-    ) -> BoxFuture<'a, Result<bool, StoreError>>;
-    /// Where the data lives, for the operator (an absolute path for SQLite).
-    fn location(&self) -> String;
-    /// True when opening created a new, empty database.
-    fn created(&self) -> bool;
-}
-
-/// What a backend's writer task is asked to write: an audit record, an access-log line, or a
-/// CDS token's replay id. The last two share the group commit, so that page views and CDS calls
-/// never wait on a lock against the writer.
-pub(crate) enum Work {
-    Record(NewRecord),
-    Access {
-        entry: AccessEntry,
-        session_sha256: Option<String>,
-        now_ms: i64,
-    },
-    /// Stores the claim of `id_sha256` (a token's issuer and jti, hashed) until `until_s`, and
-    /// forgets claims that ended before `now_s` (SQLite; its store decides claims in memory).
-    Claim {
-        id_sha256: String,
-        until_s: i64,
-        now_s: i64,
-    },
-}
-
-/// Seconds between two sweeps of the expired one-time claims from the database (each
-/// SQLite writer and each PostgreSQL replica).
-pub(crate) const FORGET_CLAIMS_EVERY_S: i64 = 60;
-
-/// What a write came to.
-pub(crate) enum Outcome {
-    Appended(Appended),
-    /// An access-log line or a claim, written.
-    Written,
-}
-
-/// A write and where its outcome goes.
-pub(crate) struct Job {
-    pub(crate) work: Work,
-    pub(crate) reply: tokio::sync::oneshot::Sender<Result<Outcome, String>>,
-}
-
-/// The request ids of a batch's records and access-log lines, comma-separated: a failed
-/// batch's log line names the requests it failed, so that each one's own "request" line (with
-/// its 503) can be found.
-pub(crate) fn request_ids(batch: &[Job]) -> String {
-    let ids: Vec<&str> = batch
-        .iter()
-        .filter_map(|job| match &job.work {
-            Work::Record(r) => Some(r.request_id.as_str()),
-            Work::Access { .. } | Work::Claim { .. } => None,
-        })
-        .collect();
-    ids.join(",")
-}
-
-/// Sends a write to a backend's writer and waits for its outcome.
-pub(crate) async fn queue(writer: &tokio::sync::mpsc::Sender<Job>, work: Work) -> Result<Outcome, StoreError> {
-    let (reply, answer) = tokio::sync::oneshot::channel();
-    writer.send(Job { work, reply }).await.map_err(|_| StoreError::WriterGone)?;
-    match answer.await {
-        Ok(Ok(outcome)) => Ok(outcome),
-        Ok(Err(e)) => Err(StoreError::BatchFailed(e)),
-        Err(_) => Err(StoreError::WriterGone),
-    }
+    fn claim_once(&self, id_sha256: &str, until_s: i64, now_s: i64) -> impl Answer<bool>;
 }
 
 /// Creates or updates the schema of the database a URL names (PostgreSQL: as the owner role;
 /// SQLite is migrated on open). Returns the migrations it applied, as `0002 pages`.
 pub async fn migrate(url: &str) -> Result<Vec<String>, StoreError> {
     match url.split_once(':').map(|(s, _)| s.to_ascii_lowercase()).as_deref() {
-        Some("postgres" | "postgresql") => postgres::PgStore::migrate(url).await,
+        Some("postgres" | "postgresql") => postgres::migrate(url).await,
         Some("sqlite") => {
-            let (store, writer) = sqlite::SqliteStore::open(url).await?;
-            let applied = store.applied().to_vec();
+            let (store, writer, applied) = sqlite::open(url).await?;
             drop(store);
             writer.await.ok();
             Ok(applied)
@@ -478,11 +413,11 @@ pub async fn open(url: &str) -> Result<(Store, tokio::task::JoinHandle<()>), Sto
     let scheme = url.split_once(':').map(|(s, _)| s.to_ascii_lowercase());
     match scheme.as_deref() {
         Some("sqlite") => {
-            let (store, handle) = sqlite::SqliteStore::open(url).await?;
+            let (store, handle, _) = sqlite::open(url).await?;
             Ok((Arc::new(store), handle))
         }
         Some("postgres" | "postgresql") => {
-            let (store, handle) = postgres::PgStore::open(url).await?;
+            let (store, handle) = postgres::open(url).await?;
             Ok((Arc::new(store), handle))
         }
         Some(other) => Err(StoreError::UnsupportedUrl {

@@ -21,11 +21,11 @@ use axum::routing::{get, post};
 use time::OffsetDateTime;
 
 use crate::api::AppState;
+use crate::keys::Role;
 use crate::local_time::WardZone;
 use crate::service::{
     RecordView, ServiceError, SessionEnded, csrf_matches, csrf_token, login_secret, picture_of, stored_request,
 };
-use crate::store::keys::Role;
 use crate::store::{AccessFilter, ListFilter, OutcomeFilter};
 use pages::audit::AuditQuery;
 use session::{LOGIN_COOKIE, SESSION_COOKIE, UiSession, clear_cookie, cookie, login_cookie, session_cookie};
@@ -243,7 +243,7 @@ async fn login(State(state): State<AppState>, headers: HeaderMap, body: Bytes) -
 /// Checks a session form's CSRF token.
 fn check_csrf(s: &UiSession, fields: &[(String, String)]) -> Result<(), UiError> {
     match get_field(fields, "csrf") {
-        Some(t) if crate::store::keys::same_secret(t, &s.0.csrf) => Ok(()),
+        Some(t) if crate::keys::same_secret(t, &s.0.csrf) => Ok(()),
         _ => Err(UiError::Csrf),
     }
 }
@@ -412,7 +412,7 @@ async fn feedback(
         request_id: headers.get(crate::api::REQUEST_ID).and_then(|v| v.to_str().ok()).unwrap_or("").to_string(),
         idempotency_key: None,
     };
-    match state.service.feedback_via(&s.0.caller, ctx, &id, &body, now(), Some("ui")).await {
+    match state.service.feedback_via(&s.0.caller, ctx, &id, &body, now(), Some(crate::wire::Via::Ui)).await {
         Ok(_) => Ok(Redirect::to(&format!("/ui/recommendations/{id}#feedback")).into_response()),
         Err(ServiceError::Invalid { issues, .. }) => {
             let words: Vec<String> = issues.iter().map(|i| sentence(&i.message)).collect();

@@ -121,7 +121,7 @@ pub enum Arm {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FeedbackRequest {
-    /// `accepted` or `overridden`.
+    /// `accepted` or `overridden` (checked with the other fields, so that every problem is said).
     pub outcome: String,
     /// The advice accepted; may be left out when `rate_given_u_per_h` matches one advice.
     #[serde(default)]
@@ -135,6 +135,44 @@ pub struct FeedbackRequest {
     /// The id of the current feedback this one corrects; required once feedback exists.
     #[serde(default)]
     pub corrects: Option<String>,
+}
+
+/// What a feedback says of its recommendation's advice. The store copies it into the
+/// `outcome` column, which the auditor's filters and counts read; the chain's verification
+/// checks the copy against the record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeedbackOutcome {
+    /// An advice was followed.
+    Accepted,
+    /// Both advices were overridden.
+    Overridden,
+}
+
+impl FeedbackOutcome {
+    /// The name, as stored and sent.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FeedbackOutcome::Accepted => "accepted",
+            FeedbackOutcome::Overridden => "overridden",
+        }
+    }
+
+    /// Parses a stored or sent name.
+    pub fn parse(s: &str) -> Option<FeedbackOutcome> {
+        [FeedbackOutcome::Accepted, FeedbackOutcome::Overridden].into_iter().find(|o| o.as_str() == s)
+    }
+}
+
+/// The facade a feedback came through, when not the REST API.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Via {
+    /// A CDS Hooks feedback call.
+    #[serde(rename = "cds-hooks")]
+    CdsHooks,
+    /// The recommendation page's form.
+    #[serde(rename = "ui")]
+    Ui,
 }
 
 /// The audit record of a feedback.
@@ -156,7 +194,7 @@ pub struct FeedbackRecord {
     /// The request id.
     pub request_id: String,
     /// `accepted` or `overridden`.
-    pub outcome: String,
+    pub outcome: FeedbackOutcome,
     /// The advice accepted (records before this field existed have none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub arm: Option<Arm>,
@@ -170,7 +208,7 @@ pub struct FeedbackRecord {
     /// How it came: `cds-hooks` for a CDS Hooks feedback call, `ui` for the page's form (absent
     /// for the REST API).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub via: Option<String>,
+    pub via: Option<Via>,
     /// CDS Hooks: the EHR's `outcomeTimestamp`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outcome_timestamp: Option<String>,
@@ -196,7 +234,7 @@ pub struct FeedbackView {
     /// The request id.
     pub request_id: String,
     /// `accepted` or `overridden`.
-    pub outcome: String,
+    pub outcome: FeedbackOutcome,
     /// The advice accepted.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub arm: Option<Arm>,

@@ -21,6 +21,16 @@ pub enum Backend {
     Postgres,
 }
 
+impl Backend {
+    /// The folder of its migrations under `migrations/`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Sqlite => "sqlite",
+            Backend::Postgres => "postgres",
+        }
+    }
+}
+
 /// The backend of this test crate: PostgreSQL for the `*_on_postgres` targets.
 pub fn backend() -> Backend {
     if env!("CARGO_CRATE_NAME").ends_with("_on_postgres") { Backend::Postgres } else { Backend::Sqlite }
@@ -62,8 +72,17 @@ fn shared_server() -> &'static Pg {
 }
 
 impl TestDb {
-    /// A fresh database on this crate's backend.
+    /// A fresh database on this crate's backend, migrated.
     pub async fn new(tag: &str) -> TestDb {
+        let db = TestDb::unmigrated(tag).await;
+        if db.backend == Backend::Postgres {
+            glycemic_cds::store::migrate(&db.url).await.unwrap();
+        }
+        db
+    }
+
+    /// A fresh database with no schema yet (SQLite: no file).
+    pub async fn unmigrated(tag: &str) -> TestDb {
         let dir = temp_dir(tag);
         let backend = backend();
         let url = match backend {
@@ -75,12 +94,40 @@ impl TestDb {
                 let mut conn = PgConnection::connect(&server.url).await.unwrap();
                 sqlx::raw_sql(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&mut conn).await.unwrap();
                 conn.close().await.unwrap();
-                let url = format!("postgres://gcds@127.0.0.1:{}/{name}", server.port);
-                glycemic_cds::store::migrate(&url).await.unwrap();
-                url
+                format!("postgres://gcds@127.0.0.1:{}/{name}", server.port)
             }
         };
         TestDb { backend, url, dir, keys_made: AtomicBool::new(false) }
+    }
+
+    /// Applies this backend's migrations older than the one whose file name contains `tag`,
+    /// as a database of an earlier version had them.
+    pub async fn migrate_before(&self, tag: &str) {
+        let dir = self.dir.0.join("older-migrations");
+        std::fs::create_dir_all(&dir).unwrap();
+        let all = format!("{}/migrations/{}", env!("CARGO_MANIFEST_DIR"), self.backend.name());
+        let mut names: Vec<String> =
+            std::fs::read_dir(&all).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        names.sort();
+        let until = names.iter().position(|n| n.contains(tag)).unwrap_or_else(|| panic!("no migration {tag}"));
+        assert!(until > 0, "{tag} is the first migration");
+        for n in &names[..until] {
+            std::fs::copy(format!("{all}/{n}"), dir.join(n)).unwrap();
+        }
+        let migrator = sqlx::migrate::Migrator::new(dir.as_path()).await.unwrap();
+        match self.backend {
+            Backend::Sqlite => {
+                let opts: sqlx::sqlite::SqliteConnectOptions = self.url.parse().unwrap();
+                let mut conn = sqlx::ConnectOptions::connect(&opts.create_if_missing(true)).await.unwrap();
+                migrator.run(&mut conn).await.unwrap();
+                conn.close().await.unwrap();
+            }
+            Backend::Postgres => {
+                let mut conn = PgConnection::connect(&self.url).await.unwrap();
+                migrator.run(&mut conn).await.unwrap();
+                conn.close().await.unwrap();
+            }
+        }
     }
 
     /// Runs SQL as the database's owner, behind the service's back; the rows changed.

@@ -74,7 +74,7 @@ fn guards_of(r: &Recommendation) -> Vec<&GuardOut> {
 pub fn feedback_state(f: Option<&FeedbackView>) -> String {
     match f {
         None => "no feedback yet".into(),
-        Some(f) if f.outcome == "accepted" => match f.arm {
+        Some(f) if f.outcome == crate::wire::FeedbackOutcome::Accepted => match f.arm {
             Some(crate::wire::Arm::Lqg) => "accepted: model's rate".into(),
             Some(crate::wire::Arm::Protocol) => "accepted: protocol's rate".into(),
             None => "accepted".into(),
@@ -426,7 +426,7 @@ fn feedback_section(session: &Session, v: &RecordView, form_error: Option<&str>)
         LqgSection::Available { rate_u_per_h, .. } => Some(*rate_u_per_h),
         LqgSection::Unavailable { .. } => None,
     };
-    let can_give = session.caller.role == crate::store::keys::Role::Clinician;
+    let can_give = session.caller.role == crate::keys::Role::Clinician;
     html! {
         h2 #feedback { "Feedback" }
         @if v.feedback.is_empty() { p { "No feedback yet." } }

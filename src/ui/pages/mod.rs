@@ -14,8 +14,8 @@ use time::OffsetDateTime;
 
 use crate::local_time::WardZone;
 
+use crate::keys::Role;
 use crate::service::Session;
-use crate::store::keys::Role;
 
 /// A page: the header with the person and their links, then `body`.
 pub fn shell(title: &str, session: Option<&Session>, body: Markup) -> Markup {
