@@ -1,7 +1,12 @@
-//! The engine's invariant, checked on the source: the modules from `units` to `evaluation`
-//! (with `report`, `wire`, `problem` and `fhir`, which turn engine values into documents) never
-//! reach the application layer, the store or a facade, and never touch HTTP, SQL, a runtime or
-//! a clock. Test modules are exempt: a test may drive the service to get a real answer.
+//! The layers' invariants, checked on the source (`ARCHITECTURE.md`):
+//!
+//! - the engine, the modules from `units` to `evaluation` (with `report`, `wire`, `problem` and
+//!   `fhir`, which turn engine values into documents), never reaches the application layer, the
+//!   store or a facade, and never touches HTTP, SQL, a runtime or a clock;
+//! - a facade (`api`, `cds`, `ui`, `commands`, the binary) reaches storage only through the
+//!   application layer: it never names the store or SQL.
+//!
+//! Test modules are exempt: a test may drive the service to get a real answer.
 
 use std::path::{Path, PathBuf};
 
@@ -40,6 +45,16 @@ const FORBIDDEN: [(&str, &str); 14] = [
     ("Instant::now", "the clock"),
 ];
 
+/// The facades (a directory or a single file under `src/`).
+const FACADES: [&str; 5] = ["api", "cds", "ui", "commands", "main.rs"];
+
+/// What a facade may not name, with why.
+const FACADE_FORBIDDEN: [(&str, &str); 3] = [
+    ("crate::store", "the store (go through the service)"),
+    ("glycemic_cds::store", "the store (go through the service)"),
+    ("sqlx::", "SQL"),
+];
+
 fn rust_files(path: &Path, out: &mut Vec<PathBuf>) {
     if path.is_dir() {
         let mut entries: Vec<PathBuf> =
@@ -60,8 +75,17 @@ fn outside_tests(text: &str) -> &str {
 
 /// Every `(file, line, pattern, why)` where an engine file names something it may not.
 fn violations(src: &Path) -> Vec<(String, usize, &'static str, &'static str)> {
+    violations_of(src, &ENGINE, &FORBIDDEN)
+}
+
+/// Every `(file, line, pattern, why)` where a file of `modules` names one of `forbidden`.
+fn violations_of(
+    src: &Path,
+    modules: &[&str],
+    forbidden: &[(&'static str, &'static str)],
+) -> Vec<(String, usize, &'static str, &'static str)> {
     let mut files = Vec::new();
-    for m in ENGINE {
+    for m in modules {
         rust_files(&src.join(m), &mut files);
     }
     let mut found = Vec::new();
@@ -69,7 +93,7 @@ fn violations(src: &Path) -> Vec<(String, usize, &'static str, &'static str)> {
         let text = std::fs::read_to_string(&file).unwrap_or_default();
         for (k, line) in outside_tests(&text).lines().enumerate() {
             let code = line.split("//").next().unwrap_or("");
-            for (pattern, why) in FORBIDDEN {
+            for &(pattern, why) in forbidden {
                 if code.contains(pattern) {
                     found.push((file.display().to_string(), k + 1, pattern, why));
                 }
@@ -89,6 +113,18 @@ fn the_engine_reaches_no_service_store_facade_network_or_clock() {
     assert!(files.len() > 40, "the engine's files were not found under {}", src.display());
     let found = violations(&src);
     assert!(found.is_empty(), "the engine reaches outside itself: {found:#?}");
+}
+
+#[test]
+fn the_facades_reach_storage_only_through_the_service() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = Vec::new();
+    for m in FACADES {
+        rust_files(&src.join(m), &mut files);
+    }
+    assert!(files.len() > 20, "the facades' files were not found under {}", src.display());
+    let found = violations_of(&src, &FACADES, &FACADE_FORBIDDEN);
+    assert!(found.is_empty(), "a facade reaches the store: {found:#?}");
 }
 
 #[test]

@@ -28,6 +28,7 @@
 //! | [`problem`] | RFC 9457 problem documents for every refusal |
 //! | [`fhir`] | FHIR R4 resources (a Bundle, prefetch) read into the native window; MedicationRequest suggestions |
 //! | [`service`] | the application layer every entry point calls: validate, decide, audit, answer |
+//! | [`chain`] | the audit log's hash chain and its verifier: pure functions over rows, no database |
 //! | [`digest`] | SHA-256 as the service writes it (`sha256:` and hex) |
 //! | [`keys`] | roles and API keys: generation, parsing, the stored hash |
 //! | [`store`] | the audit log behind five narrow ports: one SQL store for SQLite and PostgreSQL, hash chain, group commit |
@@ -49,6 +50,7 @@
 pub mod advice;
 pub mod api;
 pub mod cds;
+pub mod chain;
 pub mod commands;
 pub mod control;
 pub mod digest;

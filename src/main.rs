@@ -544,7 +544,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Migrate { database } => {
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
-            let applied = rt.block_on(glycemic_cds::store::migrate(&with_password(&database)?))?;
+            let applied = rt.block_on(glycemic_cds::service::Admin::migrate(&with_password(&database)?))?;
             if applied.is_empty() {
                 println!("nothing to apply: the schema is up to date");
             } else {

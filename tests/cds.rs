@@ -398,7 +398,7 @@ async fn a_token_is_accepted_once_across_replicas_and_restarts() {
     assert!(!stored.contains(&jti) && !stored.contains(&token), "the jti is stored hashed");
     // The store's rule: a live claim refuses, a stale one is replaced, and claims are forgotten
     // once their token's life is over.
-    let store = other.service.store();
+    let store = &other.store;
     assert!(store.claim_once("sha256:one", 1_000, 900).await.unwrap());
     assert!(!store.claim_once("sha256:one", 1_000, 999).await.unwrap());
     assert!(store.claim_once("sha256:one", 2_000, 1_001).await.unwrap(), "stale at 1,001");

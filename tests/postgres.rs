@@ -23,8 +23,28 @@ async fn replica(url: &str) -> Store {
     store::open(url).await.unwrap().0
 }
 
-fn service(store: Store) -> Service {
-    Service::new(store, Engine::new(Charts::shipped(), AdviceSettings::default()))
+/// A replica's service, with its store for what a test checks behind it.
+#[derive(Clone)]
+struct Replica {
+    service: Service,
+    store: Store,
+}
+
+impl std::ops::Deref for Replica {
+    type Target = Service;
+    fn deref(&self) -> &Service {
+        &self.service
+    }
+}
+
+impl Replica {
+    fn store(&self) -> &Store {
+        &self.store
+    }
+}
+
+fn service(store: Store) -> Replica {
+    Replica { service: Service::new(store.clone(), Engine::new(Charts::shipped(), AdviceSettings::default())), store }
 }
 
 fn integration() -> Caller {
@@ -137,7 +157,7 @@ async fn an_outage_gives_503_with_retry_after_and_the_service_recovers_by_itself
     let s = service(replica(&pg.url).await);
     let (token, key) = keys::generate(Role::Integration, None).unwrap();
     s.store().add_keys(&[key], "2026-12-12T00:00:00Z").await.unwrap();
-    let state = AppState::new(s.clone(), ServiceConfig::default()).await.unwrap();
+    let state = AppState::new(s.service.clone(), ServiceConfig::default()).await.unwrap();
     let router = api::app(state);
     assert_eq!(post(&router, &token).await.0, StatusCode::CREATED);
 
@@ -209,7 +229,7 @@ async fn cds_calls_answer_503_while_the_database_is_down_and_recover() {
     let pg = migrated().await;
     let s = service(replica(&pg.url).await);
     let (cds, sign) = cds_client();
-    let router = api::app(AppState::with_cds(s, ServiceConfig::default(), Some(cds)).await.unwrap());
+    let router = api::app(AppState::with_cds(s.service.clone(), ServiceConfig::default(), Some(cds)).await.unwrap());
     let discover = |token: String| {
         let router = router.clone();
         async move {
@@ -245,7 +265,7 @@ async fn postgres_stopped_and_restarted_under_load_loses_no_acknowledged_record(
     let s = service(replica(&pg.url).await);
     let (token, key) = keys::generate(Role::Integration, None).unwrap();
     s.store().add_keys(&[key], "2026-12-12T00:00:00Z").await.unwrap();
-    let router = api::app(AppState::new(s.clone(), ServiceConfig::default()).await.unwrap());
+    let router = api::app(AppState::new(s.service.clone(), ServiceConfig::default()).await.unwrap());
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut workers = Vec::new();
     for _ in 0..6 {

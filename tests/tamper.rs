@@ -87,7 +87,7 @@ async fn every_recommendation_record_holds_the_controller_and_its_settings() {
 /// auditor's outcome filter finds them.
 #[tokio::test]
 async fn the_outcome_column_is_filled_from_the_records_stored_before_it() {
-    use glycemic_cds::store::chain::{GENESIS, content, link};
+    use glycemic_cds::chain::{GENESIS, content, link};
     use glycemic_cds::store::{FeedbackOutcome, ListFilter, OutcomeFilter};
 
     let db = common::db::TestDb::unmigrated("outcome-column").await;

@@ -250,7 +250,7 @@ async fn feedback_from_the_form_is_audited_with_the_person_and_needs_its_token()
     let id = post_example(&app, "p-feedback").await;
     // A key labelled with a person.
     let (token, key) = glycemic_cds::keys::generate(Role::Clinician, Some("RN J. Smith".into())).unwrap();
-    app.service.store().add_keys(&[key], "2026-03-02T00:00:00Z").await.unwrap();
+    app.store.add_keys(&[key], "2026-03-02T00:00:00Z").await.unwrap();
     let mut c = Client::new(&app);
     assert_eq!(c.login(&token).await.status, StatusCode::SEE_OTHER);
     let page = c.get(&format!("/ui/recommendations/{id}")).await;
@@ -462,7 +462,7 @@ async fn revoking_a_key_ends_its_sessions_and_a_revoked_key_cannot_log_in() {
     c.login(&app.keys[&Role::Clinician]).await;
     assert_eq!(c.get("/ui").await.status, StatusCode::OK);
     let id = glycemic_cds::keys::key_id(&app.keys[&Role::Clinician]).unwrap().to_string();
-    assert!(app.service.store().revoke_key(&id, "2026-12-12T08:00:00Z").await.unwrap());
+    assert!(app.store.revoke_key(&id, "2026-12-12T08:00:00Z").await.unwrap());
     let r = c.get("/ui").await;
     assert_eq!(r.status, StatusCode::UNAUTHORIZED);
     assert!(r.text.contains("revoked or has expired"), "{}", r.text);

@@ -1,15 +1,13 @@
 //! Bearer API keys with roles. Keys are checked against their stored SHA-256; the key itself is
 //! never logged or stored. Each way of failing has its own code: `missing_authorization`,
-//! `malformed_authorization`, `unknown_key`. The scheme is case-insensitive (RFC 7235).
+//! `malformed_authorization`, `unknown_key`, `key_revoked`, `key_expired`. The scheme is case-insensitive (RFC 7235).
 
 use axum::extract::FromRequestParts;
 use axum::http::header::AUTHORIZATION;
 use axum::http::request::Parts;
 
 use super::{ApiError, AppState};
-use crate::keys;
 use crate::service::Caller;
-use crate::store::KeyStore;
 
 /// The token of an `Authorization` header value: `Bearer <token>`, the scheme in any case.
 pub fn bearer_token(value: &[u8]) -> Result<&str, ApiError> {
@@ -22,44 +20,18 @@ pub fn bearer_token(value: &[u8]) -> Result<&str, ApiError> {
     Ok(token)
 }
 
-/// The caller a key stands for: its hash checked against the stored one, then its revocation
-/// and expiry (only for the holder of the secret: a wrong secret is `unknown_key` whatever the
-/// key's state).
+/// The caller a key stands for ([`crate::service::Service::authenticate`]), within its rate
+/// limit when one is set.
 pub async fn caller_of_token(state: &AppState, token: &str) -> Result<Caller, ApiError> {
-    let id = keys::key_id(token).ok_or(ApiError::UnknownKey)?;
-    let lock = || ApiError::Internal("key table lock poisoned".into());
-    let cached = state.keys.read().map_err(|_| lock())?.get(id).cloned();
-    let stored = match cached {
-        Some((k, read)) if read.elapsed() < super::KEY_CACHE_TTL => k,
-        // Not seen yet (made by `keys create` while the service runs), or read over a second ago
-        // (it may have been revoked since): read it again.
-        _ => {
-            let Some(k) = state.service.store().key(id).await? else {
-                state.keys.write().map_err(|_| lock())?.remove(id);
-                return Err(ApiError::UnknownKey);
-            };
-            state.keys.write().map_err(|_| lock())?.insert(k.id.clone(), (k.clone(), std::time::Instant::now()));
-            k
-        }
-    };
-    if !keys::matches(token, &stored) {
-        return Err(ApiError::UnknownKey);
+    let caller = state.service.authenticate(token, time::OffsetDateTime::now_utc()).await?;
+    // Only an authenticated key spends its own budget: a stranger cannot use up another's.
+    if let Some(limiter) = &state.limiter
+        && let Err(not_until) = limiter.check_key(&caller.key_id)
+    {
+        let wait = not_until.wait_time_from(governor::clock::Clock::now(&governor::clock::DefaultClock::default()));
+        return Err(ApiError::RateLimited { retry_after_s: wait.as_secs() + 1 });
     }
-    match stored.usable(time::OffsetDateTime::now_utc()) {
-        Ok(()) => {
-            // Only an authenticated key spends its own budget: a stranger cannot use up another's.
-            if let Some(limiter) = &state.limiter
-                && let Err(not_until) = limiter.check_key(&stored.id)
-            {
-                let wait =
-                    not_until.wait_time_from(governor::clock::Clock::now(&governor::clock::DefaultClock::default()));
-                return Err(ApiError::RateLimited { retry_after_s: wait.as_secs() + 1 });
-            }
-            Ok(Caller { key_id: stored.id, role: stored.role, user: stored.user })
-        }
-        Err(keys::KeyRefusal::Revoked) => Err(ApiError::KeyRevoked),
-        Err(keys::KeyRefusal::Expired) => Err(ApiError::KeyExpired),
-    }
+    Ok(caller)
 }
 
 impl FromRequestParts<AppState> for Caller {

@@ -18,7 +18,6 @@ use crate::cds::{self, ADVICE_SERVICE, CardFacts, HookRequest, ORDER_SERVICE, Pr
 use crate::fhir::BundleContext;
 use crate::keys::Role;
 use crate::service::{Caller, RequestContext, WindowInput};
-use crate::store::ReplayGuard;
 
 /// The CDS configuration; a call without a token is a 401 even when CDS Hooks is off (a 404
 /// needs a token), so that no unauthenticated request is answered as if accepted.
@@ -38,7 +37,7 @@ async fn verify(state: &AppState, cfg: &CdsConfig, headers: &HeaderMap, uri: &Ur
     let audience = format!("{}{}", cfg.public_url.trim_end_matches('/'), uri.path());
     let now = OffsetDateTime::now_utc().unix_timestamp();
     let verified = cfg.clients.verify(token, &audience, now).map_err(ApiError::CdsToken)?;
-    if !state.service.store().claim_once(&verified.replay_id(), verified.acceptable_until, now).await? {
+    if !state.service.claim_token(&verified.replay_id(), verified.acceptable_until, now).await? {
         return Err(ApiError::CdsToken(TokenRejection::Replayed));
     }
     Ok(verified)

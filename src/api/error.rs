@@ -4,9 +4,9 @@
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 
+use crate::keys::KeyRefusal;
 use crate::problem::Problem;
-use crate::service::ServiceError;
-use crate::store::StoreError;
+use crate::service::{KeyProblem, ServiceError};
 use crate::window::{FieldIssue, WindowError};
 
 /// Media type of every error body.
@@ -48,21 +48,12 @@ pub enum ApiError {
     /// An `Authorization` header that is not `Bearer <key>`.
     #[error("the Authorization header must read Bearer <key> (the scheme in any case, one space, then the key)")]
     MalformedAuthorization,
-    /// A bearer token that is not a key of this service.
-    #[error("the key is not a key of this service (unknown, revoked or mistyped)")]
-    UnknownKey,
     /// The key sent more requests than its rate limit allows.
     #[error("this key has sent more requests than its limit allows; retry after {retry_after_s} s")]
     RateLimited {
         /// Seconds until a request is allowed again.
         retry_after_s: u64,
     },
-    /// A key that was revoked.
-    #[error("this key was revoked; ask for a new one")]
-    KeyRevoked,
-    /// A key past its expiry.
-    #[error("this key has expired; ask for a new one")]
-    KeyExpired,
     /// No such resource outside the application layer (a chart).
     #[error("{0} not found")]
     NotFound(&'static str),
@@ -81,12 +72,6 @@ pub enum ApiError {
     /// A CDS request that is not a valid hook call (400).
     #[error("{0}")]
     BadHookRequest(String),
-}
-
-impl From<StoreError> for ApiError {
-    fn from(e: StoreError) -> Self {
-        ApiError::Service(ServiceError::Store(e))
-    }
 }
 
 impl From<WindowError> for ApiError {
@@ -127,6 +112,9 @@ impl ApiError {
                     Problem::new(403, "forbidden", "Not allowed for this key's role", e.to_string())
                 }
                 ServiceError::NotFound(_) => Problem::new(404, "not_found", "Not found", e.to_string()),
+                ServiceError::Key(KeyProblem::Unknown) => unauthorized("unknown_key"),
+                ServiceError::Key(KeyProblem::Withdrawn(KeyRefusal::Revoked)) => unauthorized("key_revoked"),
+                ServiceError::Key(KeyProblem::Withdrawn(KeyRefusal::Expired)) => unauthorized("key_expired"),
                 ServiceError::IdempotencyConflict => {
                     Problem::new(409, "idempotency_conflict", "Idempotency conflict", e.to_string())
                 }
@@ -158,10 +146,7 @@ impl ApiError {
             }
             ApiError::MissingAuthorization => unauthorized("missing_authorization"),
             ApiError::MalformedAuthorization => unauthorized("malformed_authorization"),
-            ApiError::UnknownKey => unauthorized("unknown_key"),
-            ApiError::KeyRevoked => unauthorized("key_revoked"),
             ApiError::RateLimited { .. } => Problem::new(429, "rate_limited", "Too many requests", self.to_string()),
-            ApiError::KeyExpired => unauthorized("key_expired"),
             ApiError::NotFound(_) => Problem::new(404, "not_found", "Not found", self.to_string()),
             ApiError::NotReady(_) => Problem::new(
                 503,

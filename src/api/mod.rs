@@ -12,11 +12,9 @@ mod metrics;
 mod middleware;
 mod recommendations;
 
-use std::collections::HashMap;
-use std::sync::{Arc, RwLock};
+use std::sync::Arc;
 use std::time::Duration;
 
-use crate::store::KeyStore;
 use axum::extract::{DefaultBodyLimit, Path, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -32,14 +30,11 @@ pub use error::{ApiError, ErrorCause, PROBLEM_JSON};
 pub use metrics::Metrics;
 pub use middleware::REQUEST_ID;
 
-use crate::keys::{Role, StoredKey};
-use crate::service::{Caller, Service, rfc3339};
+use crate::keys::Role;
+use crate::service::{Caller, Service};
 
 /// The OpenAPI document, served at `/openapi.yaml`.
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
-
-/// Longest a key read from the store is trusted before it is read again.
-pub const KEY_CACHE_TTL: Duration = Duration::from_secs(1);
 
 /// Limits of the service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -82,10 +77,6 @@ pub struct AppState(Arc<Inner>);
 pub struct Inner {
     /// The application layer.
     pub service: Service,
-    /// API keys by id (hashes only), each with when it was read from the store: an entry older
-    /// than [`KEY_CACHE_TTL`] is read again, so that a revocation reaches every replica within
-    /// a second.
-    pub keys: RwLock<HashMap<String, (StoredKey, std::time::Instant)>>,
     /// Metrics.
     pub metrics: Metrics,
     /// Limits.
@@ -117,45 +108,20 @@ impl std::ops::Deref for AppState {
 }
 
 impl AppState {
-    /// State over the application, with its store's keys loaded.
+    /// State over the application.
     pub async fn new(service: Service, config: ServiceConfig) -> Result<Self, ApiError> {
         Self::with_cds(service, config, None).await
     }
 
     /// [`AppState::new`] with the CDS Hooks facade configured.
     pub async fn with_cds(service: Service, config: ServiceConfig, cds: Option<CdsConfig>) -> Result<Self, ApiError> {
-        let read = std::time::Instant::now();
-        let keys = service.store().keys().await?.into_iter().map(|k| (k.id.clone(), (k, read))).collect();
         let limiter = config.rate_limit_per_minute.map(key_limiter);
-        Ok(AppState(Arc::new(Inner {
-            service,
-            keys: RwLock::new(keys),
-            metrics: Metrics::default(),
-            config,
-            cds,
-            limiter,
-        })))
+        Ok(AppState(Arc::new(Inner { service, metrics: Metrics::default(), config, cds, limiter })))
     }
 
-    /// Creates one key per role when there is none yet; returns `(role, key)` to show once.
+    /// Creates one key per role when the store has none yet; returns `(role, key)` to show once.
     pub async fn bootstrap_keys(&self) -> Result<Vec<(Role, String)>, ApiError> {
-        if !self.keys.read().map_err(|_| ApiError::Internal("lock".into()))?.is_empty() {
-            return Ok(Vec::new());
-        }
-        let mut shown = Vec::new();
-        let mut stored = Vec::new();
-        for role in Role::ALL {
-            let (token, key) = crate::keys::generate(role, None)
-                .map_err(|e| ApiError::Internal(format!("the system's random generator failed: {e}")))?;
-            shown.push((role, token));
-            stored.push(key);
-        }
-        self.service.store().add_keys(&stored, &rfc3339(time::OffsetDateTime::now_utc())).await?;
-        let mut keys = self.keys.write().map_err(|_| ApiError::Internal("lock".into()))?;
-        for k in stored {
-            keys.insert(k.id.clone(), (k, std::time::Instant::now()));
-        }
-        Ok(shown)
+        Ok(self.service.bootstrap_keys(time::OffsetDateTime::now_utc()).await?)
     }
 }
 
@@ -293,7 +259,7 @@ async fn healthz() -> Response {
 
 /// `GET /readyz`: the database answers and the writer runs.
 async fn readyz(State(state): State<AppState>) -> Result<Response, ApiError> {
-    if state.service.store().ready().await {
+    if state.service.ready().await {
         Ok(Json(json!({ "status": "ready" })).into_response())
     } else {
         Err(ApiError::NotReady("the audit database does not answer".into()))

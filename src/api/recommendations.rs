@@ -12,8 +12,7 @@ use time::format_description::well_known::Rfc3339;
 use super::middleware::RequestId;
 use super::{ApiError, AppState};
 use crate::fhir::BundleContext;
-use crate::service::{Caller, RequestContext, WindowInput};
-use crate::store::ListFilter;
+use crate::service::{Caller, ListFilter, RequestContext, WindowInput};
 use crate::window::MAX_PATIENT_ID_LEN;
 
 /// Longest accepted `Idempotency-Key`.

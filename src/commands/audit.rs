@@ -4,7 +4,7 @@
 //! An export is JSON Lines, one record a line in sequence order:
 //! `{"sequence": n, "record_id": "...", "prev_hash": "sha256:...", "hash": "sha256:...",
 //! "content": "<the canonical content, exactly the bytes hashed>"}`. Verification recomputes
-//! the chain with [`crate::store::chain::Verifier`], the same code as `GET /v1/audit/verify`,
+//! the chain with [`crate::chain::Verifier`], the same code as `GET /v1/audit/verify`,
 //! so an edit, a deletion or a reordering is found at its sequence number. A chain check alone
 //! cannot see that the newest records were cut off, so auditors keep checkpoints (`audit
 //! checkpoint`, `SEQ:HASH`) and pass one as `--expect-head`.
@@ -15,9 +15,8 @@ use std::path::Path;
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
-use crate::store::AuditLog;
-use crate::store::chain::{Break, ChainRow, Verifier};
-use crate::store::{self, Store};
+use crate::chain::{Break, ChainRow, Verifier};
+use crate::service::Admin;
 
 /// One line of an export.
 #[derive(Debug, Serialize, Deserialize)]
@@ -76,44 +75,29 @@ impl std::str::FromStr for Checkpoint {
     }
 }
 
-async fn open(database: &str) -> anyhow::Result<(Store, tokio::task::JoinHandle<()>)> {
-    store::open(database).await.context("opening the audit database")
-}
-
-/// Hands every row of the chain to `each`, in order, a page of 1,000 at a time.
-pub async fn each_row(store: &Store, mut each: impl FnMut(ChainRow) -> anyhow::Result<()>) -> anyhow::Result<()> {
-    let mut after = 0;
-    loop {
-        let rows = store.chain_rows(after, 1000).await?;
-        if rows.is_empty() {
-            return Ok(());
-        }
-        for r in rows {
-            after = r.seq;
-            each(r)?;
-        }
-    }
+pub(super) async fn open(database: &str) -> anyhow::Result<Admin> {
+    Admin::open(database).await.context("opening the audit database")
 }
 
 /// Writes every record to `out`; returns how many.
 pub async fn export(database: &str, out: &Path) -> anyhow::Result<i64> {
-    let (store, writer) = open(database).await?;
+    let admin = open(database).await?;
     let file = std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?;
     let mut w = std::io::BufWriter::new(file);
     let mut n = 0;
-    each_row(&store, |r| {
+    let written = admin.each_row(|r| -> anyhow::Result<()> {
         let line =
             Line { sequence: r.seq, record_id: r.record_id, prev_hash: r.prev_hash, hash: r.hash, content: r.content };
         serde_json::to_writer(&mut w, &line)?;
         w.write_all(b"\n")?;
         n += 1;
         Ok(())
-    })
-    .await?;
+    });
+    let written = written.await;
+    admin.close().await;
+    written?;
     w.flush()?;
     w.get_ref().sync_all().with_context(|| format!("writing {}", out.display()))?;
-    drop(store);
-    writer.await.ok();
     Ok(n)
 }
 
@@ -176,17 +160,15 @@ pub fn verify_file(path: &Path, expect: Option<&Checkpoint>) -> anyhow::Result<O
 
 /// Verifies the database's chain, and a checkpoint when given.
 pub async fn verify_database(database: &str, expect: Option<&Checkpoint>) -> anyhow::Result<Outcome> {
-    let (store, writer) = open(database).await?;
+    let admin = open(database).await?;
     let mut all = Vec::new();
-    let mut after = 0;
-    loop {
-        let rows = store.chain_rows(after, 1000).await?;
-        let Some(last) = rows.last() else { break };
-        after = last.seq;
-        all.extend(rows);
-    }
-    drop(store);
-    writer.await.ok();
+    let read = admin.each_row(|r| -> anyhow::Result<()> {
+        all.push(r);
+        Ok(())
+    });
+    let read = read.await;
+    admin.close().await;
+    read?;
     check_rows(all.into_iter().map(Ok), expect)
 }
 

@@ -15,7 +15,7 @@ use crate::evaluation::calibration::{
     Assessment, Calibration, CandidateReport, ReliabilityRow, calibrate, measure_candidates,
 };
 use crate::protocol::Charts;
-use crate::store::{self, Kind};
+use crate::service::Kind;
 use crate::window::{Window, parse_request};
 use crate::wire::RecommendationRecord;
 
@@ -49,14 +49,14 @@ pub fn read_windows(path: &Path, charts: &Charts) -> anyhow::Result<Vec<Window>>
 /// The windows of every recommendation in the audit log, in the log's order, and how many
 /// records were not recommendations with a readable window.
 pub async fn audit_windows(database: &str) -> anyhow::Result<(Vec<Window>, usize)> {
-    let (store, writer) = store::open(database).await.context("opening the audit database")?;
+    let admin = super::audit::open(database).await?;
     let (mut windows, mut skipped) = (Vec::new(), 0);
     // The chain's content is `{"sequence": n, "record": ...}`.
     #[derive(serde::Deserialize)]
     struct Content {
         record: serde_json::Value,
     }
-    super::audit::each_row(&store, |r| {
+    let read = admin.each_row(|r| -> anyhow::Result<()> {
         let Some(record) = serde_json::from_str::<Content>(&r.content)
             .ok()
             .map(|c| c.record)
@@ -72,10 +72,10 @@ pub async fn audit_windows(database: &str) -> anyhow::Result<(Vec<Window>, usize
             None => skipped += 1,
         }
         Ok(())
-    })
-    .await?;
-    drop(store);
-    writer.await.ok();
+    });
+    let read = read.await;
+    admin.close().await;
+    read?;
     Ok((windows, skipped))
 }
 

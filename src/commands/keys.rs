@@ -4,8 +4,11 @@
 use anyhow::Context;
 
 use crate::keys::{self, Role};
-use crate::store;
-use crate::store::KeyStore;
+use crate::service::{Admin, ServiceError};
+
+async fn open(database: &str) -> anyhow::Result<Admin> {
+    Admin::open(database).await.context("opening the audit database")
+}
 
 /// Creates a key for `role`, labelled with the person it belongs to, valid for `lifetime` if
 /// given; returns `(key id, key)`.
@@ -17,25 +20,18 @@ pub async fn create(
 ) -> anyhow::Result<(String, String)> {
     let user = user.map(|u| keys::user_label(&u)).transpose().map_err(|e| anyhow::anyhow!(e))?;
     let lifetime = lifetime.map(keys::lifetime).transpose().map_err(|e| anyhow::anyhow!(e))?;
-    let (store, writer) = store::open(database).await.context("opening the audit database")?;
-    let (token, mut stored) =
-        keys::generate(role, user).map_err(|e| anyhow::anyhow!("the system's random generator failed: {e}"))?;
-    let now = time::OffsetDateTime::now_utc();
-    stored.expires_at = lifetime.map(|l| crate::units::rfc3339(now + l));
-    store.add_keys(std::slice::from_ref(&stored), &crate::units::rfc3339(now)).await?;
-    drop(store);
-    writer.await.ok();
-    Ok((stored.id, token))
+    let admin = open(database).await?;
+    let made = admin.create_key(role, user, lifetime, time::OffsetDateTime::now_utc()).await;
+    admin.close().await;
+    Ok(made?)
 }
 
 /// Every key as stored (never the key itself), ordered by role and id.
 pub async fn list(database: &str) -> anyhow::Result<Vec<keys::StoredKey>> {
-    let (store, writer) = store::open(database).await.context("opening the audit database")?;
-    let mut out = store.keys().await?;
-    out.sort_by(|a, b| (a.role, &a.id).cmp(&(b.role, &b.id)));
-    drop(store);
-    writer.await.ok();
-    Ok(out)
+    let admin = open(database).await?;
+    let keys = admin.keys().await;
+    admin.close().await;
+    Ok(keys?)
 }
 
 /// The listing: a header, then one tab-separated line per key.
@@ -58,15 +54,13 @@ pub fn listing(keys: &[keys::StoredKey]) -> String {
 
 /// Revokes a key by id: every replica refuses it within a second, and its page sessions end.
 pub async fn revoke(database: &str, id: &str) -> anyhow::Result<()> {
-    let (store, writer) = store::open(database).await.context("opening the audit database")?;
-    let known = store.key(id).await?;
-    let now = crate::units::rfc3339(time::OffsetDateTime::now_utc());
-    let done = store.revoke_key(id, &now).await?;
-    drop(store);
-    writer.await.ok();
-    match (known, done) {
-        (None, _) => anyhow::bail!("no key has the id {id:?} (`keys list` shows the ids)"),
-        (Some(_), false) => anyhow::bail!("key {id} was already revoked"),
-        (Some(_), true) => Ok(()),
+    let admin = open(database).await?;
+    let done = admin.revoke_key(id, time::OffsetDateTime::now_utc()).await;
+    admin.close().await;
+    match done {
+        Err(ServiceError::NotFound(_)) => anyhow::bail!("no key has the id {id:?} (`keys list` shows the ids)"),
+        Err(e) => Err(e.into()),
+        Ok(false) => anyhow::bail!("key {id} was already revoked"),
+        Ok(true) => Ok(()),
     }
 }

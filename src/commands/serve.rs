@@ -16,7 +16,6 @@ use anyhow::Context;
 use crate::advice::AdviceSettings;
 use crate::api::{self, AppState, ServiceConfig};
 use crate::service::{Engine, Service};
-use crate::store;
 
 /// What `serve` needs.
 #[derive(Debug)]
@@ -72,24 +71,23 @@ pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
         Some(files) => Some(api::load_tls(files).await?),
         None => None,
     };
-    let (store, writer) = store::open(&opts.database).await.context("opening the audit database")?;
-    println!("audit database: {} ({})", store.location(), if store.created() { "created new" } else { "existing" });
     let config = ServiceConfig {
         body_limit_bytes: opts.body_limit_bytes,
         request_timeout: opts.request_timeout,
         tls: opts.tls.is_some(),
         rate_limit_per_minute: opts.rate_limit_per_minute,
     };
-    let service = Service::new(
-        store,
-        Engine {
-            charts,
-            settings: opts.settings,
-            formulas: opts.formulas.clone(),
-            zone: opts.zone.clone(),
-            risk_provenance: opts.risk_provenance.clone(),
-        },
-    );
+    let engine = Engine {
+        charts,
+        settings: opts.settings,
+        formulas: opts.formulas.clone(),
+        zone: opts.zone.clone(),
+        risk_provenance: opts.risk_provenance.clone(),
+    };
+    let (service, writer) = Service::open(&opts.database, engine).await.context("opening the audit database")?;
+    let created = if service.store_created() { "created new" } else { "existing" };
+    println!("audit database: {} ({created})", service.store_location());
+    let shared = service.store_shared();
     let cds_on = opts.cds.is_some();
     let state = AppState::with_cds(service, config, opts.cds).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     if cds_on {
@@ -97,11 +95,7 @@ pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
     }
     // PostgreSQL: no first-start keys (two replicas starting at once would both make them);
     // keys are made with `keys create`.
-    let shown = if store::is_postgres(&opts.database) {
-        Vec::new()
-    } else {
-        state.bootstrap_keys().await.map_err(|e| anyhow::anyhow!("{e}"))?
-    };
+    let shown = if shared { Vec::new() } else { state.bootstrap_keys().await.map_err(|e| anyhow::anyhow!("{e}"))? };
     if !shown.is_empty() {
         let mut text = String::new();
         for (role, key) in &shown {

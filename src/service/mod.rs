@@ -17,6 +17,8 @@
 //!
 //! "Now" is an argument, never read here, so tests can pin it.
 
+mod admin;
+mod callers;
 mod feedback;
 mod sessions;
 
@@ -31,14 +33,20 @@ use crate::fhir::{self, BundleContext, Formulas};
 use crate::keys::Role;
 use crate::local_time::WardZone;
 use crate::protocol::Charts;
-use crate::store::AuditLog;
-use crate::store::{Appended, Kind, ListFilter, NewRecord, OutcomeCount, Store, StoreError, StoredRecord};
+use crate::store::ports::*;
+use crate::store::{Appended, NewRecord, Store, StoreError, StoredRecord};
+// The queries' and rows' value types are the service's vocabulary too: facades name them here.
+pub use crate::store::{
+    AccessEntry, AccessFilter, AccessRow, FeedbackOutcome, Kind, ListFilter, OutcomeCount, OutcomeFilter,
+};
 use crate::window::{FieldIssue, Warning, Window, WindowError, WindowRequest, parse_request};
 use crate::wire::{
     AuditRef, Content, FeedbackView, Page, Recommendation, RecommendationDetail, RecommendationRecord,
     RecommendationResponse, VerifyResponse,
 };
 
+pub use admin::Admin;
+pub use callers::{KEY_CACHE_TTL, KeyProblem};
 pub use feedback::{CdsFeedback, CdsOverrideReason, CdsSuggestionRef, feedback_issues};
 pub use sessions::{
     NewSession, SESSION_IDLE_MS, SESSION_MAX_MS, Session, SessionEnded, csrf_matches, csrf_token, login_secret,
@@ -201,6 +209,13 @@ pub enum ServiceError {
         /// The current feedback's id.
         current: Option<String>,
     },
+    /// A bearer key that is unknown, revoked or expired.
+    #[error("{}", match .0 {
+        KeyProblem::Unknown => "the key is not a key of this service (unknown, revoked or mistyped)",
+        KeyProblem::Withdrawn(crate::keys::KeyRefusal::Revoked) => "this key was revoked; ask for a new one",
+        KeyProblem::Withdrawn(crate::keys::KeyRefusal::Expired) => "this key has expired; ask for a new one",
+    })]
+    Key(KeyProblem),
     /// The store failed; nothing was stored.
     #[error(transparent)]
     Store(#[from] StoreError),
@@ -387,6 +402,7 @@ pub struct Service(Arc<Inner>);
 struct Inner {
     engine: Engine,
     store: Store,
+    keys: callers::KeyCache,
 }
 
 fn parse_content<T: serde::de::DeserializeOwned>(stored: &StoredRecord) -> Result<T, ServiceError> {
@@ -410,7 +426,7 @@ fn valid_uuid(id: &str) -> Result<(), ServiceError> {
 impl Service {
     /// The application over a store.
     pub fn new(store: Store, engine: Engine) -> Self {
-        Service(Arc::new(Inner { engine, store }))
+        Service(Arc::new(Inner { engine, store, keys: callers::KeyCache::default() }))
     }
 
     /// The engine's charts and settings.
@@ -418,9 +434,43 @@ impl Service {
         &self.0.engine
     }
 
-    /// The audit store.
-    pub fn store(&self) -> &Store {
+    /// Opens the audit database a URL names and the application over it; the writer's handle
+    /// ends once every clone of the service is dropped and what was queued is committed.
+    pub async fn open(url: &str, engine: Engine) -> Result<(Service, tokio::task::JoinHandle<()>), ServiceError> {
+        let (store, writer) = crate::store::open(url).await?;
+        Ok((Service::new(store, engine), writer))
+    }
+
+    /// True when opening created a new, empty database (a first start).
+    pub fn store_created(&self) -> bool {
+        self.store().created()
+    }
+
+    /// True when the database is shared by replicas (PostgreSQL): no first-start keys there,
+    /// since two replicas starting at once would both make them.
+    pub fn store_shared(&self) -> bool {
+        self.store().shared()
+    }
+
+    /// The audit store (the use cases' only way to storage).
+    pub(crate) fn store(&self) -> &Store {
         &self.0.store
+    }
+
+    /// True when the audit database answers and its writer runs.
+    pub async fn ready(&self) -> bool {
+        self.store().ready().await
+    }
+
+    /// Where the audit data lives, for the operator (a file's path, or a URL without password).
+    pub fn store_location(&self) -> String {
+        self.store().location()
+    }
+
+    /// Claims a CDS token's one-time id (its issuer and jti, hashed) until `until_s`: false when
+    /// any replica accepted the token already.
+    pub async fn claim_token(&self, replay_id: &str, until_s: i64, now_s: i64) -> Result<bool, ServiceError> {
+        Ok(self.store().claim_once(replay_id, until_s, now_s).await?)
     }
 
     /// Advises on a window and appends the audit record; answers only after the commit. An

@@ -15,7 +15,6 @@
 //! - an idempotency key and a [`Precondition`] are checked inside the transaction that writes
 //!   the record, so two concurrent requests cannot both pass the check.
 
-pub mod chain;
 pub mod postgres;
 pub mod sql;
 pub mod sqlite;
@@ -23,6 +22,7 @@ pub mod sqlite;
 use std::future::Future;
 use std::sync::Arc;
 
+use crate::chain;
 use crate::keys::StoredKey;
 
 /// The store the service runs on: either backend, behind every port.

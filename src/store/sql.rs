@@ -22,11 +22,11 @@ use sqlx::sqlite::SqliteRow;
 use sqlx::{Connection, FromRow, PgConnection, PgPool, Postgres, Sqlite, SqliteConnection, SqlitePool};
 use tokio::sync::mpsc;
 
-use super::chain::{self, ChainRow, GENESIS};
 use super::{
     AccessEntry, AccessFilter, AccessLog, AccessRow, Appended, AuditLog, FeedbackOutcome, KeyStore, ListFilter,
     NewRecord, OutcomeCount, Precondition, ReplayGuard, SessionStore, StoreError, StoredRecord, StoredSession,
 };
+use crate::chain::{self, ChainRow, GENESIS};
 use crate::keys::{Role, StoredKey};
 
 /// The advisory lock that orders every append on PostgreSQL (an arbitrary constant: "gcds").
@@ -419,6 +419,11 @@ impl SqlStore {
             Place::Sqlite { path, .. } => path.display().to_string(),
             Place::Postgres { location, .. } => location.clone(),
         }
+    }
+
+    /// True when replicas share the database (PostgreSQL).
+    pub fn shared(&self) -> bool {
+        matches!(&*self.place, Place::Postgres { .. })
     }
 
     /// True when opening created a new, empty database.

@@ -21,12 +21,12 @@ use axum::routing::{get, post};
 use time::OffsetDateTime;
 
 use crate::api::AppState;
-use crate::keys::Role;
+use crate::keys::{KeyRefusal, Role};
 use crate::local_time::WardZone;
 use crate::service::{
-    RecordView, ServiceError, SessionEnded, csrf_matches, csrf_token, login_secret, picture_of, stored_request,
+    AccessFilter, KeyProblem, ListFilter, OutcomeFilter, RecordView, ServiceError, SessionEnded, csrf_matches,
+    csrf_token, login_secret, picture_of, stored_request,
 };
-use crate::store::{AccessFilter, ListFilter, OutcomeFilter};
 use pages::audit::AuditQuery;
 use session::{LOGIN_COOKIE, SESSION_COOKIE, UiSession, clear_cookie, cookie, login_cookie, session_cookie};
 
@@ -55,12 +55,6 @@ pub enum UiError {
     /// Refused or failed by the application layer.
     #[error(transparent)]
     Service(#[from] ServiceError),
-}
-
-impl From<crate::store::StoreError> for UiError {
-    fn from(e: crate::store::StoreError) -> Self {
-        UiError::Service(ServiceError::Store(e))
-    }
 }
 
 impl IntoResponse for UiError {
@@ -206,16 +200,24 @@ async fn login(State(state): State<AppState>, headers: HeaderMap, body: Bytes) -
     let key = get_field(&fields, "key").unwrap_or("").trim();
     let caller = match crate::api::caller_of_token(&state, key).await {
         Ok(c) => c,
-        Err(crate::api::ApiError::Service(e)) => return Err(e.into()),
-        Err(crate::api::ApiError::KeyRevoked) => {
-            return login_form(StatusCode::UNAUTHORIZED, None, Some("This key was revoked. Ask for a new one."));
+        Err(crate::api::ApiError::Service(ServiceError::Key(KeyProblem::Withdrawn(why)))) => {
+            let text = match why {
+                KeyRefusal::Revoked => "This key was revoked. Ask for a new one.",
+                KeyRefusal::Expired => "This key has expired. Ask for a new one.",
+            };
+            return login_form(StatusCode::UNAUTHORIZED, None, Some(text));
         }
+        Err(crate::api::ApiError::Service(ServiceError::Key(KeyProblem::Unknown))) => {
+            return login_form(
+                StatusCode::UNAUTHORIZED,
+                None,
+                Some("This is not a key of this service. Check it and paste it again."),
+            );
+        }
+        Err(crate::api::ApiError::Service(e)) => return Err(e.into()),
         Err(crate::api::ApiError::RateLimited { retry_after_s }) => {
             let text = format!("Too many attempts with this key. Try again in {retry_after_s} s.");
             return login_form(StatusCode::TOO_MANY_REQUESTS, None, Some(&text));
-        }
-        Err(crate::api::ApiError::KeyExpired) => {
-            return login_form(StatusCode::UNAUTHORIZED, None, Some("This key has expired. Ask for a new one."));
         }
         Err(_) => {
             return login_form(

@@ -58,6 +58,8 @@ pub fn init_logs() {
 pub struct TestApp {
     pub router: NormalizePath<Router>,
     pub service: Service,
+    /// The service's store, for what a test checks behind the service.
+    pub store: store::Store,
     pub keys: HashMap<Role, String>,
     /// The database, shared with apps reopened over it.
     pub db: Arc<TestDb>,
@@ -106,10 +108,10 @@ pub async fn spawn_app_engine(config: ServiceConfig, cds: Option<api::CdsConfig>
     init_logs();
     let db = Arc::new(TestDb::new("api").await);
     let (store, _writer) = store::open(&db.url).await.unwrap();
-    let service = Service::new(store, engine);
+    let service = Service::new(store.clone(), engine);
     let state = AppState::with_cds(service.clone(), config, cds).await.unwrap();
     let keys = state.bootstrap_keys().await.unwrap().into_iter().collect();
-    TestApp { router: api::app(state), service, keys, db }
+    TestApp { router: api::app(state), service, store, keys, db }
 }
 
 /// Asserts a problem+json answer with this status and code.
@@ -166,9 +168,9 @@ impl TestApp {
     /// after a restart.
     pub async fn reopen_full(&self, config: ServiceConfig, cds: Option<api::CdsConfig>) -> TestApp {
         let (store, _writer) = store::open(&self.db.url).await.unwrap();
-        let service = Service::new(store, Engine::new(Charts::shipped(), AdviceSettings::default()));
+        let service = Service::new(store.clone(), Engine::new(Charts::shipped(), AdviceSettings::default()));
         let state = AppState::with_cds(service.clone(), config, cds).await.unwrap();
-        TestApp { router: api::app(state), service, keys: self.keys.clone(), db: self.db.clone() }
+        TestApp { router: api::app(state), service, store, keys: self.keys.clone(), db: self.db.clone() }
     }
 
     pub async fn audit_count(&self) -> i64 {

@@ -6,7 +6,7 @@ use maud::{Markup, html};
 use super::advice::{encode, feedback_state, list_table};
 use super::{message, num, shell};
 use crate::service::Session;
-use crate::store::{AccessRow, OutcomeCount, OutcomeFilter};
+use crate::service::{AccessRow, OutcomeCount, OutcomeFilter};
 use crate::wire::{FeedbackView, LqgSection, RecommendationResponse, VerifyResponse};
 
 /// The audit page's filters as the form sends them (text, so the form shows what was typed).
