@@ -3,7 +3,7 @@
 //! - the engine, the modules from `units` to `evaluation` (with `report`, `wire`, `problem` and
 //!   `fhir`, which turn engine values into documents), never reaches the application layer, the
 //!   store or a facade, and never touches HTTP, SQL, a runtime or a clock;
-//! - a facade (`api`, `cds`, `ui`, `commands`, the binary) reaches storage only through the
+//! - a facade (`api`, `http`, `cds`, `ui`, `commands`, the binary) reaches storage only through the
 //!   application layer: it never names the store or SQL.
 //!
 //! Test modules are exempt: a test may drive the service to get a real answer.
@@ -46,7 +46,7 @@ const FORBIDDEN: [(&str, &str); 14] = [
 ];
 
 /// The facades (a directory or a single file under `src/`).
-const FACADES: [&str; 5] = ["api", "cds", "ui", "commands", "main.rs"];
+const FACADES: [&str; 6] = ["api", "http", "cds", "ui", "commands", "main.rs"];
 
 /// What a facade may not name, with why.
 const FACADE_FORBIDDEN: [(&str, &str); 3] = [

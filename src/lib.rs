@@ -32,6 +32,7 @@
 //! | [`digest`] | SHA-256 as the service writes it (`sha256:` and hex) |
 //! | [`keys`] | roles and API keys: generation, parsing, the stored hash |
 //! | [`store`] | the audit log behind five narrow ports: one SQL store for SQLite and PostgreSQL, hash chain, group commit |
+//! | [`http`] | what the HTTP facades share: the state, the one error type, bearer keys, the request pipeline, metrics |
 //! | [`api`] | the HTTP facade: routes, errors as problem+json, API keys, metrics |
 //! | [`cds`] | the CDS Hooks 2.0.1 service: discovery, JWT checks, prefetch, cards |
 //! | [`ui`] | the pages for clinicians and auditors: sessions, CSRF, maud templates, the access log's views |
@@ -56,6 +57,7 @@ pub mod control;
 pub mod digest;
 pub mod evaluation;
 pub mod fhir;
+pub mod http;
 pub mod keys;
 pub mod local_time;
 pub mod model;

@@ -11,11 +11,10 @@ use serde::Deserialize;
 use serde_json::Value;
 use time::OffsetDateTime;
 
-use super::middleware::RequestId;
-use super::{ApiError, AppState, CdsConfig};
 use crate::cds::auth::{TokenRejection, Verified};
 use crate::cds::{self, ADVICE_SERVICE, CardFacts, HookRequest, ORDER_SERVICE, PrefetchGap};
 use crate::fhir::BundleContext;
+use crate::http::{ApiError, AppState, CdsConfig, RequestId};
 use crate::keys::Role;
 use crate::service::{Caller, RequestContext, WindowInput};
 
@@ -33,7 +32,7 @@ fn config<'a>(state: &'a AppState, headers: &HeaderMap) -> Result<&'a CdsConfig,
 async fn verify(state: &AppState, cfg: &CdsConfig, headers: &HeaderMap, uri: &Uri) -> Result<Verified, ApiError> {
     let header = headers.get(header::AUTHORIZATION).ok_or(ApiError::CdsToken(TokenRejection::Missing))?;
     let token =
-        super::auth::bearer_token(header.as_bytes()).map_err(|_| ApiError::CdsToken(TokenRejection::Malformed))?;
+        crate::http::bearer_token(header.as_bytes()).map_err(|_| ApiError::CdsToken(TokenRejection::Malformed))?;
     let audience = format!("{}{}", cfg.public_url.trim_end_matches('/'), uri.path());
     let now = OffsetDateTime::now_utc().unix_timestamp();
     let verified = cfg.clients.verify(token, &audience, now).map_err(ApiError::CdsToken)?;

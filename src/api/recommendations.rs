@@ -9,9 +9,8 @@ use axum::response::{IntoResponse, Response};
 use time::OffsetDateTime;
 use time::format_description::well_known::Rfc3339;
 
-use super::middleware::RequestId;
-use super::{ApiError, AppState};
 use crate::fhir::BundleContext;
+use crate::http::{ApiError, AppState, RequestId};
 use crate::service::{Caller, ListFilter, RequestContext, WindowInput};
 use crate::window::MAX_PATIENT_ID_LEN;
 

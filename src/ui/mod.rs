@@ -20,7 +20,7 @@ use axum::response::{Html, IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
 use time::OffsetDateTime;
 
-use crate::api::AppState;
+use crate::http::AppState;
 use crate::keys::{KeyRefusal, Role};
 use crate::local_time::WardZone;
 use crate::service::{
@@ -89,7 +89,7 @@ impl IntoResponse for UiError {
                 };
                 let mut r = (status, Html(pages::error_page(title, &text, None).into_string())).into_response();
                 if status.is_server_error() {
-                    r.extensions_mut().insert(crate::api::ErrorCause(other.to_string()));
+                    r.extensions_mut().insert(crate::http::ErrorCause(other.to_string()));
                 }
                 r
             }
@@ -198,24 +198,24 @@ async fn login(State(state): State<AppState>, headers: HeaderMap, body: Bytes) -
         return Err(UiError::Csrf);
     }
     let key = get_field(&fields, "key").unwrap_or("").trim();
-    let caller = match crate::api::caller_of_token(&state, key).await {
+    let caller = match crate::http::caller_of_token(&state, key).await {
         Ok(c) => c,
-        Err(crate::api::ApiError::Service(ServiceError::Key(KeyProblem::Withdrawn(why)))) => {
+        Err(crate::http::ApiError::Service(ServiceError::Key(KeyProblem::Withdrawn(why)))) => {
             let text = match why {
                 KeyRefusal::Revoked => "This key was revoked. Ask for a new one.",
                 KeyRefusal::Expired => "This key has expired. Ask for a new one.",
             };
             return login_form(StatusCode::UNAUTHORIZED, None, Some(text));
         }
-        Err(crate::api::ApiError::Service(ServiceError::Key(KeyProblem::Unknown))) => {
+        Err(crate::http::ApiError::Service(ServiceError::Key(KeyProblem::Unknown))) => {
             return login_form(
                 StatusCode::UNAUTHORIZED,
                 None,
                 Some("This is not a key of this service. Check it and paste it again."),
             );
         }
-        Err(crate::api::ApiError::Service(e)) => return Err(e.into()),
-        Err(crate::api::ApiError::RateLimited { retry_after_s }) => {
+        Err(crate::http::ApiError::Service(e)) => return Err(e.into()),
+        Err(crate::http::ApiError::RateLimited { retry_after_s }) => {
             let text = format!("Too many attempts with this key. Try again in {retry_after_s} s.");
             return login_form(StatusCode::TOO_MANY_REQUESTS, None, Some(&text));
         }
@@ -411,7 +411,7 @@ async fn feedback(
     }
     let body = serde_json::to_vec(&json).map_err(|e| UiError::BadForm(e.to_string()))?;
     let ctx = crate::service::RequestContext {
-        request_id: headers.get(crate::api::REQUEST_ID).and_then(|v| v.to_str().ok()).unwrap_or("").to_string(),
+        request_id: headers.get(crate::http::REQUEST_ID).and_then(|v| v.to_str().ok()).unwrap_or("").to_string(),
         idempotency_key: None,
     };
     match state.service.feedback_via(&s.0.caller, ctx, &id, &body, now(), Some(crate::wire::Via::Ui)).await {

@@ -11,7 +11,7 @@ use axum::http::request::Parts;
 use time::OffsetDateTime;
 
 use super::UiError;
-use crate::api::AppState;
+use crate::http::AppState;
 use crate::service::{SESSION_MAX_MS, Session, SessionEnded};
 
 /// The session cookie.
