@@ -478,7 +478,7 @@ async fn the_service_runs_with_the_readmes_grants_and_that_role_cannot_change_th
     s.feedback(&clinician, ctx(None), &rec.value.id, fb, now).await.unwrap();
     let session = s.start_session(&clinician, now).await.unwrap();
     assert!(s.session(&session.cookie, now).await.unwrap().is_ok());
-    s.record_access(&clinician, "view_recommendation", &rec.value.id, Some(&session.session), now).await.unwrap();
+    s.recommendation_page(&session.session, &rec.value.id, now).await.unwrap();
     s.logout(&session.session, now).await.unwrap();
     // A CDS token's one use, claimed and refused again, then forgotten after its life.
     let t = now.unix_timestamp();

@@ -11,7 +11,7 @@ use time::format_description::well_known::Rfc3339;
 
 use crate::fhir::BundleContext;
 use crate::http::{ApiError, AppState, RequestId};
-use crate::service::{Caller, ListFilter, RequestContext, WindowInput};
+use crate::service::{Caller, Cursor, ListFilter, RequestContext, WindowInput};
 use crate::window::MAX_PATIENT_ID_LEN;
 
 /// Longest accepted `Idempotency-Key`.
@@ -195,10 +195,9 @@ fn list_filter(query: Option<&str>) -> Result<ListFilter, ApiError> {
                 })?
             }
             "cursor" => {
-                f.before_seq =
-                    Some(v.strip_prefix("s").and_then(|n| n.parse::<i64>().ok()).filter(|n| *n > 0).ok_or_else(
-                        || ApiError::bad_parameter(&k, "invalid_query", "not a cursor this service gave"),
-                    )?)
+                let cursor = Cursor::parse(&v)
+                    .ok_or_else(|| ApiError::bad_parameter(&k, "invalid_query", "not a cursor this service gave"))?;
+                f.before_seq = Some(cursor.before_seq());
             }
             _ => return Err(ApiError::bad_parameter(&k, "unknown_parameter", "not a parameter of this route")),
         }
@@ -264,8 +263,7 @@ pub async fn chart(
     caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let svg = state.service.chart(&caller, &id).await?;
-    state.service.record_access(&caller, "view_chart", &id, None, OffsetDateTime::now_utc()).await?;
+    let svg = state.service.chart(&caller, &id, OffsetDateTime::now_utc()).await?;
     let mut r = svg.into_response();
     let h = r.headers_mut();
     h.insert(header::CONTENT_TYPE, HeaderValue::from_static("image/svg+xml; charset=utf-8"));

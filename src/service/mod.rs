@@ -20,6 +20,7 @@
 mod admin;
 mod callers;
 mod feedback;
+mod pages;
 mod sessions;
 
 use std::sync::Arc;
@@ -48,6 +49,7 @@ use crate::wire::{
 pub use admin::Admin;
 pub use callers::{KEY_CACHE_TTL, KeyProblem};
 pub use feedback::{CdsFeedback, CdsOverrideReason, CdsSuggestionRef, feedback_issues};
+pub use pages::{START_PAGE_ROWS, Viewed, WithFeedback};
 pub use sessions::{
     NewSession, SESSION_IDLE_MS, SESSION_MAX_MS, Session, SessionEnded, csrf_matches, csrf_token, login_secret,
 };
@@ -144,6 +146,29 @@ impl WindowInput {
                 sha256(&all)
             }
         }
+    }
+}
+
+/// A page's cursor, as the service gives it: `s` and the sequence number of the page's last
+/// row; the next page holds the rows before that one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Cursor(i64);
+
+impl Cursor {
+    /// Reads a cursor this service gave; `None` for anything else.
+    pub fn parse(text: &str) -> Option<Cursor> {
+        text.strip_prefix('s')?.parse::<i64>().ok().filter(|n| *n > 0).map(Cursor)
+    }
+
+    /// The sequence number the next page's rows come before.
+    pub fn before_seq(self) -> i64 {
+        self.0
+    }
+}
+
+impl std::fmt::Display for Cursor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "s{}", self.0)
     }
 }
 
@@ -604,17 +629,12 @@ impl Service {
         let mut rows = self.store().list(&ListFilter { limit: limit + 1, ..filter }).await?;
         let more = rows.len() as i64 > limit;
         rows.truncate(limit as usize);
-        let next_cursor = if more { rows.last().map(|r| format!("s{}", r.seq)) } else { None };
+        let next_cursor = if more { rows.last().map(|r| Cursor(r.seq).to_string()) } else { None };
         let mut items = Vec::with_capacity(rows.len());
         for r in &rows {
             items.push(RecommendationResponse::new(parse_content(r)?, audit_ref(r)));
         }
         Ok(Page { items, next_cursor })
-    }
-
-    /// The picture of a stored recommendation (SVG), drawn from its record and window.
-    pub async fn chart(&self, caller: &Caller, id: &str) -> Result<String, ServiceError> {
-        picture(&self.record_view(caller, id).await?.record, &self.engine().zone)
     }
 
     /// Counts of the current feedback's outcome per protocol over the filter (auditors).

@@ -7,11 +7,12 @@
 //! ([`csrf_token`]): a page of another site can neither read the cookie nor compute the token.
 //! The login form, which has no session yet, uses a short-lived random cookie the same way.
 //!
-//! Every page view, picture and export is written to the access log ([`Service::record_access`])
-//! with the key and its person, before the page is answered.
+//! Every page view, picture and export is written to the access log by its use case
+//! ([`super::pages`]) with the key and its person, before the page is answered.
 
 use time::OffsetDateTime;
 
+use super::pages::Viewed;
 use super::{Caller, Service, ServiceError, rfc3339, unix_ms};
 use crate::digest::sha256;
 use crate::keys::{self, Role};
@@ -113,7 +114,7 @@ impl Service {
         let id_sha256 = sha256(cookie.as_bytes());
         let now_ms = unix_ms(now);
         self.store().create_session(&id_sha256, &caller.key_id, now_ms, now_ms + SESSION_MAX_MS).await?;
-        self.record_access(caller, "login", "-", None, now).await?;
+        self.viewed(caller, Viewed::Login, None, now).await?;
         let csrf = csrf_token(&cookie);
         Ok(NewSession { cookie, session: Session { caller: caller.clone(), id_sha256, csrf } })
     }
@@ -156,17 +157,16 @@ impl Service {
 
     /// Ends a session.
     pub async fn logout(&self, session: &Session, now: OffsetDateTime) -> Result<(), ServiceError> {
-        self.record_access(&session.caller, "logout", "-", Some(session), now).await?;
+        self.viewed(&session.caller, Viewed::Logout, Some(session), now).await?;
         Ok(self.store().end_session(&session.id_sha256, unix_ms(now)).await?)
     }
 
     /// Writes who saw what to the access log (and marks the session active), before the page
-    /// is answered.
-    pub async fn record_access(
+    /// is answered: only the use cases of [`super::pages`] and the session's own call it.
+    pub(super) async fn viewed(
         &self,
         caller: &Caller,
-        action: &str,
-        target: &str,
+        viewed: Viewed<'_>,
         session: Option<&Session>,
         now: OffsetDateTime,
     ) -> Result<(), ServiceError> {
@@ -174,8 +174,8 @@ impl Service {
             at: rfc3339(now),
             key_id: caller.key_id.clone(),
             user: caller.user.clone(),
-            action: action.to_string(),
-            target: target.to_string(),
+            action: viewed.action().to_string(),
+            target: viewed.target(),
         };
         Ok(self.store().record_access(&entry, session.map(|s| s.id_sha256.as_str()), unix_ms(now)).await?)
     }

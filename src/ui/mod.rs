@@ -24,7 +24,7 @@ use crate::http::AppState;
 use crate::keys::{KeyRefusal, Role};
 use crate::local_time::WardZone;
 use crate::service::{
-    AccessFilter, KeyProblem, ListFilter, OutcomeFilter, RecordView, ServiceError, SessionEnded, csrf_matches,
+    AccessFilter, Cursor, KeyProblem, ListFilter, OutcomeFilter, RecordView, ServiceError, SessionEnded, csrf_matches,
     csrf_token, login_secret, picture_of, stored_request,
 };
 use pages::audit::AuditQuery;
@@ -272,10 +272,8 @@ async fn style() -> Response {
 
 /// `GET /ui`: find a patient; the latest recommendations.
 async fn home(State(state): State<AppState>, s: UiSession) -> Result<Response, UiError> {
-    let (p, fb) =
-        state.service.list_with_feedback(&s.0.caller, ListFilter { limit: 20, ..ListFilter::default() }).await?;
-    state.service.record_access(&s.0.caller, "view_start_page", "-", Some(&s.0), now()).await?;
-    Ok(page(pages::advice::home(&s.0, &state.service.engine().zone, &p.items.into_iter().zip(fb).collect::<Vec<_>>())))
+    let items = state.service.start_page(&s.0, now()).await?;
+    Ok(page(pages::advice::home(&s.0, &state.service.engine().zone, &items)))
 }
 
 /// `GET /ui/patients?patient_id=...`: to the patient's page.
@@ -289,13 +287,10 @@ async fn find_patient(_s: UiSession, RawQuery(q): RawQuery) -> Result<Response, 
     Ok(Redirect::to(&format!("/ui/patients/{}", pages::advice::encode(id))).into_response())
 }
 
-fn cursor_of(fields: &[(String, String)]) -> Result<Option<i64>, UiError> {
+fn cursor_of(fields: &[(String, String)]) -> Result<Option<Cursor>, UiError> {
     match get_field(fields, "cursor").filter(|c| !c.is_empty()) {
         None => Ok(None),
-        Some(c) => c
-            .strip_prefix('s')
-            .and_then(|n| n.parse::<i64>().ok())
-            .filter(|n| *n > 0)
+        Some(c) => Cursor::parse(c)
             .map(Some)
             .ok_or_else(|| UiError::BadForm("the page link is not valid; start from the first page".into())),
     }
@@ -313,16 +308,8 @@ async fn patient(
     if patient_id.chars().count() > crate::window::MAX_PATIENT_ID_LEN {
         return Err(UiError::BadForm("a patient id is at most 128 characters".into()));
     }
-    let filter = ListFilter {
-        patient_id: Some(patient_id.clone()),
-        before_seq: cursor_of(&fields)?,
-        limit: PAGE_ROWS,
-        ..ListFilter::default()
-    };
-    let (p, fb) = state.service.list_with_feedback(&s.0.caller, filter).await?;
-    state.service.record_access(&s.0.caller, "view_patient", &patient_id, Some(&s.0), now()).await?;
-    let items: Vec<_> = p.items.into_iter().zip(fb).collect();
-    Ok(page(pages::advice::patient(&s.0, &state.service.engine().zone, &patient_id, &items, p.next_cursor)))
+    let (items, next) = state.service.patient_page(&s.0, &patient_id, cursor_of(&fields)?, PAGE_ROWS, now()).await?;
+    Ok(page(pages::advice::patient(&s.0, &state.service.engine().zone, &patient_id, &items, next)))
 }
 
 async fn recommendation_page(
@@ -332,11 +319,10 @@ async fn recommendation_page(
     status: StatusCode,
     form_error: Option<&str>,
 ) -> Result<Response, UiError> {
-    let v: RecordView = state.service.record_view(&s.0.caller, id).await?;
+    let v: RecordView = state.service.recommendation_page(&s.0, id, now()).await?;
     // The stored window is read once, for the picture and the page's data table.
     let request = stored_request(&v.record)?;
     let svg = picture_of(&v.record, request.clone(), &state.service.engine().zone)?;
-    state.service.record_access(&s.0.caller, "view_recommendation", id, Some(&s.0), now()).await?;
     let html =
         pages::advice::recommendation(&s.0, &state.service.engine().zone, &v, &request, svg, form_error).into_string();
     Ok((status, Html(html)).into_response())
@@ -458,12 +444,7 @@ fn audit_filter(q: &AuditQuery, protocols: &[String], zone: &WardZone) -> Result
     }
     let before_seq = match q.cursor.as_str() {
         "" => None,
-        c => Some(
-            c.strip_prefix('s')
-                .and_then(|n| n.parse::<i64>().ok())
-                .filter(|n| *n > 0)
-                .ok_or("the page link is not valid")?,
-        ),
+        c => Some(Cursor::parse(c).ok_or("the page link is not valid")?.before_seq()),
     };
     let (from_ms, to_ms) = (time(&q.from, "From")?, time(&q.to, "Before")?);
     if let Some(why) = crate::service::time_range_issue(from_ms, to_ms) {
@@ -497,32 +478,15 @@ async fn audit(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQuer
         Ok(f) => (f, None),
         Err(e) => (ListFilter { limit: PAGE_ROWS, ..ListFilter::default() }, Some(sentence(&e))),
     };
-    // Two independent reads, on two connections at once.
-    let (counts, listed) = tokio::join!(
-        state.service.outcome_counts(&s.0.caller, &filter),
-        state.service.list_with_feedback(&s.0.caller, filter.clone())
-    );
-    let (counts, (p, fb)) = (counts?, listed?);
-    state
-        .service
-        .record_access(&s.0.caller, "view_audit", &format!("?{}", query.query_string()), Some(&s.0), now())
-        .await?;
-    let view = pages::audit::AuditView {
-        query: &query,
-        error,
-        items: p.items.into_iter().zip(fb).collect(),
-        next: p.next_cursor,
-        counts,
-        protocols,
-    };
+    let (counts, items, next) = state.service.audit_page(&s.0, filter, &query.query_string(), now()).await?;
+    let view = pages::audit::AuditView { query: &query, error, items, next, counts, protocols };
     let status = if view.error.is_some() { StatusCode::BAD_REQUEST } else { StatusCode::OK };
     Ok((status, Html(pages::audit::audit(&s.0, &state.service.engine().zone, &view).into_string())).into_response())
 }
 
 /// `GET /ui/audit/verify` (auditors): recomputes the whole chain.
 async fn verify(State(state): State<AppState>, s: UiSession) -> Result<Response, UiError> {
-    let v = state.service.verify(&s.0.caller).await?;
-    state.service.record_access(&s.0.caller, "verify_chain", "-", Some(&s.0), now()).await?;
+    let v = state.service.verify_page(&s.0, now()).await?;
     Ok(page(pages::audit::verified(&s.0, &v)))
 }
 
@@ -533,24 +497,12 @@ async fn audit_csv(State(state): State<AppState>, s: UiSession, RawQuery(q): Raw
     let mut filter = audit_filter(&query, &protocol_ids(&state), &state.service.engine().zone)
         .map_err(|e| UiError::BadForm(sentence(&e)))?;
     filter.limit = 500;
-    state
-        .service
-        .record_access(&s.0.caller, "export_csv", &format!("?{}", query.query_string()), Some(&s.0), now())
-        .await?;
+    let rows = state.service.audit_export(&s.0, filter, &query.query_string(), MAX_CSV_ROWS, now()).await?;
     let mut out = csv::Writer::from_writer(Vec::new());
     let fail = |e: csv::Error| UiError::Service(ServiceError::Corrupt(format!("CSV export: {e}")));
     out.write_record(pages::audit::CSV_HEADER).map_err(fail)?;
-    let mut rows = 0;
-    loop {
-        let (p, fb) = state.service.list_with_feedback(&s.0.caller, filter.clone()).await?;
-        for (item, f) in p.items.iter().zip(&fb) {
-            out.write_record(pages::audit::csv_row(item, f.as_ref())).map_err(fail)?;
-            rows += 1;
-        }
-        match p.next_cursor.and_then(|c| c.strip_prefix('s').and_then(|n| n.parse().ok())) {
-            Some(n) if rows < MAX_CSV_ROWS => filter.before_seq = Some(n),
-            _ => break,
-        }
+    for (item, f) in &rows {
+        out.write_record(pages::audit::csv_row(item, f.as_ref())).map_err(fail)?;
     }
     let bytes = out.into_inner().map_err(|e| UiError::Service(ServiceError::Corrupt(format!("CSV export: {e}"))))?;
     let mut r = bytes.into_response();
@@ -576,8 +528,7 @@ async fn access(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQue
         before_seq,
         limit: PAGE_ROWS + 1,
     };
-    let mut rows = state.service.access_log(&s.0.caller, filter).await?;
-    state.service.record_access(&s.0.caller, "view_access_log", &format!("key_id={key_id}"), Some(&s.0), now()).await?;
+    let mut rows = state.service.access_page(&s.0, filter, now()).await?;
     let more = rows.len() as i64 > PAGE_ROWS;
     rows.truncate(PAGE_ROWS as usize);
     let next = if more { rows.last().map(|r| r.seq) } else { None };

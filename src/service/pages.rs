@@ -1,0 +1,195 @@
+//! The pages' use cases: each reads what its page shows and writes its own access-log line
+//! (who saw what, and when) before the page is answered, so that no page can forget it. A
+//! page of this service names its [`Viewed`]; the access log's `action` and `target` come from
+//! there.
+
+use time::OffsetDateTime;
+
+use super::sessions::Session;
+use super::{Caller, Cursor, RecordView, Service, ServiceError};
+use crate::keys::Role;
+use crate::store::{AccessFilter, AccessRow, ListFilter, OutcomeCount};
+use crate::wire::{FeedbackView, RecommendationResponse, VerifyResponse};
+
+/// What was looked at, as the access log names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Viewed<'a> {
+    /// Logging in.
+    Login,
+    /// Logging out.
+    Logout,
+    /// The start page.
+    StartPage,
+    /// A patient's recommendations.
+    Patient(&'a str),
+    /// One recommendation's page.
+    Recommendation(&'a str),
+    /// A recommendation's picture through the REST API.
+    Chart(&'a str),
+    /// The audit list, with its filters' query string.
+    Audit(&'a str),
+    /// The chain's verification.
+    VerifyChain,
+    /// The audit list as CSV, with its filters' query string.
+    ExportCsv(&'a str),
+    /// The access log of a key (empty: every key).
+    AccessLog(&'a str),
+}
+
+impl Viewed<'_> {
+    /// The access log's `action`.
+    pub fn action(self) -> &'static str {
+        match self {
+            Viewed::Login => "login",
+            Viewed::Logout => "logout",
+            Viewed::StartPage => "view_start_page",
+            Viewed::Patient(_) => "view_patient",
+            Viewed::Recommendation(_) => "view_recommendation",
+            Viewed::Chart(_) => "view_chart",
+            Viewed::Audit(_) => "view_audit",
+            Viewed::VerifyChain => "verify_chain",
+            Viewed::ExportCsv(_) => "export_csv",
+            Viewed::AccessLog(_) => "view_access_log",
+        }
+    }
+
+    /// The access log's `target`: the record, the patient or the filter.
+    pub fn target(self) -> String {
+        match self {
+            Viewed::Login | Viewed::Logout | Viewed::StartPage | Viewed::VerifyChain => "-".into(),
+            Viewed::Patient(id) | Viewed::Recommendation(id) | Viewed::Chart(id) => id.into(),
+            Viewed::Audit(query) | Viewed::ExportCsv(query) => format!("?{query}"),
+            Viewed::AccessLog(key_id) => format!("key_id={key_id}"),
+        }
+    }
+}
+
+/// Recommendations, each with its current feedback.
+pub type WithFeedback = Vec<(RecommendationResponse, Option<FeedbackView>)>;
+
+/// Rows of the start page.
+pub const START_PAGE_ROWS: i64 = 20;
+
+impl Service {
+    /// The start page: the latest recommendations.
+    pub async fn start_page(&self, s: &Session, now: OffsetDateTime) -> Result<WithFeedback, ServiceError> {
+        let (p, fb) =
+            self.list_with_feedback(&s.caller, ListFilter { limit: START_PAGE_ROWS, ..Default::default() }).await?;
+        self.viewed(&s.caller, Viewed::StartPage, Some(s), now).await?;
+        Ok(p.items.into_iter().zip(fb).collect())
+    }
+
+    /// A patient's recommendations, a page of `limit` before `cursor`; and the next page's cursor.
+    pub async fn patient_page(
+        &self,
+        s: &Session,
+        patient_id: &str,
+        cursor: Option<Cursor>,
+        limit: i64,
+        now: OffsetDateTime,
+    ) -> Result<(WithFeedback, Option<String>), ServiceError> {
+        let filter = ListFilter {
+            patient_id: Some(patient_id.to_string()),
+            before_seq: cursor.map(Cursor::before_seq),
+            limit,
+            ..ListFilter::default()
+        };
+        let (p, fb) = self.list_with_feedback(&s.caller, filter).await?;
+        self.viewed(&s.caller, Viewed::Patient(patient_id), Some(s), now).await?;
+        Ok((p.items.into_iter().zip(fb).collect(), p.next_cursor))
+    }
+
+    /// One recommendation as recorded, with its feedback.
+    pub async fn recommendation_page(
+        &self,
+        s: &Session,
+        id: &str,
+        now: OffsetDateTime,
+    ) -> Result<RecordView, ServiceError> {
+        let v = self.record_view(&s.caller, id).await?;
+        self.viewed(&s.caller, Viewed::Recommendation(id), Some(s), now).await?;
+        Ok(v)
+    }
+
+    /// The audit list (auditors): the outcome counts over `filter` and its page; `query` is
+    /// the filters' query string, as the access log keeps it.
+    pub async fn audit_page(
+        &self,
+        s: &Session,
+        filter: ListFilter,
+        query: &str,
+        now: OffsetDateTime,
+    ) -> Result<(Vec<OutcomeCount>, WithFeedback, Option<String>), ServiceError> {
+        s.caller.require(&[Role::Auditor], "open the audit pages")?;
+        // Two independent reads, on two connections at once.
+        let (counts, listed) =
+            tokio::join!(self.outcome_counts(&s.caller, &filter), self.list_with_feedback(&s.caller, filter.clone()));
+        let (counts, (p, fb)) = (counts?, listed?);
+        self.viewed(&s.caller, Viewed::Audit(query), Some(s), now).await?;
+        Ok((counts, p.items.into_iter().zip(fb).collect(), p.next_cursor))
+    }
+
+    /// The chain recomputed (auditors).
+    pub async fn verify_page(&self, s: &Session, now: OffsetDateTime) -> Result<VerifyResponse, ServiceError> {
+        let v = self.verify(&s.caller).await?;
+        self.viewed(&s.caller, Viewed::VerifyChain, Some(s), now).await?;
+        Ok(v)
+    }
+
+    /// Every page of the audit list (auditors), at most `max_rows` rows, for an export; the
+    /// export is logged before it is read.
+    pub async fn audit_export(
+        &self,
+        s: &Session,
+        mut filter: ListFilter,
+        query: &str,
+        max_rows: usize,
+        now: OffsetDateTime,
+    ) -> Result<WithFeedback, ServiceError> {
+        s.caller.require(&[Role::Auditor], "export the audit log")?;
+        self.viewed(&s.caller, Viewed::ExportCsv(query), Some(s), now).await?;
+        let mut rows = Vec::new();
+        loop {
+            let (p, fb) = self.list_with_feedback(&s.caller, filter.clone()).await?;
+            rows.extend(p.items.into_iter().zip(fb));
+            match p.next_cursor.as_deref().and_then(Cursor::parse) {
+                Some(c) if rows.len() < max_rows => filter.before_seq = Some(c.before_seq()),
+                _ => return Ok(rows),
+            }
+        }
+    }
+
+    /// The access log (auditors), newest first.
+    pub async fn access_page(
+        &self,
+        s: &Session,
+        filter: AccessFilter,
+        now: OffsetDateTime,
+    ) -> Result<Vec<AccessRow>, ServiceError> {
+        let key_id = filter.key_id.clone().unwrap_or_default();
+        let rows = self.access_log(&s.caller, filter).await?;
+        self.viewed(&s.caller, Viewed::AccessLog(&key_id), Some(s), now).await?;
+        Ok(rows)
+    }
+
+    /// The picture of a stored recommendation (SVG), for the REST API; logged.
+    pub async fn chart(&self, caller: &Caller, id: &str, now: OffsetDateTime) -> Result<String, ServiceError> {
+        let svg = super::picture(&self.record_view(caller, id).await?.record, &self.engine().zone)?;
+        self.viewed(caller, Viewed::Chart(id), None, now).await?;
+        Ok(svg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_view_names_its_action_and_target() {
+        assert_eq!((Viewed::StartPage.action(), Viewed::StartPage.target().as_str()), ("view_start_page", "-"));
+        assert_eq!(Viewed::Patient("p 1").target(), "p 1");
+        assert_eq!(Viewed::Audit("protocol=A").target(), "?protocol=A");
+        assert_eq!(Viewed::AccessLog("").target(), "key_id=");
+        assert_eq!(Viewed::Chart("x").action(), "view_chart");
+    }
+}
