@@ -14,7 +14,7 @@ use glycemic_cds::advice::AdviceSettings;
 use glycemic_cds::api::{self, AppState, ServiceConfig};
 use glycemic_cds::keys::{self, Role};
 use glycemic_cds::protocol::Charts;
-use glycemic_cds::service::{Caller, Engine, RequestContext, Service};
+use glycemic_cds::service::{Caller, Engine, FeedbackInput, RequestContext, Service};
 use glycemic_cds::store::{self, Store};
 use http_body_util::BodyExt;
 use tower::ServiceExt;
@@ -475,7 +475,7 @@ async fn the_service_runs_with_the_readmes_grants_and_that_role_cannot_change_th
     let clinician =
         Caller { key_id: keys::key_id(&token).unwrap().into(), role: Role::Clinician, user: Some("RN Grant".into()) };
     let fb = br#"{"outcome": "accepted", "arm": "protocol"}"#;
-    s.feedback(&clinician, ctx(None), &rec.value.id, fb, now).await.unwrap();
+    s.feedback(&clinician, ctx(None), &rec.value.id, FeedbackInput::Json(fb), None, now).await.unwrap();
     let session = s.start_session(&clinician, now).await.unwrap();
     assert!(s.session(&session.cookie, now).await.unwrap().is_ok());
     s.recommendation_page(&session.session, &rec.value.id, now).await.unwrap();

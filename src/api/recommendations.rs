@@ -11,7 +11,7 @@ use time::format_description::well_known::Rfc3339;
 
 use crate::fhir::BundleContext;
 use crate::http::{ApiError, AppState, RequestId};
-use crate::service::{Caller, Cursor, ListFilter, RequestContext, WindowInput};
+use crate::service::{Caller, Cursor, FeedbackInput, ListFilter, RequestContext, WindowInput};
 use crate::window::MAX_PATIENT_ID_LEN;
 
 /// Longest accepted `Idempotency-Key`.
@@ -252,7 +252,8 @@ pub async fn feedback(
     JsonBody(body): JsonBody,
 ) -> Result<Response, ApiError> {
     let ctx = RequestContext { request_id, idempotency_key: None };
-    let view = state.service.feedback(&caller, ctx, &id, &body, OffsetDateTime::now_utc()).await?;
+    let view =
+        state.service.feedback(&caller, ctx, &id, FeedbackInput::Json(&body), None, OffsetDateTime::now_utc()).await?;
     Ok(created(&id, view))
 }
 

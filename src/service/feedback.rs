@@ -24,6 +24,25 @@ fn issue(issues: &mut Vec<FieldIssue>, pointer: &str, code: &'static str, messag
     issues.push(FieldIssue { pointer: pointer.into(), code, message: message.into() });
 }
 
+/// A clinician's feedback as it comes: a JSON body (the REST API), or already read (a page's
+/// form).
+#[derive(Debug, Clone, PartialEq)]
+pub enum FeedbackInput<'a> {
+    /// The body, read (and refused with the field named) only after the caller's role.
+    Json(&'a [u8]),
+    /// The request, built by a facade from its form.
+    Typed(FeedbackRequest),
+}
+
+/// Reads a feedback body: malformed JSON is a 400 naming where it broke, a field of the wrong
+/// kind a 422 naming the field.
+fn parse_feedback(body: &[u8]) -> Result<FeedbackRequest, ServiceError> {
+    deserialize_with_pointer(body).map_err(|e| match e {
+        WindowError::Invalid(issues) => invalid(issues),
+        malformed => ServiceError::Window(malformed),
+    })
+}
+
 /// The checks that need no recommendation: outcome, rate range (at most the service's cap,
 /// `max_rate_u_per_h`: a rate above it is a typo, and no advice of this service reaches it),
 /// reason.
@@ -149,34 +168,28 @@ pub(super) fn history(stored: Vec<StoredRecord>) -> Result<Vec<FeedbackView>, Se
 }
 
 impl Service {
-    /// Appends a feedback on recommendation `id`.
+    /// Appends a clinician's feedback on a recommendation, through the facade `via` (`None`:
+    /// the REST API). A later feedback must name the current one in `corrects`.
     pub async fn feedback(
         &self,
         caller: &Caller,
         ctx: RequestContext,
         id: &str,
-        body: &[u8],
-        now: OffsetDateTime,
-    ) -> Result<FeedbackView, ServiceError> {
-        self.feedback_via(caller, ctx, id, body, now, None).await
-    }
-
-    /// [`Service::feedback`], recording the facade it came through (`ui` for the page's form).
-    pub async fn feedback_via(
-        &self,
-        caller: &Caller,
-        ctx: RequestContext,
-        id: &str,
-        body: &[u8],
-        now: OffsetDateTime,
+        input: FeedbackInput<'_>,
         via: Option<Via>,
+        now: OffsetDateTime,
     ) -> Result<FeedbackView, ServiceError> {
         caller.require(&[Role::Clinician], "give feedback")?;
         super::valid_uuid(id)?;
-        let req: FeedbackRequest = deserialize_with_pointer(body).map_err(|e| match e {
-            WindowError::Invalid(issues) => invalid(issues),
-            malformed => ServiceError::Window(malformed),
-        })?;
+        // What the record keeps of the request: the SHA-256 of the body, or of a form's
+        // request as JSON.
+        let (req, request_sha256) = match input {
+            FeedbackInput::Json(body) => (parse_feedback(body)?, sha256(body)),
+            FeedbackInput::Typed(req) => {
+                let json = serde_json::to_vec(&req).map_err(|e| ServiceError::Corrupt(e.to_string()))?;
+                (req, sha256(&json))
+            }
+        };
         let mut issues = feedback_issues(&req, self.engine().settings.envelope.max_rate_u_per_h);
         let stored = recommendation_of(self.store().get(id).await?)?;
         let rec: RecommendationRecord = parse_content(&stored)?;
@@ -213,7 +226,7 @@ impl Service {
             outcome_timestamp: None,
             accepted_suggestions: Vec::new(),
         };
-        self.append_feedback(record, ctx, Some(sha256(body)), current).await
+        self.append_feedback(record, ctx, Some(request_sha256), current).await
     }
 }
 

@@ -48,7 +48,7 @@ use crate::wire::{
 
 pub use admin::Admin;
 pub use callers::{KEY_CACHE_TTL, KeyProblem};
-pub use feedback::{CdsFeedback, CdsOverrideReason, CdsSuggestionRef, feedback_issues};
+pub use feedback::{CdsFeedback, CdsOverrideReason, CdsSuggestionRef, FeedbackInput, feedback_issues};
 pub use pages::{START_PAGE_ROWS, Viewed, WithFeedback};
 pub use sessions::{
     NewSession, SESSION_IDLE_MS, SESSION_MAX_MS, Session, SessionEnded, csrf_matches, csrf_token, login_secret,

@@ -24,9 +24,10 @@ use crate::http::AppState;
 use crate::keys::{KeyRefusal, Role};
 use crate::local_time::WardZone;
 use crate::service::{
-    AccessFilter, Cursor, KeyProblem, ListFilter, OutcomeFilter, RecordView, ServiceError, SessionEnded, csrf_matches,
-    csrf_token, login_secret, picture_of, stored_request,
+    AccessFilter, Cursor, FeedbackInput, KeyProblem, ListFilter, OutcomeFilter, RecordView, ServiceError, SessionEnded,
+    csrf_matches, csrf_token, login_secret, picture_of, stored_request,
 };
+use crate::wire::{Arm, FeedbackRequest, Via};
 use pages::audit::AuditQuery;
 use session::{LOGIN_COOKIE, SESSION_COOKIE, UiSession, clear_cookie, cookie, login_cookie, session_cookie};
 
@@ -352,35 +353,10 @@ async fn feedback(
     let fields = form_fields(&headers, &body)?;
     check_csrf(&s, &fields)?;
     let text = |n: &str| get_field(&fields, n).map(str::trim).filter(|v| !v.is_empty());
-    let mut json = serde_json::Map::new();
-    match text("choice") {
-        Some("accept_lqg") => {
-            json.insert("outcome".into(), "accepted".into());
-            json.insert("arm".into(), "lqg".into());
-        }
-        Some("accept_protocol") => {
-            json.insert("outcome".into(), "accepted".into());
-            json.insert("arm".into(), "protocol".into());
-        }
-        Some("override") => {
-            json.insert("outcome".into(), "overridden".into());
-            if let Some(r) = text("rate") {
-                let Ok(rate) = r.parse::<f64>() else {
-                    return recommendation_page(
-                        &state,
-                        &s,
-                        &id,
-                        StatusCode::UNPROCESSABLE_ENTITY,
-                        Some("The rate given must be a number of U/h, such as 2.5."),
-                    )
-                    .await;
-                };
-                json.insert("rate_given_u_per_h".into(), rate.into());
-            }
-            if let Some(r) = text("reason") {
-                json.insert("reason".into(), r.into());
-            }
-        }
+    let (outcome, arm) = match text("choice") {
+        Some("accept_lqg") => ("accepted", Some(Arm::Lqg)),
+        Some("accept_protocol") => ("accepted", Some(Arm::Protocol)),
+        Some("override") => ("overridden", None),
         _ => {
             return recommendation_page(
                 &state,
@@ -391,16 +367,37 @@ async fn feedback(
             )
             .await;
         }
-    }
-    if let Some(c) = text("corrects") {
-        json.insert("corrects".into(), c.into());
-    }
-    let body = serde_json::to_vec(&json).map_err(|e| UiError::BadForm(e.to_string()))?;
+    };
+    let overridden = arm.is_none();
+    let rate_given_u_per_h = match text("rate").filter(|_| overridden) {
+        None => None,
+        Some(r) => match r.parse::<f64>() {
+            Ok(rate) => Some(rate),
+            Err(_) => {
+                return recommendation_page(
+                    &state,
+                    &s,
+                    &id,
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    Some("The rate given must be a number of U/h, such as 2.5."),
+                )
+                .await;
+            }
+        },
+    };
+    let request = FeedbackRequest {
+        outcome: outcome.into(),
+        arm,
+        rate_given_u_per_h,
+        reason: text("reason").filter(|_| overridden).map(str::to_string),
+        corrects: text("corrects").map(str::to_string),
+    };
     let ctx = crate::service::RequestContext {
         request_id: headers.get(crate::http::REQUEST_ID).and_then(|v| v.to_str().ok()).unwrap_or("").to_string(),
         idempotency_key: None,
     };
-    match state.service.feedback_via(&s.0.caller, ctx, &id, &body, now(), Some(crate::wire::Via::Ui)).await {
+    let input = FeedbackInput::Typed(request);
+    match state.service.feedback(&s.0.caller, ctx, &id, input, Some(Via::Ui), now()).await {
         Ok(_) => Ok(Redirect::to(&format!("/ui/recommendations/{id}#feedback")).into_response()),
         Err(ServiceError::Invalid { issues, .. }) => {
             let words: Vec<String> = issues.iter().map(|i| sentence(&i.message)).collect();

@@ -118,7 +118,7 @@ pub enum Arm {
 }
 
 /// Feedback as posted.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FeedbackRequest {
     /// `accepted` or `overridden` (checked with the other fields, so that every problem is said).
