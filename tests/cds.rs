@@ -296,6 +296,16 @@ fn hook_call(hook: &str, prefetch: &Value) -> Value {
 }
 
 /// The rules of a card that a schema cannot express.
+/// The card as JSON, as the EHR reads it.
+fn card(
+    r: &glycemic_cds::wire::RecommendationResponse,
+    facts: &glycemic_cds::cds::CardFacts,
+    zone: &glycemic_cds::local_time::WardZone,
+    order: Option<&glycemic_cds::cds::DraftOrder>,
+) -> Value {
+    serde_json::to_value(glycemic_cds::cds::card(r, facts, zone, order)).unwrap()
+}
+
 fn check_card(card: &Value) {
     assert!(card["summary"].as_str().unwrap().chars().count() <= 139);
     assert!(uuid::Uuid::parse_str(card["uuid"].as_str().unwrap()).is_ok());
@@ -692,7 +702,7 @@ async fn a_client_may_publish_its_keys_at_a_jwks_url_fetched_once_at_start() {
 /// `critical` for BG < 70, dextrose, or an ordered rate with a high risk.
 #[test]
 fn the_cards_indicator_is_info_for_routine_advice_even_when_a_bound_shaped_it() {
-    use glycemic_cds::cds::{CardFacts, DraftOrder, card};
+    use glycemic_cds::cds::{CardFacts, DraftOrder};
     use glycemic_cds::local_time::WardZone;
     use glycemic_cds::service::{Engine, advise};
     use glycemic_cds::wire::{AuditRef, Coded, LqgSection, OrderSection, RecommendationResponse, RiskOut};
@@ -852,7 +862,7 @@ async fn the_card_reads_the_wards_clock_in_three_zones_whatever_offset_the_ehr_s
 
 #[test]
 fn across_a_daylight_saving_change_each_time_has_the_offset_in_force_at_it() {
-    use glycemic_cds::cds::{CardFacts, card};
+    use glycemic_cds::cds::CardFacts;
     use glycemic_cds::local_time::WardZone;
     use glycemic_cds::service::{Engine, advise};
     use glycemic_cds::wire::{AuditRef, RecommendationResponse};

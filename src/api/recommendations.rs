@@ -66,7 +66,7 @@ impl FromRequest<AppState> for WindowBody {
             "application/fhir+json" => {
                 let context = bundle_context(req.uri().query())?;
                 let bundle = bytes_within_limit(req, state).await?.to_vec();
-                Ok(WindowBody(WindowInput::Fhir { bundle, context, fingerprint: None }))
+                Ok(WindowBody(WindowInput::Fhir { bundle, context }))
             }
             _ => Err(ApiError::UnsupportedMediaType),
         }

@@ -1,7 +1,7 @@
 //! CDS Hooks 2.0.1 (`spec/interop.md`): the discovery document, the hook request, the prefetch
-//! read into one FHIR Bundle for [`crate::fhir`], and the card built from a stored
-//! recommendation. The HTTP side is `api/cds.rs`; the advice goes through the application
-//! layer like every other window.
+//! read into one FHIR Bundle for [`crate::fhir`], the typed card built from a stored
+//! recommendation, the token checks ([`auth`]) and the FHIR client ([`fetch`]). The call itself
+//! is the application layer's (`service/cds.rs`); the HTTP side is `api/cds.rs`.
 
 pub mod auth;
 pub mod crypto;
@@ -217,7 +217,7 @@ fn percent(p: f64) -> String {
 /// The card for a recommendation: summary, indicator, detail, and for order-sign a suggestion
 /// updating the draft MedicationRequest to the advised rate. Every time is on the ward's clock;
 /// empty optional fields are omitted.
-pub fn card(r: &RecommendationResponse, facts: &CardFacts, zone: &WardZone, order: Option<&DraftOrder>) -> Value {
+pub fn card(r: &RecommendationResponse, facts: &CardFacts, zone: &WardZone, order: Option<&DraftOrder>) -> Card {
     let rec = &r.recommendation;
     let chart = rec.protocol.rate_u_per_h;
     let next = match &rec.lqg {
@@ -366,41 +366,137 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, zone: &WardZone, orde
         "Times are {}. Research software, not validated clinically; the clinician decides.",
         zone.describe(next)
     );
-    let mut card = json!({
-        "uuid": r.id,
-        "summary": summary,
-        "indicator": indicator,
-        "detail": detail,
-        "source": {
-            "label": format!("glycemic-cds {}, MSG + LQG", facts.version),
-            "topic": { "system": "https://glycemic-cds.example/cds-topics", "code": "icu-insulin", "display": "ICU IV insulin" }
+    let links = facts
+        .link
+        .iter()
+        .map(|url| Link { label: "Open the recommendation".into(), url: url.clone(), kind: "absolute" })
+        .collect();
+    let mut card = Card {
+        uuid: r.id.clone(),
+        summary,
+        indicator,
+        detail,
+        source: Source {
+            label: format!("glycemic-cds {}, MSG + LQG", facts.version),
+            topic: Coding::new("https://glycemic-cds.example/cds-topics", "icu-insulin", "ICU IV insulin"),
         },
-    });
-    if let Some(url) = &facts.link {
-        card["links"] = json!([{ "label": "Open the recommendation", "url": url, "type": "absolute" }]);
-    }
+        links,
+        suggestions: Vec::new(),
+        selection_behavior: None,
+        override_reasons: Vec::new(),
+    };
     // A suggestion to set the model's rate, unless the order already has it; an order whose
     // rate cannot be read gets it too (the nurse sees both).
     let suggest = matches!(rec.lqg, LqgSection::Available { .. })
         && order.is_some_and(|o| o.rate_u_per_h.as_ref().map_or(true, |u| (u - advised).abs() >= 0.05));
     if let (true, Some(o)) = (suggest, order) {
-        card["suggestions"] = json!([{
-            "label": format!("Set the infusion to {advised:.1} U/h"),
-            "uuid": suggestion_uuid(&r.id),
-            "actions": [{
-                "type": "update",
-                "description": format!("Set the insulin infusion rate to {advised:.1} U/h, the model's advice"),
-                "resource": with_rate(&o.resource, advised),
-            }]
-        }]);
-        card["selectionBehavior"] = json!("at-most-one");
-        card["overrideReasons"] = json!([
-            { "code": "clinical-judgement", "system": "https://glycemic-cds.example/override-reasons", "display": "Clinical judgement differs" },
-            { "code": "data-incomplete", "system": "https://glycemic-cds.example/override-reasons", "display": "The record is incomplete or out of date" },
-            { "code": "following-protocol", "system": "https://glycemic-cds.example/override-reasons", "display": "Following the ward's chart" }
-        ]);
+        card.suggestions.push(Suggestion {
+            label: format!("Set the infusion to {advised:.1} U/h"),
+            uuid: suggestion_uuid(&r.id),
+            actions: vec![Action {
+                kind: "update",
+                description: format!("Set the insulin infusion rate to {advised:.1} U/h, the model's advice"),
+                resource: with_rate(&o.resource, advised),
+            }],
+        });
+        card.selection_behavior = Some("at-most-one");
+        let reasons = "https://glycemic-cds.example/override-reasons";
+        card.override_reasons = vec![
+            Coding::new(reasons, "clinical-judgement", "Clinical judgement differs"),
+            Coding::new(reasons, "data-incomplete", "The record is incomplete or out of date"),
+            Coding::new(reasons, "following-protocol", "Following the ward's chart"),
+        ];
     }
     card
+}
+
+/// A CDS Hooks card, as this service sends it (empty optional fields left out).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(rename_all = "camelCase")]
+pub struct Card {
+    /// The recommendation's id: feedback names the card by it.
+    pub uuid: String,
+    /// Under 140 characters.
+    pub summary: String,
+    /// `info`, `warning` or `critical` ([`indicator`]).
+    pub indicator: &'static str,
+    /// Markdown.
+    pub detail: String,
+    /// Who says it.
+    pub source: Source,
+    /// The clinician's page of the recommendation.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub links: Vec<Link>,
+    /// order-sign: set the order's rate to the advice.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub suggestions: Vec<Suggestion>,
+    /// With a suggestion: `at-most-one`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub selection_behavior: Option<&'static str>,
+    /// With a suggestion: why a clinician may override it.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub override_reasons: Vec<Coding>,
+}
+
+/// `card.source`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Source {
+    /// The service and its version.
+    pub label: String,
+    /// What the card is about.
+    pub topic: Coding,
+}
+
+/// A FHIR Coding.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Coding {
+    /// The code system.
+    pub system: &'static str,
+    /// The code.
+    pub code: &'static str,
+    /// In words.
+    pub display: &'static str,
+}
+
+impl Coding {
+    fn new(system: &'static str, code: &'static str, display: &'static str) -> Coding {
+        Coding { system, code, display }
+    }
+}
+
+/// `card.links[]`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Link {
+    /// In words.
+    pub label: String,
+    /// Where.
+    pub url: String,
+    /// `absolute`.
+    #[serde(rename = "type")]
+    pub kind: &'static str,
+}
+
+/// `card.suggestions[]`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Suggestion {
+    /// In words.
+    pub label: String,
+    /// Derived from the recommendation's id ([`suggestion_uuid`]).
+    pub uuid: String,
+    /// What accepting it does.
+    pub actions: Vec<Action>,
+}
+
+/// `suggestion.actions[]`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Action {
+    /// `update`.
+    #[serde(rename = "type")]
+    pub kind: &'static str,
+    /// In words.
+    pub description: String,
+    /// The draft order with the advised rate.
+    pub resource: Value,
 }
 
 /// `3 h`, `3.5 h`, `45 min`.

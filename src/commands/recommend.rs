@@ -93,7 +93,7 @@ fn recommend_one(
     let advised = match bundle {
         None => service::advise(engine, bytes, now),
         Some(context) => {
-            let input = WindowInput::Fhir { bundle: bytes.to_vec(), context: context.clone(), fingerprint: None };
+            let input = WindowInput::Fhir { bundle: bytes.to_vec(), context: context.clone() };
             service::advise_input(engine, input, now).map(|(a, _)| a)
         }
     };

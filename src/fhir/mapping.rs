@@ -753,7 +753,20 @@ fn sequence<T>(mut changes: Changes<T>) -> Vec<Change<T>> {
 
 /// Reads a Bundle into the native window.
 pub fn to_window(bytes: &[u8], context: &BundleContext, formulas: &Formulas) -> Result<Mapped, WindowError> {
-    let bundle: Bundle = deserialize_with_pointer(bytes)?;
+    map_bundle(deserialize_with_pointer(bytes)?, context, formulas)
+}
+
+/// [`to_window`] for a Bundle already read into a JSON value (one put together from a CDS
+/// call's prefetch), without writing it out and reading it again.
+pub fn value_to_window(
+    bundle: serde_json::Value,
+    context: &BundleContext,
+    formulas: &Formulas,
+) -> Result<Mapped, WindowError> {
+    map_bundle(crate::window::deserialize_value_with_pointer(bundle)?, context, formulas)
+}
+
+fn map_bundle(bundle: Bundle, context: &BundleContext, formulas: &Formulas) -> Result<Mapped, WindowError> {
     if bundle.resource_type.as_deref() != Some("Bundle") {
         return Err(WindowError::single(
             "/resourceType",

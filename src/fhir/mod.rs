@@ -16,7 +16,7 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-pub use mapping::{BundleContext, Mapped, to_window};
+pub use mapping::{BundleContext, Mapped, to_window, value_to_window};
 
 /// Carbohydrate content of enteral formulas, by product code or name.
 #[derive(Debug, Clone, Default, PartialEq)]

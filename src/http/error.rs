@@ -4,9 +4,10 @@
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 
+use crate::cds::auth::TokenRejection;
 use crate::keys::KeyRefusal;
 use crate::problem::Problem;
-use crate::service::{KeyProblem, ServiceError};
+use crate::service::{CdsRefusal, KeyProblem, ServiceError};
 use crate::window::{FieldIssue, WindowError};
 
 /// Media type of every error body.
@@ -112,6 +113,13 @@ impl ApiError {
                     Problem::new(403, "forbidden", "Not allowed for this key's role", e.to_string())
                 }
                 ServiceError::NotFound(_) => Problem::new(404, "not_found", "Not found", e.to_string()),
+                ServiceError::Cds(CdsRefusal::Replayed) => unauthorized(TokenRejection::Replayed.code()),
+                ServiceError::Cds(CdsRefusal::BadRequest(why)) => {
+                    Problem::new(400, "invalid_hook_request", "Not a valid CDS Hooks call", why.clone())
+                }
+                ServiceError::Cds(CdsRefusal::PrefetchUnavailable(why)) => {
+                    Problem::new(412, "prefetch_unavailable", "The patient's data could not be obtained", why.clone())
+                }
                 ServiceError::Key(KeyProblem::Unknown) => unauthorized("unknown_key"),
                 ServiceError::Key(KeyProblem::Withdrawn(KeyRefusal::Revoked)) => unauthorized("key_revoked"),
                 ServiceError::Key(KeyProblem::Withdrawn(KeyRefusal::Expired)) => unauthorized("key_expired"),

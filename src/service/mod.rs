@@ -19,6 +19,7 @@
 
 mod admin;
 mod callers;
+mod cds;
 mod feedback;
 mod pages;
 mod sessions;
@@ -48,6 +49,7 @@ use crate::wire::{
 
 pub use admin::Admin;
 pub use callers::{KEY_CACHE_TTL, KeyProblem};
+pub use cds::{CdsAnswer, CdsCall, CdsRefusal, Hook, PrefetchSource};
 pub use feedback::{CdsFeedback, CdsOverrideReason, CdsSuggestionRef, FeedbackInput, feedback_issues};
 pub use pages::{START_PAGE_ROWS, Viewed, WithFeedback};
 pub use sessions::{
@@ -112,18 +114,15 @@ pub enum WindowInput {
         bundle: Vec<u8>,
         /// Decision time and chart.
         context: BundleContext,
-        /// What idempotency compares instead of the Bundle and context, when given (a CDS
-        /// call: its request without `fhirAuthorization`, since the decision time is the
-        /// service's clock).
-        fingerprint: Option<Vec<u8>>,
     },
-    /// A Bundle the caller has already read into the native window (a CDS call, which needs
-    /// the window's facts for its card), with what idempotency compares.
+    /// A CDS call's Bundle, already read into the native window (the card needs the window's
+    /// facts), with the call's request.
     Mapped {
         /// The window and the mapping's warnings.
         mapped: fhir::Mapped,
-        /// As for [`WindowInput::Fhir`].
-        fingerprint: Vec<u8>,
+        /// The hook request without `fhirAuthorization`: what the record keeps and what
+        /// idempotency compares (the decision time is the service's clock, so not the Bundle).
+        cds_request: serde_json::Value,
         /// The rate of the order being signed (CDS Hooks order-sign), whose risk the
         /// recommendation then gives beside the advice.
         ordered_rate_u_per_h: Option<f64>,
@@ -136,8 +135,8 @@ impl WindowInput {
     fn sha256(&self) -> String {
         match self {
             WindowInput::Json(b) => sha256(b),
-            WindowInput::Fhir { fingerprint: Some(f), .. } | WindowInput::Mapped { fingerprint: f, .. } => sha256(f),
-            WindowInput::Fhir { bundle, context, fingerprint: None } => {
+            WindowInput::Mapped { cds_request, .. } => sha256(cds_request.to_string().as_bytes()),
+            WindowInput::Fhir { bundle, context } => {
                 let mut all = bundle.clone();
                 all.extend_from_slice(b"\n");
                 all.extend_from_slice(context.decision_time.as_bytes());
@@ -241,6 +240,9 @@ pub enum ServiceError {
         KeyProblem::Withdrawn(crate::keys::KeyRefusal::Expired) => "this key has expired; ask for a new one",
     })]
     Key(KeyProblem),
+    /// A CDS call refused: its token already used, not a hook call, or its data unobtainable.
+    #[error(transparent)]
+    Cds(CdsRefusal),
     /// The store failed; nothing was stored.
     #[error(transparent)]
     Store(#[from] StoreError),
@@ -526,10 +528,8 @@ impl Service {
             return Ok(Stored { value: replay(&existing, &body_sha)?, new: false });
         }
         let cds_request = match &input {
-            WindowInput::Fhir { fingerprint: Some(f), .. } | WindowInput::Mapped { fingerprint: f, .. } => {
-                serde_json::from_slice(f).ok()
-            }
-            _ => None,
+            WindowInput::Mapped { cds_request, .. } => Some(cds_request.clone()),
+            WindowInput::Json(_) | WindowInput::Fhir { .. } => None,
         };
         // The fit is CPU work: off the async workers.
         let app = self.clone();

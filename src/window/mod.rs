@@ -204,6 +204,17 @@ pub fn deserialize_with_pointer<T: serde::de::DeserializeOwned>(bytes: &[u8]) ->
     }
 }
 
+/// [`deserialize_with_pointer`] for JSON already read into a value (a Bundle put together from
+/// a CDS call's prefetch): refusals name the field by its JSON pointer.
+pub fn deserialize_value_with_pointer<T: serde::de::DeserializeOwned>(
+    value: serde_json::Value,
+) -> Result<T, WindowError> {
+    if value.is_array() {
+        return Err(WindowError::single("", "wrong_type", "the body must be a JSON object, not an array"));
+    }
+    serde_path_to_error::deserialize(value).map_err(classify)
+}
+
 /// What serde calls a type, in the words of the JSON a user sent.
 fn json_kind(serde_words: &str) -> String {
     let w = serde_words.trim().trim_matches('`');
