@@ -85,7 +85,7 @@ pub struct Arm {
     /// The window each controller decision was made on, in order, when
     /// [`Measurement::keep_windows`] asks for them (empty otherwise, and for the protocol arm):
     /// what a caller needs to put the trial's decisions through other mappings (the CDS card's
-    /// indicator, in `tests/simulate.rs`). Not written to the trial's files.
+    /// indicator, in `tests/engine/simulate.rs`). Not written to the trial's files.
     #[serde(skip)]
     pub windows: Vec<Window>,
     /// The same decisions' windows as the service receives them (the native JSON request,

@@ -34,7 +34,7 @@ pub mod precision {
     /// log-likelihood is reproduced from the recorded parameters within 1e-3 of its size or
     /// 0.005 (a sigma of 1.4 mg/dL on a CGM window is not enough). Four digits missed on one of
     /// 300 simulated days (a 5-minute CGM day: 1.173 recorded, 1.181 from the record); five
-    /// reproduce all of them (`tests/model_numerics.rs`).
+    /// reproduce all of them (`tests/engine/model_numerics.rs`).
     pub const PARAMETER_SIGNIFICANT_DIGITS: i32 = 5;
 }
 

@@ -2,12 +2,11 @@
 //! back gives the same window, and `POST /v1/recommendations` with `application/fhir+json`
 //! gives the same recommendation as the native endpoint, audited with each value's source.
 
-mod common;
-
+use crate::common::app::{TestApp, example, is_problem, spawn_app};
+use crate::common::db::Backend;
+use crate::common::fhir::{TEST_FORMULA, bundle_of};
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
-use common::app::{TestApp, example, is_problem, spawn_app};
-use common::fhir::{TEST_FORMULA, bundle_of};
 use glycemic_cds::fhir::{BundleContext, Formulas, to_window};
 use glycemic_cds::keys::Role;
 use glycemic_cds::window::WindowRequest;
@@ -52,7 +51,7 @@ fn a_window_turned_into_a_bundle_and_read_back_is_the_same_window() {
     }
 }
 
-async fn post_bundle(app: &TestApp, bundle: &Value, query: &str) -> common::app::Reply {
+async fn post_bundle(app: &TestApp, bundle: &Value, query: &str) -> crate::common::app::Reply {
     let req = Request::builder()
         .method(Method::POST)
         .uri(format!("/v1/recommendations{query}"))
@@ -65,7 +64,7 @@ async fn post_bundle(app: &TestApp, bundle: &Value, query: &str) -> common::app:
 
 #[tokio::test]
 async fn a_posted_bundle_gets_the_same_recommendation_as_the_native_window_and_is_audited_with_its_sources() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let native = example("window-typical.json");
     let bundle = bundle_of(&native);
     let query = "?decision_time=2026-03-02T14%3A00%3A00Z&protocol=A";
@@ -107,7 +106,7 @@ async fn a_posted_bundle_gets_the_same_recommendation_as_the_native_window_and_i
 
 #[tokio::test]
 async fn a_bundle_without_its_query_parameters_or_with_bad_data_is_refused_by_name() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let bundle = bundle_of(&example("window-typical.json"));
     let r = post_bundle(&app, &bundle, "?protocol=A").await;
     is_problem(&r, 400, "missing_parameter");

@@ -2,12 +2,10 @@
 //! roles, labels and lifetimes, never keys; a revoked key is refused within a second, an
 //! expired one at once, each with its reason.
 
-mod common;
-
 use std::process::Command;
 
-use common::app::temp_dir;
-use common::server;
+use crate::common::app::temp_dir;
+use crate::common::server;
 
 fn keys(args: &[&str], db: &str) -> String {
     let out = Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))

@@ -1,9 +1,7 @@
 //! Numerical truth of the MSG model: the O(K) likelihood against a dense multivariate normal,
 //! simulation recovery on 7 days of data, and optimality of the fit on 24 h windows.
 
-mod common;
-
-use common::msg_sim::{insulin_value, nutrition_value, schedule, simulate};
+use crate::msg_sim::{insulin_value, nutrition_value, schedule, simulate};
 use glycemic_cds::model::{Bounds, EventGrid, FitSettings, Params, PatientData, fit, neg_log_likelihood, step};
 use nalgebra::{DMatrix, DVector};
 use rand::{Rng, SeedableRng};

@@ -3,12 +3,12 @@
 //! the CSV export, and the picture's API route. (The browser test, `tests/browser.sh`, runs the
 //! same pages in Chromium.)
 
-mod common;
 use glycemic_cds::store::ports::*;
 
+use crate::common::app::{Reply, TestApp, example, spawn_app};
+use crate::common::db::Backend;
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
-use common::app::{Reply, TestApp, example, spawn_app};
 use glycemic_cds::keys::Role;
 use serde_json::{Value, json};
 
@@ -98,9 +98,8 @@ async fn post_example(app: &TestApp, patient_id: &str) -> String {
     r.json["id"].as_str().unwrap().to_string()
 }
 
-#[tokio::test]
-async fn a_clinician_logs_in_reads_a_recommendation_and_logs_out() {
-    let app = spawn_app().await;
+async fn a_clinician_logs_in_reads_a_recommendation_and_logs_out(backend: Backend) {
+    let app = spawn_app(backend).await;
     let id = post_example(&app, "ward-3-bed-7").await;
     let mut c = Client::new(&app);
     let r = c.login(&app.keys[&Role::Clinician]).await;
@@ -136,16 +135,15 @@ async fn a_clinician_logs_in_reads_a_recommendation_and_logs_out() {
     assert!(r.text.contains("You have logged out"), "{}", r.text);
     assert!(!r.text.contains("ward-3-bed-7"));
     // Neither the patient, the key nor the session id reached the service's log.
-    let logs = common::app::captured_logs();
+    let logs = crate::common::app::captured_logs();
     assert!(logs.contains("/ui/recommendations/{id}"), "the capture works");
     for secret in ["ward-3-bed-7", app.keys[&Role::Clinician].as_str(), cookie.as_str()] {
         assert!(!logs.contains(secret), "{secret} is in the log");
     }
 }
 
-#[tokio::test]
-async fn an_integration_key_an_unknown_key_and_a_login_without_its_token_are_refused() {
-    let app = spawn_app().await;
+async fn an_integration_key_an_unknown_key_and_a_login_without_its_token_are_refused(backend: Backend) {
+    let app = spawn_app(backend).await;
     let mut c = Client::new(&app);
     let r = c.login(&app.keys[&Role::Integration]).await;
     assert_eq!(r.status, StatusCode::FORBIDDEN);
@@ -171,9 +169,8 @@ async fn an_integration_key_an_unknown_key_and_a_login_without_its_token_are_ref
     assert!(thief.session().is_none());
 }
 
-#[tokio::test]
-async fn a_forged_an_idle_and_an_expired_cookie_are_refused() {
-    let app = spawn_app().await;
+async fn a_forged_an_idle_and_an_expired_cookie_are_refused(backend: Backend) {
+    let app = spawn_app(backend).await;
     let mut forged = Client::new(&app);
     forged.cookies.push(("gcds_session".into(), "A".repeat(43)));
     let r = forged.get("/ui").await;
@@ -196,9 +193,8 @@ async fn a_forged_an_idle_and_an_expired_cookie_are_refused() {
     }
 }
 
-#[tokio::test]
-async fn every_page_carries_the_security_headers_and_no_script() {
-    let app = spawn_app().await;
+async fn every_page_carries_the_security_headers_and_no_script(backend: Backend) {
+    let app = spawn_app(backend).await;
     let id = post_example(&app, "p-headers").await;
     let mut c = Client::new(&app);
     c.login(&app.keys[&Role::Auditor]).await;
@@ -229,9 +225,8 @@ async fn every_page_carries_the_security_headers_and_no_script() {
     assert!(css.headers["content-type"].to_str().unwrap().starts_with("text/css"));
 }
 
-#[tokio::test]
-async fn a_patient_id_holding_markup_renders_as_text() {
-    let app = spawn_app().await;
+async fn a_patient_id_holding_markup_renders_as_text(backend: Backend) {
+    let app = spawn_app(backend).await;
     let hostile = "<script>alert(1)</script><img src=x onerror=alert(2)>";
     let id = post_example(&app, hostile).await;
     let mut c = Client::new(&app);
@@ -244,9 +239,8 @@ async fn a_patient_id_holding_markup_renders_as_text() {
     }
 }
 
-#[tokio::test]
-async fn feedback_from_the_form_is_audited_with_the_person_and_needs_its_token() {
-    let app = spawn_app().await;
+async fn feedback_from_the_form_is_audited_with_the_person_and_needs_its_token(backend: Backend) {
+    let app = spawn_app(backend).await;
     let id = post_example(&app, "p-feedback").await;
     // A key labelled with a person.
     let (token, key) = glycemic_cds::keys::generate(Role::Clinician, Some("RN J. Smith".into())).unwrap();
@@ -310,9 +304,8 @@ async fn feedback_from_the_form_is_audited_with_the_person_and_needs_its_token()
     assert!(log.text.contains("RN J. Smith") && log.text.contains("view_recommendation"), "{}", log.text);
 }
 
-#[tokio::test]
-async fn the_auditor_filters_counts_verifies_and_exports_with_formulas_neutralised() {
-    let app = spawn_app().await;
+async fn the_auditor_filters_counts_verifies_and_exports_with_formulas_neutralised(backend: Backend) {
+    let app = spawn_app(backend).await;
     let a = post_example(&app, "=HYPERLINK(\"http://x\")").await;
     let b = post_example(&app, "p-plain").await;
     let fb = json!({ "outcome": "overridden", "rate_given_u_per_h": 2.0, "reason": "-1 feed off" });
@@ -364,9 +357,8 @@ async fn the_auditor_filters_counts_verifies_and_exports_with_formulas_neutralis
     assert!(log.text.contains("export_csv"));
 }
 
-#[tokio::test]
-async fn the_picture_is_served_to_api_keys_only_and_drawn_from_the_stored_record() {
-    let app = spawn_app().await;
+async fn the_picture_is_served_to_api_keys_only_and_drawn_from_the_stored_record(backend: Backend) {
+    let app = spawn_app(backend).await;
     let id = post_example(&app, "p-chart").await;
     let r = app.send(Method::GET, &format!("/v1/recommendations/{id}/chart.svg"), Some(Role::Clinician), None).await;
     assert_eq!(r.status, StatusCode::OK);
@@ -392,9 +384,8 @@ async fn the_picture_is_served_to_api_keys_only_and_drawn_from_the_stored_record
     assert_eq!(v["code"], "forbidden");
 }
 
-#[tokio::test]
-async fn malformed_and_hostile_page_requests_get_a_clear_4xx_and_change_nothing() {
-    let app = spawn_app().await;
+async fn malformed_and_hostile_page_requests_get_a_clear_4xx_and_change_nothing(backend: Backend) {
+    let app = spawn_app(backend).await;
     let id = post_example(&app, "p-hostile").await;
     let mut c = Client::new(&app);
     c.login(&app.keys[&Role::Clinician]).await;
@@ -455,9 +446,8 @@ async fn malformed_and_hostile_page_requests_get_a_clear_4xx_and_change_nothing(
     assert_eq!(c.get("/ui/access").await.status, StatusCode::FORBIDDEN);
 }
 
-#[tokio::test]
-async fn revoking_a_key_ends_its_sessions_and_a_revoked_key_cannot_log_in() {
-    let app = spawn_app().await;
+async fn revoking_a_key_ends_its_sessions_and_a_revoked_key_cannot_log_in(backend: Backend) {
+    let app = spawn_app(backend).await;
     let mut c = Client::new(&app);
     c.login(&app.keys[&Role::Clinician]).await;
     assert_eq!(c.get("/ui").await.status, StatusCode::OK);
@@ -475,9 +465,8 @@ async fn revoking_a_key_ends_its_sessions_and_a_revoked_key_cannot_log_in() {
     assert!(again.session().is_none());
 }
 
-#[tokio::test]
-async fn the_advice_page_lists_dextrose_and_says_where_the_risk_settings_were_learned() {
-    let app = spawn_app().await;
+async fn the_advice_page_lists_dextrose_and_says_where_the_risk_settings_were_learned(backend: Backend) {
+    let app = spawn_app(backend).await;
     let mut w = example("window-typical.json");
     w["patient_id"] = json!("ward-2-bed-4");
     let decision = glycemic_cds::window::Window::from_json(
@@ -506,4 +495,18 @@ async fn the_advice_page_lists_dextrose_and_says_where_the_risk_settings_were_le
     let note = page.text.split("id=\"risk-provenance\"").nth(1).expect("the provenance note");
     let pairs = glycemic_cds::control::shipped_provenance().pairs.to_string();
     assert!(note.contains(&pairs) && note.contains("icumm-drift"), "{note}");
+}
+
+on_both_backends! {
+    a_clinician_logs_in_reads_a_recommendation_and_logs_out,
+    an_integration_key_an_unknown_key_and_a_login_without_its_token_are_refused,
+    a_forged_an_idle_and_an_expired_cookie_are_refused,
+    every_page_carries_the_security_headers_and_no_script,
+    a_patient_id_holding_markup_renders_as_text,
+    feedback_from_the_form_is_audited_with_the_person_and_needs_its_token,
+    the_auditor_filters_counts_verifies_and_exports_with_formulas_neutralised,
+    the_picture_is_served_to_api_keys_only_and_drawn_from_the_stored_record,
+    malformed_and_hostile_page_requests_get_a_clear_4xx_and_change_nothing,
+    revoking_a_key_ends_its_sessions_and_a_revoked_key_cannot_log_in,
+    the_advice_page_lists_dextrose_and_says_where_the_risk_settings_were_learned,
 }

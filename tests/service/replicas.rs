@@ -2,13 +2,11 @@
 //! mid-burst, and every acknowledged record is then present exactly once, with contiguous
 //! sequence numbers and a chain that verifies; a revoked key is refused by both within a second.
 
-mod common;
-
 use std::process::Command;
 
-use common::app::{example, temp_dir};
-use common::postgres::Pg;
-use common::server;
+use crate::common::app::{example, temp_dir};
+use crate::common::postgres::Pg;
+use crate::common::server;
 
 fn bin(args: &[&str]) -> String {
     let out = Command::new(env!("CARGO_BIN_EXE_glycemic-cds")).args(args).output().unwrap();

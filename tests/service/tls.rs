@@ -1,10 +1,8 @@
 //! `serve --tls-cert --tls-key`: HTTPS with rustls, tested with a certificate made in the test
 //! (rcgen); plain HTTP stays the default; over TLS the pages send Strict-Transport-Security.
 
-mod common;
-
-use common::app::temp_dir;
-use common::server;
+use crate::common::app::temp_dir;
+use crate::common::server;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_service_serves_https_with_the_given_certificate_and_http_without_one() {

@@ -1,7 +1,6 @@
-//! The database a shared suite runs on. `tests/api.rs`, `ui.rs`, `cds.rs`, `tamper.rs`,
-//! `durability.rs` and `audit_export.rs` run on SQLite; the same files, compiled again as
-//! `tests/*_on_postgres.rs` (a `#[path]` module each), run on PostgreSQL. The test crate's name
-//! says which, so one `cargo test` runs both.
+//! The database a test runs on, chosen by the test: the shared suites (`api`, `ui`, `cds`,
+//! `tamper`, `durability`, `audit_export`) take it as a parameter, and [`on_both_backends!`]
+//! runs each of their tests on both.
 //!
 //! On PostgreSQL every test gets a fresh, migrated database on one server per test process
 //! (started from Debian's binaries, see `postgres.rs`), which a watchdog stops and removes when
@@ -31,9 +30,30 @@ impl Backend {
     }
 }
 
-/// The backend of this test crate: PostgreSQL for the `*_on_postgres` targets.
-pub fn backend() -> Backend {
-    if env!("CARGO_CRATE_NAME").ends_with("_on_postgres") { Backend::Postgres } else { Backend::Sqlite }
+/// Runs each named test of a suite, an `async fn(Backend)` of the module, on SQLite and on
+/// PostgreSQL: `on_both_backends! { a, b: 4 threads }` makes `sqlite::a`, `postgres::a`, ...
+/// (`b` on a multi-threaded runtime with 4 workers).
+macro_rules! on_both_backends {
+    ($($name:ident $(: $threads:literal threads)?),* $(,)?) => {
+        mod sqlite {
+            $(on_both_backends!(@test $name, Sqlite $(, $threads)?);)*
+        }
+        mod postgres {
+            $(on_both_backends!(@test $name, Postgres $(, $threads)?);)*
+        }
+    };
+    (@test $name:ident, $backend:ident) => {
+        #[tokio::test]
+        async fn $name() {
+            super::$name($crate::common::db::Backend::$backend).await
+        }
+    };
+    (@test $name:ident, $backend:ident, $threads:literal) => {
+        #[tokio::test(flavor = "multi_thread", worker_threads = $threads)]
+        async fn $name() {
+            super::$name($crate::common::db::Backend::$backend).await
+        }
+    };
 }
 
 /// One test's database, and a folder for its files (logs, exports).
@@ -72,19 +92,18 @@ fn shared_server() -> &'static Pg {
 }
 
 impl TestDb {
-    /// A fresh database on this crate's backend, migrated.
-    pub async fn new(tag: &str) -> TestDb {
-        let db = TestDb::unmigrated(tag).await;
+    /// A fresh database on `backend`, migrated.
+    pub async fn new(backend: Backend, tag: &str) -> TestDb {
+        let db = TestDb::unmigrated(backend, tag).await;
         if db.backend == Backend::Postgres {
             glycemic_cds::store::migrate(&db.url).await.unwrap();
         }
         db
     }
 
-    /// A fresh database with no schema yet (SQLite: no file).
-    pub async fn unmigrated(tag: &str) -> TestDb {
+    /// A fresh database on `backend` with no schema yet (SQLite: no file).
+    pub async fn unmigrated(backend: Backend, tag: &str) -> TestDb {
         let dir = temp_dir(tag);
-        let backend = backend();
         let url = match backend {
             Backend::Sqlite => format!("sqlite://{}", dir.0.join("audit.db").display()),
             Backend::Postgres => {

@@ -2,11 +2,10 @@
 //! pinned clock) and through the real router. Each failed on the code before the application
 //! layer existed.
 
-mod common;
-
+use crate::common::app::{example, is_problem, spawn_app};
+use crate::common::db::Backend;
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
-use common::app::{example, is_problem, spawn_app};
 use glycemic_cds::keys::Role;
 use glycemic_cds::service::{Caller, RequestContext, ServiceError};
 use serde_json::{Value, json};
@@ -46,7 +45,7 @@ fn window_with_decision(time: &str) -> Value {
 
 #[tokio::test]
 async fn mmol_per_l_values_sent_as_mg_dl_are_refused_not_advised() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let mut w = example("window-typical.json");
     for (k, g) in w["glucose"].as_array_mut().unwrap().iter_mut().enumerate() {
         g["value"] = json!(11.0 + (k % 6) as f64);
@@ -63,7 +62,7 @@ async fn mmol_per_l_values_sent_as_mg_dl_are_refused_not_advised() {
 
 #[tokio::test]
 async fn a_decision_time_ahead_of_the_clock_is_refused_and_one_long_past_is_flagged() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let body = example("window-typical.json").to_string().into_bytes();
     let ahead = TYPICAL_DECISION - time::Duration::minutes(6);
     let e = app.service.recommend(&integration(), ctx(), body.clone(), ahead).await.unwrap_err();
@@ -89,7 +88,7 @@ async fn a_decision_time_ahead_of_the_clock_is_refused_and_one_long_past_is_flag
 
 #[tokio::test]
 async fn beta_at_its_lower_bound_makes_the_model_advice_unavailable_and_is_counted() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let r = app.post_window(&example("window-insulin-effect-unknown.json")).await;
     assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
     assert_eq!(r.json["lqg"]["status"], "unavailable");
@@ -107,7 +106,7 @@ async fn beta_at_its_lower_bound_makes_the_model_advice_unavailable_and_is_count
 
 #[tokio::test]
 async fn the_last_page_has_no_cursor_even_when_it_is_full() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     for _ in 0..4 {
         assert_eq!(app.post_window(&example("window-typical.json")).await.status, StatusCode::CREATED);
     }
@@ -125,7 +124,7 @@ async fn the_last_page_has_no_cursor_even_when_it_is_full() {
 
 #[tokio::test]
 async fn an_acceptance_names_an_advice_and_a_second_feedback_must_correct_the_first() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let rec = app.post_window(&example("window-typical.json")).await.json;
     let id = rec["id"].as_str().unwrap();
     let (lqg, protocol) =
@@ -170,7 +169,7 @@ async fn an_acceptance_names_an_advice_and_a_second_feedback_must_correct_the_fi
 
 #[tokio::test]
 async fn concurrent_corrections_of_one_feedback_store_only_one() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let id = app.post_window(&example("window-typical.json")).await.json["id"].as_str().unwrap().to_string();
     let uri = format!("/v1/recommendations/{id}/feedback");
     let first = app
@@ -185,7 +184,7 @@ async fn concurrent_corrections_of_one_feedback_store_only_one() {
     assert_eq!(app.audit_count().await, 3);
 }
 
-async fn futures_join(app: &common::app::TestApp, uri: &str, body: &Value, n: usize) -> Vec<StatusCode> {
+async fn futures_join(app: &crate::common::app::TestApp, uri: &str, body: &Value, n: usize) -> Vec<StatusCode> {
     let mut handles = Vec::new();
     for _ in 0..n {
         let router = app.router.clone();
@@ -209,7 +208,7 @@ async fn futures_join(app: &common::app::TestApp, uri: &str, body: &Value, n: us
 
 #[tokio::test]
 async fn each_authentication_failure_has_its_own_code_and_bearer_is_case_insensitive() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let send = |auth: Option<String>| {
         let mut req = Request::builder().method(Method::GET).uri("/v1/recommendations");
         if let Some(a) = auth {
@@ -234,7 +233,7 @@ async fn each_authentication_failure_has_its_own_code_and_bearer_is_case_insensi
 
 #[tokio::test]
 async fn a_wrong_type_is_explained_without_rust_type_names() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let mut w = example("window-typical.json");
     w["target_mg_dl"] = json!("high");
     let r = app.post_window(&w).await;
@@ -264,7 +263,7 @@ fn decimals(v: &Value, path: &str, worst: &mut Vec<(String, usize)>) {
 
 #[tokio::test]
 async fn numbers_are_rounded_the_same_in_the_answer_and_the_audit_record() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let r = app.post_window(&example("window-typical.json")).await;
     let mut worst = Vec::new();
     decimals(&r.json, "", &mut worst);
@@ -282,7 +281,7 @@ async fn numbers_are_rounded_the_same_in_the_answer_and_the_audit_record() {
 
 #[tokio::test]
 async fn a_trailing_slash_is_served_and_a_201_says_where_the_record_is() {
-    let app = spawn_app().await;
+    let app = spawn_app(Backend::Sqlite).await;
     let r = app.send(Method::GET, "/healthz/", None, None).await;
     assert_eq!(r.status, StatusCode::OK);
     let created = app

@@ -2,17 +2,16 @@
 //! a client file; discovery, patient-view and order-sign cards from a prefetch; every refusal
 //! with its own code; no token in any log line.
 
-mod common;
 use glycemic_cds::store::ports::*;
 
 use std::process::Command;
 
+use crate::common::app::{Reply, TestApp, captured_logs, example, is_problem, spawn_app, spawn_app_full, temp_dir};
+use crate::common::db::Backend;
+use crate::common::fhir::bundle_of;
 use axum::body::Body;
 use axum::http::{Method, Request};
 use base64::Engine as _;
-use common::app::{Reply, TestApp, captured_logs, example, is_problem, spawn_app, spawn_app_full, temp_dir};
-use common::db::Backend;
-use common::fhir::bundle_of;
 use glycemic_cds::api::{CdsConfig, ServiceConfig};
 use glycemic_cds::cds::auth::Clients;
 use glycemic_cds::cds::fetch::Fetcher;
@@ -75,23 +74,23 @@ struct Fixture {
     es256: Key,
     other: Key,
     client_file: Value,
-    _dir: common::app::TempDir,
+    _dir: crate::common::app::TempDir,
 }
 
-async fn fixture() -> Fixture {
-    fixture_with(&[]).await
+async fn fixture(backend: Backend) -> Fixture {
+    fixture_with(backend, &[]).await
 }
 
-async fn fixture_with(fhir_servers: &[&str]) -> Fixture {
+async fn fixture_with(backend: Backend, fhir_servers: &[&str]) -> Fixture {
     let engine = glycemic_cds::service::Engine::new(
         glycemic_cds::protocol::Charts::shipped(),
         glycemic_cds::advice::AdviceSettings::default(),
     );
-    fixture_of(fhir_servers, engine).await
+    fixture_of(backend, fhir_servers, engine).await
 }
 
 /// A CDS fixture on this engine (a ward's time zone).
-async fn fixture_of(fhir_servers: &[&str], engine: glycemic_cds::service::Engine) -> Fixture {
+async fn fixture_of(backend: Backend, fhir_servers: &[&str], engine: glycemic_cds::service::Engine) -> Fixture {
     let dir = temp_dir("cds-keys");
     let es384 = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
     let es256 = ec_key(&dir.0, "ec256", "prime256v1", Algorithm::ES256);
@@ -100,7 +99,8 @@ async fn fixture_of(fhir_servers: &[&str], engine: glycemic_cds::service::Engine
     let other = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
     let file = json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [es384.jwk, es256.jwk, rs384.jwk] },
                                      "fhir_servers": fhir_servers }] });
-    let app = common::app::spawn_app_engine(ServiceConfig::default(), Some(cds_config(&file)), engine).await;
+    let app =
+        crate::common::app::spawn_app_engine(backend, ServiceConfig::default(), Some(cds_config(&file)), engine).await;
     Fixture { app, es384, rs384, es256, other, client_file: file, _dir: dir }
 }
 
@@ -185,9 +185,8 @@ async fn send(app: &TestApp, method: Method, path: &str, token: Option<&str>, bo
     app.raw(req.body(body).unwrap()).await
 }
 
-#[tokio::test]
-async fn the_jwt_matrix_accepts_es384_rs384_es256_and_refuses_each_bad_token_by_its_code() {
-    let f = fixture().await;
+async fn the_jwt_matrix_accepts_es384_rs384_es256_and_refuses_each_bad_token_by_its_code(backend: Backend) {
+    let f = fixture(backend).await;
     let path = "/cds-services";
     let mut tokens = Vec::new();
     for key in [&f.es384, &f.rs384, &f.es256] {
@@ -335,9 +334,10 @@ fn check_card(card: &Value) {
     no_empty(card, "");
 }
 
-#[tokio::test]
-async fn patient_view_answers_a_card_from_the_prefetch_idempotently_and_audits_it_without_the_access_token() {
-    let f = fixture().await;
+async fn patient_view_answers_a_card_from_the_prefetch_idempotently_and_audits_it_without_the_access_token(
+    backend: Backend,
+) {
+    let f = fixture(backend).await;
     let path = "/cds-services/icu-insulin-advice";
     let (_, prefetch) = prefetch_now();
     let body = hook_call("patient-view", &prefetch);
@@ -368,9 +368,8 @@ async fn patient_view_answers_a_card_from_the_prefetch_idempotently_and_audits_i
     assert!(!captured_logs().contains("secret-access-token"));
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_token_is_accepted_once_across_replicas_and_restarts() {
-    let Fixture { app, es384, client_file, _dir, .. } = fixture().await;
+async fn a_token_is_accepted_once_across_replicas_and_restarts(backend: Backend) {
+    let Fixture { app, es384, client_file, _dir, .. } = fixture(backend).await;
     let path = "/cds-services";
     let token = sign(&es384, &claims(path));
     assert_eq!(call(&app, Method::GET, path, Some(&token), None).await.status, 200);
@@ -425,9 +424,8 @@ fn claims_of(token: &str) -> Value {
     serde_json::from_slice(&base64::engine::general_purpose::URL_SAFE_NO_PAD.decode(part).unwrap()).unwrap()
 }
 
-#[tokio::test]
-async fn order_sign_suggests_the_advised_rate_on_the_draft_order() {
-    let f = fixture().await;
+async fn order_sign_suggests_the_advised_rate_on_the_draft_order(backend: Backend) {
+    let f = fixture(backend).await;
     let path = "/cds-services/icu-insulin-order";
     let (_, prefetch) = prefetch_now();
     let mut body = hook_call("order-sign", &prefetch);
@@ -455,9 +453,8 @@ async fn order_sign_suggests_the_advised_rate_on_the_draft_order() {
     is_problem(&r, 400, "invalid_hook_request");
 }
 
-#[tokio::test]
-async fn a_missing_or_failed_prefetch_is_412_with_the_key_and_cds_without_clients_is_404() {
-    let f = fixture().await;
+async fn a_missing_or_failed_prefetch_is_412_with_the_key_and_cds_without_clients_is_404(backend: Backend) {
+    let f = fixture(backend).await;
     let path = "/cds-services/icu-insulin-advice";
     let (_, prefetch) = prefetch_now();
     let mut missing = prefetch.clone();
@@ -492,13 +489,12 @@ async fn a_missing_or_failed_prefetch_is_412_with_the_key_and_cds_without_client
             .await;
     assert_eq!(r.status, 200, "{}", r.text);
     assert_eq!(f.app.audit_count().await, 1);
-    let plain = spawn_app().await;
+    let plain = spawn_app(backend).await;
     is_problem(&call(&plain, Method::GET, "/cds-services", Some("any"), None).await, 404, "not_found");
     is_problem(&call(&plain, Method::GET, "/cds-services", None, None).await, 401, "jwt_missing");
 }
 
-#[tokio::test]
-async fn the_readmes_script_makes_a_client_file_and_tokens_the_service_accepts() {
+async fn the_readmes_script_makes_a_client_file_and_tokens_the_service_accepts(backend: Backend) {
     let dir = temp_dir("cds-script");
     let key = dir.0.join("ehr-key.pem");
     let sec1 = openssl(&["ecparam", "-name", "secp384r1", "-genkey", "-noout"]);
@@ -523,6 +519,7 @@ async fn the_readmes_script_makes_a_client_file_and_tokens_the_service_accepts()
     let file = run(&["client-file", "--key", k, "--kid", "ehr-1", "--iss", ISS]);
     let clients = Clients::from_json(&file, "script").unwrap();
     let app = spawn_app_full(
+        backend,
         ServiceConfig::default(),
         Some(CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into(), fetcher: Fetcher::new(true) }),
     )
@@ -539,14 +536,13 @@ async fn the_readmes_script_makes_a_client_file_and_tokens_the_service_accepts()
     check_card(&r.json["cards"][0]);
 }
 
-#[tokio::test]
-async fn a_missing_prefetch_is_fetched_from_the_fhir_server_with_the_calls_token_or_is_412() {
-    use common::fhir_server::{FhirState, start};
+async fn a_missing_prefetch_is_fetched_from_the_fhir_server_with_the_calls_token_or_is_412(backend: Backend) {
+    use crate::common::fhir_server::{FhirState, start};
     let state = FhirState::default();
     let base = start(state.clone()).await;
     let (_, prefetch) = prefetch_now();
     *state.data.lock().unwrap() = prefetch;
-    let f = fixture_with(&[base.as_str()]).await;
+    let f = fixture_with(backend, &[base.as_str()]).await;
     let path = "/cds-services/icu-insulin-advice";
     let mut body = hook_call("patient-view", &Value::Null);
     body.as_object_mut().unwrap().remove("prefetch");
@@ -570,7 +566,7 @@ async fn a_missing_prefetch_is_fetched_from_the_fhir_server_with_the_calls_token
     assert!(r.text.contains("access denied"), "{}", r.text);
     // An unreachable server, and one not on the client's list.
     for server in ["http://127.0.0.1:9/fhir", "http://127.0.0.1:1/elsewhere"] {
-        let f2 = fixture_with(&["http://127.0.0.1:9/fhir"]).await;
+        let f2 = fixture_with(backend, &["http://127.0.0.1:9/fhir"]).await;
         let mut call_body = body.clone();
         call_body["fhirServer"] = json!(server);
         let r = call(&f2.app, Method::POST, path, Some(&sign(&f2.es384, &claims(path))), Some(&call_body)).await;
@@ -584,9 +580,8 @@ async fn a_missing_prefetch_is_fetched_from_the_fhir_server_with_the_calls_token
     is_problem(&r, 412, "prefetch_unavailable");
 }
 
-#[tokio::test]
-async fn feedback_accepted_and_overridden_is_idempotent_and_in_the_recommendations_history() {
-    let f = fixture().await;
+async fn feedback_accepted_and_overridden_is_idempotent_and_in_the_recommendations_history(backend: Backend) {
+    let f = fixture(backend).await;
     let path = "/cds-services/icu-insulin-order";
     let (_, prefetch) = prefetch_now();
     let mut body = hook_call("order-sign", &prefetch);
@@ -638,8 +633,7 @@ async fn feedback_accepted_and_overridden_is_idempotent_and_in_the_recommendatio
     );
 }
 
-#[tokio::test]
-async fn browser_clients_get_cors_only_for_the_origins_their_entry_lists() {
+async fn browser_clients_get_cors_only_for_the_origins_their_entry_lists(backend: Backend) {
     use tower::ServiceExt;
     let dir = temp_dir("cds-cors");
     let key = ec_key(&dir.0, "ec384", "secp384r1", Algorithm::ES384);
@@ -647,7 +641,7 @@ async fn browser_clients_get_cors_only_for_the_origins_their_entry_lists() {
         json!({ "clients": [{ "iss": ISS, "jwks": { "keys": [key.jwk] }, "origins": ["https://ehr-app.test"] }] });
     let clients = Clients::from_json(&file.to_string(), "test").unwrap();
     let cds = CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into(), fetcher: Fetcher::new(true) };
-    let app = spawn_app_full(ServiceConfig::default(), Some(cds)).await;
+    let app = spawn_app_full(backend, ServiceConfig::default(), Some(cds)).await;
     let preflight = |origin: &str| {
         Request::builder()
             .method(Method::OPTIONS)
@@ -669,9 +663,8 @@ async fn browser_clients_get_cors_only_for_the_origins_their_entry_lists() {
     assert!(rest.headers().get("access-control-allow-origin").is_none());
 }
 
-#[tokio::test]
-async fn a_client_may_publish_its_keys_at_a_jwks_url_fetched_once_at_start() {
-    use common::fhir_server::{FhirState, start};
+async fn a_client_may_publish_its_keys_at_a_jwks_url_fetched_once_at_start(backend: Backend) {
+    use crate::common::fhir_server::{FhirState, start};
     let dir = temp_dir("cds-jwks");
     let key = ec_key(&dir.0, "pub-1", "secp384r1", Algorithm::ES384);
     let state = FhirState::default();
@@ -685,7 +678,7 @@ async fn a_client_may_publish_its_keys_at_a_jwks_url_fetched_once_at_start() {
     let mut clients = Clients::from_json(&file.to_string(), "test").unwrap();
     clients.fetch_key_sets(&Fetcher::new(true)).await.unwrap();
     let cds = CdsConfig { clients, public_url: PUBLIC_URL.into(), protocol: "A".into(), fetcher: Fetcher::new(true) };
-    let app = spawn_app_full(ServiceConfig::default(), Some(cds)).await;
+    let app = spawn_app_full(backend, ServiceConfig::default(), Some(cds)).await;
     let r = call(&app, Method::GET, "/cds-services", Some(&sign(&key, &claims("/cds-services"))), None).await;
     assert_eq!(r.status, 200, "{}", r.text);
     // A client file must give keys one way.
@@ -783,12 +776,12 @@ fn the_cards_indicator_is_info_for_routine_advice_even_when_a_bound_shaped_it() 
 
 // ---- Decisions, round 2 (`interop.md`): what real EHR traffic brings ----
 
-async fn fixture_in(zone: glycemic_cds::local_time::WardZone) -> Fixture {
+async fn fixture_in(backend: Backend, zone: glycemic_cds::local_time::WardZone) -> Fixture {
     let engine = glycemic_cds::service::Engine::new(
         glycemic_cds::protocol::Charts::shipped(),
         glycemic_cds::advice::AdviceSettings::default(),
     );
-    fixture_of(&[], glycemic_cds::service::Engine { zone, ..engine }).await
+    fixture_of(backend, &[], glycemic_cds::service::Engine { zone, ..engine }).await
 }
 
 /// A patient-view call with this prefetch and a fresh ES384 token.
@@ -818,8 +811,7 @@ fn stored_next_check(detail: &Reply) -> OffsetDateTime {
     OffsetDateTime::parse(t, &Rfc3339).unwrap()
 }
 
-#[tokio::test]
-async fn the_card_reads_the_wards_clock_in_three_zones_whatever_offset_the_ehr_sends() {
+async fn the_card_reads_the_wards_clock_in_three_zones_whatever_offset_the_ehr_sends(backend: Backend) {
     use glycemic_cds::local_time::WardZone;
     let path = "/cds-services/icu-insulin-advice";
     let sent_in = [(-5, 0), (2, 0), (5, 30)];
@@ -827,7 +819,7 @@ async fn the_card_reads_the_wards_clock_in_three_zones_whatever_offset_the_ehr_s
         [("America/Chicago", ["CST", "CDT"]), ("Europe/Berlin", ["CET", "CEST"]), ("Asia/Kolkata", ["IST", "IST"])]
     {
         let zone = WardZone::named(zone_name).unwrap();
-        let f = fixture_in(zone.clone()).await;
+        let f = fixture_in(backend, zone.clone()).await;
         let mut summaries = Vec::new();
         for (h, m) in sent_in {
             let (_, mut prefetch) = prefetch_now();
@@ -914,9 +906,8 @@ fn across_a_daylight_saving_change_each_time_has_the_offset_in_force_at_it() {
     assert!(detail.contains("CST") && detail.contains("CDT"), "both sides of the change: {detail}");
 }
 
-#[tokio::test]
-async fn advice_is_refused_when_a_resource_belongs_to_another_patient_and_nothing_is_stored() {
-    let f = fixture().await;
+async fn advice_is_refused_when_a_resource_belongs_to_another_patient_and_nothing_is_stored(backend: Backend) {
+    let f = fixture(backend).await;
     let path = "/cds-services/icu-insulin-advice";
     let (_, prefetch) = prefetch_now();
     let mut body = hook_call("patient-view", &prefetch);
@@ -951,9 +942,8 @@ async fn advice_is_refused_when_a_resource_belongs_to_another_patient_and_nothin
     assert!(r.json["cards"][0]["detail"].as_str().unwrap().contains("Patient/example-typical-001"));
 }
 
-#[tokio::test]
-async fn an_export_with_a_search_outcome_failed_readings_and_a_dextrose_rescue_gets_advice() {
-    let f = fixture().await;
+async fn an_export_with_a_search_outcome_failed_readings_and_a_dextrose_rescue_gets_advice(backend: Backend) {
+    let f = fixture(backend).await;
     let (_, mut prefetch) = prefetch_now();
     let entries = prefetch["glucose"]["entry"].as_array_mut().unwrap();
     let last_time = entries.last().unwrap()["resource"]["effectiveDateTime"].clone();
@@ -1029,9 +1019,8 @@ fn insulin_draft(rate: Option<f64>) -> Value {
     json!({ "resourceType": "Bundle", "type": "collection", "entry": [{ "resource": order }] })
 }
 
-#[tokio::test]
-async fn order_sign_compares_the_order_with_the_advice_and_says_nothing_without_an_insulin_order() {
-    let f = fixture().await;
+async fn order_sign_compares_the_order_with_the_advice_and_says_nothing_without_an_insulin_order(backend: Backend) {
+    let f = fixture(backend).await;
     let path = "/cds-services/icu-insulin-order";
     let (_, prefetch) = prefetch_now();
     let sign_with = |draft: Value| {
@@ -1099,9 +1088,8 @@ async fn order_sign_compares_the_order_with_the_advice_and_says_nothing_without_
     assert_eq!(f.app.audit_count().await, before);
 }
 
-#[tokio::test]
-async fn three_hours_of_data_give_the_charts_advice_with_a_warning_that_says_so() {
-    let f = fixture().await;
+async fn three_hours_of_data_give_the_charts_advice_with_a_warning_that_says_so(backend: Backend) {
+    let f = fixture(backend).await;
     let (_, mut prefetch) = prefetch_now();
     let cut = OffsetDateTime::now_utc() - time::Duration::hours(3) - time::Duration::minutes(5);
     let recent = |e: &Value| {
@@ -1121,4 +1109,22 @@ async fn three_hours_of_data_give_the_charts_advice_with_a_warning_that_says_so(
     let reach: f64 = reach.parse().unwrap();
     assert!((2.0..=3.1).contains(&reach), "{summary}");
     assert!(card["detail"].as_str().unwrap().contains("under 12 h of glucose data or fewer than 6 values"));
+}
+
+on_both_backends! {
+    the_jwt_matrix_accepts_es384_rs384_es256_and_refuses_each_bad_token_by_its_code,
+    patient_view_answers_a_card_from_the_prefetch_idempotently_and_audits_it_without_the_access_token,
+    a_token_is_accepted_once_across_replicas_and_restarts: 2 threads,
+    order_sign_suggests_the_advised_rate_on_the_draft_order,
+    a_missing_or_failed_prefetch_is_412_with_the_key_and_cds_without_clients_is_404,
+    the_readmes_script_makes_a_client_file_and_tokens_the_service_accepts,
+    a_missing_prefetch_is_fetched_from_the_fhir_server_with_the_calls_token_or_is_412,
+    feedback_accepted_and_overridden_is_idempotent_and_in_the_recommendations_history,
+    browser_clients_get_cors_only_for_the_origins_their_entry_lists,
+    a_client_may_publish_its_keys_at_a_jwks_url_fetched_once_at_start,
+    the_card_reads_the_wards_clock_in_three_zones_whatever_offset_the_ehr_sends,
+    advice_is_refused_when_a_resource_belongs_to_another_patient_and_nothing_is_stored,
+    an_export_with_a_search_outcome_failed_readings_and_a_dextrose_rescue_gets_advice,
+    order_sign_compares_the_order_with_the_advice_and_says_nothing_without_an_insulin_order,
+    three_hours_of_data_give_the_charts_advice_with_a_warning_that_says_so,
 }

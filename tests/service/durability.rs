@@ -3,20 +3,17 @@
 //! intact. The logs of both runs must hold no patient id, BG value or key. On SQLite here and
 //! on PostgreSQL in `durability_on_postgres.rs`.
 
-mod common;
-
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use common::app::example;
-use common::db::{Backend, TestDb};
-use common::server;
+use crate::common::app::example;
+use crate::common::db::{Backend, TestDb};
+use crate::common::server;
 use serde_json::{Value, json};
 use tokio::sync::Mutex;
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn every_acknowledged_recommendation_survives_sigkill_mid_burst() {
-    let db = TestDb::new("durability").await;
+async fn every_acknowledged_recommendation_survives_sigkill_mid_burst(backend: Backend) {
+    let db = TestDb::new(backend, "durability").await;
     let mut first = server::start_db(&db, 1, &[]);
     let integration = first.keys["integration"].clone();
     let auditor = first.keys["auditor"].clone();
@@ -90,9 +87,8 @@ async fn every_acknowledged_recommendation_survives_sigkill_mid_burst() {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn sigterm_finishes_in_flight_requests_and_exits_cleanly() {
-    let db = TestDb::new("shutdown").await;
+async fn sigterm_finishes_in_flight_requests_and_exits_cleanly(backend: Backend) {
+    let db = TestDb::new(backend, "shutdown").await;
     let mut srv = server::start_db(&db, 1, &[]);
     let key = srv.keys["integration"].clone();
     let clinician = srv.keys["clinician"].clone();
@@ -145,4 +141,9 @@ async fn sigterm_finishes_in_flight_requests_and_exits_cleanly() {
             client.get(format!("{}/v1/recommendations/{id}", again.base)).bearer_auth(&clinician).send().await.unwrap();
         assert_eq!(r.status(), reqwest::StatusCode::OK, "{id} lost in a graceful shutdown");
     }
+}
+
+on_both_backends! {
+    every_acknowledged_recommendation_survives_sigkill_mid_burst: 4 threads,
+    sigterm_finishes_in_flight_requests_and_exits_cleanly: 4 threads,
 }

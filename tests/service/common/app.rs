@@ -19,7 +19,7 @@ use serde_json::Value;
 use tower::ServiceExt;
 use tower_http::normalize_path::NormalizePath;
 
-use super::db::TestDb;
+use super::db::{Backend, TestDb};
 
 /// Everything the process logged, for the no-patient-data checks.
 pub fn captured_logs() -> String {
@@ -90,23 +90,28 @@ pub fn temp_dir(tag: &str) -> TempDir {
     TempDir(dir)
 }
 
-pub async fn spawn_app() -> TestApp {
-    spawn_app_with(ServiceConfig::default()).await
+pub async fn spawn_app(backend: Backend) -> TestApp {
+    spawn_app_with(backend, ServiceConfig::default()).await
 }
 
-pub async fn spawn_app_with(config: ServiceConfig) -> TestApp {
-    spawn_app_full(config, None).await
+pub async fn spawn_app_with(backend: Backend, config: ServiceConfig) -> TestApp {
+    spawn_app_full(backend, config, None).await
 }
 
 /// A test service with the CDS Hooks facade configured.
-pub async fn spawn_app_full(config: ServiceConfig, cds: Option<api::CdsConfig>) -> TestApp {
-    spawn_app_engine(config, cds, Engine::new(Charts::shipped(), AdviceSettings::default())).await
+pub async fn spawn_app_full(backend: Backend, config: ServiceConfig, cds: Option<api::CdsConfig>) -> TestApp {
+    spawn_app_engine(backend, config, cds, Engine::new(Charts::shipped(), AdviceSettings::default())).await
 }
 
 /// A test service with this engine (a ward's time zone, other settings).
-pub async fn spawn_app_engine(config: ServiceConfig, cds: Option<api::CdsConfig>, engine: Engine) -> TestApp {
+pub async fn spawn_app_engine(
+    backend: Backend,
+    config: ServiceConfig,
+    cds: Option<api::CdsConfig>,
+    engine: Engine,
+) -> TestApp {
     init_logs();
-    let db = Arc::new(TestDb::new("api").await);
+    let db = Arc::new(TestDb::new(backend, "api").await);
     let (store, _writer) = store::open(&db.url).await.unwrap();
     let service = Service::new(store.clone(), engine);
     let state = AppState::with_cds(service.clone(), config, cds).await.unwrap();

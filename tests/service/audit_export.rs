@@ -3,12 +3,11 @@
 //! their sequence number; a tampered database exports a file that fails at the tampered record;
 //! a log that lost its newest records passes a chain check but not `--expect-head`.
 
-mod common;
-
 use std::path::Path;
 use std::process::Command;
 
-use common::app::{example, spawn_app};
+use crate::common::app::{example, spawn_app};
+use crate::common::db::Backend;
 
 fn audit(args: &[&str]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_glycemic-cds")).arg("audit").args(args).output().unwrap();
@@ -24,18 +23,17 @@ fn write_lines(path: &Path, lines: &[String]) {
     std::fs::write(path, lines.join("\n") + "\n").unwrap();
 }
 
-async fn seeded() -> (common::app::TestApp, String, common::app::TempDir) {
-    let app = spawn_app().await;
+async fn seeded(backend: Backend) -> (crate::common::app::TestApp, String, crate::common::app::TempDir) {
+    let app = spawn_app(backend).await;
     for _ in 0..5 {
         assert_eq!(app.post_window(&example("window-typical.json")).await.status, 201);
     }
     let url = app.db.url.clone();
-    (app, url, common::app::temp_dir("export"))
+    (app, url, crate::common::app::temp_dir("export"))
 }
 
-#[tokio::test]
-async fn an_untouched_export_verifies_and_each_kind_of_tampering_is_found_at_its_sequence() {
-    let (_app, url, dir) = seeded().await;
+async fn an_untouched_export_verifies_and_each_kind_of_tampering_is_found_at_its_sequence(backend: Backend) {
+    let (_app, url, dir) = seeded(backend).await;
     let file = dir.0.join("log.jsonl");
     let f = file.to_str().unwrap();
     let (ok, text) = audit(&["export", "--out", f, "--database", &url]);
@@ -97,9 +95,8 @@ async fn an_untouched_export_verifies_and_each_kind_of_tampering_is_found_at_its
     assert!(!ok && text.contains("line 2"), "{text}");
 }
 
-#[tokio::test]
-async fn a_tampered_database_exports_a_file_that_fails_at_the_tampered_record() {
-    let (app, url, dir) = seeded().await;
+async fn a_tampered_database_exports_a_file_that_fails_at_the_tampered_record(backend: Backend) {
+    let (app, url, dir) = seeded(backend).await;
     app.db.edit_record(4).await;
     let file = dir.0.join("log.jsonl");
     assert!(audit(&["export", "--out", file.to_str().unwrap(), "--database", &url]).0);
@@ -109,9 +106,8 @@ async fn a_tampered_database_exports_a_file_that_fails_at_the_tampered_record() 
     assert!(!ok && text.starts_with("broken at sequence 4:"), "online too: {text}");
 }
 
-#[tokio::test]
-async fn a_lost_tail_passes_the_chain_but_not_the_checkpoint() {
-    let (_app, url, dir) = seeded().await;
+async fn a_lost_tail_passes_the_chain_but_not_the_checkpoint(backend: Backend) {
+    let (_app, url, dir) = seeded(backend).await;
     let (ok, head) = audit(&["checkpoint", "--database", &url]);
     assert!(ok, "{head}");
     let head = head.trim().to_string();
@@ -131,4 +127,10 @@ async fn a_lost_tail_passes_the_chain_but_not_the_checkpoint() {
     assert!(ok, "{text}");
     let (ok, text) = audit(&["verify", "--database", &url, "--expect-head", "5:sha256:nothex"]);
     assert!(!ok && text.contains("not a sha256"), "{text}");
+}
+
+on_both_backends! {
+    an_untouched_export_verifies_and_each_kind_of_tampering_is_found_at_its_sequence,
+    a_tampered_database_exports_a_file_that_fails_at_the_tampered_record,
+    a_lost_tail_passes_the_chain_but_not_the_checkpoint,
 }

@@ -3,24 +3,23 @@
 //! `verify` at the first broken sequence number. On SQLite here and on PostgreSQL in
 //! `tamper_on_postgres.rs`.
 
-mod common;
 use glycemic_cds::store::ports::*;
 
+use crate::common::app::{example, spawn_app};
+use crate::common::db::Backend;
 use axum::http::Method;
-use common::app::{example, spawn_app};
 use glycemic_cds::keys::Role;
 
-async fn seeded_app() -> common::app::TestApp {
-    let app = spawn_app().await;
+async fn seeded_app(backend: Backend) -> crate::common::app::TestApp {
+    let app = spawn_app(backend).await;
     for _ in 0..4 {
         assert_eq!(app.post_window(&example("window-typical.json")).await.status, 201);
     }
     app
 }
 
-#[tokio::test]
-async fn update_and_delete_through_sql_are_refused() {
-    let app = seeded_app().await;
+async fn update_and_delete_through_sql_are_refused(backend: Backend) {
+    let app = seeded_app(backend).await;
     let e = app.db.execute("UPDATE audit_log SET created_at = 'x' WHERE seq = 2").await.unwrap_err();
     assert!(e.contains("append-only"), "{e}");
     let e = app.db.execute("DELETE FROM audit_log WHERE seq = 4").await.unwrap_err();
@@ -30,9 +29,8 @@ async fn update_and_delete_through_sql_are_refused() {
     assert_eq!(app.audit_count().await, 4);
 }
 
-#[tokio::test]
-async fn an_edit_behind_the_services_back_is_found_at_its_sequence_number() {
-    let app = seeded_app().await;
+async fn an_edit_behind_the_services_back_is_found_at_its_sequence_number(backend: Backend) {
+    let app = seeded_app(backend).await;
     app.db.edit_record(3).await;
     let v = app.send(Method::GET, "/v1/audit/verify", Some(Role::Auditor), None).await;
     assert_eq!(v.json["ok"], false, "{}", v.text);
@@ -41,9 +39,8 @@ async fn an_edit_behind_the_services_back_is_found_at_its_sequence_number() {
     assert!(v.json["reason"].as_str().unwrap().contains("edited"));
 }
 
-#[tokio::test]
-async fn a_deletion_behind_the_services_back_is_found_at_its_sequence_number() {
-    let app = seeded_app().await;
+async fn a_deletion_behind_the_services_back_is_found_at_its_sequence_number(backend: Backend) {
+    let app = seeded_app(backend).await;
     app.db.lift_append_only_guard("DELETE").await;
     assert_eq!(app.db.execute("DELETE FROM audit_log WHERE seq = 2").await.unwrap(), 1);
     let v = app.send(Method::GET, "/v1/audit/verify", Some(Role::Auditor), None).await;
@@ -51,9 +48,8 @@ async fn a_deletion_behind_the_services_back_is_found_at_its_sequence_number() {
     assert_eq!(v.json["first_broken_sequence"], 2);
 }
 
-#[tokio::test]
-async fn every_recommendation_record_holds_the_controller_and_its_settings() {
-    let app = seeded_app().await;
+async fn every_recommendation_record_holds_the_controller_and_its_settings(backend: Backend) {
+    let app = seeded_app(backend).await;
     let row = app.db.texts("SELECT content FROM audit_log WHERE seq = 1").await;
     let content: serde_json::Value = serde_json::from_str(&row[0]).unwrap();
     let record = &content["record"];
@@ -85,12 +81,11 @@ async fn every_recommendation_record_holds_the_controller_and_its_settings() {
 /// A database written before feedback outcomes had their own column: the migration fills the
 /// column from the stored records, the chain still verifies (with the copies checked), and the
 /// auditor's outcome filter finds them.
-#[tokio::test]
-async fn the_outcome_column_is_filled_from_the_records_stored_before_it() {
+async fn the_outcome_column_is_filled_from_the_records_stored_before_it(backend: Backend) {
     use glycemic_cds::chain::{GENESIS, content, link};
     use glycemic_cds::store::{FeedbackOutcome, ListFilter, OutcomeFilter};
 
-    let db = common::db::TestDb::unmigrated("outcome-column").await;
+    let db = crate::common::db::TestDb::unmigrated(backend, "outcome-column").await;
     db.migrate_before("feedback_outcome").await;
     let records = [
         ("rec-1", "rec-1", r#"{"id":"rec-1","kind":"recommendation"}"#),
@@ -143,4 +138,12 @@ async fn the_outcome_column_is_filled_from_the_records_stored_before_it() {
     let v = store.verify().await.unwrap();
     let broken = v.broken.unwrap();
     assert_eq!((broken.sequence, broken.reason.as_str()), (5, "the row's outcome disagrees with its content"));
+}
+
+on_both_backends! {
+    update_and_delete_through_sql_are_refused,
+    an_edit_behind_the_services_back_is_found_at_its_sequence_number,
+    a_deletion_behind_the_services_back_is_found_at_its_sequence_number,
+    every_recommendation_record_holds_the_controller_and_its_settings,
+    the_outcome_column_is_filled_from_the_records_stored_before_it,
 }

@@ -3,13 +3,12 @@
 //! triggers, a schema check on start, and an outage (the server stopped immediately and started
 //! again) that gives 503 with Retry-After and heals without restarting the service.
 
-mod common;
 use glycemic_cds::store::ports::*;
 
+use crate::common::app::{captured_logs, example, init_logs};
+use crate::common::postgres::Pg;
 use axum::body::Body;
 use axum::http::{Request, StatusCode};
-use common::app::{captured_logs, example, init_logs};
-use common::postgres::Pg;
 use glycemic_cds::advice::AdviceSettings;
 use glycemic_cds::api::{self, AppState, ServiceConfig};
 use glycemic_cds::keys::{self, Role};
@@ -334,7 +333,7 @@ async fn postgres_stopped_and_restarted_under_load_loses_no_acknowledged_record(
 fn the_password_comes_from_a_file_and_never_shows() {
     let secret = "s3cret pass/word";
     let pg = Pg::start_with_password(secret);
-    let dir = common::app::temp_dir("pgpass");
+    let dir = crate::common::app::temp_dir("pgpass");
     let file = dir.0.join("password");
     std::fs::write(&file, format!("{secret}\n")).unwrap();
     let migrate = |with_file: bool| {
@@ -379,7 +378,7 @@ fn a_database_that_cannot_be_reached_is_named_with_its_cause_once_and_within_5_s
     }
     // A wrong password: PostgreSQL's words, once, without its source file and line.
     let pg = Pg::start_with_password("right");
-    let dir = common::app::temp_dir("pgpass-wrong");
+    let dir = crate::common::app::temp_dir("pgpass-wrong");
     let file = dir.0.join("password");
     std::fs::write(&file, "wrong\n").unwrap();
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_glycemic-cds"))
@@ -408,7 +407,7 @@ fn migrate_says_what_it_applied_and_then_that_nothing_is_left() {
     let (ok, again, _) = glycemic(&["migrate", "--database", &pg.url]);
     assert!(ok && again.starts_with("nothing to apply"), "{again}");
     // SQLite too.
-    let dir = common::app::temp_dir("migrate-sqlite");
+    let dir = crate::common::app::temp_dir("migrate-sqlite");
     let url = format!("sqlite://{}", dir.0.join("a.db").display());
     let (ok, first, _) = glycemic(&["migrate", "--database", &url]);
     assert!(ok && first.starts_with("applied "), "{first}");
@@ -418,9 +417,9 @@ fn migrate_says_what_it_applied_and_then_that_nothing_is_left() {
 
 #[tokio::test]
 async fn postgres_over_tls_works_with_verify_full_and_refuses_a_certificate_it_cannot_verify() {
-    let ca = common::postgres::TestCa::new();
+    let ca = crate::common::postgres::TestCa::new();
     let pg = Pg::start_with_tls(&ca);
-    let dir = common::app::temp_dir("pg-tls");
+    let dir = crate::common::app::temp_dir("pg-tls");
     let root = dir.0.join("root.crt");
     std::fs::write(&root, &ca.ca_pem).unwrap();
     let verified = format!("{}?sslmode=verify-full&sslrootcert={}", pg.url, root.display());
@@ -438,7 +437,7 @@ async fn postgres_over_tls_works_with_verify_full_and_refuses_a_certificate_it_c
     // `require` encrypts without checking the name; verify-full against another CA fails.
     let (ok, text, _) = glycemic(&["keys", "list", "--database", &format!("{}?sslmode=require", pg.url)]);
     assert!(ok, "{text}");
-    let other = common::postgres::TestCa::new();
+    let other = crate::common::postgres::TestCa::new();
     let wrong_root = dir.0.join("other.crt");
     std::fs::write(&wrong_root, &other.ca_pem).unwrap();
     let wrong = format!("{}?sslmode=verify-full&sslrootcert={}", pg.url, wrong_root.display());

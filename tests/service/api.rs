@@ -1,18 +1,16 @@
 //! The HTTP API through the real router: every endpoint, every error class, the role matrix,
 //! idempotency, paging and filters. Every response is checked against `openapi.yaml`.
 
-mod common;
-
+use crate::common::app::{Reply, TestApp, captured_logs, example, is_problem, spawn_app, spawn_app_with, spec};
+use crate::common::db::Backend;
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
-use common::app::{Reply, TestApp, captured_logs, example, is_problem, spawn_app, spawn_app_with, spec};
 use glycemic_cds::api::ServiceConfig;
 use glycemic_cds::keys::Role;
 use serde_json::{Value, json};
 
-#[tokio::test]
-async fn a_typical_window_is_advised_audited_and_readable_with_its_window() {
-    let app = spawn_app().await;
+async fn a_typical_window_is_advised_audited_and_readable_with_its_window(backend: Backend) {
+    let app = spawn_app(backend).await;
     let window = example("window-typical.json");
     let created = app.post_window(&window).await;
     assert_eq!(created.status, StatusCode::CREATED, "{}", created.text);
@@ -30,9 +28,8 @@ async fn a_typical_window_is_advised_audited_and_readable_with_its_window() {
     assert_eq!(app.audit_count().await, 1);
 }
 
-#[tokio::test]
-async fn feedback_is_appended_to_the_log_and_shown_with_its_recommendation() {
-    let app = spawn_app().await;
+async fn feedback_is_appended_to_the_log_and_shown_with_its_recommendation(backend: Backend) {
+    let app = spawn_app(backend).await;
     let id = app.post_window(&example("window-typical.json")).await.json["id"].as_str().unwrap().to_string();
     let uri = format!("/v1/recommendations/{id}/feedback");
     let fb = json!({ "outcome": "overridden", "rate_given_u_per_h": 3.0, "reason": "feeds stopped for theatre" });
@@ -53,9 +50,8 @@ async fn feedback_is_appended_to_the_log_and_shown_with_its_recommendation() {
     assert_eq!(app.audit_count().await, 3);
 }
 
-#[tokio::test]
-async fn bad_feedback_is_refused_and_changes_nothing() {
-    let app = spawn_app().await;
+async fn bad_feedback_is_refused_and_changes_nothing(backend: Backend) {
+    let app = spawn_app(backend).await;
     let id = app.post_window(&example("window-typical.json")).await.json["id"].as_str().unwrap().to_string();
     let uri = format!("/v1/recommendations/{id}/feedback");
     let r = app.send(Method::POST, &uri, Some(Role::Clinician), Some(&json!({ "outcome": "overridden" }))).await;
@@ -96,9 +92,8 @@ fn uuid_like() -> String {
     "3f1e2d3c-4b5a-4968-8776-a5b4c3d2e1f0".to_string()
 }
 
-#[tokio::test]
-async fn the_same_idempotency_key_and_body_give_the_first_answer_and_one_record() {
-    let app = spawn_app().await;
+async fn the_same_idempotency_key_and_body_give_the_first_answer_and_one_record(backend: Backend) {
+    let app = spawn_app(backend).await;
     let body = example("window-typical.json");
     let post = |body: &Value, key: &str| {
         let req = Request::post("/v1/recommendations")
@@ -127,9 +122,8 @@ async fn the_same_idempotency_key_and_body_give_the_first_answer_and_one_record(
     is_problem(&bad, 400, "invalid_idempotency_key");
 }
 
-#[tokio::test]
-async fn concurrent_requests_with_one_idempotency_key_store_one_record() {
-    let app = spawn_app().await;
+async fn concurrent_requests_with_one_idempotency_key_store_one_record(backend: Backend) {
+    let app = spawn_app(backend).await;
     let body = example("window-typical.json").to_string();
     let mut tasks = Vec::new();
     for _ in 0..8 {
@@ -177,9 +171,8 @@ async fn post_patients(app: &TestApp) -> Vec<String> {
     ids
 }
 
-#[tokio::test]
-async fn the_list_is_newest_first_with_cursor_paging_and_filters() {
-    let app = spawn_app().await;
+async fn the_list_is_newest_first_with_cursor_paging_and_filters(backend: Backend) {
+    let app = spawn_app(backend).await;
     let ids = post_patients(&app).await;
     let app = &app;
     let list = |q: &str| {
@@ -226,9 +219,8 @@ async fn the_list_is_newest_first_with_cursor_paging_and_filters() {
     }
 }
 
-#[tokio::test]
-async fn every_error_class_is_problem_json_and_changes_nothing() {
-    let app = spawn_app_with(ServiceConfig { body_limit_bytes: 8 * 1024, ..ServiceConfig::default() }).await;
+async fn every_error_class_is_problem_json_and_changes_nothing(backend: Backend) {
+    let app = spawn_app_with(backend, ServiceConfig { body_limit_bytes: 8 * 1024, ..ServiceConfig::default() }).await;
     let key = app.keys[&Role::Integration].clone();
     let post = |content_type: &str, body: String| {
         Request::post("/v1/recommendations")
@@ -270,9 +262,8 @@ async fn every_error_class_is_problem_json_and_changes_nothing() {
     assert_eq!(app.audit_count().await, 0, "no refused request was stored");
 }
 
-#[tokio::test]
-async fn the_role_matrix_is_enforced_on_every_route() {
-    let app = spawn_app().await;
+async fn the_role_matrix_is_enforced_on_every_route(backend: Backend) {
+    let app = spawn_app(backend).await;
     let id = app.post_window(&example("window-typical.json")).await.json["id"].as_str().unwrap().to_string();
     let window = example("window-typical.json");
     let fb = json!({ "outcome": "accepted", "arm": "protocol" });
@@ -309,9 +300,8 @@ async fn the_role_matrix_is_enforced_on_every_route() {
     }
 }
 
-#[tokio::test]
-async fn protocols_health_readiness_metrics_and_the_spec_are_served() {
-    let app = spawn_app().await;
+async fn protocols_health_readiness_metrics_and_the_spec_are_served(backend: Backend) {
+    let app = spawn_app(backend).await;
     let list = app.send(Method::GET, "/v1/protocols", Some(Role::Clinician), None).await;
     let ids: Vec<_> = list.json["items"].as_array().unwrap().iter().map(|p| p["id"].clone()).collect();
     assert_eq!(ids, [json!("A"), json!("B")]);
@@ -329,9 +319,8 @@ async fn protocols_health_readiness_metrics_and_the_spec_are_served() {
     assert!(s.text.starts_with("openapi: 3.1.0"));
 }
 
-#[tokio::test]
-async fn the_router_and_openapi_yaml_agree_both_ways() {
-    let app = spawn_app().await;
+async fn the_router_and_openapi_yaml_agree_both_ways(backend: Backend) {
+    let app = spawn_app(backend).await;
     let doc = spec::document();
     let methods = [Method::GET, Method::POST, Method::PUT, Method::PATCH, Method::DELETE];
     let mut documented = Vec::new();
@@ -368,9 +357,8 @@ async fn the_router_and_openapi_yaml_agree_both_ways() {
     assert_eq!(documented.len(), 15);
 }
 
-#[tokio::test]
-async fn no_log_line_contains_a_patient_id_a_bg_value_or_a_key() {
-    let app = spawn_app().await;
+async fn no_log_line_contains_a_patient_id_a_bg_value_or_a_key(backend: Backend) {
+    let app = spawn_app(backend).await;
     let mut w = example("window-typical.json");
     w["patient_id"] = json!("zz-patient-77316");
     let n = w["glucose"].as_array().unwrap().len();
@@ -389,13 +377,15 @@ async fn no_log_line_contains_a_patient_id_a_bg_value_or_a_key() {
     }
 }
 
-#[tokio::test]
-async fn a_request_over_the_time_limit_gets_a_408_and_a_retry_with_its_key_gives_exactly_one_record() {
+async fn a_request_over_the_time_limit_gets_a_408_and_a_retry_with_its_key_gives_exactly_one_record(backend: Backend) {
     // With a zero limit the answer is a 408. Whether its record was queued before the timer
     // fired depends on scheduling (a committed record stays, as openapi.yaml says); the
     // contract is that a retry with the same Idempotency-Key never makes a second record.
-    let app =
-        spawn_app_with(ServiceConfig { request_timeout: std::time::Duration::ZERO, ..ServiceConfig::default() }).await;
+    let app = spawn_app_with(
+        backend,
+        ServiceConfig { request_timeout: std::time::Duration::ZERO, ..ServiceConfig::default() },
+    )
+    .await;
     let window = example("window-typical.json");
     let request = || {
         Request::builder()
@@ -416,11 +406,11 @@ async fn a_request_over_the_time_limit_gets_a_408_and_a_retry_with_its_key_gives
     assert_eq!(patient.audit_count().await, 1, "exactly one record for the key");
 }
 
-#[tokio::test]
-async fn a_key_over_its_rate_limit_gets_429_with_retry_after_and_other_keys_do_not() {
+async fn a_key_over_its_rate_limit_gets_429_with_retry_after_and_other_keys_do_not(backend: Backend) {
     let per_minute = std::num::NonZeroU32::new(60).unwrap();
     let app =
-        spawn_app_with(ServiceConfig { rate_limit_per_minute: Some(per_minute), ..ServiceConfig::default() }).await;
+        spawn_app_with(backend, ServiceConfig { rate_limit_per_minute: Some(per_minute), ..ServiceConfig::default() })
+            .await;
     // A burst of a tenth of the minute's budget passes, then the key must wait.
     let mut statuses = Vec::new();
     for _ in 0..8 {
@@ -434,4 +424,20 @@ async fn a_key_over_its_rate_limit_gets_429_with_retry_after_and_other_keys_do_n
     assert!((1..=2).contains(&wait), "one request a second: {wait}");
     // Another key has its own budget; a wrong secret spends nobody's.
     assert_eq!(app.send(Method::GET, "/v1/protocols", Some(Role::Auditor), None).await.status, StatusCode::OK);
+}
+
+on_both_backends! {
+    a_typical_window_is_advised_audited_and_readable_with_its_window,
+    feedback_is_appended_to_the_log_and_shown_with_its_recommendation,
+    bad_feedback_is_refused_and_changes_nothing,
+    the_same_idempotency_key_and_body_give_the_first_answer_and_one_record,
+    concurrent_requests_with_one_idempotency_key_store_one_record,
+    the_list_is_newest_first_with_cursor_paging_and_filters,
+    every_error_class_is_problem_json_and_changes_nothing,
+    the_role_matrix_is_enforced_on_every_route,
+    protocols_health_readiness_metrics_and_the_spec_are_served,
+    the_router_and_openapi_yaml_agree_both_ways,
+    no_log_line_contains_a_patient_id_a_bg_value_or_a_key,
+    a_request_over_the_time_limit_gets_a_408_and_a_retry_with_its_key_gives_exactly_one_record,
+    a_key_over_its_rate_limit_gets_429_with_retry_after_and_other_keys_do_not,
 }

@@ -2,9 +2,9 @@
 #![allow(dead_code)]
 
 pub mod app;
+#[macro_use]
 pub mod db;
 pub mod fhir;
 pub mod fhir_server;
-pub mod msg_sim;
 pub mod postgres;
 pub mod server;

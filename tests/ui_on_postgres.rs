@@ -1,5 +1,0 @@
-//! The pages suite (`tests/ui.rs`) again, on PostgreSQL: each test gets a fresh database on a real
-//! server started for this process (`tests/common/db.rs`).
-
-#[path = "ui.rs"]
-mod suite;
