@@ -256,7 +256,7 @@ fn risk_report(
         start.mean_mg_dl += dextrose_rise_mg_dl(g, inputs.weight_kg);
     }
     let outlook =
-        Outlook::new(inputs.params, start, inputs.nutrition_mg_dl_per_h, inputs.se_ln_beta, advice.surprise, &risk);
+        Outlook::new(inputs.params, start, inputs.nutrition_mg_dl_per_h, inputs.se_ln_beta, advice.surprise(), &risk);
     let figures =
         |schedule: &StepFunction| risk_figures(&outlook, schedule, advice.next_check_after_h, risk.late_margin_h);
     RiskReport {
@@ -316,7 +316,7 @@ pub fn advise_with_order(
             ),
         });
     }
-    if decision.controller.as_ref().is_ok_and(|a| a.surprise) {
+    if decision.controller.as_ref().is_ok_and(|a| a.surprise()) {
         warnings.push(Warning {
             code: "bg_fell_faster_than_model",
             message: "the last BG is well below what the model forecast from the one before: insulin sensitivity has probably risen; the bounds assume more uncertainty and BG is checked within the hour".into(),

@@ -40,6 +40,14 @@ impl Role {
     }
 }
 
+impl TryFrom<String> for Role {
+    type Error = String;
+
+    fn try_from(s: String) -> Result<Self, Self::Error> {
+        s.parse()
+    }
+}
+
 impl std::str::FromStr for Role {
     type Err = String;
 
@@ -48,16 +56,18 @@ impl std::str::FromStr for Role {
     }
 }
 
-/// A key as stored: id, role and the SHA-256 of the whole key.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// A key as stored: id, role and the SHA-256 of the whole key (a row of `api_keys`).
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
 pub struct StoredKey {
     /// Public id.
     pub id: String,
     /// Role.
+    #[sqlx(try_from = "String")]
     pub role: Role,
     /// `sha256:` + hex of the key.
     pub secret_sha256: String,
     /// The person the key belongs to (`keys create --user`); `None` for a shared role key.
+    #[sqlx(rename = "user_label")]
     pub user: Option<String>,
     /// When it was made (RFC 3339, UTC); empty until stored.
     pub created_at: String,

@@ -323,17 +323,8 @@ pub struct ControlAdvice {
     pub raw_rate_u_per_h: f64,
     /// True when clipping to `[0, max]` changed the raw rate.
     pub capped: bool,
-    /// The configured controller.
-    pub controller: super::ControllerKind,
-    /// The paper controller's capped, rounded, guarded rate (U/h); equal to `rate_u_per_h`
-    /// under the paper's controller.
-    pub paper_rate_u_per_h: f64,
     /// When to measure next (h after the decision): the chart's next check, or earlier.
     pub next_check_after_h: f64,
-    /// The last BG fell faster than the model expected (`bg_fell_faster_than_model`).
-    pub surprise: bool,
-    /// The risk-bounded controller's bounds, each computed whether or not it moved the rate.
-    pub bounds: Option<RiskBounds>,
     /// The target `x_r` (mg/dL).
     pub target_mg_dl: f64,
     /// `x_hat` (mg/dL).
@@ -346,6 +337,56 @@ pub struct ControlAdvice {
     pub hold_interval_h: f64,
     /// Every guard that fired.
     pub guards: Vec<Guard>,
+    /// What only the configured controller says.
+    pub detail: ControllerDetail,
+}
+
+/// What one controller says beyond the common core of [`ControlAdvice`]: a new controller is a
+/// new arm here, and the compiler finds every place that reads it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ControllerDetail {
+    /// The paper's LQG says nothing more.
+    Paper,
+    /// The risk-bounded LQG.
+    RiskBounded {
+        /// The paper controller's capped, rounded, guarded rate (U/h), which the bounds moved.
+        paper_rate_u_per_h: f64,
+        /// The bounds, each computed whether or not it moved the rate.
+        bounds: RiskBounds,
+        /// The last BG fell faster than the model expected (`bg_fell_faster_than_model`).
+        surprise: bool,
+    },
+}
+
+impl ControlAdvice {
+    /// The controller that gave it.
+    pub fn controller(&self) -> super::ControllerKind {
+        match self.detail {
+            ControllerDetail::Paper => super::ControllerKind::Paper,
+            ControllerDetail::RiskBounded { .. } => super::ControllerKind::RiskBounded,
+        }
+    }
+
+    /// The paper controller's rate (U/h): this one's under the paper's controller.
+    pub fn paper_rate_u_per_h(&self) -> f64 {
+        match self.detail {
+            ControllerDetail::Paper => self.rate_u_per_h,
+            ControllerDetail::RiskBounded { paper_rate_u_per_h, .. } => paper_rate_u_per_h,
+        }
+    }
+
+    /// The risk-bounded controller's bounds.
+    pub fn bounds(&self) -> Option<RiskBounds> {
+        match self.detail {
+            ControllerDetail::Paper => None,
+            ControllerDetail::RiskBounded { bounds, .. } => Some(bounds),
+        }
+    }
+
+    /// The last BG fell faster than the model expected (only the risk-bounded controller looks).
+    pub fn surprise(&self) -> bool {
+        matches!(self.detail, ControllerDetail::RiskBounded { surprise: true, .. })
+    }
 }
 
 /// Clips `raw` to `[0, max]`, rounds it with `round` and applies the hypoglycaemia guard and the

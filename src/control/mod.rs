@@ -29,7 +29,9 @@ mod risk;
 mod settings_file;
 
 pub use controller::Controller;
-pub use envelope::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, RiskBounds, Unavailable};
+pub use envelope::{
+    BoundKind, ControlAdvice, ControlInputs, ControllerDetail, Envelope, Guard, RiskBounds, Unavailable,
+};
 pub use kind::ControllerKind;
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
 pub use paper::paper_lqg;

@@ -40,12 +40,8 @@ pub fn paper_lqg(inputs: &ControlInputs, weights: LqrWeights, settings: &Envelop
     let mut guards = Vec::new();
     let rate = hold_in_envelope(raw, inputs, settings, round_to_increment, &mut guards);
     ControlAdvice {
-        controller: super::ControllerKind::Paper,
         rate_u_per_h: rate,
-        paper_rate_u_per_h: rate,
         next_check_after_h: inputs.hold_h,
-        surprise: false,
-        bounds: None,
         raw_rate_u_per_h: raw,
         capped: !(0.0..=settings.max_rate_u_per_h).contains(&raw),
         target_mg_dl: target,
@@ -54,6 +50,7 @@ pub fn paper_lqg(inputs: &ControlInputs, weights: LqrWeights, settings: &Envelop
         gain,
         hold_interval_h: inputs.hold_h,
         guards,
+        detail: super::ControllerDetail::Paper,
     }
 }
 

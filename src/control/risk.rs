@@ -535,12 +535,8 @@ pub fn risk_bounded_lqg(
     let latest = if surprise || floor_passed_step { h.min(SURPRISE_CHECK_H) } else { h };
     let next_check_after_h = forced_check.unwrap_or_else(|| next_check(&outlook, rate, latest, risk));
     ControlAdvice {
-        controller: super::ControllerKind::RiskBounded,
         rate_u_per_h: rate,
-        paper_rate_u_per_h: paper.rate_u_per_h,
         next_check_after_h,
-        surprise,
-        bounds: Some(bounds),
         raw_rate_u_per_h: raw,
         capped: !(0.0..=envelope.max_rate_u_per_h).contains(&raw),
         target_mg_dl: target,
@@ -549,6 +545,7 @@ pub fn risk_bounded_lqg(
         gain,
         hold_interval_h: h,
         guards,
+        detail: super::ControllerDetail::RiskBounded { paper_rate_u_per_h: paper.rate_u_per_h, bounds, surprise },
     }
 }
 

@@ -233,7 +233,7 @@ fn pair_forecast(
         sd: StateEstimate::sd_mg_dl(&m0),
         beta: p.beta_mg_dl_per_u,
         se2: se * se,
-        factor: if advice.surprise { 2.0 } else { 1.0 },
+        factor: if advice.surprise() { 2.0 } else { 1.0 },
     })
 }
 

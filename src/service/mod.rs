@@ -193,7 +193,7 @@ impl Caller {
     }
 }
 
-/// Everything the application layer can refuse or fail with. [`crate::api::ApiError`] maps
+/// Everything the application layer can refuse or fail with. [`crate::http::ApiError`] maps
 /// each to a status in one place.
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {

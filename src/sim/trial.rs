@@ -510,8 +510,8 @@ fn controller_arm(
                     rate_u_per_h: advice.rate_u_per_h,
                     dextrose_g: decision.chart.dextrose_g,
                     fallback: false,
-                    equilibrium_cap_u_per_h: advice.bounds.map(|b| b.u_eq),
-                    surprise: advice.surprise,
+                    equilibrium_cap_u_per_h: advice.bounds().map(|b| b.u_eq),
+                    surprise: advice.surprise(),
                     next_check_h: Some(advice.next_check_after_h),
                 });
                 asked = Some(advice.next_check_after_h);
@@ -566,7 +566,7 @@ fn forecast_of(
         start,
         window.data.nutrition_mg_dl_per_h.value_at(0.0),
         decision.se_ln_beta.unwrap_or(0.0),
-        advice.surprise,
+        advice.surprise(),
         &belief,
     );
     let rate = StepFunction::constant(advice.rate_u_per_h);

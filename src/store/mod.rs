@@ -54,9 +54,6 @@ pub enum StoreError {
     /// A batch failed after the record was queued; nothing in it was acknowledged.
     #[error("the audit batch failed: {0}")]
     BatchFailed(String),
-    /// A stored row cannot be read as what it should be (a key with an unknown role).
-    #[error("unreadable stored data: {0}")]
-    Unreadable(String),
 }
 
 /// Record kinds.
@@ -233,9 +230,10 @@ pub struct OutcomeCount {
 }
 
 /// A browser session as stored, with its key.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
 pub struct StoredSession {
     /// The key it was made from (as stored now).
+    #[sqlx(flatten)]
     pub key: StoredKey,
     /// Unix ms.
     pub created_at_ms: i64,

@@ -27,7 +27,7 @@ use super::{
     NewRecord, OutcomeCount, Precondition, ReplayGuard, SessionStore, StoreError, StoredRecord, StoredSession,
 };
 use crate::chain::{self, ChainRow, GENESIS};
-use crate::keys::{Role, StoredKey};
+use crate::keys::StoredKey;
 
 /// The advisory lock that orders every append on PostgreSQL (an arbitrary constant: "gcds").
 pub const CHAIN_LOCK: i64 = 0x6763_6473;
@@ -95,7 +95,7 @@ macro_rules! counts {
     };
 }
 
-/// A key's columns (table alias `k`), as [`KeyRow`] reads them.
+/// A key's columns (table alias `k`), as [`StoredKey`] reads them.
 macro_rules! key_columns {
     () => {
         "k.id, k.role, k.secret_sha256, k.user_label, k.created_at, k.expires_at, k.revoked_at"
@@ -258,50 +258,6 @@ impl ReadPool {
             ),
         }
     }
-}
-
-// ----------------------------------------------------------------------------------------------
-// Row types
-
-/// A key's row; [`StoredKey`] once its role is read.
-#[derive(Debug, FromRow)]
-struct KeyRow {
-    id: String,
-    role: String,
-    secret_sha256: String,
-    user_label: Option<String>,
-    created_at: String,
-    expires_at: Option<String>,
-    revoked_at: Option<String>,
-}
-
-impl TryFrom<KeyRow> for StoredKey {
-    type Error = StoreError;
-
-    fn try_from(r: KeyRow) -> Result<StoredKey, StoreError> {
-        let role = Role::parse(&r.role)
-            .ok_or_else(|| StoreError::Unreadable(format!("key {} has the unknown role {:?}", r.id, r.role)))?;
-        Ok(StoredKey {
-            id: r.id,
-            role,
-            secret_sha256: r.secret_sha256,
-            user: r.user_label,
-            created_at: r.created_at,
-            expires_at: r.expires_at,
-            revoked_at: r.revoked_at,
-        })
-    }
-}
-
-/// A session's row, with its key's.
-#[derive(Debug, FromRow)]
-struct SessionRow {
-    #[sqlx(flatten)]
-    key: KeyRow,
-    created_at_ms: i64,
-    last_seen_ms: i64,
-    expires_at_ms: i64,
-    ended_at_ms: Option<i64>,
 }
 
 // ----------------------------------------------------------------------------------------------
@@ -482,13 +438,11 @@ impl AuditLog for SqlStore {
 
 impl KeyStore for SqlStore {
     async fn keys(&self) -> Result<Vec<StoredKey>, StoreError> {
-        let rows: Vec<KeyRow> = self.read.db().all(KEYS, args![]).await?;
-        rows.into_iter().map(StoredKey::try_from).collect()
+        Ok(self.read.db().all(KEYS, args![]).await?)
     }
 
     async fn key(&self, id: &str) -> Result<Option<StoredKey>, StoreError> {
-        let row: Option<KeyRow> = self.read.db().optional(KEY, args![id]).await?;
-        row.map(StoredKey::try_from).transpose()
+        Ok(self.read.db().optional(KEY, args![id]).await?)
     }
 
     async fn add_keys(&self, keys: &[StoredKey], created_at: &str) -> Result<(), StoreError> {
@@ -527,16 +481,7 @@ impl SessionStore for SqlStore {
     }
 
     async fn session(&self, id_sha256: &str) -> Result<Option<StoredSession>, StoreError> {
-        let Some(r): Option<SessionRow> = self.read.db().optional(SESSION, args![id_sha256]).await? else {
-            return Ok(None);
-        };
-        Ok(Some(StoredSession {
-            key: StoredKey::try_from(r.key)?,
-            created_at_ms: r.created_at_ms,
-            last_seen_ms: r.last_seen_ms,
-            expires_at_ms: r.expires_at_ms,
-            ended_at_ms: r.ended_at_ms,
-        }))
+        Ok(self.read.db().optional(SESSION, args![id_sha256]).await?)
     }
 
     async fn end_session(&self, id_sha256: &str, now_ms: i64) -> Result<(), StoreError> {
@@ -625,14 +570,9 @@ pub(crate) struct Job {
 /// The request ids of a batch's records, comma-separated: a failed batch's log line names the
 /// requests it failed, so that each one's own "request" line (with its 503) can be found.
 fn request_ids(batch: &[Job]) -> String {
-    let ids: Vec<&str> = batch
-        .iter()
-        .filter_map(|job| match &job.work {
-            Work::Record(r) => Some(r.request_id.as_str()),
-            Work::Access { .. } | Work::Claim { .. } => None,
-        })
-        .collect();
-    ids.join(",")
+    let records =
+        batch.iter().filter_map(|job| if let Work::Record(r) = &job.work { Some(&*r.request_id) } else { None });
+    records.collect::<Vec<_>>().join(",")
 }
 
 /// The writer's side of a backend.

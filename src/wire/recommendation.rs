@@ -380,9 +380,9 @@ impl Recommendation {
             .unwrap_or_default();
         let lqg = match &decision.controller {
             Ok(a) => LqgSection::Available {
-                controller: Some(a.controller.name().to_string()),
+                controller: Some(a.controller().name().to_string()),
                 rate_u_per_h: rate(a.rate_u_per_h),
-                paper_rate_u_per_h: Some(rate(a.paper_rate_u_per_h)),
+                paper_rate_u_per_h: Some(rate(a.paper_rate_u_per_h())),
                 next_check_at: Some(at(a.next_check_after_h)),
                 raw_rate_u_per_h: rate(a.raw_rate_u_per_h),
                 capped: a.capped,

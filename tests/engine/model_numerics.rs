@@ -206,7 +206,7 @@ fn on_24_h_windows_the_fit_beats_the_truth_and_matches_a_brute_force_search() {
     }
 }
 
-/// The README's recovery figures: `cargo test --release --test model_numerics -- --ignored --nocapture`.
+/// The README's recovery figures: `cargo test --release --test engine model_numerics:: -- --ignored --nocapture`.
 #[test]
 #[ignore = "a measurement, not a check: prints the recovery statistics over 300 datasets"]
 fn recovery_statistics_over_300_datasets() {

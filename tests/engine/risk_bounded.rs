@@ -64,7 +64,7 @@ fn a_full_recommendation_on_the_worked_case_is_set_by_the_equilibrium_cap() {
         let binding: Vec<_> = a.guards.iter().filter(|g| g.binding()).map(|g| g.code()).collect();
         assert_eq!(binding, ["equilibrium_cap"]);
         assert!(a.guards.iter().any(|g| g.code() == "equilibrium_cap" && g.value_u_per_h() == Some(expected)));
-        assert_eq!(a.controller.name(), "risk-bounded");
+        assert_eq!(a.controller().name(), "risk-bounded");
     }
 }
 
@@ -407,7 +407,7 @@ proptest! {
             prop_assert!(a.guards.iter().any(|g| g.code() == "hyperglycaemia_floor"), "{} after {}", a.rate_u_per_h, u_prev);
             prop_assert!(a.next_check_after_h <= 1.0 + 1e-9, "{}", a.next_check_after_h);
         }
-        if let Some(b) = a.bounds {
+        if let Some(b) = a.bounds() {
             prop_assert!(a.rate_u_per_h == 0.0 || a.rate_u_per_h <= b.u_max + 1e-9, "{} > u_max {}", a.rate_u_per_h, b.u_max);
         }
         let surprise = i.innovation_z.is_some_and(|z| z < -risk.surprise_sd);
@@ -427,7 +427,7 @@ proptest! {
         // R2 by brute force: the check chosen keeps the low side at every grid time up to it
         // plus the margin (and the high side while the mean rises), and no later candidate
         // up to the one chosen from does.
-        if a.bounds.is_some_and(|b| b.u_max >= 0.0) {
+        if a.bounds().is_some_and(|b| b.u_max >= 0.0) {
             let keeps = |c: f64| {
                 grid(c + risk.late_margin_h).into_iter().all(|t| o.p_below(t, a.rate_u_per_h, risk.low_mg_dl) <= risk.alpha + 1e-9)
                     && (!o.rising(a.rate_u_per_h) || o.p_above(c, a.rate_u_per_h, risk.high_mg_dl) <= 0.05)

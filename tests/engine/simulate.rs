@@ -149,7 +149,7 @@ fn the_papers_controller_reproduces_the_trial_tables_from_before_the_risk_bounde
 /// `critical`), and why: every decision of the risk-bounded arm (the service's default) put
 /// through the same path as a CDS call (advice, wire form, `cds::indicator`). The README's table
 /// is this test's output:
-/// `cargo test --release --test simulate card_indicators -- --ignored --nocapture`.
+/// `cargo test --release --test engine simulate::card_indicators -- --ignored --nocapture`.
 #[test]
 #[ignore]
 fn card_indicators_over_the_trials_decisions() {

@@ -1,7 +1,7 @@
 //! An acknowledged recommendation is never lost: a burst of concurrent posts, SIGKILL in the
 //! middle of it, a restart on the same database, and every 201 must be there, with the chain
-//! intact. The logs of both runs must hold no patient id, BG value or key. On SQLite here and
-//! on PostgreSQL in `durability_on_postgres.rs`.
+//! intact. The logs of both runs must hold no patient id, BG value or key. Each test on SQLite
+//! and on PostgreSQL.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};

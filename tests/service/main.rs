@@ -2,7 +2,7 @@
 //! pages, CDS Hooks, the audit log's tamper evidence, durability and exports, keys, TLS, FHIR
 //! input, and PostgreSQL replicas. Each file is a module (`cargo test --test service cds::`).
 //!
-//! The shared suites (`api`, `ui`, `cds`, `tamper`, `durability`, `audit_export`) take the
+//! The shared suites (`api`, `ui`, `cds`, `store`, `tamper`, `durability`, `audit_export`) take the
 //! backend as a parameter, and [`on_both_backends!`] runs each of their tests on SQLite and on
 //! PostgreSQL: `api::sqlite::...` and `api::postgres::...`. PostgreSQL runs on one server per
 //! test process, started from Debian's binaries (`common/postgres.rs`), a fresh database a test.
@@ -19,6 +19,7 @@ mod keys;
 mod new_user;
 mod postgres;
 mod replicas;
+mod store;
 mod tamper;
 mod tls;
 mod ui;

@@ -445,12 +445,13 @@ async fn postgres_over_tls_works_with_verify_full_and_refuses_a_certificate_it_c
     assert!(!ok && text.contains("TLS failed"), "{text}");
 }
 
-/// The GRANTs of the README's "Deploying with PostgreSQL", read from the README itself.
+/// The GRANTs of the deployment guide (`docs/postgresql.md`, linked from the README's
+/// "Deploying with PostgreSQL"), read from the guide itself.
 fn readme_grants() -> Vec<String> {
-    let readme = std::fs::read_to_string(format!("{}/README.md", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let readme = std::fs::read_to_string(format!("{}/docs/postgresql.md", env!("CARGO_MANIFEST_DIR"))).unwrap();
     let grants: Vec<String> =
         readme.lines().filter(|l| l.starts_with("GRANT ") && l.contains("gcds_app")).map(str::to_string).collect();
-    assert!(grants.len() >= 4, "the README shows the GRANTs: {grants:?}");
+    assert!(grants.len() >= 4, "the guide shows the GRANTs: {grants:?}");
     grants
 }
 

@@ -1,7 +1,6 @@
 //! The audit log is append-only and tamper-evident: SQL cannot update or delete a record, and
 //! an edit or deletion made behind the service's back (triggers dropped by hand) is reported by
-//! `verify` at the first broken sequence number. On SQLite here and on PostgreSQL in
-//! `tamper_on_postgres.rs`.
+//! `verify` at the first broken sequence number. Each test on SQLite and on PostgreSQL.
 
 use glycemic_cds::store::ports::*;
 

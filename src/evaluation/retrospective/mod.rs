@@ -260,7 +260,7 @@ pub fn judge_patient(
             let (i_real, i_protocol) = (round(ev.i_real_u_per_h), round(d.chart.rate_u_per_h));
             let (i_controller, outcome, controller_unavailable) = match &d.controller {
                 Ok(a) => {
-                    let l = round(a.paper_rate_u_per_h);
+                    let l = round(a.paper_rate_u_per_h());
                     (Some(l), Some(classify(ev.event_type, l, i_protocol, i_real)), None)
                 }
                 Err(u) => (None, None, Some(u.code())),
@@ -269,7 +269,7 @@ pub fn judge_patient(
                 .controller
                 .as_ref()
                 .ok()
-                .filter(|a| a.controller == crate::control::ControllerKind::RiskBounded)
+                .filter(|a| a.controller() == crate::control::ControllerKind::RiskBounded)
                 .map(|a| round(a.rate_u_per_h));
             let outcome_risk_bounded = i_risk_bounded.map(|r| classify(ev.event_type, r, i_protocol, i_real));
             out.push(Judged {

@@ -1,5 +1,5 @@
-//! A fresh service per test: its own database (SQLite, or PostgreSQL for the `*_on_postgres`
-//! targets, see `db.rs`), the real router, one key per role, and every response checked
+//! A fresh service per test: its own database on the backend the test names (`db.rs`), the
+//! real router, one key per role, and every response checked
 //! against its schema in `openapi.yaml`.
 
 use std::collections::HashMap;
