@@ -12,7 +12,7 @@ use time::format_description::well_known::Rfc3339;
 use crate::fhir::BundleContext;
 use crate::http::{ApiError, AppState, RequestId};
 use crate::service::{Caller, Cursor, FeedbackInput, ListFilter, RequestContext, WindowInput};
-use crate::window::MAX_PATIENT_ID_LEN;
+use crate::window::{MAX_PATIENT_ID_LEN, patient_id_lookup_issue};
 
 /// Longest accepted `Idempotency-Key`.
 const MAX_IDEMPOTENCY_KEY: usize = 255;
@@ -177,16 +177,18 @@ fn list_filter(query: Option<&str>) -> Result<ListFilter, ApiError> {
     };
     for (k, v) in query_pairs(query)? {
         match k.as_str() {
-            "patient_id" if !v.is_empty() && v.chars().count() <= MAX_PATIENT_ID_LEN => f.patient_id = Some(v),
-            "patient_id" => {
-                return Err(ApiError::bad_parameter(
-                    &k,
-                    "invalid_query",
-                    format!("must be 1-{MAX_PATIENT_ID_LEN} characters"),
-                ));
+            "patient_id" => match patient_id_lookup_issue(&v) {
+                None => f.patient_id = Some(v),
+                Some(_) => {
+                    let why = format!("must be 1-{MAX_PATIENT_ID_LEN} characters, none of them a control character");
+                    return Err(ApiError::bad_parameter(&k, "invalid_query", why));
+                }
+            },
+            "protocol" if !v.is_empty() && v.len() <= 32 && !v.chars().any(char::is_control) => f.protocol = Some(v),
+            "protocol" => {
+                let why = "must be 1-32 characters, none of them a control character";
+                return Err(ApiError::bad_parameter(&k, "invalid_query", why));
             }
-            "protocol" if !v.is_empty() && v.len() <= 32 => f.protocol = Some(v),
-            "protocol" => return Err(ApiError::bad_parameter(&k, "invalid_query", "must be 1-32 characters")),
             "from" => f.from_ms = Some(time(&k, &v)?),
             "to" => f.to_ms = Some(time(&k, &v)?),
             "limit" => {

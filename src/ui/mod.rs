@@ -306,8 +306,8 @@ async fn patient(
 ) -> Result<Response, UiError> {
     let fields: Vec<(String, String)> =
         serde_urlencoded::from_str(q.as_deref().unwrap_or("")).map_err(|_| UiError::BadForm("bad link".into()))?;
-    if patient_id.chars().count() > crate::window::MAX_PATIENT_ID_LEN {
-        return Err(UiError::BadForm("a patient id is at most 128 characters".into()));
+    if let Some(why) = crate::window::patient_id_lookup_issue(&patient_id) {
+        return Err(UiError::BadForm(why.into()));
     }
     let (items, next) = state.service.patient_page(&s.0, &patient_id, cursor_of(&fields)?, PAGE_ROWS, now()).await?;
     Ok(page(pages::advice::patient(&s.0, &state.service.engine().zone, &patient_id, &items, next)))
@@ -436,8 +436,9 @@ fn audit_filter(q: &AuditQuery, protocols: &[String], zone: &WardZone) -> Result
     if !q.protocol.is_empty() && !protocols.contains(&q.protocol) {
         return Err(format!("unknown protocol {:?}", q.protocol));
     }
-    if q.patient_id.chars().count() > crate::window::MAX_PATIENT_ID_LEN {
-        return Err("a patient id is at most 128 characters".into());
+    let patient_id = q.patient_id.trim();
+    if let Some(why) = Some(patient_id).filter(|p| !p.is_empty()).and_then(crate::window::patient_id_lookup_issue) {
+        return Err(why.into());
     }
     let before_seq = match q.cursor.as_str() {
         "" => None,
@@ -515,6 +516,9 @@ async fn access(State(state): State<AppState>, s: UiSession, RawQuery(q): RawQue
     let fields: Vec<(String, String)> =
         serde_urlencoded::from_str(q.as_deref().unwrap_or("")).map_err(|_| UiError::BadForm("bad link".into()))?;
     let key_id = get_field(&fields, "key_id").unwrap_or("").trim().to_string();
+    if key_id.chars().count() > 64 || key_id.chars().any(char::is_control) {
+        return Err(UiError::BadForm("a key id is the 16 hex digits `keys list` shows".into()));
+    }
     let before_seq = match get_field(&fields, "before").filter(|b| !b.is_empty()) {
         None => None,
         Some(b) => Some(b.parse::<i64>().map_err(|_| UiError::BadForm("the page link is not valid".into()))?),

@@ -57,6 +57,18 @@ pub const TARGET_RANGE_MG_DL: (f64, f64) = (70.0, 300.0);
 /// Longest accepted `patient_id`.
 pub const MAX_PATIENT_ID_LEN: usize = 128;
 
+/// Why a patient id given to look a patient up (a list's filter, a page's address) cannot be
+/// one the service stores: windows are refused with such ids, so no query is sent for them.
+pub fn patient_id_lookup_issue(id: &str) -> Option<&'static str> {
+    if id.is_empty() || id.chars().count() > MAX_PATIENT_ID_LEN {
+        Some("a patient id is 1-128 characters")
+    } else if id.chars().any(char::is_control) {
+        Some("a patient id has no control characters")
+    } else {
+        None
+    }
+}
+
 /// The protocol ids a window may name: validation needs to know them, not the charts.
 pub trait KnownProtocols {
     /// True when `id` names a loaded protocol.

@@ -259,6 +259,11 @@ async fn every_error_class_is_problem_json_and_changes_nothing(backend: Backend)
         "not_found",
     );
     is_problem(&app.send(Method::GET, "/v1/protocols/Z", Some(Role::Auditor), None).await, 404, "not_found");
+    // A filter no stored patient can match (PostgreSQL cannot even be asked about a NUL): 400.
+    for query in ["patient_id=a%00b", "patient_id=%0A", "protocol=%00"] {
+        let r = app.send(Method::GET, &format!("/v1/recommendations?{query}"), Some(Role::Clinician), None).await;
+        is_problem(&r, 400, "invalid_query");
+    }
     assert_eq!(app.audit_count().await, 0, "no refused request was stored");
 }
 

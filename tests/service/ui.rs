@@ -395,6 +395,7 @@ async fn malformed_and_hostile_page_requests_get_a_clear_4xx_and_change_nothing(
         format!("/ui/patients/{long}"),
         "/ui/patients/p-hostile?cursor=s-1".into(),
         "/ui/patients/p-hostile?cursor=%FF%FE".into(),
+        "/ui/patients/a%00b".into(),
         "/ui/recommendations/not-a-uuid".into(),
         "/ui/recommendations/00000000-0000-4000-8000-000000000000".into(),
         "/ui/audit".into(),
