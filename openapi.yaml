@@ -177,7 +177,7 @@ paths:
       tags: [recommendations]
       operationId: listRecommendations
       summary: Stored recommendations, newest first, with cursor paging.
-      description: Roles `clinician` and `auditor`. Unknown query parameters are refused.
+      description: Roles `clinician` and `auditor`. Unknown query parameters are refused, and so is a `patient_id` or `protocol` with a control character (400 `invalid_query`; no stored window has one).
       parameters:
         - { name: patient_id, in: query, required: false, schema: { type: string, minLength: 1, maxLength: 128 } }
         - { name: from, in: query, required: false, description: Decision time at or after this instant., schema: { type: string, format: date-time } }

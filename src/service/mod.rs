@@ -51,9 +51,9 @@ pub use admin::Admin;
 pub use callers::{KEY_CACHE_TTL, KeyProblem};
 pub use cds::{CdsAnswer, CdsCall, CdsRefusal, Hook, PrefetchSource};
 pub use feedback::{CdsFeedback, CdsOverrideReason, CdsSuggestionRef, FeedbackInput, feedback_issues};
-pub use pages::{START_PAGE_ROWS, Viewed, WithFeedback};
+pub use pages::{START_PAGE_ROWS, WithFeedback};
 pub use sessions::{
-    NewSession, SESSION_IDLE_MS, SESSION_MAX_MS, Session, SessionEnded, csrf_matches, csrf_token, login_secret,
+    NewSession, SESSION_IDLE_MS, SESSION_MAX_MS, Session, SessionEnded, Viewed, csrf_matches, csrf_token, login_secret,
 };
 
 /// A `decision_time` further ahead of the clock than this is refused (min).

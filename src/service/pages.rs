@@ -1,68 +1,15 @@
 //! The pages' use cases: each reads what its page shows and writes its own access-log line
 //! (who saw what, and when) before the page is answered, so that no page can forget it. A
-//! page of this service names its [`Viewed`]; the access log's `action` and `target` come from
-//! there.
+//! page of this service names its [`Viewed`] (`sessions.rs`, with the one function that writes
+//! the line); the access log's `action` and `target` come from there.
 
 use time::OffsetDateTime;
 
-use super::sessions::Session;
+use super::sessions::{Session, Viewed};
 use super::{Caller, Cursor, RecordView, Service, ServiceError};
 use crate::keys::Role;
 use crate::store::{AccessFilter, AccessRow, ListFilter, OutcomeCount};
 use crate::wire::{FeedbackView, RecommendationResponse, VerifyResponse};
-
-/// What was looked at, as the access log names it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Viewed<'a> {
-    /// Logging in.
-    Login,
-    /// Logging out.
-    Logout,
-    /// The start page.
-    StartPage,
-    /// A patient's recommendations.
-    Patient(&'a str),
-    /// One recommendation's page.
-    Recommendation(&'a str),
-    /// A recommendation's picture through the REST API.
-    Chart(&'a str),
-    /// The audit list, with its filters' query string.
-    Audit(&'a str),
-    /// The chain's verification.
-    VerifyChain,
-    /// The audit list as CSV, with its filters' query string.
-    ExportCsv(&'a str),
-    /// The access log of a key (empty: every key).
-    AccessLog(&'a str),
-}
-
-impl Viewed<'_> {
-    /// The access log's `action`.
-    pub fn action(self) -> &'static str {
-        match self {
-            Viewed::Login => "login",
-            Viewed::Logout => "logout",
-            Viewed::StartPage => "view_start_page",
-            Viewed::Patient(_) => "view_patient",
-            Viewed::Recommendation(_) => "view_recommendation",
-            Viewed::Chart(_) => "view_chart",
-            Viewed::Audit(_) => "view_audit",
-            Viewed::VerifyChain => "verify_chain",
-            Viewed::ExportCsv(_) => "export_csv",
-            Viewed::AccessLog(_) => "view_access_log",
-        }
-    }
-
-    /// The access log's `target`: the record, the patient or the filter.
-    pub fn target(self) -> String {
-        match self {
-            Viewed::Login | Viewed::Logout | Viewed::StartPage | Viewed::VerifyChain => "-".into(),
-            Viewed::Patient(id) | Viewed::Recommendation(id) | Viewed::Chart(id) => id.into(),
-            Viewed::Audit(query) | Viewed::ExportCsv(query) => format!("?{query}"),
-            Viewed::AccessLog(key_id) => format!("key_id={key_id}"),
-        }
-    }
-}
 
 /// Recommendations, each with its current feedback.
 pub type WithFeedback = Vec<(RecommendationResponse, Option<FeedbackView>)>;
@@ -177,19 +124,5 @@ impl Service {
         let svg = super::picture(&self.record_view(caller, id).await?.record, &self.engine().zone)?;
         self.viewed(caller, Viewed::Chart(id), None, now).await?;
         Ok(svg)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn each_view_names_its_action_and_target() {
-        assert_eq!((Viewed::StartPage.action(), Viewed::StartPage.target().as_str()), ("view_start_page", "-"));
-        assert_eq!(Viewed::Patient("p 1").target(), "p 1");
-        assert_eq!(Viewed::Audit("protocol=A").target(), "?protocol=A");
-        assert_eq!(Viewed::AccessLog("").target(), "key_id=");
-        assert_eq!(Viewed::Chart("x").action(), "view_chart");
     }
 }

@@ -7,17 +7,69 @@
 //! ([`csrf_token`]): a page of another site can neither read the cookie nor compute the token.
 //! The login form, which has no session yet, uses a short-lived random cookie the same way.
 //!
-//! Every page view, picture and export is written to the access log by its use case
-//! ([`super::pages`]) with the key and its person, before the page is answered.
+//! Every page view, picture and export is written to the access log ([`Viewed`]) by its use
+//! case ([`super::pages`]) with the key and its person, before the page is answered.
 
 use time::OffsetDateTime;
 
-use super::pages::Viewed;
 use super::{Caller, Service, ServiceError, rfc3339, unix_ms};
 use crate::digest::sha256;
 use crate::keys::{self, Role};
 use crate::store::{AccessEntry, AccessFilter, AccessRow};
 use crate::store::{AccessLog, SessionStore};
+
+/// What was looked at, as the access log names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Viewed<'a> {
+    /// Logging in.
+    Login,
+    /// Logging out.
+    Logout,
+    /// The start page.
+    StartPage,
+    /// A patient's recommendations.
+    Patient(&'a str),
+    /// One recommendation's page.
+    Recommendation(&'a str),
+    /// A recommendation's picture through the REST API.
+    Chart(&'a str),
+    /// The audit list, with its filters' query string.
+    Audit(&'a str),
+    /// The chain's verification.
+    VerifyChain,
+    /// The audit list as CSV, with its filters' query string.
+    ExportCsv(&'a str),
+    /// The access log of a key (empty: every key).
+    AccessLog(&'a str),
+}
+
+impl Viewed<'_> {
+    /// The access log's `action`.
+    pub fn action(self) -> &'static str {
+        match self {
+            Viewed::Login => "login",
+            Viewed::Logout => "logout",
+            Viewed::StartPage => "view_start_page",
+            Viewed::Patient(_) => "view_patient",
+            Viewed::Recommendation(_) => "view_recommendation",
+            Viewed::Chart(_) => "view_chart",
+            Viewed::Audit(_) => "view_audit",
+            Viewed::VerifyChain => "verify_chain",
+            Viewed::ExportCsv(_) => "export_csv",
+            Viewed::AccessLog(_) => "view_access_log",
+        }
+    }
+
+    /// The access log's `target`: the record, the patient or the filter.
+    pub fn target(self) -> String {
+        match self {
+            Viewed::Login | Viewed::Logout | Viewed::StartPage | Viewed::VerifyChain => "-".into(),
+            Viewed::Patient(id) | Viewed::Recommendation(id) | Viewed::Chart(id) => id.into(),
+            Viewed::Audit(query) | Viewed::ExportCsv(query) => format!("?{query}"),
+            Viewed::AccessLog(key_id) => format!("key_id={key_id}"),
+        }
+    }
+}
 
 /// Longest a session lives (ms): 12 h.
 pub const SESSION_MAX_MS: i64 = 12 * 3600 * 1000;
@@ -190,6 +242,15 @@ impl Service {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_view_names_its_action_and_target() {
+        assert_eq!((Viewed::StartPage.action(), Viewed::StartPage.target().as_str()), ("view_start_page", "-"));
+        assert_eq!(Viewed::Patient("p 1").target(), "p 1");
+        assert_eq!(Viewed::Audit("protocol=A").target(), "?protocol=A");
+        assert_eq!(Viewed::AccessLog("").target(), "key_id=");
+        assert_eq!(Viewed::Chart("x").action(), "view_chart");
+    }
 
     #[test]
     fn a_csrf_token_matches_only_its_own_secret() {
