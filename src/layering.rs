@@ -103,14 +103,21 @@ fn violations_of(
     found
 }
 
+/// The source files of `modules` under `src/`, checked to be there (at least `at_least`), so
+/// that a check over them cannot pass by reading nothing.
+fn files_of(src: &Path, modules: &[&str], at_least: usize) -> usize {
+    let mut files = Vec::new();
+    for m in modules {
+        rust_files(&src.join(m), &mut files);
+    }
+    assert!(files.len() >= at_least, "only {} files of {modules:?} under {}", files.len(), src.display());
+    files.len()
+}
+
 #[test]
 fn the_engine_reaches_no_service_store_facade_network_or_clock() {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
-    let mut files = Vec::new();
-    for m in ENGINE {
-        rust_files(&src.join(m), &mut files);
-    }
-    assert!(files.len() > 40, "the engine's files were not found under {}", src.display());
+    files_of(&src, &ENGINE, 41);
     let found = violations(&src);
     assert!(found.is_empty(), "the engine reaches outside itself: {found:#?}");
 }
@@ -118,11 +125,7 @@ fn the_engine_reaches_no_service_store_facade_network_or_clock() {
 #[test]
 fn the_facades_reach_storage_only_through_the_service() {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
-    let mut files = Vec::new();
-    for m in FACADES {
-        rust_files(&src.join(m), &mut files);
-    }
-    assert!(files.len() > 20, "the facades' files were not found under {}", src.display());
+    files_of(&src, &FACADES, 21);
     let found = violations_of(&src, &FACADES, &FACADE_FORBIDDEN);
     assert!(found.is_empty(), "a facade reaches the store: {found:#?}");
 }
