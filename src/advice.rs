@@ -36,6 +36,18 @@ pub struct AdviceSettings {
     pub envelope: Envelope,
 }
 
+impl AdviceSettings {
+    /// These settings with the ward's prior: the fit becomes maximum a posteriori, and the
+    /// envelope advises from 4 h and 3 BG values on ([`Envelope::with_prior`]).
+    pub fn with_prior(self, prior: model::Prior) -> AdviceSettings {
+        AdviceSettings {
+            fit: FitSettings { prior: Some(prior), ..self.fit },
+            envelope: self.envelope.with_prior(),
+            ..self
+        }
+    }
+}
+
 /// Forecast points are this far apart (h).
 pub const FORECAST_STEP_H: f64 = 0.5;
 /// Forecasts reach at least this far (h), and at least to the next check.
@@ -204,7 +216,9 @@ pub fn decide_with_hold(
             } else {
                 envelope.default_hold_h
             };
-            let se_ln_beta = model::ln_beta_standard_error(&grid, &f.params);
+            // With a prior, the posterior's standard error: the prior is part of what is known.
+            let se_ln_beta =
+                f.posterior.map_or_else(|| model::ln_beta_standard_error(&grid, &f.params), |p| p.se_ln_beta);
             let inputs = ControlInputs {
                 params: f.params,
                 estimate,
@@ -308,13 +322,17 @@ pub fn advise_with_order(
     }
     let span_h = glucose_span_h(window);
     if decision.controller.is_ok() && span_h < settings.envelope.short_window_below_h {
-        warnings.push(Warning {
-            code: "short_window",
-            message: format!(
-                "the fit saw {span_h:.1} h of glucose data, under the {:.0} h the model is meant to learn from: read its advice with care",
-                settings.envelope.short_window_below_h
+        let below = settings.envelope.short_window_below_h;
+        let message = match decision.fit.as_ref().and_then(|f| f.posterior) {
+            Some(p) => format!(
+                "the fit saw {span_h:.1} h of glucose data, under the {below:.0} h the model is meant to learn from: the ward's prior carried {:.0}% of what is known of this patient's insulin effect; read the advice with care",
+                100.0 * p.prior_share_ln_beta
             ),
-        });
+            None => format!(
+                "the fit saw {span_h:.1} h of glucose data, under the {below:.0} h the model is meant to learn from: read its advice with care"
+            ),
+        };
+        warnings.push(Warning { code: "short_window", message });
     }
     if decision.controller.as_ref().is_ok_and(|a| a.surprise()) {
         warnings.push(Warning {

@@ -131,6 +131,10 @@ struct EngineArgs {
     /// drift omega and the bounds) with their provenance. Default: the shipped ones.
     #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
     risk_settings: Option<PathBuf>,
+    /// The ward's prior, a file written by `prior`: fits become maximum a posteriori, and the
+    /// model advises from 4 h and 3 BG values on (12 h and 6 without). Default: no prior.
+    #[arg(long, env = "GLYCEMIC_CDS_PRIOR")]
+    prior: Option<PathBuf>,
 }
 
 impl EngineArgs {
@@ -140,6 +144,21 @@ impl EngineArgs {
 
     fn risk(&self) -> anyhow::Result<(glycemic_cds::control::RiskSettings, glycemic_cds::control::Provenance)> {
         commands::load_risk_settings(self.risk_settings.as_deref())
+    }
+
+    fn prior(&self) -> anyhow::Result<Option<(glycemic_cds::model::Prior, glycemic_cds::model::PriorProvenance)>> {
+        commands::load_prior(self.prior.as_deref())
+    }
+
+    /// `settings` with the `--prior` file's prior, if given; and its provenance.
+    fn with_prior(
+        &self,
+        settings: glycemic_cds::advice::AdviceSettings,
+    ) -> anyhow::Result<(glycemic_cds::advice::AdviceSettings, Option<glycemic_cds::model::PriorProvenance>)> {
+        Ok(match self.prior()? {
+            Some((prior, provenance)) => (settings.with_prior(prior), Some(provenance)),
+            None => (settings, None),
+        })
     }
 }
 
@@ -254,10 +273,12 @@ impl ServeConfig {
             _ => None,
         };
         let (risk, risk_provenance) = self.engine.risk()?;
+        let (settings, prior_provenance) = self.engine.with_prior(self.controller.controller.settings(risk))?;
         Ok(commands::serve::ServeOptions {
             cds,
-            settings: self.controller.controller.settings(risk),
+            settings,
             risk_provenance,
+            prior_provenance,
             formulas: self.formulas.load()?,
             bind: self.bind,
             database: self.database.url()?,
@@ -429,6 +450,11 @@ enum Command {
         /// `calibrate --input` reads.
         #[arg(long)]
         write_windows: bool,
+        /// New admissions: the chart doses from admission, and the controller arms take over
+        /// after this many hours of data (0 < K <= 24), each arm evaluated over the 24 h after
+        /// K. Without it, the paper's trial (24 h of training data first).
+        #[arg(long)]
+        admission_hours: Option<f64>,
     },
     /// Learn the drift of insulin sensitivity (omega) and the share of the fit's uncertainty
     /// about it that a forecast shows (kappa) from (window, next BG) pairs: a trial's
@@ -458,6 +484,31 @@ enum Command {
         /// rebound below 130 or 150 mg/dL) for the at-check reliability; the file is unchanged.
         #[arg(long)]
         candidates: bool,
+    },
+    /// Learn the ward's prior for short windows: the population distribution of the MSG
+    /// parameters (their logs' mean and covariance, each patient counted once) from the
+    /// converged fits of windows with at least 20 h of data and no parameter at a bound, taken
+    /// from the audit log's recommendations (--database, read only) or from a cohort file's
+    /// windows (--cohort: the CSV or JSON Lines that `evaluate` reads, one window every 6 h).
+    /// Writes a file for --prior.
+    Prior {
+        /// A cohort file (CSV, or JSON Lines for .jsonl), as `cohort` writes it.
+        #[arg(long, conflicts_with = "database", required_unless_present = "database")]
+        cohort: Option<PathBuf>,
+        /// Audit database URL: learn from its recommendations (read only).
+        #[arg(long)]
+        database: Option<String>,
+        /// The prior file to write (refused when it exists, unless --force).
+        #[arg(long = "output", visible_alias = "out", default_value = "prior.json")]
+        out: PathBuf,
+        /// Overwrite --output when it exists.
+        #[arg(long)]
+        force: bool,
+        /// The chart a cohort's windows are advised under (the fit does not depend on it).
+        #[arg(long, default_value = "A")]
+        protocol: String,
+        #[command(flatten)]
+        threads: ThreadsArgs,
     },
     /// Run the HTTP service (audit log in SQLite, created and migrated on first start, or in
     /// PostgreSQL, migrated with `migrate`).
@@ -609,8 +660,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             threads.start()?;
             let charts = engine.charts()?;
             let (risk, _) = engine.risk()?;
+            let (settings, _) = engine.with_prior(controller.controller.settings(risk))?;
             let started = std::time::Instant::now();
-            let (report, text) = commands::evaluate::run(&data, &out, &charts, &controller.controller.settings(risk))?;
+            let (report, text) = commands::evaluate::run(&data, &out, &charts, &settings)?;
             println!("{text}");
             println!("\nresults in {} ({:.2} s)", out.display(), started.elapsed().as_secs_f64());
             // As `recommend`: 1 when some input was refused (the evaluation of the rest stands).
@@ -634,6 +686,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             controller,
             engine,
             write_windows,
+            admission_hours,
         } => {
             anyhow::ensure!(
                 lqr_q > 0.0 && lqr_r > 0.0 && lqr_q.is_finite() && lqr_r.is_finite(),
@@ -642,6 +695,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             anyhow::ensure!(patients > 0 && groups > 0, "--patients and --groups must be positive");
             anyhow::ensure!((0.0..=0.5).contains(&meter_cv), "--meter-cv must be in [0, 0.5]");
             anyhow::ensure!((0.0..=0.9).contains(&si_drift), "--si-drift must be in [0, 0.9]");
+            anyhow::ensure!(
+                admission_hours.is_none_or(|k| k > 0.0 && k <= 24.0),
+                "--admission-hours must be in (0, 24]"
+            );
             threads.start()?;
             let charts = engine.charts()?;
             let (risk, _) = engine.risk()?;
@@ -658,6 +715,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     chosen
                 },
                 write_windows,
+                prior: engine.prior()?,
+                admission_h: admission_hours,
             };
             let started = std::time::Instant::now();
             let summaries = commands::simulate::run(&opts, &charts)?;
@@ -723,6 +782,39 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             );
             Ok(ExitCode::SUCCESS)
         }
+        Command::Prior { cohort, database, out, force, protocol, threads } => {
+            anyhow::ensure!(
+                force || !out.exists(),
+                "{} exists: give another --output, or --force to overwrite it",
+                out.display()
+            );
+            threads.start()?;
+            let (samples, source) = match (cohort, database) {
+                (Some(path), _) => {
+                    let charts = glycemic_cds::protocol::Charts::shipped();
+                    anyhow::ensure!(charts.get(&protocol).is_some(), "unknown --protocol {protocol:?}");
+                    let engine = Engine::new(charts, glycemic_cds::advice::AdviceSettings::default());
+                    let (samples, rejected) = commands::prior::cohort_samples(&path, &engine, &protocol)?;
+                    if rejected > 0 {
+                        eprintln!("{rejected} row(s) of {} refused by the loader", path.display());
+                    }
+                    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                    (samples, format!("cohort file {name}"))
+                }
+                (None, Some(database)) => {
+                    let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
+                    (rt.block_on(commands::prior::audit_samples(&with_password(&database)?))?, "audit log".to_string())
+                }
+                (None, None) => anyhow::bail!("give --cohort FILE or --database URL"),
+            };
+            let (file, text) = commands::prior::learn(&samples, &source, time::OffsetDateTime::now_utc())?;
+            print!("{text}");
+            let mut json = serde_json::to_string_pretty(&file)?;
+            json.push('\n');
+            std::fs::write(&out, json).with_context(|| format!("writing {}", out.display()))?;
+            println!("written to {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Healthcheck { bind, timeout_secs } => {
             commands::healthcheck::run(bind, std::time::Duration::from_secs(timeout_secs))?;
             Ok(ExitCode::SUCCESS)
@@ -731,10 +823,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             threads.start()?;
             let charts = engine.charts()?;
             let (risk, risk_provenance) = engine.risk()?;
+            let (settings, prior_provenance) = engine.with_prior(controller.controller.settings(risk))?;
             let engine = Engine {
                 formulas: formulas.load()?,
                 risk_provenance,
-                ..Engine::new(charts, controller.controller.settings(risk))
+                prior_provenance,
+                ..Engine::new(charts, settings)
             };
             let bundle = decision_time.zip(protocol).map(|(decision_time, protocol)| {
                 glycemic_cds::fhir::BundleContext { decision_time, protocol, patient_id: None, fhir_server: None }

@@ -6,6 +6,7 @@ pub mod cohort;
 pub mod evaluate;
 pub mod healthcheck;
 pub mod keys;
+pub mod prior;
 pub mod recommend;
 pub mod serve;
 pub mod simulate;
@@ -95,4 +96,15 @@ pub fn load_risk_settings(
     let file = crate::control::RiskSettingsFile::parse(&bytes)
         .map_err(|e| anyhow::anyhow!("the risk settings file {}: {e}", path.display()))?;
     Ok((file.risk, file.provenance))
+}
+
+/// The ward's prior of a `--prior` file (written by `prior`), with its provenance; `None`
+/// without the option. A file that does not parse or holds an unusable covariance stops the
+/// command, naming the field.
+pub fn load_prior(path: Option<&Path>) -> anyhow::Result<Option<(crate::model::Prior, crate::model::PriorProvenance)>> {
+    let Some(path) = path else { return Ok(None) };
+    let bytes = std::fs::read(path).with_context(|| format!("reading the prior file {}", path.display()))?;
+    let (file, prior) = crate::model::PriorFile::parse(&bytes)
+        .map_err(|e| anyhow::anyhow!("the prior file {}: {e}", path.display()))?;
+    Ok(Some((prior, file.provenance)))
 }

@@ -36,6 +36,9 @@ pub struct ServeOptions {
     pub settings: AdviceSettings,
     /// Where the risk settings came from (recorded with every audit record).
     pub risk_provenance: crate::control::Provenance,
+    /// Where the ward's prior in `settings` came from (`--prior`; recorded with every audit
+    /// record).
+    pub prior_provenance: Option<crate::model::PriorProvenance>,
     /// The formula table for FHIR NutritionOrders.
     pub formulas: crate::fhir::Formulas,
     /// CDS Hooks: the client file, the public base URL and the chart (all three or none).
@@ -83,6 +86,7 @@ pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
         formulas: opts.formulas.clone(),
         zone: opts.zone.clone(),
         risk_provenance: opts.risk_provenance.clone(),
+        prior_provenance: opts.prior_provenance.clone(),
     };
     let (service, writer) = Service::open(&opts.database, engine).await.context("opening the audit database")?;
     let created = if service.store_created() { "created new" } else { "existing" };

@@ -21,7 +21,7 @@ use crate::evaluation::trial_summary::{ProtocolSummary, summarise};
 use crate::protocol::Charts;
 use crate::report::{figures, tables};
 use crate::sim::cohort::{CohortSettings, generate};
-use crate::sim::trial::{Measurement, PatientOutcome, run_patient};
+use crate::sim::trial::{Measurement, PatientOutcome, run_admission, run_patient};
 
 /// What `simulate` needs.
 #[derive(Debug, Clone)]
@@ -38,12 +38,21 @@ pub struct SimulateOptions {
     pub controllers: Vec<Controller>,
     /// Also write every controller decision's window to `windows.jsonl`.
     pub write_windows: bool,
+    /// The ward's prior for the controller arms' fits (`--prior`), with its provenance.
+    pub prior: Option<(crate::model::Prior, crate::model::PriorProvenance)>,
+    /// New admissions (`--admission-hours K`): the chart from admission, the controller arms
+    /// from K hours on ([`run_admission`]); `None` for the paper's trial.
+    pub admission_h: Option<f64>,
 }
 
 #[derive(Serialize)]
 struct Summary<'a> {
     engine_version: String,
     cohort: CohortSettings,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    admission_hours: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    prior_provenance: Option<&'a crate::model::PriorProvenance>,
     advice: &'a [AdviceSettings],
     protocols: &'a [ProtocolSummary],
 }
@@ -51,8 +60,17 @@ struct Summary<'a> {
 /// Runs the trial and writes the results; returns the summaries.
 pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<ProtocolSummary>> {
     anyhow::ensure!(!opts.controllers.is_empty(), "--controller must name at least one controller");
-    let settings: Vec<AdviceSettings> =
-        opts.controllers.iter().map(|&controller| AdviceSettings { controller, ..AdviceSettings::default() }).collect();
+    let settings: Vec<AdviceSettings> = opts
+        .controllers
+        .iter()
+        .map(|&controller| {
+            let s = AdviceSettings { controller, ..AdviceSettings::default() };
+            match &opts.prior {
+                Some((prior, _)) => s.with_prior(*prior),
+                None => s,
+            }
+        })
+        .collect();
     let names: Vec<ControllerKind> = settings.iter().map(|s| s.controller.kind()).collect();
     let cohort = generate(opts.cohort);
     let chosen: Vec<_> = opts
@@ -70,13 +88,13 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         .par_iter()
         .map(|&(c, p)| {
             let spec = &cohort.patients[p];
-            let out = run_patient(
-                spec,
-                &cohort.schedules[spec.group],
-                chosen[c],
-                &settings,
-                Measurement { keep_windows: opts.write_windows, ..Measurement::with_noise(opts.cohort.meter_cv) },
-            );
+            let measurement =
+                Measurement { keep_windows: opts.write_windows, ..Measurement::with_noise(opts.cohort.meter_cv) };
+            let schedule = &cohort.schedules[spec.group];
+            let out = match opts.admission_h {
+                Some(k) => run_admission(spec, schedule, chosen[c], &settings, measurement, k),
+                None => run_patient(spec, schedule, chosen[c], &settings, measurement),
+            };
             let n = done.fetch_add(1, Ordering::Relaxed) + 1;
             if n.is_multiple_of(16) || n == jobs.len() as u64 {
                 bar.set(n);
@@ -162,8 +180,14 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         }
         w.flush()?;
     }
-    let summary =
-        Summary { engine_version: engine_version(), cohort: opts.cohort, advice: &settings, protocols: &summaries };
+    let summary = Summary {
+        engine_version: engine_version(),
+        cohort: opts.cohort,
+        admission_hours: opts.admission_h,
+        prior_provenance: opts.prior.as_ref().map(|p| &p.1),
+        advice: &settings,
+        protocols: &summaries,
+    };
     let mut f = std::fs::File::create(opts.out.join("summary.json"))?;
     serde_json::to_writer_pretty(&mut f, &summary)?;
     f.write_all(b"\n")?;

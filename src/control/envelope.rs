@@ -41,6 +41,24 @@ pub struct Envelope {
     pub measurement_var_mg2_dl2: f64,
 }
 
+/// With the ward's prior, `too_little_data` applies under this many hours of BG data (the prior
+/// carries what a short window cannot tell).
+pub const PRIOR_MIN_GLUCOSE_SPAN_H: f64 = 4.0;
+/// With the ward's prior, `too_little_data` applies under this many BG values.
+pub const PRIOR_MIN_GLUCOSE_VALUES: usize = 3;
+
+impl Envelope {
+    /// The envelope for fits with the ward's prior: advice from 4 h and 3 BG values on
+    /// ([`PRIOR_MIN_GLUCOSE_SPAN_H`], [`PRIOR_MIN_GLUCOSE_VALUES`]), the rest unchanged.
+    pub fn with_prior(self) -> Envelope {
+        Envelope {
+            min_glucose_span_h: self.min_glucose_span_h.min(PRIOR_MIN_GLUCOSE_SPAN_H),
+            min_glucose_values: self.min_glucose_values.min(PRIOR_MIN_GLUCOSE_VALUES),
+            ..self
+        }
+    }
+}
+
 impl Default for Envelope {
     fn default() -> Self {
         Self {

@@ -30,7 +30,8 @@ mod settings_file;
 
 pub use controller::Controller;
 pub use envelope::{
-    BoundKind, ControlAdvice, ControlInputs, ControllerDetail, Envelope, Guard, RiskBounds, Unavailable,
+    BoundKind, ControlAdvice, ControlInputs, ControllerDetail, Envelope, Guard, PRIOR_MIN_GLUCOSE_SPAN_H,
+    PRIOR_MIN_GLUCOSE_VALUES, RiskBounds, Unavailable,
 };
 pub use kind::ControllerKind;
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};

@@ -23,11 +23,29 @@
 //! This is a choice of ours beyond the spec's suggestion of "a profile over gamma": it makes the
 //! fit exact in three of the four parameters, deterministic, and fast (tens of microseconds for a
 //! typical window; see `benches/engine.rs`).
+//!
+//! # With the ward's prior: maximum a posteriori
+//!
+//! With a [`Prior`] (normal in `u = (ln G_b, ln gamma, ln beta, ln sigma)`, mean `m`, precision
+//! `P`) the fit minimises the negative log posterior
+//!
+//! ```text
+//! F(u) = nll(u) + 0.5 (u - m)' P (u - m)
+//! ```
+//!
+//! by the same method: for each `gamma` the other three logs are found exactly, now by Newton's
+//! method on `(ln G_b, ln beta, ln sigma)` (the prior makes the profile non-quadratic), started
+//! from the closed-form maximum-likelihood point at that `gamma` and held in the box bounds; the
+//! same scan and Brent refinement then search `ln gamma`. The gradient and Hessian are closed
+//! forms in the profile's sums, so a step costs a few exponentials, not a pass over the data.
+//! The posterior's observed information (the likelihood's Hessian plus `P`) gives the standard
+//! error of `ln beta` and how much of what is known of it came from the prior ([`Posterior`]).
 
 use argmin::core::{CostFunction, Error as ArgminError, Executor, State, TerminationReason, TerminationStatus};
 use argmin::solver::brent::BrentOpt;
 use serde::Serialize;
 
+use super::prior::{LN_BETA, Prior};
 use super::{EventGrid, Params, neg_log_likelihood};
 
 /// Box bounds of the fit, each `(low, high)`.
@@ -65,11 +83,13 @@ pub struct FitSettings {
     /// Brent iterations allowed per refined basin; a search cut short is reported as not
     /// converged.
     pub max_refine_iters: u64,
+    /// The ward's prior: with it the fit is maximum a posteriori, without it maximum likelihood.
+    pub prior: Option<Prior>,
 }
 
 impl Default for FitSettings {
     fn default() -> Self {
-        Self { bounds: Bounds::default(), max_refine_iters: 200 }
+        Self { bounds: Bounds::default(), max_refine_iters: 200, prior: None }
     }
 }
 
@@ -160,6 +180,19 @@ pub struct Fit {
     pub converged: bool,
     /// Identifiability warnings.
     pub warnings: Vec<FitWarning>,
+    /// With a prior: the posterior's uncertainty about `ln beta`, and the prior's part in it.
+    pub posterior: Option<Posterior>,
+}
+
+/// What the posterior says of `ln beta` (a fit with a prior).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Posterior {
+    /// Standard error of `ln beta` from the posterior's observed information, in [0, 1].
+    pub se_ln_beta: f64,
+    /// The prior's share of the posterior information of `ln beta`: the posterior variance of
+    /// `ln beta` over the prior's, in [0, 1]. Near 1 the data added little to the prior; near
+    /// 0 the data decided.
+    pub prior_share_ln_beta: f64,
 }
 
 /// Number of log-spaced `gamma` values scanned before refinement; measured choice, see the
@@ -168,7 +201,8 @@ const GAMMA_GRID_POINTS: usize = 48;
 /// How many of the grid's local minima are refined.
 const BASINS_REFINED: usize = 3;
 
-/// Fits the MSG model to the grid's glucose series by maximum likelihood within `bounds`.
+/// Fits the MSG model to the grid's glucose series within the settings' bounds: by maximum
+/// likelihood, or with a prior by maximum a posteriori.
 ///
 /// # Examples
 ///
@@ -192,13 +226,13 @@ pub fn fit(grid: &EventGrid, settings: &FitSettings) -> Result<Fit, FitError> {
     if grid.intervals.is_empty() {
         return Err(FitError::TooFewGlucoseValues(n_values));
     }
-    let profile = Profile { grid, bounds };
+    let profile = Profile { grid, bounds, prior: settings.prior.as_ref() };
 
     // Scan ln(gamma) on a grid.
     let (ln_lo, ln_hi) = (bounds.gamma_per_h.0.ln(), bounds.gamma_per_h.1.ln());
     let ln_grid: Vec<f64> =
         (0..GAMMA_GRID_POINTS).map(|k| ln_lo + (ln_hi - ln_lo) * k as f64 / (GAMMA_GRID_POINTS - 1) as f64).collect();
-    let values: Vec<f64> = ln_grid.iter().map(|&x| profile.nll_at_ln_gamma(x)).collect();
+    let values: Vec<f64> = ln_grid.iter().map(|&x| profile.objective_at_ln_gamma(x)).collect();
 
     let mut best_ln_gamma = ln_grid[0];
     let mut best_nll = f64::INFINITY;
@@ -267,12 +301,13 @@ pub fn fit(grid: &EventGrid, settings: &FitSettings) -> Result<Fit, FitError> {
         }
     }
 
-    Ok(Fit { params, neg_log_likelihood: nll, bg_values_used: n_values, converged, warnings })
+    let posterior = settings.prior.as_ref().map(|prior| posterior(grid, &params, prior));
+    Ok(Fit { params, neg_log_likelihood: nll, bg_values_used: n_values, converged, warnings, posterior })
 }
 
 /// Standard error of `ln beta` from the observed information: the numerical Hessian of the
 /// exact negative log-likelihood at `params`, in the log parameters
-/// `(ln G_b, ln gamma, ln sigma, ln beta)`, inverted; the square root of its `ln beta` entry,
+/// `(ln G_b, ln gamma, ln beta, ln sigma)`, inverted; the square root of its `ln beta` entry,
 /// clamped to [0, 1]. An information matrix that cannot be inverted, or gives no positive
 /// variance, means the data say nothing about `beta`: 1.
 ///
@@ -280,18 +315,50 @@ pub fn fit(grid: &EventGrid, settings: &FitSettings) -> Result<Fit, FitError> {
 /// form in the other three parameters (the sums of the profile), so the 33 evaluations need the
 /// grid's exponentials at three values of `gamma` only.
 pub fn ln_beta_standard_error(grid: &EventGrid, params: &Params) -> f64 {
+    observed_information(grid, params).map_or(SE_MAX, |h| ln_beta_variance(&h).map_or(SE_MAX, se_of))
+}
+
+/// The posterior's view of `ln beta` at `params` under `prior`: the likelihood's observed
+/// information plus the prior's precision, inverted. Without usable information from the data
+/// the posterior is the prior (share 1).
+pub fn posterior(grid: &EventGrid, params: &Params, prior: &Prior) -> Posterior {
+    let p = prior.precision();
+    let precision = nalgebra::Matrix4::from_fn(|i, j| p[i][j]);
+    let information = observed_information(grid, params).map_or(precision, |h| h + precision);
+    let prior_var = prior.covariance()[LN_BETA][LN_BETA];
+    let var = ln_beta_variance(&information).unwrap_or(prior_var);
+    Posterior { se_ln_beta: se_of(var), prior_share_ln_beta: (var / prior_var).clamp(0.0, 1.0) }
+}
+
+/// The largest standard error of `ln beta` reported: a factor e either way.
+const SE_MAX: f64 = 1.0;
+
+fn se_of(var: f64) -> f64 {
+    var.sqrt().clamp(0.0, SE_MAX)
+}
+
+/// The `ln beta` entry of the inverse of an information matrix, when it is a positive number.
+fn ln_beta_variance(information: &nalgebra::Matrix4<f64>) -> Option<f64> {
+    let inv = information.try_inverse()?;
+    let v = inv[(LN_BETA, LN_BETA)];
+    (v.is_finite() && v > 0.0).then_some(v)
+}
+
+/// The numerical Hessian of the negative log-likelihood at `params` in the prior's coordinates
+/// `(ln G_b, ln gamma, ln beta, ln sigma)`; `None` without intervals or with a parameter whose
+/// log is not finite.
+fn observed_information(grid: &EventGrid, params: &Params) -> Option<nalgebra::Matrix4<f64>> {
     const H: f64 = 1e-4;
-    const MAX: f64 = 1.0;
     let bounds = Bounds::default();
-    let profile = Profile { grid, bounds: &bounds };
+    let profile = Profile { grid, bounds: &bounds, prior: None };
     let x0 = [
         params.basal_glucose_mg_dl.ln(),
         params.gamma_per_h.ln(),
-        params.sigma_mg_dl.ln(),
         params.beta_mg_dl_per_u.ln(),
+        params.sigma_mg_dl.ln(),
     ];
     if grid.intervals.is_empty() || x0.iter().any(|x| !x.is_finite()) {
-        return MAX;
+        return None;
     }
     // Sums at gamma e^-H, gamma, gamma e^H.
     let sums: [Sums; 3] = [-1.0, 0.0, 1.0].map(|k| profile.sums((x0[1] + k * H).exp()));
@@ -299,8 +366,8 @@ pub fn ln_beta_standard_error(grid: &EventGrid, params: &Params) -> f64 {
     let f = |steps: [f64; 4]| -> f64 {
         let s = &sums[(steps[1] as i32 + 1) as usize];
         let basal = (x0[0] + steps[0] * H).exp();
-        let sigma2 = (2.0 * (x0[2] + steps[2] * H)).exp();
-        let beta = (x0[3] + steps[3] * H).exp();
+        let beta = (x0[2] + steps[2] * H).exp();
+        let sigma2 = (2.0 * (x0[3] + steps[3] * H)).exp();
         s.half_ln_2pi_w + 0.5 * s.k * sigma2.ln() + 0.5 * sum_of_squares(s, basal, beta) / sigma2
     };
     let unit = |i: usize, v: f64| {
@@ -323,10 +390,7 @@ pub fn ln_beta_standard_error(grid: &EventGrid, params: &Params) -> f64 {
             hessian[(j, i)] = v;
         }
     }
-    match hessian.try_inverse() {
-        Some(inv) if inv[(3, 3)].is_finite() && inv[(3, 3)] > 0.0 => inv[(3, 3)].sqrt().clamp(0.0, MAX),
-        _ => MAX,
-    }
+    hessian.iter().all(|v| v.is_finite()).then_some(hessian)
 }
 
 /// Brent's method on `ln gamma` over `[lo, hi]`: `(ln_gamma, nll, converged)`.
@@ -345,11 +409,13 @@ fn refine(profile: &Profile<'_>, lo: f64, hi: f64, max_iters: u64) -> Option<(f6
     v.is_finite().then_some((x, v, ok))
 }
 
-/// The likelihood profiled over `(G_b, beta, sigma)` as a function of `gamma`.
+/// The likelihood (with a prior: the posterior) profiled over `(G_b, beta, sigma)` as a
+/// function of `gamma`.
 #[derive(Clone, Copy)]
 struct Profile<'a> {
     grid: &'a EventGrid,
     bounds: &'a Bounds,
+    prior: Option<&'a Prior>,
 }
 
 /// Weighted least-squares sums at one `gamma`.
@@ -368,11 +434,23 @@ impl CostFunction for Profile<'_> {
     type Output = f64;
 
     fn cost(&self, ln_gamma: &f64) -> Result<f64, ArgminError> {
-        Ok(self.nll_at_ln_gamma(*ln_gamma))
+        Ok(self.objective_at_ln_gamma(*ln_gamma))
     }
 }
 
 impl Profile<'_> {
+    /// The profiled negative log-likelihood, or with a prior the profiled negative log
+    /// posterior (up to a constant), at `ln gamma`.
+    fn objective_at_ln_gamma(&self, ln_gamma: f64) -> f64 {
+        match self.prior {
+            None => self.nll_at_ln_gamma(ln_gamma),
+            Some(prior) => {
+                let gamma = ln_gamma.exp().clamp(self.bounds.gamma_per_h.0, self.bounds.gamma_per_h.1);
+                self.map_at(&self.sums(gamma), gamma, prior).1
+            }
+        }
+    }
+
     fn nll_at_ln_gamma(&self, ln_gamma: f64) -> f64 {
         let gamma = ln_gamma.exp().clamp(self.bounds.gamma_per_h.0, self.bounds.gamma_per_h.1);
         let sums = self.sums(gamma);
@@ -384,6 +462,9 @@ impl Profile<'_> {
 
     fn params_at(&self, gamma: f64) -> Params {
         let sums = self.sums(gamma);
+        if let Some(prior) = self.prior {
+            return self.map_at(&sums, gamma, prior).0;
+        }
         let (basal, beta) = self.best_basal_beta(&sums);
         let s = sum_of_squares(&sums, basal, beta);
         Params {
@@ -392,6 +473,99 @@ impl Profile<'_> {
             sigma_mg_dl: self.best_sigma(&sums, s),
             beta_mg_dl_per_u: beta,
         }
+    }
+
+    /// The posterior mode over `v = (ln G_b, ln beta, ln sigma)` at this `gamma`, and the
+    /// negative log posterior there. Newton's method from the maximum-likelihood point, each
+    /// step halved until it lowers the objective, every iterate held in the box.
+    ///
+    /// With `e = exp(-2 ln sigma)`, `x1 = G_b`, `x2 = beta` and `S` the weighted sum of squares,
+    /// the likelihood part is `c + K ln sigma + S e / 2`; `dS/d ln x1 = x1 S_1` with
+    /// `S_1 = 2 (m11 x1 + m12 x2 - b1)` (likewise for `x2`), and its second derivatives follow.
+    fn map_at(&self, sums: &Sums, gamma: f64, prior: &Prior) -> (Params, f64) {
+        const MAX_STEPS: usize = 30;
+        let b = self.bounds;
+        let lo = [b.basal_glucose_mg_dl.0.ln(), b.beta_mg_dl_per_u.0.ln(), b.sigma_mg_dl.0.ln()];
+        let hi = [b.basal_glucose_mg_dl.1.ln(), b.beta_mg_dl_per_u.1.ln(), b.sigma_mg_dl.1.ln()];
+        let clamp = |v: [f64; 3]| -> [f64; 3] { std::array::from_fn(|i| v[i].clamp(lo[i], hi[i])) };
+        let ln_gamma = gamma.ln();
+        let (m, p) = (prior.mean(), prior.precision());
+        // The prior's coordinates of v: 0, 2 and 3 (gamma is 1).
+        const AT: [usize; 3] = [0, 2, 3];
+        let full = |v: &[f64; 3]| [v[0], ln_gamma, v[1], v[2]];
+        let objective = |v: &[f64; 3]| -> f64 {
+            let (x1, x2) = (v[0].exp(), v[1].exp());
+            let s = sum_of_squares(sums, x1, x2);
+            sums.half_ln_2pi_w + sums.k * v[2] + 0.5 * s * (-2.0 * v[2]).exp() + prior.neg_log_density(&full(v))
+        };
+        let (basal, beta) = self.best_basal_beta(sums);
+        let sigma = self.best_sigma(sums, sum_of_squares(sums, basal, beta));
+        let mut v = clamp([basal.ln(), beta.ln(), sigma.ln()]);
+        let mut f = objective(&v);
+        let [m11, m12, m22] = sums.m;
+        for _ in 0..MAX_STEPS {
+            let (x1, x2, e) = (v[0].exp(), v[1].exp(), (-2.0 * v[2]).exp());
+            let s = sum_of_squares(sums, x1, x2);
+            let s1 = 2.0 * (m11 * x1 + m12 * x2 - sums.b[0]);
+            let s2 = 2.0 * (m12 * x1 + m22 * x2 - sums.b[1]);
+            let (d1, d2) = (x1 * s1, x2 * s2);
+            let mut g = nalgebra::Vector3::new(0.5 * e * d1, 0.5 * e * d2, sums.k - s * e);
+            let mut h = nalgebra::Matrix3::new(
+                0.5 * e * (d1 + 2.0 * m11 * x1 * x1),
+                e * m12 * x1 * x2,
+                -e * d1,
+                e * m12 * x1 * x2,
+                0.5 * e * (d2 + 2.0 * m22 * x2 * x2),
+                -e * d2,
+                -e * d1,
+                -e * d2,
+                2.0 * s * e,
+            );
+            let u = full(&v);
+            for (a, &i) in AT.iter().enumerate() {
+                g[a] += (0..4).map(|j| p[i][j] * (u[j] - m[j])).sum::<f64>();
+                for (c, &j) in AT.iter().enumerate() {
+                    h[(a, c)] += p[i][j];
+                }
+            }
+            // Newton's direction where the Hessian is positive definite, else a damped one.
+            let mut damping = 1e-6 * (1.0 + h.diagonal().abs().max());
+            let mut step = g;
+            for attempt in 0..16 {
+                let shifted = if attempt == 0 { h } else { h + nalgebra::Matrix3::identity() * damping };
+                if let Some(ch) = shifted.cholesky() {
+                    step = ch.solve(&g);
+                    break;
+                }
+                if attempt > 0 {
+                    damping *= 10.0;
+                }
+            }
+            let mut t = 1.0;
+            let mut moved = false;
+            while t > 1e-8 {
+                let candidate = clamp(std::array::from_fn(|i| v[i] - t * step[i]));
+                let fc = objective(&candidate);
+                if fc < f {
+                    let change = (0..3).map(|i| (candidate[i] - v[i]).abs()).fold(0.0, f64::max);
+                    v = candidate;
+                    f = fc;
+                    moved = change > 1e-10;
+                    break;
+                }
+                t *= 0.5;
+            }
+            if !moved {
+                break;
+            }
+        }
+        let params = Params {
+            basal_glucose_mg_dl: v[0].exp(),
+            gamma_per_h: gamma,
+            sigma_mg_dl: v[2].exp(),
+            beta_mg_dl_per_u: v[1].exp(),
+        };
+        (params, f)
     }
 
     fn sums(&self, gamma: f64) -> Sums {
@@ -502,7 +676,7 @@ mod tests {
     fn the_profiled_likelihood_equals_the_direct_one() {
         let grid = window();
         let bounds = Bounds::default();
-        let profile = Profile { grid: &grid, bounds: &bounds };
+        let profile = Profile { grid: &grid, bounds: &bounds, prior: None };
         for gamma in [0.02, 0.3, 1.7, 4.0] {
             let p = profile.params_at(gamma);
             assert_relative_eq!(
@@ -554,6 +728,102 @@ mod tests {
         assert!(fit(&grid, &FitSettings::default()).unwrap().converged);
         let short = FitSettings { max_refine_iters: 1, ..FitSettings::default() };
         assert!(!fit(&grid, &short).unwrap().converged);
+    }
+
+    fn prior_around(p: &Params, var: f64) -> Prior {
+        let mean = [p.basal_glucose_mg_dl.ln(), p.gamma_per_h.ln(), p.beta_mg_dl_per_u.ln(), p.sigma_mg_dl.ln()];
+        let cov = std::array::from_fn(|i| std::array::from_fn(|j| if i == j { var } else { 0.0 }));
+        Prior::new(mean, cov).unwrap()
+    }
+
+    fn logs(p: &Params) -> [f64; 4] {
+        [p.basal_glucose_mg_dl.ln(), p.gamma_per_h.ln(), p.beta_mg_dl_per_u.ln(), p.sigma_mg_dl.ln()]
+    }
+
+    fn from_logs(u: [f64; 4]) -> Params {
+        Params {
+            basal_glucose_mg_dl: u[0].exp(),
+            gamma_per_h: u[1].exp(),
+            beta_mg_dl_per_u: u[2].exp(),
+            sigma_mg_dl: u[3].exp(),
+        }
+    }
+
+    #[test]
+    fn a_map_fit_beats_nearby_points_of_the_posterior_computed_directly() {
+        let grid = window();
+        let mle = fit(&grid, &FitSettings::default()).unwrap();
+        // A prior centred away from the MLE, correlated, so the mode sits between the two.
+        let mut centre = logs(&mle.params);
+        centre[0] += 0.2;
+        centre[2] -= 0.5;
+        let cov = [[0.02, 0.0, 0.01, 0.0], [0.0, 0.5, 0.05, 0.0], [0.01, 0.05, 0.1, 0.0], [0.0, 0.0, 0.0, 0.2]];
+        let prior = Prior::new(centre, cov).unwrap();
+        let settings = FitSettings { prior: Some(prior), ..FitSettings::default() };
+        let map = fit(&grid, &settings).unwrap();
+        assert!(map.converged);
+        let posterior = |u: [f64; 4]| neg_log_likelihood(&grid, &from_logs(u)) + prior.neg_log_density(&u);
+        let at = logs(&map.params);
+        let best = posterior(at);
+        for i in 0..4 {
+            for d in [0.01, -0.01, 0.002, -0.002] {
+                let mut u = at;
+                u[i] += d;
+                assert!(posterior(u) >= best - 1e-9, "moving coordinate {i} by {d} improved the posterior");
+            }
+        }
+        // The mode lies between the data's answer and the prior's.
+        let b = |p: &Params| p.beta_mg_dl_per_u.ln();
+        assert!(b(&map.params) < b(&mle.params) && b(&map.params) > centre[2], "ln beta {}", b(&map.params));
+        // Its likelihood is the direct algorithm's at its parameters.
+        assert_relative_eq!(map.neg_log_likelihood, neg_log_likelihood(&grid, &map.params), max_relative = 1e-12);
+    }
+
+    #[test]
+    fn a_vague_prior_gives_the_mle_and_a_sharp_one_gives_the_prior() {
+        let grid = window();
+        let mle = fit(&grid, &FitSettings::default()).unwrap();
+        assert!(mle.posterior.is_none());
+        let vague = FitSettings { prior: Some(prior_around(&mle.params, 1e6)), ..FitSettings::default() };
+        let f = fit(&grid, &vague).unwrap();
+        for (a, b) in logs(&f.params).iter().zip(logs(&mle.params)) {
+            assert_relative_eq!(*a, b, epsilon = 1e-4);
+        }
+        let p = f.posterior.unwrap();
+        assert!(p.prior_share_ln_beta < 1e-4, "a vague prior holds {}", p.prior_share_ln_beta);
+        assert_relative_eq!(p.se_ln_beta, ln_beta_standard_error(&grid, &f.params), max_relative = 1e-3);
+
+        let target = Params { basal_glucose_mg_dl: 140.0, gamma_per_h: 0.3, sigma_mg_dl: 25.0, beta_mg_dl_per_u: 6.0 };
+        let sharp = FitSettings { prior: Some(prior_around(&target, 1e-8)), ..FitSettings::default() };
+        let f = fit(&grid, &sharp).unwrap();
+        for (a, b) in logs(&f.params).iter().zip(logs(&target)) {
+            assert_relative_eq!(*a, b, epsilon = 1e-3);
+        }
+        let p = f.posterior.unwrap();
+        assert!(p.prior_share_ln_beta > 0.999, "a sharp prior holds {}", p.prior_share_ln_beta);
+        assert!(p.se_ln_beta < 1e-3);
+    }
+
+    #[test]
+    fn two_glucose_values_with_a_prior_still_give_a_finite_mode() {
+        let data = PatientData {
+            glucose: vec![
+                Observation { t_h: 0.0, glucose_mg_dl: 190.0 },
+                Observation { t_h: 2.0, glucose_mg_dl: 172.0 },
+                Observation { t_h: 3.5, glucose_mg_dl: 165.0 },
+            ],
+            insulin_u_per_h: StepFunction { initial: 2.0, changes: vec![(1.0, 3.0)] },
+            nutrition_mg_dl_per_h: StepFunction::constant(40.0),
+        };
+        let grid = EventGrid::new(&data);
+        let target = Params { basal_glucose_mg_dl: 140.0, gamma_per_h: 0.3, sigma_mg_dl: 25.0, beta_mg_dl_per_u: 6.0 };
+        let settings = FitSettings { prior: Some(prior_around(&target, 0.25)), ..FitSettings::default() };
+        let f = fit(&grid, &settings).unwrap();
+        assert!(f.converged && f.neg_log_likelihood.is_finite());
+        // Two intervals say little: the prior carries most of what is known of beta.
+        let share = f.posterior.unwrap().prior_share_ln_beta;
+        assert!(share > 0.5 && share <= 1.0, "share {share}");
+        assert!(f.warnings.iter().all(|w| !matches!(w, FitWarning::AtBound { .. })), "{:?}", f.warnings);
     }
 
     #[test]

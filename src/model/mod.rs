@@ -23,11 +23,15 @@ mod data;
 mod fit;
 mod forecast;
 mod likelihood;
+mod prior;
 
 pub use data::{EventGrid, Interval, Observation, PatientData, Segment, StepFunction};
-pub use fit::{Bounds, Fit, FitError, FitSettings, FitWarning, fit, ln_beta_standard_error};
+pub use fit::{Bounds, Fit, FitError, FitSettings, FitWarning, Posterior, fit, ln_beta_standard_error, posterior};
 pub use forecast::{ForecastPoint, StateEstimate, forecast, predict_state};
 pub use likelihood::{last_innovation_z, neg_log_likelihood, step};
+pub use prior::{
+    LN_BETA, Learned, MIN_PRIOR_PATIENTS, PRIOR_FORMAT, PRIOR_PARAMETERS, Prior, PriorError, PriorFile, PriorProvenance,
+};
 
 use serde::Serialize;
 

@@ -22,6 +22,7 @@ mod callers;
 mod cds;
 mod feedback;
 mod pages;
+pub mod prior;
 mod sessions;
 
 use std::sync::Arc;
@@ -34,6 +35,7 @@ use crate::digest::sha256;
 use crate::fhir::{self, BundleContext, Formulas};
 use crate::keys::Role;
 use crate::local_time::WardZone;
+use crate::model::{Prior, PriorProvenance};
 use crate::protocol::Charts;
 use crate::store::ports::*;
 use crate::store::{Appended, NewRecord, Store, StoreError, StoredRecord};
@@ -77,6 +79,9 @@ pub struct Engine {
     /// Where the risk settings in force came from (`--risk-settings`, or the shipped default);
     /// recorded with every audit record.
     pub risk_provenance: Provenance,
+    /// Where the ward's prior in the settings came from (`--prior`), recorded with every audit
+    /// record; `None` without a prior.
+    pub prior_provenance: Option<PriorProvenance>,
 }
 
 impl Engine {
@@ -89,7 +94,14 @@ impl Engine {
             formulas: Formulas::default(),
             zone: WardZone::default(),
             risk_provenance: shipped_provenance(),
+            prior_provenance: None,
         }
+    }
+
+    /// This engine with the ward's prior of a prior file: maximum-a-posteriori fits and the
+    /// envelope's limits for them ([`AdviceSettings::with_prior`]).
+    pub fn with_prior(self, prior: Prior, provenance: PriorProvenance) -> Self {
+        Engine { settings: self.settings.with_prior(prior), prior_provenance: Some(provenance), ..self }
     }
 
     /// The settings as the audit record keeps them: fit, controller (with its risk settings)
@@ -98,6 +110,9 @@ impl Engine {
         let mut value = serde_json::to_value(self.settings).ok()?;
         if let Some(map) = value.as_object_mut() {
             map.insert("risk_settings_provenance".into(), serde_json::to_value(&self.risk_provenance).ok()?);
+            if let Some(prior) = &self.prior_provenance {
+                map.insert("prior_provenance".into(), serde_json::to_value(prior).ok()?);
+            }
         }
         Some(value)
     }

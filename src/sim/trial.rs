@@ -452,18 +452,131 @@ pub fn run_patient(
     times.extend(schedule.feed_ml_per_h.change_times_between(WINDOW_H, final_h));
     times.sort_by(f64::total_cmp);
     times.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
-    let controller_arms = controllers
+    let controller_arms = controller_arms(&course, chart, controllers, &times, final_h, measurement)?;
+
+    p.arm.insulin_u_per_h = p.insulin.clone();
+    Ok(PatientOutcome {
+        id: spec.id,
+        group: spec.group,
+        protocol: chart.id().to_string(),
+        training_bg,
+        protocol_arm: p.arm,
+        controller_arms,
+    })
+}
+
+/// One arm per controller from the shared state `course`, each with its own meter stream.
+fn controller_arms(
+    course: &Course<'_>,
+    chart: &Chart,
+    controllers: &[AdviceSettings],
+    times: &[f64],
+    final_h: f64,
+    measurement: Measurement,
+) -> Result<Vec<ControllerArm>, TrialError> {
+    controllers
         .iter()
         .map(|settings| {
             let kind = settings.controller.kind();
             // Each controller has its own meter stream, whichever others run.
             let mut fork = course.fork(kind.stream());
             fork.dextrose_in_windows = kind.sees_dextrose();
-            let arm = controller_arm(fork, chart, settings, &times, final_h, measurement)?;
+            let arm = controller_arm(fork, chart, settings, times, final_h, measurement)?;
             Ok(ControllerArm { controller: kind, arm })
         })
-        .collect::<Result<Vec<_>, TrialError>>()?;
+        .collect()
+}
 
+/// A new admission under one chart: the chart doses from the first BG at admission (time 0);
+/// the controller arms take over at the chart's first intervention at or after `admission_h`
+/// hours, from the same state and records, so that their windows hold only those hours of
+/// data. Every arm is evaluated on the values measured after the switch, up to 24 h after
+/// `admission_h`. The group's training insulin and the patient's training BG times are not
+/// used: the chart decides both from admission on.
+pub fn run_admission(
+    spec: &PatientSpec,
+    schedule: &Schedule,
+    chart: &Chart,
+    controllers: &[AdviceSettings],
+    measurement: Measurement,
+    admission_h: f64,
+) -> Result<PatientOutcome, TrialError> {
+    let end_h = admission_h + WINDOW_H;
+    let weight = spec.params.weight_kg;
+    let carbs = schedule.carbs_g_per_l;
+    let nutrition = StepFunction {
+        initial: nutrition_mg_dl_per_h(schedule.feed_ml_per_h.initial, carbs, weight),
+        changes: schedule
+            .feed_ml_per_h
+            .changes
+            .iter()
+            .map(|&(t, f)| (t, nutrition_mg_dl_per_h(f, carbs, weight)))
+            .collect(),
+    };
+    let mut p = Course {
+        spec,
+        schedule,
+        chart,
+        patient: VirtualPatient::new(spec.params, spec.g0_mg_dl),
+        glucose: Vec::new(),
+        insulin: StepFunction::constant(0.0),
+        nutrition,
+        meter: Meter { cv: measurement.meter_cv, bias: measurement.meter_bias, rng: stream(spec.noise_seed, 0, 0) },
+        dextrose_in_windows: false,
+        dextrose: Vec::new(),
+        arm: Arm {
+            eval_times_h: Vec::new(),
+            eval_bg_mg_dl: Vec::new(),
+            interventions: Vec::new(),
+            insulin_u_per_h: StepFunction::default(),
+            forecasts: Vec::new(),
+            windows: Vec::new(),
+            requests: Vec::new(),
+        },
+    };
+    p.glucose.push(Observation { t_h: 0.0, glucose_mg_dl: p.meter.read(spec.g0_mg_dl) });
+    // The chart's arm from admission; the state at the switch is kept for the controllers.
+    let mut switch: Option<(f64, Course<'_>)> = None;
+    let mut t = 0.0;
+    loop {
+        if switch.is_none() && t >= admission_h - 1e-9 {
+            let mut at_switch = p.fork(0);
+            at_switch.arm.interventions.clear();
+            switch = Some((t, at_switch));
+        }
+        let w = p.window(t);
+        let input = ChartInput::from_history(&w.data.glucose, &w.data.insulin_u_per_h, w.start_h(), 0.0)
+            .ok_or(AdviceError::NoGlucose)?;
+        let advice = chart.advise(&input)?;
+        let next = ((t + advice.next_check_after_h) * 60.0).round() / 60.0;
+        if next > end_h + 1e-9 {
+            break;
+        }
+        p.apply_chart(t, &advice, false);
+        p.measure(next, switch.is_some());
+        t = next;
+    }
+    let final_h = t;
+    let training_bg: Vec<Observation> = match &switch {
+        Some((_, c)) => c.glucose.clone(),
+        None => p.glucose.clone(),
+    };
+    let controller_arms = match &switch {
+        Some((t_switch, at_switch)) => {
+            // The chart's times from the switch on, plus the nutrition changes in between.
+            let mut times: Vec<f64> =
+                p.arm.interventions.iter().map(|i| i.t_h).filter(|&x| x >= t_switch - 1e-9).collect();
+            times.extend(schedule.feed_ml_per_h.change_times_between(*t_switch, final_h));
+            times.sort_by(f64::total_cmp);
+            times.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
+            controller_arms(at_switch, chart, controllers, &times, final_h, measurement)?
+        }
+        None => Vec::new(),
+    };
+    // The chart's arm counts, as the controllers' do, its interventions from the switch on.
+    if let Some((t_switch, _)) = &switch {
+        p.arm.interventions.retain(|i| i.t_h >= t_switch - 1e-9);
+    }
     p.arm.insulin_u_per_h = p.insulin.clone();
     Ok(PatientOutcome {
         id: spec.id,

@@ -8,7 +8,7 @@ mod recommendation;
 
 pub use recommendation::{
     Coded, ForecastOut, ForecastSection, GuardOut, HoldSection, LqgSection, ModelSection, OrderSection, ParamsSection,
-    ProtocolAdvice, Recommendation, RiskOut, RiskSection, precision, round_significant, round_to,
+    PriorSection, ProtocolAdvice, Recommendation, RiskOut, RiskSection, precision, round_significant, round_to,
 };
 
 use serde::{Deserialize, Serialize};

@@ -36,6 +36,8 @@ pub mod precision {
     /// 300 simulated days (a 5-minute CGM day: 1.173 recorded, 1.181 from the record); five
     /// reproduce all of them (`tests/engine/model_numerics.rs`).
     pub const PARAMETER_SIGNIFICANT_DIGITS: i32 = 5;
+    /// Shares (the prior's part of what is known): 2 decimals, a percentage point.
+    pub const SHARE: i32 = 2;
 }
 
 /// `x` rounded to `digits` significant digits.
@@ -331,6 +333,18 @@ pub struct ModelSection {
     pub converged: bool,
     /// Identifiability warnings.
     pub warnings: Vec<Coded>,
+    /// Present when the fit used the ward's prior (maximum a posteriori); absent for a
+    /// maximum-likelihood fit. The prior's provenance is in the audit record's settings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior: Option<PriorSection>,
+}
+
+/// How much the ward's prior carried in a fit.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PriorSection {
+    /// The prior's share of the posterior information of ln beta (0: the data decided; 1: the
+    /// data added nothing to the prior), to two decimals.
+    pub share_of_ln_beta_information: f64,
 }
 
 /// Forecasts under each advice.
@@ -418,6 +432,9 @@ impl Recommendation {
             bg_values_used: f.bg_values_used,
             converged: f.converged,
             warnings: f.warnings.iter().map(|w| Coded { code: w.code().to_string(), message: w.message() }).collect(),
+            prior: f.posterior.map(|p| PriorSection {
+                share_of_ln_beta_information: round_to(p.prior_share_ln_beta, precision::SHARE),
+            }),
         });
         let next_check_at = at(chart_advice.next_check_after_h);
         let hold = chart_advice.hold.map(|h| match h {
