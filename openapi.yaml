@@ -65,6 +65,12 @@ info:
     pairs, patients, date, engine) under `settings.risk_settings_provenance`. No field of this
     API was added, removed or renamed.
 
+    The ward's prior (`--prior FILE`, written by `glycemic-cds prior`): one optional field is
+    added, `model.prior`, present only when the service runs with a prior; without one nothing
+    changes. With it, `too_little_data` applies under 4 h or 3 BG values (instead of 12 h or 6)
+    and `short_window` says how much the prior carried. Every audit record made with a prior
+    holds its provenance under `settings.prior_provenance`.
+
     Research software: not validated clinically.
   license:
     name: MIT OR Apache-2.0
@@ -926,6 +932,18 @@ components:
         warnings:
           type: array
           items: { $ref: '#/components/schemas/Coded' }
+        prior:
+          type: object
+          additionalProperties: false
+          required: [share_of_ln_beta_information]
+          description: >-
+            Present only when the service runs with the ward's prior (`--prior`): the fit is then
+            maximum a posteriori, and advice is given from 4 h and 3 BG values on. The prior's
+            share of what is known of the insulin effect (ln beta): 0 when the data decided, 1
+            when they added nothing. The prior's provenance is in the audit record's
+            `settings.prior_provenance`.
+          properties:
+            share_of_ln_beta_information: { type: number, minimum: 0, maximum: 1 }
 
     ForecastPoint:
       type: object

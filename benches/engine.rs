@@ -1,6 +1,8 @@
 //! Criterion benchmarks of the engine on the shipped example windows.
 //!
-//! - `fit/*`: the MSG fit alone on a validated window;
+//! - `fit/*`: the MSG fit alone on a validated window (maximum likelihood);
+//! - `fit_map/*`: the same fit with the ward's prior of `examples/prior-ward.json` (maximum a
+//!   posteriori, with the posterior's standard error of ln beta);
 //! - `recommend/*`: fit + chart + controller + forecasts, from a validated window to the wire
 //!   recommendation (rounded, absolute times);
 //! - `end_to_end/*`: JSON bytes in, JSON bytes out through the application layer's one path
@@ -27,12 +29,17 @@ fn benches(c: &mut Criterion) {
     let charts = Charts::shipped();
     let settings = AdviceSettings::default();
     let engine = Engine::new(charts.clone(), settings);
+    let (_, prior) = model::PriorFile::parse(&read("prior-ward.json")).unwrap();
     for (label, file) in [("typical", "window-typical.json"), ("dense", "window-dense.json")] {
         let bytes = read(file);
         let window = Window::from_json(&bytes, &charts).unwrap();
         let chart = charts.get(&window.protocol_id).unwrap();
         c.bench_function(&format!("fit/{label}"), |b| {
             b.iter(|| model::fit(&EventGrid::new(black_box(&window.data)), &FitSettings::default()).unwrap())
+        });
+        let map = FitSettings { prior: Some(prior), ..FitSettings::default() };
+        c.bench_function(&format!("fit_map/{label}"), |b| {
+            b.iter(|| model::fit(&EventGrid::new(black_box(&window.data)), &map).unwrap())
         });
         c.bench_function(&format!("recommend/{label}"), |b| {
             b.iter(|| {

@@ -69,7 +69,14 @@ pub struct ControllerSummary {
     pub fallbacks: usize,
     /// How well the forecasts matched the next measured BG.
     pub calibration: Calibration,
+    /// The same for decisions on short windows (under [`SHORT_WINDOW_H`] of BG data): new
+    /// admissions, where a prior carries part of the fit.
+    pub short_windows: Calibration,
 }
+
+/// Windows with fewer hours of BG data than this count as short (the `short_window` warning's
+/// limit).
+pub const SHORT_WINDOW_H: f64 = 20.0;
 
 /// The calibration of a controller arm's forecasts against the next measured BG.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -160,9 +167,9 @@ fn arm_regions<'a>(arms: impl Iterator<Item = &'a crate::sim::trial::Arm> + Clon
     }
 }
 
-/// The calibration of the forecasts of some arms.
-pub fn calibration<'a>(arms: impl Iterator<Item = &'a crate::sim::trial::Arm>) -> Calibration {
-    let mut all: Vec<crate::sim::trial::CheckedForecast> = arms.flat_map(|a| a.forecasts.iter().copied()).collect();
+/// The calibration of some forecasts.
+pub fn calibration(forecasts: impl Iterator<Item = crate::sim::trial::CheckedForecast>) -> Calibration {
+    let mut all: Vec<crate::sim::trial::CheckedForecast> = forecasts.collect();
     let n = all.len();
     let inside = all.iter().filter(|f| (0.05..=0.95).contains(&f.pit)).count();
     all.sort_by(|a, b| a.p_below_80.total_cmp(&b.p_below_80));
@@ -210,7 +217,10 @@ pub fn summarise(
                     mean: paired(&diff(|x| x.2)),
                     regions: arm_regions(arms(), target),
                     fallbacks: arms().map(|a| a.interventions.iter().filter(|i| i.fallback).count()).sum(),
-                    calibration: calibration(arms()),
+                    calibration: calibration(arms().flat_map(|a| a.forecasts.iter().copied())),
+                    short_windows: calibration(
+                        arms().flat_map(|a| a.forecasts.iter().copied()).filter(|f| f.data_h < SHORT_WINDOW_H),
+                    ),
                 },
             )
         })

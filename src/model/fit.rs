@@ -85,11 +85,16 @@ pub struct FitSettings {
     pub max_refine_iters: u64,
     /// The ward's prior: with it the fit is maximum a posteriori, without it maximum likelihood.
     pub prior: Option<Prior>,
+    /// Log-spaced `gamma` values scanned before refinement by a fit with a prior (one without
+    /// scans [`GAMMA_GRID_POINTS`]). The prior smooths the profile over `gamma`, so fewer
+    /// values find its basin; each costs a Newton search. A measured choice: see
+    /// `a_coarse_scan_finds_the_mode_of_a_fine_one` in `tests/engine/prior.rs`.
+    pub map_gamma_grid_points: usize,
 }
 
 impl Default for FitSettings {
     fn default() -> Self {
-        Self { bounds: Bounds::default(), max_refine_iters: 200, prior: None }
+        Self { bounds: Bounds::default(), max_refine_iters: 200, prior: None, map_gamma_grid_points: 20 }
     }
 }
 
@@ -197,7 +202,7 @@ pub struct Posterior {
 
 /// Number of log-spaced `gamma` values scanned before refinement; measured choice, see the
 /// module docs of the tests (`fit_finds_the_global_optimum...`).
-const GAMMA_GRID_POINTS: usize = 48;
+pub const GAMMA_GRID_POINTS: usize = 48;
 /// How many of the grid's local minima are refined.
 const BASINS_REFINED: usize = 3;
 
@@ -226,12 +231,13 @@ pub fn fit(grid: &EventGrid, settings: &FitSettings) -> Result<Fit, FitError> {
     if grid.intervals.is_empty() {
         return Err(FitError::TooFewGlucoseValues(n_values));
     }
-    let profile = Profile { grid, bounds, prior: settings.prior.as_ref() };
+    let warm = std::cell::Cell::new([f64::NAN; 3]);
+    let profile = Profile { grid, bounds, prior: settings.prior.as_ref(), warm: Some(&warm) };
 
     // Scan ln(gamma) on a grid.
     let (ln_lo, ln_hi) = (bounds.gamma_per_h.0.ln(), bounds.gamma_per_h.1.ln());
-    let ln_grid: Vec<f64> =
-        (0..GAMMA_GRID_POINTS).map(|k| ln_lo + (ln_hi - ln_lo) * k as f64 / (GAMMA_GRID_POINTS - 1) as f64).collect();
+    let points = if settings.prior.is_some() { settings.map_gamma_grid_points.max(2) } else { GAMMA_GRID_POINTS };
+    let ln_grid: Vec<f64> = (0..points).map(|k| ln_lo + (ln_hi - ln_lo) * k as f64 / (points - 1) as f64).collect();
     let values: Vec<f64> = ln_grid.iter().map(|&x| profile.objective_at_ln_gamma(x)).collect();
 
     let mut best_ln_gamma = ln_grid[0];
@@ -350,7 +356,7 @@ fn ln_beta_variance(information: &nalgebra::Matrix4<f64>) -> Option<f64> {
 fn observed_information(grid: &EventGrid, params: &Params) -> Option<nalgebra::Matrix4<f64>> {
     const H: f64 = 1e-4;
     let bounds = Bounds::default();
-    let profile = Profile { grid, bounds: &bounds, prior: None };
+    let profile = Profile { grid, bounds: &bounds, prior: None, warm: None };
     let x0 = [
         params.basal_glucose_mg_dl.ln(),
         params.gamma_per_h.ln(),
@@ -416,6 +422,9 @@ struct Profile<'a> {
     grid: &'a EventGrid,
     bounds: &'a Bounds,
     prior: Option<&'a Prior>,
+    /// With a prior: the mode found at the last `gamma` asked, where the next search starts
+    /// (the scan and Brent ask for neighbouring values, so Newton needs few steps from it).
+    warm: Option<&'a std::cell::Cell<[f64; 3]>>,
 }
 
 /// Weighted least-squares sums at one `gamma`.
@@ -498,9 +507,14 @@ impl Profile<'_> {
             let s = sum_of_squares(sums, x1, x2);
             sums.half_ln_2pi_w + sums.k * v[2] + 0.5 * s * (-2.0 * v[2]).exp() + prior.neg_log_density(&full(v))
         };
-        let (basal, beta) = self.best_basal_beta(sums);
-        let sigma = self.best_sigma(sums, sum_of_squares(sums, basal, beta));
-        let mut v = clamp([basal.ln(), beta.ln(), sigma.ln()]);
+        let mut v = match self.warm.map(std::cell::Cell::get) {
+            Some(w) if w.iter().all(|x| x.is_finite()) => clamp(w),
+            _ => {
+                let (basal, beta) = self.best_basal_beta(sums);
+                let sigma = self.best_sigma(sums, sum_of_squares(sums, basal, beta));
+                clamp([basal.ln(), beta.ln(), sigma.ln()])
+            }
+        };
         let mut f = objective(&v);
         let [m11, m12, m22] = sums.m;
         for _ in 0..MAX_STEPS {
@@ -541,6 +555,11 @@ impl Profile<'_> {
                     damping *= 10.0;
                 }
             }
+            // The Newton decrement: half of it estimates how far above its minimum F still is.
+            let decrement = g.dot(&step);
+            if decrement < 1e-12 {
+                break;
+            }
             let mut t = 1.0;
             let mut moved = false;
             while t > 1e-8 {
@@ -550,7 +569,9 @@ impl Profile<'_> {
                     let change = (0..3).map(|i| (candidate[i] - v[i]).abs()).fold(0.0, f64::max);
                     v = candidate;
                     f = fc;
-                    moved = change > 1e-10;
+                    // A full step from a decrement this small lands within rounding of the mode
+                    // (Newton converges quadratically): no further step is needed.
+                    moved = change > 1e-10 && !(t >= 1.0 && decrement < 1e-8);
                     break;
                 }
                 t *= 0.5;
@@ -558,6 +579,9 @@ impl Profile<'_> {
             if !moved {
                 break;
             }
+        }
+        if let Some(warm) = self.warm {
+            warm.set(v);
         }
         let params = Params {
             basal_glucose_mg_dl: v[0].exp(),
@@ -676,7 +700,7 @@ mod tests {
     fn the_profiled_likelihood_equals_the_direct_one() {
         let grid = window();
         let bounds = Bounds::default();
-        let profile = Profile { grid: &grid, bounds: &bounds, prior: None };
+        let profile = Profile { grid: &grid, bounds: &bounds, prior: None, warm: None };
         for gamma in [0.02, 0.3, 1.7, 4.0] {
             let p = profile.params_at(gamma);
             assert_relative_eq!(

@@ -141,17 +141,21 @@ pub fn calibration(summaries: &[ProtocolSummary]) -> String {
     );
     for s in summaries {
         for c in &s.controllers {
-            let k = &c.calibration;
-            let bins: Vec<String> =
-                k.reliability.iter().map(|b| format!("{:.3} / {:.3}", b.predicted, b.observed)).collect();
-            out += &format!(
-                "| {} | {} | {} | {:.1}% | {} |\n",
-                s.protocol,
-                c.controller.label(),
-                k.forecasts,
-                100.0 * k.inside_5_95,
-                bins.join("; ")
+            let rows = [(c.controller.label().to_string(), &c.calibration)].into_iter().chain(
+                (c.short_windows.forecasts > 0)
+                    .then(|| (format!("{}, windows under 20 h", c.controller.label()), &c.short_windows)),
             );
+            for (arm, k) in rows {
+                let bins: Vec<String> =
+                    k.reliability.iter().map(|b| format!("{:.3} / {:.3}", b.predicted, b.observed)).collect();
+                out += &format!(
+                    "| {} | {arm} | {} | {:.1}% | {} |\n",
+                    s.protocol,
+                    k.forecasts,
+                    100.0 * k.inside_5_95,
+                    bins.join("; ")
+                );
+            }
         }
     }
     out

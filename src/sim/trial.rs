@@ -106,6 +106,8 @@ pub struct CheckedForecast {
     pub pit: f64,
     /// The BG measured at the next check (mg/dL).
     pub measured_mg_dl: f64,
+    /// Hours between the first and last BG of the decision's window.
+    pub data_h: f64,
 }
 
 /// One controller's arm.
@@ -644,6 +646,7 @@ fn controller_arm(
                 p_below_80: f.0,
                 pit: f.1(measured.glucose_mg_dl),
                 measured_mg_dl: measured.glucose_mg_dl,
+                data_h: crate::advice::glucose_span_h(&w),
             });
         }
         if next >= final_h - 1e-9 {

@@ -8,6 +8,7 @@ mod msg_sim;
 
 mod advice;
 mod model_numerics;
+mod prior;
 mod recommend_cli;
 mod retrospective;
 mod risk_bounded;

@@ -18,6 +18,7 @@ mod fhir;
 mod keys;
 mod new_user;
 mod postgres;
+mod prior;
 mod replicas;
 mod store;
 mod tamper;

@@ -398,6 +398,9 @@ fn model_section(r: &Recommendation) -> Markup {
             } },
         }
         @if let Some(m) = &r.model {
+            @if let Some(prior) = &m.prior {
+                p { strong { "Fit: " } span { "with the ward's prior, which carried " (format!("{:.0}%", 100.0 * prior.share_of_ln_beta_information)) " of what is known of this patient's insulin effect" } }
+            }
             @for (k, w) in m.warnings.iter().enumerate() {
                 p { strong { "Fit: " } span data-text=(format!("model.warnings.{k}.message")) { (w.message) } }
             }
