@@ -50,4 +50,6 @@ extract() { # file -> "name median unit" lines
   awk '/^[a-z_]+\/[a-z0-9_-]+/ { name = $1 } /time:/ { for (i = 1; i <= NF; i++) if ($i ~ /^\[/) { print name, $(i+2), $(i+3); break } }' "$1"
 }
 printf '%-22s %14s %14s\n' benchmark "$base_rev" "$head_rev"
-paste <(extract "$tmp/base.txt") <(extract "$tmp/head.txt") | awk '{ printf "%-22s %10s %-3s %10s %-3s\n", $1, $2, $3, $5, $6 }'
+# Joined by name: a benchmark only one revision has shows "-" for the other.
+join -a1 -a2 -e '-' -o 0,1.2,1.3,2.2,2.3 <(extract "$tmp/base.txt" | sort) <(extract "$tmp/head.txt" | sort) |
+  awk '{ printf "%-22s %10s %-3s %10s %-3s\n", $1, $2, $3, $4, $5 }'

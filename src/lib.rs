@@ -16,7 +16,7 @@
 //! |---|---|
 //! | [`units`] | unit conversions, plausible input ranges and the documented input defaults |
 //! | [`window`] | the patient window: parsing, validation with JSON pointers, the 24 h cut |
-//! | [`model`] | the MSG model: exact step, event grid, O(K) likelihood, fit, forecast |
+//! | [`model`] | the MSG model: exact step, event grid, O(K) likelihood, fit (MLE, or MAP with the ward's prior), forecast |
 //! | [`control`] | the controller abstraction, the paper's LQG (Kalman, scalar LQR), the envelope and guards |
 //! | [`protocol`] | the chart engine; the charts themselves are `protocols/*.toml` |
 //! | [`advice`] | one window in, one decision out: fit + controller + chart, forecasts in hours |

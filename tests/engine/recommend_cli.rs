@@ -307,3 +307,88 @@ fn a_risk_settings_file_changes_the_risk_figures_and_a_bad_one_stops_the_command
     assert!(out.stdout.is_empty(), "nothing advised under a refused file");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A window with five hours of BG: too little data without a prior, advised with the ward's
+/// prior (which the answer names); a broken prior file stops the command, naming the field.
+#[test]
+fn with_a_prior_file_a_five_hour_window_is_advised_and_a_bad_file_is_named() {
+    let mut w: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(example("window-typical.json")).unwrap()).unwrap();
+    let decision = w["decision_time"].as_str().unwrap().to_string();
+    let parse = |s: &str| time::OffsetDateTime::parse(s, &time::format_description::well_known::Rfc3339).unwrap();
+    let kept: Vec<serde_json::Value> = w["glucose"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|g| parse(&decision) - parse(g["time"].as_str().unwrap()) <= time::Duration::hours(5))
+        .cloned()
+        .collect();
+    w["glucose"] = serde_json::Value::Array(kept);
+    let input = w.to_string();
+    let mut plain = bin();
+    plain.arg("recommend");
+    let out = with_stdin(plain, input.as_bytes());
+    assert_eq!(lines(&out)[0]["lqg"]["reason"], "too_little_data");
+
+    let mut with_prior = bin();
+    with_prior.args(["recommend", "--prior", &example("prior-ward.json")]);
+    let out = with_stdin(with_prior, input.as_bytes());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rec = &lines(&out)[0];
+    assert_eq!(rec["lqg"]["status"], "available", "{rec}");
+    assert!(rec["model"]["prior"]["share_of_ln_beta_information"].as_f64().is_some_and(|s| s > 0.0 && s < 1.0));
+    assert!(rec["warnings"].as_array().unwrap().iter().any(|w| w["code"] == "short_window"
+        && w["message"].as_str().unwrap().contains("the ward's prior carried")));
+
+    let dir = std::env::temp_dir().join(format!("gcds-bad-prior-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("prior.json");
+    let text =
+        std::fs::read_to_string(example("prior-ward.json")).unwrap().replace("\"ln_sigma_mg_dl\"", "\"ln_sigma\"");
+    std::fs::write(&bad, text).unwrap();
+    let out = bin()
+        .args(["recommend", "--prior", bad.to_str().unwrap(), "-i", &example("window-typical.json")])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("prior file") && err.contains("parameters"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `prior` refuses to overwrite its output and says why a cohort is too small to learn from.
+#[test]
+fn the_prior_command_writes_a_file_that_loads_and_refuses_a_cohort_too_small() {
+    let dir = std::env::temp_dir().join(format!("gcds-prior-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out_file = dir.join("prior.json");
+    let run = |cohort: &str| {
+        bin().args(["prior", "--cohort", cohort, "--output", out_file.to_str().unwrap()]).output().unwrap()
+    };
+    let out = run(&example("synthetic-ward-30.csv"));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (file, _) = glycemic_cds::model::PriorFile::parse(&std::fs::read(&out_file).unwrap()).unwrap();
+    assert_eq!(file.provenance.source, "cohort file synthetic-ward-30.csv");
+    assert!(file.provenance.patients >= 25 && file.provenance.fits > file.provenance.patients);
+    let again = run(&example("synthetic-ward-30.csv"));
+    assert_eq!(again.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+
+    // Five patients: too few to learn a covariance from.
+    let csv = std::fs::read_to_string(example("synthetic-ward-30.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header = lines.next().unwrap();
+    let ids: std::collections::BTreeSet<&str> =
+        csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).take(2000).collect();
+    let few: Vec<&str> = ids.into_iter().take(5).collect();
+    let small: Vec<&str> =
+        std::iter::once(header).chain(lines.filter(|l| few.contains(&l.split(',').next().unwrap()))).collect();
+    let small_path = dir.join("small.csv");
+    std::fs::write(&small_path, small.join("\n")).unwrap();
+    std::fs::remove_file(&out_file).ok();
+    let out = run(small_path.to_str().unwrap());
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("5 patients qualify") && err.contains("at least 10"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

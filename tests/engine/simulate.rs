@@ -386,3 +386,50 @@ fn the_trials_windows_validate_to_the_windows_it_decided_on() {
     }
     assert!(compared > 100, "{compared}");
 }
+
+/// New admissions: the chart doses from admission, the controller arms take over at the chart's
+/// first check at or after K hours from the same records, every arm is judged after the switch,
+/// and the controller's first windows hold only those hours of data.
+#[test]
+fn an_admission_trial_switches_after_k_hours_and_judges_every_arm_after_it() {
+    use glycemic_cds::sim::trial::run_admission;
+    let cohort = generate(CohortSettings { patients: 12, groups: 3, seed: 13, meter_cv: 0.05, si_drift: 0.0 });
+    let charts = Charts::shipped();
+    let (_, prior) = glycemic_cds::model::PriorFile::parse(
+        &std::fs::read(format!("{}/examples/prior-ward.json", env!("CARGO_MANIFEST_DIR"))).unwrap(),
+    )
+    .unwrap();
+    let plain = AdviceSettings { controller: Controller::of_kind(ControllerKind::RiskBounded), ..Default::default() };
+    let with_prior = plain.with_prior(prior);
+    let k = 4.0;
+    let (mut advised_early_with_prior, mut advised_early_without) = (0, 0);
+    for p in &cohort.patients {
+        let chart = charts.get("A").unwrap();
+        let measurement = Measurement { keep_windows: true, ..Measurement::with_noise(0.05) };
+        let a = run_admission(p, &cohort.schedules[p.group], chart, &[plain], measurement, k).unwrap();
+        let b = run_admission(p, &cohort.schedules[p.group], chart, &[with_prior], measurement, k).unwrap();
+        // The chart's arm does not depend on the controller's settings.
+        assert_eq!(a.protocol_arm, b.protocol_arm);
+        assert_eq!(a.training_bg, b.training_bg);
+        let switch = a.protocol_arm.interventions.first().unwrap().t_h;
+        assert!(switch >= k - 1e-9 && switch < k + 4.0, "the switch at {switch} h");
+        assert!(a.training_bg.iter().all(|o| o.t_h <= switch + 1e-9) && a.training_bg[0].t_h.abs() < 1e-12);
+        for o in [&a, &b] {
+            let arm = &o.controller_arms[0].arm;
+            assert!((arm.interventions[0].t_h - switch).abs() < 1e-9, "the controller starts at the switch");
+            let arms = [&o.protocol_arm, arm];
+            for arm in arms {
+                assert!(arm.eval_times_h.iter().all(|&t| t > switch && t <= k + WINDOW_H + 1e-9));
+                assert!(!arm.eval_bg_mg_dl.is_empty());
+            }
+            // The first decision's window holds the hours since admission only.
+            let w = &arm.windows[0];
+            assert!(glycemic_cds::advice::glucose_span_h(w) <= switch + 1e-9);
+        }
+        advised_early_without += usize::from(!a.controller_arms[0].arm.interventions[0].fallback);
+        advised_early_with_prior += usize::from(!b.controller_arms[0].arm.interventions[0].fallback);
+    }
+    // Without a prior 4 h is too little data (12 h needed); with one the controller advises.
+    assert_eq!(advised_early_without, 0);
+    assert!(advised_early_with_prior >= 10, "{advised_early_with_prior} of 12 advised at the switch");
+}
