@@ -738,7 +738,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             threads.start()?;
             let charts = engine.charts()?;
             let (risk, _) = engine.risk()?;
-            let settings = ControllerArg::RiskBounded.settings(risk);
+            // With --prior the decisions are re-made with it, so that the spread is learned for
+            // the fits the service will make.
+            let (settings, _) = engine.with_prior(ControllerArg::RiskBounded.settings(risk))?;
             let (windows, source) = match (input.is_empty(), database) {
                 (false, _) => {
                     let mut windows = Vec::new();

@@ -392,3 +392,24 @@ fn the_prior_command_writes_a_file_that_loads_and_refuses_a_cohort_too_small() {
     assert!(err.contains("5 patients qualify") && err.contains("at least 10"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `prior --database` reads an audit log; it never creates one.
+#[test]
+fn the_prior_command_refuses_an_audit_database_that_does_not_exist() {
+    let dir = std::env::temp_dir().join(format!("gcds-prior-db-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let missing = dir.join("nothing-here.db");
+    let out = bin()
+        .args(["prior", "--database", &format!("sqlite://{}", missing.display())])
+        .args(["--output", dir.join("prior.json").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("no audit database at"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!missing.exists(), "the file was created");
+    std::fs::remove_dir_all(&dir).ok();
+}
