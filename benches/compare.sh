@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Measures two revisions in one run on the same machine: the criterion engine benchmarks and the
-# batch throughput of `recommend` (interleaved runs, best of 3).
+# batch throughput of `recommend` (interleaved runs in alternating order, best of 4).
 # Usage: benches/compare.sh BASE [HEAD [N]]   (HEAD defaults to HEAD; N windows, default 10000)
 # Each revision is checked out as a git worktree under target/compare/ and built there, so the
 # working tree's uncommitted edits do not enter the comparison.
@@ -31,14 +31,19 @@ time_one() { # binary -> ms
   echo $(( (end - start) / 1000000 ))
 }
 best_base=""; best_head=""
-for run in 1 2 3; do
-  b=$(time_one "$base/target/release/glycemic-cds")
-  h=$(time_one "$head/target/release/glycemic-cds")
+# Alternating order (base first on odd runs, head first on even ones): on a machine that slows
+# down or speeds up during a run, the side that always went second would be penalised.
+for run in 1 2 3 4; do
+  if [ $((run % 2)) -eq 1 ]; then
+    b=$(time_one "$base/target/release/glycemic-cds"); h=$(time_one "$head/target/release/glycemic-cds")
+  else
+    h=$(time_one "$head/target/release/glycemic-cds"); b=$(time_one "$base/target/release/glycemic-cds")
+  fi
   echo "run $run: $base_rev ${b} ms, $head_rev ${h} ms"
   if [ -z "$best_base" ] || [ "$b" -lt "$best_base" ]; then best_base=$b; fi
   if [ -z "$best_head" ] || [ "$h" -lt "$best_head" ]; then best_head=$h; fi
 done
-echo "== recommend, $n windows, best of 3, $(nproc) cores"
+echo "== recommend, $n windows, best of 4, $(nproc) cores"
 echo "$base_rev: ${best_base} ms, $(( n * 1000 / best_base )) windows/s"
 echo "$head_rev: ${best_head} ms, $(( n * 1000 / best_head )) windows/s"
 echo "== criterion (cargo bench --bench engine), median of each benchmark"
