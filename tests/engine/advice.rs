@@ -339,3 +339,57 @@ fn the_recommendation_has_the_documented_shape_and_units() {
     assert_eq!(v["lqg"]["status"], "available");
     assert_eq!(v["engine_version"], "glycemic-cds 0.1.0 (msg-lqg 5)");
 }
+
+/// The typical example cut to its last `hours` of BG.
+fn last_hours(hours: f64) -> Value {
+    let mut w = example("window-typical.json");
+    let parse = |s: &str| time::OffsetDateTime::parse(s, &time::format_description::well_known::Rfc3339).unwrap();
+    let decision = parse(w["decision_time"].as_str().unwrap());
+    let kept: Vec<Value> = w["glucose"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|g| (decision - parse(g["time"].as_str().unwrap())).as_seconds_f64() <= hours * 3600.0)
+        .cloned()
+        .collect();
+    w["glucose"] = Value::Array(kept);
+    w
+}
+
+/// With the ward's prior the model advises from 4 h and 3 BG values on, and not below; the
+/// limits without a prior are unchanged (12 h, 6 values).
+#[test]
+fn with_a_prior_too_little_data_means_under_4_hours_or_3_values() {
+    let (_, prior) = glycemic_cds::model::PriorFile::parse(
+        &std::fs::read(format!("{}/examples/prior-ward.json", env!("CARGO_MANIFEST_DIR"))).unwrap(),
+    )
+    .unwrap();
+    let with_prior = AdviceSettings::default().with_prior(prior);
+    let reason = |r: &Recommendation| match &r.lqg {
+        LqgSection::Unavailable { reason, .. } => reason.clone(),
+        LqgSection::Available { .. } => "available".to_string(),
+    };
+    for (hours, plain, prior) in [
+        (3.0, "too_little_data", "too_little_data"),
+        (5.0, "too_little_data", "available"),
+        (11.0, "too_little_data", "available"),
+        (24.0, "available", "available"),
+    ] {
+        let w = last_hours(hours);
+        let (a, b) = (recommend(&w), recommend_with(&w, &with_prior));
+        assert_eq!(reason(&a), plain, "{hours} h without a prior");
+        assert_eq!(reason(&b), prior, "{hours} h with the prior");
+        assert!(a.model.as_ref().unwrap().prior.is_none());
+        assert!(b.model.as_ref().unwrap().prior.is_some());
+    }
+    // Two values over 5 h: too few, prior or not.
+    let mut w = last_hours(5.0);
+    let g = w["glucose"].as_array().unwrap().clone();
+    w["glucose"] = Value::Array(vec![g[0].clone(), g[g.len() - 1].clone()]);
+    assert_eq!(reason(&recommend_with(&w, &with_prior)), "too_few_glucose_values");
+    let message = match &recommend_with(&last_hours(3.0), &with_prior).lqg {
+        LqgSection::Unavailable { message, .. } => message.clone(),
+        LqgSection::Available { .. } => unreachable!(),
+    };
+    assert!(message.contains("under 4 h") && message.contains("fewer than 3"), "{message}");
+}
