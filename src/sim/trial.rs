@@ -69,7 +69,7 @@ pub struct Intervention {
 }
 
 /// One arm's course.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Arm {
     /// Evaluation times (h), inside the evaluation window.
     pub eval_times_h: Vec<f64>,
@@ -211,7 +211,39 @@ struct Course<'a> {
     dextrose: Vec<(f64, f64)>,
 }
 
-impl Course<'_> {
+impl<'a> Course<'a> {
+    /// A patient at time 0: the first BG read, the group's feed as nutrition, `insulin` so far,
+    /// meter stream 0, and an empty arm.
+    fn admit(
+        spec: &'a PatientSpec,
+        schedule: &'a Schedule,
+        chart: &'a Chart,
+        measurement: Measurement,
+        insulin: StepFunction,
+    ) -> Self {
+        let (weight, carbs) = (spec.params.weight_kg, schedule.carbs_g_per_l);
+        let feed = &schedule.feed_ml_per_h;
+        let nutrition = StepFunction {
+            initial: nutrition_mg_dl_per_h(feed.initial, carbs, weight),
+            changes: feed.changes.iter().map(|&(t, f)| (t, nutrition_mg_dl_per_h(f, carbs, weight))).collect(),
+        };
+        let mut course = Course {
+            spec,
+            schedule,
+            chart,
+            patient: VirtualPatient::new(spec.params, spec.g0_mg_dl),
+            glucose: Vec::new(),
+            insulin,
+            nutrition,
+            meter: Meter { cv: measurement.meter_cv, bias: measurement.meter_bias, rng: stream(spec.noise_seed, 0, 0) },
+            dextrose_in_windows: false,
+            dextrose: Vec::new(),
+            arm: Arm::default(),
+        };
+        course.glucose.push(Observation { t_h: 0.0, glucose_mg_dl: course.meter.read(spec.g0_mg_dl) });
+        course
+    }
+
     /// An arm starting from this course's state, with meter stream `k` of the patient.
     fn fork(&self, k: u64) -> Self {
         Course {
@@ -386,45 +418,13 @@ pub fn run_patient(
     measurement: Measurement,
 ) -> Result<PatientOutcome, TrialError> {
     let end_h = 2.0 * WINDOW_H;
-    let weight = spec.params.weight_kg;
-    let carbs = schedule.carbs_g_per_l;
-    let nutrition = StepFunction {
-        initial: nutrition_mg_dl_per_h(schedule.feed_ml_per_h.initial, carbs, weight),
-        changes: schedule
-            .feed_ml_per_h
-            .changes
-            .iter()
-            .map(|&(t, f)| (t, nutrition_mg_dl_per_h(f, carbs, weight)))
-            .collect(),
-    };
     let training_insulin = StepFunction {
         initial: schedule.insulin_u_per_h.initial,
         changes: schedule.insulin_u_per_h.changes.iter().copied().filter(|&(t, _)| t < WINDOW_H).collect(),
     };
 
     // The training window, shared by both arms, ending with a BG at its end.
-    let mut course = Course {
-        spec,
-        schedule,
-        chart,
-        patient: VirtualPatient::new(spec.params, spec.g0_mg_dl),
-        glucose: Vec::new(),
-        insulin: training_insulin,
-        nutrition,
-        meter: Meter { cv: measurement.meter_cv, bias: measurement.meter_bias, rng: stream(spec.noise_seed, 0, 0) },
-        dextrose_in_windows: false,
-        dextrose: Vec::new(),
-        arm: Arm {
-            eval_times_h: Vec::new(),
-            eval_bg_mg_dl: Vec::new(),
-            interventions: Vec::new(),
-            insulin_u_per_h: StepFunction::default(),
-            forecasts: Vec::new(),
-            windows: Vec::new(),
-            requests: Vec::new(),
-        },
-    };
-    course.glucose.push(Observation { t_h: 0.0, glucose_mg_dl: course.meter.read(spec.g0_mg_dl) });
+    let mut course = Course::admit(spec, schedule, chart, measurement, training_insulin);
     for &t in spec.bg_times_h.iter().skip(1) {
         course.measure(t, false);
     }
@@ -504,39 +504,7 @@ pub fn run_admission(
     admission_h: f64,
 ) -> Result<PatientOutcome, TrialError> {
     let end_h = admission_h + WINDOW_H;
-    let weight = spec.params.weight_kg;
-    let carbs = schedule.carbs_g_per_l;
-    let nutrition = StepFunction {
-        initial: nutrition_mg_dl_per_h(schedule.feed_ml_per_h.initial, carbs, weight),
-        changes: schedule
-            .feed_ml_per_h
-            .changes
-            .iter()
-            .map(|&(t, f)| (t, nutrition_mg_dl_per_h(f, carbs, weight)))
-            .collect(),
-    };
-    let mut p = Course {
-        spec,
-        schedule,
-        chart,
-        patient: VirtualPatient::new(spec.params, spec.g0_mg_dl),
-        glucose: Vec::new(),
-        insulin: StepFunction::constant(0.0),
-        nutrition,
-        meter: Meter { cv: measurement.meter_cv, bias: measurement.meter_bias, rng: stream(spec.noise_seed, 0, 0) },
-        dextrose_in_windows: false,
-        dextrose: Vec::new(),
-        arm: Arm {
-            eval_times_h: Vec::new(),
-            eval_bg_mg_dl: Vec::new(),
-            interventions: Vec::new(),
-            insulin_u_per_h: StepFunction::default(),
-            forecasts: Vec::new(),
-            windows: Vec::new(),
-            requests: Vec::new(),
-        },
-    };
-    p.glucose.push(Observation { t_h: 0.0, glucose_mg_dl: p.meter.read(spec.g0_mg_dl) });
+    let mut p = Course::admit(spec, schedule, chart, measurement, StepFunction::constant(0.0));
     // The chart's arm from admission; the state at the switch is kept for the controllers.
     let mut switch: Option<(f64, Course<'_>)> = None;
     let mut t = 0.0;

@@ -216,7 +216,13 @@ fn the_prior_recovers_ln_beta_better_than_the_mle_on_short_windows_and_no_worse_
     let prior = learned_prior(7001, 300);
     let table = recovery(&prior, 7002, 300);
     print_table("MSG patients (truth: the parameters simulated)", &table);
-    for &(hours, (mle_med, mle_p90), (map_med, map_p90), n) in &table {
+    assert_map_beats_mle(&table);
+}
+
+/// The aim on a recovery table: nearly every window fitted; MAP's median and 90th
+/// percentile below the MLE's on windows under 24 h, and no worse on a full day.
+fn assert_map_beats_mle(table: &Recovery) {
+    for &(hours, (mle_med, mle_p90), (map_med, map_p90), n) in table {
         assert!(n >= 290, "{hours} h: only {n} windows could be fitted");
         if hours < 24.0 {
             assert!(map_med < mle_med, "{hours} h: MAP median {map_med} not below MLE {mle_med}");
@@ -233,15 +239,7 @@ fn on_icumm_patients_the_prior_brings_short_windows_nearer_the_physiology() {
     let prior = icumm_prior(7003, 300);
     let table = icumm_recovery(&prior, 7004, 300);
     print_table("ICUMM patients (reference: beta_eff at the window's mean true glucose)", &table);
-    for &(hours, (mle_med, mle_p90), (map_med, map_p90), n) in &table {
-        assert!(n >= 290, "{hours} h: only {n} windows could be fitted");
-        if hours < 24.0 {
-            assert!(map_med < mle_med, "{hours} h: MAP median {map_med} not below MLE {mle_med}");
-            assert!(map_p90 < mle_p90, "{hours} h: MAP p90 {map_p90} not below MLE {mle_p90}");
-        } else {
-            assert!(map_med <= mle_med && map_p90 <= mle_p90, "24 h: MAP {map_med}/{map_p90} worse than MLE");
-        }
-    }
+    assert_map_beats_mle(&table);
 }
 
 /// The MAP fit scans 20 values of gamma (`FitSettings::map_gamma_grid_points`) where the MLE
