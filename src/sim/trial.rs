@@ -373,6 +373,23 @@ impl<'a> Course<'a> {
     }
 
     /// Applies a chart's advice at `t_h`: rate or hold, and dextrose.
+    /// One decision of the chart at `t_h` on this course's window: its rate applied and the
+    /// next BG measured (an evaluation value when `evaluation`). The next check's time, or
+    /// `None` (nothing applied) when it falls after `end_h`.
+    fn chart_step(&mut self, t_h: f64, end_h: f64, evaluation: bool) -> Result<Option<f64>, TrialError> {
+        let w = self.window(t_h);
+        let input = ChartInput::from_history(&w.data.glucose, &w.data.insulin_u_per_h, w.start_h(), 0.0)
+            .ok_or(AdviceError::NoGlucose)?;
+        let advice = self.chart.advise(&input)?;
+        let next = ((t_h + advice.next_check_after_h) * 60.0).round() / 60.0;
+        if next > end_h + 1e-9 {
+            return Ok(None);
+        }
+        self.apply_chart(t_h, &advice, false);
+        self.measure(next, evaluation);
+        Ok(Some(next))
+    }
+
     fn apply_chart(&mut self, t_h: f64, advice: &ChartAdvice, fallback: bool) {
         self.set_rate(t_h, advice.rate_u_per_h);
         if let Some(Hold::Timed { minutes, then_rate_u_per_h }) = advice.hold {
@@ -434,17 +451,7 @@ pub fn run_patient(
     // Protocol arm.
     let mut p = course.fork(1);
     let mut t = WINDOW_H;
-    loop {
-        let w = p.window(t);
-        let input = ChartInput::from_history(&w.data.glucose, &w.data.insulin_u_per_h, w.start_h(), 0.0)
-            .ok_or(AdviceError::NoGlucose)?;
-        let advice = chart.advise(&input)?;
-        let next = ((t + advice.next_check_after_h) * 60.0).round() / 60.0;
-        if next > end_h + 1e-9 {
-            break;
-        }
-        p.apply_chart(t, &advice, false);
-        p.measure(next, true);
+    while let Some(next) = p.chart_step(t, end_h, true)? {
         t = next;
     }
     let final_h = t;
@@ -514,17 +521,10 @@ pub fn run_admission(
             at_switch.arm.interventions.clear();
             switch = Some((t, at_switch));
         }
-        let w = p.window(t);
-        let input = ChartInput::from_history(&w.data.glucose, &w.data.insulin_u_per_h, w.start_h(), 0.0)
-            .ok_or(AdviceError::NoGlucose)?;
-        let advice = chart.advise(&input)?;
-        let next = ((t + advice.next_check_after_h) * 60.0).round() / 60.0;
-        if next > end_h + 1e-9 {
-            break;
+        match p.chart_step(t, end_h, switch.is_some())? {
+            Some(next) => t = next,
+            None => break,
         }
-        p.apply_chart(t, &advice, false);
-        p.measure(next, switch.is_some());
-        t = next;
     }
     let final_h = t;
     let training_bg: Vec<Observation> = match &switch {
