@@ -6,6 +6,9 @@
 # Usage: benches/compare.sh BASE [HEAD [N [REQUESTS]]]   (HEAD defaults to HEAD; N windows for
 # recommend, default 10000; REQUESTS for the REST load, default 20000; GCDS_COMPARE_SKIP=criterion
 # leaves the criterion part out)
+# GCDS_COMPARE_SERVE_BASE / GCDS_COMPARE_SERVE_HEAD add options to each side's `serve` (one
+# revision against itself with a setting on one side: `GCDS_COMPARE_SERVE_HEAD=--compress-content
+# benches/compare.sh HEAD HEAD`); the REST part also prints the log's bytes per record.
 # Each revision is checked out as a git worktree under target/compare/ and built there, so the
 # working tree's uncommitted edits do not enter the comparison.
 set -uo pipefail
@@ -27,6 +30,8 @@ if [ "$head_rev" = HEAD ] && [ -z "$(git status --porcelain --untracked-files=no
 else
   head="$(checkout "$head_rev")"
 fi
+# The same revision on both sides (settings compared): one build.
+if [ "$(git rev-parse "$base_rev")" = "$(git rev-parse "$head_rev")" ]; then base="$head"; fi
 echo "== building $base_rev and $head_rev (release)"
 (cd "$base" && cargo build --release --quiet) || exit 1
 (cd "$head" && cargo build --release --quiet) || exit 1
@@ -62,34 +67,38 @@ if [ ! -x "$oha" ]; then
   cargo install oha --locked --version 1.16.0 --root target/tools --quiet || exit 1
 fi
 python3 benches/make_windows.py --count 500 --seed 7 --out "$tmp/load-windows.jsonl"
-rest_load() { # binary -> recommendations/s (every 201 durable in the log)
-  local work port pid key
+rest_load() { # binary side -> recommendations/s (every 201 durable in the log); bytes/record to $tmp/bytes-side
+  local work port pid key extra
   work="$(mktemp -d)"
   port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-  GLYCEMIC_CDS_LOG=warn "$1" serve --bind "127.0.0.1:$port" --database "sqlite://$work/audit.db" >"$work/out.txt" 2>"$work/err.txt" &
+  if [ "$2" = base ]; then extra="${GCDS_COMPARE_SERVE_BASE:-}"; else extra="${GCDS_COMPARE_SERVE_HEAD:-}"; fi
+  # shellcheck disable=SC2086 # the extra options are words
+  GLYCEMIC_CDS_LOG=warn "$1" serve --bind "127.0.0.1:$port" --database "sqlite://$work/audit.db" $extra >"$work/out.txt" 2>"$work/err.txt" &
   pid=$!
   for _ in $(seq 1 100); do grep -q '^listening on' "$work/out.txt" 2>/dev/null && break; sleep 0.1; done
   key=$(grep '^integration key: ' "$work/out.txt" | awk '{print $3}')
   "$oha" -n "$requests" -c 32 -m POST -T application/json -H "Authorization: Bearer $key" \
     -Z "$tmp/load-windows.jsonl" --no-tui --output-format json "http://127.0.0.1:$port/v1/recommendations" >"$work/oha.json"
   kill "$pid"; wait "$pid" 2>/dev/null
+  # After the clean stop the WAL is folded into the file: its size is the log's.
+  python3 -c 'import os,sys; print(round(os.path.getsize(sys.argv[1]) / int(sys.argv[2])))' "$work/audit.db" "$requests" >"$tmp/bytes-$2"
   python3 -c 'import json,sys; o=json.load(open(sys.argv[1])); c=o.get("statusCodeDistribution",{}); assert int(c.get("201",0)) == int(sys.argv[2]), c; print(round(o["summary"]["requestsPerSec"]))' "$work/oha.json" "$requests"
   rm -rf "$work"
 }
 best_base=0; best_head=0
 for run in 1 2 3; do
   if [ $((run % 2)) -eq 1 ]; then
-    b=$(rest_load "$base/target/release/glycemic-cds"); h=$(rest_load "$head/target/release/glycemic-cds")
+    b=$(rest_load "$base/target/release/glycemic-cds" base); h=$(rest_load "$head/target/release/glycemic-cds" head)
   else
-    h=$(rest_load "$head/target/release/glycemic-cds"); b=$(rest_load "$base/target/release/glycemic-cds")
+    h=$(rest_load "$head/target/release/glycemic-cds" head); b=$(rest_load "$base/target/release/glycemic-cds" base)
   fi
-  echo "REST run $run: $base_rev ${b}/s, $head_rev ${h}/s"
+  echo "REST run $run: $base_rev ${b}/s ($(cat "$tmp/bytes-base") bytes/record), $head_rev ${h}/s ($(cat "$tmp/bytes-head") bytes/record)"
   [ "$b" -gt "$best_base" ] && best_base=$b
   [ "$h" -gt "$best_head" ] && best_head=$h
 done
 echo "== REST load, $requests posts over 32 connections, best of 3, $(nproc) cores"
-echo "$base_rev: ${best_base} recommendations/s"
-echo "$head_rev: ${best_head} recommendations/s ($(python3 -c "print(f'{100 * ($best_head - $best_base) / $best_base:+.1f}%')"))"
+echo "$base_rev ${GCDS_COMPARE_SERVE_BASE:-}: ${best_base} recommendations/s"
+echo "$head_rev ${GCDS_COMPARE_SERVE_HEAD:-}: ${best_head} recommendations/s ($(python3 -c "print(f'{100 * ($best_head - $best_base) / $best_base:+.1f}%')"))"
 if [ "${GCDS_COMPARE_SKIP:-}" = criterion ]; then exit 0; fi
 echo "== criterion (cargo bench --bench engine), median of each benchmark"
 for side in base head; do

@@ -340,6 +340,12 @@ struct ServeConfig {
     /// Seconds between two signed heads.
     #[arg(long, env = "GLYCEMIC_CDS_SIGN_EVERY_SECS", default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
     sign_every_secs: u64,
+    /// Keep each new record's content compressed on disk (zstd level 1; 2.6x smaller). The
+    /// chain's hash stays over the uncompressed text, and every reader, export and verify sees
+    /// that text; records already stored stay as they are. Needs this build or a later one to
+    /// read the database.
+    #[arg(long, env = "GLYCEMIC_CDS_COMPRESS_CONTENT")]
+    compress_content: bool,
 }
 
 impl ServeConfig {
@@ -370,6 +376,7 @@ impl ServeConfig {
             keys_file: self.keys_file,
             tls: self.tls_cert.zip(self.tls_key).map(|(cert, key)| glycemic_cds::api::TlsFiles { cert, key }),
             rate_limit_per_minute: self.rate_limit_per_minute,
+            compress_content: self.compress_content,
             signed_heads: match (self.signing_key, self.checkpoints) {
                 (Some(key), Some(file)) => Some(commands::serve::SignedHeads {
                     signer: glycemic_cds::signing::HeadSigner::read(&key)?,

@@ -52,6 +52,8 @@ pub struct ServeOptions {
     pub tls: Option<crate::api::TlsFiles>,
     /// Requests per minute per key (per replica), if limited.
     pub rate_limit_per_minute: Option<std::num::NonZeroU32>,
+    /// Keep new records' content compressed on disk (zstd).
+    pub compress_content: bool,
     /// The ward's time zone, for every time a person reads.
     pub zone: crate::local_time::WardZone,
     /// Sign the log's head into a checkpoint file.
@@ -123,6 +125,7 @@ pub async fn run(mut opts: ServeOptions) -> anyhow::Result<()> {
         prior_provenance: opts.prior_provenance.clone(),
     };
     let (service, writer) = Service::open(&opts.database, engine).await.context("opening the audit database")?;
+    service.compress_content(opts.compress_content);
     let signer = match opts.signed_heads.take() {
         Some(SignedHeads { signer, file, every }) => {
             let key = signer.key_id();

@@ -529,6 +529,12 @@ impl Service {
         self.store().created()
     }
 
+    /// Whether records appended from now on keep their content compressed on disk (zstd; the
+    /// chain's hash and every reader see the same text either way).
+    pub fn compress_content(&self, on: bool) {
+        self.store().compress_content(on)
+    }
+
     /// True when the database is shared by replicas (PostgreSQL): no first-start keys there,
     /// since two replicas starting at once would both make them.
     pub fn store_shared(&self) -> bool {

@@ -15,6 +15,7 @@
 //! - an idempotency key and a [`Precondition`] are checked inside the transaction that writes
 //!   the record, so two concurrent requests cannot both pass the check.
 
+pub mod content;
 pub mod postgres;
 pub mod sql;
 pub mod sqlite;
@@ -56,6 +57,9 @@ pub enum StoreError {
     /// A batch failed after the record was queued; nothing in it was acknowledged.
     #[error("the audit batch failed: {0}")]
     BatchFailed(String),
+    /// A stored record's content cannot be read (its compressed bytes are damaged).
+    #[error("a stored record cannot be read: {0}")]
+    Unreadable(String),
 }
 
 /// Record kinds.

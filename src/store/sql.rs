@@ -22,6 +22,7 @@ use sqlx::sqlite::SqliteRow;
 use sqlx::{Connection, FromRow, PgConnection, PgPool, Postgres, Sqlite, SqliteConnection, SqlitePool};
 use tokio::sync::mpsc;
 
+use super::content;
 use super::{
     AccessEntry, AccessFilter, AccessLog, AccessRow, Appended, AuditLog, FeedbackOutcome, KeyStore, ListFilter,
     NewRecord, OutcomeCount, Precondition, ReplayGuard, SessionStore, StoreError, StoredRecord, StoredSession,
@@ -48,7 +49,7 @@ pub(crate) const FORGET_CLAIMS_EVERY_S: i64 = 60;
 macro_rules! select_records {
     ($tail:literal) => {
         concat!(
-            "SELECT seq, kind, record_id, recommendation_id, created_at, content, hash, request_sha256 FROM audit_log ",
+            "SELECT seq, kind, record_id, recommendation_id, created_at, content, content_zstd, hash, request_sha256 FROM audit_log ",
             $tail
         )
     };
@@ -100,7 +101,40 @@ macro_rules! by_patient_and_time {
     };
 }
 
+/// A time range of every patient's list, as a range on the key. Neither SQLite nor PostgreSQL
+/// knows that the sequence follows the decision time, so each chose badly by what the range
+/// was: walking the key back from the newest record through every newer one for an old day
+/// (PostgreSQL: 193 ms at 375,000 records against 3 ms at 10,000), or reading every record of
+/// a wide range from the time index to sort them (SQLite: 7 s for a year at 1,000,000). So the
+/// range's first and last sequence numbers come from the time index alone (`seq + 0` keeps
+/// PostgreSQL from answering MAX by walking the key), the key is read back between them, and
+/// the time is checked on the rows as `+decision_time_ms`, which no index answers, so that the
+/// planner takes that walk.
+macro_rules! seq_range_of_time {
+    () => {
+        concat!(
+            "seq <= (SELECT MAX(t.seq + 0) FROM audit_log t WHERE t.kind = 'recommendation' AND ",
+            "t.decision_time_ms >= COALESCE($2, -9223372036854775807) AND t.decision_time_ms < COALESCE($3, 9223372036854775807) ",
+            "AND t.seq < COALESCE($6, 9223372036854775807)) ",
+            "AND seq >= (SELECT MIN(t.seq + 0) FROM audit_log t WHERE t.kind = 'recommendation' AND ",
+            "t.decision_time_ms >= COALESCE($2, -9223372036854775807) AND t.decision_time_ms < COALESCE($3, 9223372036854775807))"
+        )
+    };
+}
+
 macro_rules! list {
+    ("$1 IS NULL", time_range!()) => {
+        concat!(
+            select_records!(""),
+            list_where!(
+                "$1 IS NULL",
+                "+decision_time_ms >= COALESCE($2, -9223372036854775807) AND +decision_time_ms < COALESCE($3, 9223372036854775807)"
+            ),
+            " AND ",
+            seq_range_of_time!(),
+            " ORDER BY seq DESC LIMIT $7"
+        )
+    };
     ($patient:expr, $time:expr) => {
         concat!(
             select_records!(""),
@@ -137,7 +171,7 @@ const FEEDBACK_FOR: &str = select_records!("WHERE recommendation_id = $1 AND kin
 const LATEST_FEEDBACK: &str =
     "SELECT record_id FROM audit_log WHERE recommendation_id = $1 AND kind = 'feedback' ORDER BY seq DESC LIMIT 1";
 const CHAIN_ROWS: &str = "SELECT seq, kind, record_id, outcome, recommendation_id, patient_id, protocol, decision_time_ms,
-    created_at, key_id, request_id, idempotency_key, content, prev_hash, hash FROM audit_log WHERE seq > $1 ORDER BY seq LIMIT $2";
+    created_at, key_id, request_id, idempotency_key, content, content_zstd, prev_hash, hash FROM audit_log WHERE seq > $1 ORDER BY seq LIMIT $2";
 const HEAD: &str = "SELECT seq, hash FROM audit_log ORDER BY seq DESC LIMIT 1";
 const LAST_VERIFICATION: &str =
     "SELECT at_ms, full_chain, ok, records, head, broken FROM audit_verifications ORDER BY seq DESC LIMIT 1";
@@ -145,8 +179,8 @@ const INSERT_VERIFICATION: &str =
     "INSERT INTO audit_verifications (at_ms, full_chain, ok, records, head, broken) VALUES ($1, $2, $3, $4, $5, $6)";
 const COUNT: &str = "SELECT COUNT(*) FROM audit_log";
 const INSERT_RECORD: &str = "INSERT INTO audit_log (seq, kind, record_id, recommendation_id, patient_id, protocol,
-    decision_time_ms, outcome, created_at, key_id, request_id, idempotency_key, request_sha256, content, prev_hash, hash)
-    VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16)";
+    decision_time_ms, outcome, created_at, key_id, request_id, idempotency_key, request_sha256, content, prev_hash, hash,
+    content_zstd) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17)";
 const KEYS: &str = concat!("SELECT ", key_columns!(), " FROM api_keys k");
 const KEY: &str = concat!("SELECT ", key_columns!(), " FROM api_keys k WHERE k.id = $1");
 const INSERT_KEY: &str = "INSERT INTO api_keys (id, role, secret_sha256, created_at, user_label, expires_at)
@@ -187,11 +221,12 @@ pub(crate) const APPLIED_MIGRATIONS: &str = "SELECT version FROM _sqlx_migration
 // ----------------------------------------------------------------------------------------------
 // Running statements
 
-/// One bound parameter: the columns hold only text and integers.
+/// One bound parameter: the columns hold text and integers, and the compressed content bytes.
 #[derive(Debug, Clone, Copy)]
 pub(crate) enum Arg<'a> {
     Text(Option<&'a str>),
     Int(Option<i64>),
+    Bytes(Option<&'a [u8]>),
 }
 
 macro_rules! arg_from {
@@ -209,6 +244,7 @@ arg_from! {
     &'a Option<String> => |s| Arg::Text(s.as_deref()),
     i64 => |i| Arg::Int(Some(i)),
     Option<i64> => |i| Arg::Int(i),
+    Option<&'a [u8]> => |b| Arg::Bytes(b),
 }
 
 /// The parameters of a statement, in the order of their numbers.
@@ -226,6 +262,7 @@ macro_rules! bound {
             q = match *a {
                 Arg::Text(t) => q.bind(t),
                 Arg::Int(i) => q.bind(i),
+                Arg::Bytes(b) => q.bind(b),
             };
         }
         q
@@ -235,6 +272,53 @@ macro_rules! bound {
 /// A row type both backends decode (derived with `FromRow`).
 pub(crate) trait Decoded: for<'r> FromRow<'r, SqliteRow> + for<'r> FromRow<'r, PgRow> + Send + Unpin {}
 impl<T> Decoded for T where T: for<'r> FromRow<'r, SqliteRow> + for<'r> FromRow<'r, PgRow> + Send + Unpin {}
+
+/// A record row as stored: [`StoredRecord`] and the compressed content, if the record keeps it
+/// so ([`content`]).
+#[derive(sqlx::FromRow)]
+struct StoredRow {
+    #[sqlx(flatten)]
+    record: StoredRecord,
+    content_zstd: Option<Vec<u8>>,
+}
+
+impl StoredRow {
+    /// The record with its canonical content; an error naming the record when it cannot be read.
+    fn inflate(self) -> Result<StoredRecord, StoreError> {
+        let StoredRow { mut record, content_zstd } = self;
+        let text = std::mem::take(&mut record.content);
+        record.content = content::canonical(record.seq, text, content_zstd.as_deref())
+            .map_err(|e| StoreError::Unreadable(format!("record {}: {e}", record.seq)))?;
+        Ok(record)
+    }
+}
+
+fn inflate_one(row: Option<StoredRow>) -> Result<Option<StoredRecord>, StoreError> {
+    row.map(StoredRow::inflate).transpose()
+}
+
+fn inflate_all(rows: Vec<StoredRow>) -> Result<Vec<StoredRecord>, StoreError> {
+    rows.into_iter().map(StoredRow::inflate).collect()
+}
+
+/// A chain row as stored, with the compressed content if any.
+#[derive(sqlx::FromRow)]
+struct StoredChainRow {
+    #[sqlx(flatten)]
+    row: ChainRow,
+    content_zstd: Option<Vec<u8>>,
+}
+
+impl StoredChainRow {
+    /// The row with its canonical content. Content that cannot be read is left as its words,
+    /// which no hash matches: the verifier reports the row as broken, naming its sequence.
+    fn inflate(self) -> ChainRow {
+        let StoredChainRow { mut row, content_zstd } = self;
+        let text = std::mem::take(&mut row.content);
+        row.content = content::canonical(row.seq, text, content_zstd.as_deref()).unwrap_or_else(|e| e);
+        row
+    }
+}
 
 /// Where a statement runs: a read pool, or the writer's transaction.
 pub(crate) enum Db<'e> {
@@ -409,6 +493,8 @@ pub struct SqlStore {
     writer: mpsc::Sender<Job>,
     place: Arc<Place>,
     metrics: WriterMetrics,
+    /// Whether new records keep their content compressed ([`super::content`]).
+    compress: Arc<std::sync::atomic::AtomicBool>,
 }
 
 impl SqlStore {
@@ -418,7 +504,14 @@ impl SqlStore {
         let (tx, rx) = mpsc::channel(QUEUE);
         let metrics = WriterMetrics::default();
         let handle = tokio::spawn(writer(conn, rx, metrics.clone()));
-        (SqlStore { read, writer: tx, place: Arc::new(place), metrics }, handle)
+        let compress = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        (SqlStore { read, writer: tx, place: Arc::new(place), metrics, compress }, handle)
+    }
+
+    /// Whether records appended from now on keep their content compressed (zstd; the hash and
+    /// every reader still see the canonical text). Records already stored stay as they are.
+    pub fn compress_content(&self, on: bool) {
+        self.compress.store(on, Ordering::Relaxed);
     }
 
     /// The writer's figures.
@@ -490,34 +583,35 @@ impl SqlStore {
 
 impl AuditLog for SqlStore {
     async fn append(&self, record: NewRecord) -> Result<Appended, StoreError> {
-        match self.queue(Work::Record(record)).await? {
+        let compressed = self.compress.load(Ordering::Relaxed).then(|| content::compress(&record.record_json));
+        match self.queue(Work::Record(record, compressed)).await? {
             Written::Record(a) => Ok(a),
             Written::Other => Err(StoreError::BatchFailed("the writer answered an append without its outcome".into())),
         }
     }
 
     async fn get(&self, record_id: &str) -> Result<Option<StoredRecord>, StoreError> {
-        Ok(self.read.db().optional(RECORD_BY_ID, args![record_id]).await?)
+        inflate_one(self.read.db().optional(RECORD_BY_ID, args![record_id]).await?)
     }
 
     async fn find_idempotent(&self, key_id: &str, key: &str) -> Result<Option<StoredRecord>, StoreError> {
-        Ok(self.read.db().optional(RECORD_BY_IDEMPOTENCY_KEY, args![key_id, key]).await?)
+        inflate_one(self.read.db().optional(RECORD_BY_IDEMPOTENCY_KEY, args![key_id, key]).await?)
     }
 
     async fn feedback_for(&self, recommendation_id: &str) -> Result<Vec<StoredRecord>, StoreError> {
-        Ok(self.read.db().all(FEEDBACK_FOR, args![recommendation_id]).await?)
+        inflate_all(self.read.db().all(FEEDBACK_FOR, args![recommendation_id]).await?)
     }
 
     async fn feedback_for_all(&self, recommendation_ids: &[String]) -> Result<Vec<StoredRecord>, StoreError> {
         let ids = serde_json::Value::from(recommendation_ids.to_vec()).to_string();
-        Ok(self.read.db().all(self.read.feedback_for_all(), args![&ids]).await?)
+        inflate_all(self.read.db().all(self.read.feedback_for_all(), args![&ids]).await?)
     }
 
     async fn list(&self, f: &ListFilter) -> Result<Vec<StoredRecord>, StoreError> {
         let sql = by_patient_and_time!(list, f);
         let outcome = f.outcome.map(|o| o.as_str());
         let args = args![&f.patient_id, f.from_ms, f.to_ms, &f.protocol, outcome, f.before_seq, f.limit];
-        Ok(self.read.db().all(sql, args).await?)
+        inflate_all(self.read.db().all(sql, args).await?)
     }
 
     async fn outcome_counts(&self, f: &ListFilter) -> Result<Vec<OutcomeCount>, StoreError> {
@@ -527,7 +621,8 @@ impl AuditLog for SqlStore {
     }
 
     async fn chain_rows(&self, after: i64, limit: i64) -> Result<Vec<ChainRow>, StoreError> {
-        Ok(self.read.db().all(CHAIN_ROWS, args![after, limit]).await?)
+        let rows: Vec<StoredChainRow> = self.read.db().all(CHAIN_ROWS, args![after, limit]).await?;
+        Ok(rows.into_iter().map(StoredChainRow::inflate).collect())
     }
 
     async fn last_verification(&self) -> Result<Option<VerificationRow>, StoreError> {
@@ -656,7 +751,9 @@ impl ReplayGuard for SqlStore {
 /// token's replay id. The last two share the group commit, so that page views and CDS calls
 /// never wait on a lock against the writer.
 pub(crate) enum Work {
-    Record(NewRecord),
+    /// A record, and its JSON compressed when the store compresses the content (done by the
+    /// caller's task, not the writer's).
+    Record(NewRecord, Option<Vec<u8>>),
     Access {
         entry: AccessEntry,
         session_sha256: Option<String>,
@@ -688,7 +785,7 @@ pub(crate) struct Job {
 /// requests it failed, so that each one's own "request" line (with its 503) can be found.
 fn request_ids(batch: &[Job]) -> String {
     let records =
-        batch.iter().filter_map(|job| if let Work::Record(r) = &job.work { Some(&*r.request_id) } else { None });
+        batch.iter().filter_map(|job| if let Work::Record(r, _) = &job.work { Some(&*r.request_id) } else { None });
     records.collect::<Vec<_>>().join(",")
 }
 
@@ -807,8 +904,8 @@ async fn write_batch(conn: &mut WriteConn, batch: &[Job], sweep: &Sweep) -> Resu
     // at most once a minute.
     let mut forget_before: Option<i64> = None;
     for job in batch {
-        let r = match &job.work {
-            Work::Record(r) => r,
+        let (r, compressed) = match &job.work {
+            Work::Record(r, compressed) => (r, compressed.as_deref()),
             Work::Access { entry: e, session_sha256, now_ms } => {
                 let args = args![&e.at, &e.key_id, &e.user, &e.action, &e.target, &e.patient_id, *now_ms];
                 tx.db().execute(INSERT_ACCESS, args).await?;
@@ -826,7 +923,9 @@ async fn write_batch(conn: &mut WriteConn, batch: &[Job], sweep: &Sweep) -> Resu
             }
         };
         if let Some(key) = &r.idempotency_key {
-            let existing = tx.db().optional(RECORD_BY_IDEMPOTENCY_KEY, args![&r.key_id, key]).await?;
+            let existing: Option<StoredRow> =
+                tx.db().optional(RECORD_BY_IDEMPOTENCY_KEY, args![&r.key_id, key]).await?;
+            let existing = existing.map(StoredRow::inflate).transpose().map_err(|e| sqlx::Error::Decode(e.into()))?;
             if let Some(existing) = existing {
                 outcomes.push(Written::Record(Appended::Existing(existing)));
                 continue;
@@ -843,6 +942,8 @@ async fn write_batch(conn: &mut WriteConn, batch: &[Job], sweep: &Sweep) -> Resu
         seq += 1;
         let content = chain::content(seq, &r.record_json);
         let hash = chain::link(&prev, &content);
+        // A compressed record keeps its text only in `content_zstd`; the hash is over the text.
+        let stored = if compressed.is_some() { "" } else { content.as_str() };
         let args = args![
             seq,
             r.kind.as_str(),
@@ -857,9 +958,10 @@ async fn write_batch(conn: &mut WriteConn, batch: &[Job], sweep: &Sweep) -> Resu
             &r.request_id,
             &r.idempotency_key,
             &r.request_sha256,
-            &content,
+            stored,
             &prev,
             &hash,
+            compressed,
         ];
         tx.db().execute(INSERT_RECORD, args).await?;
         outcomes.push(Written::Record(Appended::New { sequence: seq, hash: hash.clone() }));

@@ -148,12 +148,13 @@ async fn concurrent_requests_with_one_idempotency_key_store_one_record(backend: 
 }
 
 async fn post_patients(app: &TestApp) -> Vec<String> {
+    post_at(app, &[("p-1", "A", 10), ("p-2", "B", 11), ("p-1", "B", 12), ("p-2", "A", 13), ("p-1", "A", 14)]).await
+}
+
+/// Posts the typical window for each (patient, chart, hour of decision on 2026-03-02).
+async fn post_at(app: &TestApp, windows: &[(&str, &str, u32)]) -> Vec<String> {
     let mut ids = Vec::new();
-    for (k, (patient, protocol, hour)) in
-        [("p-1", "A", 10), ("p-2", "B", 11), ("p-1", "B", 12), ("p-2", "A", 13), ("p-1", "A", 14)]
-            .into_iter()
-            .enumerate()
-    {
+    for (k, &(patient, protocol, hour)) in windows.iter().enumerate() {
         let mut w = example("window-typical.json");
         w["patient_id"] = json!(patient);
         w["protocol"] = json!(protocol);
@@ -203,6 +204,26 @@ async fn the_list_is_newest_first_with_cursor_paging_and_filters(backend: Backen
     );
     assert_eq!(ids_of(&list("?from=2026-03-02T12:00:00%2B01:00").await).len(), 4, "offsets are honoured");
     assert!(ids_of(&list("?patient_id=nobody").await).is_empty());
+    // A window posted late for an earlier time: newest first by when it was recorded, inside
+    // a range and when a range is paged.
+    let late = post_at(app, &[("p-3", "A", 11)]).await.remove(0);
+    let range = "?from=2026-03-02T11:00:00Z&to=2026-03-02T13:00:00Z";
+    assert_eq!(ids_of(&list(range).await), [late.clone(), ids[2].clone(), ids[1].clone()]);
+    let mut paged = Vec::new();
+    let mut cursor = String::new();
+    loop {
+        let page = list(&format!("{range}&limit=1{cursor}")).await;
+        paged.extend(ids_of(&page));
+        match page.json["next_cursor"].as_str() {
+            Some(c) => cursor = format!("&cursor={c}"),
+            None => break,
+        }
+    }
+    assert_eq!(paged, [late.clone(), ids[2].clone(), ids[1].clone()]);
+    assert_eq!(ids_of(&list(&format!("{range}&protocol=A")).await), [late.as_str()]);
+    assert_eq!(ids_of(&list("?to=2026-03-02T11:00:01Z").await), [late.clone(), ids[1].clone(), ids[0].clone()]);
+    assert!(ids_of(&list("?from=2026-03-03T00:00:00Z").await).is_empty());
+    assert!(ids_of(&list("?to=2026-03-01T00:00:00Z").await).is_empty());
 
     for (q, param) in [
         ("?limit=0", "/limit"),

@@ -187,6 +187,9 @@ async fn measure(backend: Backend, db_url: &str, dir: &std::path::Path, records:
     };
     let recent_ms = median_ms(&client, &day(newest_day), &auditor, 21).await;
     let old_ms = median_ms(&client, &day(YEAR_START_MS + 86_400_000), &auditor, 21).await;
+    // Everything from the log's second day on: a range as wide as the log.
+    let wide = format!("{base}/v1/recommendations?from={}&limit=20", rfc3339_ms(YEAR_START_MS + 86_400_000));
+    let wide_ms = median_ms(&client, &wide, &auditor, 21).await;
     let deep = format!("{base}/v1/recommendations?limit=20&cursor=s{}", (records / 10).max(2));
     let deep_ms = median_ms(&client, &deep, &auditor, 21).await;
     let bytes = client.get(format!("{base}/metrics")).send().await.unwrap().text().await.unwrap();
@@ -198,7 +201,7 @@ async fn measure(backend: Backend, db_url: &str, dir: &std::path::Path, records:
         .unwrap_or(0.0);
     let stored: i64 = job["result"]["records"].as_i64().unwrap();
     format!(
-        "| {} | {records} advices ({stored} records) | {verify_s:.1} s, {verify_mb:.0} MB | {incremental_s:.2} s | {job_s:.1} s | {server_mb:.0} MB ({server_own_mb:.0} MB own) | {recent_ms:.1} / {old_ms:.1} ms | {deep_ms:.1} ms | {:.0} |",
+        "| {} | {records} advices ({stored} records) | {verify_s:.1} s, {verify_mb:.0} MB | {incremental_s:.2} s | {job_s:.1} s | {server_mb:.0} MB ({server_own_mb:.0} MB own) | {recent_ms:.1} / {old_ms:.1} ms | {wide_ms:.1} ms | {deep_ms:.1} ms | {:.0} |",
         backend.name(),
         db_bytes / stored as f64
     )
@@ -225,9 +228,9 @@ async fn a_year_of_records_verifies_in_constant_memory_and_lists_by_time_from_it
     eprintln!("filled {n} in {:.0} s", started.elapsed().as_secs_f64() + fill_s);
     lines.push(measure(backend, &app.db.url, &app.db.dir.0, n, n, 2).await);
     println!(
-        "| backend | log | offline verify | GET verify (first call) | full verification job | server peak (own memory after) | one-day page, recent / old | deep page | bytes per record |"
+        "| backend | log | offline verify | GET verify (first call) | full verification job | server peak (own memory after) | one-day page, recent / old | from a date on | deep page | bytes per record |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for l in &lines {
         println!("{l}");
     }

@@ -269,7 +269,103 @@ async fn verify_is_incremental_and_a_full_verification_finds_an_old_edit(backend
     assert!(v.json["reason"].as_str().unwrap().contains("edited"), "{}", v.text);
 }
 
+/// Records kept compressed (`serve --compress-content`) beside plain ones: stored in a fraction
+/// of the bytes, read back, listed, exported and verified as the same canonical text, online
+/// and offline; a rewrite of the compressed bytes, damaged bytes, or a plain text put beside
+/// them are each found at their sequence number.
+async fn compressed_content_reads_back_as_stored_and_an_edit_of_it_is_found(backend: Backend) {
+    use glycemic_cds::store::content::compress;
+    let app = seeded_app(backend).await;
+    app.store.compress_content(true);
+    let mut posted = Vec::new();
+    for _ in 0..3 {
+        let r = app.post_window(&example("window-typical.json")).await;
+        assert_eq!(r.status, 201, "{}", r.text);
+        posted.push(r.json);
+    }
+    let zipped =
+        app.db.texts("SELECT CAST(seq AS TEXT) FROM audit_log WHERE content_zstd IS NOT NULL ORDER BY seq").await;
+    assert_eq!(zipped, ["5", "6", "7"]);
+    let bytes = match backend {
+        Backend::Sqlite => {
+            "SELECT CAST(length(content) AS TEXT) || ' ' || CAST(length(content_zstd) AS TEXT) FROM audit_log WHERE seq = 6"
+        }
+        Backend::Postgres => {
+            "SELECT CAST(octet_length(content) AS TEXT) || ' ' || CAST(octet_length(content_zstd) AS TEXT) FROM audit_log WHERE seq = 6"
+        }
+    };
+    let sizes = app.db.texts(bytes).await.remove(0);
+    let plain: usize = app.db.texts("SELECT content FROM audit_log WHERE seq = 2").await.remove(0).len();
+    let (text_len, zstd_len) = sizes.split_once(' ').unwrap();
+    assert_eq!(text_len, "0", "a compressed record keeps no plain text");
+    let zstd_len: usize = zstd_len.parse().unwrap();
+    assert!(zstd_len * 2 < plain, "{zstd_len} compressed bytes against {plain} plain");
+    // Read back as posted, and listed.
+    for p in &posted {
+        let id = p["id"].as_str().unwrap();
+        let got = app.send(Method::GET, &format!("/v1/recommendations/{id}"), Some(Role::Clinician), None).await;
+        assert_eq!(got.status, 200, "{}", got.text);
+        assert_eq!(got.json["lqg"], p["lqg"], "{id}");
+        assert_eq!(got.json["id"], p["id"]);
+    }
+    let list = app.send(Method::GET, "/v1/recommendations?limit=3", Some(Role::Clinician), None).await;
+    assert_eq!(list.json["items"][0]["id"], posted[2]["id"], "{}", list.text);
+    // The chain holds over the canonical text, in the service and offline; the export has it.
+    assert_eq!(full_verification(&app).await["ok"], true);
+    let cli = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_glycemic-cds")).args(args).output().unwrap();
+        (out.status.code(), String::from_utf8_lossy(&out.stdout).into_owned())
+    };
+    let (code, text) = cli(&["audit", "verify", "--database", &app.db.url]);
+    assert_eq!((code, text.starts_with("ok: 7 records")), (Some(0), true), "{text}");
+    let export = app.db.dir.0.join("export.jsonl");
+    let (code, text) = cli(&["audit", "export", "--output", export.to_str().unwrap(), "--database", &app.db.url]);
+    assert_eq!(code, Some(0), "{text}");
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(&export).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 7);
+    let (code, text) = cli(&["audit", "verify", "--input", export.to_str().unwrap()]);
+    assert_eq!(code, Some(0), "the export verifies: {text}");
+
+    // Edits of a compressed record behind the service's back.
+    app.db.lift_append_only_guard("UPDATE").await;
+    let content6: String = app.store.chain_rows(5, 1).await.unwrap().remove(0).content;
+    // The record's JSON as written: the canonical text is `{"sequence":6,"record":JSON}`.
+    let record6 = content6.strip_prefix("{\"sequence\":6,\"record\":").unwrap().strip_suffix('}').unwrap().to_string();
+    assert!(record6.contains("\"rate_u_per_h\":"), "{record6}");
+    let hex = |b: &[u8]| b.iter().map(|x| format!("{x:02x}")).collect::<String>();
+    let blob = |b: &[u8]| match backend {
+        Backend::Sqlite => format!("X'{}'", hex(b)),
+        Backend::Postgres => format!("'\\x{}'::bytea", hex(b)),
+    };
+    let edited = record6.replacen("\"patient_id\":\"", "\"patient_id\":\"x", 1);
+    assert_ne!(edited, record6);
+    let original = compress(&record6);
+    let stored_hex = match backend {
+        Backend::Sqlite => "SELECT lower(hex(content_zstd)) FROM audit_log WHERE seq = 6",
+        Backend::Postgres => "SELECT encode(content_zstd, 'hex') FROM audit_log WHERE seq = 6",
+    };
+    assert_eq!(app.db.texts(stored_hex).await.remove(0), hex(&original), "the writer's compression, byte for byte");
+    let cases = [
+        ("rewritten", format!("content_zstd = {}", blob(&compress(&edited)))),
+        ("damaged", format!("content_zstd = {}", blob(&original[..original.len() / 2]))),
+        ("a plain text beside it", format!("content = '{}'", content6.replace('\'', "''"))),
+    ];
+    for (what, set) in cases {
+        assert_eq!(app.db.execute(&format!("UPDATE audit_log SET {set} WHERE seq = 6")).await.unwrap(), 1, "{what}");
+        let v = full_verification(&app).await;
+        assert_eq!((v["ok"].as_bool(), v["first_broken_sequence"].as_i64()), (Some(false), Some(6)), "{what}: {v}");
+        let (code, text) = cli(&["audit", "verify", "--database", &app.db.url]);
+        assert_eq!(code, Some(1), "{what}: {text}");
+        assert!(text.starts_with("broken at sequence 6"), "{what}: {text}");
+        let put_back = format!("UPDATE audit_log SET content = '', content_zstd = {} WHERE seq = 6", blob(&original));
+        app.db.execute(&put_back).await.unwrap();
+        assert_eq!(full_verification(&app).await["ok"], true, "{what} put back");
+    }
+}
+
 on_both_backends! {
+    compressed_content_reads_back_as_stored_and_an_edit_of_it_is_found,
     verify_is_incremental_and_a_full_verification_finds_an_old_edit,
     a_changed_copy_column_is_found_at_its_sequence_online_and_offline,
     update_and_delete_through_sql_are_refused,
