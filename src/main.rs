@@ -340,11 +340,12 @@ struct ServeConfig {
     /// Seconds between two signed heads.
     #[arg(long, env = "GLYCEMIC_CDS_SIGN_EVERY_SECS", default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
     sign_every_secs: u64,
-    /// Keep each new record's content compressed on disk (zstd level 1; 2.6x smaller). The
-    /// chain's hash stays over the uncompressed text, and every reader, export and verify sees
-    /// that text; records already stored stay as they are. Needs this build or a later one to
-    /// read the database.
-    #[arg(long, env = "GLYCEMIC_CDS_COMPRESS_CONTENT")]
+    /// Keep each new record's content compressed on disk (zstd level 1): a SQLite log takes
+    /// about a third fewer bytes a record, at the same REST throughput (README, "Running it in
+    /// a hospital"). The chain's hash stays over the uncompressed text, and every reader, export
+    /// and verify sees that text; records already stored stay as they are. `false` keeps the
+    /// text readable by SQL tools (`SELECT content`).
+    #[arg(long, env = "GLYCEMIC_CDS_COMPRESS_CONTENT", default_value_t = true, action = clap::ArgAction::Set, value_name = "true|false")]
     compress_content: bool,
 }
 

@@ -7,7 +7,8 @@
 //!
 //! Ignored (it writes gigabytes); run with the release build for the README's table:
 //! `GCDS_SCALE_RECORDS=1000000 cargo test --release --test service -- --ignored scale::sqlite`
-//! and `GCDS_SCALE_RECORDS=300000 cargo test --release --test service -- --ignored scale::postgres`.
+//! and `GCDS_SCALE_RECORDS=300000 cargo test --release --test service -- --ignored scale::postgres`;
+//! `GCDS_SCALE_COMPRESS=1` writes the log with its content compressed (`serve --compress-content`).
 
 use std::process::Command;
 use std::sync::Arc;
@@ -216,6 +217,10 @@ async fn a_year_of_records_verifies_in_constant_memory_and_lists_by_time_from_it
     let content = app.db.texts("SELECT content FROM audit_log WHERE seq = 1").await.remove(0);
     let template: Arc<Value> = Arc::new(serde_json::from_str::<Value>(&content).unwrap()["record"].clone());
     let store = app.store.clone();
+    // GCDS_SCALE_COMPRESS=1: the log is written as `serve --compress-content` writes it.
+    let compress = std::env::var("GCDS_SCALE_COMPRESS").is_ok_and(|v| v == "1");
+    store.compress_content(compress);
+    eprintln!("content compressed: {compress}");
     let mut lines = Vec::new();
     let started = Instant::now();
     fill(&store, &template, 1, 10_000, n).await;

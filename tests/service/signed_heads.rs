@@ -118,7 +118,14 @@ async fn a_rewrite_with_recomputed_hashes_and_a_forged_signature_are_caught_at_t
 
     // Record 2 edited and every later hash recomputed, behind the service's back.
     s.db.lift_append_only_guard("UPDATE").await;
-    let contents = s.db.texts("SELECT content FROM audit_log ORDER BY seq").await;
+    // (The service keeps the content compressed; the rewrite stores it as text, as someone
+    // with the owner's rights and this project's source could.)
+    let contents = s.db.contents().await;
+    let stored = s.db.texts("SELECT content FROM audit_log WHERE seq = 2").await.remove(0);
+    assert!(
+        stored.is_empty() && contents[1].contains("(msg-lqg "),
+        "served with the defaults, the content is compressed"
+    );
     let hashes = s.db.texts("SELECT hash FROM audit_log ORDER BY seq").await;
     let mut prev = hashes[0].clone();
     for seq in 2..=5 {
@@ -129,7 +136,7 @@ async fn a_rewrite_with_recomputed_hashes_and_a_forged_signature_are_caught_at_t
         }
         let hash = glycemic_cds::chain::link(&prev, &content);
         let sql = format!(
-            "UPDATE audit_log SET content = '{}', prev_hash = '{prev}', hash = '{hash}' WHERE seq = {seq}",
+            "UPDATE audit_log SET content = '{}', content_zstd = NULL, prev_hash = '{prev}', hash = '{hash}' WHERE seq = {seq}",
             content.replace('\'', "''")
         );
         assert_eq!(s.db.execute(&sql).await.unwrap(), 1);

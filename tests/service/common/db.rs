@@ -166,6 +166,28 @@ impl TestDb {
         })
     }
 
+    /// Every record's canonical content in sequence order, whether it is stored as text or
+    /// compressed (`serve --compress-content`, the default).
+    pub async fn contents(&self) -> Vec<String> {
+        let plain = self.texts("SELECT content FROM audit_log ORDER BY seq").await;
+        let hex = self
+            .texts(match self.backend {
+                Backend::Sqlite => "SELECT COALESCE(lower(hex(content_zstd)), '') FROM audit_log ORDER BY seq",
+                Backend::Postgres => "SELECT COALESCE(encode(content_zstd, 'hex'), '') FROM audit_log ORDER BY seq",
+            })
+            .await;
+        let bytes = |h: &str| {
+            (0..h.len()).step_by(2).map(|i| u8::from_str_radix(&h[i..i + 2], 16).unwrap()).collect::<Vec<u8>>()
+        };
+        (1..)
+            .zip(plain.into_iter().zip(hex))
+            .map(|(seq, (text, hex))| {
+                let zstd = (!hex.is_empty()).then(|| bytes(&hex));
+                glycemic_cds::store::content::canonical(seq, text, zstd.as_deref()).unwrap()
+            })
+            .collect()
+    }
+
     /// Edits a stored recommendation behind the service's back, through the lifted guard: its
     /// LQG rate 5.0 becomes 9.0 in the record at `seq` (the tamper and export suites' edit).
     pub async fn edit_record(&self, seq: i64) {
