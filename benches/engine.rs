@@ -6,7 +6,9 @@
 //! - `recommend/*`: fit + chart + controller + forecasts, from a validated window to the wire
 //!   recommendation (rounded, absolute times);
 //! - `end_to_end/*`: JSON bytes in, JSON bytes out through the application layer's one path
-//!   (`service::advise`: parse, validate, decide, build) and serialisation.
+//!   (`service::advise`: parse, validate, decide, build) and serialisation;
+//! - `chance/*`: one `P(BG < 70 at 2 h)` of the MAP fit, over the whole posterior
+//!   (`control::JointOutlook`, R8) and over ln beta alone (`control::Outlook`, Revision 2).
 //!
 //! `typical` is `examples/window-typical.json` (19 BG values, 6 insulin and 3 feed changes in
 //! the 24 h); `dense` is `examples/window-dense.json` (288 BG values, 5-minute CGM).
@@ -14,6 +16,7 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use glycemic_cds::advice::{self, AdviceSettings};
+use glycemic_cds::control::{JointOutlook, Outlook, RiskSettings};
 use glycemic_cds::model::{self, EventGrid, FitSettings};
 use glycemic_cds::protocol::Charts;
 use glycemic_cds::service::{self, Engine};
@@ -46,6 +49,27 @@ fn benches(c: &mut Criterion) {
                 let a = advice::advise(black_box(&window), chart, &settings).unwrap();
                 Recommendation::new(&window, chart, &a, &settings, &Default::default())
             })
+        });
+        let fitted = model::fit(&EventGrid::new(&window.data), &map).unwrap();
+        let grid = EventGrid::new(&window.data);
+        let covariance = model::posterior_covariance(&grid, &fitted.params, Some(&prior)).unwrap();
+        let last = window.data.glucose.last().unwrap();
+        let start = model::StateEstimate { mean_mg_dl: last.glucose_mg_dl, var_mg2_dl2: 4.0 };
+        let d = window.data.nutrition_mg_dl_per_h.value_at(last.t_h);
+        let u = window.data.insulin_u_per_h.value_at(last.t_h) + 1.0;
+        let risk = RiskSettings::default();
+        let joint = JointOutlook {
+            params: fitted.params,
+            start,
+            nutrition_mg_dl_per_h: d,
+            covariance,
+            omega2: risk.omega_per_sqrt_h * risk.omega_per_sqrt_h,
+            effective_age_h: risk.effective_age_h,
+        };
+        c.bench_function(&format!("chance/joint/{label}"), |b| b.iter(|| black_box(&joint).p_below(2.0, u, 70.0)));
+        let beta_only = Outlook::new(fitted.params, start, d, covariance[(2, 2)].sqrt(), false, &risk);
+        c.bench_function(&format!("chance/beta_only/{label}"), |b| {
+            b.iter(|| black_box(&beta_only).p_below(2.0, u, 70.0))
         });
         c.bench_function(&format!("end_to_end/{label}"), |b| {
             b.iter(|| {

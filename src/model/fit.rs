@@ -336,6 +336,34 @@ pub fn posterior(grid: &EventGrid, params: &Params, prior: &Prior) -> Posterior 
     Posterior { se_ln_beta: se_of(var), prior_share_ln_beta: (var / prior_var).clamp(0.0, 1.0) }
 }
 
+/// The posterior covariance of `(ln G_b, ln gamma, ln beta, ln sigma)` at `params`: the
+/// observed information (the likelihood's numerical Hessian) plus the prior's precision with a
+/// prior, inverted (`risk-aware.md` R8). The information is first made positive definite: a fit
+/// at a bound, or along a ridge, can give it directions of zero or negative curvature, which
+/// here get the curvature of a standard deviation of [`SE_MAX`] (a factor e) instead. `None`
+/// when the data give no information and there is no prior.
+pub fn posterior_covariance(
+    grid: &EventGrid,
+    params: &Params,
+    prior: Option<&Prior>,
+) -> Option<nalgebra::Matrix4<f64>> {
+    let precision = prior.map(|prior| {
+        let p = prior.precision();
+        nalgebra::Matrix4::from_fn(|i, j| p[i][j])
+    });
+    let information = match (observed_information(grid, params), precision) {
+        (Some(h), Some(p)) => h + p,
+        (Some(h), None) => h,
+        (None, Some(p)) => p,
+        (None, None) => return None,
+    };
+    let floor = 1.0 / (SE_MAX * SE_MAX);
+    let eig = information.symmetric_eigen();
+    let inverse_eigenvalues = eig.eigenvalues.map(|l| 1.0 / if l.is_finite() && l > floor { l } else { floor });
+    let v = eig.eigenvectors;
+    Some(v * nalgebra::Matrix4::from_diagonal(&inverse_eigenvalues) * v.transpose())
+}
+
 /// The largest standard error of `ln beta` reported: a factor e either way.
 const SE_MAX: f64 = 1.0;
 

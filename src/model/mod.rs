@@ -26,7 +26,10 @@ mod likelihood;
 mod prior;
 
 pub use data::{EventGrid, Interval, Observation, PatientData, Segment, StepFunction};
-pub use fit::{Bounds, Fit, FitError, FitSettings, FitWarning, Posterior, fit, ln_beta_standard_error, posterior};
+pub use fit::{
+    Bounds, Fit, FitError, FitSettings, FitWarning, Posterior, fit, ln_beta_standard_error, posterior,
+    posterior_covariance,
+};
 pub use forecast::{ForecastPoint, StateEstimate, forecast, predict_state};
 pub use likelihood::{last_innovation_z, neg_log_likelihood, step};
 pub use prior::{

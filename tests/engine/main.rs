@@ -8,6 +8,7 @@ mod msg_sim;
 
 mod advice;
 mod clinical_cases;
+mod joint_spread;
 mod model_numerics;
 mod prior;
 mod recommend_cli;

@@ -1,0 +1,164 @@
+//! The spread of the whole fit (`risk-aware.md` R8) against Monte Carlo over the posterior, on
+//! 200 random windows and rates: 24 h of an MSG patient (exact Ornstein-Uhlenbeck paths, BG
+//! every 1-2 h), fitted with a weak prior, the posterior covariance of the four log-parameters
+//! from the fit's observed information, then `P(BG(t) < L)` for a random rate, time and limit,
+//! by the method of `control::joint` and by 100,000 draws of the parameters. The beta-only
+//! figure of Revision 2 (its spread the posterior's standard deviation of ln beta) is printed
+//! beside both.
+//!
+//! `cargo test --release --test engine joint_spread -- --nocapture` prints every case.
+
+use glycemic_cds::control::{JointOutlook, Outlook, RiskSettings};
+use glycemic_cds::model::{
+    EventGrid, FitSettings, Observation, Params, PatientData, Prior, StateEstimate, StepFunction, fit,
+    posterior_covariance,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+/// A window: 24 h of one patient, the insulin and nutrition given, and the data's end.
+struct Window {
+    truth: Params,
+    data: PatientData,
+    steady: bool,
+}
+
+fn window(rng: &mut ChaCha8Rng, steady: bool) -> Window {
+    let truth = Params {
+        basal_glucose_mg_dl: rng.random_range(90.0..220.0),
+        gamma_per_h: rng.random_range(0.1..1.2),
+        sigma_mg_dl: rng.random_range(6.0..25.0),
+        beta_mg_dl_per_u: rng.random_range(3.0..30.0),
+    };
+    let rate = |rng: &mut ChaCha8Rng| (rng.random_range(0.5..8.0_f64) * 10.0).round() / 10.0;
+    let (mut insulin, mut nutrition) =
+        (StepFunction::constant(rate(rng)), StepFunction::constant(rng.random_range(0.0..80.0)));
+    if !steady {
+        let mut t = rng.random_range(2.0..6.0);
+        while t < 24.0 {
+            insulin.changes.push((t, rate(rng)));
+            if rng.random_bool(0.3) {
+                nutrition.changes.push((t, rng.random_range(0.0..80.0)));
+            }
+            t += rng.random_range(2.0..6.0);
+        }
+    }
+    // Exact OU transitions between the BG times (inputs change only at whole steps of 15 min).
+    let mut g: f64 = rng.random_range(120.0..220.0);
+    let (mut t, mut next_bg) = (0.0, 0.0);
+    let mut glucose = Vec::new();
+    while t <= 24.0 + 1e-9 {
+        if t + 1e-9 >= next_bg {
+            glucose.push(Observation { t_h: t, glucose_mg_dl: g.max(20.0) });
+            next_bg = t + [1.0, 1.5, 2.0][rng.random_range(0..3)];
+        }
+        let h = 0.25;
+        let a = (-truth.gamma_per_h * h).exp();
+        let eq = truth.basal_glucose_mg_dl
+            + (nutrition.value_at(t) - truth.beta_mg_dl_per_u * insulin.value_at(t)) / truth.gamma_per_h;
+        let z: f64 = StandardNormal.sample(rng);
+        g = eq + a * (g - eq) + truth.sigma_mg_dl * (1.0 - a * a).sqrt() * z;
+        t += h;
+    }
+    Window { truth, data: PatientData { glucose, insulin_u_per_h: insulin, nutrition_mg_dl_per_h: nutrition }, steady }
+}
+
+/// A weak prior: typical values, a factor e either way on each.
+fn weak_prior() -> Prior {
+    let mean = [140f64.ln(), 0.4f64.ln(), 10f64.ln(), 15f64.ln()];
+    let mut cov = [[0.0; 4]; 4];
+    for (i, row) in cov.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    Prior::new(mean, cov).unwrap()
+}
+
+#[test]
+fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_and_rates() {
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let prior = weak_prior();
+    let settings = FitSettings { prior: Some(prior), ..FitSettings::default() };
+    let risk = RiskSettings::default();
+    let (mut checked, mut failures, mut worst) = (0usize, Vec::new(), 0.0f64);
+    let mut ratios = Vec::new();
+    let mut printed = 0;
+    for case in 0..200 {
+        let w = window(&mut rng, case % 3 == 0);
+        let grid = EventGrid::new(&w.data);
+        let Ok(f) = fit(&grid, &settings) else { continue };
+        let cov = posterior_covariance(&grid, &f.params, Some(&prior)).expect("a prior gives a covariance");
+        let last = w.data.glucose.last().unwrap();
+        let start = StateEstimate { mean_mg_dl: last.glucose_mg_dl, var_mg2_dl2: 4.0 };
+        let d = w.data.nutrition_mg_dl_per_h.value_at(last.t_h);
+        let now = w.data.insulin_u_per_h.value_at(last.t_h);
+        let joint = JointOutlook {
+            params: f.params,
+            start,
+            nutrition_mg_dl_per_h: d,
+            covariance: cov,
+            omega2: risk.omega_per_sqrt_h * risk.omega_per_sqrt_h,
+            effective_age_h: risk.effective_age_h,
+        };
+        let t = [0.5, 1.0, 2.0, 4.0][case % 4];
+        let u = rng.random_range(0.0..(2.0 * now + 2.0));
+        // A limit where the chance is worth checking: 70, 80, or between the mean and three
+        // standard deviations of the forecast below it.
+        let (m, sd) = glycemic_cds::control::joint::mean_and_sd(&f.params, &start, d, t, u);
+        let limit = match case % 3 {
+            0 => 70.0,
+            1 => 80.0,
+            _ => m - rng.random_range(0.5..3.0) * sd,
+        };
+        let p = joint.p_below(t, u, limit);
+        let mut draws = ChaCha8Rng::seed_from_u64(1000 + case as u64);
+        let mc = joint.p_below_monte_carlo(
+            t,
+            u,
+            limit,
+            || std::array::from_fn(|_| StandardNormal.sample(&mut draws)),
+            100_000,
+        );
+        let se_ln_beta = cov[(2, 2)].sqrt();
+        let beta_only = Outlook::new(f.params, start, d, se_ln_beta, false, &RiskSettings { se_scale: 1.0, ..risk })
+            .p_below(t, u, limit);
+        if printed < 40 || (p - mc).abs() > 0.002_f64.max(0.1 * mc) {
+            printed += 1;
+            println!(
+                "case {case:3} {}: t {t} h, u {u:5.2} (now {now:.1}), L {limit:6.1}: joint {p:.5}  MC {mc:.5}  beta-only {beta_only:.5}  (fit G_b {:.0} beta {:.1}, truth {:.0} {:.1}; corr lnG_b-ln beta {:.3})",
+                if w.steady { "steady" } else { "varied" },
+                f.params.basal_glucose_mg_dl,
+                f.params.beta_mg_dl_per_u,
+                w.truth.basal_glucose_mg_dl,
+                w.truth.beta_mg_dl_per_u,
+                cov[(0, 2)] / (cov[(0, 0)] * cov[(2, 2)]).sqrt()
+            );
+        }
+        if (0.001..=0.3).contains(&mc) {
+            checked += 1;
+            let error = (p - mc).abs();
+            worst = worst.max(error / 0.002_f64.max(0.1 * mc));
+            if error > 0.002_f64.max(0.1 * mc) {
+                failures.push(format!("case {case}: joint {p:.5}, MC {mc:.5}"));
+            }
+            if mc > 0.005 {
+                ratios.push(beta_only / mc);
+            }
+        }
+    }
+    ratios.sort_by(f64::total_cmp);
+    let q = |f: f64| ratios.get(((ratios.len() as f64 - 1.0) * f) as usize).copied().unwrap_or(f64::NAN);
+    println!(
+        "{checked} cases with the Monte Carlo chance in [0.001, 0.3]; worst error {worst:.2} of the tolerance max(0.002, 0.1 P_MC); {} outside it",
+        failures.len()
+    );
+    println!(
+        "beta-only over Monte Carlo ({} cases with P_MC > 0.005): 10% {:.2}, median {:.2}, 90% {:.2}",
+        ratios.len(),
+        q(0.1),
+        q(0.5),
+        q(0.9)
+    );
+    assert!(checked >= 100, "too few cases in range: {checked}");
+    assert!(failures.is_empty(), "{failures:#?}");
+}
