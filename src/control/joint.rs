@@ -19,7 +19,7 @@
 //!
 //! Measured against 100,000-draw Monte Carlo over the posterior on 200 random windows
 //! (`tests/engine/joint_spread.rs`): every case with the Monte Carlo chance in [0.001, 0.3]
-//! within max(0.002, 10%), the worst at 0.6 of that tolerance. Two cheaper methods were
+//! within max(0.002, 10%), the worst at about half that tolerance. Two cheaper methods were
 //! measured first and failed it: an exact integral along the line of the mean's steepest
 //! change with the other three directions to first order (37 of 105 cases outside; 41 with
 //! `z` rather than the mean to first order), and along the line through the mode (34 of 105):
@@ -174,8 +174,9 @@ impl JointOutlook {
             .iter()
             .flat_map(|q| [*q, v + q])
             .map(|x| {
-                let (z, _) = z_and_gradient(&(x0 + c * x));
-                weight(&x) * normal_cdf(z)
+                let p = params_at(&(x0 + c * x));
+                let (m, sd) = mean_and_sd(&p, start, d, t, u);
+                weight(&x) * normal_cdf((limit - m) / sd.max(1e-9))
             })
             .sum();
         (sum / (2 * points().len()) as f64).clamp(0.0, 1.0)

@@ -112,13 +112,14 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
         };
         let p = joint.p_below(t, u, limit);
         let mut draws = ChaCha8Rng::seed_from_u64(1000 + case as u64);
-        let mc = joint.p_below_monte_carlo(
-            t,
-            u,
-            limit,
-            || std::array::from_fn(|_| StandardNormal.sample(&mut draws)),
-            100_000,
-        );
+        let mut mc_of = |n: usize| {
+            joint.p_below_monte_carlo(t, u, limit, || std::array::from_fn(|_| StandardNormal.sample(&mut draws)), n)
+        };
+        // 100,000 draws where the chance may lie in the checked range [0.001, 0.3]; 10,000
+        // tell where it clearly does not: a chance of 0.001 made of rare draws of a certain
+        // low gives 10 of them on average, and at most one (below 0.0001) in 1 case in 2,000.
+        let first = mc_of(10_000);
+        let mc = if (0.0001..=0.5).contains(&first) { mc_of(100_000) } else { first };
         let se_ln_beta = cov[(2, 2)].sqrt();
         let beta_only = Outlook::new(f.params, start, d, se_ln_beta, false, &RiskSettings { se_scale: 1.0, ..risk })
             .p_below(t, u, limit);
