@@ -226,7 +226,9 @@ fn points() -> &'static [Vector4<f64>] {
     })
 }
 
-/// How many points: a measured choice (`tests/engine/joint_spread.rs`).
+/// How many points: a measured choice (`tests/engine/joint_spread.rs`, the worst error as a
+/// share of its tolerance): 512 points left 2 of 105 cases outside (worst 1.37, both
+/// under-stated), 1,024 none but at 0.98, 2,048 none at 0.52.
 const POINT_COUNT: usize = 2048;
 
 /// `ln Phi(z)`, also far in the lower tail.
