@@ -8,7 +8,8 @@
 //! - `end_to_end/*`: JSON bytes in, JSON bytes out through the application layer's one path
 //!   (`service::advise`: parse, validate, decide, build) and serialisation;
 //! - `chance/*`: one `P(BG < 70 at 2 h)` of the MAP fit, over the whole posterior
-//!   (`control::JointOutlook`, R8) and over ln beta alone (`control::Outlook`, Revision 2).
+//!   (`control::JointOutlook`, R8; `placed`: another rate once its points are placed) and over
+//!   ln beta alone (`control::Outlook`, Revision 2).
 //!
 //! `typical` is `examples/window-typical.json` (19 BG values, 6 insulin and 3 feed changes in
 //! the 24 h); `dense` is `examples/window-dense.json` (288 BG values, 5-minute CGM).
@@ -67,6 +68,8 @@ fn benches(c: &mut Criterion) {
             effective_age_h: risk.effective_age_h,
         };
         c.bench_function(&format!("chance/joint/{label}"), |b| b.iter(|| black_box(&joint).p_below(2.0, u, 70.0)));
+        let placed = joint.placed(2.0, u, 70.0);
+        c.bench_function(&format!("chance/placed/{label}"), |b| b.iter(|| black_box(&placed).p_below(u + 0.5)));
         let beta_only = Outlook::new(fitted.params, start, d, covariance[(2, 2)].sqrt(), false, &risk);
         c.bench_function(&format!("chance/beta_only/{label}"), |b| {
             b.iter(|| black_box(&beta_only).p_below(2.0, u, 70.0))

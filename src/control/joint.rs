@@ -47,6 +47,22 @@ pub struct JointOutlook {
     pub effective_age_h: f64,
 }
 
+/// The points of one chance, placed ([`JointOutlook::placed`]): for each, its weight, the mean
+/// without insulin, the fall of the mean per U/h held, and the standard deviation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlacedPoints {
+    limit: f64,
+    points: Vec<(f64, f64, f64, f64)>,
+}
+
+impl PlacedPoints {
+    /// `P(BG < limit)` under a constant rate `u`: a weighted mean of `Phi` over the points.
+    pub fn p_below(&self, u: f64) -> f64 {
+        let sum: f64 = self.points.iter().map(|&(w, a, b, sd)| w * normal_cdf((self.limit - a + b * u) / sd)).sum();
+        (sum / self.points.len() as f64).clamp(0.0, 1.0)
+    }
+}
+
 /// The mean and standard deviation of BG at `t` for known parameters, under rate `u`.
 pub fn mean_and_sd(p: &Params, start: &StateEstimate, d: f64, t: f64, u: f64) -> (f64, f64) {
     let a = (-p.gamma_per_h * t).exp();
@@ -117,6 +133,13 @@ impl JointOutlook {
     /// `P(BG(t) < limit)` under a constant rate `u` held from the decision, over the whole
     /// posterior (the method of the module's docs).
     pub fn p_below(&self, t: f64, u: f64, limit: f64) -> f64 {
+        self.placed(t, u, limit).p_below(u)
+    }
+
+    /// The points of [`Self::p_below`] at `t`, placed for the rate `u` and `limit` (the mode
+    /// search is the costly part): the chance of any other rate is then one `Phi` a point, and
+    /// rises with the rate.
+    pub fn placed(&self, t: f64, u: f64, limit: f64) -> PlacedPoints {
         let (x0, c) = (self.log_params(), square_root(&self.covariance_at(t)));
         let (start, d) = (&self.start, self.nutrition_mg_dl_per_h);
         // The chance for known parameters is Phi(z(x)), z = (limit - mean) / sd; its gradient
@@ -130,14 +153,21 @@ impl JointOutlook {
             (z, c.transpose() * g)
         };
         let (z0, g0) = z_and_gradient(&x0);
+        let at = |x: &Vector4<f64>, weight: f64| {
+            let p = params_at(x);
+            let a = (-p.gamma_per_h * t).exp();
+            let sd = mean_and_sd(&p, start, d, t, 0.0).1.max(1e-9);
+            let fall = (1.0 - a) * p.beta_mg_dl_per_u / p.gamma_per_h;
+            (weight, a * start.mean_mg_dl + (1.0 - a) * (p.basal_glucose_mg_dl + d / p.gamma_per_h), fall, sd)
+        };
         if g0.norm().is_nan() || g0.norm() <= 1e-12 {
-            return normal_cdf(z0);
+            return PlacedPoints { limit, points: vec![at(&x0, 1.0)] };
         }
-        // The line goes through the mode of the integrand phi(v) Phi(z(v)) in the whitened
-        // coordinates v, where the chance comes from (found by the fixed point v = lambda(v)
-        // grad z(v), lambda the inverse Mills ratio phi(z) / Phi(z), damped): from the fit in
-        // the direction of the gradient when the mode is at the fit itself.
-        // The log of the integrand, which each step must raise (a backtracking search).
+        // Half of the points go around the mode of the integrand phi(v) Phi(z(v)) in the
+        // whitened coordinates v, where the chance comes from: the fixed point v = lambda(v)
+        // grad z(v), lambda the inverse Mills ratio phi(z) / Phi(z), by a backtracking search
+        // on the log of the integrand (each step must raise it).
+        // The log of the integrand.
         let log_integrand = |v: &Vector4<f64>, z: f64| -0.5 * v.norm_squared() + ln_normal_cdf(z);
         let mut v = Vector4::zeros();
         let (mut z, mut g) = (z0, g0);
@@ -170,16 +200,8 @@ impl JointOutlook {
         // in the rate, and so is their sum.
         let shift_sq = v.norm_squared();
         let weight = |x: &Vector4<f64>| 2.0 / (1.0 + (v.dot(x) - 0.5 * shift_sq).exp());
-        let sum: f64 = points()
-            .iter()
-            .flat_map(|q| [*q, v + q])
-            .map(|x| {
-                let p = params_at(&(x0 + c * x));
-                let (m, sd) = mean_and_sd(&p, start, d, t, u);
-                weight(&x) * normal_cdf((limit - m) / sd.max(1e-9))
-            })
-            .sum();
-        (sum / (2 * points().len()) as f64).clamp(0.0, 1.0)
+        let placed = points().iter().flat_map(|q| [*q, v + q]).map(|x| at(&(x0 + c * x), weight(&x))).collect();
+        PlacedPoints { limit, points: placed }
     }
 
     /// The same chance by Monte Carlo over the whole posterior: `n` draws of the four
@@ -267,6 +289,23 @@ mod tests {
         let o = outlook(Matrix4::zeros());
         let (m, sd) = mean_and_sd(&o.params, &o.start, 40.0, 2.0, 5.0);
         assert!((o.p_below(2.0, 5.0, 90.0) - normal_cdf((90.0 - m) / sd)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn placed_points_give_the_chance_of_their_own_rate_and_rise_with_the_rate() {
+        let mut cov = Matrix4::from_diagonal(&Vector4::new(0.04, 0.09, 0.09, 0.04));
+        cov[(0, 2)] = 0.055;
+        cov[(2, 0)] = 0.055;
+        let o = outlook(cov);
+        let placed = o.placed(2.0, 6.0, 80.0);
+        assert!((placed.p_below(6.0) - o.p_below(2.0, 6.0, 80.0)).abs() < 1e-15);
+        let mut last = 0.0;
+        for k in 0..=200 {
+            let p = placed.p_below(0.1 * k as f64);
+            assert!(p >= last, "rate {}: {p} after {last}", 0.1 * k as f64);
+            last = p;
+        }
+        assert!(last > 0.5, "{last}");
     }
 
     #[test]
