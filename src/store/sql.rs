@@ -112,12 +112,13 @@ macro_rules! by_patient_and_time {
 /// planner takes that walk.
 macro_rules! seq_range_of_time {
     () => {
+        // Inside each subquery the unqualified columns are the subquery's own rows.
         concat!(
-            "seq <= (SELECT MAX(t.seq + 0) FROM audit_log t WHERE t.kind = 'recommendation' AND ",
-            "t.decision_time_ms >= COALESCE($2, -9223372036854775807) AND t.decision_time_ms < COALESCE($3, 9223372036854775807) ",
-            "AND t.seq < COALESCE($6, 9223372036854775807)) ",
-            "AND seq >= (SELECT MIN(t.seq + 0) FROM audit_log t WHERE t.kind = 'recommendation' AND ",
-            "t.decision_time_ms >= COALESCE($2, -9223372036854775807) AND t.decision_time_ms < COALESCE($3, 9223372036854775807))"
+            "seq <= (SELECT MAX(seq + 0) FROM audit_log WHERE kind = 'recommendation' AND ",
+            time_range!(),
+            " AND seq < COALESCE($6, 9223372036854775807)) AND seq >= (SELECT MIN(seq + 0) FROM audit_log WHERE kind = 'recommendation' AND ",
+            time_range!(),
+            ")"
         )
     };
 }
