@@ -17,7 +17,7 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use glycemic_cds::advice::{self, AdviceSettings};
-use glycemic_cds::control::{JointOutlook, Outlook, RiskSettings};
+use glycemic_cds::control::{JointOutlook, Outlook, RiskSettings, Side};
 use glycemic_cds::model::{self, EventGrid, FitSettings};
 use glycemic_cds::protocol::Charts;
 use glycemic_cds::service::{self, Engine};
@@ -68,7 +68,7 @@ fn benches(c: &mut Criterion) {
             effective_age_h: risk.effective_age_h,
         };
         c.bench_function(&format!("chance/joint/{label}"), |b| b.iter(|| black_box(&joint).p_below(2.0, u, 70.0)));
-        let placed = joint.placed(2.0, u, 70.0);
+        let placed = joint.placed(2.0, u, 70.0, Side::Below);
         c.bench_function(&format!("chance/placed/{label}"), |b| b.iter(|| black_box(&placed).p_below(u + 0.5)));
         let beta_only = Outlook::new(fitted.params, start, d, covariance[(2, 2)].sqrt(), false, &risk);
         c.bench_function(&format!("chance/beta_only/{label}"), |b| {

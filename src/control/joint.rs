@@ -10,12 +10,15 @@
 //! For known parameters the forecast is normal: mean `m = a x + (1 - a)(G_b + (d - beta u) /
 //! gamma)`, `a = exp(-gamma t)`, variance `a^2 P + sigma^2 (1 - a^2)`. Over the posterior the
 //! chance is a four-dimensional integral of `Phi(z)`, `z = (L - m) / sd`. The method here:
-//! whiten the posterior (`x = x_hat + C v`, `v` standard normal); find the mode `v*` of the
+//! whiten the posterior (`x = x_hat + C v`, `v` standard normal); find the modes of the
 //! integrand `phi(v) Phi(z(v))` (where the chance comes from: for a low far below the forecast
-//! it lies well away from the fit); and average `Phi(z)` by importance sampling over 2 x 2,048
-//! fixed quasi-random points, half around the fit and half around `v*` (a defensive mixture,
-//! so that no weight exceeds 2). The points are fixed and each term is smooth in the rate, so
-//! the figure is too: no steps of a quadrature's weights.
+//! they lie well away from the fit, and there can be more than one, e.g. a large insulin effect
+//! or a fast return with a large noise), by searches from the fit and from 2.5 standard
+//! deviations either side of it along each axis; and average `Phi(z)` by importance sampling
+//! over 768 fixed quasi-random points, a tenth of them from the posterior and the rest split
+//! among the nine modes found, each weighted by the whole mixture (so no weight exceeds 10).
+//! The points are fixed and each term is smooth in the rate, so the figure is too: no steps of
+//! a quadrature's weights.
 //!
 //! Measured against 100,000-draw Monte Carlo over the posterior on 200 random windows
 //! (`tests/engine/joint_spread.rs`): every case with the Monte Carlo chance in [0.001, 0.3]
@@ -28,7 +31,7 @@
 use nalgebra::{Matrix4, Vector4};
 
 use super::risk::normal_cdf;
-use crate::model::{Params, StateEstimate};
+use crate::model::{Params, StateEstimate, StepFunction};
 
 /// The forecast under a constant rate with the uncertainty of the whole fit.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -47,40 +50,102 @@ pub struct JointOutlook {
     pub effective_age_h: f64,
 }
 
+/// Which side of a limit a chance is of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// `P(BG < limit)`.
+    Below,
+    /// `P(BG > limit)`.
+    Above,
+}
+
+impl Side {
+    fn sign(self) -> f64 {
+        match self {
+            Side::Below => 1.0,
+            Side::Above => -1.0,
+        }
+    }
+}
+
 /// The points of one chance, placed ([`JointOutlook::placed`]): for each, its weight, the mean
-/// without insulin, the fall of the mean per U/h held, and the standard deviation.
+/// without insulin, the fall of the mean per unit of the insulin's scale (per U/h of a
+/// constant rate), and the standard deviation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlacedPoints {
     limit: f64,
+    side: Side,
     points: Vec<(f64, f64, f64, f64)>,
 }
 
 impl PlacedPoints {
-    /// `P(BG < limit)` under a constant rate `u`: a weighted mean of `Phi` over the points.
-    pub fn p_below(&self, u: f64) -> f64 {
-        let sum: f64 = self.points.iter().map(|&(w, a, b, sd)| w * normal_cdf((self.limit - a + b * u) / sd)).sum();
+    /// The chance under the insulin at `scale` (a constant rate: the rate in U/h): a weighted
+    /// mean of `Phi` over the points. Below a limit it rises with the scale, above it falls.
+    pub fn chance(&self, scale: f64) -> f64 {
+        let s = self.side.sign();
+        let sum: f64 =
+            self.points.iter().map(|&(w, a, b, sd)| w * normal_cdf(s * (self.limit - a + b * scale) / sd)).sum();
         (sum / self.points.len() as f64).clamp(0.0, 1.0)
     }
+
+    /// `P(BG < limit)` under a constant rate `u` (points placed below a limit).
+    pub fn p_below(&self, u: f64) -> f64 {
+        debug_assert_eq!(self.side, Side::Below);
+        self.chance(u)
+    }
+}
+
+/// `J = integral over [0, t] of exp(-gamma (t - s)) u(s) ds` of an insulin schedule on hours
+/// after the decision, and its derivative in `gamma`: the mean at `t` is
+/// `a x + (1 - a)(G_b + d / gamma) - beta J`.
+fn insulin_integral(insulin: &StepFunction, gamma: f64, t: f64) -> (f64, f64) {
+    // One segment [s, e] at rate u: u (exp(-gamma (t - e)) - exp(-gamma (t - s))) / gamma.
+    let segment = |s: f64, e: f64, u: f64| -> (f64, f64) {
+        let (p, q) = (t - e, t - s);
+        let (ep, eq) = ((-gamma * p).exp(), (-gamma * q).exp());
+        let j = (ep - eq) / gamma;
+        (u * j, u * ((-p * ep + q * eq) / gamma - j / gamma))
+    };
+    let (mut j, mut dj) = (0.0, 0.0);
+    let mut from = 0.0;
+    let mut rate = insulin.value_at(0.0);
+    for &(at, next) in insulin.changes.iter().filter(|c| c.0 > 0.0) {
+        if at >= t {
+            break;
+        }
+        let (a, b) = segment(from, at, rate);
+        (j, dj) = (j + a, dj + b);
+        (from, rate) = (at, next);
+    }
+    let (a, b) = segment(from, t, rate);
+    (j + a, dj + b)
 }
 
 /// The mean and standard deviation of BG at `t` for known parameters, under rate `u`.
 pub fn mean_and_sd(p: &Params, start: &StateEstimate, d: f64, t: f64, u: f64) -> (f64, f64) {
+    let oma = -(-p.gamma_per_h * t).exp_m1();
+    mean_and_sd_of(p, start, d, t, p.beta_mg_dl_per_u * u * oma / p.gamma_per_h)
+}
+
+/// The mean and standard deviation at `t` for known parameters, the insulin's fall of the mean
+/// being `fall` (`beta J`).
+fn mean_and_sd_of(p: &Params, start: &StateEstimate, d: f64, t: f64, fall: f64) -> (f64, f64) {
     let a = (-p.gamma_per_h * t).exp();
-    let eq = p.basal_glucose_mg_dl + (d - p.beta_mg_dl_per_u * u) / p.gamma_per_h;
-    let mean = a * start.mean_mg_dl + (1.0 - a) * eq;
+    let mean = a * start.mean_mg_dl + (1.0 - a) * (p.basal_glucose_mg_dl + d / p.gamma_per_h) - fall;
     let var = a * a * start.var_mg2_dl2 + p.sigma_mg_dl * p.sigma_mg_dl * (1.0 - a * a);
     (mean, var.max(0.0).sqrt())
 }
 
-/// The gradient of the mean at `t` in the log-parameters.
-fn mean_gradient(p: &Params, start: &StateEstimate, d: f64, t: f64, u: f64) -> Vector4<f64> {
+/// The gradient in the log-parameters of the mean at `t` under `scale` times an insulin whose
+/// integral is `(j, dj)` ([`insulin_integral`]).
+fn mean_gradient(p: &Params, start: &StateEstimate, d: f64, t: f64, (j, dj): (f64, f64), scale: f64) -> Vector4<f64> {
     let (g, gamma, beta) = (p.basal_glucose_mg_dl, p.gamma_per_h, p.beta_mg_dl_per_u);
     let a = (-gamma * t).exp();
     let oma = -(-gamma * t).exp_m1();
-    let drive = (d - beta * u) / gamma;
-    // d m / d gamma = -t a x + t a (G_b + drive) - (1 - a) drive / gamma; times gamma for ln gamma.
-    let d_gamma = t * a * (g + drive - start.mean_mg_dl) - oma * drive / gamma;
-    Vector4::new(oma * g, gamma * d_gamma, -oma * beta * u / gamma, 0.0)
+    // d m / d gamma = t a (G_b + d / gamma - x) - (1 - a) d / gamma^2 - beta dJ/dgamma; times
+    // gamma for ln gamma.
+    let d_gamma = t * a * (g + d / gamma - start.mean_mg_dl) - oma * d / (gamma * gamma) - beta * scale * dj;
+    Vector4::new(oma * g, gamma * d_gamma, -beta * scale * j, 0.0)
 }
 
 /// The gradient of the standard deviation at `t` (known parameters) in the log-parameters:
@@ -133,75 +198,142 @@ impl JointOutlook {
     /// `P(BG(t) < limit)` under a constant rate `u` held from the decision, over the whole
     /// posterior (the method of the module's docs).
     pub fn p_below(&self, t: f64, u: f64, limit: f64) -> f64 {
-        self.placed(t, u, limit).p_below(u)
+        self.placed(t, u, limit, Side::Below).chance(u)
     }
 
-    /// The points of [`Self::p_below`] at `t`, placed for the rate `u` and `limit` (the mode
-    /// search is the costly part): the chance of any other rate is then one `Phi` a point, and
-    /// rises with the rate.
-    pub fn placed(&self, t: f64, u: f64, limit: f64) -> PlacedPoints {
+    /// `P(BG(t) > limit)` under a constant rate `u`, by the same method.
+    pub fn p_above(&self, t: f64, u: f64, limit: f64) -> f64 {
+        self.placed(t, u, limit, Side::Above).chance(u)
+    }
+
+    /// The chance of `side` of `limit` at `t` under an insulin schedule (on hours after the
+    /// decision), by the same method.
+    pub fn chance(&self, t: f64, insulin: &StepFunction, limit: f64, side: Side) -> f64 {
+        self.place(t, insulin, 1.0, limit, side).chance(1.0)
+    }
+
+    /// The points of a chance at `t` under a constant rate, placed for the rate `u` and
+    /// `limit` (the mode searches are the costly part): the chance of any other rate is then
+    /// one `Phi` a point, and moves with the rate in one direction.
+    pub fn placed(&self, t: f64, u: f64, limit: f64, side: Side) -> PlacedPoints {
+        self.place(t, &StepFunction::constant(1.0), u, limit, side)
+    }
+
+    /// The points of a chance at `t` under `scale` times `insulin`.
+    fn place(&self, t: f64, insulin: &StepFunction, scale: f64, limit: f64, side: Side) -> PlacedPoints {
         let (x0, c) = (self.log_params(), square_root(&self.covariance_at(t)));
         let (start, d) = (&self.start, self.nutrition_mg_dl_per_h);
-        // The chance for known parameters is Phi(z(x)), z = (limit - mean) / sd; its gradient
-        // in the whitened coordinates.
+        let sign = side.sign();
+        // The chance for known parameters is Phi(z(x)), z = sign (limit - mean) / sd; its
+        // gradient in the whitened coordinates.
         let z_and_gradient = |x: &Vector4<f64>| -> (f64, Vector4<f64>) {
             let p = params_at(x);
-            let (m, sd) = mean_and_sd(&p, start, d, t, u);
+            let integral = insulin_integral(insulin, p.gamma_per_h, t);
+            let (m, sd) = mean_and_sd_of(&p, start, d, t, p.beta_mg_dl_per_u * scale * integral.0);
             let sd = sd.max(1e-9);
-            let z = (limit - m) / sd;
-            let g = -(mean_gradient(&p, start, d, t, u) + sd_gradient(&p, start, t, sd) * z) / sd;
+            let z = sign * (limit - m) / sd;
+            let g = -(mean_gradient(&p, start, d, t, integral, scale) * sign + sd_gradient(&p, start, t, sd) * z) / sd;
             (z, c.transpose() * g)
         };
-        let (z0, g0) = z_and_gradient(&x0);
+        let g0 = z_and_gradient(&x0).1;
         let at = |x: &Vector4<f64>, weight: f64| {
             let p = params_at(x);
             let a = (-p.gamma_per_h * t).exp();
-            let sd = mean_and_sd(&p, start, d, t, 0.0).1.max(1e-9);
-            let fall = (1.0 - a) * p.beta_mg_dl_per_u / p.gamma_per_h;
+            let sd = mean_and_sd_of(&p, start, d, t, 0.0).1.max(1e-9);
+            let fall = p.beta_mg_dl_per_u * insulin_integral(insulin, p.gamma_per_h, t).0;
             (weight, a * start.mean_mg_dl + (1.0 - a) * (p.basal_glucose_mg_dl + d / p.gamma_per_h), fall, sd)
         };
         if g0.norm().is_nan() || g0.norm() <= 1e-12 {
-            return PlacedPoints { limit, points: vec![at(&x0, 1.0)] };
+            return PlacedPoints { limit, side, points: vec![at(&x0, 1.0)] };
         }
-        // Half of the points go around the mode of the integrand phi(v) Phi(z(v)) in the
-        // whitened coordinates v, where the chance comes from: the fixed point v = lambda(v)
-        // grad z(v), lambda the inverse Mills ratio phi(z) / Phi(z), by a backtracking search
-        // on the log of the integrand (each step must raise it).
-        // The log of the integrand.
+        // The points go around the modes of the integrand phi(v) Phi(z(v)) in the whitened
+        // coordinates v, where the chance comes from, and around the fit. A mode is a fixed
+        // point v = lambda(v) grad z(v), lambda the inverse Mills ratio phi(z) / Phi(z), found by
+        // an ascent on the log of the integrand (each step must raise it). The integrand can
+        // have several: a low reached through a large insulin effect, or through a fast return
+        // with a large noise; the search starts from the fit and from a point on each side of
+        // it along each whitened axis, and searches that end together share one mode.
         let log_integrand = |v: &Vector4<f64>, z: f64| -0.5 * v.norm_squared() + ln_normal_cdf(z);
-        let mut v = Vector4::zeros();
-        let (mut z, mut g) = (z0, g0);
-        let mut f = log_integrand(&v, z);
-        for _ in 0..60 {
-            let step = g * inverse_mills(z) - v;
-            if step.norm() < 1e-7 {
-                break;
-            }
-            let mut alpha = 1.0;
-            let mut moved = false;
-            while alpha > 1e-3 {
-                let candidate = v + step * alpha;
-                if candidate.norm() <= 8.0 {
-                    let (cz, cg) = z_and_gradient(&(x0 + c * candidate));
-                    let cf = log_integrand(&candidate, cz);
-                    if cf > f {
-                        (v, z, g, f, moved) = (candidate, cz, cg, cf, true);
-                        break;
-                    }
+        let search = |mut v: Vector4<f64>| {
+            let (mut z, mut g) = z_and_gradient(&(x0 + c * v));
+            let mut f = log_integrand(&v, z);
+            for _ in 0..30 {
+                // The ascent direction of the log-integrand, -v + lambda grad z, through the
+                // Gauss-Newton curvature I + lambda (z + lambda) g g^T (Sherman-Morrison):
+                // the plain fixed-point step overshoots along a steep g.
+                let lambda = inverse_mills(z);
+                let r = g * lambda - v;
+                let k = (lambda * (z + lambda)).max(0.0);
+                let step = r - g * (k * g.dot(&r) / (1.0 + k * g.norm_squared()));
+                if step.norm() < MODE_TOLERANCE || !f.is_finite() {
+                    break;
                 }
-                alpha *= 0.5;
+                let mut alpha = 1.0;
+                let mut moved = false;
+                while alpha > 1e-3 {
+                    let candidate = v + step * alpha;
+                    if candidate.norm() <= 8.0 {
+                        let (cz, cg) = z_and_gradient(&(x0 + c * candidate));
+                        let cf = log_integrand(&candidate, cz);
+                        if cf > f {
+                            (v, z, g, f, moved) = (candidate, cz, cg, cf, true);
+                            break;
+                        }
+                    }
+                    alpha *= 0.5;
+                }
+                if !moved {
+                    break;
+                }
             }
-            if !moved {
-                break;
+            v
+        };
+        // The modes, each with how many searches ended there; `ends[k]`: where search k ended.
+        let mut modes: Vec<(Vector4<f64>, usize)> = Vec::new();
+        let mut ends = Vec::with_capacity(9);
+        for k in 0..9 {
+            let mut from = Vector4::zeros();
+            if k > 0 {
+                from[(k - 1) / 2] = if k % 2 == 0 { MODE_SEARCH_START } else { -MODE_SEARCH_START };
+            }
+            let end = search(from);
+            match modes.iter().position(|(m, _)| (m - end).norm() < MODE_MERGE) {
+                Some(i) => {
+                    modes[i].1 += 1;
+                    ends.push(i);
+                }
+                None => {
+                    ends.push(modes.len());
+                    modes.push((end, 1));
+                }
             }
         }
-        // Importance sampling with fixed quasi-random points, half of them around the fit and
-        // half around the mode (a defensive mixture: no weight above 2): each term is smooth
-        // in the rate, and so is their sum.
-        let shift_sq = v.norm_squared();
-        let weight = |x: &Vector4<f64>| 2.0 / (1.0 + (v.dot(x) - 0.5 * shift_sq).exp());
-        let placed = points().iter().flat_map(|q| [*q, v + q]).map(|x| at(&(x0 + c * x), weight(&x))).collect();
-        PlacedPoints { limit, points: placed }
+        // Importance sampling with fixed quasi-random points: a share of them from the
+        // posterior itself, the rest split among the searches, each weighted by the whole
+        // mixture (the balance heuristic; no weight above 1 / the posterior's share). Each
+        // term is smooth in the rate, and so is their sum.
+        let all = points();
+        let own = (all.len() as f64 * POSTERIOR_SHARE).round() as usize;
+        let per_search = (all.len() - own) / ends.len();
+        let total = (own + per_search * ends.len()) as f64;
+        let (own_share, search_share) = (own as f64 / total, per_search as f64 / total);
+        let mixture: Vec<(Vector4<f64>, f64, f64)> =
+            modes.iter().map(|(m, n)| (*m, 0.5 * m.norm_squared(), *n as f64 * search_share)).collect();
+        let weight = |x: &Vector4<f64>| {
+            1.0 / (own_share
+                + mixture.iter().map(|(m, half_sq, share)| share * (m.dot(x) - half_sq).exp()).sum::<f64>())
+        };
+        let mut placed = Vec::with_capacity(total as usize);
+        for q in &all[..own] {
+            placed.push(at(&(x0 + c * q), weight(q)));
+        }
+        for (k, &mode) in ends.iter().enumerate() {
+            for q in &all[own + k * per_search..own + (k + 1) * per_search] {
+                let x = modes[mode].0 + q;
+                placed.push(at(&(x0 + c * x), weight(&x)));
+            }
+        }
+        PlacedPoints { limit, side, points: placed }
     }
 
     /// The same chance by Monte Carlo over the whole posterior: `n` draws of the four
@@ -249,9 +381,27 @@ fn points() -> &'static [Vector4<f64>] {
 }
 
 /// How many points: a measured choice (`tests/engine/joint_spread.rs`, the worst error as a
-/// share of its tolerance): 512 points left 2 of 105 cases outside (worst 1.37, both
-/// under-stated), 1,024 none but at 0.98, 2,048 none at 0.52.
-const POINT_COUNT: usize = 2048;
+/// share of its tolerance, with the searches from nine starts and a tenth of the points from
+/// the posterior): 256 points left 3 of 105 cases outside (worst 1.50), 384 none at 0.79, 512
+/// none at 0.78, 768 none at 0.47, 1,024 none at 0.48. With one search from the fit alone, even
+/// 2 x 2,048 points reached only 0.52, and 512 left two cases under-stated: a low that comes
+/// through a large insulin effect when the search went the way of a large noise.
+const POINT_COUNT: usize = 768;
+
+/// The share of the points drawn from the posterior itself (the rest go to the modes): 0.2
+/// left 1 of 105 cases outside at 512 points, 0.1 none (0.78), 0.05 none (0.69).
+const POSTERIOR_SHARE: f64 = 0.1;
+
+/// A mode search stops when its next step is shorter than this (in standard deviations): the
+/// importance sampling needs the modes' neighbourhoods, not their digits.
+const MODE_TOLERANCE: f64 = 1e-3;
+
+/// Searches that end closer than this (in standard deviations) share one mode.
+const MODE_MERGE: f64 = 1e-2;
+
+/// The mode searches start at the fit and this far (in standard deviations) on each side of it
+/// along each whitened axis.
+const MODE_SEARCH_START: f64 = 2.5;
 
 /// `ln Phi(z)`, also far in the lower tail.
 fn ln_normal_cdf(z: f64) -> f64 {
@@ -297,7 +447,7 @@ mod tests {
         cov[(0, 2)] = 0.055;
         cov[(2, 0)] = 0.055;
         let o = outlook(cov);
-        let placed = o.placed(2.0, 6.0, 80.0);
+        let placed = o.placed(2.0, 6.0, 80.0, Side::Below);
         assert!((placed.p_below(6.0) - o.p_below(2.0, 6.0, 80.0)).abs() < 1e-15);
         let mut last = 0.0;
         for k in 0..=200 {
@@ -309,10 +459,47 @@ mod tests {
     }
 
     #[test]
+    fn a_schedules_integral_and_its_slope_agree_with_a_constant_rate_and_with_differences() {
+        let (gamma, t) = (0.6, 2.0);
+        let (j, _) = insulin_integral(&StepFunction::constant(3.0), gamma, t);
+        assert!((j - 3.0 * -(-gamma * t).exp_m1() / gamma).abs() < 1e-12);
+        let held = StepFunction { initial: 0.0, changes: vec![(0.5, 4.0), (1.5, 2.0), (3.0, 9.0)] };
+        // Against a fine midpoint sum.
+        let n = 200_000;
+        let sum: f64 = (0..n)
+            .map(|k| {
+                let s = (k as f64 + 0.5) * t / n as f64;
+                (-gamma * (t - s)).exp() * held.value_at(s) * t / n as f64
+            })
+            .sum();
+        let (j, dj) = insulin_integral(&held, gamma, t);
+        assert!((j - sum).abs() < 1e-6, "{j} vs {sum}");
+        let up = insulin_integral(&held, gamma + 1e-6, t).0;
+        let down = insulin_integral(&held, gamma - 1e-6, t).0;
+        assert!((dj - (up - down) / 2e-6).abs() < 1e-6, "{dj}");
+    }
+
+    #[test]
+    fn the_chance_above_a_limit_is_the_complement_of_below_and_a_schedule_matches_its_rate() {
+        let mut cov = Matrix4::from_diagonal(&Vector4::new(0.04, 0.09, 0.09, 0.04));
+        cov[(0, 2)] = 0.055;
+        cov[(2, 0)] = 0.055;
+        let o = outlook(cov);
+        let (below, above) = (o.p_below(2.0, 3.0, 130.0), o.p_above(2.0, 3.0, 130.0));
+        assert!((below + above - 1.0).abs() < 0.01, "{below} + {above}");
+        let as_schedule = o.chance(2.0, &StepFunction::constant(3.0), 100.0, Side::Below);
+        assert!((as_schedule - o.p_below(2.0, 3.0, 100.0)).abs() < 1e-12);
+        // An hour's hold before the same rate gives less insulin, so a smaller chance of a low.
+        let held = StepFunction { initial: 0.0, changes: vec![(1.0, 3.0)] };
+        assert!(o.chance(2.0, &held, 100.0, Side::Below) < as_schedule);
+    }
+
+    #[test]
     fn the_gradient_of_the_mean_agrees_with_differences() {
         let o = outlook(Matrix4::zeros());
         let x = o.log_params();
-        let g = mean_gradient(&o.params, &o.start, 40.0, 1.5, 4.0);
+        let integral = insulin_integral(&StepFunction::constant(1.0), o.params.gamma_per_h, 1.5);
+        let g = mean_gradient(&o.params, &o.start, 40.0, 1.5, integral, 4.0);
         for i in 0..4 {
             let mut e = Vector4::zeros();
             e[i] = 1e-6;

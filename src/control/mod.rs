@@ -37,7 +37,7 @@ pub use envelope::{
     Envelope, FallHold, History, PRIOR_MIN_GLUCOSE_SPAN_H, PRIOR_MIN_GLUCOSE_VALUES, RuleMask, RuleSet,
 };
 pub use guard::{BoundKind, ChartSafety, Guard};
-pub use joint::JointOutlook;
+pub use joint::{JointOutlook, Side};
 pub use kind::ControllerKind;
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
 pub use paper::paper_lqg;
