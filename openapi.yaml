@@ -71,6 +71,14 @@ info:
     and `short_window` says how much the prior carried. Every audit record made with a prior
     holds its provenance under `settings.prior_provenance`.
 
+    The whole fit's spread (`spec/risk-aware.md` Revision 3, R8; not yet the default): a risk
+    settings file with `"spread": "whole_fit"` makes the figures, the chance constraint and the
+    next check carry the uncertainty of all four fitted parameters rather than of insulin
+    sensitivity alone (with `covariance_scale`, kappa of the whole fit, default 1). Then one
+    optional field is added, `lqg.risk.lqg_beta_only`: the advised rate's figures as before, for
+    comparison. The settings in every audit record gain `spread` and `covariance_scale`. Without
+    the setting nothing changes.
+
     Engine msg-lqg 6 (clinical safety, `spec/clinical-safety.md`): the model's rate is held in an
     ordered list of clinical rules, each a new guard code: `falling_bg` (a falling BG never
     gets more insulin; a fast fall a 30 min hold), `recent_low` (after a BG below 70 mg/dL no
@@ -1018,8 +1026,11 @@ components:
           description: |
             Largest chance of BG below 70 mg/dL at any 15-minute point from the decision to
             `lqg.next_check_at` plus the late margin (30 min), from the forecast with the uncertainty
-            of insulin sensitivity (Gauss-Hermite over ln beta, 20 nodes). Pointwise, not a
-            first-passage probability. Includes the chart's dextrose when given.
+            of insulin sensitivity (Gauss-Hermite over ln beta, 20 nodes), or, with the risk
+            setting `"spread": "whole_fit"`, with the uncertainty of all four fitted parameters
+            (their posterior from the fit's observed information; importance sampling, checked
+            against Monte Carlo). Pointwise, not a first-passage probability. Includes the chart's
+            dextrose when given.
         p_below_80_before_next_check: { type: number, minimum: 0, maximum: 1, description: The same below 80 mg/dL. }
         p_above_250_at_next_check: { type: number, minimum: 0, maximum: 1, description: "Chance of BG above 250 mg/dL at `lqg.next_check_at`." }
         p_below_70_at_next_check:
@@ -1077,6 +1088,13 @@ components:
               properties:
                 lqg: { $ref: '#/components/schemas/RiskOfRate' }
                 protocol: { $ref: '#/components/schemas/RiskOfRate' }
+                lqg_beta_only:
+                  $ref: '#/components/schemas/RiskOfRate'
+                  description: |
+                    Present only when the risk settings carry the whole fit's spread (`"spread":
+                    "whole_fit"`, msg-lqg 6 since this version): the advised rate's figures with the
+                    uncertainty of insulin sensitivity alone, as every figure was before, for
+                    comparison. Never used for a decision.
         - type: object
           additionalProperties: false
           required: [status, reason, message]

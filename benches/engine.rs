@@ -70,7 +70,7 @@ fn benches(c: &mut Criterion) {
         c.bench_function(&format!("chance/joint/{label}"), |b| b.iter(|| black_box(&joint).p_below(2.0, u, 70.0)));
         let placed = joint.placed(2.0, u, 70.0, Side::Below);
         c.bench_function(&format!("chance/placed/{label}"), |b| b.iter(|| black_box(&placed).p_below(u + 0.5)));
-        let beta_only = Outlook::new(fitted.params, start, d, covariance[(2, 2)].sqrt(), false, &risk);
+        let beta_only = Outlook::new(fitted.params, start, d, covariance[(2, 2)].sqrt(), None, false, &risk);
         c.bench_function(&format!("chance/beta_only/{label}"), |b| {
             b.iter(|| black_box(&beta_only).p_below(2.0, u, 70.0))
         });

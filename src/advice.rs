@@ -13,8 +13,8 @@ use serde::Serialize;
 
 use crate::control::envelope::Jump;
 use crate::control::{
-    ControlAdvice, ControlInputs, Controller, Envelope, History, Outlook, RiskFigures, RuleSet, Unavailable,
-    risk_figures,
+    ControlAdvice, ControlInputs, Controller, Envelope, History, Outlook, RiskFigures, RuleSet, SpreadMethod,
+    Unavailable, risk_figures,
 };
 use crate::model::{
     self, EventGrid, Fit, FitSettings, FitWarning, ForecastPoint, Observation, PatientData, StateEstimate, StepFunction,
@@ -84,6 +84,9 @@ pub struct Decision {
     /// Standard error of ln beta from the fit's observed information, when the controller
     /// advises.
     pub se_ln_beta: Option<f64>,
+    /// The posterior covariance of the four log-parameters at the fit, when the controller
+    /// advises and its risk settings carry the whole fit's spread.
+    pub covariance: Option<nalgebra::Matrix4<f64>>,
     /// The risk of the controller's and the chart's rates, each up to its own next check,
     /// when the controller advises.
     pub risk: Option<RiskReport>,
@@ -102,6 +105,9 @@ pub struct RiskReport {
     pub protocol: RiskFigures,
     /// Under the rate of an order being signed (CDS Hooks order-sign), when one was given.
     pub order: Option<RiskFigures>,
+    /// Under the controller's rate with `ln beta`'s spread alone (Revision 2), when the figures
+    /// above carry the whole fit's: kept in the record for comparison.
+    pub controller_beta_only: Option<RiskFigures>,
 }
 
 impl Decision {
@@ -281,7 +287,7 @@ pub fn decide_with_hold(
         }
         _ => reasons.push(Unavailable::FitNotConverged),
     }
-    let (lqg, estimate, se_ln_beta, risk) = match (reasons.into_iter().min(), &fit) {
+    let (lqg, estimate, se_ln_beta, covariance, risk) = match (reasons.into_iter().min(), &fit) {
         (None, Some(f)) => {
             let start =
                 StateEstimate { mean_mg_dl: latest.glucose_mg_dl, var_mg2_dl2: envelope.measurement_var_mg2_dl2 };
@@ -303,6 +309,9 @@ pub fn decide_with_hold(
             // With a prior, the posterior's standard error: the prior is part of what is known.
             let se_ln_beta =
                 f.posterior.map_or_else(|| model::ln_beta_standard_error(&grid, &f.params), |p| p.se_ln_beta);
+            let covariance = (settings.controller.risk_settings().spread == SpreadMethod::WholeFit)
+                .then(|| model::posterior_covariance(&grid, &f.params, settings.fit.prior.as_ref()))
+                .flatten();
             let inputs = ControlInputs {
                 params: f.params,
                 estimate,
@@ -314,18 +323,29 @@ pub fn decide_with_hold(
                 dextrose_g: chart_advice.dextrose_g,
                 previous_rate_u_per_h: data.insulin_u_per_h.value_at(decision_h),
                 se_ln_beta,
+                covariance,
                 innovation_z: model::last_innovation_z(&grid, &f.params),
                 weight_kg: window.weight_kg,
                 history,
             };
             let advice = settings.controller.advise(&inputs, envelope);
             let risk = risk_report(&inputs, &advice, &chart_advice, &settings.controller, ordered_rate_u_per_h);
-            (Ok(advice), Some(estimate), Some(se_ln_beta), Some(risk))
+            (Ok(advice), Some(estimate), Some(se_ln_beta), covariance, Some(risk))
         }
-        (Some(reason), _) => (Err(reason), None, None, None),
-        (None, None) => (Err(Unavailable::FitNotConverged), None, None, None),
+        (Some(reason), _) => (Err(reason), None, None, None, None),
+        (None, None) => (Err(Unavailable::FitNotConverged), None, None, None, None),
     };
-    Ok(Decision { chart: chart_advice, fit, controller: lqg, estimate, se_ln_beta, risk, excluded_readings, history })
+    Ok(Decision {
+        chart: chart_advice,
+        fit,
+        controller: lqg,
+        estimate,
+        se_ln_beta,
+        covariance,
+        risk,
+        excluded_readings,
+        history,
+    })
 }
 
 /// The chart's insulin over the hours after the decision: its rate, or a timed hold's 0 then
@@ -354,8 +374,15 @@ fn risk_report(
     if let Some(g) = inputs.dextrose_g {
         start.mean_mg_dl += dextrose_rise_mg_dl(g, inputs.weight_kg);
     }
-    let outlook =
-        Outlook::new(inputs.params, start, inputs.nutrition_mg_dl_per_h, inputs.se_ln_beta, advice.surprise(), &risk);
+    let outlook = Outlook::new(
+        inputs.params,
+        start,
+        inputs.nutrition_mg_dl_per_h,
+        inputs.se_ln_beta,
+        inputs.covariance.as_ref(),
+        advice.surprise(),
+        &risk,
+    );
     // Each advice's figures at its own next check (S9); an order's at the model's.
     let figures = |schedule: &StepFunction, check_h: f64| risk_figures(&outlook, schedule, check_h, risk.late_margin_h);
     let model_check = advice.next_check_after_h;
@@ -363,6 +390,14 @@ fn risk_report(
         controller: figures(&StepFunction::constant(advice.rate_u_per_h), model_check),
         protocol: figures(&protocol_schedule(chart_advice), chart_advice.next_check_after_h),
         order: ordered_rate_u_per_h.map(|u| figures(&StepFunction::constant(u), model_check)),
+        controller_beta_only: outlook.joint.map(|_| {
+            risk_figures(
+                &outlook.beta_only(),
+                &StepFunction::constant(advice.rate_u_per_h),
+                model_check,
+                risk.late_margin_h,
+            )
+        }),
     }
 }
 

@@ -42,8 +42,8 @@ pub use kind::ControllerKind;
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
 pub use paper::paper_lqg;
 pub use risk::{
-    CHECK_CANDIDATES_H, Outlook, RATE_TOLERANCE_U_PER_H, RiskFigures, RiskSettings, chance_below, gauss_hermite, grid,
-    normal_cdf, normal_quantile, risk_bounded_lqg, risk_figures,
+    CHECK_CANDIDATES_H, Outlook, RATE_TOLERANCE_U_PER_H, RiskFigures, RiskSettings, SpreadMethod, chance_below,
+    gauss_hermite, grid, normal_cdf, normal_quantile, risk_bounded_lqg, risk_figures,
 };
 pub use settings_file::{Provenance, RiskSettingsFile, SETTINGS_FORMAT, shipped_provenance};
 pub use vocabulary::{ControlAdvice, ControlInputs, ControllerDetail, RiskBounds, Unavailable};

@@ -29,11 +29,12 @@
 
 use std::sync::OnceLock;
 
-use nalgebra::DMatrix;
+use nalgebra::{DMatrix, Matrix4};
 use serde::{Deserialize, Serialize};
 use statrs::distribution::{ContinuousCDF, Normal};
 
 use super::envelope::hold;
+use super::joint::{JointOutlook, Side};
 use super::paper::lqg_rate;
 use super::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, LqrWeights, RiskBounds, paper_lqg};
 use crate::model::{Params, StateEstimate, StepFunction, predict_state};
@@ -76,6 +77,26 @@ pub struct RiskSettings {
     pub high_probability: f64,
     /// A last BG this many one-step standard deviations below its forecast is a surprise.
     pub surprise_sd: f64,
+    /// Which uncertainty the forecast carries (`risk-aware.md` R8): the whole fit's (the
+    /// posterior of the four log-parameters) or `ln beta`'s alone (Revision 2).
+    pub spread: SpreadMethod,
+    /// The share of the whole fit's posterior covariance the forecast carries (kappa of the
+    /// whole fit; `calibrate` learns it with omega, and it should come out near 1).
+    pub covariance_scale: f64,
+}
+
+/// The uncertainty a forecast carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SpreadMethod {
+    /// The posterior of `(ln G_b, ln gamma, ln beta, ln sigma)` from the fit's observed
+    /// information (and the prior's precision), with the drift of `ln beta`
+    /// ([`super::JointOutlook`]).
+    WholeFit,
+    /// `ln beta` alone, the others held at their fit, by 20-node Gauss-Hermite quadrature
+    /// (Revision 2); `se_scale` is its kappa.
+    #[default]
+    BetaOnly,
 }
 
 impl Default for RiskSettings {
@@ -93,6 +114,8 @@ impl Default for RiskSettings {
             high_mg_dl: 250.0,
             high_probability: 0.10,
             surprise_sd: 2.0,
+            spread: SpreadMethod::default(),
+            covariance_scale: 1.0,
         }
     }
 }
@@ -158,28 +181,50 @@ pub struct Outlook {
     pub omega2: f64,
     /// `T_eff` (h).
     pub effective_age_h: f64,
+    /// With the whole fit's spread: the forecast over the posterior of all four
+    /// log-parameters, which then gives every chance instead of the quadrature over `ln beta`.
+    pub joint: Option<JointOutlook>,
 }
 
 impl Outlook {
-    /// The outlook of `settings` for a fit whose ln beta has standard error `se_ln_beta`;
-    /// `surprise` doubles the variance of ln beta.
+    /// The outlook of `settings` for a fit whose ln beta has standard error `se_ln_beta` and
+    /// whose posterior covariance of the log-parameters is `covariance` (the whole fit's
+    /// spread, when the settings ask for it and the fit gives one); `surprise` doubles the
+    /// variances.
     pub fn new(
         params: Params,
         start: StateEstimate,
         nutrition_mg_dl_per_h: f64,
         se_ln_beta: f64,
+        covariance: Option<&Matrix4<f64>>,
         surprise: bool,
         settings: &RiskSettings,
     ) -> Self {
         let factor = if surprise { 2.0 } else { 1.0 };
+        let omega2 = factor * settings.omega_per_sqrt_h * settings.omega_per_sqrt_h;
+        let joint = covariance.filter(|_| settings.spread == SpreadMethod::WholeFit).map(|c| JointOutlook {
+            params,
+            start,
+            nutrition_mg_dl_per_h,
+            covariance: c * (factor * settings.covariance_scale),
+            omega2,
+            effective_age_h: settings.effective_age_h,
+        });
         Self {
             params,
             start,
             nutrition_mg_dl_per_h,
             se2: factor * settings.se_scale * se_ln_beta * se_ln_beta,
-            omega2: factor * settings.omega_per_sqrt_h * settings.omega_per_sqrt_h,
+            omega2,
             effective_age_h: settings.effective_age_h,
+            joint,
         }
+    }
+
+    /// The same outlook with `ln beta`'s spread alone (Revision 2): the figure kept beside the
+    /// whole fit's for comparison.
+    pub fn beta_only(&self) -> Outlook {
+        Outlook { joint: None, ..*self }
     }
 
     fn one_minus_a(&self, t: f64) -> f64 {
@@ -229,6 +274,9 @@ impl Outlook {
     /// beta by the 20-node Gauss-Hermite rule (`risk-aware.md` R1): the same figure the
     /// recommendation shows.
     pub fn p_below(&self, t: f64, u: f64, limit: f64) -> f64 {
+        if let Some(j) = &self.joint {
+            return j.p_below(t, u, limit);
+        }
         // Without the slope: the root find needs it, the checks of a rate do not.
         let (m0, k, sd, e) = (self.m0(t), self.k(t), self.sd(t).max(1e-9), self.e(t));
         gauss_hermite()
@@ -240,6 +288,9 @@ impl Outlook {
 
     /// `P(BG(t) > limit)` under a constant rate `u`, by the same quadrature.
     pub fn p_above(&self, t: f64, u: f64, limit: f64) -> f64 {
+        if let Some(j) = &self.joint {
+            return j.p_above(t, u, limit);
+        }
         let (m0, k, sd, e) = (self.m0(t), self.k(t), self.sd(t).max(1e-9), self.e(t));
         gauss_hermite()
             .iter()
@@ -283,7 +334,11 @@ impl Outlook {
             if best.0.is_finite() && self.p_below(t, best.0, low_mg_dl) <= alpha {
                 continue;
             }
-            let u = self.root(t, low_mg_dl, alpha, if closed.is_finite() { closed } else { 0.0 });
+            let guess = if closed.is_finite() { closed } else { 0.0 };
+            let u = match &self.joint {
+                Some(j) => joint_root(j, t, low_mg_dl, alpha, guess, Side::Below),
+                None => self.root(t, low_mg_dl, alpha, guess),
+            };
             if u < best.0 {
                 best = (u, t);
             }
@@ -346,7 +401,15 @@ impl Outlook {
 
     /// `u_hi`: the smallest rate with `P(BG(h) > high) <= probability`, with `beta` at
     /// `exp(-z e(h))` times its estimate (`z` of alpha).
+    ///
+    /// With the whole fit's spread: the smallest rate with that chance at most `probability`
+    /// over the posterior.
     pub fn u_hi(&self, settings: &RiskSettings, hold_h: f64) -> f64 {
+        if let Some(j) = &self.joint {
+            let guess = self.beta_only().u_hi(settings, hold_h);
+            let guess = if guess.is_finite() { guess } else { 0.0 };
+            return joint_root(j, hold_h, settings.high_mg_dl, settings.high_probability, guess, Side::Above);
+        }
         let z = normal_quantile(1.0 - settings.alpha);
         let z_hi = normal_quantile(1.0 - settings.high_probability);
         (self.m0(hold_h) + z_hi * self.sd(hold_h) - settings.high_mg_dl)
@@ -371,6 +434,86 @@ impl Outlook {
     pub fn rising(&self, u: f64) -> bool {
         self.params.equilibrium_mg_dl(self.nutrition_mg_dl_per_h, u) > self.start.mean_mg_dl
     }
+}
+
+/// With the whole fit's spread, the rate at which the chance of `side` of `limit` at `t` is
+/// `level`: below a limit the largest rate keeping it at most `level`, above it the smallest.
+/// The points are placed at a guess, the root found on them (the chance is monotone in the
+/// rate there), the points placed again at that root, until the root moves less than the
+/// tolerance; the answer keeps the level with the points placed at it.
+fn joint_root(j: &JointOutlook, t: f64, limit: f64, level: f64, guess: f64, side: Side) -> f64 {
+    // `excess(u) > 0` where the rate breaks the level: rising in u below, falling above.
+    let sign = match side {
+        Side::Below => 1.0,
+        Side::Above => -1.0,
+    };
+    let mut u = guess;
+    for _ in 0..4 {
+        let placed = j.placed(t, u, limit, side);
+        let next = monotone_root(|x| sign * (placed.chance(x) - level), u);
+        let moved = (next - u).abs();
+        u = next;
+        if moved < RATE_TOLERANCE_U_PER_H {
+            break;
+        }
+    }
+    // The answer keeps the level with the points placed at it: step towards safety until so.
+    let keeps = |x: f64| sign * (j.placed(t, x, limit, side).chance(x) - level) <= 0.0;
+    for k in 0..8 {
+        let x = u - sign * RATE_TOLERANCE_U_PER_H * (k as f64) * (k as f64);
+        if keeps(x) {
+            return x;
+        }
+    }
+    u - sign * 0.1
+}
+
+/// The largest `u` with `f(u) <= 0` for `f` rising in `u`, to [`RATE_TOLERANCE_U_PER_H`]: a
+/// bracket widened from `start` in doubling steps, then the Illinois variant of regula falsi.
+fn monotone_root(f: impl Fn(f64) -> f64, start: f64) -> f64 {
+    let (mut lo, mut hi) = (start, start);
+    let (mut f_lo, mut f_hi) = (f(lo), f(hi));
+    let mut step = 0.5;
+    while f_lo > 0.0 && step < 1e6 {
+        lo -= step;
+        f_lo = f(lo);
+        step *= 2.0;
+    }
+    step = 0.5;
+    while f_hi <= 0.0 && step < 1e6 {
+        hi += step;
+        f_hi = f(hi);
+        step *= 2.0;
+    }
+    if f_lo > 0.0 || f_hi <= 0.0 {
+        // No sign change within reach: the chance does not depend on the rate there.
+        return if f_lo > 0.0 { f64::NEG_INFINITY } else { f64::INFINITY };
+    }
+    let mut side = 0;
+    for _ in 0..60 {
+        if hi - lo < RATE_TOLERANCE_U_PER_H {
+            break;
+        }
+        let mut x = (lo * f_hi - hi * f_lo) / (f_hi - f_lo);
+        if !(x > lo && x < hi) {
+            x = 0.5 * (lo + hi);
+        }
+        let fx = f(x);
+        if fx > 0.0 {
+            (hi, f_hi) = (x, fx);
+            if side == 1 {
+                f_lo *= 0.5;
+            }
+            side = 1;
+        } else {
+            (lo, f_lo) = (x, fx);
+            if side == -1 {
+                f_hi *= 0.5;
+            }
+            side = -1;
+        }
+    }
+    lo
 }
 
 /// The 20-node Gauss-Hermite rule for `E[f(xi)]`, `xi ~ N(0, 1)`: points and weights
@@ -449,6 +592,9 @@ fn chance_from_moments(outlook: &Outlook, (m0, j, sd): (f64, f64, f64), t: f64, 
 /// `P(BG(t) < limit)` under `insulin_u_per_h` (a schedule on hours after the decision), with
 /// the uncertainty of insulin sensitivity: the forecast's cumulative distribution.
 pub fn chance_below(outlook: &Outlook, insulin_u_per_h: &StepFunction, t: f64, limit: f64) -> f64 {
+    if let Some(j) = &outlook.joint {
+        return j.chance(t, insulin_u_per_h, limit, Side::Below);
+    }
     chance_from_moments(outlook, moments(outlook, insulin_u_per_h, t), t, limit)
 }
 
@@ -461,6 +607,20 @@ pub fn risk_figures(
     next_check_h: f64,
     late_margin_h: f64,
 ) -> RiskFigures {
+    if let Some(j) = &outlook.joint {
+        let (mut p70, mut p80) = (0.0f64, 0.0f64);
+        for t in grid(next_check_h + late_margin_h) {
+            p70 = p70.max(j.chance(t, insulin_u_per_h, 70.0, Side::Below));
+            p80 = p80.max(j.chance(t, insulin_u_per_h, 80.0, Side::Below));
+        }
+        return RiskFigures {
+            p_below_70: p70,
+            p_below_80: p80,
+            p_above_250: j.chance(next_check_h, insulin_u_per_h, 250.0, Side::Above),
+            p_below_70_at_check: j.chance(next_check_h, insulin_u_per_h, 70.0, Side::Below),
+            p_below_80_at_check: j.chance(next_check_h, insulin_u_per_h, 80.0, Side::Below),
+        };
+    }
     let (mut p70, mut p80) = (0.0f64, 0.0f64);
     for t in grid(next_check_h + late_margin_h) {
         let m = moments(outlook, insulin_u_per_h, t);
@@ -503,6 +663,7 @@ pub fn risk_bounded_lqg(
         start_with_dextrose(inputs),
         inputs.nutrition_mg_dl_per_h,
         inputs.se_ln_beta,
+        inputs.covariance.as_ref(),
         surprise,
         risk,
     );
@@ -574,6 +735,7 @@ fn calm_outlook(inputs: &ControlInputs, risk: &RiskSettings) -> Outlook {
         start_with_dextrose(inputs),
         inputs.nutrition_mg_dl_per_h,
         inputs.se_ln_beta,
+        inputs.covariance.as_ref(),
         false,
         risk,
     )

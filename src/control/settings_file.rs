@@ -90,7 +90,7 @@ impl RiskSettingsFile {
 impl RiskSettings {
     /// Refuses values the controller cannot use, naming the field.
     pub fn check(&self) -> Result<(), String> {
-        let fields: [(&str, f64, (f64, f64)); 12] = [
+        let fields: [(&str, f64, (f64, f64)); 13] = [
             ("alpha", self.alpha, (1e-4, 0.5)),
             ("low_mg_dl", self.low_mg_dl, (40.0, 150.0)),
             ("omega_per_sqrt_h", self.omega_per_sqrt_h, (0.0, 2.0)),
@@ -103,6 +103,7 @@ impl RiskSettings {
             ("high_mg_dl", self.high_mg_dl, (150.0, 400.0)),
             ("high_probability", self.high_probability, (1e-4, 0.5)),
             ("surprise_sd", self.surprise_sd, (0.0, 10.0)),
+            ("covariance_scale", self.covariance_scale, (0.0, 4.0)),
         ];
         for (name, value, (lo, hi)) in fields {
             if !(value.is_finite() && (lo..=hi).contains(&value)) {
@@ -135,6 +136,10 @@ mod tests {
 
     #[test]
     fn bad_values_and_unknown_fields_are_named() {
+        let whole = RiskSettingsFile::parse(&file(r#"{"spread": "whole_fit", "covariance_scale": 0.8}"#)).unwrap();
+        assert_eq!(whole.risk.spread, super::super::SpreadMethod::WholeFit);
+        assert!(RiskSettingsFile::parse(&file(r#"{"spread": "wide"}"#)).unwrap_err().contains("spread"));
+        assert!(RiskSettingsFile::parse(&file(r#"{"covariance_scale": 9}"#)).unwrap_err().contains("covariance_scale"));
         let e = RiskSettingsFile::parse(&file(r#"{"omega_per_sqrt_h": 3}"#)).unwrap_err();
         assert!(e.contains("risk.omega_per_sqrt_h") && e.contains("outside"), "{e}");
         let e = RiskSettingsFile::parse(&file(r#"{"omega": 0.1}"#)).unwrap_err();

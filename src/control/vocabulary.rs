@@ -98,6 +98,9 @@ pub struct ControlInputs {
     pub previous_rate_u_per_h: f64,
     /// Standard error of ln beta from the fit's observed information (clamped to [0, 1]).
     pub se_ln_beta: f64,
+    /// The posterior covariance of `(ln G_b, ln gamma, ln beta, ln sigma)` at the fit, when
+    /// the fit gives one (the whole fit's spread, `risk-aware.md` R8).
+    pub covariance: Option<nalgebra::Matrix4<f64>>,
     /// The last BG's one-step innovation in standard deviations (measured minus forecast from
     /// the previous BG), when there is a previous BG.
     pub innovation_z: Option<f64>,

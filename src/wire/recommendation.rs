@@ -275,6 +275,11 @@ pub struct RiskSection {
     pub lqg: RiskOut,
     /// Under the chart's rate (and hold).
     pub protocol: RiskOut,
+    /// Under the controller's rate with the uncertainty of insulin sensitivity alone (the
+    /// figures of engine `msg-lqg 6`), when the figures above carry the whole fit's: for
+    /// comparison, never for a decision.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lqg_beta_only: Option<RiskOut>,
 }
 
 /// The risk of one rate, from the same forecast with the uncertainty of insulin sensitivity.
@@ -453,7 +458,11 @@ impl Recommendation {
                         binding: g.binding(),
                     })
                     .collect(),
-                risk: decision.risk.map(|r| RiskSection { lqg: r.controller.into(), protocol: r.protocol.into() }),
+                risk: decision.risk.map(|r| RiskSection {
+                    lqg: r.controller.into(),
+                    protocol: r.protocol.into(),
+                    lqg_beta_only: r.controller_beta_only.map(RiskOut::from),
+                }),
             },
             Err(reason) => LqgSection::Unavailable {
                 controller: Some(settings.controller.name().to_string()),

@@ -8,7 +8,7 @@
 //!
 //! `cargo test --release --test engine joint_spread -- --nocapture` prints every case.
 
-use glycemic_cds::control::{JointOutlook, Outlook, RiskSettings};
+use glycemic_cds::control::{JointOutlook, Outlook, RiskSettings, SpreadMethod, risk_figures};
 use glycemic_cds::model::{
     EventGrid, FitSettings, Observation, Params, PatientData, Prior, StateEstimate, StepFunction, fit,
     posterior_covariance,
@@ -83,6 +83,8 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
     let (mut checked, mut failures, mut worst) = (0usize, Vec::new(), 0.0f64);
     let mut ratios = Vec::new();
     let mut printed = 0;
+    // The figures of both methods, for how often one value recurs across the windows.
+    let (mut joint_values, mut beta_values) = (Vec::new(), Vec::new());
     for case in 0..200 {
         let w = window(&mut rng, case % 3 == 0);
         let grid = EventGrid::new(&w.data);
@@ -121,8 +123,9 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
         let first = mc_of(10_000);
         let mc = if (0.0001..=0.5).contains(&first) { mc_of(100_000) } else { first };
         let se_ln_beta = cov[(2, 2)].sqrt();
-        let beta_only = Outlook::new(f.params, start, d, se_ln_beta, false, &RiskSettings { se_scale: 1.0, ..risk })
-            .p_below(t, u, limit);
+        let beta_only =
+            Outlook::new(f.params, start, d, se_ln_beta, None, false, &RiskSettings { se_scale: 1.0, ..risk })
+                .p_below(t, u, limit);
         if printed < 40 || (p - mc).abs() > 0.002_f64.max(0.1 * mc) {
             printed += 1;
             println!(
@@ -134,6 +137,11 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
                 w.truth.beta_mg_dl_per_u,
                 cov[(0, 2)] / (cov[(0, 0)] * cov[(2, 2)]).sqrt()
             );
+        }
+        for (value, into) in [(p, &mut joint_values), (beta_only, &mut beta_values)] {
+            if (0.001..=0.5).contains(&value) {
+                into.push(format!("{value:.3e}"));
+            }
         }
         if (0.001..=0.3).contains(&mc) {
             checked += 1;
@@ -160,6 +168,77 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
         q(0.5),
         q(0.9)
     );
+    // R10: no value recurs across unrelated windows more than chance would have it. At four
+    // significant digits, values spread over [0.001, 0.5] by chance rarely meet more than twice;
+    // the quadrature's one-node steps meet many times.
+    let most_repeated = |values: &[String]| {
+        let mut counts = std::collections::BTreeMap::new();
+        for v in values {
+            *counts.entry(v.clone()).or_insert(0usize) += 1;
+        }
+        counts.into_iter().max_by_key(|c| c.1).unwrap_or_default()
+    };
+    let (joint_top, beta_top) = (most_repeated(&joint_values), most_repeated(&beta_values));
+    println!(
+        "most repeated figure at 4 significant digits: whole fit {} x{} of {}; beta-only {} x{} of {}",
+        joint_top.0,
+        joint_top.1,
+        joint_values.len(),
+        beta_top.0,
+        beta_top.1,
+        beta_values.len()
+    );
     assert!(checked >= 100, "too few cases in range: {checked}");
     assert!(failures.is_empty(), "{failures:#?}");
+    assert!(joint_top.1 <= 2, "the whole fit's figure {} recurs {} times", joint_top.0, joint_top.1);
+}
+
+/// R10: the figures are continuous in the rate, with no steps. A step shows in the second
+/// difference over rates 0.1 U/h apart (a step of s makes one of about s); a smooth figure's
+/// is small. Each figure of the whole fit (the largest chance below 70 and 80 on the grid, the
+/// chances at the check) is held to a second difference of at most 0.005. R10's words, a first
+/// difference of at most 0.005, cannot hold for any honest figure where it is steep: with a
+/// forecast SD of 20 mg/dL that falls 15 mg/dL per U/h, a chance near one half moves about
+/// 0.03 per 0.1 U/h; the largest first difference is printed.
+#[test]
+fn the_whole_fits_figures_have_no_steps_between_rates_a_tenth_apart() {
+    let mut rng = ChaCha8Rng::seed_from_u64(30);
+    let prior = weak_prior();
+    let settings = FitSettings { prior: Some(prior), ..FitSettings::default() };
+    let risk = RiskSettings { spread: SpreadMethod::WholeFit, ..RiskSettings::default() };
+    let (mut windows, mut worst, mut worst_second) = (0, 0.0f64, 0.0f64);
+    while windows < 4 {
+        let w = window(&mut rng, windows % 2 == 0);
+        let grid = EventGrid::new(&w.data);
+        let Ok(f) = fit(&grid, &settings) else { continue };
+        windows += 1;
+        let cov = posterior_covariance(&grid, &f.params, Some(&prior)).unwrap();
+        let last = w.data.glucose.last().unwrap();
+        let start = StateEstimate { mean_mg_dl: last.glucose_mg_dl, var_mg2_dl2: 4.0 };
+        let d = w.data.nutrition_mg_dl_per_h.value_at(last.t_h);
+        let o = Outlook::new(f.params, start, d, cov[(2, 2)].sqrt(), Some(&cov), false, &risk);
+        let figures = |u: f64| {
+            let r = risk_figures(&o, &StepFunction::constant(u), 1.0, risk.late_margin_h);
+            [r.p_below_70, r.p_below_80, r.p_below_70_at_check, r.p_below_80_at_check, r.p_above_250]
+        };
+        let curve: Vec<[f64; 5]> = (0..=50).map(|k| figures(0.1 * k as f64)).collect();
+        for k in 1..curve.len() {
+            for i in 0..5 {
+                worst = worst.max((curve[k][i] - curve[k - 1][i]).abs());
+                if k + 1 < curve.len() {
+                    let second = curve[k + 1][i] - 2.0 * curve[k][i] + curve[k - 1][i];
+                    worst_second = worst_second.max(second.abs());
+                    assert!(
+                        second.abs() <= 0.005,
+                        "window {windows}, figure {i} at {:.1} U/h: {:?}",
+                        0.1 * k as f64,
+                        [curve[k - 1][i], curve[k][i], curve[k + 1][i]]
+                    );
+                }
+            }
+        }
+    }
+    println!(
+        "between rates 0.1 U/h apart: largest first difference {worst:.4}, largest second difference {worst_second:.4}"
+    );
 }

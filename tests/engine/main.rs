@@ -16,4 +16,5 @@ mod retrospective;
 mod risk_bounded;
 mod scenarios;
 mod simulate;
+mod stable_windows;
 mod sweeps;

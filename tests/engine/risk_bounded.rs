@@ -19,7 +19,7 @@ fn worked_params() -> Params {
 /// The spec's worked case with no sensitivity uncertainty (e = 0).
 fn worked_outlook(d: f64) -> Outlook {
     let no_drift = RiskSettings { omega_per_sqrt_h: 0.0, ..RiskSettings::default() };
-    Outlook::new(worked_params(), StateEstimate { mean_mg_dl: 140.0, var_mg2_dl2: 0.0 }, d, 0.0, false, &no_drift)
+    Outlook::new(worked_params(), StateEstimate { mean_mg_dl: 140.0, var_mg2_dl2: 0.0 }, d, 0.0, None, false, &no_drift)
 }
 
 #[test]
@@ -47,6 +47,7 @@ fn worked_inputs(d: f64) -> ControlInputs {
         dextrose_g: None,
         previous_rate_u_per_h: 20.0,
         se_ln_beta: 0.0,
+        covariance: None,
         innovation_z: None,
         weight_kg: 80.0,
         history: Default::default(),
@@ -117,8 +118,15 @@ fn monte_carlo_puts_the_chance_below_l_at_u_max_at_alpha_with_and_without_uncert
 
     // With the default drift and a fit standard error of 0.2: beta drawn from its distribution.
     let risk = RiskSettings::default();
-    let o =
-        Outlook::new(worked_params(), StateEstimate { mean_mg_dl: 140.0, var_mg2_dl2: 0.0 }, 20.0, 0.2, false, &risk);
+    let o = Outlook::new(
+        worked_params(),
+        StateEstimate { mean_mg_dl: 140.0, var_mg2_dl2: 0.0 },
+        20.0,
+        0.2,
+        None,
+        false,
+        &risk,
+    );
     let u = o.u_max(80.0, 0.05, 2.0);
     let p = monte_carlo_below(&o, u, 2.0, o.e(2.0), 80.0, n, 12);
     let closed = o.u_max_closed_form(80.0, 0.05, 2.0);
@@ -152,7 +160,7 @@ fn on_20_random_cases_the_realised_chance_at_u_max_is_alpha_by_monte_carlo() {
         let d = rng.random_range(0.0..80.0);
         let se = rng.random_range(0.05..0.4);
         let hold = [1.0, 2.0, 3.0][rng.random_range(0..3)];
-        let o = Outlook::new(p, start, d, se, false, &risk);
+        let o = Outlook::new(p, start, d, se, None, false, &risk);
         let (u, t) = o.u_max_binding(80.0, 0.05, hold + risk.late_margin_h);
         if !(0.5..=25.0).contains(&u) {
             continue; // a case where the bound can matter at the bedside
@@ -231,7 +239,7 @@ fn the_gauss_hermite_risk_figures_agree_with_monte_carlo_on_20_random_cases() {
         let next_check = [0.5, 1.0, 2.0][case % 3];
         let se = rng.random_range(0.0..0.5);
         let risk = RiskSettings::default();
-        let o = Outlook::new(p, start, d, se, false, &risk);
+        let o = Outlook::new(p, start, d, se, None, false, &risk);
         let f = risk_figures(&o, &StepFunction::constant(u), next_check, risk.late_margin_h);
         // Monte Carlo: for each grid time, paths from a start drawn from the estimate, with a
         // beta of that time's uncertainty; the largest pointwise share, as the figures define.
@@ -288,6 +296,7 @@ fn arbitrary_inputs() -> impl Strategy<Value = ControlInputs> {
             dextrose_g: dextrose.filter(|_| x_hat < 100.0),
             previous_rate_u_per_h: prev,
             se_ln_beta: se,
+            covariance: None,
             innovation_z: Some(z),
             weight_kg: 80.0,
             history: Default::default(),
@@ -315,7 +324,7 @@ fn how_far_the_quadratures_u_max_departs_from_monotone_in_sigma_omega_and_p0() {
     let (mut stricter, mut stricter_worst) = (0usize, 0.0f64);
     while cases < 2000 {
         let i = arbitrary_inputs().new_tree(&mut runner).unwrap().current();
-        let o = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, false, &risk);
+        let o = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, None, false, &risk);
         let horizon = i.hold_h + risk.late_margin_h;
         let base = o.u_max(risk.low_mg_dl, risk.alpha, horizon);
         if !(1.0..=50.0).contains(&base) {
@@ -330,7 +339,7 @@ fn how_far_the_quadratures_u_max_departs_from_monotone_in_sigma_omega_and_p0() {
         }
         let more_sigma = Outlook { params: Params { sigma_mg_dl: i.params.sigma_mg_dl * 1.5, ..i.params }, ..o };
         let drift = RiskSettings { omega_per_sqrt_h: risk.omega_per_sqrt_h * 1.5, ..risk };
-        let more_drift = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, false, &drift);
+        let more_drift = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, None, false, &drift);
         let more_p0 =
             Outlook { start: StateEstimate { var_mg2_dl2: i.estimate.var_mg2_dl2 * 1.5 + 1.0, ..i.estimate }, ..o };
         for (k, other) in [more_sigma, more_drift, more_p0].iter().enumerate() {
@@ -366,7 +375,7 @@ proptest! {
         i in arbitrary_inputs(), factor in 1.05..3.0f64, horizon in 0.25..4.5f64,
     ) {
         let risk = RiskSettings::default();
-        let o = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, false, &risk);
+        let o = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, None, false, &risk);
         // The quadrature's u_max falls with L and rises with alpha, to its root tolerance. In
         // sigma, omega and P0 it need not: see the next test. The closed form's monotonicity
         // in all five is exact (the property after it).
@@ -383,7 +392,7 @@ proptest! {
         i in arbitrary_inputs(), factor in 1.05..3.0f64, horizon in 0.25..4.5f64,
     ) {
         let risk = RiskSettings::default();
-        let o = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, false, &risk);
+        let o = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, None, false, &risk);
         let cap = |o: &Outlook, l: f64, alpha: f64| o.u_max_closed_form(l, alpha, horizon).max(0.0);
         let base = cap(&o, risk.low_mg_dl, risk.alpha);
         let tol = 1e-9 * (1.0 + base.abs());
@@ -391,7 +400,7 @@ proptest! {
         prop_assert!(cap(&more_sigma, risk.low_mg_dl, risk.alpha) <= base + tol);
         prop_assert!(cap(&o, risk.low_mg_dl * factor.min(1.5), risk.alpha) <= base + tol);
         let more_drift = RiskSettings { omega_per_sqrt_h: risk.omega_per_sqrt_h * factor, ..risk };
-        let o_drift = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, false, &more_drift);
+        let o_drift = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, None, false, &more_drift);
         prop_assert!(cap(&o_drift, risk.low_mg_dl, risk.alpha) <= base + tol);
         let more_p0 = Outlook { start: StateEstimate { var_mg2_dl2: i.estimate.var_mg2_dl2 * factor + 1.0, ..i.estimate }, ..o };
         prop_assert!(cap(&more_p0, risk.low_mg_dl, risk.alpha) <= base + tol);
@@ -417,7 +426,7 @@ proptest! {
         if let Some(g) = i.dextrose_g {
             start.mean_mg_dl += glycemic_cds::units::dextrose_rise_mg_dl(g, i.weight_kg);
         }
-        let o = Outlook::new(i.params, start, i.nutrition_mg_dl_per_h, i.se_ln_beta, surprise, &risk);
+        let o = Outlook::new(i.params, start, i.nutrition_mg_dl_per_h, i.se_ln_beta, None, surprise, &risk);
         let u_eq = o.u_eq(risk.equilibrium_floor_mg_dl, i.hold_h);
         prop_assert!(a.rate_u_per_h == 0.0 || a.rate_u_per_h <= u_eq + 1e-9, "{} > u_eq {}", a.rate_u_per_h, u_eq);
         prop_assert!((0.0..=25.0).contains(&a.rate_u_per_h));

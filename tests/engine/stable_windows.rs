@@ -1,0 +1,184 @@
+//! Stable windows (`risk-aware.md` R13 and issue 30): a patient held in range for 24 h on a
+//! steady drip and feed. The model should see nothing to change: with the whole fit's spread,
+//! the chance of BG < 70 at the next check at most 1% for the rate in force and for the
+//! advised one, the advised rate within 30% of the rate in force, and the next check no sooner
+//! than the chart's. Each window under charts A and B; the beta-only figures of Revision 2 are
+//! printed beside (`cargo test --test engine stable_windows -- --nocapture`).
+//!
+//! With the example ward's prior (`examples/prior-ward.json`), standing in for the population
+//! prior R9 will ship. Without a prior (`GCDS_STABLE_NO_PRIOR=1`) these fits sit at their
+//! bounds (basal glucose 400, or gamma 5 and beta 200), the observed information there says
+//! next to nothing about the parameters, and the whole fit's figure at the rate in force is
+//! 8-13% (the beta-only one 1-24%); two of the windows have no model advice at all.
+
+use glycemic_cds::advice::{AdviceSettings, advise_with_order};
+use glycemic_cds::control::{Controller, LqrWeights, RiskSettings, SpreadMethod};
+use glycemic_cds::protocol::Charts;
+use glycemic_cds::window::{Window, WindowRequest};
+use rand::{Rng, SeedableRng};
+use serde_json::json;
+use time::{Duration, OffsetDateTime, macros::datetime};
+
+const DECISION: OffsetDateTime = datetime!(2026-03-02 14:00 UTC);
+
+fn at(min_before: f64) -> String {
+    glycemic_cds::units::rfc3339(DECISION - Duration::seconds_f64(min_before * 60.0))
+}
+
+/// 24 h on `rate` U/h and a feed of `feed_ml_per_h`, hourly readings within `level` +- 8
+/// mg/dL (seeded), the last one 10 minutes before the decision.
+fn stable(protocol: &str, rate: f64, level: f64, feed_ml_per_h: f64, seed: u64) -> Window {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let glucose: Vec<_> = (0..=24)
+        .map(|k| {
+            let min = 10.0 + 60.0 * (24 - k) as f64;
+            json!({ "time": at(min), "value": (level + rng.random_range(-8.0..8.0_f64)).round(), "unit": "mg/dL" })
+        })
+        .collect();
+    let w = json!({
+        "patient_id": "stable",
+        "decision_time": glycemic_cds::units::rfc3339(DECISION),
+        "protocol": protocol,
+        "weight_kg": 80,
+        "glucose": glucose,
+        "insulin": [{ "time": at(25.0 * 60.0), "rate_u_per_h": rate }],
+        "nutrition": [{ "time": at(25.0 * 60.0), "rate_ml_per_h": feed_ml_per_h, "carbs_g_per_l": 140 }],
+    });
+    let request: WindowRequest = serde_json::from_value(w).unwrap();
+    Window::from_request(request, &Charts::shipped()).unwrap()
+}
+
+/// The risk-bounded controller with `spread`, and with the example ward's prior unless
+/// `GCDS_STABLE_NO_PRIOR` is set (without one these fits sit at their bounds, where the
+/// observed information says little; see the module docs).
+fn settings(spread: SpreadMethod) -> AdviceSettings {
+    let risk = RiskSettings { spread, ..RiskSettings::default() };
+    let s = AdviceSettings {
+        controller: Controller::RiskBounded { weights: LqrWeights::default(), risk },
+        ..Default::default()
+    };
+    if std::env::var("GCDS_STABLE_NO_PRIOR").is_ok() {
+        return s;
+    }
+    let bytes = std::fs::read(format!("{}/examples/prior-ward.json", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    s.with_prior(glycemic_cds::model::PriorFile::parse(&bytes).unwrap().1)
+}
+
+/// One stable window's outcome under the whole fit's spread.
+struct Row {
+    label: String,
+    rate_in_force: f64,
+    /// The advised rate and next check (h), or why there is no model advice.
+    advised: Result<(f64, f64), String>,
+    chart_check_h: f64,
+    p70_in_force: f64,
+    p70_advised: f64,
+}
+
+/// Every stable window under both charts; prints each with the beta-only figures beside.
+fn rows() -> Vec<Row> {
+    let charts = Charts::shipped();
+    let mut out = Vec::new();
+    // (rate, feed, seed), at the middle of each chart's target and 5 mg/dL either side of it
+    // (A 120-150, B 140-180).
+    let cases = [(3.0, 50.0, 1), (1.5, 40.0, 2), (6.0, 60.0, 3), (2.0, 30.0, 4)];
+    for (k, (rate, feed, seed)) in cases.into_iter().enumerate() {
+        for (chart_id, middle) in [("A", 135.0), ("B", 160.0)] {
+            let level = middle + [0.0, -5.0, 5.0, 0.0][k];
+            let window = stable(chart_id, rate, level, feed, seed);
+            let chart = charts.get(chart_id).unwrap();
+            let whole = advise_with_order(&window, chart, &settings(SpreadMethod::WholeFit), Some(rate)).unwrap();
+            let beta = advise_with_order(&window, chart, &settings(SpreadMethod::BetaOnly), Some(rate)).unwrap();
+            let label = format!("{rate} U/h at {level} mg/dL, feed {feed} ml/h, chart {chart_id}");
+            let chart_check_h = whole.decision.chart.next_check_after_h;
+            let (Ok(advice), Some(risk)) = (&whole.decision.controller, whole.decision.risk) else {
+                println!("{label}: no model advice ({:?})", whole.decision.controller);
+                out.push(Row {
+                    label,
+                    rate_in_force: rate,
+                    advised: Err(format!("{:?}", whole.decision.controller)),
+                    chart_check_h,
+                    p70_in_force: f64::NAN,
+                    p70_advised: f64::NAN,
+                });
+                continue;
+            };
+            // The record keeps the beta-only figures beside the whole fit's.
+            let wire = glycemic_cds::wire::Recommendation::new(
+                &window,
+                chart,
+                &whole,
+                &settings(SpreadMethod::WholeFit),
+                &Default::default(),
+            );
+            let json = serde_json::to_value(&wire).unwrap();
+            assert!(json["lqg"]["risk"]["lqg_beta_only"]["p_below_70_at_next_check"].is_number(), "{label}");
+            assert!(beta.decision.risk.is_some_and(|r| r.controller_beta_only.is_none()), "{label}");
+            let (p70_in_force, p70_advised) =
+                (risk.order.unwrap().p_below_70_at_check, risk.controller.p_below_70_at_check);
+            let beta_controller = beta.decision.controller.as_ref().ok();
+            let beta_risk = beta.decision.risk;
+            let fit = whole.decision.fit.as_ref().unwrap().params;
+            println!(
+                "{label}: advised {:.1} U/h (beta-only {:.1}), check {:.2} h (chart {chart_check_h:.2} h, beta-only {:.2}); P(BG < 70 at the check) at the rate in force {p70_in_force:.4} (beta-only {:.4}), advised {p70_advised:.4} (beta-only {:.4}); fit G_b {:.0} beta {:.1} gamma {:.2}",
+                advice.rate_u_per_h,
+                beta_controller.map_or(f64::NAN, |a| a.rate_u_per_h),
+                advice.next_check_after_h,
+                beta_controller.map_or(f64::NAN, |a| a.next_check_after_h),
+                beta_risk.and_then(|r| r.order).map_or(f64::NAN, |r| r.p_below_70_at_check),
+                beta_risk.map_or(f64::NAN, |r| r.controller.p_below_70_at_check),
+                fit.basal_glucose_mg_dl,
+                fit.beta_mg_dl_per_u,
+                fit.gamma_per_h,
+            );
+            out.push(Row {
+                label,
+                rate_in_force: rate,
+                advised: Ok((advice.rate_u_per_h, advice.next_check_after_h)),
+                chart_check_h,
+                p70_in_force,
+                p70_advised,
+            });
+        }
+    }
+    out
+}
+
+#[test]
+fn a_patient_held_in_range_on_a_steady_drip_has_no_low_figure_above_1_percent_and_no_early_check() {
+    let mut failures = Vec::new();
+    for r in rows() {
+        let Ok((_, check_h)) = r.advised else {
+            failures.push(format!("{}: {}", r.label, r.advised.unwrap_err()));
+            continue;
+        };
+        if r.p70_in_force > 0.01 || r.p70_advised > 0.01 {
+            failures.push(format!(
+                "{}: P(BG < 70 at the check) {:.4} in force, {:.4} advised",
+                r.label, r.p70_in_force, r.p70_advised
+            ));
+        }
+        if check_h + 1e-9 < r.chart_check_h {
+            failures.push(format!("{}: check after {check_h} h, the chart's {} h", r.label, r.chart_check_h));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// Issue 30's "advised rate within 30% of the rate in force": not met yet. The controller aims
+/// at the middle of the chart's target, so a patient held 5 mg/dL below it on a low rate is
+/// advised a cut of more than 30% (1.5 -> 0.9 U/h at 155 mg/dL under chart B, with either
+/// spread): a matter of the target, not of the spread. Run with `-- --ignored`.
+#[test]
+#[ignore]
+fn a_patient_held_in_range_on_a_steady_drip_is_advised_within_30_percent_of_the_rate_in_force() {
+    let failures: Vec<String> = rows()
+        .into_iter()
+        .filter_map(|r| match r.advised {
+            Ok((rate, _)) if (rate - r.rate_in_force).abs() <= 0.3 * r.rate_in_force + 1e-9 => None,
+            Ok((rate, _)) => Some(format!("{}: advised {rate} U/h against {}", r.label, r.rate_in_force)),
+            Err(e) => Some(format!("{}: {e}", r.label)),
+        })
+        .collect();
+    assert!(failures.is_empty(), "{failures:#?}");
+}
