@@ -82,10 +82,20 @@ impl PlacedPoints {
     /// The chance under the insulin at `scale` (a constant rate: the rate in U/h): a weighted
     /// mean of `Phi` over the points. Below a limit it rises with the scale, above it falls.
     pub fn chance(&self, scale: f64) -> f64 {
+        self.chance_of(&self.points, scale)
+    }
+
+    /// The chance of the same side of another limit under the insulin at `scale`, from these
+    /// points (placed for their own limit: the figures of 70 and 80 mg/dL at one time share
+    /// the points placed for 70, measured in `tests/engine/joint_spread.rs`).
+    pub fn chance_at(&self, limit: f64, scale: f64) -> f64 {
+        PlacedPoints { limit, side: self.side, points: Vec::new() }.chance_of(&self.points, scale)
+    }
+
+    fn chance_of(&self, points: &[(f64, f64, f64, f64)], scale: f64) -> f64 {
         let s = self.side.sign();
-        let sum: f64 =
-            self.points.iter().map(|&(w, a, b, sd)| w * normal_cdf(s * (self.limit - a + b * scale) / sd)).sum();
-        (sum / self.points.len() as f64).clamp(0.0, 1.0)
+        let sum: f64 = points.iter().map(|&(w, a, b, sd)| w * normal_cdf(s * (self.limit - a + b * scale) / sd)).sum();
+        (sum / points.len().max(1) as f64).clamp(0.0, 1.0)
     }
 
     /// `P(BG < limit)` under a constant rate `u` (points placed below a limit).
@@ -210,6 +220,12 @@ impl JointOutlook {
     /// decision), by the same method.
     pub fn chance(&self, t: f64, insulin: &StepFunction, limit: f64, side: Side) -> f64 {
         self.place(t, insulin, 1.0, limit, side).chance(1.0)
+    }
+
+    /// The points of a chance at `t` under an insulin schedule, placed for `limit` (their
+    /// `chance(1.0)` is [`Self::chance`]; `chance_at` gives another limit's).
+    pub fn placed_schedule(&self, t: f64, insulin: &StepFunction, limit: f64, side: Side) -> PlacedPoints {
+        self.place(t, insulin, 1.0, limit, side)
     }
 
     /// The points of a chance at `t` under a constant rate, placed for the rate `u` and

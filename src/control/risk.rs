@@ -438,34 +438,28 @@ impl Outlook {
 
 /// With the whole fit's spread, the rate at which the chance of `side` of `limit` at `t` is
 /// `level`: below a limit the largest rate keeping it at most `level`, above it the smallest.
-/// The points are placed at a guess, the root found on them (the chance is monotone in the
-/// rate there), the points placed again at that root, until the root moves less than the
-/// tolerance; the answer keeps the level with the points placed at it.
+/// The points are placed at a guess and the root found on them (the chance is monotone in the
+/// rate there); the points are placed again at that root until it moves less than a tenth of
+/// the pump's increment. The answer keeps the level on the last points placed.
 fn joint_root(j: &JointOutlook, t: f64, limit: f64, level: f64, guess: f64, side: Side) -> f64 {
-    // `excess(u) > 0` where the rate breaks the level: rising in u below, falling above.
-    let sign = match side {
-        Side::Below => 1.0,
-        Side::Above => -1.0,
-    };
-    let mut u = guess;
+    /// The root is placed again until it moves less than this (U/h).
+    const REPLACE_TOLERANCE_U_PER_H: f64 = 0.01;
+    let mut u = if guess.is_finite() { guess } else { 0.0 };
     for _ in 0..4 {
         let placed = j.placed(t, u, limit, side);
-        let next = monotone_root(|x| sign * (placed.chance(x) - level), u);
+        // Below a limit the chance rises with the rate; above it falls, so the root is found
+        // on the mirrored rate -u, where it rises.
+        let next = match side {
+            Side::Below => monotone_root(|x| placed.chance(x) - level, u),
+            Side::Above => -monotone_root(|x| placed.chance(-x) - level, -u),
+        };
         let moved = (next - u).abs();
         u = next;
-        if moved < RATE_TOLERANCE_U_PER_H {
+        if !u.is_finite() || moved < REPLACE_TOLERANCE_U_PER_H {
             break;
         }
     }
-    // The answer keeps the level with the points placed at it: step towards safety until so.
-    let keeps = |x: f64| sign * (j.placed(t, x, limit, side).chance(x) - level) <= 0.0;
-    for k in 0..8 {
-        let x = u - sign * RATE_TOLERANCE_U_PER_H * (k as f64) * (k as f64);
-        if keeps(x) {
-            return x;
-        }
-    }
-    u - sign * 0.1
+    u
 }
 
 /// The largest `u` with `f(u) <= 0` for `f` rising in `u`, to [`RATE_TOLERANCE_U_PER_H`]: a
@@ -608,17 +602,28 @@ pub fn risk_figures(
     late_margin_h: f64,
 ) -> RiskFigures {
     if let Some(j) = &outlook.joint {
+        // At each time the points placed for 70 mg/dL give the chance below 80 too (measured in
+        // `tests/engine/joint_spread.rs`: worst at 0.58 of the tolerance).
+        let below = |t: f64| {
+            let placed = j.placed_schedule(t, insulin_u_per_h, 70.0, Side::Below);
+            (placed.chance(1.0), placed.chance_at(80.0, 1.0))
+        };
         let (mut p70, mut p80) = (0.0f64, 0.0f64);
+        let mut at_check = None;
         for t in grid(next_check_h + late_margin_h) {
-            p70 = p70.max(j.chance(t, insulin_u_per_h, 70.0, Side::Below));
-            p80 = p80.max(j.chance(t, insulin_u_per_h, 80.0, Side::Below));
+            let (a, b) = below(t);
+            (p70, p80) = (p70.max(a), p80.max(b));
+            if (t - next_check_h).abs() < 1e-9 {
+                at_check = Some((a, b));
+            }
         }
+        let (p70_at_check, p80_at_check) = at_check.unwrap_or_else(|| below(next_check_h));
         return RiskFigures {
             p_below_70: p70,
             p_below_80: p80,
             p_above_250: j.chance(next_check_h, insulin_u_per_h, 250.0, Side::Above),
-            p_below_70_at_check: j.chance(next_check_h, insulin_u_per_h, 70.0, Side::Below),
-            p_below_80_at_check: j.chance(next_check_h, insulin_u_per_h, 80.0, Side::Below),
+            p_below_70_at_check: p70_at_check,
+            p_below_80_at_check: p80_at_check,
         };
     }
     let (mut p70, mut p80) = (0.0f64, 0.0f64);

@@ -8,7 +8,7 @@
 //!
 //! `cargo test --release --test engine joint_spread -- --nocapture` prints every case.
 
-use glycemic_cds::control::{JointOutlook, Outlook, RiskSettings, SpreadMethod, risk_figures};
+use glycemic_cds::control::{JointOutlook, Outlook, RiskSettings, Side, SpreadMethod, risk_figures};
 use glycemic_cds::model::{
     EventGrid, FitSettings, Observation, Params, PatientData, Prior, StateEstimate, StepFunction, fit,
     posterior_covariance,
@@ -80,7 +80,7 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
     let prior = weak_prior();
     let settings = FitSettings { prior: Some(prior), ..FitSettings::default() };
     let risk = RiskSettings::default();
-    let (mut checked, mut failures, mut worst) = (0usize, Vec::new(), 0.0f64);
+    let (mut checked, mut failures, mut worst, mut worst_shared) = (0usize, Vec::new(), 0.0f64, 0.0f64);
     let mut ratios = Vec::new();
     let mut printed = 0;
     // The figures of both methods, for how often one value recurs across the windows.
@@ -113,6 +113,9 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
             _ => m - rng.random_range(0.5..3.0) * sd,
         };
         let p = joint.p_below(t, u, limit);
+        // The same chance from the points placed for a limit 10 mg/dL lower (how the figures
+        // of 70 and 80 share one placement).
+        let shared = joint.placed(t, u, limit - 10.0, Side::Below).chance_at(limit, u);
         let mut draws = ChaCha8Rng::seed_from_u64(1000 + case as u64);
         let mut mc_of = |n: usize| {
             joint.p_below_monte_carlo(t, u, limit, || std::array::from_fn(|_| StandardNormal.sample(&mut draws)), n)
@@ -150,6 +153,11 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
             if error > 0.002_f64.max(0.1 * mc) {
                 failures.push(format!("case {case}: joint {p:.5}, MC {mc:.5}"));
             }
+            let shared_error = (shared - mc).abs();
+            worst_shared = worst_shared.max(shared_error / 0.002_f64.max(0.1 * mc));
+            if shared_error > 0.002_f64.max(0.1 * mc) {
+                failures.push(format!("case {case}: from the points of {:.1}: {shared:.5}, MC {mc:.5}", limit - 10.0));
+            }
             if mc > 0.005 {
                 ratios.push(beta_only / mc);
             }
@@ -158,7 +166,7 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
     ratios.sort_by(f64::total_cmp);
     let q = |f: f64| ratios.get(((ratios.len() as f64 - 1.0) * f) as usize).copied().unwrap_or(f64::NAN);
     println!(
-        "{checked} cases with the Monte Carlo chance in [0.001, 0.3]; worst error {worst:.2} of the tolerance max(0.002, 0.1 P_MC); {} outside it",
+        "{checked} cases with the Monte Carlo chance in [0.001, 0.3]; worst error {worst:.2} of the tolerance max(0.002, 0.1 P_MC), {worst_shared:.2} from the points of a limit 10 mg/dL lower; {} outside it",
         failures.len()
     );
     println!(
