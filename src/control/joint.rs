@@ -30,7 +30,7 @@
 
 use nalgebra::{Matrix4, Vector4};
 
-use super::risk::normal_cdf;
+use super::normal::{normal_cdf, normal_quantile};
 use crate::model::{Params, StateEstimate, StepFunction};
 
 /// The forecast under a constant rate with the uncertainty of the whole fit.
@@ -82,20 +82,16 @@ impl PlacedPoints {
     /// The chance under the insulin at `scale` (a constant rate: the rate in U/h): a weighted
     /// mean of `Phi` over the points. Below a limit it rises with the scale, above it falls.
     pub fn chance(&self, scale: f64) -> f64 {
-        self.chance_of(&self.points, scale)
+        self.chance_at(self.limit, scale)
     }
 
     /// The chance of the same side of another limit under the insulin at `scale`, from these
     /// points (placed for their own limit: the figures of 70 and 80 mg/dL at one time share
     /// the points placed for 70, measured in `tests/engine/joint_spread.rs`).
     pub fn chance_at(&self, limit: f64, scale: f64) -> f64 {
-        PlacedPoints { limit, side: self.side, points: Vec::new() }.chance_of(&self.points, scale)
-    }
-
-    fn chance_of(&self, points: &[(f64, f64, f64, f64)], scale: f64) -> f64 {
         let s = self.side.sign();
-        let sum: f64 = points.iter().map(|&(w, a, b, sd)| w * normal_cdf(s * (self.limit - a + b * scale) / sd)).sum();
-        (sum / points.len().max(1) as f64).clamp(0.0, 1.0)
+        let sum: f64 = self.points.iter().map(|&(w, a, b, sd)| w * normal_cdf(s * (limit - a + b * scale) / sd)).sum();
+        (sum / self.points.len().max(1) as f64).clamp(0.0, 1.0)
     }
 
     /// `P(BG < limit)` under a constant rate `u` (points placed below a limit).
@@ -391,7 +387,7 @@ fn points() -> &'static [Vector4<f64>] {
             x
         };
         (1..=POINT_COUNT)
-            .map(|k| Vector4::from_fn(|i, _| super::risk::normal_quantile(radical_inverse(k, [2, 3, 5, 7][i]))))
+            .map(|k| Vector4::from_fn(|i, _| normal_quantile(radical_inverse(k, [2, 3, 5, 7][i]))))
             .collect()
     })
 }
@@ -457,12 +453,17 @@ mod tests {
         assert!((o.p_below(2.0, 5.0, 90.0) - normal_cdf((90.0 - m) / sd)).abs() < 1e-9);
     }
 
-    #[test]
-    fn placed_points_give_the_chance_of_their_own_rate_and_rise_with_the_rate() {
+    /// An outlook whose ln G_b and ln beta correlate (0.92), as in a fit.
+    fn correlated() -> JointOutlook {
         let mut cov = Matrix4::from_diagonal(&Vector4::new(0.04, 0.09, 0.09, 0.04));
         cov[(0, 2)] = 0.055;
         cov[(2, 0)] = 0.055;
-        let o = outlook(cov);
+        outlook(cov)
+    }
+
+    #[test]
+    fn placed_points_give_the_chance_of_their_own_rate_and_rise_with_the_rate() {
+        let o = correlated();
         let placed = o.placed(2.0, 6.0, 80.0, Side::Below);
         assert!((placed.p_below(6.0) - o.p_below(2.0, 6.0, 80.0)).abs() < 1e-15);
         let mut last = 0.0;
@@ -497,10 +498,7 @@ mod tests {
 
     #[test]
     fn the_chance_above_a_limit_is_the_complement_of_below_and_a_schedule_matches_its_rate() {
-        let mut cov = Matrix4::from_diagonal(&Vector4::new(0.04, 0.09, 0.09, 0.04));
-        cov[(0, 2)] = 0.055;
-        cov[(2, 0)] = 0.055;
-        let o = outlook(cov);
+        let o = correlated();
         let (below, above) = (o.p_below(2.0, 3.0, 130.0), o.p_above(2.0, 3.0, 130.0));
         assert!((below + above - 1.0).abs() < 0.01, "{below} + {above}");
         let as_schedule = o.chance(2.0, &StepFunction::constant(3.0), 100.0, Side::Below);

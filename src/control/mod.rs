@@ -27,6 +27,7 @@ pub mod guard;
 pub mod joint;
 mod kind;
 mod lqr;
+mod normal;
 mod paper;
 mod risk;
 mod settings_file;
@@ -40,10 +41,11 @@ pub use guard::{BoundKind, ChartSafety, Guard};
 pub use joint::{JointOutlook, Side};
 pub use kind::ControllerKind;
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
+pub use normal::{normal_cdf, normal_quantile};
 pub use paper::paper_lqg;
 pub use risk::{
     CHECK_CANDIDATES_H, Outlook, RATE_TOLERANCE_U_PER_H, RiskFigures, RiskSettings, SpreadMethod, chance_below,
-    gauss_hermite, grid, normal_cdf, normal_quantile, risk_bounded_lqg, risk_figures,
+    gauss_hermite, grid, risk_bounded_lqg, risk_figures,
 };
 pub use settings_file::{Provenance, RiskSettingsFile, SETTINGS_FORMAT, shipped_provenance};
 pub use vocabulary::{ControlAdvice, ControlInputs, ControllerDetail, RiskBounds, Unavailable};
