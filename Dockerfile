@@ -18,6 +18,7 @@ RUN mkdir -p src benches && echo 'fn main() {}' > src/main.rs && echo '' > src/l
 COPY src src
 COPY migrations migrations
 COPY protocols protocols
+COPY priors priors
 COPY benches benches
 COPY openapi.yaml ./
 RUN cargo build --release --locked --bin glycemic-cds

@@ -71,6 +71,16 @@ info:
     and `short_window` says how much the prior carried. Every audit record made with a prior
     holds its provenance under `settings.prior_provenance`.
 
+    The shipped population prior (`spec/risk-aware.md` Revision 3, R9): without `--prior`, the
+    risk-bounded controller's fit is now maximum a posteriori under a population prior built into
+    the service (`priors/population.json`, learned from the project's synthetic ward and widened
+    so that a day of the patient's own data dominates). So `model.prior` is now present by
+    default, with the prior's (usually small) share; `too_little_data` still applies under 12 h
+    or 6 BG values with it (only a ward's own prior advises shorter windows), and every audit
+    record names it under `settings.prior_provenance` (`covariance_widened_by: 4`). `--prior
+    none` gives the paper's maximum-likelihood fit, as before, and so does `--controller paper`.
+    No field was added, removed or renamed.
+
     The whole fit's spread (`spec/risk-aware.md` Revision 3, R8; not yet the default): a risk
     settings file with `"spread": "whole_fit"` makes the figures, the chance constraint and the
     next check carry the uncertainty of all four fitted parameters rather than of insulin
@@ -1130,8 +1140,10 @@ components:
           additionalProperties: false
           required: [share_of_ln_beta_information]
           description: >-
-            Present only when the service runs with the ward's prior (`--prior`): the fit is then
-            maximum a posteriori, and advice is given from 4 h and 3 BG values on. The prior's
+            Present when the fit was maximum a posteriori: under the shipped population prior (the
+            risk-bounded controller's default) or a ward's prior (`--prior FILE`, with which advice
+            is also given from 4 h and 3 BG values on); absent under `--prior none` and the
+            paper's controller. The prior's
             share of what is known of the insulin effect (ln beta): 0 when the data decided, 1
             when they added nothing. The prior's provenance is in the audit record's
             `settings.prior_provenance`.

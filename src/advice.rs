@@ -27,7 +27,7 @@ use crate::wording::Wording;
 /// The engine's version, reported with every recommendation; the number after `msg-lqg` changes
 /// whenever the method's numbers can change.
 pub fn engine_version() -> String {
-    format!("glycemic-cds {} (msg-lqg 6)", env!("CARGO_PKG_VERSION"))
+    format!("glycemic-cds {} (msg-lqg 7)", env!("CARGO_PKG_VERSION"))
 }
 
 /// Settings of the whole recommendation; recorded with every audit record.
@@ -49,6 +49,50 @@ impl AdviceSettings {
             fit: FitSettings { prior: Some(prior), ..self.fit },
             envelope: self.envelope.with_prior(),
             ..self
+        }
+    }
+
+    /// These settings with a prior for the fit alone, the envelope's limits unchanged: how the
+    /// shipped population prior is used (it was not learned on this ward, so it does not make
+    /// short windows advisable).
+    pub fn with_fit_prior(self, prior: model::Prior) -> AdviceSettings {
+        AdviceSettings { fit: FitSettings { prior: Some(prior), ..self.fit }, ..self }
+    }
+}
+
+/// The prior a command's fits use, and where it came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PriorInUse {
+    /// The prior.
+    pub prior: model::Prior,
+    /// Where it came from, kept with every audit record made under it.
+    pub provenance: model::PriorProvenance,
+    /// A ward's own prior file (`--prior FILE`): every controller's fits use it and short
+    /// windows are advised ([`AdviceSettings::with_prior`]). Otherwise it is the shipped
+    /// population prior: the risk-bounded controller's fits only (the paper's controller keeps
+    /// the paper's MLE), the envelope's limits unchanged ([`AdviceSettings::with_fit_prior`]).
+    pub ward: bool,
+}
+
+impl PriorInUse {
+    /// The shipped population prior (spec R9): the default when no `--prior` is given.
+    pub fn population() -> PriorInUse {
+        let (prior, mut provenance) = model::population_prior();
+        provenance.source = format!("shipped population prior (priors/population.json), from {}", provenance.source);
+        PriorInUse { prior, provenance, ward: false }
+    }
+
+    /// Whether a controller's fits use it.
+    pub fn applies_to(&self, controller: crate::control::ControllerKind) -> bool {
+        self.ward || controller != crate::control::ControllerKind::Paper
+    }
+
+    /// `settings` with this prior, where it applies to their controller.
+    pub fn apply(&self, settings: AdviceSettings) -> AdviceSettings {
+        match (self.applies_to(settings.controller.kind()), self.ward) {
+            (false, _) => settings,
+            (true, true) => settings.with_prior(self.prior),
+            (true, false) => settings.with_fit_prior(self.prior),
         }
     }
 }
@@ -469,7 +513,7 @@ pub fn advise_with_order(
         let below = settings.envelope.short_window_below_h;
         let message = match decision.fit.as_ref().and_then(|f| f.posterior) {
             Some(p) => format!(
-                "the fit saw {span_h:.1} h of glucose data, under the {below:.0} h the model is meant to learn from: the ward's prior carried {:.0}% of what is known of this patient's insulin effect; read the advice with care",
+                "the fit saw {span_h:.1} h of glucose data, under the {below:.0} h the model is meant to learn from: the prior carried {:.0}% of what is known of this patient's insulin effect; read the advice with care",
                 100.0 * p.prior_share_ln_beta
             ),
             None => format!(

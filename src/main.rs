@@ -201,10 +201,13 @@ struct EngineArgs {
     /// drift omega and the bounds) with their provenance. Default: the shipped ones.
     #[arg(long, env = "GLYCEMIC_CDS_RISK_SETTINGS")]
     risk_settings: Option<PathBuf>,
-    /// The ward's prior, a file written by `prior`: fits become maximum a posteriori, and the
-    /// model advises from 4 h and 3 BG values on (12 h and 6 without). Default: no prior.
-    #[arg(long, env = "GLYCEMIC_CDS_PRIOR")]
-    prior: Option<PathBuf>,
+    /// The fit's prior. A ward's prior, a file written by `prior`: every controller's fits
+    /// become maximum a posteriori, and the model advises from 4 h and 3 BG values on (12 h and
+    /// 6 without). `none`: the paper's maximum-likelihood fit. Default: the shipped population
+    /// prior (priors/population.json) for the risk-bounded controller's fits, the envelope's
+    /// limits unchanged; `--controller paper` keeps the paper's fit.
+    #[arg(long, env = "GLYCEMIC_CDS_PRIOR", value_name = "FILE|none")]
+    prior: Option<commands::PriorArg>,
 }
 
 impl EngineArgs {
@@ -216,18 +219,19 @@ impl EngineArgs {
         commands::load_risk_settings(self.risk_settings.as_deref())
     }
 
-    fn prior(&self) -> anyhow::Result<Option<(glycemic_cds::model::Prior, glycemic_cds::model::PriorProvenance)>> {
-        commands::load_prior(self.prior.as_deref())
+    fn prior(&self) -> anyhow::Result<Option<glycemic_cds::advice::PriorInUse>> {
+        commands::load_prior(self.prior.as_ref())
     }
 
-    /// `settings` with the `--prior` file's prior, if given; and its provenance.
+    /// `settings` with the prior `--prior` asks for, where it applies to their controller; and
+    /// its provenance then.
     fn with_prior(
         &self,
         settings: glycemic_cds::advice::AdviceSettings,
     ) -> anyhow::Result<(glycemic_cds::advice::AdviceSettings, Option<glycemic_cds::model::PriorProvenance>)> {
         Ok(match self.prior()? {
-            Some((prior, provenance)) => (settings.with_prior(prior), Some(provenance)),
-            None => (settings, None),
+            Some(p) if p.applies_to(settings.controller.kind()) => (p.apply(settings), Some(p.provenance)),
+            _ => (settings, None),
         })
     }
 }
@@ -631,6 +635,10 @@ enum Command {
         /// The chart a cohort's windows are advised under (the fit does not depend on it).
         #[arg(long, default_value = "A")]
         protocol: String,
+        /// Multiply the learned covariance by this factor (recorded in the file): a prior that
+        /// holds 1/K of the information. The shipped population prior is widened by 4.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
+        widen: u32,
         #[command(flatten)]
         threads: ThreadsArgs,
     },
@@ -949,19 +957,21 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             );
             Ok(ExitCode::SUCCESS)
         }
-        Command::Prior { cohort, database, out, force, protocol, threads } => {
+        Command::Prior { cohort, database, out, force, protocol, widen, threads } => {
             anyhow::ensure!(
                 force || !out.exists(),
                 "{} exists: give another --output, or --force to overwrite it",
                 out.display()
             );
             threads.start()?;
+            // The fits that teach a prior are made without one (the paper's MLE).
+            let mle =
+                Engine::new(glycemic_cds::protocol::Charts::shipped(), glycemic_cds::advice::AdviceSettings::default());
             let (samples, source) = match (cohort, database) {
                 (Some(path), _) => {
-                    let charts = glycemic_cds::protocol::Charts::shipped();
-                    anyhow::ensure!(charts.get(&protocol).is_some(), "unknown --protocol {protocol:?}");
-                    let engine = Engine::new(charts, glycemic_cds::advice::AdviceSettings::default());
-                    let (samples, rejected) = commands::prior::cohort_samples(&path, &engine, &protocol)?;
+                    anyhow::ensure!(mle.charts.get(&protocol).is_some(), "unknown --protocol {protocol:?}");
+                    let engine = &mle;
+                    let (samples, rejected) = commands::prior::cohort_samples(&path, engine, &protocol)?;
                     if rejected > 0 {
                         eprintln!("{rejected} row(s) of {} refused by the loader", path.display());
                     }
@@ -970,11 +980,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
                 (None, Some(database)) => {
                     let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
-                    (rt.block_on(commands::prior::audit_samples(&with_password(&database)?))?, "audit log".to_string())
+                    let samples = rt.block_on(commands::prior::audit_samples(&with_password(&database)?, &mle))?;
+                    if samples.refitted > 0 {
+                        eprintln!("{} stored fit(s) made under a prior were made again without it", samples.refitted);
+                    }
+                    (samples, "audit log".to_string())
                 }
                 (None, None) => anyhow::bail!("give --cohort FILE or --database URL"),
             };
-            let (file, text) = commands::prior::learn(&samples, &source, time::OffsetDateTime::now_utc())?;
+            let (file, text) = commands::prior::learn(&samples, &source, time::OffsetDateTime::now_utc(), widen)?;
             print!("{text}");
             let mut json = serde_json::to_string_pretty(&file)?;
             json.push('\n');

@@ -102,10 +102,37 @@ pub fn load_risk_settings(
 /// The ward's prior of a `--prior` file (written by `prior`), with its provenance; `None`
 /// without the option. A file that does not parse or holds an unusable covariance stops the
 /// command, naming the field.
-pub fn load_prior(path: Option<&Path>) -> anyhow::Result<Option<(crate::model::Prior, crate::model::PriorProvenance)>> {
-    let Some(path) = path else { return Ok(None) };
+/// `--prior`: a ward's prior file, or `none` for the paper's MLE; absent, the shipped
+/// population prior.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PriorArg {
+    /// `--prior none`: no prior, the paper's maximum-likelihood fit.
+    None,
+    /// `--prior FILE`: a ward's prior written by `prior`.
+    File(std::path::PathBuf),
+}
+
+impl std::str::FromStr for PriorArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "" => Err("give a prior file, or none".into()),
+            "none" => Ok(PriorArg::None),
+            path => Ok(PriorArg::File(path.into())),
+        }
+    }
+}
+
+/// The prior `--prior` asks for: the file's (a ward's), none, or when absent the shipped
+/// population prior.
+pub fn load_prior(arg: Option<&PriorArg>) -> anyhow::Result<Option<crate::advice::PriorInUse>> {
+    let path = match arg {
+        None => return Ok(Some(crate::advice::PriorInUse::population())),
+        Some(PriorArg::None) => return Ok(None),
+        Some(PriorArg::File(path)) => path,
+    };
     let bytes = std::fs::read(path).with_context(|| format!("reading the prior file {}", path.display()))?;
     let (file, prior) = crate::model::PriorFile::parse(&bytes)
         .map_err(|e| anyhow::anyhow!("the prior file {}: {e}", path.display()))?;
-    Ok(Some((prior, file.provenance)))
+    Ok(Some(crate::advice::PriorInUse { prior, provenance: file.provenance, ward: true }))
 }

@@ -12,8 +12,9 @@ use crate::service::prior::{Samples, advise_request, cohort_windows};
 use crate::wire::RecommendationRecord;
 
 /// The samples of every recommendation in the audit log at `database` (read only: a SQLite
-/// file that does not exist is refused, not created).
-pub async fn audit_samples(database: &str) -> anyhow::Result<Samples> {
+/// file that does not exist is refused, not created); fits made under a prior are made again
+/// by `mle`, an engine without one.
+pub async fn audit_samples(database: &str, mle: &Engine) -> anyhow::Result<Samples> {
     let admin = super::audit::open(database).await?;
     let mut samples = Samples::default();
     // The chain's content is `{"sequence": n, "record": ...}`.
@@ -27,7 +28,7 @@ pub async fn audit_samples(database: &str) -> anyhow::Result<Samples> {
             .filter(|c| c["kind"] == crate::service::Kind::Recommendation.as_str())
             .and_then(|c| serde_json::from_value::<RecommendationRecord>(c).ok())
         {
-            samples.add(&rec.recommendation);
+            samples.add_record(mle, &rec);
         }
         Ok(())
     });
@@ -63,8 +64,13 @@ pub fn cohort_samples(path: &Path, engine: &Engine, protocol: &str) -> anyhow::R
 }
 
 /// The prior file of `samples`, and a summary for the operator.
-pub fn learn(samples: &Samples, source: &str, created: time::OffsetDateTime) -> anyhow::Result<(PriorFile, String)> {
-    let file = samples.learn(source, created).map_err(|e| {
+pub fn learn(
+    samples: &Samples,
+    source: &str,
+    created: time::OffsetDateTime,
+    widen: u32,
+) -> anyhow::Result<(PriorFile, String)> {
+    let file = samples.learn(source, created, widen).map_err(|e| {
         anyhow::anyhow!(
             "{e} ({} of {} recommendations qualify: converged, at least {} h of glucose data, no parameter at a bound, no prior)",
             samples.samples.len(),

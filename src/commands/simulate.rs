@@ -38,8 +38,9 @@ pub struct SimulateOptions {
     pub controllers: Vec<Controller>,
     /// Also write every controller decision's window to `windows.jsonl`.
     pub write_windows: bool,
-    /// The ward's prior for the controller arms' fits (`--prior`), with its provenance.
-    pub prior: Option<(crate::model::Prior, crate::model::PriorProvenance)>,
+    /// The prior of the controller arms' fits (`--prior`: a ward's, or the shipped population
+    /// prior, which the paper's arm does not use), with its provenance.
+    pub prior: Option<crate::advice::PriorInUse>,
     /// New admissions (`--admission-hours K`): the chart from admission, the controller arms
     /// from K hours on ([`run_admission`]); `None` for the paper's trial.
     pub admission_h: Option<f64>,
@@ -75,7 +76,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
                 ..s.envelope
             };
             match &opts.prior {
-                Some((prior, _)) => s.with_prior(*prior),
+                Some(prior) => prior.apply(s),
                 None => s,
             }
         })
@@ -193,7 +194,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         engine_version: engine_version(),
         cohort: opts.cohort,
         admission_hours: opts.admission_h,
-        prior_provenance: opts.prior.as_ref().map(|p| &p.1),
+        prior_provenance: opts.prior.as_ref().map(|p| &p.provenance),
         advice: &settings,
         protocols: &summaries,
     };

@@ -67,6 +67,10 @@ pub struct ControllerSummary {
     /// Interventions at which the controller's advice was unavailable and the chart was
     /// followed.
     pub fallbacks: usize,
+    /// Decisions whose window was fitted.
+    pub fits: usize,
+    /// Of them, those with a fitted parameter at a bound of its search (spec R9).
+    pub fits_at_bound: usize,
     /// How well the forecasts matched the next measured BG.
     pub calibration: Calibration,
     /// The same for decisions on short windows (under [`SHORT_WINDOW_H`] of BG data): new
@@ -217,6 +221,8 @@ pub fn summarise(
                     mean: paired(&diff(|x| x.2)),
                     regions: arm_regions(arms(), target),
                     fallbacks: arms().map(|a| a.interventions.iter().filter(|i| i.fallback).count()).sum(),
+                    fits: arms().map(|a| a.fits).sum(),
+                    fits_at_bound: arms().map(|a| a.fits_at_bound).sum(),
                     calibration: calibration(arms().flat_map(|a| a.forecasts.iter().copied())),
                     short_windows: calibration(
                         arms().flat_map(|a| a.forecasts.iter().copied()).filter(|f| f.data_h < SHORT_WINDOW_H),

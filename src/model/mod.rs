@@ -33,7 +33,8 @@ pub use fit::{
 pub use forecast::{ForecastPoint, StateEstimate, forecast, predict_state};
 pub use likelihood::{last_innovation_z, neg_log_likelihood, step};
 pub use prior::{
-    LN_BETA, Learned, MIN_PRIOR_PATIENTS, PRIOR_FORMAT, PRIOR_PARAMETERS, Prior, PriorError, PriorFile, PriorProvenance,
+    LN_BETA, Learned, MIN_PRIOR_PATIENTS, PRIOR_FORMAT, PRIOR_PARAMETERS, Prior, PriorError, PriorFile,
+    PriorProvenance, population_prior,
 };
 
 use serde::Serialize;

@@ -131,6 +131,14 @@ impl Prior {
         self.precision
     }
 
+    /// This prior with its covariance multiplied by `factor` (the same mean): a prior that
+    /// holds `1 / factor` of the information. `None` when the factor is not positive.
+    pub fn widened(&self, factor: f64) -> Option<Prior> {
+        (factor.is_finite() && factor > 0.0)
+            .then(|| Prior::new(self.mean, self.covariance.map(|row| row.map(|c| c * factor))).ok())
+            .flatten()
+    }
+
     /// The prior's negative log density at `x`, up to a constant: `0.5 (x - m)' P (x - m)`.
     pub fn neg_log_density(&self, x: &[f64; 4]) -> f64 {
         let d: [f64; 4] = std::array::from_fn(|i| x[i] - self.mean[i]);
@@ -172,6 +180,28 @@ pub struct PriorProvenance {
     pub created: String,
     /// The engine that wrote the file.
     pub engine_version: String,
+    /// The factor its learned covariance was multiplied by (`prior --widen`), when not 1: the
+    /// shipped population prior's is widened so that a ward's own data dominate its fits.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub covariance_widened_by: Option<u32>,
+}
+
+/// The shipped population prior's file (`priors/population.json`, how it was made is in
+/// `priors/README.md`).
+const POPULATION_PRIOR_JSON: &str = include_str!("../../priors/population.json");
+
+/// The shipped population prior and its provenance: the fit's prior when no `--prior` is given
+/// (spec R9). Parsed from the file built into the program; a unit test reads it.
+pub fn population_prior() -> (Prior, PriorProvenance) {
+    static PARSED: std::sync::OnceLock<(Prior, PriorProvenance)> = std::sync::OnceLock::new();
+    PARSED
+        .get_or_init(|| match PriorFile::parse(POPULATION_PRIOR_JSON.as_bytes()) {
+            Ok((file, prior)) => (prior, file.provenance),
+            // The file is part of the program, read by a unit test below: this cannot happen in
+            // a build whose tests pass.
+            Err(e) => unreachable!("priors/population.json: {e}"),
+        })
+        .clone()
 }
 
 /// A prior file, as `prior` writes it and `--prior` reads it.
@@ -298,8 +328,10 @@ mod tests {
             fits: 40,
             created: "2026-12-21T00:00:00Z".into(),
             engine_version: "x".into(),
+            covariance_widened_by: None,
         };
         let text = serde_json::to_string(&PriorFile::new(&prior, provenance)).unwrap();
+        assert!(!text.contains("widened"), "an unwidened prior's file does not name a factor: {text}");
         let (file, back) = PriorFile::parse(text.as_bytes()).unwrap();
         assert_eq!(back, prior);
         assert_eq!(file.provenance.fits, 40);
@@ -309,5 +341,24 @@ mod tests {
         assert!(e.contains("positive definite"), "{e}");
         let e = PriorFile::parse(text.replace("\"fits\":40", "\"fits\":\"many\"").as_bytes()).unwrap_err();
         assert!(e.contains("provenance.fits"), "{e}");
+    }
+
+    #[test]
+    fn the_shipped_population_prior_reads_and_is_the_learned_one_widened() {
+        let (prior, provenance) = population_prior();
+        let widened = provenance.covariance_widened_by.expect("the shipped prior is widened");
+        assert!(widened > 1, "{widened}");
+        assert!(provenance.patients >= 100 && provenance.source.contains("cohort"), "{provenance:?}");
+        // Its median patient is a plausible ICU patient: basal glucose 100-200 mg/dL, insulin
+        // effect 5-60 mg/dL per U/h of steady state, noise 3-30 mg/dL.
+        let m = prior.mean().map(f64::exp);
+        assert!((100.0..200.0).contains(&m[0]) && (5.0..60.0).contains(&m[2]) && (3.0..30.0).contains(&m[3]), "{m:?}");
+        let narrow = prior.widened(1.0 / widened as f64).unwrap();
+        assert_relative_eq!(
+            narrow.widened(widened as f64).unwrap().covariance()[2][2],
+            prior.covariance()[2][2],
+            max_relative = 1e-12
+        );
+        assert!(prior.widened(0.0).is_none() && prior.widened(f64::NAN).is_none());
     }
 }

@@ -383,6 +383,8 @@ mod tests {
             }],
             insulin_u_per_h: StepFunction { initial: 1.0, changes: vec![(24.0, 2.0 + offset / 10.0)] },
             forecasts: Vec::new(),
+            fits: 0,
+            fits_at_bound: 0,
             windows: Vec::new(),
             requests: Vec::new(),
         };

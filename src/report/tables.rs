@@ -137,19 +137,25 @@ pub fn arms(summaries: &[ProtocolSummary]) -> String {
 /// the 5-95% band, and the reliability of the predicted chance of BG < 80 (Markdown).
 pub fn calibration(summaries: &[ProtocolSummary]) -> String {
     let mut out = String::from(
-        "| chart | arm | forecasts | next BG inside the 5-95% band | reliability of P(BG < 80 before the next check), by decile: predicted / observed |\n|---|---|---|---|---|\n",
+        "| chart | arm | forecasts | fits with a parameter at a bound | next BG inside the 5-95% band | reliability of P(BG < 80 before the next check), by decile: predicted / observed |\n|---|---|---|---|---|---|\n",
     );
     for s in summaries {
         for c in &s.controllers {
-            let rows = [(c.controller.label().to_string(), &c.calibration)].into_iter().chain(
-                (c.short_windows.forecasts > 0)
-                    .then(|| (format!("{}, windows under 20 h", c.controller.label()), &c.short_windows)),
+            let at_bound = format!(
+                "{} of {} ({:.1}%)",
+                c.fits_at_bound,
+                c.fits,
+                100.0 * c.fits_at_bound as f64 / c.fits.max(1) as f64
             );
-            for (arm, k) in rows {
+            let rows = [(c.controller.label().to_string(), &c.calibration, at_bound)].into_iter().chain(
+                (c.short_windows.forecasts > 0)
+                    .then(|| (format!("{}, windows under 20 h", c.controller.label()), &c.short_windows, "—".into())),
+            );
+            for (arm, k, at_bound) in rows {
                 let bins: Vec<String> =
                     k.reliability.iter().map(|b| format!("{:.3} / {:.3}", b.predicted, b.observed)).collect();
                 out += &format!(
-                    "| {} | {arm} | {} | {:.1}% | {} |\n",
+                    "| {} | {arm} | {} | {at_bound} | {:.1}% | {} |\n",
                     s.protocol,
                     k.forecasts,
                     100.0 * k.inside_5_95,

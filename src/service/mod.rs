@@ -109,6 +109,15 @@ impl Engine {
         Engine { settings: self.settings.with_prior(prior), prior_provenance: Some(provenance), ..self }
     }
 
+    /// This engine with the prior a command chose ([`PriorInUse::apply`]), where it applies to
+    /// the engine's controller, and its provenance then.
+    pub fn with_prior_in_use(self, prior: &crate::advice::PriorInUse) -> Self {
+        if !prior.applies_to(self.settings.controller.kind()) {
+            return self;
+        }
+        Engine { settings: prior.apply(self.settings), prior_provenance: Some(prior.provenance.clone()), ..self }
+    }
+
     /// The settings as the audit record keeps them: fit, controller (with its risk settings)
     /// and envelope, and the risk settings' provenance.
     pub fn settings_record(&self) -> Option<serde_json::Value> {

@@ -4,7 +4,8 @@
 //!
 //! A fit teaches the prior when it converged, saw at least [`MIN_SPAN_H`] hours of glucose data,
 //! has no parameter at a bound and was itself made without a prior (a prior learned from its
-//! own posteriors would narrow with every round). The values used are the recommendation's
+//! own posteriors would narrow with every round): a stored fit made under a prior is made again
+//! from its window without one ([`Samples::add_record`]). The values used are the recommendation's
 //! parameters as answered and stored (five significant digits), so that both sources give the
 //! same prior for the same windows.
 
@@ -44,6 +45,8 @@ pub struct Samples {
     pub samples: Vec<(String, [f64; 4])>,
     /// Recommendations read (qualifying or not).
     pub recommendations: usize,
+    /// Of them, stored fits made under a prior and therefore made again without one.
+    pub refitted: usize,
 }
 
 impl Samples {
@@ -53,17 +56,38 @@ impl Samples {
         self.samples.extend(sample(rec));
     }
 
-    /// The prior file these samples make, with its provenance.
-    pub fn learn(&self, source: &str, created: OffsetDateTime) -> Result<PriorFile, PriorError> {
+    /// Adds a stored recommendation. A fit the service made under a prior (the shipped
+    /// population prior, by default) is made again from the record's window by `mle`, an engine
+    /// without a prior, so that a log written under a prior still teaches the ward's prior from
+    /// the ward's data alone. A window that cannot be advised again (a chart this engine does
+    /// not load) teaches nothing.
+    pub fn add_record(&mut self, mle: &Engine, record: &crate::wire::RecommendationRecord) {
+        if record.recommendation.model.as_ref().is_none_or(|m| m.prior.is_none()) {
+            return self.add(&record.recommendation);
+        }
+        self.recommendations += 1;
+        self.refitted += 1;
+        let again = advise(mle, record.window_json.as_bytes(), None).ok();
+        self.samples.extend(again.and_then(|a| sample(&a.recommendation)));
+    }
+
+    /// The prior file these samples make, with its provenance; its covariance multiplied by
+    /// `widen` (1: as learned).
+    pub fn learn(&self, source: &str, created: OffsetDateTime, widen: u32) -> Result<PriorFile, PriorError> {
         let learned = Prior::learn(self.samples.iter().map(|(p, x)| (p.as_str(), *x)))?;
+        let prior = match widen {
+            0 | 1 => learned.prior,
+            k => learned.prior.widened(f64::from(k)).ok_or(PriorError::NotPositiveDefinite)?,
+        };
         let provenance = PriorProvenance {
             source: source.to_string(),
             patients: learned.patients,
             fits: learned.fits,
             created: rfc3339(created),
             engine_version: engine_version(),
+            covariance_widened_by: (widen > 1).then_some(widen),
         };
-        Ok(PriorFile::new(&learned.prior, provenance))
+        Ok(PriorFile::new(&prior, provenance))
     }
 }
 

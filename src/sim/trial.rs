@@ -85,6 +85,11 @@ pub struct Arm {
     /// At each controller decision with a forecast: what the forecast said about the next
     /// measurement, and what it was (for calibration). Empty for the protocol arm.
     pub forecasts: Vec<CheckedForecast>,
+    /// Controller arm: the decisions whose window was fitted, and of them those with a fitted
+    /// parameter at a bound of its search (the `parameter_at_bound` warning; spec R9).
+    pub fits: usize,
+    /// See [`Arm::fits`].
+    pub fits_at_bound: usize,
     /// The window each controller decision was made on, in order, when
     /// [`Measurement::keep_windows`] asks for them (empty otherwise, and for the protocol arm):
     /// what a caller needs to put the trial's decisions through other mappings (the CDS card's
@@ -586,6 +591,11 @@ fn controller_arm(
         let scheduled = times.iter().copied().find(|&x| x > t + 1e-9).unwrap_or(final_h);
         let w = l.window(t);
         let decision = decide_with_hold(&w, chart, settings, Some(scheduled - t), None)?;
+        if let Some(fit) = &decision.fit {
+            l.arm.fits += 1;
+            l.arm.fits_at_bound +=
+                usize::from(fit.warnings.iter().any(|w| matches!(w, crate::model::FitWarning::AtBound { .. })));
+        }
         if measurement.keep_windows {
             l.arm.windows.push(w.clone());
             let course = format!("virtual-{}-{}-{}", l.spec.id, chart.id(), settings.controller.name());

@@ -371,7 +371,7 @@ pub struct ModelSection {
     pub prior: Option<PriorSection>,
 }
 
-/// How much the ward's prior carried in a fit.
+/// How much the prior (the shipped population prior or a ward's) carried in a fit.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PriorSection {
     /// The prior's share of the posterior information of ln beta (0: the data decided; 1: the

@@ -337,8 +337,13 @@ fn with_a_prior_file_a_five_hour_window_is_advised_and_a_bad_file_is_named() {
     let rec = &lines(&out)[0];
     assert_eq!(rec["lqg"]["status"], "available", "{rec}");
     assert!(rec["model"]["prior"]["share_of_ln_beta_information"].as_f64().is_some_and(|s| s > 0.0 && s < 1.0));
-    assert!(rec["warnings"].as_array().unwrap().iter().any(|w| w["code"] == "short_window"
-        && w["message"].as_str().unwrap().contains("the ward's prior carried")));
+    assert!(
+        rec["warnings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| w["code"] == "short_window" && w["message"].as_str().unwrap().contains("the prior carried"))
+    );
 
     let dir = std::env::temp_dir().join(format!("gcds-bad-prior-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -354,6 +359,32 @@ fn with_a_prior_file_a_five_hour_window_is_advised_and_a_bad_file_is_named() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("prior file") && err.contains("parameters"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Without `--prior` the risk-bounded controller's fit is MAP under the shipped population
+/// prior (spec R9), named in the answer; `--prior none` and `--controller paper` give the
+/// paper's MLE, and an empty `--prior` is refused.
+#[test]
+fn the_shipped_population_prior_is_the_default_and_none_or_the_paper_controller_keep_the_mle() {
+    let fit = |args: &[&str]| {
+        let out = bin().args(["recommend", "-i", &example("window-typical.json")]).args(args).output().unwrap();
+        assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        lines(&out).remove(0)["model"].clone()
+    };
+    let default = fit(&[]);
+    let none = fit(&["--prior", "none"]);
+    let paper = fit(&["--controller", "paper"]);
+    let share = default["prior"]["share_of_ln_beta_information"].as_f64().unwrap();
+    assert!(share > 0.0 && share < 0.5, "the window's own data dominate: prior share {share}");
+    assert!(none.get("prior").is_none() && paper.get("prior").is_none(), "{none} {paper}");
+    assert_eq!(none["params"], paper["params"], "the paper's controller keeps the paper's fit");
+    assert_ne!(default["params"], none["params"], "the prior moves the fit");
+    let b = |m: &serde_json::Value| m["params"]["beta_mg_dl_per_u"].as_f64().unwrap();
+    assert!((b(&default) / b(&none)).ln().abs() < 0.3, "a day of data decides beta: {} vs {}", b(&default), b(&none));
+
+    let out = bin().args(["recommend", "--prior", "", "-i", &example("window-typical.json")]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("give a prior file, or none"));
 }
 
 /// `prior` refuses to overwrite its output and says why a cohort is too small to learn from.
@@ -373,6 +404,27 @@ fn the_prior_command_writes_a_file_that_loads_and_refuses_a_cohort_too_small() {
     let again = run(&example("synthetic-ward-30.csv"));
     assert_eq!(again.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+    assert!(file.provenance.covariance_widened_by.is_none());
+
+    // --widen multiplies the covariance and says so in the file.
+    let wide_file = dir.join("wide.json");
+    let out = bin()
+        .args(["prior", "--cohort", &example("synthetic-ward-30.csv"), "--widen", "4"])
+        .args(["--output", wide_file.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (wide, _) = glycemic_cds::model::PriorFile::parse(&std::fs::read(&wide_file).unwrap()).unwrap();
+    assert_eq!(wide.provenance.covariance_widened_by, Some(4));
+    assert!(wide.mean.iter().zip(file.mean).all(|(a, b)| (a - b).abs() <= 1e-12), "the same mean");
+    for i in 0..4 {
+        for j in 0..4 {
+            assert!(
+                (wide.covariance[i][j] - 4.0 * file.covariance[i][j]).abs()
+                    <= 1e-12 * file.covariance[i][j].abs().max(1e-9)
+            );
+        }
+    }
 
     // Five patients: too few to learn a covariance from.
     let csv = std::fs::read_to_string(example("synthetic-ward-30.csv")).unwrap();

@@ -5,11 +5,20 @@
 //! than the chart's. Each window under charts A and B; the beta-only figures of Revision 2 are
 //! printed beside (`cargo test --test engine stable_windows -- --nocapture`).
 //!
-//! With the example ward's prior (`examples/prior-ward.json`), standing in for the population
-//! prior R9 will ship. Without a prior (`GCDS_STABLE_NO_PRIOR=1`) these fits sit at their
-//! bounds (basal glucose 400, or gamma 5 and beta 200), the observed information there says
-//! next to nothing about the parameters, and the whole fit's figure at the rate in force is
-//! 8-13% (the beta-only one 1-24%); two of the windows have no model advice at all.
+//! Asserted with the example ward's prior (`examples/prior-ward.json`). `GCDS_STABLE_PRIOR`
+//! measures others: `population` the shipped population prior (the service's default since R9),
+//! `none` the paper's MLE, a `.json` path a prior file used as the shipped one is (the fit
+//! only). Measured (`cargo test --release --test engine stable_windows -- --nocapture`):
+//!
+//! - without a prior these fits sit at their bounds (basal glucose 400, or gamma 5 and beta
+//!   200), the observed information there says next to nothing about the parameters, and the
+//!   whole fit's figure at the rate in force is 7-17% (the beta-only one 1-24%); two of the
+//!   windows have no model advice at all;
+//! - under a population prior the fits are plausible (basal glucose 124-159, beta 8-22), but the
+//!   whole fit's figure grows with the prior's width, because these data leave some direction of
+//!   the posterior to the prior: at most 0.15% with the learned covariance, 1.1% widened 2x,
+//!   4.0% widened 4x (the shipped prior), where the beta-only figure is at most 0.11%. So the
+//!   whole fit is not yet the default (see the README).
 
 use glycemic_cds::advice::{AdviceSettings, advise_with_order};
 use glycemic_cds::control::{Controller, LqrWeights, RiskSettings, SpreadMethod};
@@ -48,20 +57,27 @@ fn stable(protocol: &str, rate: f64, level: f64, feed_ml_per_h: f64, seed: u64) 
     Window::from_request(request, &Charts::shipped()).unwrap()
 }
 
-/// The risk-bounded controller with `spread`, and with the example ward's prior unless
-/// `GCDS_STABLE_NO_PRIOR` is set (without one these fits sit at their bounds, where the
-/// observed information says little; see the module docs).
+/// The risk-bounded controller with `spread`, and the example ward's prior unless
+/// `GCDS_STABLE_PRIOR` names another (see the module docs).
 fn settings(spread: SpreadMethod) -> AdviceSettings {
     let risk = RiskSettings { spread, ..RiskSettings::default() };
     let s = AdviceSettings {
         controller: Controller::RiskBounded { weights: LqrWeights::default(), risk },
         ..Default::default()
     };
-    if std::env::var("GCDS_STABLE_NO_PRIOR").is_ok() {
-        return s;
+    match std::env::var("GCDS_STABLE_PRIOR").as_deref() {
+        Ok("none") => s,
+        Ok("population") => glycemic_cds::advice::PriorInUse::population().apply(s),
+        // A prior file used as the shipped one is (the fit only), to compare widenings.
+        Ok(path) if path.ends_with(".json") => {
+            let (file, prior) = glycemic_cds::model::PriorFile::parse(&std::fs::read(path).unwrap()).unwrap();
+            glycemic_cds::advice::PriorInUse { prior, provenance: file.provenance, ward: false }.apply(s)
+        }
+        _ => {
+            let bytes = std::fs::read(format!("{}/examples/prior-ward.json", env!("CARGO_MANIFEST_DIR"))).unwrap();
+            s.with_prior(glycemic_cds::model::PriorFile::parse(&bytes).unwrap().1)
+        }
     }
-    let bytes = std::fs::read(format!("{}/examples/prior-ward.json", env!("CARGO_MANIFEST_DIR"))).unwrap();
-    s.with_prior(glycemic_cds::model::PriorFile::parse(&bytes).unwrap().1)
 }
 
 /// One stable window's outcome under the whole fit's spread.

@@ -306,4 +306,34 @@ fn the_docker_context_leaves_out_local_outputs_and_the_image_checks_its_health()
     assert!(ignore.lines().any(|l| l.trim() == "out/" || l.trim() == "out"), "{ignore}");
     let dockerfile = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/Dockerfile")).unwrap();
     assert!(dockerfile.contains("HEALTHCHECK") && dockerfile.contains("glycemic-cds\", \"healthcheck"), "{dockerfile}");
+    // Every file outside src/ that the build reads (`include_str!`) is copied into the image's
+    // build stage: protocols/, priors/, openapi.yaml.
+    let mut outside = std::collections::BTreeSet::new();
+    let mut dirs = vec![std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/src"))];
+    while let Some(dir) = dirs.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                dirs.push(path);
+            } else if path.extension().is_some_and(|e| e == "rs") {
+                let text = std::fs::read_to_string(&path).unwrap();
+                for part in text.split("include_str!(\"").skip(1) {
+                    let read = path.parent().unwrap().join(part.split('"').next().unwrap()).canonicalize().unwrap();
+                    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).canonicalize().unwrap();
+                    let top = read.strip_prefix(&root).unwrap().components().next().unwrap();
+                    let top = top.as_os_str().to_string_lossy().into_owned();
+                    if top != "src" {
+                        outside.insert(top);
+                    }
+                }
+            }
+        }
+    }
+    assert!(outside.contains("priors") && outside.contains("protocols"), "{outside:?}");
+    for top in &outside {
+        assert!(
+            dockerfile.lines().any(|l| l.starts_with(&format!("COPY {top} "))),
+            "the Dockerfile does not copy {top}"
+        );
+    }
 }

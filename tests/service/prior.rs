@@ -17,7 +17,26 @@ use crate::common::app::{example, spawn_app, spawn_app_engine, temp_dir};
 use crate::common::db::Backend;
 
 async fn the_prior_from_the_audit_log_equals_the_prior_from_the_cohort_file(backend: Backend) {
-    let app = spawn_app(backend).await;
+    the_audit_logs_prior_is_the_cohort_files(backend, None).await;
+}
+
+/// A service under the shipped population prior (the default) stores fits made with it: `prior`
+/// makes them again without, and learns the same ward's prior as from the cohort file.
+async fn a_log_written_under_the_population_prior_teaches_the_same_prior(backend: Backend) {
+    the_audit_logs_prior_is_the_cohort_files(backend, Some(glycemic_cds::advice::PriorInUse::population())).await;
+}
+
+async fn the_audit_logs_prior_is_the_cohort_files(
+    backend: Backend,
+    served_with: Option<glycemic_cds::advice::PriorInUse>,
+) {
+    let served = Engine::new(Charts::shipped(), AdviceSettings::default());
+    let served = match &served_with {
+        Some(p) => served.with_prior_in_use(p),
+        None => served,
+    };
+    assert_eq!(served.settings.fit.prior.is_some(), served_with.is_some());
+    let app = spawn_app_engine(backend, ServiceConfig::default(), None, served).await;
     let dir = temp_dir("prior");
     let path = dir.0.join("ward.csv");
     commands::cohort::run(12, 21, &path, &Charts::shipped()).unwrap();
@@ -32,18 +51,20 @@ async fn the_prior_from_the_audit_log_equals_the_prior_from_the_cohort_file(back
         for w in cohort_windows(p, "A") {
             let r = app.post_window(&serde_json::to_value(&w).unwrap()).await;
             assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+            assert_eq!(r.json["model"].get("prior").is_some(), served_with.is_some(), "{}", r.text);
             posted += 1;
         }
     }
-    let from_audit = commands::prior::audit_samples(&app.db.url).await.unwrap();
+    let from_audit = commands::prior::audit_samples(&app.db.url, &engine).await.unwrap();
     assert_eq!(from_audit.recommendations, posted);
+    assert_eq!(from_audit.refitted, if served_with.is_some() { posted } else { 0 });
     assert_eq!(from_file.recommendations, posted);
     assert_eq!(from_audit.samples.len(), from_file.samples.len());
     assert!(from_file.samples.len() > 50, "{} fits qualify", from_file.samples.len());
 
     let now = time::OffsetDateTime::now_utc();
-    let a = from_audit.learn("audit log", now).unwrap();
-    let b = from_file.learn("cohort file", now).unwrap();
+    let a = from_audit.learn("audit log", now, 1).unwrap();
+    let b = from_file.learn("cohort file", now, 1).unwrap();
     assert_eq!((a.provenance.patients, a.provenance.fits), (b.provenance.patients, b.provenance.fits));
     assert_eq!(a.provenance.patients, 12);
     for i in 0..4 {
@@ -62,7 +83,7 @@ fn ward_prior() -> (glycemic_cds::model::Prior, glycemic_cds::model::PriorProven
     commands::cohort::run(12, 22, &path, &Charts::shipped()).unwrap();
     let engine = Engine::new(Charts::shipped(), AdviceSettings::default());
     let (samples, _) = commands::prior::cohort_samples(&path, &engine, "A").unwrap();
-    let file = samples.learn("cohort file ward.csv", time::OffsetDateTime::now_utc()).unwrap();
+    let file = samples.learn("cohort file ward.csv", time::OffsetDateTime::now_utc(), 1).unwrap();
     let (file, prior) = PriorFile::parse(&serde_json::to_vec(&file).unwrap()).unwrap();
     (prior, file.provenance)
 }
@@ -102,6 +123,14 @@ async fn with_a_prior_a_five_hour_window_is_advised_and_the_record_names_the_pri
     assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
     assert_eq!(r.json["lqg"]["reason"], "too_little_data", "{}", r.text);
     assert!(r.json["model"].get("prior").is_none());
+    // Nor under the shipped population prior, the default: it was not learned on this ward, so
+    // it changes the fit and not the envelope.
+    let population = Engine::new(Charts::shipped(), AdviceSettings::default())
+        .with_prior_in_use(&glycemic_cds::advice::PriorInUse::population());
+    let default = spawn_app_engine(backend, ServiceConfig::default(), None, population).await;
+    let r = default.post_window(&window).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    assert_eq!(r.json["lqg"]["reason"], "too_little_data", "{}", r.text);
 
     let (prior, provenance) = ward_prior();
     let engine = Engine::new(Charts::shipped(), AdviceSettings::default()).with_prior(prior, provenance.clone());
@@ -127,5 +156,6 @@ async fn with_a_prior_a_five_hour_window_is_advised_and_the_record_names_the_pri
 
 on_both_backends! {
     the_prior_from_the_audit_log_equals_the_prior_from_the_cohort_file,
+    a_log_written_under_the_population_prior_teaches_the_same_prior,
     with_a_prior_a_five_hour_window_is_advised_and_the_record_names_the_prior,
 }

@@ -547,6 +547,32 @@ async fn the_advice_page_lists_dextrose_and_says_where_the_risk_settings_were_le
     assert!(note.contains(&pairs) && note.contains("icumm-drift"), "{note}");
 }
 
+/// The advice page names the prior the fit used: the shipped population prior (the service's
+/// default, engine msg-lqg 7) as not this ward's, and no prior line under the paper's MLE.
+async fn the_advice_page_names_the_shipped_population_prior(backend: Backend) {
+    use glycemic_cds::advice::{AdviceSettings, PriorInUse};
+    let engine =
+        glycemic_cds::service::Engine::new(glycemic_cds::protocol::Charts::shipped(), AdviceSettings::default())
+            .with_prior_in_use(&PriorInUse::population());
+    let app = crate::common::app::spawn_app_engine(backend, Default::default(), None, engine).await;
+    let id = post_example(&app, "ward-1-bed-2").await;
+    let mut c = Client::new(&app);
+    c.login(&app.keys[&Role::Clinician]).await;
+    let page = c.get(&format!("/ui/recommendations/{id}")).await;
+    assert_eq!(page.status, StatusCode::OK);
+    let line = page.text.split("id=\"fit-prior\"").nth(1).expect("the prior line");
+    let line = visible_text(line.split("</span>").next().unwrap());
+    assert!(line.contains("with the shipped population prior (not this ward's), which carried"), "{line}");
+    assert!(line.contains('%'), "{line}");
+
+    let plain = spawn_app(backend).await;
+    let id = post_example(&plain, "ward-1-bed-3").await;
+    let mut c = Client::new(&plain);
+    c.login(&plain.keys[&Role::Clinician]).await;
+    let page = c.get(&format!("/ui/recommendations/{id}")).await;
+    assert!(!page.text.contains("id=\"fit-prior\""), "no prior, no line");
+}
+
 /// A low 30 min ago, the drip stopped, BG 6.1 mmol/L now (the typical day before it), sent
 /// in mmol/L.
 fn recent_low_in_mmol(decision: time::OffsetDateTime) -> serde_json::Value {
@@ -589,6 +615,7 @@ async fn a_recent_low_sent_in_mmol_per_l_is_shown_in_mmol_per_l_with_the_low_and
 
 on_both_backends! {
     a_recent_low_sent_in_mmol_per_l_is_shown_in_mmol_per_l_with_the_low_and_its_time,
+    the_advice_page_names_the_shipped_population_prior,
     a_clinician_logs_in_reads_a_recommendation_and_logs_out,
     an_integration_key_an_unknown_key_and_a_login_without_its_token_are_refused,
     a_forged_an_idle_and_an_expired_cookie_are_refused,

@@ -284,7 +284,7 @@ pub fn recommendation(
             h2 { "Picture" }
             div.chart { (trusted(svg)) }
             (data_used(window, o, r))
-            (model_section(r))
+            (model_section(r, prior_name(v)))
             (audit_section(v, o))
             (feedback_section(session, v, form_error, o))
         }))
@@ -340,6 +340,17 @@ fn provenance(v: &RecordView) -> Option<String> {
             _ => String::new(),
         }
     ))
+}
+
+/// Which prior the record's fit used, in words: the shipped population prior (engine msg-lqg 7
+/// on, the default) or a ward's own.
+fn prior_name(v: &RecordView) -> &'static str {
+    let source =
+        v.record.settings.as_ref().and_then(|s| s.pointer("/prior_provenance/source")).and_then(|s| s.as_str());
+    match source {
+        Some(s) if s.starts_with("shipped population prior") => "the shipped population prior (not this ward's)",
+        _ => "the ward's prior",
+    }
 }
 
 fn data_used(w: &WindowRequest, o: &WardZone, r: &Recommendation) -> Markup {
@@ -439,7 +450,7 @@ fn doses_used(w: &WindowRequest, o: &WardZone) -> Markup {
     }
 }
 
-fn model_section(r: &Recommendation) -> Markup {
+fn model_section(r: &Recommendation, prior_name: &str) -> Markup {
     html! {
         details.model-details {
         summary { "Model details " span.note { "(for physicians and auditors)" } }
@@ -479,7 +490,7 @@ fn model_section(r: &Recommendation) -> Markup {
         }
         @if let Some(m) = &r.model {
             @if let Some(prior) = &m.prior {
-                p { strong { "Fit: " } span { "with the ward's prior, which carried " (format!("{:.0}%", 100.0 * prior.share_of_ln_beta_information)) " of what is known of this patient's insulin effect" } }
+                p { strong { "Fit: " } span #fit-prior { "with " (prior_name) ", which carried " (format!("{:.0}%", 100.0 * prior.share_of_ln_beta_information)) " of what is known of this patient's insulin effect" } }
             }
             @for (k, w) in m.warnings.iter().enumerate() {
                 p { strong { "Fit: " } span data-text=(format!("model.warnings.{k}.message")) { (w.message) } }
