@@ -66,8 +66,18 @@ fn benches(c: &mut Criterion) {
             covariance,
             omega2: risk.omega_per_sqrt_h * risk.omega_per_sqrt_h,
             effective_age_h: risk.effective_age_h,
+            nested: None,
+            temper: 1.0,
         };
         c.bench_function(&format!("chance/joint/{label}"), |b| b.iter(|| black_box(&joint).p_below(2.0, u, 70.0)));
+        let nested = JointOutlook {
+            nested: model::nested_posterior(&grid, &fitted.params, Some(&prior), &covariance).map(std::sync::Arc::new),
+            ..joint.clone()
+        };
+        c.bench_function(&format!("chance/nested/{label}"), |b| b.iter(|| black_box(&nested).p_below(2.0, u, 70.0)));
+        c.bench_function(&format!("nested_posterior/{label}"), |b| {
+            b.iter(|| model::nested_posterior(&grid, black_box(&fitted.params), Some(&prior), &covariance))
+        });
         let placed = joint.placed(2.0, u, 70.0, Side::Below);
         c.bench_function(&format!("chance/placed/{label}"), |b| b.iter(|| black_box(&placed).p_below(u + 0.5)));
         let beta_only = Outlook::new(fitted.params, start, d, covariance[(2, 2)].sqrt(), None, false, &risk);

@@ -128,9 +128,10 @@ pub struct Decision {
     /// Standard error of ln beta from the fit's observed information, when the controller
     /// advises.
     pub se_ln_beta: Option<f64>,
-    /// The posterior covariance of the four log-parameters at the fit, when the controller
+    /// The whole fit's posterior (covariance of the four log-parameters at the fit, and the
+    /// nested posterior), when the controller
     /// advises and its risk settings carry the whole fit's spread.
-    pub covariance: Option<nalgebra::Matrix4<f64>>,
+    pub whole_fit: Option<crate::control::joint::WholeFitPosterior>,
     /// The risk of the controller's and the chart's rates, each up to its own next check,
     /// when the controller advises.
     pub risk: Option<RiskReport>,
@@ -331,7 +332,7 @@ pub fn decide_with_hold(
         }
         _ => reasons.push(Unavailable::FitNotConverged),
     }
-    let (lqg, estimate, se_ln_beta, covariance, risk) = match (reasons.into_iter().min(), &fit) {
+    let (lqg, estimate, se_ln_beta, whole_fit, risk) = match (reasons.into_iter().min(), &fit) {
         (None, Some(f)) => {
             let start =
                 StateEstimate { mean_mg_dl: latest.glucose_mg_dl, var_mg2_dl2: envelope.measurement_var_mg2_dl2 };
@@ -353,9 +354,17 @@ pub fn decide_with_hold(
             // With a prior, the posterior's standard error: the prior is part of what is known.
             let se_ln_beta =
                 f.posterior.map_or_else(|| model::ln_beta_standard_error(&grid, &f.params), |p| p.se_ln_beta);
-            let covariance = (settings.controller.risk_settings().spread == SpreadMethod::WholeFit)
+            let spread = settings.controller.risk_settings().spread;
+            let whole_fit = (spread != SpreadMethod::BetaOnly)
                 .then(|| model::posterior_covariance(&grid, &f.params, settings.fit.prior.as_ref()))
-                .flatten();
+                .flatten()
+                .map(|covariance| crate::control::joint::WholeFitPosterior {
+                    covariance,
+                    nested: (spread == SpreadMethod::WholeFitNested)
+                        .then(|| model::nested_posterior(&grid, &f.params, settings.fit.prior.as_ref(), &covariance))
+                        .flatten()
+                        .map(std::sync::Arc::new),
+                });
             let inputs = ControlInputs {
                 params: f.params,
                 estimate,
@@ -367,14 +376,14 @@ pub fn decide_with_hold(
                 dextrose_g: chart_advice.dextrose_g,
                 previous_rate_u_per_h: data.insulin_u_per_h.value_at(decision_h),
                 se_ln_beta,
-                covariance,
+                whole_fit: whole_fit.clone(),
                 innovation_z: model::last_innovation_z(&grid, &f.params),
                 weight_kg: window.weight_kg,
                 history,
             };
             let advice = settings.controller.advise(&inputs, envelope);
             let risk = risk_report(&inputs, &advice, &chart_advice, &settings.controller, ordered_rate_u_per_h);
-            (Ok(advice), Some(estimate), Some(se_ln_beta), covariance, Some(risk))
+            (Ok(advice), Some(estimate), Some(se_ln_beta), whole_fit, Some(risk))
         }
         (Some(reason), _) => (Err(reason), None, None, None, None),
         (None, None) => (Err(Unavailable::FitNotConverged), None, None, None, None),
@@ -385,7 +394,7 @@ pub fn decide_with_hold(
         controller: lqg,
         estimate,
         se_ln_beta,
-        covariance,
+        whole_fit,
         risk,
         excluded_readings,
         history,
@@ -423,7 +432,7 @@ fn risk_report(
         start,
         inputs.nutrition_mg_dl_per_h,
         inputs.se_ln_beta,
-        inputs.covariance.as_ref(),
+        inputs.whole_fit.as_ref(),
         advice.surprise(),
         &risk,
     );
@@ -434,7 +443,7 @@ fn risk_report(
         controller: figures(&StepFunction::constant(advice.rate_u_per_h), model_check),
         protocol: figures(&protocol_schedule(chart_advice), chart_advice.next_check_after_h),
         order: ordered_rate_u_per_h.map(|u| figures(&StepFunction::constant(u), model_check)),
-        controller_beta_only: outlook.joint.map(|_| {
+        controller_beta_only: outlook.joint.as_ref().map(|_| {
             risk_figures(
                 &outlook.beta_only(),
                 &StepFunction::constant(advice.rate_u_per_h),

@@ -28,13 +28,15 @@
 //! `z` rather than the mean to first order), and along the line through the mode (34 of 105):
 //! the forecast is too curved across any one line.
 
+use std::sync::Arc;
+
 use nalgebra::{Matrix4, Vector4};
 
 use super::normal::{normal_cdf, normal_quantile};
-use crate::model::{Params, StateEstimate, StepFunction};
+use crate::model::{NestedPosterior, Params, StateEstimate, StepFunction};
 
 /// The forecast under a constant rate with the uncertainty of the whole fit.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct JointOutlook {
     /// The fitted parameters (the posterior's mode).
     pub params: Params,
@@ -48,6 +50,23 @@ pub struct JointOutlook {
     pub omega2: f64,
     /// `T_eff` (h): how old the fit's information about `beta` is, on average.
     pub effective_age_h: f64,
+    /// The nested posterior ([`crate::model::nested_posterior`]): when present, every chance
+    /// is taken over it (one normal probability a node) instead of by importance sampling
+    /// over the normal `covariance`.
+    pub nested: Option<Arc<NestedPosterior>>,
+    /// The factor on the nested posterior's variances (`covariance_scale`, doubled by the
+    /// surprise); the normal `covariance` carries it already.
+    pub temper: f64,
+}
+
+/// What the fit gives the whole fit's spread: the posterior covariance of the log-parameters
+/// and, when it could be built, the nested posterior.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WholeFitPosterior {
+    /// The covariance of `(ln G_b, ln gamma, ln beta, ln sigma)` at the fit.
+    pub covariance: Matrix4<f64>,
+    /// The nested posterior, shared (it is read, never changed).
+    pub nested: Option<Arc<NestedPosterior>>,
 }
 
 /// Which side of a limit a chance is of.
@@ -70,12 +89,17 @@ impl Side {
 
 /// The points of one chance, placed ([`JointOutlook::placed`]): for each, its weight, the mean
 /// without insulin, the fall of the mean per unit of the insulin's scale (per U/h of a
-/// constant rate), and the standard deviation.
+/// constant rate), and the standard deviation: fixed (importance sampling), or with the nested
+/// posterior `sqrt(v0 + v1 s + v2 s^2)` at scale `s` (its insulin effect uncertain).
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlacedPoints {
     limit: f64,
     side: Side,
-    points: Vec<(f64, f64, f64, f64)>,
+    /// `[weight, mean without insulin, fall per unit scale, sd or v0, v1, v2]`.
+    points: Vec<[f64; 6]>,
+    /// Whether the standard deviation varies with the scale (then `points[.][3..]` are `v0, v1,
+    /// v2`; else `points[.][3]` is the standard deviation).
+    varying: bool,
 }
 
 impl PlacedPoints {
@@ -90,7 +114,17 @@ impl PlacedPoints {
     /// the points placed for 70, measured in `tests/engine/joint_spread.rs`).
     pub fn chance_at(&self, limit: f64, scale: f64) -> f64 {
         let s = self.side.sign();
-        let sum: f64 = self.points.iter().map(|&(w, a, b, sd)| w * normal_cdf(s * (limit - a + b * scale) / sd)).sum();
+        let sum: f64 = if self.varying {
+            self.points
+                .iter()
+                .map(|&[w, a, b, v0, v1, v2]| {
+                    let sd = (v0 + scale * (v1 + scale * v2)).max(1e-18).sqrt();
+                    w * normal_cdf(s * (limit - a + b * scale) / sd)
+                })
+                .sum()
+        } else {
+            self.points.iter().map(|&[w, a, b, sd, ..]| w * normal_cdf(s * (limit - a + b * scale) / sd)).sum()
+        };
         (sum / self.points.len().max(1) as f64).clamp(0.0, 1.0)
     }
 
@@ -98,6 +132,12 @@ impl PlacedPoints {
     pub fn p_below(&self, u: f64) -> f64 {
         debug_assert_eq!(self.side, Side::Below);
         self.chance(u)
+    }
+
+    /// Whether another rate's chance needs the points placed again: with importance sampling
+    /// the points are placed around one rate's modes; the nested posterior's serve every rate.
+    pub fn placed_for_every_rate(&self) -> bool {
+        self.varying
     }
 }
 
@@ -233,6 +273,9 @@ impl JointOutlook {
 
     /// The points of a chance at `t` under `scale` times `insulin`.
     fn place(&self, t: f64, insulin: &StepFunction, scale: f64, limit: f64, side: Side) -> PlacedPoints {
+        if let Some(nested) = &self.nested {
+            return self.place_nested(nested, t, insulin, limit, side);
+        }
         let (x0, c) = (self.log_params(), square_root(&self.covariance_at(t)));
         let (start, d) = (&self.start, self.nutrition_mg_dl_per_h);
         let sign = side.sign();
@@ -253,10 +296,10 @@ impl JointOutlook {
             let a = (-p.gamma_per_h * t).exp();
             let sd = mean_and_sd_of(&p, start, d, t, 0.0).1.max(1e-9);
             let fall = p.beta_mg_dl_per_u * insulin_integral(insulin, p.gamma_per_h, t).0;
-            (weight, a * start.mean_mg_dl + (1.0 - a) * (p.basal_glucose_mg_dl + d / p.gamma_per_h), fall, sd)
+            [weight, a * start.mean_mg_dl + (1.0 - a) * (p.basal_glucose_mg_dl + d / p.gamma_per_h), fall, sd, 0.0, 0.0]
         };
         if g0.norm().is_nan() || g0.norm() <= 1e-12 {
-            return PlacedPoints { limit, side, points: vec![at(&x0, 1.0)] };
+            return PlacedPoints { limit, side, points: vec![at(&x0, 1.0)], varying: false };
         }
         // The points go around the modes of the integrand phi(v) Phi(z(v)) in the whitened
         // coordinates v, where the chance comes from, and around the fit. A mode is a fixed
@@ -345,7 +388,54 @@ impl JointOutlook {
                 placed.push(at(&(x0 + c * x), weight(&x)));
             }
         }
-        PlacedPoints { limit, side, points: placed }
+        PlacedPoints { limit, side, points: placed, varying: false }
+    }
+
+    /// The nodes of the nested posterior as points: at each, the mean is linear in `(G_b,
+    /// beta)` (normal there), so under `s` times `insulin` BG at `t` is normal with mean
+    /// `a x + (1 - a)(mu_G + d / gamma) - s J E[beta e^eps]` and variance
+    /// `(1 - a)^2 S_GG - 2 s (1 - a) J Cov(G_b, beta e^eps) + s^2 J^2 Var(beta e^eps) + a^2 P +
+    /// sigma^2 (1 - a^2)`, `eps ~ N(0, omega^2 (T_eff + t))` the drift of `ln beta`,
+    /// independent of the fit (its log-normal moments matched by a normal).
+    fn place_nested(
+        &self,
+        nested: &NestedPosterior,
+        t: f64,
+        insulin: &StepFunction,
+        limit: f64,
+        side: Side,
+    ) -> PlacedPoints {
+        let weights = nested.weights(self.temper);
+        let count = nested.nodes.len() as f64;
+        let drift = self.omega2 * (self.effective_age_h + t);
+        let (e1, e2) = ((0.5 * drift).exp(), drift.exp());
+        let (x, p0, d) = (self.start.mean_mg_dl, self.start.var_mg2_dl2, self.nutrition_mg_dl_per_h);
+        let points = nested
+            .nodes
+            .iter()
+            .zip(weights)
+            .map(|(node, w)| {
+                let g = node.gamma_per_h;
+                let a = (-g * t).exp();
+                let oma = -(-g * t).exp_m1();
+                let j = insulin_integral(insulin, g, t).0;
+                let [mg, mb] = node.mean;
+                let c = node.covariance.map(|row| row.map(|v| v * self.temper));
+                let var_b = (c[1][1] + mb * mb) * e2 * e2 - mb * mb * e2;
+                let cov_gb = c[0][1] * e1;
+                let s2 = node.sigma_mg_dl * node.sigma_mg_dl;
+                let v0 = oma * oma * c[0][0] + a * a * p0 + s2 * (1.0 - a * a);
+                [
+                    w * count,
+                    a * x + oma * (mg + d / g),
+                    mb * e1 * j,
+                    v0,
+                    -2.0 * oma * j * cov_gb,
+                    j * j * var_b.max(0.0),
+                ]
+            })
+            .collect();
+        PlacedPoints { limit, side, points, varying: true }
     }
 
     /// The same chance by Monte Carlo over the whole posterior: `n` draws of the four
@@ -443,6 +533,8 @@ mod tests {
             covariance,
             omega2: 0.0,
             effective_age_h: 0.0,
+            nested: None,
+            temper: 1.0,
         }
     }
 

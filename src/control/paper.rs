@@ -28,7 +28,7 @@ pub(super) fn lqg_rate(inputs: &ControlInputs, weights: LqrWeights, target_mg_dl
 ///     estimate: StateEstimate { mean_mg_dl: 220.0, var_mg2_dl2: 0.0 },
 ///     nutrition_mg_dl_per_h: 60.0, target: TargetRange { low: 80.0, high: 180.0 }, hold_h: 1.0,
 ///     latest_bg_mg_dl: 220.0, hypo_threshold_mg_dl: 100.0, dextrose_g: None,
-///     previous_rate_u_per_h: 0.0, se_ln_beta: 0.0, covariance: None, innovation_z: None, weight_kg: 80.0,
+///     previous_rate_u_per_h: 0.0, se_ln_beta: 0.0, whole_fit: None, innovation_z: None, weight_kg: 80.0,
 ///     history: Default::default(),
 /// };
 /// let advice = paper_lqg(&inputs, LqrWeights::default(), &Envelope::default());
@@ -75,7 +75,7 @@ mod tests {
             dextrose_g: None,
             previous_rate_u_per_h: 0.0,
             se_ln_beta: 0.0,
-            covariance: None,
+            whole_fit: None,
             innovation_z: None,
             weight_kg: 80.0,
             history: Default::default(),
@@ -139,7 +139,7 @@ mod tests {
                 estimate: StateEstimate { mean_mg_dl: x_hat, var_mg2_dl2: 0.0 },
                 nutrition_mg_dl_per_h: d, target: TargetRange { low: 80.0, high: target }, hold_h: hold,
                 latest_bg_mg_dl: x_hat, hypo_threshold_mg_dl: 100.0, dextrose_g: None,
-                previous_rate_u_per_h: 0.0, se_ln_beta: 0.0, covariance: None, innovation_z: None, weight_kg: 80.0,
+                previous_rate_u_per_h: 0.0, se_ln_beta: 0.0, whole_fit: None, innovation_z: None, weight_kg: 80.0,
                 history: Default::default(),
             };
             let a = paper_lqg(&i, LqrWeights::default(), &Envelope::default());

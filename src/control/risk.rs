@@ -29,11 +29,10 @@
 
 use std::sync::OnceLock;
 
-use nalgebra::{DMatrix, Matrix4};
 use serde::{Deserialize, Serialize};
 
 use super::envelope::hold;
-use super::joint::{JointOutlook, Side};
+use super::joint::{JointOutlook, Side, WholeFitPosterior};
 use super::normal::{normal_cdf, normal_pdf, normal_quantile};
 use super::paper::lqg_rate;
 use super::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, LqrWeights, RiskBounds, paper_lqg};
@@ -93,6 +92,11 @@ pub enum SpreadMethod {
     /// information (and the prior's precision), with the drift of `ln beta`
     /// ([`super::JointOutlook`]).
     WholeFit,
+    /// The same posterior kept nested ([`crate::model::nested_posterior`]): exact in `(G_b,
+    /// beta)` given `(gamma, sigma)`, a rule over those two. Measured, not adopted: it ends
+    /// the stable windows' false alarm, but misses its Monte Carlo check in 12 of 61 cases
+    /// (`tests/engine/joint_spread.rs`); where it cannot be built, the whole fit's method.
+    WholeFitNested,
     /// `ln beta` alone, the others held at their fit, by 20-node Gauss-Hermite quadrature
     /// (Revision 2); `se_scale` is its kappa.
     #[default]
@@ -136,7 +140,7 @@ pub fn grid(horizon_h: f64) -> Vec<f64> {
 pub const RATE_TOLERANCE_U_PER_H: f64 = 0.001;
 
 /// The forecast under a constant rate from the decision time, with the uncertainty of `beta`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Outlook {
     /// The fitted parameters.
     pub params: Params,
@@ -165,19 +169,22 @@ impl Outlook {
         start: StateEstimate,
         nutrition_mg_dl_per_h: f64,
         se_ln_beta: f64,
-        covariance: Option<&Matrix4<f64>>,
+        whole_fit: Option<&WholeFitPosterior>,
         surprise: bool,
         settings: &RiskSettings,
     ) -> Self {
         let factor = if surprise { 2.0 } else { 1.0 };
         let omega2 = factor * settings.omega_per_sqrt_h * settings.omega_per_sqrt_h;
-        let joint = covariance.filter(|_| settings.spread == SpreadMethod::WholeFit).map(|c| JointOutlook {
+        let temper = factor * settings.covariance_scale;
+        let joint = whole_fit.filter(|_| settings.spread != SpreadMethod::BetaOnly).map(|w| JointOutlook {
             params,
             start,
             nutrition_mg_dl_per_h,
-            covariance: c * (factor * settings.covariance_scale),
+            covariance: w.covariance * temper,
             omega2,
             effective_age_h: settings.effective_age_h,
+            nested: w.nested.clone().filter(|_| settings.spread == SpreadMethod::WholeFitNested),
+            temper,
         });
         Self {
             params,
@@ -193,7 +200,15 @@ impl Outlook {
     /// The same outlook with `ln beta`'s spread alone (Revision 2): the figure kept beside the
     /// whole fit's for comparison.
     pub fn beta_only(&self) -> Outlook {
-        Outlook { joint: None, ..*self }
+        Outlook {
+            params: self.params,
+            start: self.start,
+            nutrition_mg_dl_per_h: self.nutrition_mg_dl_per_h,
+            se2: self.se2,
+            omega2: self.omega2,
+            effective_age_h: self.effective_age_h,
+            joint: None,
+        }
     }
 
     fn one_minus_a(&self, t: f64) -> f64 {
@@ -485,22 +500,7 @@ fn monotone_root(f: impl Fn(f64) -> f64, start: f64) -> f64 {
 /// first components of its eigenvectors.
 pub fn gauss_hermite() -> &'static [(f64, f64)] {
     static RULE: OnceLock<Vec<(f64, f64)>> = OnceLock::new();
-    RULE.get_or_init(|| {
-        const N: usize = 20;
-        // Probabilists' Hermite recurrence: off-diagonal sqrt(k), k = 1..N-1.
-        let mut j = DMatrix::<f64>::zeros(N, N);
-        for k in 1..N {
-            let b = (k as f64).sqrt();
-            j[(k - 1, k)] = b;
-            j[(k, k - 1)] = b;
-        }
-        let eig = j.symmetric_eigen();
-        let mut rule: Vec<(f64, f64)> =
-            (0..N).map(|i| (eig.eigenvalues[i], eig.eigenvectors[(0, i)].powi(2))).collect();
-        rule.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let total: f64 = rule.iter().map(|r| r.1).sum();
-        rule.iter().map(|&(x, w)| (x, w / total)).collect()
-    })
+    RULE.get_or_init(|| crate::model::gauss_hermite_rule(20))
 }
 
 /// The risk of one insulin schedule, from the decision to the next check.
@@ -637,7 +637,7 @@ pub fn risk_bounded_lqg(
         start_with_dextrose(inputs),
         inputs.nutrition_mg_dl_per_h,
         inputs.se_ln_beta,
-        inputs.covariance.as_ref(),
+        inputs.whole_fit.as_ref(),
         surprise,
         risk,
     );
@@ -645,7 +645,7 @@ pub fn risk_bounded_lqg(
     let u_prev = inputs.previous_rate_u_per_h;
     // The surprise widens the spread, which lowers the caps; it must never raise the floor
     // (S1: "the BG fell faster than the model" signal never raises a rate).
-    let calm = if surprise { calm_outlook(inputs, risk) } else { outlook };
+    let calm = if surprise { calm_outlook(inputs, risk) } else { outlook.clone() };
     let bounds = RiskBounds {
         u_max: outlook.u_max(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h),
         u_max_closed_form: outlook.u_max_closed_form(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h),
@@ -709,7 +709,7 @@ fn calm_outlook(inputs: &ControlInputs, risk: &RiskSettings) -> Outlook {
         start_with_dextrose(inputs),
         inputs.nutrition_mg_dl_per_h,
         inputs.se_ln_beta,
-        inputs.covariance.as_ref(),
+        inputs.whole_fit.as_ref(),
         false,
         risk,
     )

@@ -139,6 +139,8 @@ mod tests {
         let whole = RiskSettingsFile::parse(&file(r#"{"spread": "whole_fit", "covariance_scale": 0.8}"#)).unwrap();
         assert_eq!(whole.risk.spread, super::super::SpreadMethod::WholeFit);
         assert!(RiskSettingsFile::parse(&file(r#"{"spread": "wide"}"#)).unwrap_err().contains("spread"));
+        let nested = RiskSettingsFile::parse(&file(r#"{"spread": "whole_fit_nested"}"#)).unwrap();
+        assert_eq!(nested.risk.spread, super::super::SpreadMethod::WholeFitNested);
         assert!(RiskSettingsFile::parse(&file(r#"{"covariance_scale": 9}"#)).unwrap_err().contains("covariance_scale"));
         let e = RiskSettingsFile::parse(&file(r#"{"omega_per_sqrt_h": 3}"#)).unwrap_err();
         assert!(e.contains("risk.omega_per_sqrt_h") && e.contains("outside"), "{e}");

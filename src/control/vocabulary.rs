@@ -83,7 +83,7 @@ pub struct RiskBounds {
 }
 
 /// What the controller needs at the decision time.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ControlInputs {
     /// The fitted parameters.
     pub params: Params,
@@ -98,9 +98,10 @@ pub struct ControlInputs {
     pub previous_rate_u_per_h: f64,
     /// Standard error of ln beta from the fit's observed information (clamped to [0, 1]).
     pub se_ln_beta: f64,
-    /// The posterior covariance of `(ln G_b, ln gamma, ln beta, ln sigma)` at the fit, when
-    /// the fit gives one (the whole fit's spread, `risk-aware.md` R8).
-    pub covariance: Option<nalgebra::Matrix4<f64>>,
+    /// The whole fit's posterior (the covariance of `(ln G_b, ln gamma, ln beta, ln sigma)`
+    /// at the fit and the nested posterior), when the settings ask for the whole fit's spread
+    /// and the fit gives one (`risk-aware.md` R8).
+    pub whole_fit: Option<super::joint::WholeFitPosterior>,
     /// The last BG's one-step innovation in standard deviations (measured minus forecast from
     /// the previous BG), when there is a previous BG.
     pub innovation_z: Option<f64>,

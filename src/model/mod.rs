@@ -23,6 +23,7 @@ mod data;
 mod fit;
 mod forecast;
 mod likelihood;
+mod nested;
 mod prior;
 
 pub use data::{EventGrid, Interval, Observation, PatientData, Segment, StepFunction};
@@ -32,6 +33,7 @@ pub use fit::{
 };
 pub use forecast::{ForecastPoint, StateEstimate, forecast, predict_state};
 pub use likelihood::{last_innovation_z, neg_log_likelihood, step};
+pub use nested::{NODE_WIDEN, NestedNode, NestedPosterior, gauss_hermite_rule, nested_posterior};
 pub use prior::{
     LN_BETA, Learned, MIN_PRIOR_PATIENTS, PRIOR_FORMAT, PRIOR_PARAMETERS, Prior, PriorError, PriorFile,
     PriorProvenance, population_prior,

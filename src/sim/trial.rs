@@ -673,7 +673,7 @@ fn forecast_of(
         start,
         window.data.nutrition_mg_dl_per_h.value_at(0.0),
         decision.se_ln_beta.unwrap_or(0.0),
-        decision.covariance.as_ref(),
+        decision.whole_fit.as_ref(),
         advice.surprise(),
         &belief,
     );

@@ -101,6 +101,10 @@ fn the_joint_spread_agrees_with_monte_carlo_over_the_posterior_on_200_windows_an
             covariance: cov,
             omega2: risk.omega_per_sqrt_h * risk.omega_per_sqrt_h,
             effective_age_h: risk.effective_age_h,
+            // The importance sampling over the normal posterior, which this test holds to the
+            // Monte Carlo over the same normal; the nested posterior has its own test.
+            nested: None,
+            temper: 1.0,
         };
         let t = [0.5, 1.0, 2.0, 4.0][case % 4];
         let u = rng.random_range(0.0..(2.0 * now + 2.0));
@@ -214,7 +218,7 @@ fn the_whole_fits_figures_have_no_steps_between_rates_a_tenth_apart() {
     let prior = weak_prior();
     let settings = FitSettings { prior: Some(prior), ..FitSettings::default() };
     let risk = RiskSettings { spread: SpreadMethod::WholeFit, ..RiskSettings::default() };
-    let (mut windows, mut worst, mut worst_second) = (0, 0.0f64, 0.0f64);
+    let (mut windows, mut worst, mut worst_second, mut nested) = (0, 0.0f64, 0.0f64, 0usize);
     while windows < 4 {
         let w = window(&mut rng, windows % 2 == 0);
         let grid = EventGrid::new(&w.data);
@@ -224,29 +228,182 @@ fn the_whole_fits_figures_have_no_steps_between_rates_a_tenth_apart() {
         let last = w.data.glucose.last().unwrap();
         let start = StateEstimate { mean_mg_dl: last.glucose_mg_dl, var_mg2_dl2: 4.0 };
         let d = w.data.nutrition_mg_dl_per_h.value_at(last.t_h);
-        let o = Outlook::new(f.params, start, d, cov[(2, 2)].sqrt(), Some(&cov), false, &risk);
-        let figures = |u: f64| {
-            let r = risk_figures(&o, &StepFunction::constant(u), 1.0, risk.late_margin_h);
-            [r.p_below_70, r.p_below_80, r.p_below_70_at_check, r.p_below_80_at_check, r.p_above_250]
+        let whole_fit = glycemic_cds::control::joint::WholeFitPosterior {
+            covariance: cov,
+            nested: glycemic_cds::model::nested_posterior(&grid, &f.params, Some(&prior), &cov)
+                .map(std::sync::Arc::new),
         };
-        let curve: Vec<[f64; 5]> = (0..=50).map(|k| figures(0.1 * k as f64)).collect();
-        for k in 1..curve.len() {
-            for i in 0..5 {
-                worst = worst.max((curve[k][i] - curve[k - 1][i]).abs());
-                if k + 1 < curve.len() {
-                    let second = curve[k + 1][i] - 2.0 * curve[k][i] + curve[k - 1][i];
-                    worst_second = worst_second.max(second.abs());
-                    assert!(
-                        second.abs() <= 0.005,
-                        "window {windows}, figure {i} at {:.1} U/h: {:?}",
-                        0.1 * k as f64,
-                        [curve[k - 1][i], curve[k][i], curve[k + 1][i]]
-                    );
+        nested += usize::from(whole_fit.nested.is_some());
+        // Both methods of the whole fit: importance sampling over the normal posterior, and
+        // the nested posterior (measured behind its setting).
+        for spread in [SpreadMethod::WholeFit, SpreadMethod::WholeFitNested] {
+            let risk = RiskSettings { spread, ..risk };
+            let o = Outlook::new(f.params, start, d, cov[(2, 2)].sqrt(), Some(&whole_fit), false, &risk);
+            assert_eq!(
+                o.joint.as_ref().is_some_and(|j| j.nested.is_some()),
+                spread == SpreadMethod::WholeFitNested && whole_fit.nested.is_some()
+            );
+            let figures = |u: f64| {
+                let r = risk_figures(&o, &StepFunction::constant(u), 1.0, risk.late_margin_h);
+                [r.p_below_70, r.p_below_80, r.p_below_70_at_check, r.p_below_80_at_check, r.p_above_250]
+            };
+            let curve: Vec<[f64; 5]> = (0..=50).map(|k| figures(0.1 * k as f64)).collect();
+            for k in 1..curve.len() {
+                for i in 0..5 {
+                    worst = worst.max((curve[k][i] - curve[k - 1][i]).abs());
+                    if k + 1 < curve.len() {
+                        let second = curve[k + 1][i] - 2.0 * curve[k][i] + curve[k - 1][i];
+                        worst_second = worst_second.max(second.abs());
+                        assert!(
+                            second.abs() <= 0.005,
+                            "{spread:?}, window {windows}, figure {i} at {:.1} U/h: {:?}",
+                            0.1 * k as f64,
+                            [curve[k - 1][i], curve[k][i], curve[k + 1][i]]
+                        );
+                    }
                 }
             }
         }
     }
     println!(
-        "between rates 0.1 U/h apart: largest first difference {worst:.4}, largest second difference {worst_second:.4}"
+        "between rates 0.1 U/h apart: largest first difference {worst:.4}, largest second difference {worst_second:.4} ({nested} of {windows} windows on the nested posterior)"
     );
+    assert_eq!(nested, windows, "every window has a nested posterior");
+}
+
+/// R8 for the nested posterior, the one the controller uses: its chance against importance
+/// sampling over the exact posterior (the likelihood times the prior, no normal approximation
+/// anywhere): draws of the four log-parameters from the normal posterior widened 1.5 times,
+/// each weighted by the exact density over the draw's, the forecast's noise and the drift of
+/// ln beta integrated exactly. Cases count where the weights leave at least 2,000 effective
+/// draws and the reference lies in [0.001, 0.3]; each must be within max(0.002, 10%) plus
+/// three of the reference's standard errors. `GCDS_NESTED_FULL=1` runs 200 windows with
+/// 100,000 draws each (in release: `cargo test --release --test engine nested -- --nocapture`);
+/// by default 60 windows with 20,000.
+///
+/// Measured, and why this is not (yet) a check that runs: the full run (seed 81) checked 61
+/// cases and found 12 outside, the worst at 4.3 of the tolerance, both ways (0.0061 where the
+/// exact posterior gives 0.062 at 4.3 U/h and 4 h; 0.287 against 0.137), most at high rates or
+/// 4 h ahead, where the drift's log-normal tail and the rule over `(gamma, sigma)` matter. So
+/// the nested posterior stays behind `"spread": "whole_fit_nested"`, measured, not adopted.
+#[test]
+#[ignore]
+fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior() {
+    use nalgebra::Vector4;
+    let full = std::env::var("GCDS_NESTED_FULL").is_ok();
+    let (cases, draws_per_case) = if full { (200, 100_000) } else { (60, 20_000) };
+    let mut rng = ChaCha8Rng::seed_from_u64(81);
+    let prior = weak_prior();
+    let settings = FitSettings { prior: Some(prior), ..FitSettings::default() };
+    let risk = RiskSettings::default();
+    let omega2 = risk.omega_per_sqrt_h * risk.omega_per_sqrt_h;
+    let (mut checked, mut failures, mut worst, mut no_nested, mut low_ess) = (0usize, Vec::new(), 0.0f64, 0, 0);
+    for case in 0..cases {
+        let w = window(&mut rng, case % 3 == 0);
+        let grid = EventGrid::new(&w.data);
+        let Ok(f) = fit(&grid, &settings) else { continue };
+        let cov = posterior_covariance(&grid, &f.params, Some(&prior)).expect("a prior gives a covariance");
+        let Some(nested) = glycemic_cds::model::nested_posterior(&grid, &f.params, Some(&prior), &cov) else {
+            no_nested += 1;
+            continue;
+        };
+        let last = w.data.glucose.last().unwrap();
+        let start = StateEstimate { mean_mg_dl: last.glucose_mg_dl, var_mg2_dl2: 4.0 };
+        let d = w.data.nutrition_mg_dl_per_h.value_at(last.t_h);
+        let now = w.data.insulin_u_per_h.value_at(last.t_h);
+        let joint = JointOutlook {
+            params: f.params,
+            start,
+            nutrition_mg_dl_per_h: d,
+            covariance: cov,
+            omega2,
+            effective_age_h: risk.effective_age_h,
+            nested: Some(std::sync::Arc::new(nested)),
+            temper: 1.0,
+        };
+        let t = [0.5, 1.0, 2.0, 4.0][case % 4];
+        let u = rng.random_range(0.0..(2.0 * now + 2.0));
+        let (m, sd) = glycemic_cds::control::joint::mean_and_sd(&f.params, &start, d, t, u);
+        let limit = match case % 3 {
+            0 => 70.0,
+            1 => 80.0,
+            _ => m - rng.random_range(0.5..3.0) * sd,
+        };
+        let p = joint.p_below(t, u, limit);
+        // The reference.
+        let p0 = f.params;
+        let x0 = Vector4::new(
+            p0.basal_glucose_mg_dl.ln(),
+            p0.gamma_per_h.ln(),
+            p0.beta_mg_dl_per_u.ln(),
+            p0.sigma_mg_dl.ln(),
+        );
+        let c = (cov * 2.25).cholesky().unwrap().l();
+        let nll = |x: &Vector4<f64>| {
+            let q = Params {
+                basal_glucose_mg_dl: x[0].exp(),
+                gamma_per_h: x[1].exp(),
+                beta_mg_dl_per_u: x[2].exp(),
+                sigma_mg_dl: x[3].exp(),
+            };
+            glycemic_cds::model::neg_log_likelihood(&grid, &q) + prior.neg_log_density(&[x[0], x[1], x[2], x[3]])
+        };
+        let base = nll(&x0);
+        let drift_sd = (omega2 * (risk.effective_age_h + t)).sqrt();
+        let mut draws = ChaCha8Rng::seed_from_u64(5000 + case as u64);
+        let (mut sum, mut weights, mut squares, mut sum_sq) = (0.0, 0.0, 0.0, 0.0);
+        for _ in 0..draws_per_case {
+            let z = Vector4::from_fn(|_, _| StandardNormal.sample(&mut draws));
+            let x = x0 + c * z;
+            let wt = (-(nll(&x) - base) + 0.5 * z.norm_squared()).exp();
+            if !wt.is_finite() {
+                continue;
+            }
+            let eps: f64 = StandardNormal.sample(&mut draws);
+            let q = Params {
+                basal_glucose_mg_dl: x[0].exp(),
+                gamma_per_h: x[1].exp(),
+                beta_mg_dl_per_u: (x[2] + drift_sd * eps).exp(),
+                sigma_mg_dl: x[3].exp(),
+            };
+            let (mq, sq) = glycemic_cds::control::joint::mean_and_sd(&q, &start, d, t, u);
+            let phi = glycemic_cds::control::normal_cdf((limit - mq) / sq.max(1e-9));
+            sum += wt * phi;
+            sum_sq += wt * wt * phi * phi;
+            weights += wt;
+            squares += wt * wt;
+        }
+        let reference = sum / weights;
+        let ess = weights * weights / squares;
+        // The self-normalised estimate's standard error (delta method).
+        let se = ((sum_sq - 2.0 * reference * sum * 0.0 + 0.0) / (weights * weights)
+            - reference * reference * squares / (weights * weights))
+            .abs()
+            .sqrt()
+            .max((reference * (1.0 - reference) / ess).sqrt());
+        if ess < 2000.0 {
+            low_ess += 1;
+            continue;
+        }
+        if !(0.001..=0.3).contains(&reference) {
+            continue;
+        }
+        checked += 1;
+        let tolerance = (0.1 * reference).max(0.002) + 3.0 * se;
+        let error = (p - reference).abs();
+        worst = worst.max(error / tolerance);
+        println!(
+            "case {case}: t {t} h, u {u:.2} U/h, limit {limit:.1}: nested {p:.5}, exact {reference:.5} (ESS {ess:.0}, se {se:.5}), {:.2} of the tolerance",
+            error / tolerance
+        );
+        if error > tolerance {
+            failures.push(format!("case {case}: nested {p:.5}, exact {reference:.5} +- {se:.5}"));
+        }
+    }
+    println!(
+        "{checked} cases checked, {} outside, worst at {worst:.2} of the tolerance; {low_ess} with too few effective draws, {no_nested} without a nested posterior",
+        failures.len()
+    );
+    assert!(checked >= if full { 60 } else { 15 }, "only {checked} cases in range");
+    assert!(failures.is_empty(), "{failures:#?}");
 }

@@ -47,7 +47,7 @@ fn worked_inputs(d: f64) -> ControlInputs {
         dextrose_g: None,
         previous_rate_u_per_h: 20.0,
         se_ln_beta: 0.0,
-        covariance: None,
+        whole_fit: None,
         innovation_z: None,
         weight_kg: 80.0,
         history: Default::default(),
@@ -296,7 +296,7 @@ fn arbitrary_inputs() -> impl Strategy<Value = ControlInputs> {
             dextrose_g: dextrose.filter(|_| x_hat < 100.0),
             previous_rate_u_per_h: prev,
             se_ln_beta: se,
-            covariance: None,
+            whole_fit: None,
             innovation_z: Some(z),
             weight_kg: 80.0,
             history: Default::default(),
@@ -337,11 +337,14 @@ fn how_far_the_quadratures_u_max_departs_from_monotone_in_sigma_omega_and_p0() {
             stricter += 1;
             stricter_worst = stricter_worst.max((closed - base) / base);
         }
-        let more_sigma = Outlook { params: Params { sigma_mg_dl: i.params.sigma_mg_dl * 1.5, ..i.params }, ..o };
+        let more_sigma =
+            Outlook { params: Params { sigma_mg_dl: i.params.sigma_mg_dl * 1.5, ..i.params }, ..o.clone() };
         let drift = RiskSettings { omega_per_sqrt_h: risk.omega_per_sqrt_h * 1.5, ..risk };
         let more_drift = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, None, false, &drift);
-        let more_p0 =
-            Outlook { start: StateEstimate { var_mg2_dl2: i.estimate.var_mg2_dl2 * 1.5 + 1.0, ..i.estimate }, ..o };
+        let more_p0 = Outlook {
+            start: StateEstimate { var_mg2_dl2: i.estimate.var_mg2_dl2 * 1.5 + 1.0, ..i.estimate },
+            ..o.clone()
+        };
         for (k, other) in [more_sigma, more_drift, more_p0].iter().enumerate() {
             let rise = (other.u_max(risk.low_mg_dl, risk.alpha, horizon) - base) / base;
             if rise > 2.0 * RATE_TOLERANCE_U_PER_H / base {
@@ -396,13 +399,13 @@ proptest! {
         let cap = |o: &Outlook, l: f64, alpha: f64| o.u_max_closed_form(l, alpha, horizon).max(0.0);
         let base = cap(&o, risk.low_mg_dl, risk.alpha);
         let tol = 1e-9 * (1.0 + base.abs());
-        let more_sigma = Outlook { params: Params { sigma_mg_dl: i.params.sigma_mg_dl * factor, ..i.params }, ..o };
+        let more_sigma = Outlook { params: Params { sigma_mg_dl: i.params.sigma_mg_dl * factor, ..i.params }, ..o.clone() };
         prop_assert!(cap(&more_sigma, risk.low_mg_dl, risk.alpha) <= base + tol);
         prop_assert!(cap(&o, risk.low_mg_dl * factor.min(1.5), risk.alpha) <= base + tol);
         let more_drift = RiskSettings { omega_per_sqrt_h: risk.omega_per_sqrt_h * factor, ..risk };
         let o_drift = Outlook::new(i.params, i.estimate, i.nutrition_mg_dl_per_h, i.se_ln_beta, None, false, &more_drift);
         prop_assert!(cap(&o_drift, risk.low_mg_dl, risk.alpha) <= base + tol);
-        let more_p0 = Outlook { start: StateEstimate { var_mg2_dl2: i.estimate.var_mg2_dl2 * factor + 1.0, ..i.estimate }, ..o };
+        let more_p0 = Outlook { start: StateEstimate { var_mg2_dl2: i.estimate.var_mg2_dl2 * factor + 1.0, ..i.estimate }, ..o.clone() };
         prop_assert!(cap(&more_p0, risk.low_mg_dl, risk.alpha) <= base + tol);
         prop_assert!(cap(&o, risk.low_mg_dl, (risk.alpha * factor).min(0.4)) >= base - tol);
     }

@@ -60,6 +60,11 @@ fn stable(protocol: &str, rate: f64, level: f64, feed_ml_per_h: f64, seed: u64) 
 /// The risk-bounded controller with `spread`, and the example ward's prior unless
 /// `GCDS_STABLE_PRIOR` names another (see the module docs).
 fn settings(spread: SpreadMethod) -> AdviceSettings {
+    // `GCDS_STABLE_SPREAD=nested` measures the nested posterior in the whole fit's place.
+    let spread = match (spread, std::env::var("GCDS_STABLE_SPREAD").as_deref()) {
+        (SpreadMethod::WholeFit, Ok("nested")) => SpreadMethod::WholeFitNested,
+        (s, _) => s,
+    };
     let risk = RiskSettings { spread, ..RiskSettings::default() };
     let s = AdviceSettings {
         controller: Controller::RiskBounded { weights: LqrWeights::default(), risk },
@@ -197,4 +202,109 @@ fn a_patient_held_in_range_on_a_steady_drip_is_advised_within_30_percent_of_the_
         })
         .collect();
     assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// Measurement (not a check): the whole fit's chance at the rate in force, under the Gaussian
+/// posterior in the log-parameters and under the exact posterior (the likelihood times the
+/// prior), both by importance sampling from one wide proposal. Run with `-- --ignored
+/// --nocapture` and `GCDS_STABLE_PRIOR`.
+#[test]
+#[ignore]
+fn the_gaussian_posterior_against_the_exact_one_in_stable_windows() {
+    use glycemic_cds::control::joint::mean_and_sd;
+    use nalgebra::{Matrix4, Vector4};
+    let charts = Charts::shipped();
+    let s = settings(SpreadMethod::WholeFit);
+    let prior = s.fit.prior;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let cases = [(3.0, 50.0, 1), (1.5, 40.0, 2), (6.0, 60.0, 3), (2.0, 30.0, 4)];
+    for (k, (rate, feed, seed)) in cases.into_iter().enumerate() {
+        for (chart_id, middle) in [("A", 135.0), ("B", 160.0)] {
+            let level = middle + [0.0, -5.0, 5.0, 0.0][k];
+            let window = stable(chart_id, rate, level, feed, seed);
+            let d = advise_with_order(&window, charts.get(chart_id).unwrap(), &s, Some(rate)).unwrap().decision;
+            let (Some(fit), Some(cov), Some(start)) = (&d.fit, d.whole_fit.map(|w| w.covariance), d.estimate) else {
+                continue;
+            };
+            let grid = glycemic_cds::model::EventGrid::new(&window.data);
+            let p = fit.params;
+            let x0 = Vector4::new(
+                p.basal_glucose_mg_dl.ln(),
+                p.gamma_per_h.ln(),
+                p.beta_mg_dl_per_u.ln(),
+                p.sigma_mg_dl.ln(),
+            );
+            let widen = 1.5;
+            let c: Matrix4<f64> = (cov * (widen * widen)).cholesky().unwrap().l();
+            let precision = cov.try_inverse().unwrap();
+            let nutrition = window.data.nutrition_mg_dl_per_h.value_at(0.0);
+            let t = d.chart.next_check_after_h;
+            let exact_nll = |x: &Vector4<f64>| {
+                let q = glycemic_cds::model::Params {
+                    basal_glucose_mg_dl: x[0].exp(),
+                    gamma_per_h: x[1].exp(),
+                    beta_mg_dl_per_u: x[2].exp(),
+                    sigma_mg_dl: x[3].exp(),
+                };
+                glycemic_cds::model::neg_log_likelihood(&grid, &q)
+                    + prior.map_or(0.0, |pr| pr.neg_log_density(&[x[0], x[1], x[2], x[3]]))
+            };
+            let base = exact_nll(&x0);
+            // The exact negative log posterior's Hessian at the fit, by central differences.
+            let h = 1e-3;
+            let hess = Matrix4::from_fn(|i, j| {
+                let e = |k: usize| Vector4::from_fn(|r, _| if r == k { h } else { 0.0 });
+                (exact_nll(&(x0 + e(i) + e(j))) - exact_nll(&(x0 + e(i) - e(j))) - exact_nll(&(x0 - e(i) + e(j)))
+                    + exact_nll(&(x0 - e(i) - e(j))))
+                    / (4.0 * h * h)
+            });
+            let grad = Vector4::from_fn(|i, _| {
+                let e = Vector4::from_fn(|r, _| if r == i { h } else { 0.0 });
+                (exact_nll(&(x0 + e)) - exact_nll(&(x0 - e))) / (2.0 * h)
+            });
+            println!(
+                "  sd from the covariance {:?}, from the exact Hessian {:?}; gradient {:?}; eigenvalues of the precision {:?}, of the exact Hessian {:?}",
+                (0..4).map(|i| format!("{:.3}", cov[(i, i)].sqrt())).collect::<Vec<_>>(),
+                hess.try_inverse().map(|v| (0..4).map(|i| format!("{:.3}", v[(i, i)].sqrt())).collect::<Vec<_>>()),
+                grad.iter().map(|g| format!("{g:.3}")).collect::<Vec<_>>(),
+                precision.symmetric_eigen().eigenvalues.iter().map(|l| format!("{l:.3e}")).collect::<Vec<_>>(),
+                hess.symmetric_eigen().eigenvalues.iter().map(|l| format!("{l:.3e}")).collect::<Vec<_>>(),
+            );
+            let (mut sg, mut wg, mut se, mut we, mut we2) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            let n = 200_000;
+            for _ in 0..n {
+                let z = Vector4::from_fn(|_, _| {
+                    let (u1, u2): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
+                    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+                });
+                let x = x0 + c * z;
+                let log_q = -0.5 * z.norm_squared();
+                let dx = x - x0;
+                let log_gauss = -0.5 * (dx.transpose() * precision * dx)[(0, 0)];
+                let log_exact = -(exact_nll(&x) - base);
+                let q = glycemic_cds::model::Params {
+                    basal_glucose_mg_dl: x[0].exp(),
+                    gamma_per_h: x[1].exp(),
+                    beta_mg_dl_per_u: x[2].exp(),
+                    sigma_mg_dl: x[3].exp(),
+                };
+                let (m, sd) = mean_and_sd(&q, &start, nutrition, t, rate);
+                let phi = glycemic_cds::control::normal_cdf((70.0 - m) / sd.max(1e-9));
+                let (a, b) = ((log_gauss - log_q).exp(), (log_exact - log_q).exp());
+                sg += a * phi;
+                wg += a;
+                if b.is_finite() {
+                    se += b * phi;
+                    we += b;
+                    we2 += b * b;
+                }
+            }
+            println!(
+                "{rate} U/h at {level}, chart {chart_id}, t {t} h: P(<70) Gaussian {:.5}, exact {:.5} (ESS {:.0} of {n})",
+                sg / wg,
+                se / we,
+                we * we / we2
+            );
+        }
+    }
 }

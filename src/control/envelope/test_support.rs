@@ -15,7 +15,7 @@ pub(crate) fn inputs() -> ControlInputs {
         target: TargetRange { low: 120.0, high: 150.0 },
         previous_rate_u_per_h: 5.0,
         se_ln_beta: 0.1,
-        covariance: None,
+        whole_fit: None,
         innovation_z: None,
         hold_h: 1.0,
         latest_bg_mg_dl: 150.0,
