@@ -60,6 +60,9 @@ impl AdviceSettings {
     }
 }
 
+/// How the shipped population prior's provenance begins (the pages read it).
+pub const POPULATION_PRIOR_SOURCE: &str = "shipped population prior";
+
 /// The prior a command's fits use, and where it came from.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PriorInUse {
@@ -78,7 +81,7 @@ impl PriorInUse {
     /// The shipped population prior (spec R9): the default when no `--prior` is given.
     pub fn population() -> PriorInUse {
         let (prior, mut provenance) = model::population_prior();
-        provenance.source = format!("shipped population prior (priors/population.json), from {}", provenance.source);
+        provenance.source = format!("{POPULATION_PRIOR_SOURCE} (priors/population.json), from {}", provenance.source);
         PriorInUse { prior, provenance, ward: false }
     }
 

@@ -645,7 +645,8 @@ pub fn risk_bounded_lqg(
     let u_prev = inputs.previous_rate_u_per_h;
     // The surprise widens the spread, which lowers the caps; it must never raise the floor
     // (S1: "the BG fell faster than the model" signal never raises a rate).
-    let calm = if surprise { calm_outlook(inputs, risk) } else { outlook.clone() };
+    let calmed = surprise.then(|| calm_outlook(inputs, risk));
+    let calm = calmed.as_ref().unwrap_or(&outlook);
     let bounds = RiskBounds {
         u_max: outlook.u_max(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h),
         u_max_closed_form: outlook.u_max_closed_form(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h),

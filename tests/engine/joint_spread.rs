@@ -334,29 +334,19 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
         let p = joint.p_below(t, u, limit);
         // The reference.
         let p0 = f.params;
-        let x0 = Vector4::new(
-            p0.basal_glucose_mg_dl.ln(),
-            p0.gamma_per_h.ln(),
-            p0.beta_mg_dl_per_u.ln(),
-            p0.sigma_mg_dl.ln(),
-        );
+        let x0 = crate::msg_sim::log_params(&p0);
         // The proposal's widening of the normal posterior (`GCDS_NESTED_WIDEN`, default 1.5):
         // a reference that moves with it is not one.
         let widen: f64 = std::env::var("GCDS_NESTED_WIDEN").ok().and_then(|v| v.parse().ok()).unwrap_or(1.5);
         let c = (cov * (widen * widen)).cholesky().unwrap().l();
         let nll = |x: &Vector4<f64>| {
-            let q = Params {
-                basal_glucose_mg_dl: x[0].exp(),
-                gamma_per_h: x[1].exp(),
-                beta_mg_dl_per_u: x[2].exp(),
-                sigma_mg_dl: x[3].exp(),
-            };
+            let q = crate::msg_sim::params_of_logs(x);
             glycemic_cds::model::neg_log_likelihood(&grid, &q) + prior.neg_log_density(&[x[0], x[1], x[2], x[3]])
         };
         let base = nll(&x0);
         let drift_sd = (omega2 * (risk.effective_age_h + t)).sqrt();
         let mut draws = ChaCha8Rng::seed_from_u64(5000 + case as u64);
-        let (mut sum, mut weights, mut squares, mut sum_sq) = (0.0, 0.0, 0.0, 0.0);
+        let (mut sum, mut weights, mut squares, mut sum_sq, mut sum_cross) = (0.0, 0.0, 0.0, 0.0, 0.0);
         for _ in 0..draws_per_case {
             let z = Vector4::from_fn(|_, _| StandardNormal.sample(&mut draws));
             let x = x0 + c * z;
@@ -365,25 +355,21 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
                 continue;
             }
             let eps: f64 = StandardNormal.sample(&mut draws);
-            let q = Params {
-                basal_glucose_mg_dl: x[0].exp(),
-                gamma_per_h: x[1].exp(),
-                beta_mg_dl_per_u: (x[2] + drift_sd * eps).exp(),
-                sigma_mg_dl: x[3].exp(),
-            };
+            let q = Params { beta_mg_dl_per_u: (x[2] + drift_sd * eps).exp(), ..crate::msg_sim::params_of_logs(&x) };
             let (mq, sq) = glycemic_cds::control::joint::mean_and_sd(&q, &start, d, t, u);
             let phi = glycemic_cds::control::normal_cdf((limit - mq) / sq.max(1e-9));
             sum += wt * phi;
             sum_sq += wt * wt * phi * phi;
+            sum_cross += wt * wt * phi;
             weights += wt;
             squares += wt * wt;
         }
         let reference = sum / weights;
         let ess = weights * weights / squares;
-        // The self-normalised estimate's standard error (delta method).
-        let se = ((sum_sq - 2.0 * reference * sum * 0.0 + 0.0) / (weights * weights)
-            - reference * reference * squares / (weights * weights))
-            .abs()
+        // The self-normalised estimate's standard error (delta method):
+        // sum w^2 (phi - P)^2 / (sum w)^2, and at least the binomial one of the effective draws.
+        let se = ((sum_sq - 2.0 * reference * sum_cross + reference * reference * squares).max(0.0)
+            / (weights * weights))
             .sqrt()
             .max((reference * (1.0 - reference) / ess).sqrt());
         if ess < 2000.0 {

@@ -63,3 +63,18 @@ pub fn nutrition_value(rng: &mut ChaCha8Rng) -> f64 {
 pub fn insulin_value(rng: &mut ChaCha8Rng) -> f64 {
     0.5 * rng.random_range(0..=16) as f64
 }
+
+/// The log-parameters in the prior's order, `(ln G_b, ln gamma, ln beta, ln sigma)`.
+pub fn log_params(p: &Params) -> nalgebra::Vector4<f64> {
+    nalgebra::Vector4::new(p.basal_glucose_mg_dl.ln(), p.gamma_per_h.ln(), p.beta_mg_dl_per_u.ln(), p.sigma_mg_dl.ln())
+}
+
+/// The parameters of log-parameters in the prior's order.
+pub fn params_of_logs(x: &nalgebra::Vector4<f64>) -> Params {
+    Params {
+        basal_glucose_mg_dl: x[0].exp(),
+        gamma_per_h: x[1].exp(),
+        beta_mg_dl_per_u: x[2].exp(),
+        sigma_mg_dl: x[3].exp(),
+    }
+}

@@ -228,24 +228,14 @@ fn the_gaussian_posterior_against_the_exact_one_in_stable_windows() {
             };
             let grid = glycemic_cds::model::EventGrid::new(&window.data);
             let p = fit.params;
-            let x0 = Vector4::new(
-                p.basal_glucose_mg_dl.ln(),
-                p.gamma_per_h.ln(),
-                p.beta_mg_dl_per_u.ln(),
-                p.sigma_mg_dl.ln(),
-            );
+            let x0 = crate::msg_sim::log_params(&p);
             let widen = 1.5;
             let c: Matrix4<f64> = (cov * (widen * widen)).cholesky().unwrap().l();
             let precision = cov.try_inverse().unwrap();
             let nutrition = window.data.nutrition_mg_dl_per_h.value_at(0.0);
             let t = d.chart.next_check_after_h;
             let exact_nll = |x: &Vector4<f64>| {
-                let q = glycemic_cds::model::Params {
-                    basal_glucose_mg_dl: x[0].exp(),
-                    gamma_per_h: x[1].exp(),
-                    beta_mg_dl_per_u: x[2].exp(),
-                    sigma_mg_dl: x[3].exp(),
-                };
+                let q = crate::msg_sim::params_of_logs(x);
                 glycemic_cds::model::neg_log_likelihood(&grid, &q)
                     + prior.map_or(0.0, |pr| pr.neg_log_density(&[x[0], x[1], x[2], x[3]]))
             };
@@ -282,12 +272,7 @@ fn the_gaussian_posterior_against_the_exact_one_in_stable_windows() {
                 let dx = x - x0;
                 let log_gauss = -0.5 * (dx.transpose() * precision * dx)[(0, 0)];
                 let log_exact = -(exact_nll(&x) - base);
-                let q = glycemic_cds::model::Params {
-                    basal_glucose_mg_dl: x[0].exp(),
-                    gamma_per_h: x[1].exp(),
-                    beta_mg_dl_per_u: x[2].exp(),
-                    sigma_mg_dl: x[3].exp(),
-                };
+                let q = crate::msg_sim::params_of_logs(&x);
                 let (m, sd) = mean_and_sd(&q, &start, nutrition, t, rate);
                 let phi = glycemic_cds::control::normal_cdf((70.0 - m) / sd.max(1e-9));
                 let (a, b) = ((log_gauss - log_q).exp(), (log_exact - log_q).exp());

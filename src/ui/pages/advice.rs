@@ -348,7 +348,9 @@ fn prior_name(v: &RecordView) -> &'static str {
     let source =
         v.record.settings.as_ref().and_then(|s| s.pointer("/prior_provenance/source")).and_then(|s| s.as_str());
     match source {
-        Some(s) if s.starts_with("shipped population prior") => "the shipped population prior (not this ward's)",
+        Some(s) if s.starts_with(crate::advice::POPULATION_PRIOR_SOURCE) => {
+            "the shipped population prior (not this ward's)"
+        }
         _ => "the ward's prior",
     }
 }
