@@ -576,6 +576,12 @@ enum Command {
         /// `calibrate --input` reads.
         #[arg(long)]
         write_windows: bool,
+        /// In the controller arms, decide at a nutrition change between the chart's checks from
+        /// the forecast of the last BG instead of measuring one there (the paper measures: every
+        /// intervention is followed by a BG). BG is then taken at the chart's times and at the
+        /// checks the controller asks for.
+        #[arg(long)]
+        no_bg_at_feed_changes: bool,
         /// New admissions: the chart doses from admission, and the controller arms take over
         /// after this many hours of data (0 < K <= 24), each arm evaluated over the 24 h after
         /// K. Without it, the paper's trial (24 h of training data first).
@@ -857,6 +863,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             controller,
             engine,
             write_windows,
+            no_bg_at_feed_changes,
             admission_hours,
             envelope,
         } => {
@@ -887,6 +894,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     chosen
                 },
                 write_windows,
+                bg_at_feed_changes: !no_bg_at_feed_changes,
                 prior: engine.prior()?,
                 admission_h: admission_hours,
                 envelope: envelope.envelope()?,

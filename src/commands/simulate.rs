@@ -38,6 +38,9 @@ pub struct SimulateOptions {
     pub controllers: Vec<Controller>,
     /// Also write every controller decision's window to `windows.jsonl`.
     pub write_windows: bool,
+    /// Whether the controller arms measure BG at nutrition changes between the chart's checks
+    /// ([`Measurement::bg_at_feed_changes`]; the paper's trial does).
+    pub bg_at_feed_changes: bool,
     /// The prior of the controller arms' fits (`--prior`: a ward's, or the shipped population
     /// prior, which the paper's arm does not use), with its provenance.
     pub prior: Option<crate::advice::PriorInUse>,
@@ -98,8 +101,11 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         .par_iter()
         .map(|&(c, p)| {
             let spec = &cohort.patients[p];
-            let measurement =
-                Measurement { keep_windows: opts.write_windows, ..Measurement::with_noise(opts.cohort.meter_cv) };
+            let measurement = Measurement {
+                keep_windows: opts.write_windows,
+                bg_at_feed_changes: opts.bg_at_feed_changes,
+                ..Measurement::with_noise(opts.cohort.meter_cv)
+            };
             let schedule = &cohort.schedules[spec.group];
             let out = match opts.admission_h {
                 Some(k) => run_admission(spec, schedule, chosen[c], &settings, measurement, k),

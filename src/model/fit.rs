@@ -457,18 +457,21 @@ struct Profile<'a> {
 
 /// Weighted least-squares sums at one `gamma`: given `gamma`, the negative log-likelihood is
 /// `half_ln_2pi_w + k ln sigma + S(G_b, beta) / (2 sigma^2)` exactly, `S` quadratic.
-pub(super) struct Sums {
+pub struct Sums {
     /// `sum 0.5 ln(2 pi w_j)`.
-    pub(super) half_ln_2pi_w: f64,
-    /// `[m11, m12, m22]`, `[b1, b2]`, `zz` of `S = zz - 2 b.theta + theta.M.theta`.
-    pub(super) m: [f64; 3],
-    pub(super) b: [f64; 2],
-    pub(super) zz: f64,
-    pub(super) k: f64,
+    pub half_ln_2pi_w: f64,
+    /// `[m11, m12, m22]` of `S = zz - 2 b.theta + theta.M.theta`, `theta = (G_b, beta)`.
+    pub m: [f64; 3],
+    /// `[b1, b2]` of `S`.
+    pub b: [f64; 2],
+    /// `zz` of `S`.
+    pub zz: f64,
+    /// The number of intervals (readings after the first).
+    pub k: f64,
 }
 
 /// The sums of `grid` at `gamma` (the model's nested posterior uses them).
-pub(super) fn sums_at(grid: &EventGrid, gamma: f64) -> Sums {
+pub fn sums_at(grid: &EventGrid, gamma: f64) -> Sums {
     let bounds = Bounds::default();
     Profile { grid, bounds: &bounds, prior: None, warm: None }.sums(gamma)
 }
@@ -708,7 +711,8 @@ impl Profile<'_> {
     }
 }
 
-pub(super) fn sum_of_squares(s: &Sums, t1: f64, t2: f64) -> f64 {
+/// `S(G_b, beta)` from the sums, at least 0 (rounding).
+pub fn sum_of_squares(s: &Sums, t1: f64, t2: f64) -> f64 {
     let [m11, m12, m22] = s.m;
     (s.zz - 2.0 * (s.b[0] * t1 + s.b[1] * t2) + m11 * t1 * t1 + 2.0 * m12 * t1 * t2 + m22 * t2 * t2).max(0.0)
 }

@@ -28,12 +28,12 @@ mod prior;
 
 pub use data::{EventGrid, Interval, Observation, PatientData, Segment, StepFunction};
 pub use fit::{
-    Bounds, Fit, FitError, FitSettings, FitWarning, Posterior, fit, ln_beta_standard_error, posterior,
-    posterior_covariance,
+    Bounds, Fit, FitError, FitSettings, FitWarning, Posterior, Sums, fit, ln_beta_standard_error, posterior,
+    posterior_covariance, sum_of_squares, sums_at,
 };
 pub use forecast::{ForecastPoint, StateEstimate, forecast, predict_state};
 pub use likelihood::{last_innovation_z, neg_log_likelihood, step};
-pub use nested::{NODE_WIDEN, NestedNode, NestedPosterior, gauss_hermite_rule, nested_posterior};
+pub use nested::{NODE_WIDEN, NestedNode, NestedPosterior, conditional_normal, gauss_hermite_rule, nested_posterior};
 pub use prior::{
     LN_BETA, Learned, MIN_PRIOR_PATIENTS, PRIOR_FORMAT, PRIOR_PARAMETERS, Prior, PriorError, PriorFile,
     PriorProvenance, population_prior,

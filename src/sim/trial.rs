@@ -178,12 +178,18 @@ pub struct Measurement {
     /// trial's decisions through other mappings. Off by default: a 10,000-patient trial would
     /// hold about half a million windows.
     pub keep_windows: bool,
+    /// Whether the controller arms measure BG at the nutrition changes between the chart's
+    /// times (the paper's design: every intervention is followed by an evaluation value), or
+    /// decide there from the forecast of the last BG, measuring only at the chart's times and
+    /// at the checks the controller asks for (what a ward would do: a feed change does not need
+    /// a fingerstick for the model to re-advise).
+    pub bg_at_feed_changes: bool,
 }
 
 impl Measurement {
     /// An unbiased meter with noise `cv`, checks on time, no windows kept.
     pub fn with_noise(meter_cv: f64) -> Self {
-        Self { meter_cv, meter_bias: 1.0, late_check: None, keep_windows: false }
+        Self { meter_cv, meter_bias: 1.0, late_check: None, keep_windows: false, bg_at_feed_changes: true }
     }
 }
 
@@ -474,7 +480,8 @@ pub fn run_patient(
     times.extend(schedule.feed_ml_per_h.change_times_between(WINDOW_H, final_h));
     times.sort_by(f64::total_cmp);
     times.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
-    let controller_arms = controller_arms(&course, chart, controllers, &times, final_h, measurement)?;
+    let chart_times: Vec<f64> = p.arm.interventions.iter().map(|i| i.t_h).collect();
+    let controller_arms = controller_arms(&course, chart, controllers, &times, &chart_times, final_h, measurement)?;
 
     p.arm.insulin_u_per_h = p.insulin.clone();
     Ok(PatientOutcome {
@@ -493,6 +500,7 @@ fn controller_arms(
     chart: &Chart,
     controllers: &[AdviceSettings],
     times: &[f64],
+    chart_times: &[f64],
     final_h: f64,
     measurement: Measurement,
 ) -> Result<Vec<ControllerArm>, TrialError> {
@@ -503,7 +511,7 @@ fn controller_arms(
             // Each controller has its own meter stream, whichever others run.
             let mut fork = course.fork(kind.stream());
             fork.dextrose_in_windows = kind.sees_dextrose();
-            let arm = controller_arm(fork, chart, settings, times, final_h, measurement)?;
+            let arm = controller_arm(fork, chart, settings, times, chart_times, final_h, measurement)?;
             Ok(ControllerArm { controller: kind, arm })
         })
         .collect()
@@ -552,7 +560,8 @@ pub fn run_admission(
             times.extend(schedule.feed_ml_per_h.change_times_between(*t_switch, final_h));
             times.sort_by(f64::total_cmp);
             times.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
-            controller_arms(at_switch, chart, controllers, &times, final_h, measurement)?
+            let chart_times: Vec<f64> = p.arm.interventions.iter().map(|i| i.t_h).collect();
+            controller_arms(at_switch, chart, controllers, &times, &chart_times, final_h, measurement)?
         }
         None => Vec::new(),
     };
@@ -572,12 +581,15 @@ pub fn run_admission(
 }
 
 /// One controller's arm from the shared state: decide at each of `times`, and at any earlier
-/// check the controller asks for; measure at each next decision and at `final_h`.
+/// check the controller asks for; measure at each next decision and at `final_h`, except, when
+/// the measurement says so, at a decision time that is not one of `chart_times` (a nutrition
+/// change), where the decision is from the forecast of the last BG.
 fn controller_arm(
     mut l: Course<'_>,
     chart: &Chart,
     settings: &AdviceSettings,
     times: &[f64],
+    chart_times: &[f64],
     final_h: f64,
     measurement: Measurement,
 ) -> Result<Arm, TrialError> {
@@ -626,6 +638,15 @@ fn controller_arm(
         }
         let early = asked.map(|h| ((t + h) * 60.0).round() / 60.0).filter(|&c| c < scheduled - 1e-9 && c > t);
         let mut next = early.unwrap_or(scheduled).min(final_h);
+        let measured = measurement.bg_at_feed_changes
+            || early.is_some()
+            || next >= final_h - 1e-9
+            || chart_times.iter().any(|&c| (c - next).abs() < 1e-9);
+        if !measured {
+            // A nutrition change between checks: decide there from the last BG's forecast.
+            t = next;
+            continue;
+        }
         if let Some((after_h, delay_h)) = late_check.filter(|&(after_h, _)| next > after_h) {
             next = (next + delay_h).min(final_h);
             late_check = None;

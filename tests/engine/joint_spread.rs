@@ -273,25 +273,23 @@ fn the_whole_fits_figures_have_no_steps_between_rates_a_tenth_apart() {
 
 /// R8 for the nested posterior, the one the controller uses: its chance against importance
 /// sampling over the exact posterior (the likelihood times the prior, no normal approximation
-/// anywhere): draws of the four log-parameters from the normal posterior widened 1.5 times,
-/// each weighted by the exact density over the draw's, the forecast's noise and the drift of
-/// ln beta integrated exactly. Cases count where the weights leave at least 2,000 effective
-/// draws and the reference lies in [0.001, 0.3]; each must be within max(0.002, 10%) plus
-/// three of the reference's standard errors. `GCDS_NESTED_FULL=1` runs 200 windows with
-/// 100,000 draws each (in release: `cargo test --release --test engine nested -- --nocapture`);
-/// by default 60 windows with 20,000.
+/// in the weights; [`chance_by_exact_sampling`]). Cases count where the weights leave at least
+/// 2,000 effective draws and the reference lies in [0.001, 0.3]; each must be within
+/// max(0.002, 10%) plus three of the reference's standard errors. `GCDS_NESTED_FULL=1` runs 200
+/// windows with 100,000 draws each (in release: `cargo test --release --test engine nested --
+/// --ignored --nocapture`); by default 60 windows with 20,000.
 ///
-/// Measured, and why this is not (yet) a check that runs: the full run (seed 81) checked 61
-/// cases and found 12 outside, the worst at 4.3 of the tolerance, both ways (0.0061 where the
-/// exact posterior gives 0.062 at 4.3 U/h and 4 h; 0.287 against 0.137), most at high rates or
-/// 4 h ahead, where the drift's log-normal tail and the rule over `(gamma, sigma)` matter. So
-/// the nested posterior stays behind `"spread": "whole_fit_nested"`, measured, not adopted.
-/// With `GCDS_NESTED_WIDEN=2.5` the reference agrees with this one in 57 of the 58 cases both
-/// check (within three standard errors): the misses are the nested posterior's.
+/// Measured (seed 81, the full run): with `ln beta` in bins, 90 cases checked and 2 outside,
+/// the worst at 1.11 of the tolerance (0.083 against 0.068, a limit of -5 mg/dL in a fit with a
+/// basal glucose of 23 mg/dL; 0.220 against 0.177 at 8.2 U/h and 4 h), both over-statements;
+/// with the reference's proposal widened 2.5x, 93 checked and 1 outside (1.34, a case whose
+/// reference moves from 0.003 to 0.015 between proposals). The first version (a normal in linear
+/// `(G_b, beta)` at each `(gamma, sigma)`) had 12 of 61 outside, the worst at 4.3, both ways;
+/// its reference (a normal proposal in the logs) also under-stated where the ridge curves (0.032
+/// where this one gives 0.049). Not yet a check that runs: two cases are still outside.
 #[test]
 #[ignore]
 fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior() {
-    use nalgebra::Vector4;
     let full = std::env::var("GCDS_NESTED_FULL").is_ok();
     let (cases, draws_per_case) = if full { (200, 100_000) } else { (60, 20_000) };
     let mut rng = ChaCha8Rng::seed_from_u64(81);
@@ -333,45 +331,22 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
         };
         let p = joint.p_below(t, u, limit);
         // The reference.
-        let p0 = f.params;
-        let x0 = crate::msg_sim::log_params(&p0);
-        // The proposal's widening of the normal posterior (`GCDS_NESTED_WIDEN`, default 1.5):
-        // a reference that moves with it is not one.
+        // The widening of its proposal over `(ln gamma, ln sigma)` (`GCDS_NESTED_WIDEN`, default
+        // 1.5): a reference that moves with it is not one.
         let widen: f64 = std::env::var("GCDS_NESTED_WIDEN").ok().and_then(|v| v.parse().ok()).unwrap_or(1.5);
-        let c = (cov * (widen * widen)).cholesky().unwrap().l();
-        let nll = |x: &Vector4<f64>| {
-            let q = crate::msg_sim::params_of_logs(x);
-            glycemic_cds::model::neg_log_likelihood(&grid, &q) + prior.neg_log_density(&[x[0], x[1], x[2], x[3]])
-        };
-        let base = nll(&x0);
         let drift_sd = (omega2 * (risk.effective_age_h + t)).sqrt();
         let mut draws = ChaCha8Rng::seed_from_u64(5000 + case as u64);
-        let (mut sum, mut weights, mut squares, mut sum_sq, mut sum_cross) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for _ in 0..draws_per_case {
-            let z = Vector4::from_fn(|_, _| StandardNormal.sample(&mut draws));
-            let x = x0 + c * z;
-            let wt = (-(nll(&x) - base) + 0.5 * z.norm_squared()).exp();
-            if !wt.is_finite() {
-                continue;
-            }
-            let eps: f64 = StandardNormal.sample(&mut draws);
-            let q = Params { beta_mg_dl_per_u: (x[2] + drift_sd * eps).exp(), ..crate::msg_sim::params_of_logs(&x) };
-            let (mq, sq) = glycemic_cds::control::joint::mean_and_sd(&q, &start, d, t, u);
-            let phi = glycemic_cds::control::normal_cdf((limit - mq) / sq.max(1e-9));
-            sum += wt * phi;
-            sum_sq += wt * wt * phi * phi;
-            sum_cross += wt * wt * phi;
-            weights += wt;
-            squares += wt * wt;
-        }
-        let reference = sum / weights;
-        let ess = weights * weights / squares;
-        // The self-normalised estimate's standard error (delta method):
-        // sum w^2 (phi - P)^2 / (sum w)^2, and at least the binomial one of the effective draws.
-        let se = ((sum_sq - 2.0 * reference * sum_cross + reference * reference * squares).max(0.0)
-            / (weights * weights))
-            .sqrt()
-            .max((reference * (1.0 - reference) / ess).sqrt());
+        let (reference, se, ess) = chance_by_exact_sampling(
+            &grid,
+            &f.params,
+            &cov,
+            &prior,
+            &start,
+            (d, t, u, limit),
+            drift_sd,
+            (draws_per_case, widen),
+            &mut draws,
+        );
         if ess < 2000.0 {
             low_ess += 1;
             continue;
@@ -397,4 +372,134 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
     );
     assert!(checked >= if full { 60 } else { 15 }, "only {checked} cases in range");
     assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// The chance `P(BG(t) < limit)` under a constant `u` by importance sampling over the exact
+/// posterior, exploiting only that given `gamma` and `sigma` the likelihood is exactly normal in
+/// linear `(G_b, beta)` (`model::sums_at`, equal to the Kalman likelihood): `(ln gamma, ln
+/// sigma)` from Student's t (4 degrees of freedom) on their block of `cov` widened by `widen`,
+/// then `(G_b, beta)` from the likelihood's own normal at that `(gamma, sigma)`, so that the
+/// weight is the likelihood's normalising integral times the prior's density (in linear
+/// coordinates) over the t's. The forecast's noise is integrated exactly for each draw and the
+/// drift of `ln beta` drawn. Returns the estimate, its standard error and the effective draws.
+#[allow(clippy::too_many_arguments)]
+fn chance_by_exact_sampling(
+    grid: &EventGrid,
+    fit_params: &Params,
+    cov: &nalgebra::Matrix4<f64>,
+    prior: &Prior,
+    start: &StateEstimate,
+    (d, t, u, limit): (f64, f64, f64, f64),
+    drift_sd: f64,
+    (n, widen): (usize, f64),
+    rng: &mut ChaCha8Rng,
+) -> (f64, f64, f64) {
+    const NU: f64 = 4.0;
+    let w2 = widen * widen;
+    let mean = [fit_params.gamma_per_h.ln(), fit_params.sigma_mg_dl.ln()];
+    let c = [[cov[(1, 1)] * w2, cov[(1, 3)] * w2], [cov[(1, 3)] * w2, cov[(3, 3)] * w2]];
+    let det_c = c[0][0] * c[1][1] - c[0][1] * c[0][1];
+    let l11 = c[0][0].sqrt();
+    let l21 = c[0][1] / l11;
+    let l22 = (c[1][1] - l21 * l21).sqrt();
+    let chi2 = rand_distr::ChiSquared::new(NU).unwrap();
+    let mut logs = Vec::with_capacity(n);
+    let mut phis = Vec::with_capacity(n);
+    for _ in 0..n {
+        let (z1, z2): (f64, f64) = (StandardNormal.sample(rng), StandardNormal.sample(rng));
+        let scale = (NU / chi2.sample(rng)).sqrt();
+        let (v1, v2) = (z1 * scale, z2 * scale);
+        let (lg, ls) = (mean[0] + l11 * v1, mean[1] + l21 * v1 + l22 * v2);
+        // The t's log-density up to its constant (the same for every draw): the quadratic form
+        // in the standard coordinates is v1^2 + v2^2.
+        let ln_r = -0.5 * (NU + 2.0) * ((v1 * v1 + v2 * v2) / NU).ln_1p() - 0.5 * det_c.ln();
+        let (gamma, sigma) = (lg.exp(), ls.exp());
+        let s2 = sigma * sigma;
+        let sums = glycemic_cds::model::sums_at(grid, gamma);
+        let [m11, m12, m22] = sums.m;
+        let det_m = m11 * m22 - m12 * m12;
+        let (e1, e2): (f64, f64) = (StandardNormal.sample(rng), StandardNormal.sample(rng));
+        let inner_scale = (NU / chi2.sample(rng)).sqrt();
+        let eps: f64 = StandardNormal.sample(rng);
+        let pick: bool = rng.random();
+        // The two inner proposals: the likelihood's own normal N(y_hat, sigma^2 M^-1) (when M
+        // is positive definite), and Student's t on the normal of the likelihood times the prior
+        // at its mode (`model::conditional_normal`, widened); half the draws from each.
+        let likelihood_normal = (det_m > 0.0 && m11 > 0.0).then(|| {
+            let y_hat = [(m22 * sums.b[0] - m12 * sums.b[1]) / det_m, (m11 * sums.b[1] - m12 * sums.b[0]) / det_m];
+            (y_hat, [[s2 * m22 / det_m, -s2 * m12 / det_m], [-s2 * m12 / det_m, s2 * m11 / det_m]])
+        });
+        let start_gb = [fit_params.basal_glucose_mg_dl, fit_params.beta_mg_dl_per_u];
+        let conditional = glycemic_cds::model::conditional_normal(grid, gamma, sigma, Some(prior), start_gb)
+            .map(|(m, c)| (m, c.map(|row| row.map(|v| v * w2))));
+        let draw = |(m, c): ([f64; 2], [[f64; 2]; 2]), scale: f64| {
+            let k11 = c[0][0].sqrt();
+            let k21 = c[0][1] / k11;
+            let k22 = (c[1][1] - k21 * k21).max(0.0).sqrt();
+            [m[0] + scale * k11 * e1, m[1] + scale * (k21 * e1 + k22 * e2)]
+        };
+        let y = match (pick, likelihood_normal, conditional) {
+            (true, Some(n), _) | (false, Some(n), None) => draw(n, 1.0),
+            (_, _, Some(c)) => draw(c, inner_scale),
+            (_, None, None) => continue,
+        };
+        let (g_b, beta) = (y[0], y[1]);
+        if !(g_b > 0.0 && beta > 0.0) {
+            continue;
+        }
+        let quadratic = |(m, c): ([f64; 2], [[f64; 2]; 2])| {
+            let det = c[0][0] * c[1][1] - c[0][1] * c[0][1];
+            let dd = [y[0] - m[0], y[1] - m[1]];
+            ((c[1][1] * dd[0] * dd[0] - 2.0 * c[0][1] * dd[0] * dd[1] + c[0][0] * dd[1] * dd[1]) / det, det)
+        };
+        let two_pi = 2.0 * std::f64::consts::PI;
+        let ln_n = likelihood_normal.map_or(f64::NEG_INFINITY, |n| {
+            let (q, det) = quadratic(n);
+            -0.5 * q - 0.5 * det.ln() - two_pi.ln()
+        });
+        // The 2-D t's constant: Gamma(3) / (Gamma(2) 4 pi).
+        let ln_t = conditional.map_or(f64::NEG_INFINITY, |c| {
+            let (q, det) = quadratic(c);
+            (2.0 / (4.0 * std::f64::consts::PI)).ln() - 0.5 * det.ln() - 0.5 * (NU + 2.0) * (q / NU).ln_1p()
+        });
+        let share = if likelihood_normal.is_some() && conditional.is_some() { 0.5f64 } else { 1.0 };
+        let ln_q = {
+            let top = ln_n.max(ln_t);
+            top + (share * ((ln_n - top).exp() + (ln_t - top).exp())).ln()
+        };
+        let s = glycemic_cds::model::sum_of_squares(&sums, g_b, beta);
+        let ln_target = -(sums.half_ln_2pi_w + sums.k * ls + s / (2.0 * s2))
+            - prior.neg_log_density(&[g_b.ln(), lg, beta.ln(), ls])
+            - g_b.ln()
+            - beta.ln();
+        let ln_w = ln_target - ln_q - ln_r;
+        if !ln_w.is_finite() {
+            continue;
+        }
+        let q = Params {
+            basal_glucose_mg_dl: g_b,
+            gamma_per_h: gamma,
+            sigma_mg_dl: sigma,
+            beta_mg_dl_per_u: beta * (drift_sd * eps).exp(),
+        };
+        let (mq, sq) = glycemic_cds::control::joint::mean_and_sd(&q, start, d, t, u);
+        logs.push(ln_w);
+        phis.push(glycemic_cds::control::normal_cdf((limit - mq) / sq.max(1e-9)));
+    }
+    let top = logs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let (mut sum, mut weights, mut squares, mut sum_sq, mut sum_cross) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for (l, phi) in logs.iter().zip(&phis) {
+        let wt = (l - top).exp();
+        sum += wt * phi;
+        sum_sq += wt * wt * phi * phi;
+        sum_cross += wt * wt * phi;
+        weights += wt;
+        squares += wt * wt;
+    }
+    let p = sum / weights;
+    let ess = weights * weights / squares;
+    let se = ((sum_sq - 2.0 * p * sum_cross + p * p * squares).max(0.0) / (weights * weights))
+        .sqrt()
+        .max((p * (1.0 - p) / ess).sqrt());
+    (p, se, ess)
 }

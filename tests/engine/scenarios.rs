@@ -181,7 +181,13 @@ fn sensitivity_halved_gives_no_low_and_the_median_patients_highest_bg_no_higher_
 #[test]
 fn a_meter_reading_25_percent_low_or_high() {
     for bias in [0.75, 1.25] {
-        let m = Measurement { meter_cv: 0.0, meter_bias: bias, late_check: None, keep_windows: false };
+        let m = Measurement {
+            meter_cv: 0.0,
+            meter_bias: bias,
+            late_check: None,
+            keep_windows: false,
+            bg_at_feed_changes: true,
+        };
         let outcomes = run(|_| {}, |_| {}, m);
         let [paper, rb] = report(&format!("meter reading {:+.0}%", 100.0 * (bias - 1.0)), &outcomes, bias, 0.0);
         // A meter reading high makes every controller give too much insulin: no more patients
@@ -197,7 +203,13 @@ fn a_meter_reading_25_percent_low_or_high() {
 
 #[test]
 fn a_check_two_hours_late() {
-    let m = Measurement { meter_cv: 0.0, meter_bias: 1.0, late_check: Some((CHANGE_H, 2.0)), keep_windows: false };
+    let m = Measurement {
+        meter_cv: 0.0,
+        meter_bias: 1.0,
+        late_check: Some((CHANGE_H, 2.0)),
+        keep_windows: false,
+        bg_at_feed_changes: true,
+    };
     let outcomes = run(|_| {}, |_| {}, m);
     let [paper, rb] = report("one check 2 h late after 30 h", &outcomes, 1.0, CHANGE_H);
     assert!(rb.0 <= paper.0, "lows {} vs {}", rb.0, paper.0);
