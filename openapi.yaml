@@ -87,7 +87,10 @@ info:
     sensitivity alone (with `covariance_scale`, kappa of the whole fit, default 1). Then one
     optional field is added, `lqg.risk.lqg_beta_only`: the advised rate's figures as before, for
     comparison. The settings in every audit record gain `spread` and `covariance_scale`. Without
-    the setting nothing changes.
+    the setting nothing changes. A settings file may also set `"hold_in_range": true` (measured,
+    off by default): a patient inside the target whose forecast under the rate in force stays
+    there until the check keeps that rate; the record's settings then carry `hold_in_range`
+    (absent when false, so records under the shipped settings are unchanged).
 
     Engine msg-lqg 6 (clinical safety, `spec/clinical-safety.md`): the model's rate is held in an
     ordered list of clinical rules, each a new guard code: `falling_bg` (a falling BG never

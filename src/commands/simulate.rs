@@ -60,6 +60,10 @@ struct Summary<'a> {
     admission_hours: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     prior_provenance: Option<&'a crate::model::PriorProvenance>,
+    /// `--no-bg-at-feed-changes`: the controller arms' BG counts leave out the nutrition
+    /// changes (written only when set, so the paper's design reads as before).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    no_bg_at_feed_changes: bool,
     advice: &'a [AdviceSettings],
     protocols: &'a [ProtocolSummary],
 }
@@ -201,6 +205,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
         cohort: opts.cohort,
         admission_hours: opts.admission_h,
         prior_provenance: opts.prior.as_ref().map(|p| &p.provenance),
+        no_bg_at_feed_changes: !opts.bg_at_feed_changes,
         advice: &settings,
         protocols: &summaries,
     };

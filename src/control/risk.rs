@@ -82,6 +82,11 @@ pub struct RiskSettings {
     /// The share of the whole fit's posterior covariance the forecast carries (kappa of the
     /// whole fit; `calibrate` learns it with omega, and it should come out near 1).
     pub covariance_scale: f64,
+    /// A patient inside the target range whose forecast mean under the rate in force stays
+    /// inside it until the check keeps that rate, the bounds still applying (a chart's "in
+    /// range: no change"). Off by default: measured behind this setting (`docs/choices.md`).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub hold_in_range: bool,
 }
 
 /// The uncertainty a forecast carries.
@@ -93,9 +98,10 @@ pub enum SpreadMethod {
     /// ([`super::JointOutlook`]).
     WholeFit,
     /// The same posterior kept nested ([`crate::model::nested_posterior`]): exact in `(G_b,
-    /// beta)` given `(gamma, sigma)`, a rule over those two. Measured, not adopted: it ends
-    /// the stable windows' false alarm, but misses its Monte Carlo check in 12 of 61 cases
-    /// (`tests/engine/joint_spread.rs`); where it cannot be built, the whole fit's method.
+    /// beta)` given `(gamma, sigma)`, a rule over those two and bins of `ln beta`. Measured,
+    /// not yet adopted: it ends the stable windows' false alarm, and misses its check against
+    /// the exact posterior in 2 of 90 cases (worst 1.11 of the tolerance, over-statements;
+    /// `tests/engine/joint_spread.rs`); where it cannot be built, the whole fit's method.
     WholeFitNested,
     /// `ln beta` alone, the others held at their fit, by 20-node Gauss-Hermite quadrature
     /// (Revision 2); `se_scale` is its kappa.
@@ -120,6 +126,7 @@ impl Default for RiskSettings {
             surprise_sd: 2.0,
             spread: SpreadMethod::default(),
             covariance_scale: 1.0,
+            hold_in_range: false,
         }
     }
 }
@@ -643,6 +650,17 @@ pub fn risk_bounded_lqg(
     );
     let h = inputs.hold_h;
     let u_prev = inputs.previous_rate_u_per_h;
+    // In range and staying there under the rate in force (the mean is monotone between the
+    // start and the equilibrium, so its two ends decide): keep the rate, when asked to.
+    let in_range = |x: f64| (inputs.target.low..=inputs.target.high).contains(&x);
+    let u_lqg = if risk.hold_in_range
+        && in_range(outlook.start.mean_mg_dl)
+        && in_range(outlook.m0(h) - u_prev * outlook.k(h))
+    {
+        u_prev
+    } else {
+        u_lqg
+    };
     // The surprise widens the spread, which lowers the caps; it must never raise the floor
     // (S1: "the BG fell faster than the model" signal never raises a rate).
     let calmed = surprise.then(|| calm_outlook(inputs, risk));

@@ -132,7 +132,9 @@ fn arm_regions<'a>(arms: impl Iterator<Item = &'a crate::sim::trial::Arm> + Clon
     let (mut minimum, mut maximum, mut mean, mut all) = (empty(), empty(), empty(), empty());
     let (mut n, mut lowest, mut highest, mut interventions, mut dextrose) = (0, f64::INFINITY, f64::NEG_INFINITY, 0, 0);
     let (mut patients_below_70, mut below_80, mut sum, mut hours) = (0, 0usize, 0.0, 0.0);
+    let mut unmeasured = 0;
     for arm in arms {
+        unmeasured += arm.scored_unmeasured;
         patients_below_70 += usize::from(arm.eval_bg_mg_dl.iter().any(|&g| g < 70.0));
         below_80 += arm.eval_bg_mg_dl.iter().filter(|&&g| g < 80.0).count();
         sum += arm.eval_bg_mg_dl.iter().sum::<f64>();
@@ -167,7 +169,8 @@ fn arm_regions<'a>(arms: impl Iterator<Item = &'a crate::sim::trial::Arm> + Clon
         patients_below_70,
         share_below_80: if n > 0 { below_80 as f64 / n as f64 } else { 0.0 },
         mean_bg_mg_dl: if n > 0 { sum / n as f64 } else { f64::NAN },
-        checks_per_patient_day: if hours > 0.0 { n as f64 / (hours / 24.0) } else { 0.0 },
+        // The values scored but not measured (no BG taken at a nutrition change) are not checks.
+        checks_per_patient_day: if hours > 0.0 { (n - unmeasured) as f64 / (hours / 24.0) } else { 0.0 },
     }
 }
 

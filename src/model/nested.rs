@@ -525,13 +525,13 @@ mod tests {
         let want_mass = -least + want[0].ln();
         let want = want.map(|x| x / want[0]);
         let sd = |m: &[f64; 6], i: usize, k: usize| (m[k] - m[i] * m[i]).sqrt();
-        assert!((got_mass - want_mass).abs() < 0.002, "ln mass {got_mass} against {want_mass}");
-        assert!((got[1] - want[1]).abs() < 1e-3 * want[1], "mean G_b {} against {}", got[1], want[1]);
-        assert!((got[2] - want[2]).abs() < 1e-3 * want[2], "mean beta {} against {}", got[2], want[2]);
-        assert!((sd(&got, 2, 5) - sd(&want, 2, 5)).abs() < 5e-3 * sd(&want, 2, 5), "sd beta");
-        assert!((sd(&got, 1, 3) - sd(&want, 1, 3)).abs() < 5e-3 * sd(&want, 1, 3), "sd G_b");
+        assert!((got_mass - want_mass).abs() < 1e-4, "ln mass {got_mass} against {want_mass}");
+        assert!((got[1] - want[1]).abs() < 1e-4 * want[1], "mean G_b {} against {}", got[1], want[1]);
+        assert!((got[2] - want[2]).abs() < 1e-4 * want[2], "mean beta {} against {}", got[2], want[2]);
+        assert!((sd(&got, 2, 5) - sd(&want, 2, 5)).abs() < 1e-3 * sd(&want, 2, 5), "sd beta");
+        assert!((sd(&got, 1, 3) - sd(&want, 1, 3)).abs() < 1e-3 * sd(&want, 1, 3), "sd G_b");
         let corr = |m: &[f64; 6]| (m[4] - m[1] * m[2]) / (sd(m, 1, 3) * sd(m, 2, 5));
-        assert!((corr(&got) - corr(&want)).abs() < 5e-3, "correlation {} against {}", corr(&got), corr(&want));
+        assert!((corr(&got) - corr(&want)).abs() < 1e-3, "correlation {} against {}", corr(&got), corr(&want));
         // beta is loosely known here, so the case is one the bins are for.
         assert!(sd(&want, 2, 5) > 0.3 * want[2], "beta's relative spread {}", sd(&want, 2, 5) / want[2]);
     }

@@ -385,6 +385,7 @@ mod tests {
             forecasts: Vec::new(),
             fits: 0,
             fits_at_bound: 0,
+            scored_unmeasured: 0,
             windows: Vec::new(),
             requests: Vec::new(),
         };

@@ -90,6 +90,10 @@ pub struct Arm {
     pub fits: usize,
     /// See [`Arm::fits`].
     pub fits_at_bound: usize,
+    /// Of the evaluation values, those read at nutrition changes where the arm took no BG
+    /// ([`Measurement::bg_at_feed_changes`] off): scored, never seen by the controller, not
+    /// BG checks.
+    pub scored_unmeasured: usize,
     /// The window each controller decision was made on, in order, when
     /// [`Measurement::keep_windows`] asks for them (empty otherwise, and for the protocol arm):
     /// what a caller needs to put the trial's decisions through other mappings (the CDS card's
@@ -386,6 +390,32 @@ impl<'a> Course<'a> {
         }
     }
 
+    /// Reads the patient's BG at `t_h` as an evaluation value only: scored with the others,
+    /// never in the window the controller sees, and not a BG check
+    /// ([`Arm::scored_unmeasured`]).
+    fn score_only(&mut self, t_h: f64) {
+        self.patient.advance_through(t_h, &self.insulin, &self.schedule.feed_ml_per_h, self.schedule.carbs_g_per_l);
+        let bg = self.meter.read(self.patient.glucose_mg_dl());
+        self.arm.eval_times_h.push(t_h);
+        self.arm.eval_bg_mg_dl.push(bg);
+        self.arm.scored_unmeasured += 1;
+    }
+
+    /// A decision that falls back to the chart on a reading the chart has acted on already:
+    /// the rate in force runs on, recorded as a fallback.
+    fn keep_rate(&mut self, t_h: f64) {
+        self.arm.interventions.push(Intervention {
+            t_h,
+            rate_u_per_h: self.insulin.value_at(t_h),
+            dextrose_g: None,
+            fallback: true,
+            equilibrium_cap_u_per_h: None,
+            surprise: false,
+            next_check_h: None,
+            held_by: None,
+        });
+    }
+
     fn set_rate(&mut self, t_h: f64, rate: f64) {
         self.insulin.set_from(t_h, rate);
     }
@@ -599,10 +629,21 @@ fn controller_arm(
         return Ok(l.arm);
     };
     let mut t = first;
+    // Whether the last BG was taken at this decision's time (else the decision is on a
+    // nutrition change, from the forecast of an older one).
+    let mut fresh = true;
+    let measured_at = |x: f64| chart_times.iter().any(|&c| (c - x).abs() < 1e-9);
     loop {
         let scheduled = times.iter().copied().find(|&x| x > t + 1e-9).unwrap_or(final_h);
+        // The controller is told when the next BG comes: the next decision under the paper's
+        // design, else the chart's next time (a nutrition change cannot be known ahead).
+        let next_bg = if measurement.bg_at_feed_changes {
+            scheduled
+        } else {
+            times.iter().copied().find(|&x| x > t + 1e-9 && measured_at(x)).unwrap_or(final_h)
+        };
         let w = l.window(t);
-        let decision = decide_with_hold(&w, chart, settings, Some(scheduled - t), None)?;
+        let decision = decide_with_hold(&w, chart, settings, Some(next_bg - t), None)?;
         if let Some(fit) = &decision.fit {
             l.arm.fits += 1;
             l.arm.fits_at_bound +=
@@ -617,11 +658,13 @@ fn controller_arm(
         match &decision.controller {
             Ok(advice) => {
                 l.set_rate(t, advice.rate_u_per_h);
-                l.give_dextrose(t, decision.chart.dextrose_g);
+                // The chart's dextrose treats the reading it was decided on, once.
+                let dextrose_g = decision.chart.dextrose_g.filter(|_| fresh);
+                l.give_dextrose(t, dextrose_g);
                 l.arm.interventions.push(Intervention {
                     t_h: t,
                     rate_u_per_h: advice.rate_u_per_h,
-                    dextrose_g: decision.chart.dextrose_g,
+                    dextrose_g,
                     fallback: false,
                     equilibrium_cap_u_per_h: advice.bounds().map(|b| b.u_eq),
                     surprise: advice.surprise(),
@@ -634,19 +677,24 @@ fn controller_arm(
                 });
                 asked = Some(advice.next_check_after_h);
             }
-            Err(_) => l.apply_chart(t, &decision.chart, true),
+            Err(_) if fresh => l.apply_chart(t, &decision.chart, true),
+            // The chart has acted on this reading already: the rate in force runs on.
+            Err(_) => l.keep_rate(t),
         }
         let early = asked.map(|h| ((t + h) * 60.0).round() / 60.0).filter(|&c| c < scheduled - 1e-9 && c > t);
         let mut next = early.unwrap_or(scheduled).min(final_h);
-        let measured = measurement.bg_at_feed_changes
-            || early.is_some()
-            || next >= final_h - 1e-9
-            || chart_times.iter().any(|&c| (c - next).abs() < 1e-9);
+        let measured = measurement.bg_at_feed_changes || early.is_some() || next >= final_h - 1e-9 || measured_at(next);
         if !measured {
-            // A nutrition change between checks: decide there from the last BG's forecast.
+            // A nutrition change between checks: the arm decides there from the last BG's
+            // forecast and takes none; the patient's BG there is still read and scored (never
+            // shown to the controller, not a check), so that both designs are scored on the same
+            // times.
+            l.score_only(next);
+            fresh = false;
             t = next;
             continue;
         }
+        fresh = true;
         if let Some((after_h, delay_h)) = late_check.filter(|&(after_h, _)| next > after_h) {
             next = (next + delay_h).min(final_h);
             late_check = None;

@@ -298,6 +298,8 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
     let risk = RiskSettings::default();
     let omega2 = risk.omega_per_sqrt_h * risk.omega_per_sqrt_h;
     let (mut checked, mut failures, mut worst, mut no_nested, mut low_ess) = (0usize, Vec::new(), 0.0f64, 0, 0);
+    // Outside R8's bare tolerance, without the allowance for the reference's noise.
+    let mut bare = 0;
     for case in 0..cases {
         let w = window(&mut rng, case % 3 == 0);
         let grid = EventGrid::new(&w.data);
@@ -357,6 +359,7 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
         checked += 1;
         let tolerance = (0.1 * reference).max(0.002) + 3.0 * se;
         let error = (p - reference).abs();
+        bare += usize::from(error > (0.1 * reference).max(0.002));
         worst = worst.max(error / tolerance);
         println!(
             "case {case}: t {t} h, u {u:.2} U/h, limit {limit:.1}: nested {p:.5}, exact {reference:.5} (ESS {ess:.0}, se {se:.5}), {:.2} of the tolerance",
@@ -367,7 +370,7 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
         }
     }
     println!(
-        "{checked} cases checked, {} outside, worst at {worst:.2} of the tolerance; {low_ess} with too few effective draws, {no_nested} without a nested posterior",
+        "{checked} cases checked, {} outside, worst at {worst:.2} of the tolerance ({bare} outside R8's bare tolerance); {low_ess} with too few effective draws, {no_nested} without a nested posterior",
         failures.len()
     );
     assert!(checked >= if full { 60 } else { 15 }, "only {checked} cases in range");

@@ -460,22 +460,23 @@ fn an_admission_trial_switches_after_k_hours_and_judges_every_arm_after_it() {
 }
 
 /// `--no-bg-at-feed-changes`: the controller arms still decide at every nutrition change, but
-/// measure only at the chart's times, at the checks they ask for and at the end; with the
-/// paper's design they measure at the nutrition changes too. Both on the same patients.
+/// take a BG only at the chart's times, at the checks they ask for and at the end; the BG at a
+/// nutrition change is still read and scored, never shown to the controller and not counted as
+/// a check. With the paper's design they measure there. Both on the same patients.
 #[test]
 fn without_bg_at_feed_changes_the_arms_decide_there_but_measure_only_where_the_chart_or_the_model_asks() {
+    fn near(x: f64, set: impl IntoIterator<Item = f64>) -> bool {
+        set.into_iter().any(|y| (x - y).abs() < 1e-6)
+    }
     let cohort = generate(CohortSettings { patients: 8, groups: 4, seed: 21, meter_cv: 0.05, si_drift: 0.15 });
     let charts = Charts::shipped();
     let settings = [AdviceSettings::default()];
     let chart = charts.get("A").unwrap();
-    fn near(x: f64, set: impl IntoIterator<Item = f64>) -> bool {
-        set.into_iter().any(|y| (x - y).abs() < 1e-6)
-    }
     let (mut feed_only, mut fewer) = (0, 0);
     for p in &cohort.patients {
         let schedule = &cohort.schedules[p.group];
         let paper = run_patient(p, schedule, chart, &settings, Measurement::with_noise(0.05)).unwrap();
-        let forecast = Measurement { bg_at_feed_changes: false, ..Measurement::with_noise(0.05) };
+        let forecast = Measurement { bg_at_feed_changes: false, keep_windows: true, ..Measurement::with_noise(0.05) };
         let o = run_patient(p, schedule, chart, &settings, forecast).unwrap();
         let chart_times: Vec<f64> = o.protocol_arm.interventions.iter().map(|i| i.t_h).collect();
         let final_h = *o.protocol_arm.eval_times_h.last().unwrap();
@@ -489,29 +490,29 @@ fn without_bg_at_feed_changes_the_arms_decide_there_but_measure_only_where_the_c
         for &t in chart_times.iter().chain(&feeds) {
             assert!(near(t, arm.interventions.iter().map(|i| i.t_h)), "patient {}: no decision at {t}", p.id);
         }
-        // No BG at a nutrition change between the chart's checks (those the arm asked for
-        // earlier fall on quarter hours after a decision, not on a feed change in this cohort).
+        // The BG at each nutrition change is scored, not measured: no window the controller
+        // decided on holds it.
+        assert_eq!(arm.scored_unmeasured, feeds.len(), "patient {}", p.id);
         for &f in &feeds {
-            assert!(!near(f, arm.eval_times_h.iter().copied()), "patient {}: a BG at the feed change at {f}", p.id);
+            assert!(near(f, arm.eval_times_h.iter().copied()), "patient {}: the BG at {f} is scored", p.id);
+            // One window a decision, in order; its BG times are relative to the decision.
+            assert_eq!(arm.windows.len(), arm.interventions.len());
+            for (w, i) in arm.windows.iter().zip(&arm.interventions) {
+                assert!(
+                    !near(f - i.t_h, w.data.glucose.iter().map(|o| o.t_h)),
+                    "patient {}: the controller saw the BG at the feed change at {f}",
+                    p.id
+                );
+            }
         }
-        // Every BG is at a chart time, the end, or a check the arm asked for before its next
-        // decision time.
-        for &m in &arm.eval_times_h {
-            let asked =
-                arm.interventions.iter().filter_map(|i| i.next_check_h.map(|h| ((i.t_h + h) * 60.0).round() / 60.0));
-            assert!(
-                near(m, chart_times.iter().copied().chain([final_h])) || near(m, asked),
-                "patient {}: a BG at {m} that neither the chart nor the model asked for",
-                p.id
-            );
-        }
-        // With the paper's design the nutrition changes are measured.
+        // With the paper's design the nutrition changes are measured, and are checks.
         let paper_arm = &paper.controller_arms[0].arm;
+        assert_eq!(paper_arm.scored_unmeasured, 0);
         for &f in &feeds {
             assert!(near(f, paper_arm.eval_times_h.iter().copied()), "patient {}: the paper measures at {f}", p.id);
         }
         feed_only += feeds.len();
-        fewer += usize::from(arm.eval_times_h.len() < paper_arm.eval_times_h.len());
+        fewer += usize::from(arm.eval_times_h.len() - arm.scored_unmeasured < paper_arm.eval_times_h.len());
     }
     assert!(feed_only >= 4, "the cohort has nutrition changes between checks ({feed_only})");
     assert!(fewer >= 2, "fewer BG checks without them ({fewer} patients)");

@@ -65,7 +65,9 @@ fn settings(spread: SpreadMethod) -> AdviceSettings {
         (SpreadMethod::WholeFit, Ok("nested")) => SpreadMethod::WholeFitNested,
         (s, _) => s,
     };
-    let risk = RiskSettings { spread, ..RiskSettings::default() };
+    // `GCDS_STABLE_HOLD_IN_RANGE=1` measures the in-range hold (`hold_in_range`).
+    let hold_in_range = std::env::var("GCDS_STABLE_HOLD_IN_RANGE").is_ok();
+    let risk = RiskSettings { spread, hold_in_range, ..RiskSettings::default() };
     let s = AdviceSettings {
         controller: Controller::RiskBounded { weights: LqrWeights::default(), risk },
         ..Default::default()
@@ -292,4 +294,36 @@ fn the_gaussian_posterior_against_the_exact_one_in_stable_windows() {
             );
         }
     }
+}
+
+/// `hold_in_range`: in the stable windows off the middle of the target (where the LQG cuts a low
+/// rate by more than 30%), the rate in force is kept with it and not without it; and a window
+/// held above the target is not held (the rule is for BG inside the range only).
+#[test]
+fn with_hold_in_range_a_patient_held_in_range_keeps_the_rate_and_one_above_it_does_not() {
+    let charts = Charts::shipped();
+    let with = |hold: bool| {
+        let risk = RiskSettings { hold_in_range: hold, ..RiskSettings::default() };
+        let s = AdviceSettings {
+            controller: Controller::RiskBounded { weights: LqrWeights::default(), risk },
+            ..Default::default()
+        };
+        let bytes = std::fs::read(format!("{}/examples/prior-ward.json", env!("CARGO_MANIFEST_DIR"))).unwrap();
+        s.with_prior(glycemic_cds::model::PriorFile::parse(&bytes).unwrap().1)
+    };
+    let rate_of = |chart_id: &str, level: f64, hold: bool| {
+        let window = stable(chart_id, 1.5, level, 40.0, 2);
+        let a = advise_with_order(&window, charts.get(chart_id).unwrap(), &with(hold), Some(1.5)).unwrap();
+        a.decision.controller.as_ref().map(|c| c.rate_u_per_h).unwrap()
+    };
+    // 155 mg/dL under chart B (140-180): cut by more than 30% without the rule, kept with it.
+    let (without, held) = (rate_of("B", 155.0, false), rate_of("B", 155.0, true));
+    assert!(without < 1.05, "without the rule the LQG cuts 1.5 U/h to {without}");
+    assert!((held - 1.5).abs() < 1e-9, "held in range: {held}");
+    // 200 mg/dL under chart B is above the target: the rule does not apply.
+    let (above_without, above_held) = (rate_of("B", 200.0, false), rate_of("B", 200.0, true));
+    assert!(
+        (above_held - above_without).abs() < 1e-9,
+        "above the target the rule changes nothing: {above_held} against {above_without}"
+    );
 }
