@@ -185,8 +185,8 @@ pub struct Measurement {
     /// Whether the controller arms measure BG at the nutrition changes between the chart's
     /// times (the paper's design: every intervention is followed by an evaluation value), or
     /// decide there from the forecast of the last BG, measuring only at the chart's times and
-    /// at the checks the controller asks for (what a ward would do: a feed change does not need
-    /// a fingerstick for the model to re-advise).
+    /// at the checks the controller asks for (the service can re-advise from the forecast; a
+    /// modelling choice, not equivalent practice: many charts ask for a BG when a feed stops).
     pub bg_at_feed_changes: bool,
 }
 
