@@ -92,6 +92,14 @@ info:
     there until the check keeps that rate; the record's settings then carry `hold_in_range`
     (absent when false, so records under the shipped settings are unchanged).
 
+    A ward's recalibration (`spec/risk-aware.md` R11): a settings file that `calibrate` wrote
+    may carry `recalibration` (`below_70` and/or `below_80`, each a logistic map on the
+    figure's logit with its covariance and the pairs it was learned on). The shown
+    `p_below_70_before_next_check`, `p_below_80_before_next_check` and their `_at_next_check`
+    figures are then the model's through that map, at its upper 90% band, and the chance constraint and the next check hold the shown
+    figure, not the model's, to `alpha`. No response field was added, removed or renamed; the
+    settings in every audit record gain `recalibration` only when one is in force.
+
     Engine msg-lqg 6 (clinical safety, `spec/clinical-safety.md`): the model's rate is held in an
     ordered list of clinical rules, each a new guard code: `falling_bg` (a falling BG never
     gets more insulin; a fast fall a 30 min hold), `recent_low` (after a BG below 70 mg/dL no

@@ -558,6 +558,11 @@ enum Command {
         /// Relative daily swing of insulin sensitivity (0 = constant, as in the paper).
         #[arg(long, default_value_t = 0.0)]
         si_drift: f64,
+        /// A counter-regulatory rebound below 90 mg/dL in every patient: glucose output rises
+        /// by this gain (per minute) times the distance below 90 (0 = none, as in the paper).
+        /// A physiology outside the fitted model's family, for testing a ward's calibration.
+        #[arg(long, default_value_t = 0.0)]
+        counter_regulation: f64,
         #[command(flatten)]
         threads: ThreadsArgs,
         /// LQR weight on the glucose deviation, per (mg/dL)^2.
@@ -857,6 +862,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             charts: chosen,
             meter_cv,
             si_drift,
+            counter_regulation,
             threads,
             lqr_q,
             lqr_r,
@@ -875,13 +881,24 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             anyhow::ensure!((0.0..=0.5).contains(&meter_cv), "--meter-cv must be in [0, 0.5]");
             anyhow::ensure!((0.0..=0.9).contains(&si_drift), "--si-drift must be in [0, 0.9]");
             anyhow::ensure!(
+                (0.0..=0.2).contains(&counter_regulation),
+                "--counter-regulation must be in [0, 0.2] per minute"
+            );
+            anyhow::ensure!(
                 admission_hours.is_none_or(|k| k > 0.0 && k <= 24.0),
                 "--admission-hours must be in (0, 24]"
             );
             threads.start()?;
             let charts = engine.charts()?;
             let (risk, _) = engine.risk()?;
-            let cohort = glycemic_cds::sim::cohort::CohortSettings { patients, groups, seed, meter_cv, si_drift };
+            let cohort = glycemic_cds::sim::cohort::CohortSettings {
+                patients,
+                groups,
+                seed,
+                meter_cv,
+                si_drift,
+                counter_regulation_per_min: counter_regulation,
+            };
             let opts = commands::simulate::SimulateOptions {
                 cohort,
                 protocols: chosen,

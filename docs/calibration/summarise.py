@@ -2,7 +2,7 @@
 """Summarises a docs/calibration/run.sh output folder as the README's table: for each cohort,
 the trained (omega, kappa), and on the held-out cohort under them the PIT's KS test and the
 at-check reliability (top decile, and how many deciles of at least 30 cases fall outside their
-95% binomial interval). Usage: docs/calibration/summarise.py OUT_DIR"""
+95% binomial interval), then R11's aim and R12's means on the held-out cohorts. Usage: docs/calibration/summarise.py OUT_DIR"""
 import json, re, sys
 from pathlib import Path
 
@@ -26,6 +26,27 @@ for meter in ("0", "0.05"):
             cells.append(f"{top[3].strip()} / {top[4].strip()} [{top[5].strip()}]")
             outside.append(str(sum(1 for r in rows if int(r[2]) >= 30 and r[6].strip() == "no")))
         print(f"| {drift}, {meter} | {risk['omega_per_sqrt_h']} | {risk['se_scale']} | {pairs} | {ks} ({p}) | {hist} | {cells[0]} | {cells[1]} | {'; '.join(outside)} of 10 |")
+
+# R11 and R12 on the held-out cohorts: the trained settings (their recalibration included) are
+# the held-out run's "before"; the trained file names the maps it learned.
+print()
+print("| cohort (drift, meter CV) | recalibration trained (70; 80) | held-out R11, P(BG < 70) | R11, P(BG < 80) | P(BG < 70): mean shown / observed | P(BG < 80): mean shown / observed |")
+print("|---|---|---|---|---|---|")
+for meter in ("0", "0.05"):
+    for drift in ("0", "0.15", "0.3"):
+        name = f"drift-{drift}-meter-{meter}"
+        risk = json.loads((out / f"{name}.json").read_text())["risk"]
+        maps = risk.get("recalibration") or {}
+        def describe(key):
+            m = maps.get(key)
+            return "none" if m is None else f"a {m['intercept']:.2f}, b {m['slope']:.2f} ({m['events']} below)"
+        text = (out / f"{name}-held-out.md").read_text()
+        block = re.search(r"\nR11 \(.*?\n\n(.*?)(\n\n|$)", text, re.S)
+        if not block:
+            continue
+        row = next(l for l in block.group(1).splitlines() if l.startswith("| before |"))
+        c = [x.strip() for x in row.split("|")[1:-1]]
+        print(f"| {drift}, {meter} | {describe('below_70')}; {describe('below_80')} | {c[1]} | {c[2]} | {c[3]} | {c[4]} |")
 
 # The candidate mean corrections (`calibrate --candidates`), when the held-out runs measured them.
 rows = []

@@ -82,6 +82,7 @@ pub async fn audit_windows(database: &str) -> anyhow::Result<(Vec<Window>, usize
 #[derive(Serialize)]
 struct Measured<'a> {
     before: &'a Assessment,
+    spread_only: &'a Assessment,
     after: &'a Assessment,
     counts: crate::evaluation::calibration::PairCounts,
 }
@@ -117,6 +118,7 @@ pub fn run(
         },
         calibration: serde_json::to_value(Measured {
             before: &c.assessment_before,
+            spread_only: &c.assessment_spread,
             after: &c.assessment_after,
             counts: c.counts,
         })
@@ -200,13 +202,72 @@ pub fn report(c: &Calibration) -> String {
             hist.join(" ")
         );
     }
-    for (name, a) in [("before", &c.assessment_before), ("after", &c.assessment_after)] {
+    let mut shown = vec![("before", &c.assessment_before)];
+    if c.assessment_after.recalibrated {
+        shown.push(("with the fitted spread alone", &c.assessment_spread));
+    }
+    shown.push(("after", &c.assessment_after));
+    for &(name, a) in &shown {
         for (limit, rows) in [(70, &a.reliability_70), (80, &a.reliability_80)] {
             out += &format!(
-                "\nReliability of P(BG < {limit}) at the next reading, {name} (omega {:.4}, kappa {:.4}):\n\n",
-                a.omega_per_sqrt_h, a.se_scale
+                "\nReliability of P(BG < {limit}) at the next reading, {name} (omega {:.4}, kappa {:.4}{}):\n\n",
+                a.omega_per_sqrt_h,
+                a.se_scale,
+                if a.recalibrated { ", through the recalibration" } else { "" }
             );
             out += &table(rows);
+        }
+    }
+    out += &one_sided_table(c, &shown);
+    out
+}
+
+/// R11's aim, the means R12 compares, and the recalibration written.
+fn one_sided_table(c: &Calibration, shown: &[(&str, &Assessment)]) -> String {
+    let min = crate::evaluation::calibration::MIN_DECILE_CASES;
+    let mut out = format!(
+        "\nR11 (in every decile with at least {min} pairs the observed share is at most the upper end of the \
+         predicted's 95% interval, and the top decile predicts at most 2x the observed + 0.005) and the mean \
+         shown figure against the observed share (R12):\n\n\
+         | | P(BG < 70) | P(BG < 80) | P(BG < 70): mean shown / observed | P(BG < 80): mean shown / observed |\n\
+         |---|---|---|---|---|\n"
+    );
+    let word = |ok: bool| if ok { "meets" } else { "misses" };
+    for &(name, a) in shown {
+        let [ok70, ok80] = a.one_sided(min);
+        out += &format!(
+            "| {name} | {} | {} | {:.4} / {:.4} | {:.4} / {:.4} |\n",
+            word(ok70),
+            word(ok80),
+            a.mean_predicted[0],
+            a.observed[0],
+            a.mean_predicted[1],
+            a.observed[1]
+        );
+    }
+    out += "\nRecalibration written: ";
+    match &c.after.recalibration {
+        None => {
+            out += "none (the fitted spread alone meets R11 and R12 on these pairs, or no increasing map could be confirmed).\n"
+        }
+        Some(r) => {
+            out += "a logistic on the logit of each figure that missed, applied at its upper 90% band:\n\n";
+            for (name, m) in [("P(BG < 70)", &r.below_70), ("P(BG < 80)", &r.below_80)] {
+                match m {
+                    Some(m) => {
+                        out += &format!(
+                            "- {name}: intercept {:.3} (se {:.3}), slope {:.3} (se {:.3}), from {} pairs with {} below\n",
+                            m.intercept,
+                            m.covariance[0].sqrt(),
+                            m.slope,
+                            m.covariance[2].sqrt(),
+                            m.pairs,
+                            m.events
+                        )
+                    }
+                    None => out += &format!("- {name}: none\n"),
+                }
+            }
         }
     }
     out

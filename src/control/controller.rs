@@ -13,6 +13,10 @@ use super::{
 };
 
 /// A configured controller.
+// The risk-bounded variant carries its settings (a ward's recalibration among them, some 200
+// bytes): a controller is configured once and copied per decision, never stored in bulk, so
+// the size does not matter and keeping it `Copy` keeps the settings plain values.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(tag = "name", rename_all = "kebab-case")]
 pub enum Controller {

@@ -29,6 +29,7 @@ mod kind;
 mod lqr;
 mod normal;
 mod paper;
+pub mod recalibration;
 mod risk;
 mod settings_file;
 mod vocabulary;
@@ -43,6 +44,7 @@ pub use kind::ControllerKind;
 pub use lqr::{DiscreteSystem, Gain, LqrWeights, discretize, riccati_gain, steady_state_rate};
 pub use normal::{normal_cdf, normal_quantile};
 pub use paper::paper_lqg;
+pub use recalibration::{LogisticMap, Recalibration};
 pub use risk::{
     CHECK_CANDIDATES_H, Outlook, RATE_TOLERANCE_U_PER_H, RiskFigures, RiskSettings, SpreadMethod, chance_below,
     gauss_hermite, grid, risk_bounded_lqg, risk_figures,

@@ -35,6 +35,7 @@ use super::envelope::hold;
 use super::joint::{JointOutlook, Side, WholeFitPosterior};
 use super::normal::{normal_cdf, normal_pdf, normal_quantile};
 use super::paper::lqg_rate;
+use super::recalibration::Recalibration;
 use super::{BoundKind, ControlAdvice, ControlInputs, Envelope, Guard, LqrWeights, RiskBounds, paper_lqg};
 use crate::model::{Params, StateEstimate, StepFunction, predict_state};
 use crate::units::{dextrose_rise_mg_dl, round_down_to_increment};
@@ -87,6 +88,13 @@ pub struct RiskSettings {
     /// range: no change"). Off by default: measured behind this setting (`docs/choices.md`).
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub hold_in_range: bool,
+    /// A ward's learned monotone recalibration of the low figures (`risk-aware.md` R11;
+    /// [`Recalibration`]): the shown P(BG < 70) and P(BG < 80) pass through it, and the
+    /// constraint and the next check compare the model's chance with `alpha` through its
+    /// inverse. None by default: `calibrate` writes one where the spread alone cannot bring
+    /// the figures to the ward's outcomes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recalibration: Option<Recalibration>,
 }
 
 /// The uncertainty a forecast carries.
@@ -127,7 +135,17 @@ impl Default for RiskSettings {
             spread: SpreadMethod::default(),
             covariance_scale: 1.0,
             hold_in_range: false,
+            recalibration: None,
         }
+    }
+}
+
+impl RiskSettings {
+    /// The model's chance that the constraint and the next check accept below `low_mg_dl`:
+    /// `alpha` through the recalibration's inverse, so that the shown figure of a bounded rate
+    /// is at most `alpha` (`alpha` itself without one).
+    pub fn model_alpha(&self) -> f64 {
+        self.recalibration.map_or(self.alpha, |r| r.inverse(self.low_mg_dl, self.alpha))
     }
 }
 
@@ -164,6 +182,9 @@ pub struct Outlook {
     /// With the whole fit's spread: the forecast over the posterior of all four
     /// log-parameters, which then gives every chance instead of the quadrature over `ln beta`.
     pub joint: Option<JointOutlook>,
+    /// The ward's recalibration of the shown low figures ([`risk_figures`] applies it; the
+    /// chances of the outlook's own methods are the model's).
+    pub recalibration: Option<Recalibration>,
 }
 
 impl Outlook {
@@ -201,11 +222,12 @@ impl Outlook {
             omega2,
             effective_age_h: settings.effective_age_h,
             joint,
+            recalibration: settings.recalibration,
         }
     }
 
-    /// The same outlook with `ln beta`'s spread alone (Revision 2): the figure kept beside the
-    /// whole fit's for comparison.
+    /// The same outlook with `ln beta`'s spread alone (Revision 2) and no recalibration: the
+    /// figure kept beside the whole fit's for comparison.
     pub fn beta_only(&self) -> Outlook {
         Outlook {
             params: self.params,
@@ -215,6 +237,7 @@ impl Outlook {
             omega2: self.omega2,
             effective_age_h: self.effective_age_h,
             joint: None,
+            recalibration: None,
         }
     }
 
@@ -577,6 +600,25 @@ pub fn risk_figures(
     next_check_h: f64,
     late_margin_h: f64,
 ) -> RiskFigures {
+    let f = model_figures(outlook, insulin_u_per_h, next_check_h, late_margin_h);
+    let Some(r) = outlook.recalibration else { return f };
+    // The map is increasing, so the largest mapped chance is the map of the largest.
+    RiskFigures {
+        p_below_70: r.apply(70.0, f.p_below_70),
+        p_below_80: r.apply(80.0, f.p_below_80),
+        p_above_250: f.p_above_250,
+        p_below_70_at_check: r.apply(70.0, f.p_below_70_at_check),
+        p_below_80_at_check: r.apply(80.0, f.p_below_80_at_check),
+    }
+}
+
+/// [`risk_figures`] as the model gives them, before the ward's recalibration.
+fn model_figures(
+    outlook: &Outlook,
+    insulin_u_per_h: &StepFunction,
+    next_check_h: f64,
+    late_margin_h: f64,
+) -> RiskFigures {
     if let Some(j) = &outlook.joint {
         // At each time the points placed for 70 mg/dL give the chance below 80 too (measured in
         // `tests/engine/joint_spread.rs`: worst at 0.58 of the tolerance).
@@ -665,9 +707,11 @@ pub fn risk_bounded_lqg(
     // (S1: "the BG fell faster than the model" signal never raises a rate).
     let calmed = surprise.then(|| calm_outlook(inputs, risk));
     let calm = calmed.as_ref().unwrap_or(&outlook);
+    // With a ward's recalibration, the model's chance that maps to alpha.
+    let alpha = risk.model_alpha();
     let bounds = RiskBounds {
-        u_max: outlook.u_max(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h),
-        u_max_closed_form: outlook.u_max_closed_form(risk.low_mg_dl, risk.alpha, h + risk.late_margin_h),
+        u_max: outlook.u_max(risk.low_mg_dl, alpha, h + risk.late_margin_h),
+        u_max_closed_form: outlook.u_max_closed_form(risk.low_mg_dl, alpha, h + risk.late_margin_h),
         u_eq: outlook.u_eq(risk.equilibrium_floor_mg_dl, h),
         u_step: u_prev + risk.step_limit_u_per_h.max(risk.step_limit_share * u_prev),
         u_hi: calm.u_hi(risk, h),
@@ -795,12 +839,12 @@ fn next_check(outlook: &Outlook, rate: f64, latest_h: f64, risk: &RiskSettings) 
     let mut candidates: Vec<f64> = CHECK_CANDIDATES_H.iter().map(|&c| c.min(latest_h)).collect();
     candidates.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
     let rising = outlook.rising(rate);
+    let alpha = risk.model_alpha();
     // The low side, once per grid time: the earliest time where the chance passes alpha (the
     // grid of a candidate `c` is every 15 min to `c` plus the margin, and `c` plus the margin
     // itself).
-    let first_breach = |horizon: f64| {
-        grid(horizon).into_iter().find(|&t| outlook.p_below(t, rate, risk.low_mg_dl) > risk.alpha + 1e-9)
-    };
+    let first_breach =
+        |horizon: f64| grid(horizon).into_iter().find(|&t| outlook.p_below(t, rate, risk.low_mg_dl) > alpha + 1e-9);
     let last = candidates[candidates.len() - 1] + risk.late_margin_h;
     let on_quarter = |x: f64| ((x / 0.25).round() * 0.25 - x).abs() < 1e-9;
     let breach = first_breach(last);

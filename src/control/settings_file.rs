@@ -110,6 +110,9 @@ impl RiskSettings {
                 return Err(format!("{name}: {value} is outside {lo}-{hi}"));
             }
         }
+        if let Some(r) = &self.recalibration {
+            r.check().map_err(|e| format!("recalibration.{e}"))?;
+        }
         Ok(())
     }
 }

@@ -25,8 +25,10 @@ use statrs::distribution::{Binomial, DiscreteCDF};
 
 use super::stats::kolmogorov_cdf;
 use crate::advice::{AdviceSettings, decide};
-use crate::control::{RiskSettings, gauss_hermite, normal_cdf};
-use crate::model::{Params, StateEstimate, predict_state};
+use crate::control::{
+    LogisticMap, Outlook, Recalibration, RiskSettings, SpreadMethod, chance_below, gauss_hermite, normal_cdf,
+};
+use crate::model::{Params, StateEstimate, StepFunction, predict_state};
 use crate::protocol::Charts;
 use crate::window::Window;
 
@@ -81,6 +83,10 @@ pub struct PairForecast {
     se2: f64,
     /// 2 after a surprise (the controller doubles the variance of ln beta), else 1.
     factor: f64,
+    /// With the whole fit's spread: the model's P(BG < 70) and P(BG < 80) at the reading, as
+    /// the shown figures take them (over the whole fit's posterior, the insulin given,
+    /// nutrition held), under the settings the decision was made with.
+    whole_fit_below: Option<[f64; 2]>,
 }
 
 impl PairForecast {
@@ -92,6 +98,16 @@ impl PairForecast {
 
     fn component_mean(&self, e: f64, x: f64) -> f64 {
         self.m0 - self.beta * (e * x).exp() * self.j
+    }
+
+    /// The model's figure `P(BG < limit)` at the reading (70 or 80 mg/dL): the whole fit's
+    /// when the decision carried it, else the mixture's under `spread`.
+    pub fn figure(&self, limit: f64, spread: Spread) -> f64 {
+        match self.whole_fit_below {
+            Some([p70, _]) if (limit - 70.0).abs() < 1e-9 => p70,
+            Some([_, p80]) if (limit - 80.0).abs() < 1e-9 => p80,
+            _ => self.cdf(limit, spread),
+        }
     }
 
     /// The forecast's `P(BG < y)` at the reading.
@@ -225,6 +241,19 @@ fn pair_forecast(
     let p = fit.params;
     let m0 = at(&Params { beta_mg_dl_per_u: 0.0, ..p });
     let m1 = at(&Params { beta_mg_dl_per_u: 1.0, ..p });
+    let risk = settings.controller.risk_settings();
+    let whole_fit_below = decision.whole_fit.as_ref().filter(|_| risk.spread != SpreadMethod::BetaOnly).map(|w| {
+        // As the shown figures: from the estimate raised by the chart's dextrose, nutrition
+        // held, the insulin that was given (on hours after the decision).
+        let mut start = estimate;
+        if let Some(g) = decision.chart.dextrose_g {
+            start.mean_mg_dl += crate::units::dextrose_rise_mg_dl(g, a.weight_kg);
+        }
+        let nutrition = a.data.nutrition_mg_dl_per_h.value_at(0.0);
+        let outlook = Outlook::new(p, start, nutrition, se, Some(w), advice.surprise(), &risk);
+        let given = after(&b.data.insulin_u_per_h, from);
+        [70.0, 80.0].map(|limit| chance_below(&outlook, &given, t_h, limit))
+    });
     Some(PairForecast {
         t_h,
         measured_mg_dl: y,
@@ -234,7 +263,16 @@ fn pair_forecast(
         beta: p.beta_mg_dl_per_u,
         se2: se * se,
         factor: if advice.surprise() { 2.0 } else { 1.0 },
+        whole_fit_below,
     })
+}
+
+/// `f` on hours after `from_h`.
+fn after(f: &StepFunction, from_h: f64) -> StepFunction {
+    StepFunction {
+        initial: f.value_at(from_h),
+        changes: f.changes.iter().filter(|c| c.0 > from_h).map(|&(t, v)| (t - from_h, v)).collect(),
+    }
 }
 
 /// The predictive log-likelihood of the pairs under a spread.
@@ -378,6 +416,12 @@ pub struct Assessment {
     pub reliability_70: Vec<ReliabilityRow>,
     /// Reliability of P(BG < 80) at the reading.
     pub reliability_80: Vec<ReliabilityRow>,
+    /// True when the tables are of the figures through a ward's recalibration.
+    pub recalibrated: bool,
+    /// The mean figure and the observed share, P(BG < 70) then P(BG < 80) (R12).
+    pub mean_predicted: [f64; 2],
+    /// See `mean_predicted`.
+    pub observed: [f64; 2],
 }
 
 impl Assessment {
@@ -386,10 +430,37 @@ impl Assessment {
     pub fn reliable(&self, min_cases: usize) -> bool {
         self.reliability_70.iter().chain(&self.reliability_80).filter(|r| r.n >= min_cases).all(|r| r.inside())
     }
+
+    /// R11's aim for P(BG < 70) and for P(BG < 80): [`one_sided`] of each table.
+    pub fn one_sided(&self, min_cases: usize) -> [bool; 2] {
+        [one_sided(&self.reliability_70, min_cases), one_sided(&self.reliability_80, min_cases)]
+    }
+
+    /// R12's aim for each threshold: the mean figure within [`MEAN_RATIO`] of the observed
+    /// share (true where nothing was observed below: there is no ratio to take).
+    pub fn mean_within(&self) -> [bool; 2] {
+        [0, 1].map(|k| {
+            let (m, o) = (self.mean_predicted[k], self.observed[k]);
+            o <= 0.0 || (MEAN_RATIO.0..=MEAN_RATIO.1).contains(&(m / o))
+        })
+    }
 }
 
-/// The PIT histogram, the KS test and the reliability tables of `pairs` under a spread.
-pub fn assess(pairs: &[PairForecast], spread: Spread) -> Assessment {
+/// The range R12 accepts for the mean shown figure over the observed share.
+pub const MEAN_RATIO: (f64, f64) = (0.67, 1.5);
+
+/// R11's aim for one table: in every decile with at least `min_cases` pairs the observed share
+/// is at most the upper end of the predicted's 95% binomial interval (a figure never
+/// under-states), and the top decile predicts at most twice the observed share + 0.005.
+pub fn one_sided(rows: &[ReliabilityRow], min_cases: usize) -> bool {
+    let never_under = rows.iter().filter(|r| r.n >= min_cases).all(|r| r.observed <= r.interval.1 + 1e-12);
+    let top_bounded = rows.last().is_none_or(|r| r.n < min_cases || r.predicted <= 2.0 * r.observed + 0.005);
+    never_under && top_bounded
+}
+
+/// The PIT histogram, the KS test and the reliability tables of `pairs` under a spread; the
+/// tables of the figures as shown, through `recalibration` when there is one.
+pub fn assess(pairs: &[PairForecast], spread: Spread, recalibration: Option<&Recalibration>) -> Assessment {
     let n = pairs.len();
     let pit: Vec<f64> = pairs.par_iter().map(|p| p.cdf(p.measured_mg_dl, spread)).collect();
     let mut histogram = [0.0; 10];
@@ -397,8 +468,14 @@ pub fn assess(pairs: &[PairForecast], spread: Spread) -> Assessment {
         histogram[((u * 10.0) as usize).min(9)] += 1.0 / n.max(1) as f64;
     }
     let (ks_statistic, ks_p_value) = ks_uniform(pit);
-    let table =
-        |limit: f64| reliability(pairs.iter().map(|p| (p.cdf(limit, spread), p.measured_mg_dl < limit)).collect());
+    let shown = |limit: f64| shown_cases(pairs, limit, spread, recalibration);
+    let table = |limit: f64| reliability(shown(limit));
+    let mean = |limit: f64| {
+        let c = shown(limit);
+        let n = c.len().max(1) as f64;
+        (c.iter().map(|c| c.0).sum::<f64>() / n, c.iter().filter(|c| c.1).count() as f64 / n)
+    };
+    let ((m70, o70), (m80, o80)) = (mean(70.0), mean(80.0));
     Assessment {
         omega_per_sqrt_h: spread.omega_per_sqrt_h,
         se_scale: spread.se_scale,
@@ -408,7 +485,27 @@ pub fn assess(pairs: &[PairForecast], spread: Spread) -> Assessment {
         ks_p_value,
         reliability_70: table(70.0),
         reliability_80: table(80.0),
+        recalibrated: recalibration.is_some_and(|r| !r.is_identity()),
+        mean_predicted: [m70, m80],
+        observed: [o70, o80],
     }
+}
+
+/// Each pair's figure below `limit` as shown (through `recalibration`) and whether the reading
+/// fell below.
+pub fn shown_cases(
+    pairs: &[PairForecast],
+    limit: f64,
+    spread: Spread,
+    recalibration: Option<&Recalibration>,
+) -> Vec<(f64, bool)> {
+    pairs
+        .par_iter()
+        .map(|p| {
+            let f = p.figure(limit, spread);
+            (recalibration.map_or(f, |r| r.apply(limit, f)), p.measured_mg_dl < limit)
+        })
+        .collect()
 }
 
 /// Kolmogorov-Smirnov statistic and p-value of `u` against the uniform on [0, 1].
@@ -435,33 +532,62 @@ pub struct Calibration {
     pub counts: PairCounts,
     /// The settings in force before.
     pub before: RiskSettings,
-    /// The same with the fitted omega and kappa.
+    /// The same with the fitted omega and kappa, and the recalibration where they alone do not
+    /// meet R11's aim.
     pub after: RiskSettings,
-    /// The pairs under the old spread.
+    /// The pairs under the old settings (their recalibration included).
     pub assessment_before: Assessment,
-    /// The pairs under the fitted spread.
+    /// The pairs under the fitted spread, without a recalibration.
+    pub assessment_spread: Assessment,
+    /// The pairs under the settings written: the fitted spread and the recalibration.
     pub assessment_after: Assessment,
     /// The pairs themselves, for further measurement ([`measure_candidates`]).
     #[serde(skip)]
     pub pairs: Vec<PairForecast>,
 }
 
-/// Pairs the windows, fits omega and kappa with `T_eff` held, and assesses both. The
-/// decisions are made again under `settings` (whose controller's risk settings are the
-/// "before").
+/// Deciles with fewer pairs than this do not count towards R11's aim.
+pub const MIN_DECILE_CASES: usize = 30;
+
+/// Pairs the windows, fits omega and kappa with `T_eff` held (the beta-only spread; the whole
+/// fit's settings are kept, its figures being taken over its own posterior), then, for each
+/// threshold whose figures under that spread miss R11's aim or R12's mean on the pairs, the logistic
+/// recalibration ([`LogisticMap::fit`]); assesses the three. The decisions are made again
+/// under `settings` (whose controller's risk settings are the "before").
 pub fn calibrate(windows: &[Window], charts: &Charts, settings: &AdviceSettings) -> Calibration {
     let before = settings.controller.risk_settings();
     let (pairs, counts) = pairs(windows, charts, settings);
-    let fitted = fit_spread(&pairs, before.effective_age_h);
     let round = |x: f64| (x * 1e4).round() / 1e4;
-    let after =
-        RiskSettings { omega_per_sqrt_h: round(fitted.omega_per_sqrt_h), se_scale: round(fitted.se_scale), ..before };
+    let spread_only = if before.spread == SpreadMethod::BetaOnly {
+        let fitted = fit_spread(&pairs, before.effective_age_h);
+        RiskSettings {
+            omega_per_sqrt_h: round(fitted.omega_per_sqrt_h),
+            se_scale: round(fitted.se_scale),
+            recalibration: None,
+            ..before
+        }
+    } else {
+        RiskSettings { recalibration: None, ..before }
+    };
+    let spread = Spread::of(&spread_only);
+    let assessment_spread = assess(&pairs, spread, None);
+    let (r11, r12) = (assessment_spread.one_sided(MIN_DECILE_CASES), assessment_spread.mean_within());
+    let (ok_70, ok_80) = (r11[0] && r12[0], r11[1] && r12[1]);
+    let learn = |limit: f64, ok: bool| {
+        if ok {
+            return None;
+        }
+        LogisticMap::fit(&shown_cases(&pairs, limit, spread, None))
+    };
+    let learned = Recalibration { below_70: learn(70.0, ok_70), below_80: learn(80.0, ok_80) };
+    let after = RiskSettings { recalibration: (!learned.is_identity()).then_some(learned), ..spread_only };
     Calibration {
         counts,
         before,
         after,
-        assessment_before: assess(&pairs, Spread::of(&before)),
-        assessment_after: assess(&pairs, Spread::of(&after)),
+        assessment_before: assess(&pairs, Spread::of(&before), before.recalibration.as_ref()),
+        assessment_spread,
+        assessment_after: assess(&pairs, spread, after.recalibration.as_ref()),
         pairs,
     }
 }
@@ -561,7 +687,7 @@ pub fn measure_candidates(pairs: &[PairForecast], effective_age_h: f64) -> Vec<C
         .map(|&correction| {
             let parameter = fit_correction(pairs, correction, plain);
             let corrected: Vec<PairForecast> = pairs.iter().map(|p| correction.apply(p, parameter)).collect();
-            let assessment = assess(&corrected, fit_spread(&corrected, effective_age_h));
+            let assessment = assess(&corrected, fit_spread(&corrected, effective_age_h), None);
             let out = |rows: &[ReliabilityRow]| rows.iter().filter(|r| r.n >= 30 && !r.inside()).count();
             let outside = (out(&assessment.reliability_70), out(&assessment.reliability_80));
             CandidateReport { correction, parameter, assessment, outside }
@@ -575,7 +701,7 @@ mod tests {
     use rand::SeedableRng;
 
     fn case(m0: f64, j: f64, sd: f64, beta: f64, se: f64, t_h: f64, y: f64) -> PairForecast {
-        PairForecast { t_h, measured_mg_dl: y, m0, j, sd, beta, se2: se * se, factor: 1.0 }
+        PairForecast { t_h, measured_mg_dl: y, m0, j, sd, beta, se2: se * se, factor: 1.0, whole_fit_below: None }
     }
 
     #[test]
@@ -640,12 +766,12 @@ mod tests {
         let fitted = fit_spread(&pairs, 8.0);
         assert!((fitted.omega_per_sqrt_h - truth.omega_per_sqrt_h).abs() < 0.04, "fitted {fitted:?}");
         assert!((fitted.se_scale - truth.se_scale).abs() < 0.25, "fitted {fitted:?}");
-        let a = assess(&pairs, fitted);
+        let a = assess(&pairs, fitted, None);
         assert!(a.ks_p_value > 0.01, "{a:?}");
         assert!(a.reliable(30), "{a:?}");
         // Far too little spread is detectably wrong.
         let none = Spread { omega_per_sqrt_h: 0.0, se_scale: 0.0, effective_age_h: 8.0 };
-        assert!(assess(&pairs, none).ks_p_value < a.ks_p_value);
+        assert!(assess(&pairs, none, None).ks_p_value < a.ks_p_value);
     }
 
     #[test]
@@ -673,6 +799,67 @@ mod tests {
         let low = case(120.0, 10.0, 8.0, 2.0, 0.1, 1.0, 100.0);
         assert_eq!(rebound.apply(&high, 0.2), high);
         assert!((rebound.apply(&low, 0.2).m0 - (120.0 + 0.2 * 30.0)).abs() < 1e-12);
+    }
+
+    /// Pairs whose readings come 8 mg/dL above a forecast that knows beta: the low figures
+    /// over-state, as MSG's do on a patient with a rebound below 90.
+    fn over_stating(n: usize, seed: u64) -> Vec<PairForecast> {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let normal = rand_distr::Normal::new(0.0, 1.0).unwrap();
+        (0..n)
+            .map(|k| {
+                let m0 = 95.0 + (k % 9) as f64 * 6.0;
+                let y = m0 + 8.0 + 12.0 * rand_distr::Distribution::sample(&normal, &mut rng);
+                case(m0 + 20.0, 10.0, 12.0, 2.0, 0.0, 1.0, y)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_learned_map_brings_over_stating_figures_to_held_out_outcomes_without_under_stating() {
+        let known = Spread { omega_per_sqrt_h: 0.0, se_scale: 1.0, effective_age_h: 0.0 };
+        let (train, held) = (over_stating(6000, 11), over_stating(6000, 12));
+        let plain = assess(&held, known, None);
+        let learn = |limit: f64| LogisticMap::fit(&shown_cases(&train, limit, known, None));
+        let map = Recalibration { below_70: learn(70.0), below_80: learn(80.0) };
+        let after = assess(&held, known, Some(&map));
+        let ratio = |a: &Assessment| a.mean_predicted[1] / a.observed[1];
+        println!(
+            "held out: P(<80) mean shown / observed {:.4} / {:.4} before, {:.4} / {:.4} after; R11 {:?} -> {:?}",
+            plain.mean_predicted[1],
+            plain.observed[1],
+            after.mean_predicted[1],
+            after.observed[1],
+            plain.one_sided(MIN_DECILE_CASES),
+            after.one_sided(MIN_DECILE_CASES)
+        );
+        assert!(ratio(&plain) > 2.0, "{}", ratio(&plain));
+        assert_eq!(plain.one_sided(MIN_DECILE_CASES), [false, false]);
+        assert!((0.9..1.5).contains(&ratio(&after)), "{}", ratio(&after));
+        assert_eq!(after.one_sided(MIN_DECILE_CASES), [true, true]);
+        assert!(after.recalibrated && !plain.recalibrated);
+        // The PIT and the likelihood are the model's, the map acts on the figures only.
+        assert!(after.pit_histogram.iter().zip(&plain.pit_histogram).all(|(a, b)| (a - b).abs() < 1e-15));
+    }
+
+    #[test]
+    fn the_one_sided_aim_refuses_an_under_statement_and_a_top_decile_twice_too_high() {
+        let row = |predicted: f64, observed: f64| ReliabilityRow {
+            from: predicted,
+            to: predicted,
+            n: 400,
+            predicted,
+            observed,
+            interval: binomial_interval(400, predicted),
+        };
+        assert!(one_sided(&[row(0.01, 0.01), row(0.05, 0.04)], 30));
+        // Under-stated: 0.09 observed where 0.05 was shown (the interval ends near 0.0725).
+        assert!(!one_sided(&[row(0.01, 0.01), row(0.05, 0.09)], 30));
+        // The top decile at 0.05 where 0.02 followed: more than 2x + 0.005.
+        assert!(!one_sided(&[row(0.01, 0.01), row(0.05, 0.02)], 30));
+        assert!(one_sided(&[row(0.01, 0.01), row(0.045, 0.02)], 30));
+        // Deciles of fewer than 30 cases do not count.
+        assert!(one_sided(&[ReliabilityRow { n: 10, ..row(0.05, 0.5) }], 30));
     }
 
     #[test]

@@ -17,7 +17,7 @@ use crate::model::StepFunction;
 /// Length of the training (TTW) and evaluation (ETW) windows (h).
 pub use crate::window::WINDOW_H;
 
-/// The two stress knobs and the cohort's size.
+/// The stress knobs and the cohort's size.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct CohortSettings {
     /// Virtual patients.
@@ -30,6 +30,11 @@ pub struct CohortSettings {
     pub meter_cv: f64,
     /// Relative daily swing of insulin sensitivity (0: off).
     pub si_drift: f64,
+    /// Every patient's counter-regulatory rebound below 90 mg/dL (1/min; 0: off, as in the
+    /// paper): [`super::icumm::IcuParams::counter_regulation_per_min`]. Written to a summary
+    /// only when on.
+    #[serde(skip_serializing_if = "super::icumm::is_zero")]
+    pub counter_regulation_per_min: f64,
 }
 
 /// One group's inputs.
@@ -166,7 +171,10 @@ pub fn generate(settings: CohortSettings) -> Cohort {
             PatientSpec {
                 id,
                 group: id % groups,
-                params: IcuParams::draw(&mut rng, settings.si_drift),
+                params: IcuParams {
+                    counter_regulation_per_min: settings.counter_regulation_per_min,
+                    ..IcuParams::draw(&mut rng, settings.si_drift)
+                },
                 g0_mg_dl: rng.random_range(150.0..=250.0),
                 bg_times_h: bg_times(&mut rng),
                 noise_seed: rng.random(),
@@ -181,7 +189,14 @@ mod tests {
     use super::*;
 
     fn settings() -> CohortSettings {
-        CohortSettings { patients: 200, groups: 20, seed: 7, meter_cv: 0.0, si_drift: 0.0 }
+        CohortSettings {
+            patients: 200,
+            groups: 20,
+            seed: 7,
+            meter_cv: 0.0,
+            si_drift: 0.0,
+            counter_regulation_per_min: 0.0,
+        }
     }
 
     #[test]

@@ -11,7 +11,10 @@
 //!
 //! with `u` (mU/min) = insulin rate (U/h) x 1000 / 60 and `F` (mg/min) = feed (mL/h) x
 //! carbohydrate (g/L) / 60; a dextrose bolus of `g` grams raises `G` by `1000 g / V_G` at once.
-//! `p3 = S_I p2`. These equations are a reconstruction from the model's publications (Van Herpe
+//! `p3 = S_I p2`. A cohort may add a counter-regulatory rebound below 90 mg/dL (glucagon and
+//! adrenaline raising glucose output as BG falls): `dG/dt += c max(0, 90 - G)`, `c` in 1/min
+//! ([`IcuParams::counter_regulation_per_min`], 0 in the paper's trial): a physiology outside
+//! MSG's family, for testing a ward's calibration (`risk-aware.md` R12). These equations are a reconstruction from the model's publications (Van Herpe
 //! et al. 2006-2007) and stand here as a plausible physiology, not a validated one.
 //!
 //! Integration: the classical fourth-order Runge-Kutta method with a fixed step of at most
@@ -63,6 +66,17 @@ pub struct IcuParams {
     pub si_phase: f64,
     /// A step change of `S_I` for scenarios: from `.0` minutes on, `S_I` is multiplied by `.1`.
     pub si_step: Option<(f64, f64)>,
+    /// The counter-regulatory rebound's gain below [`REBOUND_BELOW_MG_DL`] (1/min; 0: none).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub counter_regulation_per_min: f64,
+}
+
+/// Below this BG the counter-regulatory rebound acts (mg/dL).
+pub const REBOUND_BELOW_MG_DL: f64 = 90.0;
+
+/// True for 0 (a setting that is off is not written).
+pub(crate) fn is_zero(x: &f64) -> bool {
+    x.abs() < f64::MIN_POSITIVE
 }
 
 impl IcuParams {
@@ -85,6 +99,7 @@ impl IcuParams {
             si_drift,
             si_phase: rng.random_range(0.0..std::f64::consts::TAU),
             si_step: None,
+            counter_regulation_per_min: 0.0,
         }
     }
 
@@ -123,7 +138,10 @@ struct Inputs {
 fn derivative(p: &IcuParams, t_min: f64, s: &IcuState, i: Inputs) -> IcuState {
     let p3 = p.si_at(t_min) * p.p2_per_min;
     IcuState {
-        g_mg_dl: -(p.p1_per_min + s.x_per_min) * s.g_mg_dl + p.p1_per_min * p.basal_glucose_mg_dl + i.f / p.vg_dl,
+        g_mg_dl: -(p.p1_per_min + s.x_per_min) * s.g_mg_dl
+            + p.p1_per_min * p.basal_glucose_mg_dl
+            + i.f / p.vg_dl
+            + p.counter_regulation_per_min * (REBOUND_BELOW_MG_DL - s.g_mg_dl).max(0.0),
         x_per_min: -p.p2_per_min * s.x_per_min + p3 * s.i1_mu_l,
         i1_mu_l: p.alpha * s.i2_mu_l.max(0.0) - p.n_per_min * s.i1_mu_l + i.u / p.vi_l,
         i2_mu_l: p.beta * p.gamma_s * (s.g_mg_dl - p.h_mg_dl) - p.n_per_min * s.i2_mu_l,
@@ -287,6 +305,30 @@ mod tests {
             let m = median(bgs);
             assert!((m - expected).abs() < 0.06 * expected, "{rate} U/h: median {m}, expected near {expected}");
         }
+    }
+
+    #[test]
+    fn the_rebound_lifts_a_falling_patient_only_below_90() {
+        // A sensitive patient on much insulin and no feed falls below 90; with the rebound the
+        // fall stops higher. Kept above 90 (a feed and no insulin), the two are the same.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let p = IcuParams { si: 3e-4, ..IcuParams::draw(&mut rng, 0.0) };
+        let with = IcuParams { counter_regulation_per_min: 0.02, ..p };
+        let low = |q: IcuParams| {
+            let mut v = VirtualPatient::new(q, 150.0);
+            v.advance(12.0, 10.0, 0.0, 140.0);
+            v.glucose_mg_dl()
+        };
+        let (plain, rebounding) = (low(p), low(with));
+        assert!(plain < 80.0, "{plain}");
+        assert!(rebounding > plain + 10.0, "{plain} {rebounding}");
+        let high = |q: IcuParams| {
+            let mut v = VirtualPatient::new(q, 200.0);
+            v.advance(12.0, 0.0, 60.0, 140.0);
+            v.glucose_mg_dl()
+        };
+        assert!(high(p) > REBOUND_BELOW_MG_DL);
+        assert!((high(p) - high(with)).abs() < 1e-12);
     }
 
     #[test]

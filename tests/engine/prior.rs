@@ -87,7 +87,14 @@ fn learned_prior(seed: u64, patients: u64) -> Prior {
 /// A day of ICUMM patients: `(window data with hourly BG, true glucose every 5 min, beta_eff
 /// factor)` for each patient of a trial cohort.
 fn icumm_days(seed: u64, patients: usize) -> Vec<(PatientData, Vec<Observation>, f64)> {
-    let cohort = generate(CohortSettings { patients, groups: 20, seed, meter_cv: 0.05, si_drift: 0.0 });
+    let cohort = generate(CohortSettings {
+        patients,
+        groups: 20,
+        seed,
+        meter_cv: 0.05,
+        si_drift: 0.0,
+        counter_regulation_per_min: 0.0,
+    });
     cohort
         .patients
         .iter()

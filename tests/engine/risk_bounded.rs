@@ -600,3 +600,52 @@ fn the_standard_error_agrees_with_a_hessian_of_the_direct_likelihood() {
         }
     }
 }
+
+/// A map that moves every logit by `shift`, known exactly (no sampling spread).
+fn shifting_map(shift: f64) -> glycemic_cds::control::LogisticMap {
+    glycemic_cds::control::LogisticMap { intercept: shift, slope: 1.0, covariance: [0.0; 3], pairs: 0, events: 0 }
+}
+
+#[test]
+fn with_a_wards_recalibration_the_bound_holds_the_shown_figure_at_alpha() {
+    use glycemic_cds::control::{ControllerDetail, Recalibration};
+    // The worked case with the equilibrium cap out of the way, so that the chance constraint
+    // sets the rate; the map acts on P(BG < 80), the constraint's limit.
+    let plain = RiskSettings { omega_per_sqrt_h: 0.0, equilibrium_floor_mg_dl: 40.0, ..RiskSettings::default() };
+    let inputs = worked_inputs(20.0);
+    let u_max = |risk: &RiskSettings| match risk_bounded_lqg(&inputs, LqrWeights::default(), risk, &Envelope::default())
+        .detail
+    {
+        ControllerDetail::RiskBounded { bounds, .. } => bounds.u_max,
+        other => panic!("{other:?}"),
+    };
+    let horizon = inputs.hold_h + plain.late_margin_h;
+    let base = u_max(&plain);
+    for (shift, name) in [(-(2f64.ln()), "figures halved"), (2f64.ln(), "figures doubled")] {
+        let map = shifting_map(shift);
+        let risk = RiskSettings { recalibration: Some(Recalibration { below_70: None, below_80: Some(map) }), ..plain };
+        let bound = u_max(&risk);
+        let o = Outlook::new(inputs.params, inputs.estimate, 20.0, 0.0, None, false, &risk);
+        // The bound is the model's own at alpha through the inverse ...
+        let model_alpha = map.inverse(risk.alpha);
+        assert!((bound - o.u_max(80.0, model_alpha, horizon)).abs() < 1e-9, "{name}");
+        assert!((risk.model_alpha() - model_alpha).abs() < 1e-15);
+        // ... and there the shown figure (the largest over the grid, through the map) is alpha,
+        // where the model's own chance is the inverse.
+        let shown = risk_figures(&o, &StepFunction::constant(bound), inputs.hold_h, risk.late_margin_h);
+        let raw = risk_figures(&o.beta_only(), &StepFunction::constant(bound), inputs.hold_h, risk.late_margin_h);
+        println!(
+            "{name}: u_max {bound:.3} (without a map {base:.3}); shown P(<80) {:.4}, the model's {:.4}",
+            shown.p_below_80, raw.p_below_80
+        );
+        assert!((shown.p_below_80 - risk.alpha).abs() < 2e-3, "{name}: {}", shown.p_below_80);
+        assert!((raw.p_below_80 - model_alpha).abs() < 4e-3, "{name}: {}", raw.p_below_80);
+        // The 70 figure has no map here and is the model's.
+        assert!((shown.p_below_70 - raw.p_below_70).abs() < 1e-15);
+        if shift < 0.0 {
+            assert!(bound > base + 0.1, "{bound} {base}");
+        } else {
+            assert!(bound < base - 0.1, "{bound} {base}");
+        }
+    }
+}

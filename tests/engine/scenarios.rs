@@ -28,7 +28,14 @@ fn run(
     schedule: impl Fn(&mut Schedule),
     measurement: Measurement,
 ) -> Vec<PatientOutcome> {
-    let cohort = generate(CohortSettings { patients: 20, groups: 5, seed: 41, meter_cv: 0.0, si_drift: 0.0 });
+    let cohort = generate(CohortSettings {
+        patients: 20,
+        groups: 5,
+        seed: 41,
+        meter_cv: 0.0,
+        si_drift: 0.0,
+        counter_regulation_per_min: 0.0,
+    });
     let charts = Charts::shipped();
     let chart = charts.get("A").unwrap();
     cohort
@@ -258,7 +265,14 @@ fn a_feed_restarted_after_hours_off_is_met_with_insulin_at_the_restart_itself() 
 fn a_dextrose_rescue_in_the_window() {
     use glycemic_cds::sim::icumm::VirtualPatient;
     use glycemic_cds::window::{DextroseRecord, GlucoseRecord, InsulinRecord, NutritionRecord, Window, WindowRequest};
-    let cohort = generate(CohortSettings { patients: 20, groups: 5, seed: 41, meter_cv: 0.0, si_drift: 0.0 });
+    let cohort = generate(CohortSettings {
+        patients: 20,
+        groups: 5,
+        seed: 41,
+        meter_cv: 0.0,
+        si_drift: 0.0,
+        counter_regulation_per_min: 0.0,
+    });
     let charts = Charts::shipped();
     let chart = charts.get("A").unwrap();
     // What the model makes of the record is seen in the paper's envelope: in the clinical one

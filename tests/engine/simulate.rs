@@ -12,7 +12,14 @@ use glycemic_cds::sim::trial::{Measurement, run_patient};
 
 #[test]
 fn a_small_trial_keeps_every_invariant() {
-    let cohort = generate(CohortSettings { patients: 20, groups: 4, seed: 11, meter_cv: 0.05, si_drift: 0.3 });
+    let cohort = generate(CohortSettings {
+        patients: 20,
+        groups: 4,
+        seed: 11,
+        meter_cv: 0.05,
+        si_drift: 0.3,
+        counter_regulation_per_min: 0.0,
+    });
     let charts = Charts::shipped();
     let controllers: Vec<AdviceSettings> = ControllerKind::ALL
         .into_iter()
@@ -161,7 +168,14 @@ fn card_indicators_over_the_trials_decisions() {
     println!("| cohort | decisions | info | warning | critical | why warning (decisions) | why critical |");
     println!("|---|---|---|---|---|---|---|");
     for (name, meter_cv, si_drift) in [("nominal", 0.0, 0.0), ("si-drift 0.15, meter CV 5%", 0.05, 0.15)] {
-        let cohort = generate(CohortSettings { patients: 200, groups: 20, seed: 1, meter_cv, si_drift });
+        let cohort = generate(CohortSettings {
+            patients: 200,
+            groups: 20,
+            seed: 1,
+            meter_cv,
+            si_drift,
+            counter_regulation_per_min: 0.0,
+        });
         let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
         let mut warning_why: BTreeMap<String, usize> = BTreeMap::new();
         let mut critical_why: BTreeMap<String, usize> = BTreeMap::new();
@@ -349,7 +363,14 @@ fn calibrate_reads_the_same_pairs_from_a_windows_file_and_from_the_audit_log() {
 
 #[test]
 fn the_trials_windows_validate_to_the_windows_it_decided_on() {
-    let cohort = generate(CohortSettings { patients: 6, groups: 2, seed: 3, meter_cv: 0.05, si_drift: 0.15 });
+    let cohort = generate(CohortSettings {
+        patients: 6,
+        groups: 2,
+        seed: 3,
+        meter_cv: 0.05,
+        si_drift: 0.15,
+        counter_regulation_per_min: 0.0,
+    });
     let charts = Charts::shipped();
     let settings = [AdviceSettings::default()];
     let measurement = Measurement { keep_windows: true, ..Measurement::with_noise(0.05) };
@@ -418,7 +439,14 @@ fn the_trials_windows_validate_to_the_windows_it_decided_on() {
 #[test]
 fn an_admission_trial_switches_after_k_hours_and_judges_every_arm_after_it() {
     use glycemic_cds::sim::trial::run_admission;
-    let cohort = generate(CohortSettings { patients: 12, groups: 3, seed: 13, meter_cv: 0.05, si_drift: 0.0 });
+    let cohort = generate(CohortSettings {
+        patients: 12,
+        groups: 3,
+        seed: 13,
+        meter_cv: 0.05,
+        si_drift: 0.0,
+        counter_regulation_per_min: 0.0,
+    });
     let charts = Charts::shipped();
     let (_, prior) = glycemic_cds::model::PriorFile::parse(
         &std::fs::read(format!("{}/examples/prior-ward.json", env!("CARGO_MANIFEST_DIR"))).unwrap(),
@@ -468,7 +496,14 @@ fn without_bg_at_feed_changes_the_arms_decide_there_but_measure_only_where_the_c
     fn near(x: f64, set: impl IntoIterator<Item = f64>) -> bool {
         set.into_iter().any(|y| (x - y).abs() < 1e-6)
     }
-    let cohort = generate(CohortSettings { patients: 8, groups: 4, seed: 21, meter_cv: 0.05, si_drift: 0.15 });
+    let cohort = generate(CohortSettings {
+        patients: 8,
+        groups: 4,
+        seed: 21,
+        meter_cv: 0.05,
+        si_drift: 0.15,
+        counter_regulation_per_min: 0.0,
+    });
     let charts = Charts::shipped();
     let settings = [AdviceSettings::default()];
     let chart = charts.get("A").unwrap();

@@ -58,7 +58,14 @@ impl Course {
 fn training_day(k: usize, si_step: Option<(f64, f64)>) -> (VirtualPatient, Course, f64) {
     static COHORT: std::sync::OnceLock<glycemic_cds::sim::cohort::Cohort> = std::sync::OnceLock::new();
     let cohort = COHORT.get_or_init(|| {
-        generate(CohortSettings { patients: 100, groups: 10, seed: 2028, meter_cv: 0.0, si_drift: 0.0 })
+        generate(CohortSettings {
+            patients: 100,
+            groups: 10,
+            seed: 2028,
+            meter_cv: 0.0,
+            si_drift: 0.0,
+            counter_regulation_per_min: 0.0,
+        })
     });
     let p = &cohort.patients[k % cohort.patients.len()];
     let s = &cohort.schedules[p.group];

@@ -329,17 +329,43 @@ fn provenance(v: &RecordView) -> Option<String> {
     let risk = settings.pointer("/controller/risk");
     let number = |k: &str| risk.and_then(|r| r.get(k)).and_then(serde_json::Value::as_f64);
     let day = p["created"].as_str().map(|c| c.get(..10).unwrap_or(c)).unwrap_or("an unknown date");
-    Some(format!(
-        "The spread of these chances over insulin sensitivity was learned from {} pairs of a decision and the next BG, of {} patients ({}; {}){}.",
-        p["pairs"].as_u64().unwrap_or(0),
-        p["patients"].as_u64().unwrap_or(0),
-        p["source"].as_str().unwrap_or("unknown source"),
-        day,
-        match (number("omega_per_sqrt_h"), number("se_scale")) {
-            (Some(w), Some(k)) => format!(": drift {w} per \u{221a}h, {:.0}% of the fit's uncertainty", 100.0 * k),
-            _ => String::new(),
-        }
-    ))
+    Some(
+        format!(
+            "The spread of these chances over insulin sensitivity was learned from {} pairs of a decision and the next BG, of {} patients ({}; {}){}.",
+            p["pairs"].as_u64().unwrap_or(0),
+            p["patients"].as_u64().unwrap_or(0),
+            p["source"].as_str().unwrap_or("unknown source"),
+            day,
+            match (number("omega_per_sqrt_h"), number("se_scale")) {
+                (Some(w), Some(k)) => format!(": drift {w} per \u{221a}h, {:.0}% of the fit's uncertainty", 100.0 * k),
+                _ => String::new(),
+            }
+        ) + &recalibration_words(risk.and_then(|r| r.get("recalibration"))),
+    )
+}
+
+/// The ward's recalibration of the low figures, in words (`risk-aware.md` R11); empty without
+/// one.
+fn recalibration_words(r: Option<&serde_json::Value>) -> String {
+    let Some(r) = r else { return String::new() };
+    let learned: Vec<String> = [("below_70", 70), ("below_80", 80)]
+        .iter()
+        .filter_map(|(key, limit)| {
+            let m = r.get(*key)?;
+            Some(format!(
+                "below {limit} mg/dL from {} pairs with {} such readings",
+                m["pairs"].as_u64().unwrap_or(0),
+                m["events"].as_u64().unwrap_or(0)
+            ))
+        })
+        .collect();
+    if learned.is_empty() {
+        return String::new();
+    }
+    format!(
+        " The chances of a low are recalibrated to this ward's outcomes ({}), at the upper end of what those outcomes allow.",
+        learned.join("; ")
+    )
 }
 
 /// Which prior the record's fit used, in words: the shipped population prior (engine msg-lqg 7
@@ -577,5 +603,21 @@ fn feedback_section(session: &Session, v: &RecordView, form_error: Option<&str>,
         } @else {
             p.note { "Feedback is given with a clinician key." }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::recalibration_words;
+
+    #[test]
+    fn a_recalibration_is_named_with_what_it_was_learned_on() {
+        assert_eq!(recalibration_words(None), "");
+        assert_eq!(recalibration_words(Some(&serde_json::json!({}))), "");
+        let words = recalibration_words(Some(&serde_json::json!({
+            "below_80": {"intercept": -1.3, "slope": 0.66, "covariance": [0.02, 0.0, 0.002], "pairs": 55996, "events": 121}
+        })));
+        assert!(words.contains("below 80 mg/dL from 55996 pairs with 121 such readings"), "{words}");
+        assert!(!words.contains("below 70"), "{words}");
     }
 }

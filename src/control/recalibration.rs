@@ -1,0 +1,336 @@
+//! A ward's monotone recalibration of the low figures (`risk-aware.md` R11): where the
+//! forecast's spread alone cannot bring P(BG < 70) or P(BG < 80) to what follows, `calibrate`
+//! learns, for each threshold, a two-parameter logistic on the figure's logit from the ward's
+//! own (figure, next reading) pairs:
+//!
+//! ```text
+//! x = logit(p),   eta(x) = a + b x,   shown = sigmoid(eta_90(x))
+//! eta_90(x) = a + b x + z_90 sqrt(v_aa + 2 x v_ab + x^2 v_bb)
+//! ```
+//!
+//! `(a, b)` is the maximum a posteriori fit of the outcomes (a weak normal prior centred on
+//! the identity map, `a ~ N(0, 2^2)`, `b ~ N(1, 1)`, so that a ward with few lows keeps nearly
+//! the figure it had), `v` the inverse of the log-posterior's Hessian there, and `z_90` the
+//! standard normal's 90% quantile: the map is applied at the upper end of its 90% band, so
+//! that the sampling error of two parameters fitted on a few lows never makes a figure
+//! under-state. The band's slope is at least `b - z_90 sqrt(v_bb)` (Cauchy-Schwarz), so the
+//! map is strictly increasing when that is positive; a fit where it is not is refused.
+//!
+//! The chance constraint and the next check compare the model's own chance with `alpha`
+//! passed through the map's inverse ([`LogisticMap::inverse`]): `map(p) <= alpha` exactly when
+//! `p <= inverse(alpha)`, so the bound still means what the page says.
+//!
+//! Written by hand: a two-parameter Newton iteration on a convex function, smaller than a
+//! dependency.
+
+use serde::{Deserialize, Serialize};
+
+/// The standard normal's 90% quantile: the map is applied at the upper end of its 90% band.
+pub const BAND_Z: f64 = 1.281_551_565_544_600_5;
+
+/// The prior's standard deviation on the intercept `a` (centre 0).
+const PRIOR_SD_INTERCEPT: f64 = 2.0;
+/// The prior's standard deviation on the slope `b` (centre 1).
+const PRIOR_SD_SLOPE: f64 = 1.0;
+/// Figures are clamped to `[P_FLOOR, 1 - P_FLOOR]` before the logit.
+const P_FLOOR: f64 = 1e-9;
+
+fn logit(p: f64) -> f64 {
+    let p = p.clamp(P_FLOOR, 1.0 - P_FLOOR);
+    (p / (1.0 - p)).ln()
+}
+
+fn sigmoid(x: f64) -> f64 {
+    if x >= 0.0 {
+        1.0 / (1.0 + (-x).exp())
+    } else {
+        let e = x.exp();
+        e / (1.0 + e)
+    }
+}
+
+/// One threshold's map: the fitted logistic and its covariance.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogisticMap {
+    /// `a`.
+    pub intercept: f64,
+    /// `b`.
+    pub slope: f64,
+    /// The covariance of `(a, b)`: `[v_aa, v_ab, v_bb]`.
+    pub covariance: [f64; 3],
+    /// The (figure, next reading) pairs it was fitted on.
+    pub pairs: usize,
+    /// Those whose reading was below the threshold.
+    pub events: usize,
+}
+
+impl LogisticMap {
+    /// The band's linear predictor at `x` (a logit).
+    fn eta(&self, x: f64) -> f64 {
+        let [vaa, vab, vbb] = self.covariance;
+        self.intercept + self.slope * x + BAND_Z * (vaa + 2.0 * x * vab + x * x * vbb).max(0.0).sqrt()
+    }
+
+    /// The least slope of the band in logit space: positive for a strictly increasing map.
+    pub fn least_slope(&self) -> f64 {
+        self.slope - BAND_Z * self.covariance[2].max(0.0).sqrt()
+    }
+
+    /// Refuses a map that is not finite or not strictly increasing, naming what is wrong.
+    pub fn check(&self) -> Result<(), String> {
+        let finite = [self.intercept, self.slope].iter().chain(&self.covariance).all(|v| v.is_finite());
+        let [vaa, vab, vbb] = self.covariance;
+        if !finite || vaa < 0.0 || vbb < 0.0 || vab * vab > vaa * vbb * (1.0 + 1e-9) + 1e-300 {
+            return Err("its intercept, slope and covariance must be finite, the covariance positive".into());
+        }
+        if self.least_slope() <= 0.0 {
+            return Err(format!(
+                "its slope {:.3} less {BAND_Z:.3} standard errors is not positive: the map would not keep the figures' order",
+                self.slope
+            ));
+        }
+        Ok(())
+    }
+
+    /// The figure shown for the model's chance `p`.
+    pub fn apply(&self, p: f64) -> f64 {
+        if p <= 0.0 {
+            return 0.0;
+        }
+        if p >= 1.0 {
+            return 1.0;
+        }
+        sigmoid(self.eta(logit(p)))
+    }
+
+    /// The model's chance whose shown figure is `q`: the largest `p` with `apply(p) <= q`, by
+    /// bisection on the logit (the map is increasing), to 1e-10 in the logit.
+    pub fn inverse(&self, q: f64) -> f64 {
+        if q <= 0.0 {
+            return 0.0;
+        }
+        if q >= 1.0 {
+            return 1.0;
+        }
+        let target = logit(q);
+        let (mut lo, mut hi) = (logit(0.0), logit(1.0));
+        if self.eta(lo) > target {
+            return 0.0;
+        }
+        if self.eta(hi) <= target {
+            return 1.0;
+        }
+        while hi - lo > 1e-10 {
+            let mid = 0.5 * (lo + hi);
+            if self.eta(mid) <= target { lo = mid } else { hi = mid }
+        }
+        sigmoid(lo)
+    }
+
+    /// The map of `cases` (the model's chance, whether the reading fell below): the MAP fit by
+    /// Newton's method with step halving; `None` when the fit is not strictly increasing at its
+    /// band ([`Self::check`]) or there are no cases.
+    pub fn fit(cases: &[(f64, bool)]) -> Option<LogisticMap> {
+        if cases.is_empty() {
+            return None;
+        }
+        let xs: Vec<(f64, f64)> = cases.iter().map(|&(p, y)| (logit(p), if y { 1.0 } else { 0.0 })).collect();
+        let (pa, pb) = (1.0 / (PRIOR_SD_INTERCEPT * PRIOR_SD_INTERCEPT), 1.0 / (PRIOR_SD_SLOPE * PRIOR_SD_SLOPE));
+        // The negative log-posterior: sum of log(1 + e^eta) - y eta, plus the prior.
+        let objective = |a: f64, b: f64| {
+            let data: f64 = xs
+                .iter()
+                .map(|&(x, y)| {
+                    let eta = a + b * x;
+                    // log(1 + e^eta), stable both ways.
+                    eta.max(0.0) + (-eta.abs()).exp().ln_1p() - y * eta
+                })
+                .sum();
+            data + 0.5 * pa * a * a + 0.5 * pb * (b - 1.0) * (b - 1.0)
+        };
+        let derivatives = |a: f64, b: f64| {
+            let (mut g, mut h) = ([pa * a, pb * (b - 1.0)], [pa, 0.0, pb]);
+            for &(x, y) in &xs {
+                let s = sigmoid(a + b * x);
+                let w = s * (1.0 - s);
+                g[0] += s - y;
+                g[1] += (s - y) * x;
+                h[0] += w;
+                h[1] += w * x;
+                h[2] += w * x * x;
+            }
+            (g, h)
+        };
+        let (mut a, mut b) = (0.0, 1.0);
+        let mut f = objective(a, b);
+        for _ in 0..100 {
+            let (g, [haa, hab, hbb]) = derivatives(a, b);
+            let det = haa * hbb - hab * hab;
+            if det <= 0.0 || !det.is_finite() {
+                return None;
+            }
+            let (da, db) = ((hbb * g[0] - hab * g[1]) / det, (haa * g[1] - hab * g[0]) / det);
+            let mut step = 1.0;
+            let mut moved = false;
+            while step > 1e-8 {
+                let (na, nb) = (a - step * da, b - step * db);
+                let nf = objective(na, nb);
+                if nf <= f {
+                    (a, b, f, moved) = (na, nb, nf, true);
+                    break;
+                }
+                step *= 0.5;
+            }
+            if !moved || (da.abs() + db.abs()) * step < 1e-10 {
+                break;
+            }
+        }
+        let (_, [haa, hab, hbb]) = derivatives(a, b);
+        let det = haa * hbb - hab * hab;
+        let map = LogisticMap {
+            intercept: a,
+            slope: b,
+            covariance: [hbb / det, -hab / det, haa / det],
+            pairs: cases.len(),
+            events: cases.iter().filter(|c| c.1).count(),
+        };
+        map.check().ok().map(|_| map)
+    }
+}
+
+/// The maps of both thresholds; a threshold whose figures the spread alone brought to the
+/// outcomes has none.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Recalibration {
+    /// The map of P(BG < 70 mg/dL).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub below_70: Option<LogisticMap>,
+    /// The map of P(BG < 80 mg/dL).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub below_80: Option<LogisticMap>,
+}
+
+impl Recalibration {
+    /// The map for a chance below `limit_mg_dl`: the 70's below 75 mg/dL, the 80's from there
+    /// (the constraint's limit is 80 by default).
+    pub fn for_limit(&self, limit_mg_dl: f64) -> Option<&LogisticMap> {
+        if limit_mg_dl < 75.0 { self.below_70.as_ref() } else { self.below_80.as_ref() }
+    }
+
+    /// The shown figure of the model's chance `p` below `limit_mg_dl`.
+    pub fn apply(&self, limit_mg_dl: f64, p: f64) -> f64 {
+        self.for_limit(limit_mg_dl).map_or(p, |m| m.apply(p))
+    }
+
+    /// The model's chance whose shown figure below `limit_mg_dl` is `q`.
+    pub fn inverse(&self, limit_mg_dl: f64, q: f64) -> f64 {
+        self.for_limit(limit_mg_dl).map_or(q, |m| m.inverse(q))
+    }
+
+    /// Refuses a map that cannot be used, naming it.
+    pub fn check(&self) -> Result<(), String> {
+        for (name, map) in [("below_70", &self.below_70), ("below_80", &self.below_80)] {
+            if let Some(m) = map {
+                m.check().map_err(|e| format!("{name}: {e}"))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// True when neither threshold has a map.
+    pub fn is_identity(&self) -> bool {
+        self.below_70.is_none() && self.below_80.is_none()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Figures spread over 0.1%-30%, outcomes drawn at `truth(p)`.
+    fn draws(n: usize, seed: u64, truth: impl Fn(f64) -> f64) -> Vec<(f64, bool)> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| {
+                let p = sigmoid(rng.random_range(-7.0..-0.85));
+                (p, rng.random::<f64>() < truth(p))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_planted_over_statement_is_recovered_and_the_band_lies_above_the_fit() {
+        // The truth: logit(q) = -1 + 0.8 logit(p): figures above 0.7% over-state.
+        let (a, b) = (-1.0, 0.8);
+        let cases = draws(20_000, 3, |p| sigmoid(a + b * logit(p)));
+        let m = LogisticMap::fit(&cases).unwrap();
+        let (sa, sb) = (m.covariance[0].sqrt(), m.covariance[2].sqrt());
+        assert!((m.intercept - a).abs() < 3.0 * sa, "{m:?}");
+        assert!((m.slope - b).abs() < 3.0 * sb, "{m:?}");
+        for p in [0.005, 0.02, 0.1, 0.3] {
+            let point = sigmoid(m.intercept + m.slope * logit(p));
+            assert!(m.apply(p) > point, "{p}");
+            // Above the truth by little (the truth lowers figures above 0.7%, raises those below).
+            let truth = sigmoid(a + b * logit(p));
+            assert!(m.apply(p) >= 0.95 * truth && m.apply(p) < 1.3 * truth + 0.002, "{p} {} {truth}", m.apply(p));
+        }
+    }
+
+    #[test]
+    fn calibrated_figures_keep_nearly_the_identity_and_few_lows_keep_the_figure_up() {
+        let m = LogisticMap::fit(&draws(20_000, 4, |p| p)).unwrap();
+        for p in [0.01, 0.05, 0.2] {
+            assert!(m.apply(p) >= 0.9 * p && m.apply(p) < 1.4 * p, "{p} {}", m.apply(p));
+        }
+        // 300 pairs of a ward whose figures over-state 3x: the band keeps the figure near what
+        // was shown rather than trusting a few events.
+        let few = draws(300, 5, |p| p / 3.0);
+        let m = LogisticMap::fit(&few).unwrap();
+        let many = LogisticMap::fit(&draws(30_000, 5, |p| p / 3.0)).unwrap();
+        assert!(m.apply(0.1) > many.apply(0.1), "{} {}", m.apply(0.1), many.apply(0.1));
+    }
+
+    #[test]
+    fn the_map_is_increasing_and_its_inverse_undoes_it() {
+        let m = LogisticMap::fit(&draws(5_000, 6, |p| 0.5 * p)).unwrap();
+        let mut last = 0.0;
+        for k in 1..2000 {
+            let p = k as f64 / 2000.0;
+            let q = m.apply(p);
+            assert!(q > last, "{p}");
+            last = q;
+            let back = m.inverse(q);
+            assert!((back - p).abs() < 1e-7 * p.max(1e-3), "{p} {back}");
+            assert!(m.apply(back) <= q + 1e-15);
+        }
+        assert_eq!((m.apply(0.0), m.apply(1.0), m.inverse(0.0), m.inverse(1.0)), (0.0, 1.0, 0.0, 1.0));
+    }
+
+    #[test]
+    fn a_map_that_would_reverse_the_order_is_refused() {
+        let m = LogisticMap { intercept: 0.0, slope: 0.1, covariance: [0.1, 0.0, 0.04], pairs: 10, events: 1 };
+        assert!(m.check().unwrap_err().contains("order"));
+        let bad = LogisticMap { covariance: [f64::NAN, 0.0, 0.0], slope: 1.0, ..m };
+        assert!(bad.check().is_err());
+        // Outcomes unrelated to the figures: no increasing map is confirmed.
+        let flat = draws(2_000, 7, |_| 0.02);
+        assert!(LogisticMap::fit(&flat).is_none());
+        assert!(LogisticMap::fit(&[]).is_none());
+        let r = Recalibration { below_70: None, below_80: Some(m) };
+        assert!(r.check().unwrap_err().starts_with("below_80"));
+    }
+
+    #[test]
+    fn each_limit_takes_its_own_threshold_map() {
+        let half = LogisticMap::fit(&draws(20_000, 8, |p| 0.5 * p)).unwrap();
+        let r = Recalibration { below_70: None, below_80: Some(half) };
+        assert!((r.apply(70.0, 0.1) - 0.1).abs() < 1e-15);
+        assert!((r.apply(80.0, 0.1) - half.apply(0.1)).abs() < 1e-15);
+        assert!((r.inverse(80.0, 0.05) - half.inverse(0.05)).abs() < 1e-15);
+        assert!((r.inverse(70.0, 0.05) - 0.05).abs() < 1e-15);
+        assert!(Recalibration::default().is_identity());
+    }
+}
