@@ -11,14 +11,23 @@
 //! `(a, b)` is the maximum a posteriori fit of the outcomes (a weak normal prior centred on
 //! the identity map, `a ~ N(0, 2^2)`, `b ~ N(1, 1)`, so that a ward with few lows keeps nearly
 //! the figure it had), `v` the inverse of the log-posterior's Hessian there, and `z_90` the
-//! standard normal's 90% quantile: the map is applied at the upper end of its 90% band, so
-//! that the sampling error of two parameters fitted on a few lows never makes a figure
-//! under-state. The band's slope is at least `b - z_90 sqrt(v_bb)` (Cauchy-Schwarz), so the
-//! map is strictly increasing when that is positive; a fit where it is not is refused.
+//! standard normal's 90% quantile: each figure is taken at the one-sided 90% upper bound of
+//! the fitted logistic, so that the sampling error of two parameters fitted on a few lows
+//! rarely makes a figure under-state (it covers sampling error, not a map of the wrong shape).
+//! The band's slope is at least `b - z_90 sqrt(v_bb)` (Cauchy-Schwarz), so the map is strictly
+//! increasing when that is positive; a fit where it is not is refused.
+//!
+//! Figures below [`P_FLOOR`] enter the logit at the floor, in the fit and in the map alike: a
+//! block of figures of 0.0000 would otherwise sit at a logit of -20 and, with a few lows among
+//! them, flatten the fitted slope and with it the map at alpha. So a mapped figure is never
+//! below the map of the floor (a few in ten thousand for the maps measured).
 //!
 //! The chance constraint and the next check compare the model's own chance with `alpha`
 //! passed through the map's inverse ([`LogisticMap::inverse`]): `map(p) <= alpha` exactly when
-//! `p <= inverse(alpha)`, so the bound still means what the page says.
+//! `p <= inverse(alpha)`, so the bound still means what the page says. The map is fitted on
+//! figures of a few percent at most and extrapolated at alpha; so that a ward's map never
+//! loosens the constraint by more than R11 lets a figure over-state, the model's chance is
+//! held at most [`MAX_LOOSENING`] times alpha ([`super::RiskSettings::model_alpha`]).
 //!
 //! Written by hand: a two-parameter Newton iteration on a convex function, smaller than a
 //! dependency.
@@ -32,8 +41,19 @@ pub const BAND_Z: f64 = 1.281_551_565_544_600_5;
 const PRIOR_SD_INTERCEPT: f64 = 2.0;
 /// The prior's standard deviation on the slope `b` (centre 1).
 const PRIOR_SD_SLOPE: f64 = 1.0;
-/// Figures are clamped to `[P_FLOOR, 1 - P_FLOOR]` before the logit.
-const P_FLOOR: f64 = 1e-9;
+/// Figures are clamped to `[P_FLOOR, 1 - P_FLOOR]` before the logit (module docs).
+pub const P_FLOOR: f64 = 1e-4;
+
+/// A map may let the model's chance reach at most this many times alpha: the factor by which
+/// R11 lets a top decile over-state.
+pub const MAX_LOOSENING: f64 = 2.0;
+
+/// The intercepts and slopes a settings file may carry (a fitted map lies far inside).
+const INTERCEPT_RANGE: f64 = 10.0;
+/// See [`INTERCEPT_RANGE`].
+const MAX_SLOPE: f64 = 5.0;
+/// Fewest pairs a map may come from.
+pub const MIN_PAIRS: usize = 30;
 
 fn logit(p: f64) -> f64 {
     let p = p.clamp(P_FLOOR, 1.0 - P_FLOOR);
@@ -84,6 +104,18 @@ impl LogisticMap {
         if !finite || vaa < 0.0 || vbb < 0.0 || vab * vab > vaa * vbb * (1.0 + 1e-9) + 1e-300 {
             return Err("its intercept, slope and covariance must be finite, the covariance positive".into());
         }
+        if self.intercept.abs() > INTERCEPT_RANGE || self.slope > MAX_SLOPE {
+            return Err(format!(
+                "its intercept {:.3} or slope {:.3} is outside what a calibration can confirm (|a| <= {INTERCEPT_RANGE}, b <= {MAX_SLOPE})",
+                self.intercept, self.slope
+            ));
+        }
+        if self.pairs < MIN_PAIRS || self.events > self.pairs {
+            return Err(format!(
+                "it must come from at least {MIN_PAIRS} pairs, its lows among them ({} of {})",
+                self.events, self.pairs
+            ));
+        }
         if self.least_slope() <= 0.0 {
             return Err(format!(
                 "its slope {:.3} less {BAND_Z:.3} standard errors is not positive: the map would not keep the figures' order",
@@ -93,11 +125,9 @@ impl LogisticMap {
         Ok(())
     }
 
-    /// The figure shown for the model's chance `p`.
+    /// The figure shown for the model's chance `p` (a chance below [`P_FLOOR`] is shown as the
+    /// floor's).
     pub fn apply(&self, p: f64) -> f64 {
-        if p <= 0.0 {
-            return 0.0;
-        }
         if p >= 1.0 {
             return 1.0;
         }
@@ -105,7 +135,8 @@ impl LogisticMap {
     }
 
     /// The model's chance whose shown figure is `q`: the largest `p` with `apply(p) <= q`, by
-    /// bisection on the logit (the map is increasing), to 1e-10 in the logit.
+    /// bisection on the logit (the map is increasing), to 1e-10 in the logit; 0 when even the
+    /// floor's figure is above `q`.
     pub fn inverse(&self, q: f64) -> f64 {
         if q <= 0.0 {
             return 0.0;
@@ -119,7 +150,7 @@ impl LogisticMap {
             return 0.0;
         }
         if self.eta(hi) <= target {
-            return 1.0;
+            return 1.0 - P_FLOOR;
         }
         while hi - lo > 1e-10 {
             let mid = 0.5 * (lo + hi);
@@ -213,10 +244,17 @@ pub struct Recalibration {
 }
 
 impl Recalibration {
-    /// The map for a chance below `limit_mg_dl`: the 70's below 75 mg/dL, the 80's from there
-    /// (the constraint's limit is 80 by default).
+    /// The map for a chance below `limit_mg_dl`: the 70's at 70 mg/dL, the 80's at 80 (the
+    /// constraint's limit is 80 by default); none at a limit it was not fitted on (the
+    /// settings check refuses a map with such a constraint limit).
     pub fn for_limit(&self, limit_mg_dl: f64) -> Option<&LogisticMap> {
-        if limit_mg_dl < 75.0 { self.below_70.as_ref() } else { self.below_80.as_ref() }
+        if (limit_mg_dl - 70.0).abs() < 1e-9 {
+            self.below_70.as_ref()
+        } else if (limit_mg_dl - 80.0).abs() < 1e-9 {
+            self.below_80.as_ref()
+        } else {
+            None
+        }
     }
 
     /// The shown figure of the model's chance `p` below `limit_mg_dl`.
@@ -306,13 +344,25 @@ mod tests {
             assert!((back - p).abs() < 1e-7 * p.max(1e-3), "{p} {back}");
             assert!(m.apply(back) <= q + 1e-15);
         }
-        assert_eq!((m.apply(0.0), m.apply(1.0), m.inverse(0.0), m.inverse(1.0)), (0.0, 1.0, 0.0, 1.0));
+        assert!(m.apply(1.0) >= 1.0 && m.inverse(0.0) <= 0.0 && m.inverse(1.0) >= 1.0);
+        // Below the floor every chance is shown as the floor's, a small positive figure, and a
+        // figure below that is no model chance's.
+        let floor = m.apply(P_FLOOR);
+        assert!(floor > 0.0 && floor < 0.01 && (m.apply(0.0) - floor).abs() < 1e-15, "{floor}");
+        assert!(m.inverse(0.5 * floor) <= 0.0);
     }
 
     #[test]
     fn a_map_that_would_reverse_the_order_is_refused() {
-        let m = LogisticMap { intercept: 0.0, slope: 0.1, covariance: [0.1, 0.0, 0.04], pairs: 10, events: 1 };
+        let m = LogisticMap { intercept: 0.0, slope: 0.1, covariance: [0.1, 0.0, 0.04], pairs: 100, events: 1 };
         assert!(m.check().unwrap_err().contains("order"));
+        // A hand-written map that would switch the constraint off, or one from a handful of
+        // pairs, is refused too.
+        let sure = LogisticMap { slope: 1.0, covariance: [0.0; 3], ..m };
+        sure.check().unwrap();
+        assert!(LogisticMap { intercept: -30.0, ..sure }.check().unwrap_err().contains("intercept"));
+        assert!(LogisticMap { slope: 9.0, ..sure }.check().unwrap_err().contains("slope"));
+        assert!(LogisticMap { pairs: 5, ..sure }.check().unwrap_err().contains("pairs"));
         let bad = LogisticMap { covariance: [f64::NAN, 0.0, 0.0], slope: 1.0, ..m };
         assert!(bad.check().is_err());
         // Outcomes unrelated to the figures: no increasing map is confirmed.
@@ -328,6 +378,7 @@ mod tests {
         let half = LogisticMap::fit(&draws(20_000, 8, |p| 0.5 * p)).unwrap();
         let r = Recalibration { below_70: None, below_80: Some(half) };
         assert!((r.apply(70.0, 0.1) - 0.1).abs() < 1e-15);
+        assert!(r.for_limit(100.0).is_none() && r.for_limit(75.0).is_none());
         assert!((r.apply(80.0, 0.1) - half.apply(0.1)).abs() < 1e-15);
         assert!((r.inverse(80.0, 0.05) - half.inverse(0.05)).abs() < 1e-15);
         assert!((r.inverse(70.0, 0.05) - 0.05).abs() < 1e-15);

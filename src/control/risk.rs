@@ -143,9 +143,12 @@ impl Default for RiskSettings {
 impl RiskSettings {
     /// The model's chance that the constraint and the next check accept below `low_mg_dl`:
     /// `alpha` through the recalibration's inverse, so that the shown figure of a bounded rate
-    /// is at most `alpha` (`alpha` itself without one).
+    /// is at most `alpha` (`alpha` itself without one), and never more than
+    /// [`super::recalibration::MAX_LOOSENING`] times `alpha` (a map is extrapolated there).
     pub fn model_alpha(&self) -> f64 {
-        self.recalibration.map_or(self.alpha, |r| r.inverse(self.low_mg_dl, self.alpha))
+        self.recalibration.map_or(self.alpha, |r| {
+            r.inverse(self.low_mg_dl, self.alpha).min(super::recalibration::MAX_LOOSENING * self.alpha)
+        })
     }
 }
 

@@ -112,6 +112,13 @@ impl RiskSettings {
         }
         if let Some(r) = &self.recalibration {
             r.check().map_err(|e| format!("recalibration.{e}"))?;
+            let fitted_limit = [70.0, 80.0].iter().any(|l| (self.low_mg_dl - l).abs() < 1e-9);
+            if !r.is_identity() && !fitted_limit {
+                return Err(format!(
+                    "recalibration: the maps are of the figures below 70 and 80 mg/dL; with low_mg_dl {} the constraint would have none",
+                    self.low_mg_dl
+                ));
+            }
         }
         Ok(())
     }

@@ -422,6 +422,8 @@ pub struct Assessment {
     pub mean_predicted: [f64; 2],
     /// See `mean_predicted`.
     pub observed: [f64; 2],
+    /// The pairs assessed.
+    pub cases: usize,
 }
 
 impl Assessment {
@@ -437,11 +439,16 @@ impl Assessment {
     }
 
     /// R12's aim for each threshold: the mean figure within [`MEAN_RATIO`] of the observed
-    /// share (true where nothing was observed below: there is no ratio to take).
+    /// share; where nothing was observed below, the mean figure at most the 95% upper bound of
+    /// a share with no events (3 / n, the rule of three).
     pub fn mean_within(&self) -> [bool; 2] {
         [0, 1].map(|k| {
             let (m, o) = (self.mean_predicted[k], self.observed[k]);
-            o <= 0.0 || (MEAN_RATIO.0..=MEAN_RATIO.1).contains(&(m / o))
+            if o <= 0.0 {
+                m <= 3.0 / self.cases.max(1) as f64
+            } else {
+                (MEAN_RATIO.0..=MEAN_RATIO.1).contains(&(m / o))
+            }
         })
     }
 }
@@ -488,6 +495,7 @@ pub fn assess(pairs: &[PairForecast], spread: Spread, recalibration: Option<&Rec
         recalibrated: recalibration.is_some_and(|r| !r.is_identity()),
         mean_predicted: [m70, m80],
         observed: [o70, o80],
+        cases: n,
     }
 }
 
@@ -648,7 +656,8 @@ impl MeanCorrection {
             MeanCorrection::Offset => x,
             MeanCorrection::Rebound { below_mg_dl } => x * (below_mg_dl - (pair.m0 - pair.beta * pair.j)).max(0.0),
         };
-        PairForecast { m0: pair.m0 + shift, ..*pair }
+        // The candidates are of the beta-only mixture: a whole fit's own figures would not move.
+        PairForecast { m0: pair.m0 + shift, whole_fit_below: None, ..*pair }
     }
 }
 
@@ -860,6 +869,18 @@ mod tests {
         assert!(one_sided(&[row(0.01, 0.01), row(0.045, 0.02)], 30));
         // Deciles of fewer than 30 cases do not count.
         assert!(one_sided(&[ReliabilityRow { n: 10, ..row(0.05, 0.5) }], 30));
+    }
+
+    #[test]
+    fn with_no_low_seen_the_mean_figure_must_stay_below_the_rule_of_three() {
+        let known = Spread { omega_per_sqrt_h: 0.0, se_scale: 1.0, effective_age_h: 0.0 };
+        // 1,000 pairs, every reading far above 80; figures of about 0.1% pass, 1% does not.
+        let at = |m0: f64| (0..1000).map(|_| case(m0, 0.0, 10.0, 1.0, 0.0, 1.0, 200.0)).collect::<Vec<_>>();
+        let small = assess(&at(111.0), known, None);
+        let large = assess(&at(103.3), known, None);
+        assert!(small.observed[1] <= 0.0 && small.mean_predicted[1] < 0.003, "{:?}", small.mean_predicted);
+        assert!(large.mean_predicted[1] > 0.005, "{:?}", large.mean_predicted);
+        assert!(small.mean_within()[1] && !large.mean_within()[1]);
     }
 
     #[test]

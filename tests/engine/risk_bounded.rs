@@ -649,3 +649,48 @@ fn with_a_wards_recalibration_the_bound_holds_the_shown_figure_at_alpha() {
         }
     }
 }
+
+#[test]
+fn a_recalibration_with_its_band_loosens_the_bound_at_most_twofold_and_never_checks_later() {
+    use glycemic_cds::control::{ControllerDetail, LogisticMap, Recalibration};
+    let plain = RiskSettings { omega_per_sqrt_h: 0.0, equilibrium_floor_mg_dl: 40.0, ..RiskSettings::default() };
+    let inputs = worked_inputs(20.0);
+    let advise = |risk: &RiskSettings| risk_bounded_lqg(&inputs, LqrWeights::default(), risk, &Envelope::default());
+    let u_max = |risk: &RiskSettings| match advise(risk).detail {
+        ControllerDetail::RiskBounded { bounds, .. } => bounds.u_max,
+        other => panic!("{other:?}"),
+    };
+    let with = |map: LogisticMap| RiskSettings {
+        recalibration: Some(Recalibration { below_70: None, below_80: Some(map) }),
+        ..plain
+    };
+    let horizon = inputs.hold_h + plain.late_margin_h;
+    let o = Outlook::new(inputs.params, inputs.estimate, 20.0, 0.0, None, false, &plain);
+    // A fitted map's band: the figures a third of the model's at the point fit, its band above.
+    let banded =
+        LogisticMap { intercept: -(3f64.ln()), slope: 1.0, covariance: [0.09, -0.01, 0.004], pairs: 5000, events: 40 };
+    banded.check().unwrap();
+    let risk = with(banded);
+    let model_alpha = risk.model_alpha();
+    assert!(model_alpha > plain.alpha && model_alpha <= 2.0 * plain.alpha + 1e-15, "{model_alpha}");
+    // The band lies above the point fit, so the model's accepted chance is below 3 alpha.
+    assert!((banded.apply(model_alpha) - plain.alpha).abs() < 1e-9 || model_alpha >= 2.0 * plain.alpha - 1e-15);
+    assert!((u_max(&risk) - o.u_max(80.0, model_alpha, horizon)).abs() < 1e-9);
+    // A map that says the model over-states 20-fold is held at twice alpha.
+    let twenty = LogisticMap { intercept: -(20f64.ln()), covariance: [0.0; 3], ..banded };
+    assert!((with(twenty).model_alpha() - 2.0 * plain.alpha).abs() < 1e-15);
+    assert!((u_max(&with(twenty)) - o.u_max(80.0, 2.0 * plain.alpha, horizon)).abs() < 1e-9);
+    // One that says the model under-states: a lower bound and a check no later than without.
+    let doubling = LogisticMap { intercept: 2f64.ln(), covariance: [0.0; 3], ..banded };
+    let (tight, loose) = (advise(&with(doubling)), advise(&plain));
+    assert!(tight.rate_u_per_h <= loose.rate_u_per_h);
+    assert!(tight.next_check_after_h <= loose.next_check_after_h + 1e-12);
+    println!(
+        "model alpha {model_alpha:.4} (banded), next check {} h with the doubling map, {} h without",
+        tight.next_check_after_h, loose.next_check_after_h
+    );
+    // A settings file may not carry a map for a limit it was not fitted on.
+    let elsewhere = RiskSettings { low_mg_dl: 100.0, ..with(banded) };
+    assert!(elsewhere.check().unwrap_err().contains("low_mg_dl"));
+    with(banded).check().unwrap();
+}

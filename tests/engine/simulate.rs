@@ -358,6 +358,10 @@ fn calibrate_reads_the_same_pairs_from_a_windows_file_and_from_the_audit_log() {
     let c = read(&again);
     let before = c["calibration"]["before"]["omega_per_sqrt_h"].as_f64().unwrap();
     assert!((before - omega(&a)).abs() < 1e-12, "the loaded omega is the one assessed before");
+    // A loaded recalibration is assessed as shown; the one learned again is fitted on the
+    // model's own figures, so it does not depend on the map in force (the pairs are the same).
+    assert_eq!(c["calibration"]["before"]["recalibrated"].as_bool(), Some(a["risk"].get("recalibration").is_some()));
+    assert_eq!(c["risk"].get("recalibration"), a["risk"].get("recalibration"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 

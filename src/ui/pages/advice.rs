@@ -363,7 +363,7 @@ fn recalibration_words(r: Option<&serde_json::Value>) -> String {
         return String::new();
     }
     format!(
-        " The chances of a low are recalibrated to this ward's outcomes ({}), at the upper end of what those outcomes allow.",
+        " The chances of a low are recalibrated to this ward's outcomes ({}), each taken at the upper end of its 90% band.",
         learned.join("; ")
     )
 }
