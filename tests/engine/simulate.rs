@@ -556,3 +556,59 @@ fn without_bg_at_feed_changes_the_arms_decide_there_but_measure_only_where_the_c
     assert!(feed_only >= 4, "the cohort has nutrition changes between checks ({feed_only})");
     assert!(fewer >= 2, "fewer BG checks without them ({fewer} patients)");
 }
+
+/// Without a BG at a nutrition change, a decision there is made on a reading the chart has
+/// acted on already: where the chart's advice on that window gives dextrose, none is given
+/// again, and where the model gives no advice the rate in force runs on.
+#[test]
+fn without_bg_at_feed_changes_an_old_reading_gets_no_second_dextrose_and_a_fallback_keeps_the_rate() {
+    let cohort = generate(CohortSettings {
+        patients: 200,
+        groups: 20,
+        seed: 3,
+        meter_cv: 0.05,
+        si_drift: 0.3,
+        counter_regulation_per_min: 0.0,
+    });
+    let charts = Charts::shipped();
+    let settings = [AdviceSettings::default()];
+    let (mut old_dextrose, mut fallbacks) = (0, 0);
+    for chart_id in ["A", "B"] {
+        let chart = charts.get(chart_id).unwrap();
+        for p in &cohort.patients {
+            let schedule = &cohort.schedules[p.group];
+            let forecast =
+                Measurement { bg_at_feed_changes: false, keep_windows: true, ..Measurement::with_noise(0.05) };
+            let o = run_patient(p, schedule, chart, &settings, forecast).unwrap();
+            let arm = &o.controller_arms[0].arm;
+            for (k, (w, i)) in arm.windows.iter().zip(&arm.interventions).enumerate() {
+                // A decision whose window's last BG is older than the decision: a nutrition
+                // change decided from the forecast.
+                let latest = w.data.glucose.last().unwrap().t_h;
+                if latest > -1e-9 {
+                    continue;
+                }
+                let chart_advice = glycemic_cds::advice::decide(w, chart, &settings[0]).unwrap().chart;
+                if chart_advice.dextrose_g.is_some() {
+                    old_dextrose += 1;
+                    assert_eq!(i.dextrose_g, None, "patient {} at {}: dextrose again on an old reading", p.id, i.t_h);
+                }
+                if i.fallback {
+                    fallbacks += 1;
+                    let before = if k == 0 { None } else { Some(arm.interventions[k - 1].rate_u_per_h) };
+                    assert!(
+                        before.is_none_or(|r| (r - i.rate_u_per_h).abs() < 1e-9),
+                        "patient {} at {}: a fallback on an old reading changed the rate",
+                        p.id,
+                        i.t_h
+                    );
+                }
+            }
+        }
+    }
+    println!(
+        "decisions on an old reading where the chart would give dextrose: {old_dextrose}; fallbacks there: {fallbacks}"
+    );
+    assert!(old_dextrose >= 1, "the cohort has a decision on an old low reading");
+    assert!(fallbacks >= 1, "the cohort has a fallback on an old reading");
+}
