@@ -475,14 +475,14 @@ pub fn assess(pairs: &[PairForecast], spread: Spread, recalibration: Option<&Rec
         histogram[((u * 10.0) as usize).min(9)] += 1.0 / n.max(1) as f64;
     }
     let (ks_statistic, ks_p_value) = ks_uniform(pit);
-    let shown = |limit: f64| shown_cases(pairs, limit, spread, recalibration);
-    let table = |limit: f64| reliability(shown(limit));
-    let mean = |limit: f64| {
-        let c = shown(limit);
+    // Each limit's figures once: its mean figure and share, then its table.
+    let summary = |limit: f64| {
+        let c = shown_cases(pairs, limit, spread, recalibration);
         let n = c.len().max(1) as f64;
-        (c.iter().map(|c| c.0).sum::<f64>() / n, c.iter().filter(|c| c.1).count() as f64 / n)
+        let means = (c.iter().map(|c| c.0).sum::<f64>() / n, c.iter().filter(|c| c.1).count() as f64 / n);
+        (means, reliability(c))
     };
-    let ((m70, o70), (m80, o80)) = (mean(70.0), mean(80.0));
+    let (((m70, o70), reliability_70), ((m80, o80), reliability_80)) = (summary(70.0), summary(80.0));
     Assessment {
         omega_per_sqrt_h: spread.omega_per_sqrt_h,
         se_scale: spread.se_scale,
@@ -490,8 +490,8 @@ pub fn assess(pairs: &[PairForecast], spread: Spread, recalibration: Option<&Rec
         pit_histogram: histogram,
         ks_statistic,
         ks_p_value,
-        reliability_70: table(70.0),
-        reliability_80: table(80.0),
+        reliability_70,
+        reliability_80,
         recalibrated: recalibration.is_some_and(|r| !r.is_identity()),
         mean_predicted: [m70, m80],
         observed: [o70, o80],

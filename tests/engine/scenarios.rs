@@ -28,14 +28,7 @@ fn run(
     schedule: impl Fn(&mut Schedule),
     measurement: Measurement,
 ) -> Vec<PatientOutcome> {
-    let cohort = generate(CohortSettings {
-        patients: 20,
-        groups: 5,
-        seed: 41,
-        meter_cv: 0.0,
-        si_drift: 0.0,
-        counter_regulation_per_min: 0.0,
-    });
+    let cohort = scenario_cohort();
     let charts = Charts::shipped();
     let chart = charts.get("A").unwrap();
     cohort
@@ -265,14 +258,7 @@ fn a_feed_restarted_after_hours_off_is_met_with_insulin_at_the_restart_itself() 
 fn a_dextrose_rescue_in_the_window() {
     use glycemic_cds::sim::icumm::VirtualPatient;
     use glycemic_cds::window::{DextroseRecord, GlucoseRecord, InsulinRecord, NutritionRecord, Window, WindowRequest};
-    let cohort = generate(CohortSettings {
-        patients: 20,
-        groups: 5,
-        seed: 41,
-        meter_cv: 0.0,
-        si_drift: 0.0,
-        counter_regulation_per_min: 0.0,
-    });
+    let cohort = scenario_cohort();
     let charts = Charts::shipped();
     let chart = charts.get("A").unwrap();
     // What the model makes of the record is seen in the paper's envelope: in the clinical one
@@ -423,4 +409,16 @@ fn a_dextrose_rescue_in_the_window() {
     // Where the fitted equilibrium lies above the reading the forecast rises even so (3 of 17).
     assert!(5 * falling >= 4 * cases, "the forecast falls back from the reading in {falling} of {cases}");
     assert!(held_after_low >= cases, "the clinical envelope held {held_after_low} decisions");
+}
+
+/// The scenarios' cohort: 20 patients in 5 groups, exact meter, constant sensitivity.
+fn scenario_cohort() -> glycemic_cds::sim::cohort::Cohort {
+    generate(CohortSettings {
+        patients: 20,
+        groups: 5,
+        seed: 41,
+        meter_cv: 0.0,
+        si_drift: 0.0,
+        counter_regulation_per_min: 0.0,
+    })
 }
