@@ -81,13 +81,16 @@ info:
     none` gives the paper's maximum-likelihood fit, as before, and so does `--controller paper`.
     No field was added, removed or renamed.
 
-    The whole fit's spread (`spec/risk-aware.md` Revision 3, R8; not yet the default): a risk
-    settings file with `"spread": "whole_fit"` makes the figures, the chance constraint and the
-    next check carry the uncertainty of all four fitted parameters rather than of insulin
-    sensitivity alone (with `covariance_scale`, kappa of the whole fit, default 1). Then one
-    optional field is added, `lqg.risk.lqg_beta_only`: the advised rate's figures as before, for
-    comparison. The settings in every audit record gain `spread` and `covariance_scale`. Without
-    the setting nothing changes. A settings file may also set `"hold_in_range": true` (measured,
+    The whole fit's spread (`spec/risk-aware.md` Revision 3, R8; the default since engine
+    msg-lqg 8): the figures, the chance constraint and the next check carry the uncertainty of
+    all four fitted parameters rather than of insulin sensitivity alone (the nested posterior,
+    `"spread": "whole_fit_nested"` in the settings; with `covariance_scale`, kappa of the whole
+    fit, default 1). So one optional field, `lqg.risk.lqg_beta_only`, is now present by default
+    under the risk-bounded controller: the advised rate's figures with Revision 2's spread, for
+    comparison, never used for a decision. The figures themselves keep their names and meaning;
+    their values change (in stable windows the chance of a low at the rate in force falls to
+    near zero). A settings file with `"spread": "beta_only"` gives Revision 2's figures and no
+    `lqg_beta_only`. The settings in every audit record carry `spread` and `covariance_scale`. A settings file may also set `"hold_in_range": true` (measured,
     off by default): a patient inside the target whose forecast under the rate in force stays
     there until the check keeps that rate; the record's settings then carry `hold_in_range`
     (absent when false, so records under the shipped settings are unchanged).
@@ -1112,10 +1115,10 @@ components:
                 lqg_beta_only:
                   $ref: '#/components/schemas/RiskOfRate'
                   description: |
-                    Present only when the risk settings carry the whole fit's spread (`"spread":
-                    "whole_fit"`, msg-lqg 6 since this version): the advised rate's figures with the
-                    uncertainty of insulin sensitivity alone, as every figure was before, for
-                    comparison. Never used for a decision.
+                    Present when the risk settings carry the whole fit's spread (the default since
+                    engine msg-lqg 8; absent under `"spread": "beta_only"`): the advised rate's
+                    figures with the uncertainty of insulin sensitivity alone, as every figure was
+                    before, for comparison. Never used for a decision.
         - type: object
           additionalProperties: false
           required: [status, reason, message]

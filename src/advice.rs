@@ -27,7 +27,7 @@ use crate::wording::Wording;
 /// The engine's version, reported with every recommendation; the number after `msg-lqg` changes
 /// whenever the method's numbers can change.
 pub fn engine_version() -> String {
-    format!("glycemic-cds {} (msg-lqg 7)", env!("CARGO_PKG_VERSION"))
+    format!("glycemic-cds {} (msg-lqg 8)", env!("CARGO_PKG_VERSION"))
 }
 
 /// Settings of the whole recommendation; recorded with every audit record.

@@ -202,6 +202,14 @@ pub fn report(c: &Calibration) -> String {
             hist.join(" ")
         );
     }
+    if c.before.spread != crate::control::SpreadMethod::BetaOnly {
+        out += &format!(
+            "\nThe settings carry the whole fit's spread: omega and kappa above are theirs, not fitted (calibrate does \
+             not refit them for the whole fit yet; its covariance_scale stays {}), and the log-likelihood and PIT are \
+             of the beta-only forecast. The reliability tables below are of the whole fit's figures.\n",
+            c.before.covariance_scale
+        );
+    }
     let mut shown = vec![("before", &c.assessment_before)];
     if c.assessment_after.recalibrated {
         shown.push(("with the fitted spread alone", &c.assessment_spread));

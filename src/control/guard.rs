@@ -342,8 +342,13 @@ impl Guard {
         }
     }
 
-    /// The value of a bound (U/h), for the guards that have one.
+    /// The value of a bound (U/h), for the guards that have one (and it is finite: a chance
+    /// constraint that no rate meets may leave its root unbounded).
     pub fn value_u_per_h(&self) -> Option<f64> {
+        self.raw_value_u_per_h().filter(|v| v.is_finite())
+    }
+
+    fn raw_value_u_per_h(&self) -> Option<f64> {
         match self {
             Guard::Bound { value_u_per_h, .. } => Some(*value_u_per_h),
             Guard::RiskAtZeroInsulin { u_max_u_per_h, .. } => Some(*u_max_u_per_h),
@@ -374,5 +379,21 @@ impl Guard {
                 | Guard::ConfirmLatestReading { .. }
                 | Guard::Hypoglycaemia { .. }
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Guard;
+
+    /// A chance constraint no rate meets may leave its root unbounded: the guard is kept, its
+    /// value is not reported (JSON has no infinity, and the schema a number); a finite one is.
+    #[test]
+    fn a_guards_value_is_reported_only_when_finite() {
+        let at = |u: f64| Guard::RiskAtZeroInsulin { u_max_u_per_h: u, low_mg_dl: 80.0, alpha: 0.05 };
+        assert_eq!(at(-16.5).value_u_per_h(), Some(-16.5));
+        assert_eq!(at(f64::NEG_INFINITY).value_u_per_h(), None);
+        assert_eq!(at(f64::NAN).value_u_per_h(), None);
+        assert_eq!(at(f64::NAN).code(), "risk_at_zero_insulin");
     }
 }

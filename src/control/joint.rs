@@ -87,6 +87,9 @@ impl Side {
     }
 }
 
+/// The weight below which a node of the nested posterior is left out of a chance.
+const NODE_WEIGHT_FLOOR: f64 = 1e-10;
+
 /// The points of one chance, placed ([`JointOutlook::placed`]): for each, its weight, the mean
 /// without insulin, the fall of the mean per unit of the insulin's scale (per U/h of a
 /// constant rate), and the standard deviation: fixed (importance sampling), or with the nested
@@ -405,20 +408,27 @@ impl JointOutlook {
         limit: f64,
         side: Side,
     ) -> PlacedPoints {
+        // Nodes of no weight at this temper (below 1e-10 each, so under 1e-7 in all) are left
+        // out: they cannot move a figure, and most of a chance's cost is in its points.
         let weights = nested.weights(self.temper);
-        let count = nested.nodes.len() as f64;
+        let kept = || nested.nodes.iter().zip(weights.iter().copied()).filter(|n| n.1 >= NODE_WEIGHT_FLOOR);
+        let count = kept().count() as f64;
         let drift = self.omega2 * (self.effective_age_h + t);
         let (e1, e2) = ((0.5 * drift).exp(), drift.exp());
         let (x, p0, d) = (self.start.mean_mg_dl, self.start.var_mg2_dl2, self.nutrition_mg_dl_per_h);
-        let points = nested
-            .nodes
-            .iter()
-            .zip(weights)
+        // The nodes come in runs of one gamma: its terms are computed once a run.
+        let mut last: Option<(f64, [f64; 3])> = None;
+        let points = kept()
             .map(|(node, w)| {
                 let g = node.gamma_per_h;
-                let a = (-g * t).exp();
-                let oma = -(-g * t).exp_m1();
-                let j = insulin_integral(insulin, g, t).0;
+                let [a, oma, j] = match last {
+                    Some((at, terms)) if at.to_bits() == g.to_bits() => terms,
+                    _ => {
+                        let terms = [(-g * t).exp(), -(-g * t).exp_m1(), insulin_integral(insulin, g, t).0];
+                        last = Some((g, terms));
+                        terms
+                    }
+                };
                 let [mg, mb] = node.mean;
                 let c = node.covariance.map(|row| row.map(|v| v * self.temper));
                 let var_b = (c[1][1] + mb * mb) * e2 * e2 - mb * mb * e2;

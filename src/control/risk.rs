@@ -103,17 +103,19 @@ pub struct RiskSettings {
 pub enum SpreadMethod {
     /// The posterior of `(ln G_b, ln gamma, ln beta, ln sigma)` from the fit's observed
     /// information (and the prior's precision), with the drift of `ln beta`
-    /// ([`super::JointOutlook`]).
+    /// ([`super::JointOutlook`]), by importance sampling. Measured, not the default: the normal in
+    /// the logs follows the ridge's tangent, and stable windows get P(BG < 70) of 0.5-4% under
+    /// the shipped prior where the exact posterior gives under 0.001%.
     WholeFit,
     /// The same posterior kept nested ([`crate::model::nested_posterior`]): exact in `(G_b,
-    /// beta)` given `(gamma, sigma)`, a rule over those two and bins of `ln beta`. Measured,
-    /// not yet adopted: it ends the stable windows' false alarm, and misses its check against
-    /// the exact posterior in 2 of 90 cases (worst 1.11 of the tolerance, over-statements;
-    /// `tests/engine/joint_spread.rs`); where it cannot be built, the whole fit's method.
+    /// beta)` given `(gamma, sigma)`, an adaptive rule over those two and bins of `ln beta`
+    /// (R8's check against the exact posterior: `tests/engine/joint_spread.rs`). The default;
+    /// where it cannot be built (a node without a conditional mode), the whole fit's method.
+    #[default]
     WholeFitNested,
     /// `ln beta` alone, the others held at their fit, by 20-node Gauss-Hermite quadrature
-    /// (Revision 2); `se_scale` is its kappa.
-    #[default]
+    /// (Revision 2); `se_scale` is its kappa. Kept for comparison: the record shows its figures
+    /// beside the whole fit's.
     BetaOnly,
 }
 

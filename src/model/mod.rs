@@ -33,7 +33,10 @@ pub use fit::{
 };
 pub use forecast::{ForecastPoint, StateEstimate, forecast, predict_state};
 pub use likelihood::{last_innovation_z, neg_log_likelihood, step};
-pub use nested::{NODE_WIDEN, NestedNode, NestedPosterior, conditional_normal, gauss_hermite_rule, nested_posterior};
+pub use nested::{
+    NODE_WIDEN, NestedNode, NestedPosterior, NestedRule, conditional_normal, gauss_hermite_rule, nested_posterior,
+    nested_posterior_with,
+};
 pub use prior::{
     LN_BETA, Learned, MIN_PRIOR_PATIENTS, PRIOR_FORMAT, PRIOR_PARAMETERS, Prior, PriorError, PriorFile,
     PriorProvenance, population_prior,

@@ -10,16 +10,27 @@
 //! the exact posterior gives under 0.001%; `tests/engine/stable_windows.rs`).
 //!
 //! So the posterior is kept nested: over `(ln gamma, ln sigma)` a product Gauss-Hermite rule
-//! (9 x 5 nodes) placed on their normal marginal from the observed information, widened by
-//! [`NODE_WIDEN`], each node weighted by the ratio of the posterior's density there to that
-//! normal's (an importance correction, so the rule follows a skewed marginal). At each
-//! `(gamma, sigma)`, `ln beta`'s conditional density is taken on a fine grid (48 cells over its
-//! Laplace mode plus and minus 6 of its spreads), `G_b` integrated at each cell by Laplace
-//! about its mode given `beta` (exact for the likelihood's part, which is normal in `G_b`), and
-//! the cells are gathered into 8 bins: a bin is one node, its mass the cells', `(G_b, beta)`
-//! normal over it in linear coordinates with the cells' moments. A forecast's mean is linear in
-//! `(G_b, beta)` given `gamma`, so the chance at each node is one normal probability
-//! ([`crate::control::joint`]), smooth in the rate.
+//! (13 x 7 nodes, [`NestedRule`]) placed on a normal widened by [`NODE_WIDEN`], each node
+//! weighted by the ratio of the posterior's density there to that normal's (an importance
+//! correction, so the rule follows a skewed marginal). The normal is first the marginal from the
+//! observed information; the nodes are then placed again on the moments they measure (their
+//! Laplace weights), at most twice, while those are off by a fifth of a spread or a quarter in
+//! a spread (an adaptive rule: at a fit on a bound, or where the ridge curves, the observed
+//! information misplaces the marginal; one window's fit at a basal glucose of 40 mg/dL had its
+//! weight on 3 of 9 nodes and a chance 21% over the exact one, 2% after). At each `(gamma,
+//! sigma)` whose Laplace weight is not negligible ([`NEGLIGIBLE`]), `ln beta`'s conditional
+//! density is taken on a fine grid (48 cells over its Laplace mode plus and minus 6 of its
+//! spreads), `G_b` integrated at each cell by Laplace about its mode given `beta` (exact for the
+//! likelihood's part, which is normal in `G_b`), and the cells are gathered into 12 bins: a bin
+//! is one node, its mass the cells', `(G_b, beta)` normal over it in linear coordinates with the
+//! cells' moments. A forecast's mean is linear in `(G_b, beta)` given `gamma`, so the chance at
+//! each node is one normal probability ([`crate::control::joint`]), smooth in the rate.
+//!
+//! The rule's sizes were chosen on R8's check (`tests/engine/joint_spread.rs`, 1,000,000
+//! reference draws): 9 x 5 nodes and 8 bins, placed once, left 2 of 94 cases outside the
+//! tolerance; the bins' count moved the figures at high rates (0.220 against 0.200 exact with
+//! 8, 0.201 with 12-16), the outer rule's those 4 h out (0.0101 against 0.0066 at 9 x 5, 0.0065
+//! at 13 x 7).
 //!
 //! Measured, and why `ln beta` is not a normal at each node (the first version): where `beta`
 //! is loosely known its conditional is skewed and wide (a spread of 0.9 in `ln beta` at one
@@ -36,14 +47,55 @@ use super::{EventGrid, Params, Prior};
 /// covered (the weights correct for the widening).
 pub const NODE_WIDEN: f64 = 1.3;
 
-/// Nodes along `ln gamma` and `ln sigma`.
-const GAMMA_NODES: usize = 9;
-const SIGMA_NODES: usize = 5;
-/// Along `ln beta` at each `(gamma, sigma)`: cells over its mode plus and minus [`BETA_SPAN`]
-/// of its conditional spread, gathered into bins (each bin a node).
-const BETA_CELLS: usize = 48;
-const BETA_BINS: usize = 8;
-const BETA_SPAN: f64 = 6.0;
+/// The sizes of the nested posterior's rules. [`NestedRule::default`] is the one the service
+/// uses; others are for measuring how the figures move with the rule (`tests/engine/joint_spread.rs`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NestedRule {
+    /// Gauss-Hermite nodes along `ln gamma`.
+    pub gamma_nodes: usize,
+    /// Gauss-Hermite nodes along `ln sigma`.
+    pub sigma_nodes: usize,
+    /// The widening of the normal marginal the nodes are placed on ([`NODE_WIDEN`]).
+    pub widen: f64,
+    /// Cells along `ln beta` at each `(gamma, sigma)`, over its mode plus and minus `beta_span`
+    /// of its conditional spread.
+    pub beta_cells: usize,
+    /// Bins the cells are gathered into (each bin a node); divides `beta_cells`.
+    pub beta_bins: usize,
+    /// The cells' span, in conditional spreads either side of the mode.
+    pub beta_span: f64,
+    /// At most this many times the nodes are placed again on the moments of `(ln gamma, ln
+    /// sigma)` the last placement measured, while those are off its normal by more than
+    /// [`PLACEMENT_SHIFT`] of a spread or [`PLACEMENT_SCALE`] in a spread (an adaptive rule: the
+    /// observed information at the fit misplaces the marginal where the fit is at a bound or the
+    /// ridge curves). 0: placed once, on the observed information.
+    pub replacements: usize,
+}
+
+/// How far (in the measured spreads) the measured mean of `ln gamma` or `ln sigma` may be from
+/// the placement's centre before the nodes are placed again.
+pub const PLACEMENT_SHIFT: f64 = 0.2;
+/// The log of the share of the largest node's Laplace-estimated weight below which a node of
+/// `(gamma, sigma)` is left out (e^-40, about 4e-18; tempered fourfold, e^-10: nothing a figure can show).
+pub const NEGLIGIBLE: f64 = 40.0;
+
+/// The ratio of a measured spread to the placement's (unwidened) above which, or below whose
+/// inverse, the nodes are placed again.
+pub const PLACEMENT_SCALE: f64 = 1.25;
+
+impl Default for NestedRule {
+    fn default() -> Self {
+        Self {
+            gamma_nodes: 13,
+            sigma_nodes: 7,
+            widen: NODE_WIDEN,
+            beta_cells: 48,
+            beta_bins: 12,
+            beta_span: 6.0,
+            replacements: 2,
+        }
+    }
+}
 
 /// One node of the nested posterior.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -104,12 +156,16 @@ pub fn gauss_hermite_rule(n: usize) -> Vec<(f64, f64)> {
 /// A Gauss-Hermite rule: `(point, weight)` pairs.
 type Rule = Vec<(f64, f64)>;
 
-fn rules() -> &'static (Rule, Rule) {
+/// The default rule's Gauss-Hermite rules, built once.
+fn default_rules() -> &'static (Rule, Rule) {
     static RULES: std::sync::OnceLock<(Rule, Rule)> = std::sync::OnceLock::new();
-    RULES.get_or_init(|| (gauss_hermite_rule(GAMMA_NODES), gauss_hermite_rule(SIGMA_NODES)))
+    RULES.get_or_init(|| {
+        let r = NestedRule::default();
+        (gauss_hermite_rule(r.gamma_nodes), gauss_hermite_rule(r.sigma_nodes))
+    })
 }
 
-/// The nested posterior of the fit `params` of `grid`, with `prior` (none: flat in the logs),
+/// The nested posterior of the fit `params` of `grid`, with `prior` (none: not built),
 /// its nodes placed on the `(ln gamma, ln sigma)` block of `covariance` (the observed
 /// information's inverse, [`super::posterior_covariance`]). `None` when a node's conditional
 /// has no mode (without a prior, along a ridge the data leave open) or the block is not a
@@ -120,45 +176,190 @@ pub fn nested_posterior(
     prior: Option<&Prior>,
     covariance: &nalgebra::Matrix4<f64>,
 ) -> Option<NestedPosterior> {
-    let w2 = NODE_WIDEN * NODE_WIDEN;
-    let (c11, c12, c22) = (covariance[(1, 1)] * w2, covariance[(1, 3)] * w2, covariance[(3, 3)] * w2);
-    if !(c11 > 0.0 && c22 > 0.0 && c12.is_finite()) {
+    nested_posterior_with(grid, params, prior, covariance, &NestedRule::default())
+}
+
+/// [`nested_posterior`] with the rule `rule`.
+pub fn nested_posterior_with(
+    grid: &EventGrid,
+    params: &Params,
+    prior: Option<&Prior>,
+    covariance: &nalgebra::Matrix4<f64>,
+    rule: &NestedRule,
+) -> Option<NestedPosterior> {
+    // Without a prior the exact posterior need not be proper (see [`Node`]): not built, and the
+    // whole fit falls back to its normal approximation.
+    prior?;
+    if rule.beta_bins == 0
+        || !rule.beta_cells.is_multiple_of(rule.beta_bins)
+        || rule.gamma_nodes == 0
+        || rule.sigma_nodes == 0
+    {
         return None;
     }
+    let block = [covariance[(1, 1)], covariance[(1, 3)], covariance[(3, 3)]];
+    if !(block[0] > 0.0 && block[2] > 0.0 && block[1].is_finite()) {
+        return None;
+    }
+    let mut placement = Placement { centre: [params.gamma_per_h.ln(), params.sigma_mg_dl.ln()], covariance: block };
+    let mut screened = screen(grid, params, prior, &placement, rule)?;
+    for _ in 0..rule.replacements {
+        let Some(next) = placement.measured(&screened) else { break };
+        // A placement whose nodes fail keeps the last one's.
+        match screen(grid, params, prior, &next, rule) {
+            Some(better) => {
+                screened = better;
+                placement = next;
+            }
+            None => break,
+        }
+    }
+    let nodes = bins(&screened, prior, rule)?;
+    Some(NestedPosterior { nodes })
+}
+
+/// The normal over `(ln gamma, ln sigma)` the nodes are placed on (before the rule's widening):
+/// its centre and covariance `[var ln gamma, cov, var ln sigma]`.
+#[derive(Debug, Clone, Copy)]
+struct Placement {
+    centre: [f64; 2],
+    covariance: [f64; 3],
+}
+
+impl Placement {
+    /// The posterior's moments of `(ln gamma, ln sigma)` over the screened nodes (their Laplace
+    /// weights), as a placement, when they
+    /// are off this one by more than [`PLACEMENT_SHIFT`] or [`PLACEMENT_SCALE`]; `None` when it
+    /// fits. Each spread moves at most twofold at a time, and the correlation is kept within
+    /// 0.95, so that a placement whose weight fell on one node is narrowed, not collapsed.
+    fn measured(&self, screened: &[Screened]) -> Option<Self> {
+        let top = screened.iter().map(|n| n.laplace).fold(f64::NEG_INFINITY, f64::max);
+        let raw: Vec<f64> = screened.iter().map(|n| (n.laplace - top).exp()).collect();
+        let total: f64 = raw.iter().sum();
+        let (mut m, mut second) = ([0.0f64; 2], [0.0f64; 3]);
+        for (n, w) in screened.iter().zip(&raw) {
+            let (w, x) = (w / total, [n.ln_gamma, n.ln_sigma]);
+            m[0] += w * x[0];
+            m[1] += w * x[1];
+            second[0] += w * x[0] * x[0];
+            second[1] += w * x[0] * x[1];
+            second[2] += w * x[1] * x[1];
+        }
+        let var = [second[0] - m[0] * m[0], second[2] - m[1] * m[1]];
+        let old_sd = [self.covariance[0].sqrt(), self.covariance[2].sqrt()];
+        let sd: [f64; 2] = std::array::from_fn(|i| var[i].max(0.0).sqrt().clamp(0.5 * old_sd[i], 2.0 * old_sd[i]));
+        if !(m.iter().chain(&sd).all(|v| v.is_finite())) {
+            return None;
+        }
+        let shifted = (0..2).any(|i| (m[i] - self.centre[i]).abs() > PLACEMENT_SHIFT * sd[i]);
+        let scaled = (0..2).any(|i| !(1.0 / PLACEMENT_SCALE..=PLACEMENT_SCALE).contains(&(sd[i] / old_sd[i])));
+        if !(shifted || scaled) {
+            return None;
+        }
+        let raw = var[0].max(0.0).sqrt() * var[1].max(0.0).sqrt();
+        let rho = if raw > 0.0 { ((second[1] - m[0] * m[1]) / raw).clamp(-0.95, 0.95) } else { 0.0 };
+        Some(Self { centre: m, covariance: [sd[0] * sd[0], rho * sd[0] * sd[1], sd[1] * sd[1]] })
+    }
+}
+
+/// One node of `(gamma, sigma)` of a placement, screened: its conditional mode of `(G_b,
+/// beta)` and the Laplace estimate of its log-weight.
+struct Screened {
+    sums: std::rc::Rc<Sums>,
+    ln_gamma: f64,
+    ln_sigma: f64,
+    /// The rule's log-weight over the placement's density ([`NestedNode::ln_rule`]).
+    outer: f64,
+    /// The likelihood's constant at the node.
+    constant: f64,
+    conditional: Conditional,
+    /// `outer` plus the Laplace estimate of the log-mass of `(G_b, beta)` at the node.
+    laplace: f64,
+}
+
+/// The `(gamma, sigma)` nodes of `rule` placed on `placement` (widened by the rule's
+/// `widen`), each with its conditional mode and Laplace weight (cheap: no bins of `ln beta`).
+/// `None` when a node's conditional has no mode.
+fn screen(
+    grid: &EventGrid,
+    params: &Params,
+    prior: Option<&Prior>,
+    placement: &Placement,
+    rule: &NestedRule,
+) -> Option<Vec<Screened>> {
+    let w2 = rule.widen * rule.widen;
+    let [c11, c12, c22] = placement.covariance.map(|c| c * w2);
     let l11 = c11.sqrt();
     let l21 = c12 / l11;
     let l22 = (c22 - l21 * l21).max(1e-6 * c22).sqrt();
-    let (g0, s0) = (params.gamma_per_h.ln(), params.sigma_mg_dl.ln());
-    let (gamma_rule, sigma_rule) = rules();
-    let mut nodes = Vec::with_capacity(GAMMA_NODES * SIGMA_NODES);
+    let [g0, s0] = placement.centre;
+    let built;
+    let (gamma_rule, sigma_rule) = if (rule.gamma_nodes, rule.sigma_nodes)
+        == (NestedRule::default().gamma_nodes, NestedRule::default().sigma_nodes)
+    {
+        let r = default_rules();
+        (&r.0, &r.1)
+    } else {
+        built = (gauss_hermite_rule(rule.gamma_nodes), gauss_hermite_rule(rule.sigma_nodes));
+        (&built.0, &built.1)
+    };
+    let mut screened = Vec::with_capacity(rule.gamma_nodes * rule.sigma_nodes);
     for &(vg, wg) in gamma_rule {
         let ln_gamma = g0 + l11 * vg;
-        let gamma = ln_gamma.exp();
-        let sums = sums_at(grid, gamma);
+        let sums = std::rc::Rc::new(sums_at(grid, ln_gamma.exp()));
         let mut start = [params.basal_glucose_mg_dl, params.beta_mg_dl_per_u];
         for &(vs, ws) in sigma_rule {
             let ln_sigma = s0 + l21 * vg + l22 * vs;
-            let node = Node { sums: &sums, e: (-2.0 * ln_sigma).exp(), ln_gamma, ln_sigma, prior };
+            let node = Node { sums: &sums, e: (-2.0 * ln_sigma).exp(), ln_gamma, ln_sigma, prior, rule };
             let conditional = node.mode(start)?;
             start = conditional.mode;
-            let outer = wg.ln() + ws.ln() + 0.5 * (vg * vg + vs * vs);
+            // The rule's weight over the density of the normal it was placed on; that normal's
+            // constant (its determinant) varies between placements, so it is kept.
+            let outer = wg.ln() + ws.ln() + 0.5 * (vg * vg + vs * vs) + (l11 * l22).ln();
             let constant = sums.half_ln_2pi_w + sums.k * ln_sigma;
-            for bin in node.beta_bins(&conditional)? {
-                nodes.push(NestedNode {
-                    gamma_per_h: gamma,
-                    sigma_mg_dl: ln_sigma.exp(),
-                    ln_rule: outer,
-                    ln_density: bin.ln_mass - constant,
-                    mean: bin.mean,
-                    covariance: bin.covariance,
-                });
-            }
+            let [[h11, h12], [_, h22]] = conditional.hessian;
+            let laplace = -node.objective(conditional.mode) - 0.5 * (h11 * h22 - h12 * h12).ln() - constant + outer;
+            screened.push(Screened {
+                sums: std::rc::Rc::clone(&sums),
+                ln_gamma,
+                ln_sigma,
+                outer,
+                constant,
+                conditional,
+                laplace,
+            });
         }
     }
-    if nodes.is_empty() {
-        return None;
+    Some(screened)
+}
+
+/// The nodes of the screened placement: the bins of `ln beta` at every `(gamma, sigma)` whose
+/// Laplace weight is within [`NEGLIGIBLE`] of the largest, the rest carrying no weight. `None`
+/// when a bin's density is not finite or no node is left.
+fn bins(screened: &[Screened], prior: Option<&Prior>, rule: &NestedRule) -> Option<Vec<NestedNode>> {
+    let top = screened.iter().map(|n| n.laplace).fold(f64::NEG_INFINITY, f64::max);
+    let mut nodes = Vec::with_capacity(screened.len() * rule.beta_bins);
+    for s in screened.iter().filter(|s| s.laplace >= top - NEGLIGIBLE) {
+        let node = Node {
+            sums: &s.sums,
+            e: (-2.0 * s.ln_sigma).exp(),
+            ln_gamma: s.ln_gamma,
+            ln_sigma: s.ln_sigma,
+            prior,
+            rule,
+        };
+        for bin in node.beta_bins(&s.conditional)? {
+            nodes.push(NestedNode {
+                gamma_per_h: s.ln_gamma.exp(),
+                sigma_mg_dl: s.ln_sigma.exp(),
+                ln_rule: s.outer,
+                ln_density: bin.ln_mass - s.constant,
+                mean: bin.mean,
+                covariance: bin.covariance,
+            });
+        }
     }
-    Some(NestedPosterior { nodes })
+    (!nodes.is_empty()).then_some(nodes)
 }
 
 /// The normal approximation of `(G_b, beta)` given `gamma` and `sigma` under the fit's
@@ -174,7 +375,9 @@ pub fn conditional_normal(
 ) -> Option<([f64; 2], [[f64; 2]; 2])> {
     let sums = sums_at(grid, gamma_per_h);
     let ln_sigma = sigma_mg_dl.ln();
-    let node = Node { sums: &sums, e: (-2.0 * ln_sigma).exp(), ln_gamma: gamma_per_h.ln(), ln_sigma, prior };
+    let rule = NestedRule::default();
+    let node =
+        Node { sums: &sums, e: (-2.0 * ln_sigma).exp(), ln_gamma: gamma_per_h.ln(), ln_sigma, prior, rule: &rule };
     let c = node.mode(start)?;
     let [[h11, h12], [_, h22]] = c.hessian;
     let det = h11 * h22 - h12 * h12;
@@ -198,13 +401,21 @@ struct Conditional {
 
 /// One node `(gamma, sigma)`: the objective `h(y) = S(y) / (2 sigma^2) + prior(ln y) + ln y_1 +
 /// ln y_2` over `y = (G_b, beta) > 0` (the last two terms: the density of the logs in linear
-/// coordinates), `e = 1 / sigma^2`.
+/// coordinates), `e = 1 / sigma^2`. Without a prior, `h(y) = S(y) / (2 sigma^2)`, flat in linear
+/// `(G_b, beta)`; but [`nested_posterior`] is not built without a prior, because neither flat
+/// measure gives a posterior to trust. Flat in the logs, the density `L / (G_b beta)` has
+/// infinite mass at `G_b -> 0` (measured: a maximum-likelihood fit at a basal glucose of 125
+/// mg/dL got 70% of its nodes' weight at 1e-5 mg/dL, and P(BG < 80 before the check) 0.49 at no
+/// insulin for a BG of 106 rising); flat in linear coordinates, a window whose insulin barely
+/// moved BG leaves a ridge of nearly equal likelihood down to `G_b -> 0` (a BG rising to 450
+/// mg/dL got `risk_at_zero_insulin`).
 struct Node<'a> {
     sums: &'a Sums,
     e: f64,
     ln_gamma: f64,
     ln_sigma: f64,
     prior: Option<&'a Prior>,
+    rule: &'a NestedRule,
 }
 
 impl Node<'_> {
@@ -214,11 +425,15 @@ impl Node<'_> {
         if !(y[0] > 0.0 && y[1] > 0.0) {
             return f64::INFINITY;
         }
-        let (u1, u2) = (y[0].ln(), y[1].ln());
-        0.5 * self.e * sum_of_squares(self.sums, y[0], y[1])
-            + self.prior.map_or(0.0, |p| p.neg_log_density(&[u1, self.ln_gamma, u2, self.ln_sigma]))
-            + u1
-            + u2
+        let likelihood = 0.5 * self.e * sum_of_squares(self.sums, y[0], y[1]);
+        match self.prior {
+            Some(p) => {
+                let (u1, u2) = (y[0].ln(), y[1].ln());
+                likelihood + p.neg_log_density(&[u1, self.ln_gamma, u2, self.ln_sigma]) + u1 + u2
+            }
+            // Flat in linear `(G_b, beta)` (see [`Node`]).
+            None => likelihood,
+        }
     }
 
     /// The gradient, the Hessian, and its Gauss-Newton part (the likelihood's, plus the prior's
@@ -229,12 +444,14 @@ impl Node<'_> {
     fn derivatives(&self, y: [f64; 2]) -> ([f64; 2], [[f64; 2]; 2], [[f64; 2]; 2]) {
         let (e, sums) = (self.e, self.sums);
         let [m11, m12, m22] = sums.m;
+        // The Jacobian of the logs, with a prior (over the logs) only.
+        let jacobian = if self.prior.is_some() { 1.0 } else { 0.0 };
         let mut g = [
-            e * (m11 * y[0] + m12 * y[1] - sums.b[0]) + 1.0 / y[0],
-            e * (m12 * y[0] + m22 * y[1] - sums.b[1]) + 1.0 / y[1],
+            e * (m11 * y[0] + m12 * y[1] - sums.b[0]) + jacobian / y[0],
+            e * (m12 * y[0] + m22 * y[1] - sums.b[1]) + jacobian / y[1],
         ];
         let mut gn = [[e * m11, e * m12], [e * m12, e * m22]];
-        let mut h = [[gn[0][0] - 1.0 / (y[0] * y[0]), gn[0][1]], [gn[1][0], gn[1][1] - 1.0 / (y[1] * y[1])]];
+        let mut h = [[gn[0][0] - jacobian / (y[0] * y[0]), gn[0][1]], [gn[1][0], gn[1][1] - jacobian / (y[1] * y[1])]];
         if let Some(p) = self.prior {
             let (mean, precision) = (p.mean(), p.precision());
             let x = [y[0].ln(), self.ln_gamma, y[1].ln(), self.ln_sigma];
@@ -296,8 +513,8 @@ impl Node<'_> {
     }
 
     /// `ln beta`'s density at this node on a fine grid of cells (midpoint rule, `G_b` by Laplace
-    /// given `beta`) over its Laplace mode plus and minus [`BETA_SPAN`] spreads, gathered into
-    /// [`BETA_BINS`] bins: each bin's mass and the moments of `(G_b, beta)` over it, to be a
+    /// given `beta`) over its Laplace mode plus and minus the rule's `beta_span` spreads,
+    /// gathered into the rule's `beta_bins` bins: each bin's mass and the moments of `(G_b, beta)` over it, to be a
     /// normal in linear coordinates (so that within a bin the chance is smooth in the rate,
     /// while the bins follow a skewed density). Bins of no mass are left out. `None` when a
     /// cell's density is not finite.
@@ -312,11 +529,12 @@ impl Node<'_> {
         let guess = |beta: f64| conditional.mode[0] + slope * (beta - b_mode);
         let sd_linear = (h11 / det).sqrt() / b_mode;
         let (u0, sd) = self.ln_beta_laplace(b_mode.ln(), sd_linear, guess).unwrap_or((b_mode.ln(), sd_linear));
-        let width = 2.0 * BETA_SPAN * sd / BETA_CELLS as f64;
+        let NestedRule { beta_cells, beta_bins, beta_span, .. } = *self.rule;
+        let width = 2.0 * beta_span * sd / beta_cells as f64;
         let mut g_prev = guess(u0.exp());
-        let mut cells = Vec::with_capacity(BETA_CELLS);
-        for c in 0..BETA_CELLS {
-            let ln_beta = u0 - BETA_SPAN * sd + (c as f64 + 0.5) * width;
+        let mut cells = Vec::with_capacity(beta_cells);
+        for c in 0..beta_cells {
+            let ln_beta = u0 - beta_span * sd + (c as f64 + 0.5) * width;
             let beta = ln_beta.exp();
             // No mode of G_b at this beta (the data and prior leave it open, far out on the
             // ridge): the cell carries no weight.
@@ -326,11 +544,11 @@ impl Node<'_> {
             if !ln_p.is_finite() {
                 return None;
             }
-            cells.push((c / (BETA_CELLS / BETA_BINS), ln_p, g_b, beta, 1.0 / h_gg));
+            cells.push((c / (beta_cells / beta_bins), ln_p, g_b, beta, 1.0 / h_gg));
         }
         let top = cells.iter().map(|c| c.1).fold(f64::NEG_INFINITY, f64::max);
-        let mut bins = Vec::with_capacity(BETA_BINS);
-        for bin in 0..BETA_BINS {
+        let mut bins = Vec::with_capacity(beta_bins);
+        for bin in 0..beta_bins {
             // [mass, E G, E beta, E G^2, E G beta, E beta^2, E var(G | beta)], unnormalised.
             let mut m = [0.0f64; 7];
             for &(_, ln_p, g, beta, v) in cells.iter().filter(|c| c.0 == bin) {
@@ -382,19 +600,38 @@ impl Node<'_> {
 
     /// The mode of `G_b` given `beta` (Newton from `guess`, as [`Self::mode`]), the objective
     /// there and its curvature in `G_b` (the Gauss-Newton one where the full one is not
-    /// positive). `None` when none is reached.
+    /// positive). `None` when none is reached. The steps use the objective's part that varies
+    /// with `G_b` alone (the likelihood's quadratic, the prior's terms in `ln G_b`), its
+    /// derivatives written out: this is the nested posterior's inner loop.
     fn mode_given_beta(&self, beta: f64, guess: f64) -> Option<(f64, f64, f64)> {
-        let curvature = |y: [f64; 2]| {
-            let (_, h, gn) = self.derivatives(y);
-            if h[0][0] > 0.0 { h[0][0] } else { gn[0][0] }
+        let (e, [m11, m12, _], b0) = (self.e, self.sums.m, self.sums.b[0]);
+        let linear = m12 * beta - b0;
+        // The prior in ln G_b given the other three: 0.5 p00 (u - mu0)^2 + r (u - mu0).
+        let (p00, mu0, r) = self.prior.map_or((0.0, 0.0, 0.0), |p| {
+            let (mean, precision) = (p.mean(), p.precision());
+            let x = [0.0, self.ln_gamma, beta.ln(), self.ln_sigma];
+            (precision[0][0], mean[0], (1..4).map(|j| precision[0][j] * (x[j] - mean[j])).sum())
+        });
+        let jacobian = if self.prior.is_some() { 1.0 } else { 0.0 };
+        let part = |g: f64| {
+            let u = g.ln();
+            0.5 * e * g * (m11 * g + 2.0 * linear) + (0.5 * p00 * (u - mu0) + r) * (u - mu0) + jacobian * u
+        };
+        // The gradient and the curvature (full where positive, else Gauss-Newton).
+        let derivatives = |g: f64| {
+            let gl = p00 * (g.ln() - mu0) + r;
+            let gradient = e * (m11 * g + linear) + (jacobian + gl) / g;
+            let full = e * m11 + (p00 - jacobian - gl) / (g * g);
+            (gradient, if full > 0.0 { full } else { e * m11 + p00 / (g * g) })
         };
         let mut g = if guess > 0.0 { guess } else { 100.0 };
-        let mut f = self.objective([g, beta]);
+        let mut f = part(g);
         if !f.is_finite() {
             return None;
         }
         for _ in 0..Self::MAX_STEPS {
-            let step = self.derivatives([g, beta]).0[0] / curvature([g, beta]);
+            let (gradient, curvature) = derivatives(g);
+            let step = gradient / curvature;
             if !step.is_finite() {
                 break;
             }
@@ -402,7 +639,7 @@ impl Node<'_> {
             let mut moved = false;
             while t > 1e-10 {
                 let candidate = g - t * step;
-                let fc = self.objective([candidate, beta]);
+                let fc = if candidate > 0.0 { part(candidate) } else { f64::INFINITY };
                 if fc < f {
                     moved = ((candidate - g) / g).abs() > 1e-10;
                     g = candidate;
@@ -415,8 +652,9 @@ impl Node<'_> {
                 break;
             }
         }
-        let c = curvature([g, beta]);
-        (c > 0.0 && f.is_finite()).then_some((g, f, c))
+        let c = derivatives(g).1;
+        let objective = self.objective([g, beta]);
+        (c > 0.0 && objective.is_finite()).then_some((g, objective, c))
     }
 }
 
@@ -435,35 +673,39 @@ mod tests {
         }
     }
 
-    /// At a node without a prior, the conditional mode solves `(M y - b) / sigma^2 + 1 / y = 0`
-    /// (the least squares plus the Jacobian of the logs), and lies near the least-squares
-    /// solution when the data say much.
-    #[test]
-    fn without_a_prior_a_node_is_the_least_squares_solution_with_the_jacobian() {
-        let grid = EventGrid::new(&PatientData {
+    /// 24 h of hourly readings swinging 30 mg/dL about 150 under three insulin rates: a window
+    /// that tells `G_b` and `beta` apart.
+    fn varied_window() -> EventGrid {
+        EventGrid::new(&PatientData {
             glucose: (0..=24)
                 .map(|k| Observation { t_h: k as f64, glucose_mg_dl: 150.0 + 30.0 * ((k as f64) / 3.0).sin() })
                 .collect(),
             insulin_u_per_h: StepFunction { initial: 2.0, changes: vec![(6.0, 5.0), (14.0, 1.0)] },
             nutrition_mg_dl_per_h: StepFunction::constant(40.0),
-        });
+        })
+    }
+
+    /// At a node without a prior, the posterior is flat in linear `(G_b, beta)`: the conditional
+    /// mode solves `(M y - b) / sigma^2 = 0`, the least-squares solution.
+    #[test]
+    fn without_a_prior_a_node_is_the_least_squares_solution() {
+        let grid = varied_window();
         let sums = sums_at(&grid, 1.0);
-        let c = Node { sums: &sums, e: 0.01, ln_gamma: 0.0, ln_sigma: 10f64.ln(), prior: None }
+        let rule = NestedRule::default();
+        let c = Node { sums: &sums, e: 0.01, ln_gamma: 0.0, ln_sigma: 10f64.ln(), prior: None, rule: &rule }
             .mode([150.0, 10.0])
             .unwrap();
         let [m11, m12, m22] = sums.m;
         let e = 0.01;
         let y = c.mode;
-        let g = [
-            e * (m11 * y[0] + m12 * y[1] - sums.b[0]) + 1.0 / y[0],
-            e * (m12 * y[0] + m22 * y[1] - sums.b[1]) + 1.0 / y[1],
-        ];
+        let g = [e * (m11 * y[0] + m12 * y[1] - sums.b[0]), e * (m12 * y[0] + m22 * y[1] - sums.b[1])];
         assert!(g[0].abs() < 1e-6 && g[1].abs() < 1e-6, "{g:?} at {y:?}");
         let det = m11 * m22 - m12 * m12;
         let ls = [(m22 * sums.b[0] - m12 * sums.b[1]) / det, (m11 * sums.b[1] - m12 * sums.b[0]) / det];
-        assert!((y[0] - ls[0]).abs() < 0.05 * ls[0] && (y[1] - ls[1]).abs() < 0.2 * ls[1], "{y:?} {ls:?}");
-        // The Hessian is M / sigma^2 up to the Jacobian terms.
+        assert!((y[0] - ls[0]).abs() < 1e-6 * ls[0] && (y[1] - ls[1]).abs() < 1e-6 * ls[1], "{y:?} {ls:?}");
+        // The Hessian is M / sigma^2.
         assert!((c.hessian[0][1] - m12 / 100.0).abs() < 1e-9 * m12.abs().max(1.0));
+        assert!((c.hessian[0][0] - m11 / 100.0).abs() < 1e-9 * m11.abs().max(1.0));
     }
 
     /// The bins against a dense grid at one `(gamma, sigma)`: the mass and the mean and
@@ -486,8 +728,15 @@ mod tests {
         let prior = Prior::new([130f64.ln(), 0.5f64.ln(), 10f64.ln(), 8f64.ln()], covariance).unwrap();
         let sums = sums_at(&grid, 1.5);
         let ln_sigma = 6f64.ln();
-        let node =
-            Node { sums: &sums, e: (-2.0 * ln_sigma).exp(), ln_gamma: 1.5f64.ln(), ln_sigma, prior: Some(&prior) };
+        let rule = NestedRule::default();
+        let node = Node {
+            sums: &sums,
+            e: (-2.0 * ln_sigma).exp(),
+            ln_gamma: 1.5f64.ln(),
+            ln_sigma,
+            prior: Some(&prior),
+            rule: &rule,
+        };
         let conditional = node.mode([130.0, 10.0]).unwrap();
         let bins = node.beta_bins(&conditional).unwrap();
         let top = bins.iter().map(|b| b.ln_mass).fold(f64::NEG_INFINITY, f64::max);
@@ -534,5 +783,44 @@ mod tests {
         assert!((corr(&got) - corr(&want)).abs() < 1e-3, "correlation {} against {}", corr(&got), corr(&want));
         // beta is loosely known here, so the case is one the bins are for.
         assert!(sd(&want, 2, 5) > 0.3 * want[2], "beta's relative spread {}", sd(&want, 2, 5) / want[2]);
+    }
+
+    /// The adaptive placement: started from a normal of `(ln gamma, ln sigma)` three times too
+    /// wide and off-centre, the nodes end where the posterior is (its moments of `ln gamma` and
+    /// `ln sigma` as from the observed information, to a few hundredths); placed once, they
+    /// do not.
+    #[test]
+    fn a_misplaced_rule_is_placed_again_on_the_posteriors_moments() {
+        let grid = varied_window();
+        let mut covariance = [[0.0; 4]; 4];
+        for (i, sd) in [0.5f64, 0.6, 1.0, 0.5].iter().enumerate() {
+            covariance[i][i] = sd * sd;
+        }
+        let prior = Prior::new([150f64.ln(), 0.5f64.ln(), 10f64.ln(), 8f64.ln()], covariance).unwrap();
+        let settings = crate::model::FitSettings { prior: Some(prior), ..Default::default() };
+        let fit = crate::model::fit(&grid, &settings).unwrap();
+        let cov = crate::model::posterior_covariance(&grid, &fit.params, Some(&prior)).unwrap();
+        let moments = |n: &NestedPosterior| {
+            let w = n.weights(1.0);
+            let mean = |f: &dyn Fn(&NestedNode) -> f64| n.nodes.iter().zip(&w).map(|(x, w)| w * f(x)).sum::<f64>();
+            let (mg, ms) = (mean(&|x| x.gamma_per_h.ln()), mean(&|x| x.sigma_mg_dl.ln()));
+            let sg = (mean(&|x| x.gamma_per_h.ln().powi(2)) - mg * mg).sqrt();
+            [mg, ms, sg]
+        };
+        let good = moments(&nested_posterior(&grid, &fit.params, Some(&prior), &cov).unwrap());
+        // Three times too wide in both, the centre moved by one true spread of ln gamma.
+        let mut params = fit.params;
+        params.gamma_per_h *= cov[(1, 1)].sqrt().exp();
+        let wide = cov * 9.0;
+        let adapted = moments(&nested_posterior(&grid, &params, Some(&prior), &wide).unwrap());
+        let once = NestedRule { replacements: 0, ..NestedRule::default() };
+        let placed_once = moments(&nested_posterior_with(&grid, &params, Some(&prior), &wide, &once).unwrap());
+        let sd_g = cov[(1, 1)].sqrt();
+        assert!((adapted[0] - good[0]).abs() < 0.05 * sd_g.max(0.1), "mean ln gamma {adapted:?} against {good:?}");
+        assert!((adapted[1] - good[1]).abs() < 0.02, "mean ln sigma {adapted:?} against {good:?}");
+        assert!((adapted[2] / good[2] - 1.0).abs() < 0.05, "sd ln gamma {adapted:?} against {good:?}");
+        // Placed once, the rule's nodes are three times too far apart: the moments move more.
+        let off = |m: [f64; 3]| (m[0] - good[0]).abs().max((m[2] / good[2] - 1.0).abs() * sd_g);
+        assert!(off(placed_once) > 2.0 * off(adapted), "once {placed_once:?}, adapted {adapted:?}, good {good:?}");
     }
 }

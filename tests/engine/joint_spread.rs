@@ -271,27 +271,49 @@ fn the_whole_fits_figures_have_no_steps_between_rates_a_tenth_apart() {
     assert_eq!(nested, windows, "every window has a nested posterior");
 }
 
-/// R8 for the nested posterior, the one the controller uses: its chance against importance
-/// sampling over the exact posterior (the likelihood times the prior, no normal approximation
-/// in the weights; [`chance_by_exact_sampling`]). Cases count where the weights leave at least
-/// 2,000 effective draws and the reference lies in [0.001, 0.3]; each must be within
-/// max(0.002, 10%) plus three of the reference's standard errors. `GCDS_NESTED_FULL=1` runs 200
-/// windows with 100,000 draws each (in release: `cargo test --release --test engine nested --
-/// --ignored --nocapture`); by default 60 windows with 20,000.
+/// R8 for the nested posterior, the one the controller uses by default: its chance against
+/// importance sampling over the exact posterior (the likelihood times the prior, no normal
+/// approximation in the weights; [`chance_by_exact_sampling`]). Cases count where the weights
+/// leave at least 2,000 effective draws and the reference lies in [0.001, 0.3]; each must be
+/// within max(0.002, 10%) plus three of the reference's standard errors, and the Revision 2
+/// beta-only figure is printed beside. By default 60 windows with 20,000 draws each;
+/// `GCDS_NESTED_FULL=1` runs 200 windows with 100,000 (in release: `GCDS_NESTED_FULL=1
+/// GCDS_NESTED_DRAWS=1000000 cargo test --release --test engine nested_posterior_agrees --
+/// --nocapture`, about 9 min).
 ///
-/// Measured (seed 81, the full run): with `ln beta` in bins, 90 cases checked and 2 outside,
-/// the worst at 1.11 of the tolerance (0.083 against 0.068, a limit of -5 mg/dL in a fit with a
-/// basal glucose of 23 mg/dL; 0.220 against 0.177 at 8.2 U/h and 4 h), both over-statements;
-/// with the reference's proposal widened 2.5x, 93 checked and 1 outside (1.34, a case whose
-/// reference moves from 0.003 to 0.015 between proposals). The first version (a normal in linear
-/// `(G_b, beta)` at each `(gamma, sigma)`) had 12 of 61 outside, the worst at 4.3, both ways;
-/// its reference (a normal proposal in the logs) also under-stated where the ridge curves (0.032
-/// where this one gives 0.049). Not yet a check that runs: two cases are still outside.
+/// Measured (seed 81, 200 windows, 1,000,000 draws each): 94 cases checked, none outside, the
+/// worst at 0.84 of the tolerance; 3 outside R8's bare tolerance, each within three of the
+/// reference's standard errors (0.0089 against 0.0127 +- 0.0092, a reference of 6,146 effective
+/// draws; 0.0500 against 0.0437 +- 0.0022; 0.0297 against 0.0268 +- 0.0003, the one real
+/// over-statement, 11%). Before the adaptive placement and the rule's present sizes (9 x 5
+/// nodes, 8 bins, placed once on the observed information): 2 outside, the worst at 1.11 (0.083
+/// against 0.068 in a fit at a basal glucose of 40 mg/dL, its weight on 3 of the 9 nodes of
+/// `ln gamma`); the first version (a normal in linear `(G_b, beta)` at each `(gamma, sigma)`)
+/// had 12 of 61 outside, both ways.
 #[test]
-#[ignore]
 fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior() {
     let full = std::env::var("GCDS_NESTED_FULL").is_ok();
-    let (cases, draws_per_case) = if full { (200, 100_000) } else { (60, 20_000) };
+    let (cases, mut draws_per_case) = if full { (200, 100_000) } else { (60, 20_000) };
+    // For measuring: `GCDS_NESTED_CASES=51,197` runs only those cases, `GCDS_NESTED_DRAWS` sets
+    // the reference's draws, and `GCDS_NESTED_RULE=gamma,sigma,widen,cells,bins,span,replacements` prints the
+    // figure of another rule beside the default's.
+    let only: Option<Vec<usize>> =
+        std::env::var("GCDS_NESTED_CASES").ok().map(|v| v.split(',').filter_map(|c| c.trim().parse().ok()).collect());
+    if let Some(n) = std::env::var("GCDS_NESTED_DRAWS").ok().and_then(|v| v.parse().ok()) {
+        draws_per_case = n;
+    }
+    let other_rule = std::env::var("GCDS_NESTED_RULE").ok().and_then(|v| {
+        let x: Vec<f64> = v.split(',').filter_map(|c| c.trim().parse().ok()).collect();
+        (x.len() == 7).then(|| glycemic_cds::model::NestedRule {
+            gamma_nodes: x[0] as usize,
+            sigma_nodes: x[1] as usize,
+            widen: x[2],
+            beta_cells: x[3] as usize,
+            beta_bins: x[4] as usize,
+            beta_span: x[5],
+            replacements: x[6] as usize,
+        })
+    });
     let mut rng = ChaCha8Rng::seed_from_u64(81);
     let prior = weak_prior();
     let settings = FitSettings { prior: Some(prior), ..FitSettings::default() };
@@ -309,6 +331,8 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
             no_nested += 1;
             continue;
         };
+        let other = other_rule
+            .and_then(|r| glycemic_cds::model::nested_posterior_with(&grid, &f.params, Some(&prior), &cov, &r));
         let last = w.data.glucose.last().unwrap();
         let start = StateEstimate { mean_mg_dl: last.glucose_mg_dl, var_mg2_dl2: 4.0 };
         let d = w.data.nutrition_mg_dl_per_h.value_at(last.t_h);
@@ -332,6 +356,38 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
             _ => m - rng.random_range(0.5..3.0) * sd,
         };
         let p = joint.p_below(t, u, limit);
+        if only.as_ref().is_some_and(|o| !o.contains(&case)) {
+            continue;
+        }
+        if std::env::var("GCDS_NESTED_DUMP").is_ok() {
+            let nested = joint.nested.as_ref().unwrap();
+            let weights = nested.weights(1.0);
+            println!(
+                "fit {:?}\ncov ln(G_b, gamma, beta, sigma) sd {:?}",
+                f.params,
+                (0..4).map(|i| cov[(i, i)].sqrt()).collect::<Vec<_>>()
+            );
+            let mut by_node: std::collections::BTreeMap<(i64, i64), (f64, f64)> = Default::default();
+            for (n, w) in nested.nodes.iter().zip(&weights) {
+                let single = glycemic_cds::model::NestedPosterior { nodes: vec![*n] };
+                let c =
+                    JointOutlook { nested: Some(std::sync::Arc::new(single)), ..joint.clone() }.p_below(t, u, limit);
+                let key = ((n.gamma_per_h.ln() * 1e4) as i64, (n.sigma_mg_dl.ln() * 1e4) as i64);
+                let e = by_node.entry(key).or_default();
+                e.0 += w;
+                e.1 += w * c;
+            }
+            for ((g, s), (w, wc)) in by_node {
+                println!(
+                    "ln gamma {:.3} ln sigma {:.3}: weight {w:.5} chance {:.4} contributes {wc:.5}",
+                    g as f64 / 1e4,
+                    s as f64 / 1e4,
+                    wc / w.max(1e-300)
+                );
+            }
+        }
+        let p_other =
+            other.map(|n| JointOutlook { nested: Some(std::sync::Arc::new(n)), ..joint.clone() }.p_below(t, u, limit));
         // The reference.
         // The widening of its proposal over `(ln gamma, ln sigma)` (`GCDS_NESTED_WIDEN`, default
         // 1.5): a reference that moves with it is not one.
@@ -357,13 +413,25 @@ fn the_nested_posterior_agrees_with_importance_sampling_over_the_exact_posterior
             continue;
         }
         checked += 1;
+        // Revision 2's figure beside it, for the record.
+        let beta_only = Outlook::new(
+            f.params,
+            start,
+            d,
+            cov[(2, 2)].sqrt(),
+            None,
+            false,
+            &RiskSettings { se_scale: 1.0, spread: SpreadMethod::BetaOnly, ..risk },
+        )
+        .p_below(t, u, limit);
         let tolerance = (0.1 * reference).max(0.002) + 3.0 * se;
         let error = (p - reference).abs();
         bare += usize::from(error > (0.1 * reference).max(0.002));
         worst = worst.max(error / tolerance);
         println!(
-            "case {case}: t {t} h, u {u:.2} U/h, limit {limit:.1}: nested {p:.5}, exact {reference:.5} (ESS {ess:.0}, se {se:.5}), {:.2} of the tolerance",
-            error / tolerance
+            "case {case}: t {t} h, u {u:.2} U/h, limit {limit:.1}: nested {p:.5}, exact {reference:.5} (ESS {ess:.0}, se {se:.5}), {:.2} of the tolerance; beta-only {beta_only:.5}{}",
+            error / tolerance,
+            p_other.map_or(String::new(), |o| format!("; other rule {o:.5}"))
         );
         if error > tolerance {
             failures.push(format!("case {case}: nested {p:.5}, exact {reference:.5} +- {se:.5}"));

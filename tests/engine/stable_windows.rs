@@ -5,20 +5,22 @@
 //! than the chart's. Each window under charts A and B; the beta-only figures of Revision 2 are
 //! printed beside (`cargo test --test engine stable_windows -- --nocapture`).
 //!
-//! Asserted with the example ward's prior (`examples/prior-ward.json`). `GCDS_STABLE_PRIOR`
-//! measures others: `population` the shipped population prior (the service's default since R9),
-//! `none` the paper's MLE, a `.json` path a prior file used as the shipped one is (the fit
-//! only). Measured (`cargo test --release --test engine stable_windows -- --nocapture`):
+//! Asserted with the example ward's prior (`examples/prior-ward.json`) and the default spread,
+//! the nested posterior. `GCDS_STABLE_PRIOR` measures others: `population` the shipped
+//! population prior (the service's default since R9), `none` the paper's MLE, a `.json` path a
+//! prior file used as the shipped one is (the fit only); `GCDS_STABLE_SPREAD=importance` the
+//! whole fit by importance sampling over the normal posterior. Measured (`cargo test --release
+//! --test engine stable_windows -- --nocapture`):
 //!
 //! - without a prior these fits sit at their bounds (basal glucose 400, or gamma 5 and beta
 //!   200), the observed information there says next to nothing about the parameters, and the
-//!   whole fit's figure at the rate in force is 7-17% (the beta-only one 1-24%); two of the
-//!   windows have no model advice at all;
-//! - under a population prior the fits are plausible (basal glucose 124-159, beta 8-22), but the
-//!   whole fit's figure grows with the prior's width, because these data leave some direction of
-//!   the posterior to the prior: at most 0.15% with the learned covariance, 1.1% widened 2x,
-//!   4.0% widened 4x (the shipped prior), where the beta-only figure is at most 0.11%. So the
-//!   whole fit is not yet the default (see the README).
+//!   importance sampling's figure at the rate in force is 7-17% (the beta-only one 1-24%); two
+//!   of the windows have no model advice at all;
+//! - under a population prior the fits are plausible (basal glucose 124-159, beta 8-22); the
+//!   normal posterior's figure grows with the prior's width (at most 0.15% with the learned
+//!   covariance, 1.1% widened 2x, 4.0% widened 4x, the shipped prior), because it follows the
+//!   ridge's tangent; the nested posterior, which keeps the ridge straight, gives at most 0.01%
+//!   under the example ward's prior and the shipped one.
 
 use glycemic_cds::advice::{AdviceSettings, advise_with_order};
 use glycemic_cds::control::{Controller, LqrWeights, RiskSettings, SpreadMethod};
@@ -60,9 +62,10 @@ fn stable(protocol: &str, rate: f64, level: f64, feed_ml_per_h: f64, seed: u64) 
 /// The risk-bounded controller with `spread`, and the example ward's prior unless
 /// `GCDS_STABLE_PRIOR` names another (see the module docs).
 fn settings(spread: SpreadMethod) -> AdviceSettings {
-    // `GCDS_STABLE_SPREAD=nested` measures the nested posterior in the whole fit's place.
+    // `GCDS_STABLE_SPREAD=importance` measures the whole fit's importance sampling over the
+    // normal posterior in the nested posterior's place.
     let spread = match (spread, std::env::var("GCDS_STABLE_SPREAD").as_deref()) {
-        (SpreadMethod::WholeFit, Ok("nested")) => SpreadMethod::WholeFitNested,
+        (SpreadMethod::WholeFitNested, Ok("importance")) => SpreadMethod::WholeFit,
         (s, _) => s,
     };
     // `GCDS_STABLE_HOLD_IN_RANGE=1` measures the in-range hold (`hold_in_range`).
@@ -87,7 +90,7 @@ fn settings(spread: SpreadMethod) -> AdviceSettings {
     }
 }
 
-/// One stable window's outcome under the whole fit's spread.
+/// One stable window's outcome under the whole fit's spread (the nested posterior).
 struct Row {
     label: String,
     rate_in_force: f64,
@@ -110,7 +113,7 @@ fn rows() -> Vec<Row> {
             let level = middle + [0.0, -5.0, 5.0, 0.0][k];
             let window = stable(chart_id, rate, level, feed, seed);
             let chart = charts.get(chart_id).unwrap();
-            let whole = advise_with_order(&window, chart, &settings(SpreadMethod::WholeFit), Some(rate)).unwrap();
+            let whole = advise_with_order(&window, chart, &settings(SpreadMethod::WholeFitNested), Some(rate)).unwrap();
             let beta = advise_with_order(&window, chart, &settings(SpreadMethod::BetaOnly), Some(rate)).unwrap();
             let label = format!("{rate} U/h at {level} mg/dL, feed {feed} ml/h, chart {chart_id}");
             let chart_check_h = whole.decision.chart.next_check_after_h;
@@ -131,7 +134,7 @@ fn rows() -> Vec<Row> {
                 &window,
                 chart,
                 &whole,
-                &settings(SpreadMethod::WholeFit),
+                &settings(SpreadMethod::WholeFitNested),
                 &Default::default(),
             );
             let json = serde_json::to_value(&wire).unwrap();

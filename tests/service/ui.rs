@@ -545,6 +545,8 @@ async fn the_advice_page_lists_dextrose_and_says_where_the_risk_settings_were_le
     let note = page.text.split("id=\"risk-provenance\"").nth(1).expect("the provenance note");
     let pairs = glycemic_cds::control::shipped_provenance().pairs.to_string();
     assert!(note.contains(&pairs) && note.contains("icumm-drift"), "{note}");
+    // The default spread is the whole fit's, and the note says so (engine msg-lqg 8).
+    assert!(note.contains("uncertainty of the whole fit"), "{note}");
 }
 
 /// The advice page names the prior the fit used: the shipped population prior (the service's

@@ -327,21 +327,38 @@ fn provenance(v: &RecordView) -> Option<String> {
     let settings = v.record.settings.as_ref()?;
     let p = settings.get("risk_settings_provenance")?;
     let risk = settings.pointer("/controller/risk");
-    let number = |k: &str| risk.and_then(|r| r.get(k)).and_then(serde_json::Value::as_f64);
     let day = p["created"].as_str().map(|c| c.get(..10).unwrap_or(c)).unwrap_or("an unknown date");
-    Some(
+    let learned = format!(
+        "{} pairs of a decision and the next BG, of {} patients ({}; {})",
+        p["pairs"].as_u64().unwrap_or(0),
+        p["patients"].as_u64().unwrap_or(0),
+        p["source"].as_str().unwrap_or("unknown source"),
+        day,
+    );
+    Some(spread_words(risk, &learned) + &recalibration_words(risk.and_then(|r| r.get("recalibration"))))
+}
+
+/// What the chances' spread carries, in words, and what it was learned on (`learned`): the whole
+/// fit's uncertainty (all four parameters; the default since engine msg-lqg 8), or insulin
+/// sensitivity's alone (`"spread": "beta_only"`, and records made before the field existed).
+fn spread_words(risk: Option<&serde_json::Value>, learned: &str) -> String {
+    let number = |k: &str| risk.and_then(|r| r.get(k)).and_then(serde_json::Value::as_f64);
+    let spread = risk.and_then(|r| r.get("spread")).and_then(|s| s.as_str()).unwrap_or("beta_only");
+    let drift = number("omega_per_sqrt_h").map_or(String::new(), |w| format!(", with a drift of {w} per \u{221a}h"));
+    if spread == "beta_only" {
         format!(
-            "The spread of these chances over insulin sensitivity was learned from {} pairs of a decision and the next BG, of {} patients ({}; {}){}.",
-            p["pairs"].as_u64().unwrap_or(0),
-            p["patients"].as_u64().unwrap_or(0),
-            p["source"].as_str().unwrap_or("unknown source"),
-            day,
+            "The spread of these chances over insulin sensitivity was learned from {learned}{}.",
             match (number("omega_per_sqrt_h"), number("se_scale")) {
                 (Some(w), Some(k)) => format!(": drift {w} per \u{221a}h, {:.0}% of the fit's uncertainty", 100.0 * k),
                 _ => String::new(),
             }
-        ) + &recalibration_words(risk.and_then(|r| r.get("recalibration"))),
-    )
+        )
+    } else {
+        format!(
+            "These chances carry the uncertainty of the whole fit: all four of the model's parameters, as this window's data and the prior leave them ({:.0}% of that uncertainty){drift}; the settings were learned from {learned}.",
+            100.0 * number("covariance_scale").unwrap_or(1.0)
+        )
+    }
 }
 
 /// The ward's recalibration of the low figures, in words (`risk-aware.md` R11); empty without
@@ -608,7 +625,24 @@ fn feedback_section(session: &Session, v: &RecordView, form_error: Option<&str>,
 
 #[cfg(test)]
 mod tests {
-    use super::recalibration_words;
+    use super::{recalibration_words, spread_words};
+
+    #[test]
+    fn the_spread_is_named_as_the_record_carries_it() {
+        let whole = spread_words(
+            Some(
+                &serde_json::json!({"spread": "whole_fit_nested", "omega_per_sqrt_h": 0.0381, "covariance_scale": 1.0}),
+            ),
+            "10 pairs",
+        );
+        assert!(whole.contains("uncertainty of the whole fit") && whole.contains("100% of that"), "{whole}");
+        assert!(whole.contains("0.0381 per") && whole.ends_with("learned from 10 pairs."), "{whole}");
+        // Records made before the field existed were beta-only.
+        let old = spread_words(Some(&serde_json::json!({"omega_per_sqrt_h": 0.0381, "se_scale": 0.1151})), "10 pairs");
+        assert!(old.contains("over insulin sensitivity") && old.contains("12% of the fit's"), "{old}");
+        let beta = spread_words(Some(&serde_json::json!({"spread": "beta_only", "se_scale": 0.5})), "10 pairs");
+        assert!(beta.contains("over insulin sensitivity"), "{beta}");
+    }
 
     #[test]
     fn a_recalibration_is_named_with_what_it_was_learned_on() {
