@@ -95,6 +95,15 @@ info:
     there until the check keeps that rate; the record's settings then carry `hold_in_range`
     (absent when false, so records under the shipped settings are unchanged).
 
+    Engine msg-lqg 9: a patient steady for the last 6 h (the insulin rate and the feed unchanged,
+    no bolus, subcutaneous dose or dextrose, at least 3 readings, every one inside the target)
+    whose BG and forecast under the rate in force stay inside the target until the check keeps
+    the rate in force under the risk-bounded controller, the bounds still applying
+    (`hold_when_steady`, on by default). New warning `rate_held_steady` says so. The settings in
+    every audit record gain `hold_when_steady`. `calibrate` under the whole fit's spread now
+    learns omega and `covariance_scale` (on a grid, by the predictive log-likelihood of the
+    whole fit's forecast) where it kept them before. No response field was removed or renamed.
+
     A ward's recalibration (`spec/risk-aware.md` R11): a settings file that `calibrate` wrote
     may carry `recalibration` (`below_70` and/or `below_80`, each a logistic map on the
     figure's logit with its covariance and the pairs it was learned on). The shown

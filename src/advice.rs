@@ -27,7 +27,7 @@ use crate::wording::Wording;
 /// The engine's version, reported with every recommendation; the number after `msg-lqg` changes
 /// whenever the method's numbers can change.
 pub fn engine_version() -> String {
-    format!("glycemic-cds {} (msg-lqg 8)", env!("CARGO_PKG_VERSION"))
+    format!("glycemic-cds {} (msg-lqg 9)", env!("CARGO_PKG_VERSION"))
 }
 
 /// Settings of the whole recommendation; recorded with every audit record.
@@ -538,6 +538,15 @@ pub fn advise_with_order(
         warnings.push(Warning {
             code: "bg_fell_faster_than_model",
             message: "the last BG is well below what the model forecast from the one before: insulin sensitivity has probably risen; the model allows for more uncertainty, never raises the rate for it, and BG is checked within the hour".into(),
+        });
+    }
+    if decision.controller.as_ref().is_ok_and(|a| a.held_steady()) {
+        warnings.push(Warning {
+            code: "rate_held_steady",
+            message: format!(
+                "BG has stayed inside the target for the last {:.0} h on this rate and feed, and its forecast stays there until the check: the rate in force is kept, as a chart keeps it in range",
+                crate::control::envelope::STEADY_H
+            ),
         });
     }
     let forecast = match (&decision.controller, &decision.fit, decision.estimate) {

@@ -971,12 +971,18 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let mut json = serde_json::to_string_pretty(&file)?;
             json.push('\n');
             std::fs::write(&out, json).with_context(|| format!("writing {}", out.display()))?;
+            let kappa = if risk.spread == glycemic_cds::control::SpreadMethod::BetaOnly {
+                format!("kappa {:.4} (was {:.4})", file.risk.se_scale, risk.se_scale)
+            } else {
+                format!(
+                    "share of the whole fit's covariance {} (was {})",
+                    file.risk.covariance_scale, risk.covariance_scale
+                )
+            };
             println!(
-                "omega {:.4} per sqrt(h) (was {:.4}), kappa {:.4} (was {:.4}) from {} pairs: written to {}",
+                "omega {:.4} per sqrt(h) (was {:.4}), {kappa} from {} pairs: written to {}",
                 file.risk.omega_per_sqrt_h,
                 risk.omega_per_sqrt_h,
-                file.risk.se_scale,
-                risk.se_scale,
                 file.provenance.pairs,
                 out.display()
             );

@@ -24,6 +24,6 @@ for meter in 0 0.05; do
     # The held-out pairs assessed under the trained omega: the "before" of this run.
     "$B" calibrate --input "$OUT/$name-held-out/windows.jsonl" --risk-settings "$OUT/$name.json" \
       --output "$OUT/$name-held-out.json" --force --candidates > "$OUT/$name-held-out.md"
-    echo "$name: trained $(grep -o '"omega_per_sqrt_h": [0-9.e-]*' "$OUT/$name.json" | head -1) $(grep -o '"se_scale": [0-9.e-]*' "$OUT/$name.json" | head -1)"
+    echo "$name: trained $(grep -o '"omega_per_sqrt_h": [0-9.e-]*' "$OUT/$name.json" | head -1) $(grep -o '"se_scale": [0-9.e-]*' "$OUT/$name.json" | head -1) $(grep -o '"covariance_scale": [0-9.e-]*' "$OUT/$name.json" | head -1)"
   done
 done

@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
 """Summarises a docs/calibration/run.sh output folder as the README's table: for each cohort,
-the trained (omega, kappa), and on the held-out cohort under them the PIT's KS test and the
+the trained (omega, kappa; under the whole fit's spread, omega and its covariance share), and on the held-out cohort under them the PIT's KS test and the
 at-check reliability (top decile, and how many deciles of at least 30 cases fall outside their
 95% binomial interval), then R11's aim and R12's means on the held-out cohorts. Usage: docs/calibration/summarise.py OUT_DIR"""
 import json, re, sys
 from pathlib import Path
 
 out = Path(sys.argv[1] if len(sys.argv) > 1 else "out/calibration")
-print("| cohort (drift, meter CV) | trained omega | trained kappa | held-out pairs | KS statistic (p) | PIT histogram, tenths | P(BG < 70) top decile: predicted / observed [95%] | P(BG < 80) top decile | deciles outside (70; 80) |")
+print("| cohort (drift, meter CV) | trained omega | trained kappa (beta-only) or covariance share (whole fit) | held-out pairs | KS statistic (p) | PIT histogram, tenths | P(BG < 70) top decile: predicted / observed [95%] | P(BG < 80) top decile | deciles outside (70; 80) |")
 print("|---|---|---|---|---|---|---|---|---|")
 for meter in ("0", "0.05"):
     for drift in ("0", "0.15", "0.3"):
@@ -15,8 +15,12 @@ for meter in ("0", "0.05"):
         risk = json.loads((out / f"{name}.json").read_text())["risk"]
         text = (out / f"{name}-held-out.md").read_text()
         pairs = re.search(r"(\d+) pair\(s\)", text).group(1)
-        before = next(l for l in text.splitlines() if l.startswith("| before |")).split("|")
-        ks, p, hist = before[5].strip(), before[6].strip(), before[7].strip()
+        lines = text.splitlines()
+        header = next(l for l in lines if l.startswith("| | omega")).split("|")
+        before = next(l for l in lines if l.startswith("| before |")).split("|")
+        column = lambda name: before[next(k for k, h in enumerate(header) if h.strip().startswith(name))].strip()
+        ks, p, hist = column("KS statistic"), column("KS p-value"), column("PIT histogram")
+        share = risk["se_scale"] if risk.get("spread") == "beta_only" else f"share {risk.get('covariance_scale', 1.0)}"
         cells = []
         outside = []
         for limit in ("70", "80"):
@@ -25,7 +29,7 @@ for meter in ("0", "0.05"):
             top = rows[-1]
             cells.append(f"{top[3].strip()} / {top[4].strip()} [{top[5].strip()}]")
             outside.append(str(sum(1 for r in rows if int(r[2]) >= 30 and r[6].strip() == "no")))
-        print(f"| {drift}, {meter} | {risk['omega_per_sqrt_h']} | {risk['se_scale']} | {pairs} | {ks} ({p}) | {hist} | {cells[0]} | {cells[1]} | {'; '.join(outside)} of 10 |")
+        print(f"| {drift}, {meter} | {risk['omega_per_sqrt_h']} | {share} | {pairs} | {ks} ({p}) | {hist} | {cells[0]} | {cells[1]} | {'; '.join(outside)} of 10 |")
 
 # R11 and R12 on the held-out cohorts: the trained settings (their recalibration included) are
 # the held-out run's "before"; the trained file names the maps it learned.

@@ -12,7 +12,8 @@ use serde::Serialize;
 use crate::advice::{AdviceSettings, engine_version};
 use crate::control::{Provenance, RiskSettingsFile, SETTINGS_FORMAT};
 use crate::evaluation::calibration::{
-    Assessment, Calibration, CandidateReport, ReliabilityRow, calibrate, measure_candidates,
+    Assessment, Calibration, CandidateReport, ReliabilityRow, WHOLE_FIT_OMEGAS, WHOLE_FIT_SCALES, calibrate,
+    measure_candidates,
 };
 use crate::protocol::Charts;
 use crate::service::Kind;
@@ -189,13 +190,14 @@ pub fn report(c: &Calibration) -> String {
         crate::evaluation::calibration::MAX_PAIR_GAP_H,
         k.no_advice
     );
-    out += "| | omega (per sqrt h) | kappa (share of se^2) | mean log-likelihood | KS statistic | KS p-value | PIT histogram (tenths) |\n|---|---|---|---|---|---|---|\n";
+    out += "| | omega (per sqrt h) | kappa (share of se^2) | whole fit's covariance share | mean log-likelihood | KS statistic | KS p-value | PIT histogram (tenths) |\n|---|---|---|---|---|---|---|---|\n";
     for (name, a) in [("before", &c.assessment_before), ("after", &c.assessment_after)] {
         let hist: Vec<String> = a.pit_histogram.iter().map(|h| format!("{:.3}", h)).collect();
         out += &format!(
-            "| {name} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} | {} |\n",
+            "| {name} | {:.4} | {:.4} | {} | {:.4} | {:.4} | {:.3} | {} |\n",
             a.omega_per_sqrt_h,
             a.se_scale,
+            a.covariance_scale.map_or_else(|| "-".to_string(), |k| format!("{k:.2}")),
             a.mean_log_likelihood,
             a.ks_statistic,
             a.ks_p_value,
@@ -203,11 +205,20 @@ pub fn report(c: &Calibration) -> String {
         );
     }
     if c.before.spread != crate::control::SpreadMethod::BetaOnly {
+        let without = c.pairs.iter().filter(|p| !p.has_whole_fit()).count();
+        let list = |v: &[f64]| v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().join(", ");
         out += &format!(
-            "\nThe settings carry the whole fit's spread: omega and kappa above are theirs, not fitted (calibrate does \
-             not refit them for the whole fit yet; its covariance_scale stays {}), and the log-likelihood and PIT are \
-             of the beta-only forecast. The reliability tables below are of the whole fit's figures.\n",
-            c.before.covariance_scale
+            "\nThe settings carry the whole fit's spread: omega and the share of its posterior covariance were chosen \
+             by the predictive log-likelihood of the whole fit's forecast on a grid (omega {}; share {}; and the \
+             settings' own); kappa belongs to the beta-only spread and is kept. The log-likelihood, PIT and \
+             reliability tables are of the whole fit's forecast{}.\n",
+            list(&WHOLE_FIT_OMEGAS),
+            list(&WHOLE_FIT_SCALES),
+            if without > 0 {
+                format!(", except on {without} pair(s) whose decision had none (scored by the beta-only mixture)")
+            } else {
+                String::new()
+            }
         );
     }
     let mut shown = vec![("before", &c.assessment_before)];
@@ -217,10 +228,12 @@ pub fn report(c: &Calibration) -> String {
     shown.push(("after", &c.assessment_after));
     for &(name, a) in &shown {
         for (limit, rows) in [(70, &a.reliability_70), (80, &a.reliability_80)] {
+            let spread = match a.covariance_scale {
+                Some(k) => format!("omega {:.4}, share of the whole fit's covariance {k}", a.omega_per_sqrt_h),
+                None => format!("omega {:.4}, kappa {:.4}", a.omega_per_sqrt_h, a.se_scale),
+            };
             out += &format!(
-                "\nReliability of P(BG < {limit}) at the next reading, {name} (omega {:.4}, kappa {:.4}{}):\n\n",
-                a.omega_per_sqrt_h,
-                a.se_scale,
+                "\nReliability of P(BG < {limit}) at the next reading, {name} ({spread}{}):\n\n",
                 if a.recalibrated { ", through the recalibration" } else { "" }
             );
             out += &table(rows);

@@ -137,6 +137,24 @@ impl PlacedPoints {
         self.chance(u)
     }
 
+    /// The log of the forecast's density at `y` under the insulin at `scale`: the mixture of
+    /// the points' normals (with importance sampling, its weighted estimate), summed in logs so
+    /// that a value far in a tail still counts. `calibrate` scores the whole fit's spread by it.
+    pub fn log_density_at(&self, y: f64, scale: f64) -> f64 {
+        let terms = self.points.iter().map(|&[w, a, b, v0, v1, v2]| {
+            let var = if self.varying { (v0 + scale * (v1 + scale * v2)).max(1e-18) } else { (v0 * v0).max(1e-18) };
+            let z = y - a + b * scale;
+            w.max(1e-300).ln() - 0.5 * (z * z / var + var.ln())
+        });
+        let terms: Vec<f64> = terms.collect();
+        let top = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        if !top.is_finite() {
+            return f64::NEG_INFINITY;
+        }
+        let sum: f64 = terms.iter().map(|t| (t - top).exp()).sum();
+        top + (sum / self.points.len() as f64).ln() - 0.5 * (2.0 * std::f64::consts::PI).ln()
+    }
+
     /// Whether another rate's chance needs the points placed again: with importance sampling
     /// the points are placed around one rate's modes; the nested posterior's serve every rate.
     pub fn placed_for_every_rate(&self) -> bool {

@@ -88,6 +88,11 @@ pub struct RiskSettings {
     /// range: no change"). Off by default: measured behind this setting (`docs/choices.md`).
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub hold_in_range: bool,
+    /// The narrower hold, on by default: a patient steady for the last 6 h (the rate and feed
+    /// unchanged, no bolus or dextrose, every reading in it inside the target range) whose BG
+    /// and forecast mean under the rate in force stay inside the range until the check keeps
+    /// that rate, the bounds still applying (`docs/choices.md`).
+    pub hold_when_steady: bool,
     /// A ward's learned monotone recalibration of the low figures (`risk-aware.md` R11;
     /// [`Recalibration`]): the shown P(BG < 70) and P(BG < 80) pass through it, and the
     /// constraint and the next check compare the model's chance with `alpha` through its
@@ -137,6 +142,7 @@ impl Default for RiskSettings {
             spread: SpreadMethod::default(),
             covariance_scale: 1.0,
             hold_in_range: false,
+            hold_when_steady: true,
             recalibration: None,
         }
     }
@@ -700,14 +706,11 @@ pub fn risk_bounded_lqg(
     // In range and staying there under the rate in force (the mean is monotone between the
     // start and the equilibrium, so its two ends decide): keep the rate, when asked to.
     let in_range = |x: f64| (inputs.target.low..=inputs.target.high).contains(&x);
-    let u_lqg = if risk.hold_in_range
-        && in_range(outlook.start.mean_mg_dl)
-        && in_range(outlook.m0(h) - u_prev * outlook.k(h))
-    {
-        u_prev
-    } else {
-        u_lqg
-    };
+    let steady =
+        risk.hold_when_steady && inputs.history.steady.is_some_and(|s| in_range(s.low_mg_dl) && in_range(s.high_mg_dl));
+    let holds = in_range(outlook.start.mean_mg_dl) && in_range(outlook.m0(h) - u_prev * outlook.k(h));
+    let held_steady = steady && holds;
+    let u_lqg = if (risk.hold_in_range || steady) && holds { u_prev } else { u_lqg };
     // The surprise widens the spread, which lowers the caps; it must never raise the floor
     // (S1: "the BG fell faster than the model" signal never raises a rate).
     let calmed = surprise.then(|| calm_outlook(inputs, risk));
@@ -766,7 +769,12 @@ pub fn risk_bounded_lqg(
         gain,
         hold_interval_h: h,
         guards,
-        detail: super::ControllerDetail::RiskBounded { paper_rate_u_per_h: paper.rate_u_per_h, bounds, surprise },
+        detail: super::ControllerDetail::RiskBounded {
+            paper_rate_u_per_h: paper.rate_u_per_h,
+            bounds,
+            surprise,
+            held_steady: held_steady && (rate - u_prev).abs() < 1e-9,
+        },
     }
 }
 

@@ -161,6 +161,9 @@ pub enum ControllerDetail {
         bounds: RiskBounds,
         /// The last BG fell faster than the model expected (`bg_fell_faster_than_model`).
         surprise: bool,
+        /// The rate in force was kept: BG steady inside the target for 6 h and staying there
+        /// (`hold_when_steady`; `rate_held_steady`).
+        held_steady: bool,
     },
 }
 
@@ -187,6 +190,12 @@ impl ControlAdvice {
             ControllerDetail::Paper => None,
             ControllerDetail::RiskBounded { bounds, .. } => Some(bounds),
         }
+    }
+
+    /// The rate in force was kept because the patient is steady inside the target (only the
+    /// risk-bounded controller holds).
+    pub fn held_steady(&self) -> bool {
+        matches!(self.detail, ControllerDetail::RiskBounded { held_steady: true, .. })
     }
 
     /// The last BG fell faster than the model expected (only the risk-bounded controller looks).

@@ -26,7 +26,7 @@ use statrs::distribution::{Binomial, DiscreteCDF};
 use super::stats::kolmogorov_cdf;
 use crate::advice::{AdviceSettings, decide};
 use crate::control::{
-    LogisticMap, Outlook, Recalibration, RiskSettings, SpreadMethod, chance_below, gauss_hermite, normal_cdf,
+    LogisticMap, Outlook, Recalibration, RiskSettings, Side, SpreadMethod, gauss_hermite, normal_cdf,
 };
 use crate::model::{Params, StateEstimate, StepFunction, predict_state};
 use crate::protocol::Charts;
@@ -39,15 +39,22 @@ pub const MAX_PAIR_GAP_H: f64 = 6.0;
 /// The omegas the search considers (per sqrt(hour)).
 pub const OMEGA_RANGE: (f64, f64) = (0.0, 1.0);
 
-/// The settings that spread the forecast over ln beta, as `calibrate` fits them.
+/// The settings that spread the forecast, as `calibrate` fits them: over ln beta alone
+/// (omega, kappa) or over the whole fit (omega, `covariance_scale`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Spread {
     /// omega (per sqrt(hour)).
     pub omega_per_sqrt_h: f64,
-    /// kappa.
+    /// kappa of the beta-only spread.
     pub se_scale: f64,
     /// `T_eff` (h), held.
     pub effective_age_h: f64,
+    /// The share of the whole fit's posterior covariance (the whole fit's kappa).
+    pub covariance_scale: f64,
+    /// Whether the forecast carries the whole fit's spread: then a pair that holds the whole
+    /// fit's values ([`PairForecast`]) is scored by them, and the others by the beta-only
+    /// mixture.
+    pub whole_fit: bool,
 }
 
 impl Spread {
@@ -57,15 +64,59 @@ impl Spread {
             omega_per_sqrt_h: settings.omega_per_sqrt_h,
             se_scale: settings.se_scale,
             effective_age_h: settings.effective_age_h,
+            covariance_scale: settings.covariance_scale,
+            whole_fit: settings.spread != SpreadMethod::BetaOnly,
         }
     }
+
+    /// A beta-only spread.
+    pub fn beta_only(omega_per_sqrt_h: f64, se_scale: f64, effective_age_h: f64) -> Self {
+        Spread { omega_per_sqrt_h, se_scale, effective_age_h, covariance_scale: 1.0, whole_fit: false }
+    }
+}
+
+/// The omegas `calibrate` tries for the whole fit's spread (per sqrt(hour)): the posterior
+/// carries the fit's own uncertainty, so the drift left to learn is small, and the grid is
+/// finest there.
+pub const WHOLE_FIT_OMEGAS: [f64; 14] =
+    [0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3];
+
+/// The shares of the whole fit's posterior covariance `calibrate` tries.
+pub const WHOLE_FIT_SCALES: [f64; 7] = [0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 3.0];
+
+/// The whole fit's spreads `calibrate` scores: every pair of [`WHOLE_FIT_OMEGAS`] and
+/// [`WHOLE_FIT_SCALES`], then `(omega, covariance_scale)` of the settings in force, so that
+/// the "before" is scored exactly.
+pub fn whole_fit_grid(settings: &RiskSettings) -> Vec<(f64, f64)> {
+    let mut grid: Vec<(f64, f64)> =
+        WHOLE_FIT_OMEGAS.iter().flat_map(|&w| WHOLE_FIT_SCALES.iter().map(move |&k| (w, k))).collect();
+    grid.push((settings.omega_per_sqrt_h, settings.covariance_scale));
+    grid
+}
+
+/// One point of a pair's whole-fit values: the spread, and at the reading the log density, the
+/// PIT value, P(BG < 70) and P(BG < 80).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct WholeFitValue {
+    /// omega (per sqrt(hour)).
+    pub omega_per_sqrt_h: f64,
+    /// The share of the posterior covariance.
+    pub covariance_scale: f64,
+    /// The log of the forecast's density at the reading.
+    pub log_density: f64,
+    /// The forecast's P(BG < reading).
+    pub pit: f64,
+    /// The model's P(BG < 70) at the reading's time, as the shown figures take it.
+    pub below_70: f64,
+    /// The same below 80 mg/dL.
+    pub below_80: f64,
 }
 
 /// The kappas the search considers.
 pub const SE_SCALE_RANGE: (f64, f64) = (0.0, 2.0);
 
 /// One decision's forecast of the next BG, ready to be evaluated for any spread.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PairForecast {
     /// Hours from the decision to the reading.
     pub t_h: f64,
@@ -83,10 +134,10 @@ pub struct PairForecast {
     se2: f64,
     /// 2 after a surprise (the controller doubles the variance of ln beta), else 1.
     factor: f64,
-    /// With the whole fit's spread: the model's P(BG < 70) and P(BG < 80) at the reading, as
-    /// the shown figures take them (over the whole fit's posterior, the insulin given,
-    /// nutrition held), under the settings the decision was made with.
-    whole_fit_below: Option<[f64; 2]>,
+    /// With the whole fit's spread: the forecast over the whole fit's posterior (the insulin
+    /// given, nutrition held, as the shown figures take it) at each spread of
+    /// [`whole_fit_grid`].
+    whole_fit: Option<Vec<WholeFitValue>>,
 }
 
 impl PairForecast {
@@ -100,14 +151,42 @@ impl PairForecast {
         self.m0 - self.beta * (e * x).exp() * self.j
     }
 
+    /// Whether the pair holds the whole fit's forecast (its decision carried the whole fit's
+    /// spread).
+    pub fn has_whole_fit(&self) -> bool {
+        self.whole_fit.is_some()
+    }
+
+    /// The whole fit's values at `spread`'s point of the grid (the nearest; the grid holds
+    /// every spread `calibrate` scores) when the spread is the whole fit's and the pair has
+    /// them.
+    fn whole_fit_at(&self, spread: Spread) -> Option<&WholeFitValue> {
+        let values = self.whole_fit.as_ref().filter(|_| spread.whole_fit)?;
+        let distance = |v: &WholeFitValue| {
+            (v.omega_per_sqrt_h - spread.omega_per_sqrt_h).abs() + (v.covariance_scale - spread.covariance_scale).abs()
+        };
+        values.iter().min_by(|a, b| distance(a).total_cmp(&distance(b)))
+    }
+
     /// The model's figure `P(BG < limit)` at the reading (70 or 80 mg/dL): the whole fit's
-    /// when the decision carried it, else the mixture's under `spread`.
+    /// when the spread is the whole fit's and the decision carried it, else the mixture's.
     pub fn figure(&self, limit: f64, spread: Spread) -> f64 {
-        match self.whole_fit_below {
-            Some([p70, _]) if (limit - 70.0).abs() < 1e-9 => p70,
-            Some([_, p80]) if (limit - 80.0).abs() < 1e-9 => p80,
+        match self.whole_fit_at(spread) {
+            Some(v) if (limit - 70.0).abs() < 1e-9 => v.below_70,
+            Some(v) if (limit - 80.0).abs() < 1e-9 => v.below_80,
             _ => self.cdf(limit, spread),
         }
+    }
+
+    /// The forecast's `P(BG < reading)`: the probability integral transform.
+    pub fn pit(&self, spread: Spread) -> f64 {
+        self.whole_fit_at(spread).map_or_else(|| self.cdf(self.measured_mg_dl, spread), |v| v.pit)
+    }
+
+    /// The log of the forecast's density at the reading: the whole fit's when the spread is
+    /// the whole fit's and the pair has it, else the beta-only mixture's ([`Self::log_density`]).
+    pub fn score(&self, spread: Spread) -> f64 {
+        self.whole_fit_at(spread).map_or_else(|| self.log_density(spread), |v| v.log_density)
     }
 
     /// The forecast's `P(BG < y)` at the reading.
@@ -242,7 +321,7 @@ fn pair_forecast(
     let m0 = at(&Params { beta_mg_dl_per_u: 0.0, ..p });
     let m1 = at(&Params { beta_mg_dl_per_u: 1.0, ..p });
     let risk = settings.controller.risk_settings();
-    let whole_fit_below = decision.whole_fit.as_ref().filter(|_| risk.spread != SpreadMethod::BetaOnly).map(|w| {
+    let whole_fit = decision.whole_fit.as_ref().filter(|_| risk.spread != SpreadMethod::BetaOnly).map(|w| {
         // As the shown figures: from the estimate raised by the chart's dextrose, nutrition
         // held, the insulin that was given (on hours after the decision).
         let mut start = estimate;
@@ -250,9 +329,16 @@ fn pair_forecast(
             start.mean_mg_dl += crate::units::dextrose_rise_mg_dl(g, a.weight_kg);
         }
         let nutrition = a.data.nutrition_mg_dl_per_h.value_at(0.0);
-        let outlook = Outlook::new(p, start, nutrition, se, Some(w), advice.surprise(), &risk);
         let given = after(&b.data.insulin_u_per_h, from);
-        [70.0, 80.0].map(|limit| chance_below(&outlook, &given, t_h, limit))
+        whole_fit_grid(&risk)
+            .into_iter()
+            .filter_map(|(omega, scale)| {
+                let at = RiskSettings { omega_per_sqrt_h: omega, covariance_scale: scale, ..risk };
+                let outlook = Outlook::new(p, start, nutrition, se, Some(w), advice.surprise(), &at);
+                let value = whole_fit_value(&outlook, &given, t_h, y)?;
+                Some(WholeFitValue { omega_per_sqrt_h: omega, covariance_scale: scale, ..value })
+            })
+            .collect()
     });
     Some(PairForecast {
         t_h,
@@ -263,7 +349,24 @@ fn pair_forecast(
         beta: p.beta_mg_dl_per_u,
         se2: se * se,
         factor: if advice.surprise() { 2.0 } else { 1.0 },
-        whole_fit_below,
+        whole_fit,
+    })
+}
+
+/// The whole fit's forecast at `t_h` under `given` (on hours after the decision), scored at the
+/// reading `y`: one placement of the points, as the shown figure below 70 mg/dL takes them,
+/// gives the density, the PIT value and both figures. The spread it carries is the outlook's
+/// (after a surprise, twice the settings' omega^2 and covariance share).
+pub fn whole_fit_value(outlook: &Outlook, given: &StepFunction, t_h: f64, y: f64) -> Option<WholeFitValue> {
+    let joint = outlook.joint.as_ref()?;
+    let placed = joint.placed_schedule(t_h, given, 70.0, Side::Below);
+    Some(WholeFitValue {
+        omega_per_sqrt_h: joint.omega2.sqrt(),
+        covariance_scale: joint.temper,
+        log_density: placed.log_density_at(y, 1.0),
+        pit: placed.chance_at(y, 1.0),
+        below_70: placed.chance(1.0),
+        below_80: placed.chance_at(80.0, 1.0),
     })
 }
 
@@ -275,9 +378,9 @@ fn after(f: &StepFunction, from_h: f64) -> StepFunction {
     }
 }
 
-/// The predictive log-likelihood of the pairs under a spread.
+/// The predictive log-likelihood of the pairs under a spread ([`PairForecast::score`]).
 pub fn log_likelihood(pairs: &[PairForecast], spread: Spread) -> f64 {
-    pairs.par_iter().map(|p| p.log_density(spread)).sum()
+    pairs.par_iter().map(|p| p.score(spread)).sum()
 }
 
 /// The maximum of `f` on `[lo, hi]`: the best point of a grid of `steps`, then golden-section
@@ -318,13 +421,31 @@ pub fn fit_omega(pairs: &[PairForecast], held: Spread) -> f64 {
 /// the best omega ([`fit_omega`]); kappa by a grid of 0.2 on [`SE_SCALE_RANGE`], then
 /// golden-section search, to 0.005.
 pub fn fit_spread(pairs: &[PairForecast], effective_age_h: f64) -> Spread {
-    let held = |k: f64| Spread { omega_per_sqrt_h: 0.0, se_scale: k, effective_age_h };
+    let held = |k: f64| Spread::beta_only(0.0, k, effective_age_h);
     let profile = |k: f64| {
         let w = fit_omega(pairs, held(k));
         log_likelihood(pairs, Spread { omega_per_sqrt_h: w, ..held(k) })
     };
     let (k, _) = maximise(profile, SE_SCALE_RANGE.0, SE_SCALE_RANGE.1, 10, 0.005);
     Spread { omega_per_sqrt_h: fit_omega(pairs, held(k)), ..held(k) }
+}
+
+/// The whole fit's spread with the largest predictive log-likelihood among the points of
+/// [`whole_fit_grid`] of `settings` (the beta-only part and `T_eff` held): a grid, not a
+/// search, since each pair's values were computed at its points. Ties go to the earlier
+/// point (smaller omega, then smaller share).
+pub fn fit_whole_fit_spread(pairs: &[PairForecast], settings: &RiskSettings) -> Spread {
+    let base = Spread { whole_fit: true, ..Spread::of(settings) };
+    let at = |(w, k): (f64, f64)| Spread { omega_per_sqrt_h: w, covariance_scale: k, ..base };
+    let scored: Vec<(Spread, f64)> =
+        whole_fit_grid(settings).into_iter().map(at).map(|s| (s, log_likelihood(pairs, s))).collect();
+    scored
+        .iter()
+        .fold(None::<(Spread, f64)>, |best, &(s, v)| match best {
+            Some((_, b)) if b >= v || v.is_nan() => best,
+            _ => Some((s, v)),
+        })
+        .map_or(base, |b| b.0)
 }
 
 /// One row of a reliability table: pairs whose predicted chance falls in one decile.
@@ -404,6 +525,10 @@ pub struct Assessment {
     pub omega_per_sqrt_h: f64,
     /// The share of the fit's se^2 assessed (kappa).
     pub se_scale: f64,
+    /// The share of the whole fit's posterior covariance assessed, when the spread is the
+    /// whole fit's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub covariance_scale: Option<f64>,
     /// Mean predictive log-likelihood per pair.
     pub mean_log_likelihood: f64,
     /// Share of the PIT values in each tenth of [0, 1].
@@ -469,7 +594,7 @@ pub fn one_sided(rows: &[ReliabilityRow], min_cases: usize) -> bool {
 /// tables of the figures as shown, through `recalibration` when there is one.
 pub fn assess(pairs: &[PairForecast], spread: Spread, recalibration: Option<&Recalibration>) -> Assessment {
     let n = pairs.len();
-    let pit: Vec<f64> = pairs.par_iter().map(|p| p.cdf(p.measured_mg_dl, spread)).collect();
+    let pit: Vec<f64> = pairs.par_iter().map(|p| p.pit(spread)).collect();
     let mut histogram = [0.0; 10];
     for &u in &pit {
         histogram[((u * 10.0) as usize).min(9)] += 1.0 / n.max(1) as f64;
@@ -486,6 +611,7 @@ pub fn assess(pairs: &[PairForecast], spread: Spread, recalibration: Option<&Rec
     Assessment {
         omega_per_sqrt_h: spread.omega_per_sqrt_h,
         se_scale: spread.se_scale,
+        covariance_scale: spread.whole_fit.then_some(spread.covariance_scale),
         mean_log_likelihood: log_likelihood(pairs, spread) / n.max(1) as f64,
         pit_histogram: histogram,
         ks_statistic,
@@ -557,11 +683,12 @@ pub struct Calibration {
 /// Deciles with fewer pairs than this do not count towards R11's aim.
 pub const MIN_DECILE_CASES: usize = 30;
 
-/// Pairs the windows, fits omega and kappa with `T_eff` held (the beta-only spread; the whole
-/// fit's settings are kept, its figures being taken over its own posterior), then, for each
-/// threshold whose figures under that spread miss R11's aim or R12's mean on the pairs, the logistic
-/// recalibration ([`LogisticMap::fit`]); assesses the three. The decisions are made again
-/// under `settings` (whose controller's risk settings are the "before").
+/// Pairs the windows, fits the spread with `T_eff` held (beta-only: omega and kappa
+/// ([`fit_spread`]); the whole fit's: omega and `covariance_scale` on a grid
+/// ([`fit_whole_fit_spread`])), then, for each threshold whose figures under that spread miss
+/// R11's aim or R12's mean on the pairs, the logistic recalibration ([`LogisticMap::fit`]);
+/// assesses the three. The decisions are made again under `settings` (whose controller's risk
+/// settings are the "before").
 pub fn calibrate(windows: &[Window], charts: &Charts, settings: &AdviceSettings) -> Calibration {
     let before = settings.controller.risk_settings();
     let (pairs, counts) = pairs(windows, charts, settings);
@@ -571,6 +698,14 @@ pub fn calibrate(windows: &[Window], charts: &Charts, settings: &AdviceSettings)
         RiskSettings {
             omega_per_sqrt_h: round(fitted.omega_per_sqrt_h),
             se_scale: round(fitted.se_scale),
+            recalibration: None,
+            ..before
+        }
+    } else if pairs.iter().any(|p| p.whole_fit.is_some()) {
+        let fitted = fit_whole_fit_spread(&pairs, &before);
+        RiskSettings {
+            omega_per_sqrt_h: fitted.omega_per_sqrt_h,
+            covariance_scale: fitted.covariance_scale,
             recalibration: None,
             ..before
         }
@@ -657,7 +792,7 @@ impl MeanCorrection {
             MeanCorrection::Rebound { below_mg_dl } => x * (below_mg_dl - (pair.m0 - pair.beta * pair.j)).max(0.0),
         };
         // The candidates are of the beta-only mixture: a whole fit's own figures would not move.
-        PairForecast { m0: pair.m0 + shift, whole_fit_below: None, ..*pair }
+        PairForecast { m0: pair.m0 + shift, whole_fit: None, ..pair.clone() }
     }
 }
 
@@ -710,21 +845,175 @@ mod tests {
     use rand::SeedableRng;
 
     fn case(m0: f64, j: f64, sd: f64, beta: f64, se: f64, t_h: f64, y: f64) -> PairForecast {
-        PairForecast { t_h, measured_mg_dl: y, m0, j, sd, beta, se2: se * se, factor: 1.0, whole_fit_below: None }
+        PairForecast { t_h, measured_mg_dl: y, m0, j, sd, beta, se2: se * se, factor: 1.0, whole_fit: None }
+    }
+
+    /// A 24 h MSG patient (exact Ornstein-Uhlenbeck steps of 15 min, BG every 1-2 h, the rate
+    /// and feed changed every 2-6 h), fitted under the shipped population prior: the outlook's
+    /// pieces at the window's end, or None when the fit or its posterior fails.
+    fn fitted_window(
+        rng: &mut rand_chacha::ChaCha8Rng,
+    ) -> Option<(Params, StateEstimate, f64, f64, crate::control::joint::WholeFitPosterior)> {
+        use crate::model::{
+            EventGrid, FitSettings, Observation, PatientData, fit, nested_posterior, posterior_covariance,
+        };
+        use rand::Rng;
+        use rand_distr::{Distribution, StandardNormal};
+        let truth = Params {
+            basal_glucose_mg_dl: rng.random_range(100.0..200.0),
+            gamma_per_h: rng.random_range(0.15..1.0),
+            sigma_mg_dl: rng.random_range(8.0..20.0),
+            beta_mg_dl_per_u: rng.random_range(4.0..25.0),
+        };
+        let rate = |rng: &mut rand_chacha::ChaCha8Rng| (rng.random_range(0.5..6.0_f64) * 10.0).round() / 10.0;
+        let (mut insulin, nutrition) =
+            (StepFunction::constant(rate(rng)), StepFunction::constant(rng.random_range(10.0..70.0)));
+        let mut t = rng.random_range(2.0..6.0);
+        while t < 24.0 {
+            insulin.changes.push((t, rate(rng)));
+            t += rng.random_range(2.0..6.0);
+        }
+        let (mut g, mut t, mut next_bg): (f64, f64, f64) = (rng.random_range(130.0..200.0), 0.0, 0.0);
+        let mut glucose = Vec::new();
+        while t <= 24.0 + 1e-9 {
+            if t + 1e-9 >= next_bg {
+                glucose.push(Observation { t_h: t, glucose_mg_dl: g.max(20.0) });
+                next_bg = t + [1.0, 1.5, 2.0][rng.random_range(0..3)];
+            }
+            let a = (-truth.gamma_per_h * 0.25).exp();
+            let eq = truth.basal_glucose_mg_dl
+                + (nutrition.value_at(t) - truth.beta_mg_dl_per_u * insulin.value_at(t)) / truth.gamma_per_h;
+            let z: f64 = StandardNormal.sample(rng);
+            g = eq + a * (g - eq) + truth.sigma_mg_dl * (1.0 - a * a).sqrt() * z;
+            t += 0.25;
+        }
+        let last = *glucose.last()?;
+        let (now, d) = (insulin.value_at(last.t_h), nutrition.value_at(last.t_h));
+        let data = PatientData { glucose, insulin_u_per_h: insulin, nutrition_mg_dl_per_h: nutrition };
+        let grid = EventGrid::new(&data);
+        let prior = crate::model::population_prior().0;
+        let f = fit(&grid, &FitSettings { prior: Some(prior), ..FitSettings::default() }).ok()?;
+        let covariance = posterior_covariance(&grid, &f.params, Some(&prior))?;
+        let nested = nested_posterior(&grid, &f.params, Some(&prior), &covariance)?;
+        let start = StateEstimate { mean_mg_dl: last.glucose_mg_dl, var_mg2_dl2: 4.0 };
+        let posterior =
+            crate::control::joint::WholeFitPosterior { covariance, nested: Some(std::sync::Arc::new(nested)) };
+        Some((f.params, start, d, now, posterior))
+    }
+
+    /// The shipped risk settings with the nested whole fit's spread at `(omega, share)`.
+    fn nested_at(omega: f64, share: f64) -> RiskSettings {
+        RiskSettings {
+            spread: SpreadMethod::WholeFitNested,
+            omega_per_sqrt_h: omega,
+            covariance_scale: share,
+            ..RiskSettings::default()
+        }
+    }
+
+    #[test]
+    fn the_whole_fits_forecast_density_integrates_to_one_and_to_its_chances() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut checked = 0;
+        while checked < 4 {
+            let Some((params, start, d, now, posterior)) = fitted_window(&mut rng) else { continue };
+            let given = StepFunction { initial: now, changes: vec![(0.5, 2.0 * now + 1.0)] };
+            for (omega, share) in [(0.0, 1.0), (0.1, 2.0)] {
+                let outlook = Outlook::new(params, start, d, 0.3, Some(&posterior), false, &nested_at(omega, share));
+                let placed = outlook.joint.as_ref().unwrap().placed_schedule(2.0, &given, 70.0, Side::Below);
+                // Trapezoid rule over [-800, 1200] mg/dL (the forecast's sd is tens of mg/dL).
+                let (lo, hi, n) = (-800.0, 1200.0, 40_000);
+                let h = (hi - lo) / n as f64;
+                let (mut total, mut below) = (0.0, 0.0);
+                let y0 = start.mean_mg_dl - 20.0;
+                for k in 0..=n {
+                    let y = lo + k as f64 * h;
+                    let f = placed.log_density_at(y, 1.0).exp() * if k == 0 || k == n { 0.5 } else { 1.0 } * h;
+                    total += f;
+                    if y <= y0 {
+                        below += f;
+                    }
+                }
+                assert!((total - 1.0).abs() < 1e-6, "{total}");
+                // The step at y0 costs half a cell of density at most.
+                assert!((below - placed.chance_at(y0, 1.0)).abs() < 1e-3, "{below} vs {}", placed.chance_at(y0, 1.0));
+                // The value scored for calibrate is the same forecast.
+                let v = whole_fit_value(&outlook, &given, 2.0, y0).unwrap();
+                assert!((v.pit - placed.chance_at(y0, 1.0)).abs() < 1e-12);
+                assert!((v.below_70 - crate::control::chance_below(&outlook, &given, 2.0, 70.0)).abs() < 1e-12);
+            }
+            checked += 1;
+        }
+    }
+
+    #[test]
+    fn the_whole_fits_omega_and_covariance_share_are_recovered_from_draws_of_its_own_forecast() {
+        // Readings drawn from the whole fit's forecast at a known spread (by inverting its
+        // distribution function): the grid's best point is the truth or a neighbour, and the
+        // shipped spread scores worse.
+        use rand::{Rng, SeedableRng};
+        let truth = nested_at(0.1, 2.0);
+        let before = nested_at(0.0381, 1.0);
+        let grid = whole_fit_grid(&before);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut pairs = Vec::new();
+        while pairs.len() < 240 {
+            let Some((params, start, d, now, posterior)) = fitted_window(&mut rng) else { continue };
+            for t_h in [1.0, 2.0, 4.0] {
+                let given = StepFunction::constant(rng.random_range(0.0..(2.0 * now + 2.0)));
+                let outlook = Outlook::new(params, start, d, 0.3, Some(&posterior), false, &truth);
+                let placed = outlook.joint.as_ref().unwrap().placed_schedule(t_h, &given, 70.0, Side::Below);
+                let u: f64 = rng.random_range(0.0..1.0);
+                let (mut lo, mut hi) = (-1000.0, 2000.0);
+                for _ in 0..60 {
+                    let mid = 0.5 * (lo + hi);
+                    if placed.chance_at(mid, 1.0) < u { lo = mid } else { hi = mid }
+                }
+                let y = 0.5 * (lo + hi);
+                let values = grid
+                    .iter()
+                    .map(|&(w, k)| {
+                        let o = Outlook::new(params, start, d, 0.3, Some(&posterior), false, &nested_at(w, k));
+                        WholeFitValue {
+                            omega_per_sqrt_h: w,
+                            covariance_scale: k,
+                            ..whole_fit_value(&o, &given, t_h, y).unwrap()
+                        }
+                    })
+                    .collect();
+                pairs.push(PairForecast { whole_fit: Some(values), ..case(y, 0.0, 10.0, 1.0, 0.0, t_h, y) });
+            }
+        }
+        let fitted = fit_whole_fit_spread(&pairs, &before);
+        let near = |x: f64, grid: &[f64], truth: f64| {
+            let at = grid.iter().position(|g| (g - truth).abs() < 1e-12).unwrap();
+            let (lo, hi) = (grid[at.saturating_sub(1)], grid[(at + 1).min(grid.len() - 1)]);
+            (lo - 1e-12..=hi + 1e-12).contains(&x)
+        };
+        assert!(near(fitted.omega_per_sqrt_h, &WHOLE_FIT_OMEGAS, 0.1), "{fitted:?}");
+        assert!(near(fitted.covariance_scale, &WHOLE_FIT_SCALES, 2.0), "{fitted:?}");
+        assert!(log_likelihood(&pairs, fitted) > log_likelihood(&pairs, Spread::of(&before)) + 2.0);
+        let a = assess(&pairs, fitted, None);
+        assert!(a.ks_p_value > 0.01, "{a:?}");
+        assert!(a.covariance_scale.is_some_and(|k| (k - fitted.covariance_scale).abs() < 1e-12));
+        // A figure is of the spread asked for: the before's is the last point of each grid.
+        let shown = pairs[0].figure(70.0, Spread::of(&before));
+        assert!((shown - pairs[0].whole_fit.as_ref().unwrap().last().unwrap().below_70).abs() < 1e-15);
     }
 
     #[test]
     fn the_mixture_is_a_distribution() {
         let p = case(180.0, 20.0, 12.0, 2.0, 0.2, 1.0, 150.0);
         // The density integrates to 1 and its integral up to y is the CDF (trapezoid rule).
-        let spread = Spread { omega_per_sqrt_h: 0.1, se_scale: 1.0, effective_age_h: 8.0 };
+        let spread = Spread::beta_only(0.1, 1.0, 8.0);
         let (lo, hi, n) = (-1500.0, 500.0, 20_000);
         let h = (hi - lo) / n as f64;
         let mut total = 0.0;
         let mut below = 0.0;
         for k in 0..=n {
             let y = lo + k as f64 * h;
-            let f = PairForecast { measured_mg_dl: y, ..p }.log_density(spread).exp();
+            let f = PairForecast { measured_mg_dl: y, ..p.clone() }.log_density(spread).exp();
             let wt = if k == 0 || k == n { 0.5 } else { 1.0 };
             total += wt * f * h;
             if y <= 150.0 {
@@ -739,7 +1028,7 @@ mod tests {
     fn with_beta_known_the_forecast_is_normal() {
         // se = 0 and omega = 0: one normal, mean m0 - beta J.
         let p = case(180.0, 20.0, 10.0, 2.0, 0.0, 1.0, 150.0);
-        let s = Spread { omega_per_sqrt_h: 0.0, se_scale: 1.0, effective_age_h: 8.0 };
+        let s = Spread::beta_only(0.0, 1.0, 8.0);
         assert!((p.cdf(140.0, s) - 0.5).abs() < 1e-12);
         assert!((p.cdf(150.0, s) - 0.841_344_746_068_542_9).abs() < 1e-12);
         let expected = -0.5 * 1.0 - 10f64.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
@@ -755,7 +1044,7 @@ mod tests {
         // Readings drawn from the mixture with a known spread: the fit finds it again.
         use rand::{Rng, SeedableRng};
         use rand_distr::{Distribution, StandardNormal};
-        let truth = Spread { omega_per_sqrt_h: 0.25, se_scale: 0.5, effective_age_h: 8.0 };
+        let truth = Spread::beta_only(0.25, 0.5, 8.0);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let pairs: Vec<PairForecast> = (0..1500)
             .map(|_| {
@@ -779,7 +1068,7 @@ mod tests {
         assert!(a.ks_p_value > 0.01, "{a:?}");
         assert!(a.reliable(30), "{a:?}");
         // Far too little spread is detectably wrong.
-        let none = Spread { omega_per_sqrt_h: 0.0, se_scale: 0.0, effective_age_h: 8.0 };
+        let none = Spread::beta_only(0.0, 0.0, 8.0);
         assert!(assess(&pairs, none, None).ks_p_value < a.ks_p_value);
     }
 
@@ -797,7 +1086,7 @@ mod tests {
                 case(m0, 10.0, 8.0, 2.0, 0.0, 1.0, y)
             })
             .collect();
-        let known = Spread { omega_per_sqrt_h: 0.0, se_scale: 1.0, effective_age_h: 0.0 };
+        let known = Spread::beta_only(0.0, 1.0, 0.0);
         let b = fit_correction(&pairs, MeanCorrection::Offset, known);
         assert!((b - 4.0).abs() < 0.8, "{b}");
         assert!(fit_correction(&pairs, MeanCorrection::None, known).abs() < 1e-12);
@@ -826,7 +1115,7 @@ mod tests {
 
     #[test]
     fn a_learned_map_brings_over_stating_figures_to_held_out_outcomes_without_under_stating() {
-        let known = Spread { omega_per_sqrt_h: 0.0, se_scale: 1.0, effective_age_h: 0.0 };
+        let known = Spread::beta_only(0.0, 1.0, 0.0);
         let (train, held) = (over_stating(6000, 11), over_stating(6000, 12));
         let plain = assess(&held, known, None);
         let learn = |limit: f64| LogisticMap::fit(&shown_cases(&train, limit, known, None));
@@ -873,7 +1162,7 @@ mod tests {
 
     #[test]
     fn with_no_low_seen_the_mean_figure_must_stay_below_the_rule_of_three() {
-        let known = Spread { omega_per_sqrt_h: 0.0, se_scale: 1.0, effective_age_h: 0.0 };
+        let known = Spread::beta_only(0.0, 1.0, 0.0);
         // 1,000 pairs, every reading far above 80; figures of about 0.1% pass, 1% does not.
         let at = |m0: f64| (0..1000).map(|_| case(m0, 0.0, 10.0, 1.0, 0.0, 1.0, 200.0)).collect::<Vec<_>>();
         let small = assess(&at(111.0), known, None);

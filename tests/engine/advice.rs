@@ -337,7 +337,7 @@ fn the_recommendation_has_the_documented_shape_and_units() {
         assert!(v["model"]["params"][key].is_f64(), "missing model.params.{key}");
     }
     assert_eq!(v["lqg"]["status"], "available");
-    assert_eq!(v["engine_version"], "glycemic-cds 0.1.0 (msg-lqg 8)");
+    assert_eq!(v["engine_version"], "glycemic-cds 0.1.0 (msg-lqg 9)");
 }
 
 /// The typical example cut to its last `hours` of BG.

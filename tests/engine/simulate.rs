@@ -338,6 +338,9 @@ fn calibrate_reads_the_same_pairs_from_a_windows_file_and_from_the_audit_log() {
     assert_eq!(a["provenance"]["source"], "windows file windows.jsonl");
     assert_eq!(b["provenance"]["source"], "audit log");
     assert!((omega(&a) - omega(&b)).abs() <= 0.1 * omega(&a).max(1e-3), "{} vs {}", omega(&a), omega(&b));
+    // Under the default spread (the whole fit's) its share of the covariance is learned too, on
+    // the same grid from the same pairs.
+    assert_eq!(a["risk"]["covariance_scale"], b["risk"]["covariance_scale"]);
 
     // The file loads as --risk-settings; a second calibrate refuses to overwrite it.
     let out = Command::new(bin)

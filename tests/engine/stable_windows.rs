@@ -39,6 +39,16 @@ fn at(min_before: f64) -> String {
 /// 24 h on `rate` U/h and a feed of `feed_ml_per_h`, hourly readings within `level` +- 8
 /// mg/dL (seeded), the last one 10 minutes before the decision.
 fn stable(protocol: &str, rate: f64, level: f64, feed_ml_per_h: f64, seed: u64) -> Window {
+    window_of(stable_request(protocol, rate, level, feed_ml_per_h, seed))
+}
+
+fn window_of(request: serde_json::Value) -> Window {
+    let request: WindowRequest = serde_json::from_value(request).unwrap();
+    Window::from_request(request, &Charts::shipped()).unwrap()
+}
+
+/// The request of [`stable`], to be changed before it is read.
+fn stable_request(protocol: &str, rate: f64, level: f64, feed_ml_per_h: f64, seed: u64) -> serde_json::Value {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let glucose: Vec<_> = (0..=24)
         .map(|k| {
@@ -55,8 +65,7 @@ fn stable(protocol: &str, rate: f64, level: f64, feed_ml_per_h: f64, seed: u64) 
         "insulin": [{ "time": at(25.0 * 60.0), "rate_u_per_h": rate }],
         "nutrition": [{ "time": at(25.0 * 60.0), "rate_ml_per_h": feed_ml_per_h, "carbs_g_per_l": 140 }],
     });
-    let request: WindowRequest = serde_json::from_value(w).unwrap();
-    Window::from_request(request, &Charts::shipped()).unwrap()
+    w
 }
 
 /// The risk-bounded controller with `spread`, and the example ward's prior unless
@@ -191,12 +200,12 @@ fn a_patient_held_in_range_on_a_steady_drip_has_no_low_figure_above_1_percent_an
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
-/// Issue 30's "advised rate within 30% of the rate in force": not met yet. The controller aims
-/// at the middle of the chart's target, so a patient held 5 mg/dL below it on a low rate is
-/// advised a cut of more than 30% (1.5 -> 0.9 U/h at 155 mg/dL under chart B, with either
-/// spread): a matter of the target, not of the spread. Run with `-- --ignored`.
+/// Issue 30's "advised rate within 30% of the rate in force". The controller aims at the
+/// middle of the chart's target, so without the steady hold a patient held 5 mg/dL below it on
+/// a low rate is advised a cut of more than 30% (1.5 -> 0.9 U/h at 155 mg/dL under chart B,
+/// with either spread); with it (`hold_when_steady`, the default) every one of these windows
+/// keeps its rate.
 #[test]
-#[ignore]
 fn a_patient_held_in_range_on_a_steady_drip_is_advised_within_30_percent_of_the_rate_in_force() {
     let failures: Vec<String> = rows()
         .into_iter()
@@ -207,6 +216,58 @@ fn a_patient_held_in_range_on_a_steady_drip_is_advised_within_30_percent_of_the_
         })
         .collect();
     assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// The steady hold (`hold_when_steady`) on the window it was made for (1.5 U/h at 155 mg/dL,
+/// chart B, whose middle is 160): kept, and said; and each of its conditions taken away in turn
+/// gives the controller's own rate back, without the message.
+#[test]
+fn a_steady_patient_keeps_the_rate_in_force_and_each_condition_is_needed() {
+    let charts = Charts::shipped();
+    let chart = charts.get("B").unwrap();
+    let advise = |request: serde_json::Value, settings: &AdviceSettings| {
+        let a = advise_with_order(&window_of(request), chart, settings, Some(1.5)).unwrap();
+        let rate = a.decision.controller.as_ref().map(|c| c.rate_u_per_h).unwrap();
+        (rate, a.warnings.iter().any(|w| w.code == "rate_held_steady"))
+    };
+    let base = || stable_request("B", 1.5, 155.0, 40.0, 2);
+    let on = settings(SpreadMethod::WholeFitNested);
+    let (rate, said) = advise(base(), &on);
+    assert!((rate - 1.5).abs() < 1e-9 && said, "held: {rate} U/h, said {said}");
+    // Without the rule the controller's own rate is a cut of more than 30%.
+    let off = {
+        let mut s = on;
+        if let Controller::RiskBounded { risk, .. } = &mut s.controller {
+            risk.hold_when_steady = false;
+        }
+        s
+    };
+    let (own, said) = advise(base(), &off);
+    assert!(own < 1.05 && !said, "without the rule: {own} U/h, said {said}");
+    // A rate change 3 h ago: not steady.
+    let mut changed = base();
+    changed["insulin"] = json!([
+        { "time": at(25.0 * 60.0), "rate_u_per_h": 1.2 },
+        { "time": at(3.0 * 60.0), "rate_u_per_h": 1.5 },
+    ]);
+    // A reading above the target (B: 140-180) 3 h ago.
+    let mut high = base();
+    high["glucose"][21]["value"] = json!(186);
+    // A feed change 4 h ago.
+    let mut fed = base();
+    fed["nutrition"] = json!([
+        { "time": at(25.0 * 60.0), "rate_ml_per_h": 30, "carbs_g_per_l": 140 },
+        { "time": at(4.0 * 60.0), "rate_ml_per_h": 40, "carbs_g_per_l": 140 },
+    ]);
+    for (name, request) in
+        [("a rate change 3 h ago", changed), ("a reading of 186 3 h ago", high), ("a feed change 4 h ago", fed)]
+    {
+        // Without its conditions the rule does not hold (the controller's own rate may still
+        // be the rate in force, as after the feed's rise).
+        let (rate, said) = advise(request.clone(), &on);
+        let (own, _) = advise(request, &off);
+        assert!(!said && (rate - own).abs() < 1e-9, "{name}: {rate} U/h against {own} without the rule, said {said}");
+    }
 }
 
 /// Measurement (not a check): the whole fit's chance at the rate in force, under the Gaussian
@@ -306,7 +367,8 @@ fn the_gaussian_posterior_against_the_exact_one_in_stable_windows() {
 fn with_hold_in_range_a_patient_held_in_range_keeps_the_rate_and_one_above_it_does_not() {
     let charts = Charts::shipped();
     let with = |hold: bool| {
-        let risk = RiskSettings { hold_in_range: hold, ..RiskSettings::default() };
+        // The steady hold off, so that the wider rule is what is measured.
+        let risk = RiskSettings { hold_in_range: hold, hold_when_steady: false, ..RiskSettings::default() };
         let s = AdviceSettings {
             controller: Controller::RiskBounded { weights: LqrWeights::default(), risk },
             ..Default::default()

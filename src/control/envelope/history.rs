@@ -25,6 +25,23 @@ const NUTRITION_CUT_SHARE: f64 = 0.05;
 /// A latest reading that jumped from one this recent (h) is to be repeated (S5).
 pub const JUMP_WITHIN_H: f64 = 1.0;
 
+/// A patient is steady when nothing has changed for this long before the decision (h): the
+/// insulin rate, the feed, no bolus, no subcutaneous dose, no dextrose.
+pub const STEADY_H: f64 = 6.0;
+/// ... with at least this many readings in that time.
+pub const STEADY_READINGS: usize = 3;
+
+/// A steady stretch before the decision ([`STEADY_H`]): what it read.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Steady {
+    /// The lowest reading in it (mg/dL).
+    pub low_mg_dl: f64,
+    /// The highest (mg/dL).
+    pub high_mg_dl: f64,
+    /// How many readings.
+    pub readings: usize,
+}
+
 /// Two readings and the change between them.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Change {
@@ -98,6 +115,8 @@ pub struct History {
     pub latest_jump: Option<Jump>,
     /// The chart's action.
     pub chart: ChartFacts,
+    /// The last [`STEADY_H`] unchanged, with its readings' range, when they were.
+    pub steady: Option<Steady>,
 }
 
 impl History {
@@ -157,6 +176,7 @@ impl History {
             last_low,
             nutrition_cut: nutrition_cut(&window.sustained_nutrition_mg_dl_per_h),
             latest_jump,
+            steady: steady(window),
             chart: ChartFacts {
                 rate_u_per_h: advice.rate_u_per_h,
                 later_rate_u_per_h: later_rate,
@@ -165,6 +185,28 @@ impl History {
             },
         }
     }
+}
+
+/// The last [`STEADY_H`] before the decision, when nothing changed in it and nothing is
+/// planned: no change of the insulin rate or the feed (recorded or planned), no bolus, no
+/// subcutaneous dose acting, no dextrose, and at least [`STEADY_READINGS`] readings, the window
+/// reaching back further than it.
+fn steady(window: &Window) -> Option<Steady> {
+    let since = -STEADY_H;
+    let changes_after = |f: &StepFunction| f.changes.iter().any(|c| c.0 > since + 1e-9);
+    let glucose = &window.data.glucose;
+    let quiet = !changes_after(&window.data.insulin_u_per_h)
+        && !changes_after(&window.sustained_nutrition_mg_dl_per_h)
+        && !window.insulin_boluses.iter().any(|b| b.t_h > since)
+        && !window.subcutaneous_insulin.iter().any(|d| d.t_h + d.kind.acting_h() > since)
+        && !window.dextrose_given_h.iter().any(|&t| t > since)
+        && glucose.first().is_some_and(|o| o.t_h <= since + 1e-9);
+    let recent: Vec<f64> = glucose.iter().filter(|o| o.t_h >= since - 1e-9).map(|o| o.glucose_mg_dl).collect();
+    (quiet && recent.len() >= STEADY_READINGS).then(|| Steady {
+        low_mg_dl: recent.iter().copied().fold(f64::INFINITY, f64::min),
+        high_mg_dl: recent.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        readings: recent.len(),
+    })
 }
 
 /// The last non-zero rate in force at or before `t_h` (0 when none): the rate before a low,

@@ -30,7 +30,7 @@ mod recent_low;
 
 use serde::Serialize;
 
-pub use history::{Change, ChartFacts, History, Jump, Low, NutritionCut};
+pub use history::{Change, ChartFacts, History, Jump, Low, NutritionCut, STEADY_H, STEADY_READINGS, Steady};
 
 use super::{ControlInputs, Guard};
 
