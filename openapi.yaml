@@ -95,12 +95,15 @@ info:
     there until the check keeps that rate; the record's settings then carry `hold_in_range`
     (absent when false, so records under the shipped settings are unchanged).
 
-    Engine msg-lqg 9: a patient steady for the last 6 h (the insulin rate and the feed unchanged,
-    no bolus, subcutaneous dose or dextrose, at least 3 readings, every one inside the target)
-    whose BG and forecast under the rate in force stay inside the target until the check keeps
-    the rate in force under the risk-bounded controller, the bounds still applying
-    (`hold_when_steady`, on by default). New warning `rate_held_steady` says so. The settings in
-    every audit record gain `hold_when_steady`. `calibrate` under the whole fit's spread now
+    Engine msg-lqg 9: a patient steady for the last 6 h (no new insulin rate or feed, recorded
+    or planned; no bolus, subcutaneous dose or dextrose; at least 3 readings spanning 4 h, the
+    last at most 2 h old, all inside the target and within 25 mg/dL of each other) whose BG and
+    forecast under the rate in force stay inside the target until the check keeps the rate in
+    force under the risk-bounded controller, not after a surprise fall or while the latest
+    reading is to be confirmed, the bounds still applying (`hold_when_steady`, on by default;
+    a settings file without the field, as every one written before msg-lqg 9, loads with it on).
+    New warning `rate_held_steady` says so when the rate given is the rate in force. The
+    settings in every audit record gain `hold_when_steady`. `calibrate` under the whole fit's spread now
     learns omega and `covariance_scale` (on a grid, by the predictive log-likelihood of the
     whole fit's forecast) where it kept them before. No response field was removed or renamed.
 

@@ -220,6 +220,28 @@ pub fn report(c: &Calibration) -> String {
                 String::new()
             }
         );
+        let unscored = crate::evaluation::calibration::whole_fit_unscored(&c.pairs, &c.before);
+        if unscored > 0 {
+            out += &format!(
+                "{unscored} pair(s) had a score that is not a number at some spread of the grid and were left out of the choice.\n"
+            );
+        }
+        let (w, k) = (c.after.omega_per_sqrt_h, c.after.covariance_scale);
+        let on_edge = |x: f64, grid: &[f64]| {
+            grid.first().is_some_and(|g| (g - x).abs() < 1e-12) || grid.last().is_some_and(|g| (g - x).abs() < 1e-12)
+        };
+        let edges: Vec<&str> =
+            [(on_edge(w, &WHOLE_FIT_OMEGAS) && w > 0.0, "omega"), (on_edge(k, &WHOLE_FIT_SCALES), "the share")]
+                .into_iter()
+                .filter_map(|(edge, name)| edge.then_some(name))
+                .collect();
+        if !edges.is_empty() {
+            out += &format!(
+                "The chosen {} lies on the grid's edge: the best spread may lie beyond it, and the figures may still \
+                 under-state (read the reliability tables).\n",
+                edges.join(" and ")
+            );
+        }
     }
     let mut shown = vec![("before", &c.assessment_before)];
     if c.assessment_after.recalibrated {

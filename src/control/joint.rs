@@ -147,6 +147,9 @@ impl PlacedPoints {
             w.max(1e-300).ln() - 0.5 * (z * z / var + var.ln())
         });
         let terms: Vec<f64> = terms.collect();
+        if terms.iter().any(|t| t.is_nan()) {
+            return f64::NAN;
+        }
         let top = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         if !top.is_finite() {
             return f64::NEG_INFINITY;

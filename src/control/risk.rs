@@ -706,8 +706,11 @@ pub fn risk_bounded_lqg(
     // In range and staying there under the rate in force (the mean is monotone between the
     // start and the equilibrium, so its two ends decide): keep the rate, when asked to.
     let in_range = |x: f64| (inputs.target.low..=inputs.target.high).contains(&x);
-    let steady =
-        risk.hold_when_steady && inputs.history.steady.is_some_and(|s| in_range(s.low_mg_dl) && in_range(s.high_mg_dl));
+    // Not after a surprise, nor while the latest reading is to be confirmed.
+    let steady = risk.hold_when_steady
+        && !surprise
+        && inputs.history.latest_jump.is_none()
+        && inputs.history.steady.is_some_and(|s| in_range(s.low_mg_dl) && in_range(s.high_mg_dl));
     let holds = in_range(outlook.start.mean_mg_dl) && in_range(outlook.m0(h) - u_prev * outlook.k(h));
     let held_steady = steady && holds;
     let u_lqg = if (risk.hold_in_range || steady) && holds { u_prev } else { u_lqg };
@@ -773,7 +776,9 @@ pub fn risk_bounded_lqg(
             paper_rate_u_per_h: paper.rate_u_per_h,
             bounds,
             surprise,
-            held_steady: held_steady && (rate - u_prev).abs() < 1e-9,
+            // Said only when the rate given is the rate in force (at the pump's increment).
+            held_steady: held_steady
+                && (rate - round_down_to_increment(u_prev, envelope.pump_increment_u_per_h)).abs() < 1e-9,
         },
     }
 }

@@ -157,15 +157,15 @@ impl PairForecast {
         self.whole_fit.is_some()
     }
 
-    /// The whole fit's values at `spread`'s point of the grid (the nearest; the grid holds
-    /// every spread `calibrate` scores) when the spread is the whole fit's and the pair has
-    /// them.
+    /// The whole fit's values at `spread`'s point of the grid (the grid holds every spread
+    /// `calibrate` scores) when the spread is the whole fit's and the pair has them; None for a
+    /// spread off the grid.
     fn whole_fit_at(&self, spread: Spread) -> Option<&WholeFitValue> {
         let values = self.whole_fit.as_ref().filter(|_| spread.whole_fit)?;
-        let distance = |v: &WholeFitValue| {
-            (v.omega_per_sqrt_h - spread.omega_per_sqrt_h).abs() + (v.covariance_scale - spread.covariance_scale).abs()
-        };
-        values.iter().min_by(|a, b| distance(a).total_cmp(&distance(b)))
+        values.iter().find(|v| {
+            (v.omega_per_sqrt_h - spread.omega_per_sqrt_h).abs() < 1e-12
+                && (v.covariance_scale - spread.covariance_scale).abs() < 1e-12
+        })
     }
 
     /// The model's figure `P(BG < limit)` at the reading (70 or 80 mg/dL): the whole fit's
@@ -335,8 +335,7 @@ fn pair_forecast(
             .filter_map(|(omega, scale)| {
                 let at = RiskSettings { omega_per_sqrt_h: omega, covariance_scale: scale, ..risk };
                 let outlook = Outlook::new(p, start, nutrition, se, Some(w), advice.surprise(), &at);
-                let value = whole_fit_value(&outlook, &given, t_h, y)?;
-                Some(WholeFitValue { omega_per_sqrt_h: omega, covariance_scale: scale, ..value })
+                whole_fit_value(&outlook, (omega, scale), &given, t_h, y)
             })
             .collect()
     });
@@ -354,17 +353,28 @@ fn pair_forecast(
 }
 
 /// The whole fit's forecast at `t_h` under `given` (on hours after the decision), scored at the
-/// reading `y`: one placement of the points, as the shown figure below 70 mg/dL takes them,
-/// gives the density, the PIT value and both figures. The spread it carries is the outlook's
-/// (after a surprise, twice the settings' omega^2 and covariance share).
-pub fn whole_fit_value(outlook: &Outlook, given: &StepFunction, t_h: f64, y: f64) -> Option<WholeFitValue> {
+/// reading `y`, labelled with the settings' `(omega, covariance_scale)` that made `outlook`
+/// (after a surprise the outlook carries twice their variances; the label stays the settings').
+/// The figures are placed as the shown figure below 70 mg/dL is; the density and the PIT value
+/// come from the same nodes of the nested posterior, and with importance sampling from points
+/// placed for the reading itself (points placed for 70 mg/dL need not cover a reading far
+/// above it).
+pub fn whole_fit_value(
+    outlook: &Outlook,
+    (omega, scale): (f64, f64),
+    given: &StepFunction,
+    t_h: f64,
+    y: f64,
+) -> Option<WholeFitValue> {
     let joint = outlook.joint.as_ref()?;
     let placed = joint.placed_schedule(t_h, given, 70.0, Side::Below);
+    let at_reading = (!placed.placed_for_every_rate()).then(|| joint.placed_schedule(t_h, given, y, Side::Below));
+    let scored = at_reading.as_ref().unwrap_or(&placed);
     Some(WholeFitValue {
-        omega_per_sqrt_h: joint.omega2.sqrt(),
-        covariance_scale: joint.temper,
-        log_density: placed.log_density_at(y, 1.0),
-        pit: placed.chance_at(y, 1.0),
+        omega_per_sqrt_h: omega,
+        covariance_scale: scale,
+        log_density: scored.log_density_at(y, 1.0),
+        pit: scored.chance_at(y, 1.0),
         below_70: placed.chance(1.0),
         below_80: placed.chance_at(80.0, 1.0),
     })
@@ -433,19 +443,42 @@ pub fn fit_spread(pairs: &[PairForecast], effective_age_h: f64) -> Spread {
 /// The whole fit's spread with the largest predictive log-likelihood among the points of
 /// [`whole_fit_grid`] of `settings` (the beta-only part and `T_eff` held): a grid, not a
 /// search, since each pair's values were computed at its points. Ties go to the earlier
-/// point (smaller omega, then smaller share).
+/// point (smaller omega, then smaller share). A pair whose score is not finite at some point
+/// (a reading the forecast gives no density, a failed evaluation) is left out of every point's
+/// sum ([`whole_fit_unscored`] counts them), so that one pair cannot decide; with no point
+/// finite the settings' own spread stands.
 pub fn fit_whole_fit_spread(pairs: &[PairForecast], settings: &RiskSettings) -> Spread {
     let base = Spread { whole_fit: true, ..Spread::of(settings) };
-    let at = |(w, k): (f64, f64)| Spread { omega_per_sqrt_h: w, covariance_scale: k, ..base };
-    let scored: Vec<(Spread, f64)> =
-        whole_fit_grid(settings).into_iter().map(at).map(|s| (s, log_likelihood(pairs, s))).collect();
-    scored
+    let spreads: Vec<Spread> = whole_fit_grid(settings)
+        .into_iter()
+        .map(|(w, k)| Spread { omega_per_sqrt_h: w, covariance_scale: k, ..base })
+        .collect();
+    let scored = |p: &PairForecast| spreads.iter().map(|&s| p.score(s)).collect::<Vec<f64>>();
+    let totals = pairs
+        .par_iter()
+        .map(scored)
+        .filter(|v| v.iter().all(|x| x.is_finite()))
+        .reduce(|| vec![0.0; spreads.len()], |a, b| a.iter().zip(&b).map(|(x, y)| x + y).collect());
+    spreads
         .iter()
-        .fold(None::<(Spread, f64)>, |best, &(s, v)| match best {
-            Some((_, b)) if b >= v || v.is_nan() => best,
+        .zip(&totals)
+        .filter(|(_, v)| v.is_finite())
+        .fold(None::<(Spread, f64)>, |best, (&s, &v)| match best {
+            Some((_, b)) if b >= v => best,
             _ => Some((s, v)),
         })
         .map_or(base, |b| b.0)
+}
+
+/// The pairs left out of [`fit_whole_fit_spread`]'s sums: those with a non-finite score at
+/// some point of the grid.
+pub fn whole_fit_unscored(pairs: &[PairForecast], settings: &RiskSettings) -> usize {
+    let base = Spread { whole_fit: true, ..Spread::of(settings) };
+    let grid = whole_fit_grid(settings);
+    let unscored = |p: &&PairForecast| {
+        grid.iter().any(|&(w, k)| !p.score(Spread { omega_per_sqrt_h: w, covariance_scale: k, ..base }).is_finite())
+    };
+    pairs.par_iter().filter(unscored).count()
 }
 
 /// One row of a reliability table: pairs whose predicted chance falls in one decile.
@@ -939,7 +972,7 @@ mod tests {
                 // The step at y0 costs half a cell of density at most.
                 assert!((below - placed.chance_at(y0, 1.0)).abs() < 1e-3, "{below} vs {}", placed.chance_at(y0, 1.0));
                 // The value scored for calibrate is the same forecast.
-                let v = whole_fit_value(&outlook, &given, 2.0, y0).unwrap();
+                let v = whole_fit_value(&outlook, (omega, share), &given, 2.0, y0).unwrap();
                 assert!((v.pit - placed.chance_at(y0, 1.0)).abs() < 1e-12);
                 assert!((v.below_70 - crate::control::chance_below(&outlook, &given, 2.0, 70.0)).abs() < 1e-12);
             }
@@ -975,11 +1008,7 @@ mod tests {
                     .iter()
                     .map(|&(w, k)| {
                         let o = Outlook::new(params, start, d, 0.3, Some(&posterior), false, &nested_at(w, k));
-                        WholeFitValue {
-                            omega_per_sqrt_h: w,
-                            covariance_scale: k,
-                            ..whole_fit_value(&o, &given, t_h, y).unwrap()
-                        }
+                        whole_fit_value(&o, (w, k), &given, t_h, y).unwrap()
                     })
                     .collect();
                 pairs.push(PairForecast { whole_fit: Some(values), ..case(y, 0.0, 10.0, 1.0, 0.0, t_h, y) });

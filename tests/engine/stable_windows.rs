@@ -259,9 +259,42 @@ fn a_steady_patient_keeps_the_rate_in_force_and_each_condition_is_needed() {
         { "time": at(25.0 * 60.0), "rate_ml_per_h": 30, "carbs_g_per_l": 140 },
         { "time": at(4.0 * 60.0), "rate_ml_per_h": 40, "carbs_g_per_l": 140 },
     ]);
-    for (name, request) in
-        [("a rate change 3 h ago", changed), ("a reading of 186 3 h ago", high), ("a feed change 4 h ago", fed)]
-    {
+    // An IV insulin bolus 2 h ago.
+    let mut bolus = base();
+    bolus["insulin_boluses"] = json!([{ "time": at(120.0), "units": 2 }]);
+    // A fall from 178 to 142 inside the target over the last 6 h (6 mg/dL/h, under the falling
+    // rule's limit): every reading in range, yet a trend.
+    let mut falling = base();
+    for k in 18..=24 {
+        falling["glucose"][k]["value"] = json!(178 - 6 * (k - 18));
+    }
+    // Readings every 3 h: two in the last 6 h.
+    let mut sparse = base();
+    let kept: Vec<serde_json::Value> = sparse["glucose"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| (24 - k) % 3 == 0)
+        .map(|(_, v)| v.clone())
+        .collect();
+    sparse["glucose"] = json!(kept);
+    // A rate charted again unchanged 2 h ago is no change: still held.
+    let mut recharted = base();
+    recharted["insulin"] = json!([
+        { "time": at(25.0 * 60.0), "rate_u_per_h": 1.5 },
+        { "time": at(2.0 * 60.0), "rate_u_per_h": 1.5 },
+    ]);
+    let (rate, said) = advise(recharted, &on);
+    assert!((rate - 1.5).abs() < 1e-9 && said, "charted again unchanged: {rate} U/h, said {said}");
+    for (name, request) in [
+        ("a rate change 3 h ago", changed),
+        ("a reading of 186 3 h ago", high),
+        ("a feed change 4 h ago", fed),
+        ("a bolus 2 h ago", bolus),
+        ("a fall from 178 to 142", falling),
+        ("two readings in 6 h", sparse),
+    ] {
         // Without its conditions the rule does not hold (the controller's own rate may still
         // be the rate in force, as after the feed's rise).
         let (rate, said) = advise(request.clone(), &on);

@@ -28,8 +28,16 @@ pub const JUMP_WITHIN_H: f64 = 1.0;
 /// A patient is steady when nothing has changed for this long before the decision (h): the
 /// insulin rate, the feed, no bolus, no subcutaneous dose, no dextrose.
 pub const STEADY_H: f64 = 6.0;
-/// ... with at least this many readings in that time.
+/// ... with at least this many readings in that time,
 pub const STEADY_READINGS: usize = 3;
+/// ... from the first to the last at least this far apart (h), the last at most
+/// [`STEADY_LAST_READING_H`] old,
+pub const STEADY_SPAN_H: f64 = 4.0;
+/// ... (h),
+pub const STEADY_LAST_READING_H: f64 = 2.0;
+/// ... and all within this many mg/dL of each other: a trend inside the target is not steady
+/// (hourly readings of a patient at one level spread over about 15 mg/dL).
+pub const STEADY_SPREAD_MG_DL: f64 = 25.0;
 
 /// A steady stretch before the decision ([`STEADY_H`]): what it read.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -187,26 +195,38 @@ impl History {
     }
 }
 
-/// The last [`STEADY_H`] before the decision, when nothing changed in it and nothing is
-/// planned: no change of the insulin rate or the feed (recorded or planned), no bolus, no
-/// subcutaneous dose acting, no dextrose, and at least [`STEADY_READINGS`] readings, the window
-/// reaching back further than it.
+/// The last [`STEADY_H`] before the decision (from -6 h to 0 on the window's axis, both ends
+/// included), when nothing changed in it and nothing is planned: no new value of the insulin
+/// rate or the feed (a rate charted again unchanged is none; a planned change is one), no
+/// bolus, no subcutaneous dose acting, no dextrose; the window reaching back to its start; and
+/// its readings steady: at least [`STEADY_READINGS`], spanning [`STEADY_SPAN_H`], the last at
+/// most [`STEADY_LAST_READING_H`] old, all within [`STEADY_SPREAD_MG_DL`].
 fn steady(window: &Window) -> Option<Steady> {
-    let since = -STEADY_H;
-    let changes_after = |f: &StepFunction| f.changes.iter().any(|c| c.0 > since + 1e-9);
+    let since = -STEADY_H - 1e-9;
+    let changed = |f: &StepFunction| {
+        let mut value = f.initial;
+        f.changes.iter().any(|&(t, v)| {
+            let new = (v - value).abs() > 1e-9;
+            value = v;
+            new && t >= since
+        })
+    };
     let glucose = &window.data.glucose;
-    let quiet = !changes_after(&window.data.insulin_u_per_h)
-        && !changes_after(&window.sustained_nutrition_mg_dl_per_h)
-        && !window.insulin_boluses.iter().any(|b| b.t_h > since)
-        && !window.subcutaneous_insulin.iter().any(|d| d.t_h + d.kind.acting_h() > since)
-        && !window.dextrose_given_h.iter().any(|&t| t > since)
-        && glucose.first().is_some_and(|o| o.t_h <= since + 1e-9);
-    let recent: Vec<f64> = glucose.iter().filter(|o| o.t_h >= since - 1e-9).map(|o| o.glucose_mg_dl).collect();
-    (quiet && recent.len() >= STEADY_READINGS).then(|| Steady {
-        low_mg_dl: recent.iter().copied().fold(f64::INFINITY, f64::min),
-        high_mg_dl: recent.iter().copied().fold(f64::NEG_INFINITY, f64::max),
-        readings: recent.len(),
-    })
+    let quiet = !changed(&window.data.insulin_u_per_h)
+        && !changed(&window.sustained_nutrition_mg_dl_per_h)
+        && !window.insulin_boluses.iter().any(|b| b.t_h >= since)
+        && !window.subcutaneous_insulin.iter().any(|d| d.t_h + d.kind.acting_h() >= since)
+        && !window.dextrose_given_h.iter().any(|&t| t >= since)
+        && glucose.first().is_some_and(|o| o.t_h <= since + 2e-9);
+    let recent: Vec<&Observation> = glucose.iter().filter(|o| o.t_h >= since).collect();
+    let (first, last) = (recent.first()?, recent.last()?);
+    let low = recent.iter().map(|o| o.glucose_mg_dl).fold(f64::INFINITY, f64::min);
+    let high = recent.iter().map(|o| o.glucose_mg_dl).fold(f64::NEG_INFINITY, f64::max);
+    let readings_steady = recent.len() >= STEADY_READINGS
+        && last.t_h - first.t_h >= STEADY_SPAN_H - 1e-9
+        && -last.t_h <= STEADY_LAST_READING_H + 1e-9
+        && high - low <= STEADY_SPREAD_MG_DL + 1e-9;
+    (quiet && readings_steady).then_some(Steady { low_mg_dl: low, high_mg_dl: high, readings: recent.len() })
 }
 
 /// The last non-zero rate in force at or before `t_h` (0 when none): the rate before a low,
