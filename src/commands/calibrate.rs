@@ -220,7 +220,7 @@ pub fn report(c: &Calibration) -> String {
                 String::new()
             }
         );
-        let unscored = crate::evaluation::calibration::whole_fit_unscored(&c.pairs, &c.before);
+        let unscored = c.whole_fit_unscored;
         if unscored > 0 {
             out += &format!(
                 "{unscored} pair(s) had a score that is not a number at some spread of the grid and were left out of the choice.\n"

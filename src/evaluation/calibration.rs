@@ -445,21 +445,27 @@ pub fn fit_spread(pairs: &[PairForecast], effective_age_h: f64) -> Spread {
 /// search, since each pair's values were computed at its points. Ties go to the earlier
 /// point (smaller omega, then smaller share). A pair whose score is not finite at some point
 /// (a reading the forecast gives no density, a failed evaluation) is left out of every point's
-/// sum ([`whole_fit_unscored`] counts them), so that one pair cannot decide; with no point
-/// finite the settings' own spread stands.
-pub fn fit_whole_fit_spread(pairs: &[PairForecast], settings: &RiskSettings) -> Spread {
+/// sum, so that one pair cannot decide; with no point finite the settings' own spread stands.
+/// Returns the spread and how many pairs were left out.
+pub fn fit_whole_fit_spread(pairs: &[PairForecast], settings: &RiskSettings) -> (Spread, usize) {
     let base = Spread { whole_fit: true, ..Spread::of(settings) };
     let spreads: Vec<Spread> = whole_fit_grid(settings)
         .into_iter()
         .map(|(w, k)| Spread { omega_per_sqrt_h: w, covariance_scale: k, ..base })
         .collect();
     let scored = |p: &PairForecast| spreads.iter().map(|&s| p.score(s)).collect::<Vec<f64>>();
-    let totals = pairs
+    // One pass: each pair's scores, summed where all are finite, counted where not.
+    let (totals, unscored) = pairs
         .par_iter()
-        .map(scored)
-        .filter(|v| v.iter().all(|x| x.is_finite()))
-        .reduce(|| vec![0.0; spreads.len()], |a, b| a.iter().zip(&b).map(|(x, y)| x + y).collect());
-    spreads
+        .map(|p| {
+            let v = scored(p);
+            if v.iter().all(|x| x.is_finite()) { (v, 0) } else { (vec![0.0; spreads.len()], 1) }
+        })
+        .reduce(
+            || (vec![0.0; spreads.len()], 0),
+            |a, b| (a.0.iter().zip(&b.0).map(|(x, y)| x + y).collect(), a.1 + b.1),
+        );
+    let best = spreads
         .iter()
         .zip(&totals)
         .filter(|(_, v)| v.is_finite())
@@ -467,18 +473,8 @@ pub fn fit_whole_fit_spread(pairs: &[PairForecast], settings: &RiskSettings) -> 
             Some((_, b)) if b >= v => best,
             _ => Some((s, v)),
         })
-        .map_or(base, |b| b.0)
-}
-
-/// The pairs left out of [`fit_whole_fit_spread`]'s sums: those with a non-finite score at
-/// some point of the grid.
-pub fn whole_fit_unscored(pairs: &[PairForecast], settings: &RiskSettings) -> usize {
-    let base = Spread { whole_fit: true, ..Spread::of(settings) };
-    let grid = whole_fit_grid(settings);
-    let unscored = |p: &&PairForecast| {
-        grid.iter().any(|&(w, k)| !p.score(Spread { omega_per_sqrt_h: w, covariance_scale: k, ..base }).is_finite())
-    };
-    pairs.par_iter().filter(unscored).count()
+        .map_or(base, |b| b.0);
+    (best, unscored)
 }
 
 /// One row of a reliability table: pairs whose predicted chance falls in one decile.
@@ -711,6 +707,8 @@ pub struct Calibration {
     /// The pairs themselves, for further measurement ([`measure_candidates`]).
     #[serde(skip)]
     pub pairs: Vec<PairForecast>,
+    /// Pairs left out of the whole fit's choice of spread ([`fit_whole_fit_spread`]).
+    pub whole_fit_unscored: usize,
 }
 
 /// Deciles with fewer pairs than this do not count towards R11's aim.
@@ -726,6 +724,7 @@ pub fn calibrate(windows: &[Window], charts: &Charts, settings: &AdviceSettings)
     let before = settings.controller.risk_settings();
     let (pairs, counts) = pairs(windows, charts, settings);
     let round = |x: f64| (x * 1e4).round() / 1e4;
+    let mut whole_fit_unscored = 0;
     let spread_only = if before.spread == SpreadMethod::BetaOnly {
         let fitted = fit_spread(&pairs, before.effective_age_h);
         RiskSettings {
@@ -735,7 +734,8 @@ pub fn calibrate(windows: &[Window], charts: &Charts, settings: &AdviceSettings)
             ..before
         }
     } else if pairs.iter().any(|p| p.whole_fit.is_some()) {
-        let fitted = fit_whole_fit_spread(&pairs, &before);
+        let fitted;
+        (fitted, whole_fit_unscored) = fit_whole_fit_spread(&pairs, &before);
         RiskSettings {
             omega_per_sqrt_h: fitted.omega_per_sqrt_h,
             covariance_scale: fitted.covariance_scale,
@@ -765,6 +765,7 @@ pub fn calibrate(windows: &[Window], charts: &Charts, settings: &AdviceSettings)
         assessment_spread,
         assessment_after: assess(&pairs, spread, after.recalibration.as_ref()),
         pairs,
+        whole_fit_unscored,
     }
 }
 
@@ -1014,7 +1015,8 @@ mod tests {
                 pairs.push(PairForecast { whole_fit: Some(values), ..case(y, 0.0, 10.0, 1.0, 0.0, t_h, y) });
             }
         }
-        let fitted = fit_whole_fit_spread(&pairs, &before);
+        let (fitted, unscored) = fit_whole_fit_spread(&pairs, &before);
+        assert_eq!(unscored, 0);
         let near = |x: f64, grid: &[f64], truth: f64| {
             let at = grid.iter().position(|g| (g - truth).abs() < 1e-12).unwrap();
             let (lo, hi) = (grid[at.saturating_sub(1)], grid[(at + 1).min(grid.len() - 1)]);
