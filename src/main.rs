@@ -623,6 +623,11 @@ enum Command {
         /// rebound below 130 or 150 mg/dL) for the at-check reliability; the file is unchanged.
         #[arg(long)]
         candidates: bool,
+        /// Also write each (window, next BG) pair's model chances of a reading below 70 and
+        /// 80 mg/dL, before and after the fitted spread and before any recalibration, with
+        /// whether the reading fell below, as CSV (figures and outcomes only).
+        #[arg(long, value_name = "FILE")]
+        write_cases: Option<PathBuf>,
     },
     /// Learn the ward's prior for short windows: the population distribution of the MSG
     /// parameters (their logs' mean and covariance, each patient counted once) from the
@@ -927,7 +932,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             tokio::runtime::Runtime::new().context("starting the runtime")?.block_on(commands::serve::run(opts))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Calibrate { input, database, out, force, engine, threads, candidates } => {
+        Command::Calibrate { input, database, out, force, engine, threads, candidates, write_cases } => {
             anyhow::ensure!(
                 force || !out.exists(),
                 "{} exists: give another --output, or --force to overwrite it",
@@ -966,7 +971,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 (true, None) => anyhow::bail!("give --input FILE or --database URL"),
             };
             let created = glycemic_cds::units::rfc3339(time::OffsetDateTime::now_utc());
-            let (file, text) = commands::calibrate::run(&windows, &source, &charts, &settings, &created, candidates)?;
+            let (file, text) = commands::calibrate::run(
+                &windows,
+                &source,
+                &charts,
+                &settings,
+                &created,
+                candidates,
+                write_cases.as_deref(),
+            )?;
             println!("{text}");
             let mut json = serde_json::to_string_pretty(&file)?;
             json.push('\n');

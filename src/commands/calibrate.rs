@@ -12,7 +12,7 @@ use serde::Serialize;
 use crate::advice::{AdviceSettings, engine_version};
 use crate::control::{Provenance, RiskSettingsFile, SETTINGS_FORMAT};
 use crate::evaluation::calibration::{
-    Assessment, Calibration, CandidateReport, ReliabilityRow, WHOLE_FIT_OMEGAS, WHOLE_FIT_SCALES, calibrate,
+    Assessment, Calibration, CandidateReport, ReliabilityRow, Spread, WHOLE_FIT_OMEGAS, WHOLE_FIT_SCALES, calibrate,
     measure_candidates,
 };
 use crate::protocol::Charts;
@@ -90,7 +90,8 @@ struct Measured<'a> {
 
 /// Calibrates on `windows` and returns the settings file (provenance dated `created`) and the
 /// report printed; with `candidates`, the report ends with the measurement of the candidate
-/// mean corrections (which change nothing in the file).
+/// mean corrections (which change nothing in the file); with `cases`, each pair's model
+/// chances and outcome are written there as CSV ([`cases_csv`]).
 pub fn run(
     windows: &[Window],
     source: &str,
@@ -98,8 +99,12 @@ pub fn run(
     settings: &AdviceSettings,
     created: &str,
     candidates: bool,
+    cases: Option<&Path>,
 ) -> anyhow::Result<(RiskSettingsFile, String)> {
     let c = calibrate(windows, charts, settings);
+    if let Some(path) = cases {
+        std::fs::write(path, cases_csv(&c)).with_context(|| format!("writing {}", path.display()))?;
+    }
     anyhow::ensure!(
         c.counts.pairs >= 30,
         "only {} (window, next BG) pair(s) from {} window(s) of {} patient(s): at least 30 are needed",
@@ -130,6 +135,28 @@ pub fn run(
         text += &candidate_table(&measure_candidates(&c.pairs, c.before.effective_age_h));
     }
     Ok((file, text))
+}
+
+/// Each pair's model chances of a reading below 70 and below 80 mg/dL (before any
+/// recalibration) under the settings in force and under the fitted spread, and whether the
+/// reading fell below each: the cases a recalibration is fitted on, for a reader who wants to
+/// fit or check one another way. Figures and outcomes only: no patient, time or value.
+pub fn cases_csv(c: &Calibration) -> String {
+    let (before, fitted) = (Spread::of(&c.before), Spread::of(&c.after));
+    let mut out = String::from("p70_before,p80_before,p70_fitted,p80_fitted,below_70,below_80\n");
+    for p in &c.pairs {
+        let y = |limit: f64| u8::from(p.measured_mg_dl < limit);
+        out += &format!(
+            "{:e},{:e},{:e},{:e},{},{}\n",
+            p.figure(70.0, before),
+            p.figure(80.0, before),
+            p.figure(70.0, fitted),
+            p.figure(80.0, fitted),
+            y(70.0),
+            y(80.0)
+        );
+    }
+    out
 }
 
 /// The candidates' table: parameter, spread, fit, and the top two deciles of each reliability

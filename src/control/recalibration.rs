@@ -29,6 +29,18 @@
 //! loosens the constraint by more than R11 lets a figure over-state, the model's chance is
 //! held at most [`MAX_LOOSENING`] times alpha ([`super::RiskSettings::model_alpha`]).
 //!
+//! **Why the slope is bounded.** A slope above 1 claims that the model's smallest figures
+//! over-state more, in proportion, than its largest. Fitted freely on the six held-out cohorts
+//! of `docs/calibration/`, every map took a slope of 1.2-1.9: the block of figures near 0
+//! with no low among them pulls it up, and with no low at all (P(BG < 70) on the exact
+//! meter's cohorts) the slope is the prior's and the band at the figures shown is too. Applied
+//! to the other half of the same cohort, such a map made P(BG < 80) under-state in deciles 8
+//! and 9 (0.0001 and 0.0004 shown, 0.0018 and 0.0035 seen; drift 0, 5% meter) and left the top
+//! decile of P(BG < 70) at 7x what was seen (drift 0.3, exact meter). So a map fitted from
+//! fewer than [`MIN_SLOPE_EVENTS`] lows scales the odds (slope 1, the intercept and its band
+//! alone), and one fitted from more keeps a slope of at most [`MAX_FITTED_SLOPE`]: it may
+//! narrow the figures' spread, never stretch it (`docs/choices.md` has the measurement).
+//!
 //! Written by hand: a two-parameter Newton iteration on a convex function, smaller than a
 //! dependency.
 
@@ -162,51 +174,110 @@ impl LogisticMap {
     /// The map of `cases` (the model's chance, whether the reading fell below): the MAP fit by
     /// Newton's method with step halving; `None` when the fit is not strictly increasing at its
     /// band ([`Self::check`]) or there are no cases.
+    ///
+    /// With fewer than [`MIN_SLOPE_EVENTS`] lows the slope is held at 1 and the intercept alone
+    /// is fitted (the odds scaled); with more, a fitted slope above [`MAX_FITTED_SLOPE`] is
+    /// held there and the intercept refitted, the band keeping both parameters' covariance
+    /// (module docs, "Why the slope is bounded").
     pub fn fit(cases: &[(f64, bool)]) -> Option<LogisticMap> {
         if cases.is_empty() {
             return None;
         }
         let xs: Vec<(f64, f64)> = cases.iter().map(|&(p, y)| (logit(p), if y { 1.0 } else { 0.0 })).collect();
-        let (pa, pb) = (1.0 / (PRIOR_SD_INTERCEPT * PRIOR_SD_INTERCEPT), 1.0 / (PRIOR_SD_SLOPE * PRIOR_SD_SLOPE));
-        // The negative log-posterior: sum of log(1 + e^eta) - y eta, plus the prior.
-        let objective = |a: f64, b: f64| {
-            let data: f64 = xs
-                .iter()
-                .map(|&(x, y)| {
-                    let eta = a + b * x;
-                    // log(1 + e^eta), stable both ways.
-                    eta.max(0.0) + (-eta.abs()).exp().ln_1p() - y * eta
-                })
-                .sum();
-            data + 0.5 * pa * a * a + 0.5 * pb * (b - 1.0) * (b - 1.0)
-        };
-        let derivatives = |a: f64, b: f64| {
-            let (mut g, mut h) = ([pa * a, pb * (b - 1.0)], [pa, 0.0, pb]);
-            for &(x, y) in &xs {
-                let s = sigmoid(a + b * x);
-                let w = s * (1.0 - s);
-                g[0] += s - y;
-                g[1] += (s - y) * x;
-                h[0] += w;
-                h[1] += w * x;
-                h[2] += w * x * x;
+        let events = cases.iter().filter(|c| c.1).count();
+        let fit = Posterior { xs: &xs };
+        let (a, b, covariance) = if events < MIN_SLOPE_EVENTS {
+            let (a, _) = fit.newton(0.0, 1.0, false)?;
+            let (_, [haa, _, _]) = fit.derivatives(a, 1.0);
+            (a, 1.0, [1.0 / haa, 0.0, 0.0])
+        } else {
+            let (mut a, mut b) = fit.newton(0.0, 1.0, true)?;
+            if b > MAX_FITTED_SLOPE {
+                // The posterior is convex: with the slope bounded its maximum lies on the bound.
+                (a, b) = fit.newton(a, MAX_FITTED_SLOPE, false)?;
             }
-            (g, h)
-        };
-        let (mut a, mut b) = (0.0, 1.0);
-        let mut f = objective(a, b);
-        for _ in 0..100 {
-            let (g, [haa, hab, hbb]) = derivatives(a, b);
+            let (_, [haa, hab, hbb]) = fit.derivatives(a, b);
             let det = haa * hbb - hab * hab;
-            if det <= 0.0 || !det.is_finite() {
-                return None;
-            }
-            let (da, db) = ((hbb * g[0] - hab * g[1]) / det, (haa * g[1] - hab * g[0]) / det);
+            (a, b, [hbb / det, -hab / det, haa / det])
+        };
+        let map = LogisticMap { intercept: a, slope: b, covariance, pairs: cases.len(), events };
+        map.check().ok().map(|_| map)
+    }
+}
+
+/// Fewest lows below a threshold from which a map's slope is fitted: with fewer, the slope is
+/// held at 1 (the map scales the odds). With no low at all, the two-parameter fit's band at
+/// the figures shown is the prior's, not the ward's (module docs).
+pub const MIN_SLOPE_EVENTS: usize = 20;
+
+/// The largest slope a fitted map may take: a map may narrow the figures' spread on the logit
+/// (the model's largest figures over-state more than its smallest), never widen it.
+pub const MAX_FITTED_SLOPE: f64 = 1.0;
+
+/// The negative log-posterior of a map on its cases (logit, outcome): the logistic's
+/// log-likelihood and the weak prior on the identity.
+struct Posterior<'a> {
+    xs: &'a [(f64, f64)],
+}
+
+impl Posterior<'_> {
+    const PRECISION: (f64, f64) =
+        (1.0 / (PRIOR_SD_INTERCEPT * PRIOR_SD_INTERCEPT), 1.0 / (PRIOR_SD_SLOPE * PRIOR_SD_SLOPE));
+
+    /// The sum of log(1 + e^eta) - y eta, plus the prior.
+    fn objective(&self, a: f64, b: f64) -> f64 {
+        let (pa, pb) = Self::PRECISION;
+        let data: f64 = self
+            .xs
+            .iter()
+            .map(|&(x, y)| {
+                let eta = a + b * x;
+                // log(1 + e^eta), stable both ways.
+                eta.max(0.0) + (-eta.abs()).exp().ln_1p() - y * eta
+            })
+            .sum();
+        data + 0.5 * pa * a * a + 0.5 * pb * (b - 1.0) * (b - 1.0)
+    }
+
+    /// The gradient and the Hessian `[h_aa, h_ab, h_bb]`.
+    fn derivatives(&self, a: f64, b: f64) -> ([f64; 2], [f64; 3]) {
+        let (pa, pb) = Self::PRECISION;
+        let (mut g, mut h) = ([pa * a, pb * (b - 1.0)], [pa, 0.0, pb]);
+        for &(x, y) in self.xs {
+            let s = sigmoid(a + b * x);
+            let w = s * (1.0 - s);
+            g[0] += s - y;
+            g[1] += (s - y) * x;
+            h[0] += w;
+            h[1] += w * x;
+            h[2] += w * x * x;
+        }
+        (g, h)
+    }
+
+    /// Newton's method with step halving from `(a, b)`; the slope moves only when
+    /// `slope_free`. `None` when the Hessian is not positive definite.
+    fn newton(&self, mut a: f64, mut b: f64, slope_free: bool) -> Option<(f64, f64)> {
+        let mut f = self.objective(a, b);
+        for _ in 0..100 {
+            let (g, [haa, hab, hbb]) = self.derivatives(a, b);
+            let (da, db) = if slope_free {
+                let det = haa * hbb - hab * hab;
+                if det <= 0.0 || !det.is_finite() {
+                    return None;
+                }
+                ((hbb * g[0] - hab * g[1]) / det, (haa * g[1] - hab * g[0]) / det)
+            } else {
+                if haa <= 0.0 || !haa.is_finite() {
+                    return None;
+                }
+                (g[0] / haa, 0.0)
+            };
             let mut step = 1.0;
             let mut moved = false;
             while step > 1e-8 {
                 let (na, nb) = (a - step * da, b - step * db);
-                let nf = objective(na, nb);
+                let nf = self.objective(na, nb);
                 if nf <= f {
                     (a, b, f, moved) = (na, nb, nf, true);
                     break;
@@ -217,16 +288,7 @@ impl LogisticMap {
                 break;
             }
         }
-        let (_, [haa, hab, hbb]) = derivatives(a, b);
-        let det = haa * hbb - hab * hab;
-        let map = LogisticMap {
-            intercept: a,
-            slope: b,
-            covariance: [hbb / det, -hab / det, haa / det],
-            pairs: cases.len(),
-            events: cases.iter().filter(|c| c.1).count(),
-        };
-        map.check().ok().map(|_| map)
+        Some((a, b))
     }
 }
 
@@ -315,6 +377,34 @@ mod tests {
             let truth = sigmoid(a + b * logit(p));
             assert!(m.apply(p) >= 0.95 * truth && m.apply(p) < 1.3 * truth + 0.002, "{p} {} {truth}", m.apply(p));
         }
+    }
+
+    #[test]
+    fn a_slope_is_fitted_only_from_enough_lows_and_never_stretches_the_figures() {
+        // The truth stretches the figures (slope 1.5): the map keeps slope 1 and, with the
+        // intercept refitted and its band, still shows at least what follows where the lows
+        // are (figures of 5-30%), and more than the truth below that.
+        let (a, b) = (1.0, 1.5);
+        let truth = |p: f64| sigmoid(a + b * logit(p));
+        let m = LogisticMap::fit(&draws(20_000, 9, truth)).unwrap();
+        assert!((m.slope - MAX_FITTED_SLOPE).abs() < 1e-12 && m.events >= MIN_SLOPE_EVENTS, "{m:?}");
+        for p in [0.003, 0.01, 0.03] {
+            assert!(m.apply(p) > truth(p), "{p} {} {}", m.apply(p), truth(p));
+        }
+        let top: Vec<(f64, bool)> =
+            draws(200_000, 10, truth).into_iter().filter(|c| (0.05..0.3).contains(&c.0)).collect();
+        let shown = top.iter().map(|c| m.apply(c.0)).sum::<f64>() / top.len() as f64;
+        let seen = top.iter().filter(|c| c.1).count() as f64 / top.len() as f64;
+        println!("figures of 5-30%: {shown:.4} shown, {seen:.4} seen");
+        assert!(shown >= 0.9 * seen, "{shown} {seen}");
+        // No low among 10,000 figures of 1%: the odds are scaled (slope 1, no slope variance)
+        // to a few times the rule of three's 0.0003, where the two-parameter fit left the band
+        // at the prior's.
+        let none = vec![(0.01, false); 10_000];
+        let m = LogisticMap::fit(&none).unwrap();
+        assert!((m.slope - 1.0).abs() < 1e-15 && m.covariance[1..] == [0.0, 0.0] && m.events == 0, "{m:?}");
+        assert!((1e-4..1e-3).contains(&m.apply(0.01)), "{}", m.apply(0.01));
+        assert!(m.apply(0.001) < m.apply(0.01) && m.check().is_ok());
     }
 
     #[test]
