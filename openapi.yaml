@@ -112,7 +112,9 @@ info:
     figure's logit with its covariance and the pairs it was learned on). The shown
     `p_below_70_before_next_check`, `p_below_80_before_next_check` and their `_at_next_check`
     figures are then the model's through that map, at its upper 90% band, and the chance constraint and the next check hold the shown
-    figure, not the model's, to `alpha`. No response field was added, removed or renamed; the
+    figure, not the model's, to `alpha`. A map that `calibrate` writes has a slope of at most 1,
+    held at 1 when it was learned from fewer than 20 readings below its threshold; a file
+    written before, with a steeper slope, still loads and is applied as written. No response field was added, removed or renamed; the
     settings in every audit record gain `recalibration` only when one is in force.
 
     Engine msg-lqg 6 (clinical safety, `spec/clinical-safety.md`): the model's rate is held in an

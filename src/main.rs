@@ -611,7 +611,7 @@ enum Command {
         /// The settings file to write (refused when it exists, unless --force).
         #[arg(long = "output", visible_alias = "out", default_value = "risk-settings.json")]
         out: PathBuf,
-        /// Overwrite --output when it exists.
+        /// Overwrite --output (and --write-cases) when it exists.
         #[arg(long)]
         force: bool,
         /// The engine (its risk settings are the "before"; the others are kept).
@@ -625,7 +625,8 @@ enum Command {
         candidates: bool,
         /// Also write each (window, next BG) pair's model chances of a reading below 70 and
         /// 80 mg/dL, before and after the fitted spread and before any recalibration, with
-        /// whether the reading fell below, as CSV (figures and outcomes only).
+        /// whether the reading fell below, as CSV (figures and outcomes only, sorted by the
+        /// figures).
         #[arg(long, value_name = "FILE")]
         write_cases: Option<PathBuf>,
     },
@@ -938,6 +939,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 "{} exists: give another --output, or --force to overwrite it",
                 out.display()
             );
+            if let Some(path) = &write_cases {
+                anyhow::ensure!(
+                    force || !path.exists(),
+                    "{} exists: give another --write-cases, or --force to overwrite it",
+                    path.display()
+                );
+            }
             threads.start()?;
             let charts = engine.charts()?;
             let (risk, _) = engine.risk()?;

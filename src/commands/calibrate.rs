@@ -10,6 +10,7 @@ use anyhow::Context;
 use serde::Serialize;
 
 use crate::advice::{AdviceSettings, engine_version};
+use crate::control::recalibration::{MAX_FITTED_SLOPE, MIN_SLOPE_EVENTS};
 use crate::control::{Provenance, RiskSettingsFile, SETTINGS_FORMAT};
 use crate::evaluation::calibration::{
     Assessment, Calibration, CandidateReport, ReliabilityRow, Spread, WHOLE_FIT_OMEGAS, WHOLE_FIT_SCALES, calibrate,
@@ -102,9 +103,6 @@ pub fn run(
     cases: Option<&Path>,
 ) -> anyhow::Result<(RiskSettingsFile, String)> {
     let c = calibrate(windows, charts, settings);
-    if let Some(path) = cases {
-        std::fs::write(path, cases_csv(&c)).with_context(|| format!("writing {}", path.display()))?;
-    }
     anyhow::ensure!(
         c.counts.pairs >= 30,
         "only {} (window, next BG) pair(s) from {} window(s) of {} patient(s): at least 30 are needed",
@@ -130,6 +128,9 @@ pub fn run(
         })
         .ok(),
     };
+    if let Some(path) = cases {
+        std::fs::write(path, cases_csv(&c)).with_context(|| format!("writing {}", path.display()))?;
+    }
     let mut text = report(&c);
     if candidates {
         text += &candidate_table(&measure_candidates(&c.pairs, c.before.effective_age_h));
@@ -140,21 +141,27 @@ pub fn run(
 /// Each pair's model chances of a reading below 70 and below 80 mg/dL (before any
 /// recalibration) under the settings in force and under the fitted spread, and whether the
 /// reading fell below each: the cases a recalibration is fitted on, for a reader who wants to
-/// fit or check one another way. Figures and outcomes only: no patient, time or value.
+/// fit or check one another way. Figures and outcomes only: no patient, time or value, and
+/// the rows sorted by the fitted figures, so that their order keeps no patient's course.
 pub fn cases_csv(c: &Calibration) -> String {
     let (before, fitted) = (Spread::of(&c.before), Spread::of(&c.after));
+    let mut rows: Vec<([f64; 4], [u8; 2])> = c
+        .pairs
+        .iter()
+        .map(|p| {
+            let y = |limit: f64| u8::from(p.measured_mg_dl < limit);
+            (
+                [p.figure(70.0, before), p.figure(80.0, before), p.figure(70.0, fitted), p.figure(80.0, fitted)],
+                [y(70.0), y(80.0)],
+            )
+        })
+        .collect();
+    rows.sort_by(|a, b| {
+        a.0[3].total_cmp(&b.0[3]).then(a.0[2].total_cmp(&b.0[2])).then(a.0[1].total_cmp(&b.0[1])).then(a.1.cmp(&b.1))
+    });
     let mut out = String::from("p70_before,p80_before,p70_fitted,p80_fitted,below_70,below_80\n");
-    for p in &c.pairs {
-        let y = |limit: f64| u8::from(p.measured_mg_dl < limit);
-        out += &format!(
-            "{:e},{:e},{:e},{:e},{},{}\n",
-            p.figure(70.0, before),
-            p.figure(80.0, before),
-            p.figure(70.0, fitted),
-            p.figure(80.0, fitted),
-            y(70.0),
-            y(80.0)
-        );
+    for ([a, b, c, d], [y70, y80]) in rows {
+        out += &format!("{a:e},{b:e},{c:e},{d:e},{y70},{y80}\n");
     }
     out
 }
@@ -325,12 +332,21 @@ fn one_sided_table(c: &Calibration, shown: &[(&str, &Assessment)]) -> String {
             for (name, m) in [("P(BG < 70)", &r.below_70), ("P(BG < 80)", &r.below_80)] {
                 match m {
                     Some(m) => {
+                        let slope = if m.events < MIN_SLOPE_EVENTS {
+                            format!("slope held at 1 (fewer than {MIN_SLOPE_EVENTS} lows: the odds scaled)")
+                        } else if (m.slope - MAX_FITTED_SLOPE).abs() < 1e-12 {
+                            format!(
+                                "slope {:.3} (se {:.3}; a steeper fit held at {MAX_FITTED_SLOPE}: a map never stretches the figures)",
+                                m.slope,
+                                m.covariance[2].sqrt()
+                            )
+                        } else {
+                            format!("slope {:.3} (se {:.3})", m.slope, m.covariance[2].sqrt())
+                        };
                         out += &format!(
-                            "- {name}: intercept {:.3} (se {:.3}), slope {:.3} (se {:.3}), from {} pairs with {} below\n",
+                            "- {name}: intercept {:.3} (se {:.3}), {slope}, from {} pairs with {} below\n",
                             m.intercept,
                             m.covariance[0].sqrt(),
-                            m.slope,
-                            m.covariance[2].sqrt(),
                             m.pairs,
                             m.events
                         )

@@ -30,16 +30,25 @@
 //! held at most [`MAX_LOOSENING`] times alpha ([`super::RiskSettings::model_alpha`]).
 //!
 //! **Why the slope is bounded.** A slope above 1 claims that the model's smallest figures
-//! over-state more, in proportion, than its largest. Fitted freely on the six held-out cohorts
-//! of `docs/calibration/`, every map took a slope of 1.2-1.9: the block of figures near 0
-//! with no low among them pulls it up, and with no low at all (P(BG < 70) on the exact
-//! meter's cohorts) the slope is the prior's and the band at the figures shown is too. Applied
-//! to the other half of the same cohort, such a map made P(BG < 80) under-state in deciles 8
-//! and 9 (0.0001 and 0.0004 shown, 0.0018 and 0.0035 seen; drift 0, 5% meter) and left the top
+//! over-state more, in proportion, than its largest. Fitted freely on the training halves of
+//! the six cohorts of `docs/calibration/`, every map took a slope of 1.2-1.9: the block of
+//! figures near 0 with no low among them pulls it up, and with no low at all (P(BG < 70) on the
+//! exact meter's cohorts) the slope and the band at the figures shown are the prior's. Applied
+//! to the simulated held-out halves, such maps made P(BG < 80) under-state in deciles 8 and 9
+//! (0.0001 and 0.0004 shown, 0.0018 and 0.0035 seen; drift 0, 5% meter) and left the top
 //! decile of P(BG < 70) at 7x what was seen (drift 0.3, exact meter). So a map fitted from
 //! fewer than [`MIN_SLOPE_EVENTS`] lows scales the odds (slope 1, the intercept and its band
 //! alone), and one fitted from more keeps a slope of at most [`MAX_FITTED_SLOPE`]: it may
-//! narrow the figures' spread, never stretch it (`docs/choices.md` has the measurement).
+//! narrow the figures' spread, never stretch it.
+//!
+//! This departs from R11's two-parameter logistic: below 20 lows the map has one parameter,
+//! and a slope held at its bound has no sampling error of its own in the band. What it costs
+//! where a ward's figures really stretch (a true slope above 1) is an under-statement at the
+//! top: with a planted slope of 1.5 the figures of 20-30% show about a fifth less than follows
+//! (the unit test below bounds it by band of figures). With fewer than 20 lows a map is never
+//! refused for its order, so outcomes unrelated to the figures get their odds scaled rather
+//! than no map. `docs/choices.md` has the measurement. [`LogisticMap::check`] still accepts a
+//! hand-written or older map with a slope up to 5.
 //!
 //! Written by hand: a two-parameter Newton iteration on a convex function, smaller than a
 //! dependency.
@@ -381,30 +390,37 @@ mod tests {
 
     #[test]
     fn a_slope_is_fitted_only_from_enough_lows_and_never_stretches_the_figures() {
-        // The truth stretches the figures (slope 1.5): the map keeps slope 1 and, with the
-        // intercept refitted and its band, still shows at least what follows where the lows
-        // are (figures of 5-30%), and more than the truth below that.
+        // The truth stretches the figures (slope 1.5): the map keeps slope 1 with the intercept
+        // refitted and its band. It shows more than follows below the figures where the lows
+        // are, and less at the top: the rule's known cost, bounded here by band of figures.
         let (a, b) = (1.0, 1.5);
         let truth = |p: f64| sigmoid(a + b * logit(p));
         let m = LogisticMap::fit(&draws(20_000, 9, truth)).unwrap();
         assert!((m.slope - MAX_FITTED_SLOPE).abs() < 1e-12 && m.events >= MIN_SLOPE_EVENTS, "{m:?}");
-        for p in [0.003, 0.01, 0.03] {
+        for p in [0.003, 0.01, 0.03, 0.05] {
             assert!(m.apply(p) > truth(p), "{p} {} {}", m.apply(p), truth(p));
         }
-        let top: Vec<(f64, bool)> =
-            draws(200_000, 10, truth).into_iter().filter(|c| (0.05..0.3).contains(&c.0)).collect();
-        let shown = top.iter().map(|c| m.apply(c.0)).sum::<f64>() / top.len() as f64;
-        let seen = top.iter().filter(|c| c.1).count() as f64 / top.len() as f64;
-        println!("figures of 5-30%: {shown:.4} shown, {seen:.4} seen");
-        assert!(shown >= 0.9 * seen, "{shown} {seen}");
+        let check = draws(400_000, 10, truth);
+        for (from, to, least) in [(0.05, 0.1, 0.95), (0.1, 0.2, 0.85), (0.2, 0.3, 0.75)] {
+            let band: Vec<&(f64, bool)> = check.iter().filter(|c| (from..to).contains(&c.0)).collect();
+            let shown = band.iter().map(|c| m.apply(c.0)).sum::<f64>() / band.len() as f64;
+            let seen = band.iter().filter(|c| c.1).count() as f64 / band.len() as f64;
+            println!("figures of {from}-{to}: {shown:.4} shown, {seen:.4} seen");
+            assert!(shown >= least * seen, "{from}-{to}: {shown} {seen}");
+        }
         // No low among 10,000 figures of 1%: the odds are scaled (slope 1, no slope variance)
-        // to a few times the rule of three's 0.0003, where the two-parameter fit left the band
-        // at the prior's.
+        // to about the rule of three's 0.0003.
         let none = vec![(0.01, false); 10_000];
         let m = LogisticMap::fit(&none).unwrap();
         assert!((m.slope - 1.0).abs() < 1e-15 && m.covariance[1..] == [0.0, 0.0] && m.events == 0, "{m:?}");
-        assert!((1e-4..1e-3).contains(&m.apply(0.01)), "{}", m.apply(0.01));
+        assert!((2e-4..6e-4).contains(&m.apply(0.01)), "{}", m.apply(0.01));
         assert!(m.apply(0.001) < m.apply(0.01) && m.check().is_ok());
+        // Below 20 lows a map is never refused for its order: outcomes unrelated to the figures
+        // (about 10 lows in 2,000 at 0.5% whatever the figure) get the odds scaled, where the
+        // same with 40 lows is refused (`a_map_that_would_reverse_the_order_is_refused`).
+        let flat = draws(2_000, 11, |_| 0.005);
+        let m = LogisticMap::fit(&flat).unwrap();
+        assert!(m.events < MIN_SLOPE_EVENTS && (m.slope - 1.0).abs() < 1e-15, "{m:?}");
     }
 
     #[test]
