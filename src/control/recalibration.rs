@@ -1,7 +1,8 @@
 //! A ward's monotone recalibration of the low figures (`risk-aware.md` R11): where the
 //! forecast's spread alone cannot bring P(BG < 70) or P(BG < 80) to what follows, `calibrate`
-//! learns, for each threshold, a two-parameter logistic on the figure's logit from the ward's
-//! own (figure, next reading) pairs:
+//! learns, for each threshold, a logistic on the figure's logit from the ward's own (figure,
+//! next reading) pairs (two parameters, the slope bounded; one below 20 lows: "Why the slope
+//! is bounded" below):
 //!
 //! ```text
 //! x = logit(p),   eta(x) = a + b x,   shown = sigmoid(eta_90(x))
@@ -41,8 +42,9 @@
 //! alone), and one fitted from more keeps a slope of at most [`MAX_FITTED_SLOPE`]: it may
 //! narrow the figures' spread, never stretch it.
 //!
-//! This departs from R11's two-parameter logistic: below 20 lows the map has one parameter,
-//! and a slope held at its bound has no sampling error of its own in the band. What it costs
+//! This departs from R11's two-parameter logistic: below 20 lows the map has one parameter
+//! (its band the intercept's variance alone); a slope held at its bound from 20 lows on keeps
+//! both parameters' covariance, computed at the bound. What it costs
 //! where a ward's figures really stretch (a true slope above 1) is an under-statement at the
 //! top: with a planted slope of 1.5 the figures of 20-30% show about a fifth less than follows
 //! (the unit test below bounds it by band of figures). With fewer than 20 lows a map is never
