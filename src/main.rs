@@ -934,17 +934,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Calibrate { input, database, out, force, engine, threads, candidates, write_cases } => {
-            anyhow::ensure!(
-                force || !out.exists(),
-                "{} exists: give another --output, or --force to overwrite it",
-                out.display()
-            );
-            if let Some(path) = &write_cases {
-                anyhow::ensure!(
-                    force || !path.exists(),
-                    "{} exists: give another --write-cases, or --force to overwrite it",
-                    path.display()
-                );
+            for (flag, path) in [("--output", Some(&out)), ("--write-cases", write_cases.as_ref())] {
+                if let Some(path) = path {
+                    anyhow::ensure!(
+                        force || !path.exists(),
+                        "{} exists: give another {flag}, or --force to overwrite it",
+                        path.display()
+                    );
+                }
             }
             threads.start()?;
             let charts = engine.charts()?;

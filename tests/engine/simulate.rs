@@ -292,8 +292,33 @@ fn calibrate_reads_the_same_pairs_from_a_windows_file_and_from_the_audit_log() {
     ]);
     let windows = trial.join("windows.jsonl");
     let from_file = dir.join("from-file.json");
-    let printed = run(&["calibrate", "--input", windows.to_str().unwrap(), "--output", from_file.to_str().unwrap()]);
+    let cases = dir.join("cases.csv");
+    let printed = run(&[
+        "calibrate",
+        "--input",
+        windows.to_str().unwrap(),
+        "--output",
+        from_file.to_str().unwrap(),
+        "--write-cases",
+        cases.to_str().unwrap(),
+    ]);
     assert!(printed.contains("PIT histogram") && printed.contains("Reliability of P(BG < 80)"), "{printed}");
+    // The cases file: one row a pair, sorted by the fitted figure, whose outcomes and mean
+    // fitted figure are the fitted spread's own assessment in the settings file.
+    let settings: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&from_file).unwrap()).unwrap();
+    let text = std::fs::read_to_string(&cases).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("p70_before,p80_before,p70_fitted,p80_fitted,below_70,below_80"));
+    let rows: Vec<Vec<f64>> = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    assert_eq!(rows.len() as u64, settings["provenance"]["pairs"].as_u64().unwrap());
+    assert!(rows.windows(2).all(|w| w[0][3] <= w[1][3]), "rows sorted by p80_fitted");
+    assert!(rows.iter().all(|r| r.len() == 6 && r[..4].iter().all(|p| (0.0..=1.0).contains(p)) && r[4] <= r[5]));
+    let spread_only = &settings["calibration"]["spread_only"];
+    let n = rows.len() as f64;
+    let mean_80 = rows.iter().map(|r| r[3]).sum::<f64>() / n;
+    let below_80 = rows.iter().map(|r| r[5]).sum::<f64>() / n;
+    assert!((mean_80 - spread_only["mean_predicted"][1].as_f64().unwrap()).abs() < 1e-9, "{mean_80} {spread_only}");
+    assert!((below_80 - spread_only["observed"][1].as_f64().unwrap()).abs() < 1e-12);
 
     // The same windows through the service, into a SQLite audit log.
     let db = format!("sqlite://{}", dir.join("audit.db").display());
