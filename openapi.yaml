@@ -107,6 +107,33 @@ info:
     learns omega and `covariance_scale` (on a grid, by the predictive log-likelihood of the
     whole fit's forecast) where it kept them before. No response field was removed or renamed.
 
+    Engine msg-lqg 10 (the second clinical review, `docs/design/clinical-rules.md`). New
+    warnings, the first a nurse reads: `confirm_insulin_rate`, `confirm_nutrition_rate` and
+    `confirm_dextrose_rate` (a charted rate that cannot be right: an insulin rate above the
+    25 U/h cap, or more than 3 times the window's highest other rate and above 10 U/h; a feed
+    above 250 mL/h; dextrose above 50 g/h; the record is left out of every input, the card is
+    `critical` and opens "Check the pump"), `stale_glucose` (the latest BG is older than the
+    chart's longest wait for a check plus 1 h, 3 h for the shipped charts: both advices' next
+    check is now, the chart never raises the rate on it, the model is unavailable with reason
+    `stale_glucose`, and the card opens "Measure BG now"), `high_need` (BG at or above 250 mg/dL
+    at the last two checks and not falling: the chart's rate is the model's floor) and
+    `persistent_hyperglycaemia` (at or above 300 mg/dL at three checks or for 4 h: "call the
+    physician"), `carbohydrate_stopped` (a feed, parenteral nutrition or a dextrose infusion
+    of 5 g/h or more stopped in the last 2 h or planned within the hour: the model halves the
+    rate in force, or keeps at most it with BG at or above 200 and rising, and checks within
+    1 h), `insulin_interrupted` (a drip off for 30 min or more with no reading below 100 mg/dL
+    from 6 h before the stop: the chart resumes the rate before the stop and applies its rules
+    for the current BG; the model restarts at most one step above it) and
+    `simultaneous_records` (insulin or nutrition records at one time with different values: the
+    last in the list is taken; such windows were refused with `duplicate_time` before). New
+    guard codes `high_need_floor`, `implausible_record`, `carbohydrate_stopped` and
+    `interruption_restart`. The rate of change the falling-BG rule reads is a least-squares
+    slope over the readings of the last 90 min when they span 30 min or more (else the latest
+    against the last reading 30 min to 3 h before it), so one reading's dip among 15-min
+    readings is not a fall. Above the cap the chart's `protocol.action` opens with "Call the
+    physician before going above 25 U/h. The chart asks ..."; `protocol.next_check_at` may be
+    the decision time (a stale reading). No response field was removed or renamed.
+
     A ward's recalibration (`spec/risk-aware.md` R11): a settings file that `calibrate` wrote
     may carry `recalibration` (`below_70` and/or `below_80`, each a logistic map on the
     figure's logit with its covariance and the pairs it was learned on). The shown
@@ -846,7 +873,8 @@ components:
         time order and none after `decision_time` (a nutrition change marked `planned` may lie up
         to 2 h after it). Glucose readings less than a minute apart are one: identical ones merged
         (`duplicate_readings_merged`), different ones averaged (`simultaneous_readings_averaged`);
-        two different insulin or nutrition records at one time are refused (`duplicate_time`).
+        of two or more different insulin or nutrition records at one time the last in the list is
+        taken and the others named (`simultaneous_records`).
         Unknown fields are refused.
       properties:
         patient_id: { type: string, minLength: 1, maxLength: 128, description: Opaque; never logged. }

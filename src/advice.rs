@@ -11,7 +11,7 @@
 
 use serde::Serialize;
 
-use crate::control::envelope::Jump;
+use crate::control::envelope::{CarbohydrateStop, HighNeed, Jump};
 use crate::control::{
     ControlAdvice, ControlInputs, Controller, Envelope, History, Outlook, RiskFigures, RuleSet, SpreadMethod,
     Unavailable, risk_figures,
@@ -19,15 +19,15 @@ use crate::control::{
 use crate::model::{
     self, EventGrid, Fit, FitSettings, FitWarning, ForecastPoint, Observation, PatientData, StateEstimate, StepFunction,
 };
-use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, NoRuleMatched};
+use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, Interruption, NoRuleMatched};
 use crate::units::dextrose_rise_mg_dl;
-use crate::window::{MergedReadings, Warning, Window};
+use crate::window::{ImplausibleRecord, MergedReadings, RecordKind, Warning, Window};
 use crate::wording::Wording;
 
 /// The engine's version, reported with every recommendation; the number after `msg-lqg` changes
 /// whenever the method's numbers can change.
 pub fn engine_version() -> String {
-    format!("glycemic-cds {} (msg-lqg 9)", env!("CARGO_PKG_VERSION"))
+    format!("glycemic-cds {} (msg-lqg 10)", env!("CARGO_PKG_VERSION"))
 }
 
 /// Settings of the whole recommendation; recorded with every audit record.
@@ -99,6 +99,10 @@ impl PriorInUse {
         }
     }
 }
+
+/// Under the clinical rules a reading older than the chart's longest wait for a check and this
+/// (h) is too old to act on: 3 h for charts whose longest wait is 2 h.
+pub const STALE_AFTER_LONGEST_CHECK_H: f64 = 1.0;
 
 /// Forecast points are this far apart (h).
 pub const FORECAST_STEP_H: f64 = 0.5;
@@ -185,6 +189,19 @@ pub enum Finding {
     ReadingExcluded(Observation),
     /// Readings at one minute, kept as one (S6).
     ReadingsMerged(MergedReadings),
+    /// A record that cannot be right, left out: check the pump (or the feed) first.
+    ImplausibleRecord(ImplausibleRecord),
+    /// The latest reading is too old to act on (h): measure BG now.
+    StaleGlucose(f64),
+    /// Carbohydrate stopped: the model halves the insulin; the chart does not see it.
+    CarbohydrateStopped(CarbohydrateStop),
+    /// BG has stayed at or above 300 mg/dL: the physician is called.
+    PersistentHyperglycaemia(HighNeed),
+    /// BG at or above 250 mg/dL at the last two checks and not falling: the chart is the
+    /// model's floor.
+    HighNeed(HighNeed),
+    /// The drip was off with no low: both advices restart from the rate before the stop.
+    InsulinInterrupted(Interruption),
 }
 
 impl Finding {
@@ -195,6 +212,12 @@ impl Finding {
             Finding::ReadingExcluded(_) => "reading_excluded",
             Finding::ReadingsMerged(m) if m.identical() => "duplicate_readings_merged",
             Finding::ReadingsMerged(_) => "simultaneous_readings_averaged",
+            Finding::ImplausibleRecord(r) => r.code(),
+            Finding::StaleGlucose(_) => "stale_glucose",
+            Finding::CarbohydrateStopped(_) => "carbohydrate_stopped",
+            Finding::PersistentHyperglycaemia(_) => "persistent_hyperglycaemia",
+            Finding::HighNeed(_) => "high_need",
+            Finding::InsulinInterrupted(_) => "insulin_interrupted",
         }
     }
 
@@ -218,6 +241,47 @@ impl Finding {
                 w.bg(m.values_mg_dl[0]),
                 w.clock(m.t_h),
                 m.values_mg_dl.len()
+            ),
+            Finding::ImplausibleRecord(r) => {
+                let (what, unit) = match r.kind {
+                    RecordKind::InsulinRate => ("the pump", "U/h"),
+                    RecordKind::NutritionRate => ("the feed pump", "mL/h"),
+                    RecordKind::DextroseRate => ("the dextrose infusion", "g/h"),
+                };
+                format!(
+                    "Check {what}: the charted rate is {} {unit} (at {}). It cannot be right, so it is left out of both advices until it is checked",
+                    trim(r.value),
+                    w.clock(r.t_h)
+                )
+            }
+            Finding::StaleGlucose(age_h) => format!(
+                "Measure BG now: the last reading is {} old. Neither advice changes the rate on it",
+                hours_words(*age_h)
+            ),
+            Finding::CarbohydrateStopped(stop) => {
+                let what = stop.route.map_or("Nutrition", |r| r.words());
+                let when = if stop.planned { "is planned to stop" } else { "stopped" };
+                format!(
+                    "{what} {when} at {}: the model halves the insulin and BG is checked within 1 h; the chart has no rule for a stop and does not see it",
+                    w.clock(stop.t_h)
+                )
+            }
+            Finding::PersistentHyperglycaemia(h) => format!(
+                "BG has been above {} for {} despite {:.1} U/h: call the physician",
+                w.bg(crate::control::envelope::PERSISTENT_HIGH_MG_DL),
+                hours_words(-h.persistent_since_t_h.unwrap_or(0.0)),
+                h.rate_u_per_h
+            ),
+            Finding::HighNeed(h) => format!(
+                "BG has been at or above {} at the last two checks and is not falling (now {}): the need for insulin has risen; the model gives no less than the chart",
+                w.bg(crate::control::envelope::HIGH_NEED_MG_DL),
+                w.bg(h.latest_mg_dl)
+            ),
+            Finding::InsulinInterrupted(i) => format!(
+                "the insulin was off {} (stopped at {} with no low): a line or pump stop is not a low, so both advices restart from its last rate of {:.1} U/h",
+                hours_words(-i.stopped_t_h),
+                w.clock(i.stopped_t_h),
+                i.last_rate_u_per_h
             ),
             Finding::ReadingsMerged(m) => {
                 let values: Vec<String> = m.values_mg_dl.iter().map(|&v| w.bg(v)).collect();
@@ -295,7 +359,35 @@ pub fn decide_with_hold(
     let mut input = ChartInput::from_history(&data.glucose, &data.insulin_u_per_h, start_h, decision_h)
         .ok_or(AdviceError::NoGlucose)?;
     input.bolus_in_last_hour = window.insulin_boluses.iter().any(|b| b.t_h >= decision_h - 1.0);
-    let chart_advice = chart.advise(&input)?;
+    let clinical = settings.envelope.rules == RuleSet::Clinical;
+    // A drip off with no low was interrupted, not stopped for a low: the chart reads it as
+    // running at the rate before the stop (`docs/design/clinical-rules.md`).
+    let interruption = input.interruption(&data.glucose, &data.insulin_u_per_h, decision_h).filter(|_| clinical);
+    let mut chart_advice = match &interruption {
+        Some(i) => ChartAdvice {
+            rate_in_force_u_per_h: input.rate_u_per_h,
+            state: input.state,
+            interruption: Some(*i),
+            ..chart.advise(&input.resumed(i))?
+        },
+        None => chart.advise(&input)?,
+    };
+    // A reading too old to act on is measured first: both advices' next check is now, and
+    // neither raises the rate on it.
+    let age_h = decision_h - input.current.t_h;
+    let stale_after_h = if clinical {
+        settings.envelope.stale_after_h.min(chart.longest_check_h() + STALE_AFTER_LONGEST_CHECK_H)
+    } else {
+        settings.envelope.stale_after_h
+    };
+    if clinical && age_h > stale_after_h + 1e-9 {
+        chart_advice.stale_reading_h = Some(age_h);
+        chart_advice.next_check_after_h = 0.0;
+        if chart_advice.rate_u_per_h > chart_advice.rate_in_force_u_per_h {
+            chart_advice.rate_u_per_h = chart_advice.rate_in_force_u_per_h;
+            chart_advice.bolus_u = None;
+        }
+    }
 
     // The fit's data: one implausible reading left out (S5), the boluses in the insulin (S7).
     let paper_envelope = settings.envelope.rules == RuleSet::Paper;
@@ -324,7 +416,7 @@ pub fn decide_with_hold(
     if data.glucose.len() < envelope.min_glucose_values || glucose_span_h(window) < envelope.min_glucose_span_h {
         reasons.push(Unavailable::TooLittleData);
     }
-    if decision_h - latest.t_h > envelope.stale_after_h {
+    if age_h > stale_after_h + 1e-9 {
         reasons.push(Unavailable::StaleGlucose);
     }
     match &fit {
@@ -487,7 +579,26 @@ pub fn advise_with_order(
     let chart_advice = &decision.chart;
     let mut warnings = window.warnings.clone();
     let mut findings: Vec<Finding> = Vec::new();
-    if let Some(j) = decision.history.latest_jump.filter(|_| settings.envelope.rules == RuleSet::Clinical) {
+    let clinical = settings.envelope.rules == RuleSet::Clinical;
+    // What a nurse must do before either advice: check a record, measure BG.
+    findings.extend(window.implausible_records.iter().map(|&r| Finding::ImplausibleRecord(r)));
+    if let Some(age_h) = decision.chart.stale_reading_h {
+        findings.push(Finding::StaleGlucose(age_h));
+    }
+    if let Some(high) = decision.history.high_need.filter(|_| clinical) {
+        findings.push(if high.persistent_since_t_h.is_some() {
+            Finding::PersistentHyperglycaemia(high)
+        } else {
+            Finding::HighNeed(high)
+        });
+    }
+    if let Some(i) = decision.chart.interruption {
+        findings.push(Finding::InsulinInterrupted(i));
+    }
+    if let Some(stop) = decision.history.carbohydrate_stop.filter(|_| clinical) {
+        findings.push(Finding::CarbohydrateStopped(stop));
+    }
+    if let Some(j) = decision.history.latest_jump.filter(|_| clinical) {
         findings.push(Finding::ConfirmLatestReading(j));
     }
     findings.extend(decision.excluded_readings.iter().map(|&o| Finding::ReadingExcluded(o)));
@@ -579,6 +690,20 @@ pub fn advise_with_order(
         }
     };
     Ok(Advice { decision, forecast, findings, warnings, ordered_rate_u_per_h, glucose_span_h: span_h })
+}
+
+/// `12.5`, `40`: a value without a needless `.0`.
+fn trim(x: f64) -> String {
+    if (x - x.round()).abs() < 1e-9 { format!("{x:.0}") } else { format!("{x:.1}") }
+}
+
+/// `5 h`, `1.5 h`, `40 min`: a length of time as a nurse says it.
+fn hours_words(h: f64) -> String {
+    if h < 1.0 {
+        return format!("{:.0} min", (h * 60.0).round());
+    }
+    let half = (h * 2.0).floor() / 2.0;
+    if (half - half.round()).abs() < 1e-9 { format!("{half:.0} h") } else { format!("{half:.1} h") }
 }
 
 /// Every 30 min up to `max(next check, 2 h)`, plus the next check itself when it falls between.

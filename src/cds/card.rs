@@ -60,10 +60,44 @@ pub const ORDER_DIFFERS_SHARE: f64 = 0.25;
 /// the card `critical`.
 pub const ORDER_CRITICAL_P_BELOW_70: f64 = 0.05;
 /// Warnings that make the model's advice "limited": the card is then a `warning`.
-pub const LIMITING_WARNINGS: [&str; 5] =
-    ["short_window", "bg_fell_faster_than_model", "parameter_at_bound", "confirm_latest_reading", "reading_excluded"];
+pub const LIMITING_WARNINGS: [&str; 11] = [
+    "short_window",
+    "bg_fell_faster_than_model",
+    "parameter_at_bound",
+    "confirm_latest_reading",
+    "reading_excluded",
+    "stale_glucose",
+    "persistent_hyperglycaemia",
+    "carbohydrate_stopped",
+    "insulin_interrupted",
+    "simultaneous_records",
+    "high_need",
+];
 /// Warnings a nurse reads before the advice: what to check first.
-pub const CHECK_FIRST_WARNINGS: [&str; 2] = ["confirm_latest_reading", "reading_excluded"];
+pub const CHECK_FIRST_WARNINGS: [&str; 11] = [
+    "confirm_insulin_rate",
+    "confirm_nutrition_rate",
+    "confirm_dextrose_rate",
+    "stale_glucose",
+    "persistent_hyperglycaemia",
+    "insulin_interrupted",
+    "carbohydrate_stopped",
+    "simultaneous_records",
+    "confirm_latest_reading",
+    "reading_excluded",
+    "high_need",
+];
+/// Warnings whose first sentence opens the card's summary: a record to check, a reading to
+/// take, a physician to call, before any rate.
+pub const FIRST_WORDS_WARNINGS: [&str; 5] = [
+    "confirm_insulin_rate",
+    "confirm_nutrition_rate",
+    "confirm_dextrose_rate",
+    "stale_glucose",
+    "persistent_hyperglycaemia",
+];
+/// Warnings that make the card `critical`: a charted rate that cannot be right.
+pub const CRITICAL_WARNINGS: [&str; 3] = ["confirm_insulin_rate", "confirm_nutrition_rate", "confirm_dextrose_rate"];
 /// Guards that make the card a `warning`: the model is held back by a recent low.
 pub const LIMITING_GUARDS: [&str; 1] = ["recent_low"];
 /// Words a nurse's surface never shows (S9); they belong in the page's folded "Model details".
@@ -100,7 +134,8 @@ pub fn indicator(
         r.order.and_then(|o| o.risk).is_some_and(|k| k.p_below_70_before_next_check > ORDER_CRITICAL_P_BELOW_70)
             && !order_keeps_steady_rate;
     let chart_acts = r.protocol.dextrose_g.is_some() || r.protocol.hold.is_some();
-    if latest_bg_mg_dl.is_some_and(|g| g < 70.0) || chart_acts || order_risky {
+    let record_in_doubt = r.warnings.iter().any(|w| CRITICAL_WARNINGS.contains(&w.code.as_str()));
+    if latest_bg_mg_dl.is_some_and(|g| g < 70.0) || chart_acts || order_risky || record_in_doubt {
         return "critical";
     }
     let unavailable = matches!(r.lqg, LqgSection::Unavailable { .. });
@@ -171,6 +206,16 @@ pub fn card(r: &RecommendationResponse, facts: &CardFacts, zone: &WardZone, orde
         }
     };
     summary += data.as_deref().unwrap_or("");
+    // A record to check, a reading to take, a physician to call: said before any rate.
+    let first: Vec<&str> = rec
+        .warnings
+        .iter()
+        .filter(|x| FIRST_WORDS_WARNINGS.contains(&x.code.as_str()))
+        .map(|x| x.message.split(". ").next().unwrap_or(&x.message))
+        .collect();
+    if !first.is_empty() {
+        summary = format!("{}. {summary}", first.join(". "));
+    }
     if summary.chars().count() > MAX_SUMMARY_CHARS {
         summary = summary.chars().take(MAX_SUMMARY_CHARS - 1).collect::<String>() + "…";
     }
@@ -414,13 +459,17 @@ pub fn nurse_shaping_guards(guards: &[crate::wire::GuardOut]) -> Vec<&crate::wir
 }
 
 /// The guards of the clinical rules (S1-S5) and the hypoglycaemia guard: said first, as why.
-pub const CLINICAL_GUARDS: [&str; 6] = [
+pub const CLINICAL_GUARDS: [&str; 10] = [
     "hypoglycaemia_guard",
     "falling_bg",
     "recent_low",
     "nutrition_reduced",
     "chart_safety_action",
     "confirm_latest_reading",
+    "high_need_floor",
+    "implausible_record",
+    "carbohydrate_stopped",
+    "interruption_restart",
 ];
 
 /// A CDS Hooks card, as this service sends it (empty optional fields left out).

@@ -97,6 +97,39 @@ pub enum Guard {
         /// The chart's rate (U/h).
         chart_rate_u_per_h: f64,
     },
+    /// BG high at the last two checks and not falling: at least the chart's rate.
+    HighNeedFloor {
+        /// The latest reading (mg/dL).
+        latest_mg_dl: f64,
+        /// The model's rate before the floor (U/h).
+        model_u_per_h: f64,
+        /// The chart's rate, the floor (U/h).
+        chart_u_per_h: f64,
+    },
+    /// A record that cannot be right was left out: at most the highest plausible rate.
+    ImplausibleRecord {
+        /// The record.
+        record: crate::window::ImplausibleRecord,
+        /// The rate the model may give (U/h).
+        limit_u_per_h: f64,
+    },
+    /// Carbohydrate stopped: half the rate in force (or the rate in force when BG is high and
+    /// rising), a check within 1 h.
+    CarbohydrateStopped {
+        /// The stop.
+        stop: crate::control::envelope::CarbohydrateStop,
+        /// The rate was halved (false: kept at most at the rate in force).
+        halved: bool,
+        /// The rate the model may give (U/h).
+        limit_u_per_h: f64,
+    },
+    /// The drip was off with no low: at most the rate before the stop and one step.
+    InterruptionRestart {
+        /// The interruption.
+        interruption: crate::protocol::Interruption,
+        /// The rate the model may give (U/h).
+        limit_u_per_h: f64,
+    },
     /// The latest reading jumped from the one before (S5): repeat it before acting; at most
     /// the rate in force and a check within 15 min.
     ConfirmLatestReading {
@@ -109,6 +142,69 @@ pub enum Guard {
         /// The rate the model may give (U/h).
         limit_u_per_h: f64,
     },
+}
+
+// The rules of the second clinical review (`docs/design/clinical-rules.md`).
+impl Guard {
+    fn round_two_code(&self) -> Option<&'static str> {
+        Some(match self {
+            Guard::HighNeedFloor { .. } => "high_need_floor",
+            Guard::ImplausibleRecord { .. } => "implausible_record",
+            Guard::CarbohydrateStopped { .. } => "carbohydrate_stopped",
+            Guard::InterruptionRestart { .. } => "interruption_restart",
+            _ => return None,
+        })
+    }
+
+    fn round_two_message(&self, w: &Wording) -> Option<String> {
+        Some(match self {
+            Guard::HighNeedFloor { latest_mg_dl, model_u_per_h: _, chart_u_per_h } => format!(
+                "BG has stayed high (now {}) and is not falling: the need for insulin has risen, so the model gives at least the chart's {chart_u_per_h:.1} U/h",
+                w.bg(*latest_mg_dl)
+            ),
+            Guard::ImplausibleRecord { record, limit_u_per_h } => {
+                let (what, unit) = match record.kind {
+                    crate::window::RecordKind::InsulinRate => ("insulin rate", "U/h"),
+                    crate::window::RecordKind::NutritionRate => ("nutrition rate", "mL/h"),
+                    crate::window::RecordKind::DextroseRate => ("dextrose infusion", "g/h"),
+                };
+                format!(
+                    "the {what} charted at {}, {} {unit}, cannot be right and is left out until it is checked; the model gives {}",
+                    w.clock(record.t_h),
+                    trim(record.value),
+                    limit_words(*limit_u_per_h)
+                )
+            }
+            Guard::CarbohydrateStopped { stop, halved, limit_u_per_h } => {
+                let what = stop.route.map_or("Nutrition", |r| r.words());
+                let when = if stop.planned {
+                    format!("{what} is planned to stop at {}", w.clock(stop.t_h))
+                } else {
+                    format!("{what} stopped at {}", w.clock(stop.t_h))
+                };
+                if *halved {
+                    format!("{when}: insulin halved ({}), BG checked within 1 h", limit_words(*limit_u_per_h))
+                } else {
+                    format!(
+                        "{when}: BG is above {} and rising, so the model does not raise the rate ({}); BG checked within 1 h",
+                        w.bg(200.0),
+                        limit_words(*limit_u_per_h)
+                    )
+                }
+            }
+            Guard::InterruptionRestart { interruption, limit_u_per_h } => format!(
+                "the insulin was off since {} with no low (a line or pump stop, not a low): the model restarts at {}, the rate before the stop and one step at most",
+                w.clock(interruption.stopped_t_h),
+                limit_words(*limit_u_per_h)
+            ),
+            _ => return None,
+        })
+    }
+}
+
+/// `12.5`, `40`: a value without a needless `.0`.
+fn trim(x: f64) -> String {
+    if (x - x.round()).abs() < 1e-9 { format!("{x:.0}") } else { format!("{x:.1}") }
 }
 
 /// The chart's safety actions that bound the model (S4), the strongest first.
@@ -179,6 +275,9 @@ fn limit_words(u: f64) -> String {
 impl Guard {
     /// Stable machine code.
     pub fn code(&self) -> &'static str {
+        if let Some(code) = self.round_two_code() {
+            return code;
+        }
         match self {
             Guard::CappedAtMaximum { .. } => "capped_at_max_rate",
             Guard::ClippedAtZero => "clipped_at_zero",
@@ -191,11 +290,18 @@ impl Guard {
             Guard::NutritionReduced { .. } => "nutrition_reduced",
             Guard::ChartSafetyAction { .. } => "chart_safety_action",
             Guard::ConfirmLatestReading { .. } => "confirm_latest_reading",
+            Guard::HighNeedFloor { .. }
+            | Guard::ImplausibleRecord { .. }
+            | Guard::CarbohydrateStopped { .. }
+            | Guard::InterruptionRestart { .. } => unreachable!("named by round_two_code"),
         }
     }
 
     /// Text for the nurse, in `w`'s unit and clock; rates never below 0 or above `cap`.
     pub fn message(&self, w: &Wording, cap_u_per_h: f64) -> String {
+        if let Some(m) = self.round_two_message(w) {
+            return m;
+        }
         match self {
             Guard::CappedAtMaximum { max_rate_u_per_h } => {
                 format!("the model asked for more than the {max_rate_u_per_h:.0} U/h cap; it gives the cap")
@@ -223,7 +329,11 @@ impl Guard {
                 };
                 let up = |x: f64| format!("{:.1} U/h", (x * 10.0 - 1e-9).ceil() / 10.0);
                 let beyond = format!("more than the {cap_u_per_h:.0} U/h cap");
-                let at_most = if over { format!("up to {beyond}") } else { format!("{} or less", down(v)) };
+                let at_most = if over {
+                    format!("any rate up to the {cap_u_per_h:.0} U/h cap")
+                } else {
+                    format!("{} or less", down(v))
+                };
                 let what = match *kind {
                     BoundKind::HypoglycaemiaRiskCap { alpha, low_mg_dl, late_margin_h } => format!(
                         "to keep the chance of BG below {} up to the next check (and {:.0} min after it, in case the check is late) at most {:.0}%, the model gives {at_most}",
@@ -339,6 +449,10 @@ impl Guard {
                 w.clock(*previous_t_h),
                 limit_words(*limit_u_per_h)
             ),
+            Guard::HighNeedFloor { .. }
+            | Guard::ImplausibleRecord { .. }
+            | Guard::CarbohydrateStopped { .. }
+            | Guard::InterruptionRestart { .. } => unreachable!("worded by round_two_message"),
         }
     }
 
@@ -356,7 +470,11 @@ impl Guard {
             Guard::FallingBg { limit_u_per_h, .. }
             | Guard::RecentLow { limit_u_per_h, .. }
             | Guard::NutritionReduced { limit_u_per_h, .. }
-            | Guard::ConfirmLatestReading { limit_u_per_h, .. } => Some(*limit_u_per_h),
+            | Guard::ConfirmLatestReading { limit_u_per_h, .. }
+            | Guard::ImplausibleRecord { limit_u_per_h, .. }
+            | Guard::CarbohydrateStopped { limit_u_per_h, .. }
+            | Guard::InterruptionRestart { limit_u_per_h, .. } => Some(*limit_u_per_h),
+            Guard::HighNeedFloor { chart_u_per_h, .. } => Some(*chart_u_per_h),
             Guard::ChartSafetyAction { chart_rate_u_per_h, .. } => Some(*chart_rate_u_per_h),
             _ => None,
         }
@@ -378,6 +496,10 @@ impl Guard {
                 | Guard::ChartSafetyAction { .. }
                 | Guard::ConfirmLatestReading { .. }
                 | Guard::Hypoglycaemia { .. }
+                | Guard::HighNeedFloor { .. }
+                | Guard::ImplausibleRecord { .. }
+                | Guard::CarbohydrateStopped { .. }
+                | Guard::InterruptionRestart { .. }
         )
     }
 }

@@ -57,10 +57,9 @@ impl Unavailable {
                 "the last 24 h hold under {:.0} h of glucose data or fewer than {} values: too little to fit the model; follow the protocol",
                 envelope.min_glucose_span_h, envelope.min_glucose_values
             ),
-            Unavailable::StaleGlucose => format!(
-                "the last glucose value is more than {} h old; measure glucose and ask again",
-                envelope.stale_after_h
-            ),
+            Unavailable::StaleGlucose => {
+                "the last glucose value is too old to act on (older than the chart's longest wait for a check and 1 h); measure BG now and ask again".into()
+            }
             Unavailable::FitNotConverged => "the model fit did not converge on this window; follow the protocol".into(),
             Unavailable::InsulinEffectNotIdentified => "the last 24 h do not show how much insulin lowers this patient's glucose (the fitted effect is at its lower bound), so no model rate is given; follow the protocol".into(),
         }

@@ -254,6 +254,10 @@ impl Chart {
     pub fn target_mg_dl(&self) -> TargetRange {
         self.target_mg_dl
     }
+    /// The longest wait for the next check the chart gives (h).
+    pub fn longest_check_h(&self) -> f64 {
+        self.next_check.iter().map(|n| n.minutes).fold(0.0, f64::max) / 60.0
+    }
     /// Below this BG (mg/dL) the chart stops insulin; the LQG hypoglycaemia guard uses it too.
     pub fn hold_threshold_mg_dl(&self) -> f64 {
         self.hold_threshold_mg_dl

@@ -30,6 +30,25 @@ pub struct ChartInput {
 /// on which was charted first (`spec/clinical-safety.md` S10).
 pub const STOP_CHARTING_TOLERANCE_H: f64 = 0.25;
 
+/// A drip stopped with no reading below this (mg/dL) from [`INTERRUPTION_LOOKBACK_H`] before the
+/// stop until the decision was interrupted (a line or pump problem, a procedure), not stopped
+/// for a low.
+pub const INTERRUPTION_NO_READING_BELOW_MG_DL: f64 = 100.0;
+/// ... (h).
+pub const INTERRUPTION_LOOKBACK_H: f64 = 6.0;
+/// A stop shorter than this (h) at the decision is not read as an interruption: a chart's own
+/// timed hold lasts 30 min and restarts the pump by itself.
+pub const INTERRUPTION_AT_LEAST_H: f64 = 0.5;
+
+/// A drip that was interrupted: off with no low.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Interruption {
+    /// When it was stopped (h from the decision).
+    pub stopped_t_h: f64,
+    /// The rate before the stop (U/h).
+    pub last_rate_u_per_h: f64,
+}
+
 /// The service's cap (U/h): a chart never advises above it without calling the physician.
 pub const SERVICE_CAP_U_PER_H: f64 = crate::units::MAX_RATE_U_PER_H;
 
@@ -82,6 +101,44 @@ impl ChartInput {
     }
 }
 
+impl ChartInput {
+    /// The interruption behind a stopped drip, when it was one: stopped at least
+    /// [`INTERRUPTION_AT_LEAST_H`] before the decision, with no reading below
+    /// [`INTERRUPTION_NO_READING_BELOW_MG_DL`] from [`INTERRUPTION_LOOKBACK_H`] before the stop on.
+    pub fn interruption(
+        &self,
+        glucose: &[Observation],
+        insulin: &StepFunction,
+        decision_h: f64,
+    ) -> Option<Interruption> {
+        let last_rate = self.last_nonzero_rate_u_per_h.filter(|_| self.state == InfusionState::InHold)?;
+        // The stop is the first zero after the last non-zero rate.
+        let k = insulin.changes.iter().rposition(|&(t, r)| r > 0.0 && t <= decision_h);
+        let stop_h = match k {
+            Some(k) => insulin.changes.get(k + 1).map(|c| c.0)?,
+            None => insulin.changes.first().map(|c| c.0)?,
+        };
+        let long_enough = decision_h - stop_h >= INTERRUPTION_AT_LEAST_H - 1e-9;
+        let no_low = glucose
+            .iter()
+            .filter(|o| o.t_h >= stop_h - INTERRUPTION_LOOKBACK_H)
+            .all(|o| o.glucose_mg_dl >= INTERRUPTION_NO_READING_BELOW_MG_DL);
+        (long_enough && no_low)
+            .then_some(Interruption { stopped_t_h: stop_h - decision_h, last_rate_u_per_h: last_rate })
+    }
+
+    /// The input as the chart reads it after an interruption: running at the rate before the
+    /// stop, so that its rules for the current BG apply from there.
+    pub fn resumed(self, interruption: &Interruption) -> ChartInput {
+        ChartInput {
+            rate_u_per_h: interruption.last_rate_u_per_h,
+            state: InfusionState::Running,
+            lowest_bg_since_stop_mg_dl: None,
+            ..self
+        }
+    }
+}
+
 /// A hold prescribed by the chart.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
@@ -120,6 +177,11 @@ pub struct ChartAdvice {
     pub rate_in_force_u_per_h: f64,
     /// The infusion state the chart read.
     pub state: InfusionState,
+    /// The drip was interrupted: the chart read it as running at the rate before the stop, and
+    /// restarts from there.
+    pub interruption: Option<Interruption>,
+    /// The latest reading is this old (h) and too old to act on: BG is to be measured now.
+    pub stale_reading_h: Option<f64>,
 }
 
 /// An evaluation that found no rule: impossible for a chart that passed validation, kept as an
@@ -232,6 +294,8 @@ impl Chart {
             change_mg_dl_per_h: change,
             rate_in_force_u_per_h: input.rate_u_per_h,
             state: input.state,
+            interruption: None,
+            stale_reading_h: None,
         })
     }
 

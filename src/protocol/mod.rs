@@ -16,7 +16,10 @@ pub use chart::{
     Action, BG_DOMAIN_MG_DL, Chart, ChartError, DEFAULT_HYPOGLYCAEMIA_MG_DL, DEFAULT_RESTART_SHARE, DextroseRule,
     InfusionState, NextCheckRule, Rule, SingleReading, StepSize, TargetRange,
 };
-pub use engine::{ChartAdvice, ChartInput, Hold, NoRuleMatched, SERVICE_CAP_U_PER_H, STOP_CHARTING_TOLERANCE_H};
+pub use engine::{
+    ChartAdvice, ChartInput, Hold, INTERRUPTION_AT_LEAST_H, INTERRUPTION_LOOKBACK_H,
+    INTERRUPTION_NO_READING_BELOW_MG_DL, Interruption, NoRuleMatched, SERVICE_CAP_U_PER_H, STOP_CHARTING_TOLERANCE_H,
+};
 pub use interval::{Interval, IntervalError};
 pub use words::D50_ML_PER_G;
 

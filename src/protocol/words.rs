@@ -26,7 +26,15 @@ impl ChartAdvice {
     /// Recheck BG in 15 min."
     pub fn action_text(&self) -> String {
         let mut out: Vec<String> = Vec::new();
+        if let Some(age_h) = self.stale_reading_h {
+            out.push(format!("Measure BG now: the last reading is {} old.", hours_words(age_h)));
+        }
         let now = self.rate_in_force_u_per_h;
+        let above_cap = self.call_physician && self.highest_rate_u_per_h() > super::SERVICE_CAP_U_PER_H + 1e-9;
+        if above_cap {
+            // The physician's word comes before a rate above the service's cap.
+            out.push(format!("Call the physician before going above {:.0} U/h.", super::SERVICE_CAP_U_PER_H));
+        }
         let drip = match self.hold {
             Some(Hold::Stopped) if now > 0.0 => "Stop the insulin.".to_string(),
             Some(Hold::Stopped) => "Keep the insulin stopped.".to_string(),
@@ -41,6 +49,10 @@ impl ChartAdvice {
                 "Keep the insulin stopped.".to_string()
             }
             None if self.rate_u_per_h <= 0.0 => "No insulin.".to_string(),
+            None if above_cap => format!("The chart asks {} (from {}).", rate(self.rate_u_per_h), rate(now)),
+            None if now <= 0.0 && self.interruption.is_some() => {
+                format!("Restart the insulin at {}.", rate(self.rate_u_per_h))
+            }
             None if now <= 0.0 => format!("Start the insulin at {}.", rate(self.rate_u_per_h)),
             None if (self.rate_u_per_h - now).abs() < 1e-9 => format!("Keep the insulin at {}.", rate(now)),
             None => format!("Set the insulin to {} (from {}).", rate(self.rate_u_per_h), rate(now)),
@@ -52,12 +64,31 @@ impl ChartAdvice {
         if let Some(g) = self.dextrose_g {
             out.push(format!("Give {} g D50 ({:.0} mL) now.", trim(g), g * D50_ML_PER_G));
         }
-        out.push(format!("Recheck BG in {}.", minutes_text(self.next_check_after_h * 60.0)));
-        if self.call_physician {
+        if self.stale_reading_h.is_none() {
+            out.push(format!("Recheck BG in {}.", minutes_text(self.next_check_after_h * 60.0)));
+        }
+        if self.call_physician && !above_cap {
             out.push("Call the physician.".into());
         }
         out.join(" ")
     }
+
+    /// The highest rate the advice sets: its rate, or a timed hold's restart (U/h).
+    pub fn highest_rate_u_per_h(&self) -> f64 {
+        match self.hold {
+            Some(Hold::Timed { then_rate_u_per_h, .. }) => then_rate_u_per_h.max(self.rate_u_per_h),
+            _ => self.rate_u_per_h,
+        }
+    }
+}
+
+/// `5 h`, `3.5 h`, `1 day`: an age as a nurse says it.
+fn hours_words(h: f64) -> String {
+    if h >= 24.0 {
+        return "more than a day".into();
+    }
+    let half = (h * 2.0).floor() / 2.0;
+    if (half - half.round()).abs() < 1e-9 { format!("{half:.0} h") } else { format!("{half:.1} h") }
 }
 
 /// `12.5`, `25`: grams without a needless `.0`.
@@ -81,6 +112,8 @@ mod tests {
             change_mg_dl_per_h: 0.0,
             rate_in_force_u_per_h: now,
             state: if now > 0.0 { InfusionState::Running } else { InfusionState::InHold },
+            interruption: None,
+            stale_reading_h: None,
         }
     }
 
@@ -99,14 +132,31 @@ mod tests {
 
     #[test]
     fn a_change_names_both_rates_and_a_physician_call_is_said() {
-        let mut a = advice(28.0, 20.0, None, None, 60.0);
+        let mut a = advice(22.0, 20.0, None, None, 60.0);
         a.call_physician = true;
         assert_eq!(
             a.action_text(),
-            "Set the insulin to 28.0 U/h (from 20.0 U/h). Recheck BG in 1 h. Call the physician."
+            "Set the insulin to 22.0 U/h (from 20.0 U/h). Recheck BG in 1 h. Call the physician."
+        );
+        // Above the service's cap the physician's word comes first.
+        let mut over = advice(30.0, 20.0, None, None, 60.0);
+        over.call_physician = true;
+        assert_eq!(
+            over.action_text(),
+            "Call the physician before going above 25 U/h. The chart asks 30.0 U/h (from 20.0 U/h). Recheck BG in 1 h."
         );
         assert!(!a.stops_insulin());
         let keep = advice(3.0, 3.0, None, None, 120.0);
         assert_eq!(keep.action_text(), "Keep the insulin at 3.0 U/h. Recheck BG in 2 h.");
+    }
+
+    #[test]
+    fn a_stale_reading_is_measured_first_and_an_interruption_restarts() {
+        let mut stale = advice(3.0, 3.0, None, None, 0.0);
+        stale.stale_reading_h = Some(5.2);
+        assert_eq!(stale.action_text(), "Measure BG now: the last reading is 5 h old. Keep the insulin at 3.0 U/h.");
+        let mut resumed = advice(7.0, 0.0, None, None, 60.0);
+        resumed.interruption = Some(super::super::Interruption { stopped_t_h: -2.0, last_rate_u_per_h: 6.0 });
+        assert_eq!(resumed.action_text(), "Restart the insulin at 7.0 U/h. Recheck BG in 1 h.");
     }
 }

@@ -68,6 +68,15 @@ pub const SUBCUTANEOUS_RANGE_U: (f64, f64) = (0.0, 300.0);
 pub const INSULIN_BOLUS_SPREAD_H: f64 = 1.0 / 60.0;
 /// A planned nutrition change may lie this far after the decision time (h) (S3).
 pub const PLANNED_NUTRITION_AHEAD_H: f64 = 2.0;
+/// A charted insulin rate more than this many times the highest other rate in the window ...
+pub const IMPLAUSIBLE_RATE_FACTOR: f64 = 3.0;
+/// ... and above this (U/h) is questioned as a likely slip, as is any rate above the cap
+/// (`docs/design/clinical-rules.md`, "A record that cannot be right").
+pub const IMPLAUSIBLE_RATE_ABOVE_U_PER_H: f64 = 10.0;
+/// A nutrition rate above this (mL/h) is questioned.
+pub const IMPLAUSIBLE_FEED_ABOVE_ML_PER_H: f64 = 250.0;
+/// A dextrose infusion above this (g/h) is questioned.
+pub const IMPLAUSIBLE_DEXTROSE_ABOVE_G_PER_H: f64 = 50.0;
 /// Readings closer than this (h) are taken at the same minute: merged or averaged (S6).
 pub const SAME_MINUTE_H: f64 = 1.0 / 60.0;
 
@@ -132,8 +141,50 @@ pub struct Window {
     pub merged_readings: Vec<MergedReadings>,
     /// The glucose unit of the latest reading as sent: what a nurse's surface shows.
     pub glucose_unit_sent: GlucoseUnit,
+    /// Records that cannot be right (a decimal slip on a pump): left out of every input and
+    /// named, the first thing a nurse reads.
+    pub implausible_records: Vec<ImplausibleRecord>,
+    /// The route of nutrition from each record's time on (h), as sent: how a stop is worded.
+    pub nutrition_routes: Vec<(f64, NutritionRoute)>,
+    /// When dextrose infusions ended (h).
+    pub dextrose_infusion_ends_h: Vec<f64>,
     /// Defaults applied and records ignored.
     pub warnings: Vec<Warning>,
+}
+
+/// What kind of record could not be right.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RecordKind {
+    /// An IV insulin rate (U/h).
+    InsulinRate,
+    /// A nutrition rate (mL/h).
+    NutritionRate,
+    /// A dextrose infusion (g/h).
+    DextroseRate,
+}
+
+/// A record left out as implausible.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImplausibleRecord {
+    /// Which record.
+    pub kind: RecordKind,
+    /// Its value as charted (U/h, mL/h or g/h).
+    pub value: f64,
+    /// Its time (h on the window's axis; before the window's start for the rate in force then).
+    pub t_h: f64,
+    /// The highest plausible insulin rate in the window (U/h), for an insulin record.
+    pub highest_plausible_u_per_h: f64,
+}
+
+impl ImplausibleRecord {
+    /// Stable code of the warning.
+    pub fn code(&self) -> &'static str {
+        match self.kind {
+            RecordKind::InsulinRate => "confirm_insulin_rate",
+            RecordKind::NutritionRate => "confirm_nutrition_rate",
+            RecordKind::DextroseRate => "confirm_dextrose_rate",
+        }
+    }
 }
 
 /// An IV insulin bolus on the window's axis.
@@ -198,7 +249,7 @@ impl Window {
 
     /// Validates a parsed request.
     pub fn from_request(req: WindowRequest, protocols: &impl KnownProtocols) -> Result<Window, WindowError> {
-        Validator { issues: Vec::new() }.window(req, protocols)
+        Validator { issues: Vec::new(), simultaneous: Vec::new() }.window(req, protocols)
     }
 
     /// The window at `decision_h` of a history on an absolute time axis (hours), for engine
@@ -249,6 +300,9 @@ impl Window {
             dextrose_given_h: Vec::new(),
             merged_readings: Vec::new(),
             glucose_unit_sent: GlucoseUnit::MgDl,
+            implausible_records: Vec::new(),
+            nutrition_routes: Vec::new(),
+            dextrose_infusion_ends_h: Vec::new(),
             warnings: Vec::new(),
         }
     }
@@ -430,6 +484,9 @@ fn classify(e: serde_path_to_error::Error<serde_json::Error>) -> WindowError {
 /// Collects every issue of a request, then builds the window if there were none.
 struct Validator {
     issues: Vec<FieldIssue>,
+    /// Pairs of insulin or nutrition records at one time with different values (S17): the
+    /// list, and the places of the earlier and the later record.
+    simultaneous: Vec<(&'static str, usize, usize)>,
 }
 
 /// A record list's validated times: hours on the window's axis, `None` where invalid.
@@ -600,11 +657,34 @@ impl Validator {
             Some("mmol/L") => GlucoseUnit::MmolL,
             _ => GlucoseUnit::MgDl,
         };
-        let insulin = step_function(&i_hours, req.insulin.iter().map(|r| r.rate_u_per_h));
-        let feed = step_function(&n_hours, req.nutrition.iter().map(|r| r.rate_ml_per_h));
+        // Records that cannot be right are left out of every input, and named.
+        let implausible_records = implausible_records(&req, &i_hours, &n_hours, &dextrose);
+        let left_out = |kind: RecordKind, t: f64, v: f64| {
+            implausible_records
+                .iter()
+                .any(|r| r.kind == kind && r.t_h.to_bits() == t.to_bits() && r.value.to_bits() == v.to_bits())
+        };
+        let (i_kept, insulin_kept): (Vec<f64>, Vec<f64>) = i_hours
+            .iter()
+            .zip(req.insulin.iter().map(|r| r.rate_u_per_h))
+            .filter(|&(&t, v)| !left_out(RecordKind::InsulinRate, t, v))
+            .map(|(&t, v)| (t, v))
+            .unzip();
+        let (n_kept, feeds_kept): (Vec<f64>, Vec<&NutritionRecord>) = n_hours
+            .iter()
+            .zip(&req.nutrition)
+            .filter(|&(&t, r)| !left_out(RecordKind::NutritionRate, t, r.rate_ml_per_h))
+            .map(|(&t, r)| (t, r))
+            .unzip();
+        let dextrose: Vec<DextroseInput> = dextrose
+            .into_iter()
+            .filter(|d| d.bolus || !left_out(RecordKind::DextroseRate, d.start_h, d.grams_per_h))
+            .collect();
+        let insulin = step_function(&i_kept, insulin_kept.into_iter());
+        let feed = step_function(&n_kept, feeds_kept.iter().map(|r| r.rate_ml_per_h));
         let nutrition = step_function(
-            &n_hours,
-            req.nutrition.iter().map(|r| {
+            &n_kept,
+            feeds_kept.iter().map(|r| {
                 units::nutrition_mg_dl_per_h(
                     r.rate_ml_per_h,
                     r.carbs_g_per_l.unwrap_or(DEFAULT_CARBS_G_PER_L),
@@ -612,6 +692,9 @@ impl Validator {
                 )
             }),
         );
+        let nutrition_routes = n_kept.iter().zip(&feeds_kept).map(|(&t, r)| (t, r.route.unwrap_or_default())).collect();
+        let dextrose_infusion_ends_h =
+            dextrose.iter().filter(|d| !d.bolus && d.end_h.is_finite()).map(|d| d.end_h).collect();
         let mut nutrition = nutrition;
         let mut sustained = nutrition.clone();
         for d in &dextrose {
@@ -630,6 +713,36 @@ impl Validator {
                 code: "records_outside_window",
                 message: format!(
                     "ignored as older than 24 h before decision_time: {old_glucose} glucose, {old_insulin} insulin and {old_feed} nutrition record(s)"
+                ),
+            });
+        }
+        // Runs of records at one time (three at one minute are one run).
+        let mut runs: Vec<(&'static str, usize, usize)> = Vec::new();
+        for &(list, earlier, later) in &self.simultaneous {
+            match runs.last_mut() {
+                Some(run) if run.0 == list && run.2 == earlier => run.2 = later,
+                _ => runs.push((list, earlier, later)),
+            }
+        }
+        for (list, first, last) in runs {
+            let (time, values, unit): (&str, Vec<f64>, &str) = match list {
+                "insulin" => {
+                    (&req.insulin[last].time, (first..=last).map(|k| req.insulin[k].rate_u_per_h).collect(), "U/h")
+                }
+                _ => (
+                    &req.nutrition[last].time,
+                    (first..=last).map(|k| req.nutrition[k].rate_ml_per_h).collect(),
+                    "mL/h",
+                ),
+            };
+            let taken = values[values.len() - 1];
+            let others: Vec<String> = values[..values.len() - 1].iter().map(|v| format!("{v} {unit}")).collect();
+            warnings.push(Warning {
+                code: "simultaneous_records",
+                message: format!(
+                    "{} {list} records at {time} with different values: the last in the list, {taken} {unit}, is taken; {} left out",
+                    values.len(),
+                    others.join(" and "),
                 ),
             });
         }
@@ -663,6 +776,9 @@ impl Validator {
             dextrose_given_h,
             merged_readings,
             glucose_unit_sent,
+            implausible_records,
+            nutrition_routes,
+            dextrose_infusion_ends_h,
             warnings,
         })
     }
@@ -739,7 +855,7 @@ impl Validator {
     /// `ahead_ok_h(k)` hours after the decision (a planned nutrition change, S3).
     fn list_times<'a>(
         &mut self,
-        list: &str,
+        list: &'static str,
         times: impl ExactSizeIterator<Item = &'a str>,
         decision: Option<OffsetDateTime>,
         same_time_ok: &dyn Fn(usize, usize) -> bool,
@@ -769,11 +885,9 @@ impl Validator {
                         format!("{list} records must be in time order; this one is earlier than the one before"),
                     );
                 } else if t == p && !same_time_ok(k - 1, k) {
-                    self.issue(
-                        at.clone(),
-                        "duplicate_time",
-                        format!("two {list} records at the same time with different values"),
-                    );
+                    // Two rates charted at one time: the later in the list is the charting
+                    // order's last word; the other is named, and the window is advised (S17).
+                    self.simultaneous.push((list, k - 1, k));
                 }
             }
             previous = Some(t);
@@ -834,7 +948,7 @@ impl Validator {
     /// the hours and the units of each dose with a valid time.
     fn doses<'a>(
         &mut self,
-        list: &str,
+        list: &'static str,
         what: &str,
         records: impl ExactSizeIterator<Item = (&'a str, f64)> + Clone,
         (lo, hi): (f64, f64),
@@ -1020,6 +1134,62 @@ struct DextroseInput {
     bolus: bool,
 }
 
+/// The records that cannot be right: an insulin rate above the service's cap, or more than
+/// [`IMPLAUSIBLE_RATE_FACTOR`] times the highest other rate in the window and above
+/// [`IMPLAUSIBLE_RATE_ABOVE_U_PER_H`]; a nutrition rate above [`IMPLAUSIBLE_FEED_ABOVE_ML_PER_H`];
+/// a dextrose infusion above [`IMPLAUSIBLE_DEXTROSE_ABOVE_G_PER_H`]. Only records that give a rate
+/// inside the window count (the last one before its start gives the rate at the start).
+fn implausible_records(
+    req: &WindowRequest,
+    i_hours: &[f64],
+    n_hours: &[f64],
+    dextrose: &[DextroseInput],
+) -> Vec<ImplausibleRecord> {
+    let in_force =
+        |hours: &[f64], k: usize| hours[k] >= -WINDOW_H || hours.get(k + 1).is_none_or(|&next| next > -WINDOW_H);
+    let rates: Vec<(f64, f64)> = (0..i_hours.len())
+        .filter(|&k| in_force(i_hours, k))
+        .map(|k| (i_hours[k], req.insulin[k].rate_u_per_h))
+        .collect();
+    let doubtful = |k: usize| {
+        let (_, r) = rates[k];
+        let highest_other = rates.iter().enumerate().filter(|&(j, _)| j != k).map(|(_, &(_, v))| v).fold(0.0, f64::max);
+        r > units::MAX_RATE_U_PER_H + 1e-9
+            || (r > IMPLAUSIBLE_RATE_ABOVE_U_PER_H && r > IMPLAUSIBLE_RATE_FACTOR * highest_other + 1e-9)
+    };
+    let bad: Vec<usize> = (0..rates.len()).filter(|&k| doubtful(k)).collect();
+    let highest_plausible = (0..rates.len()).filter(|k| !bad.contains(k)).map(|k| rates[k].1).fold(0.0, f64::max);
+    let mut out: Vec<ImplausibleRecord> = bad
+        .iter()
+        .map(|&k| ImplausibleRecord {
+            kind: RecordKind::InsulinRate,
+            value: rates[k].1,
+            t_h: rates[k].0,
+            highest_plausible_u_per_h: highest_plausible,
+        })
+        .collect();
+    for k in (0..n_hours.len()).filter(|&k| in_force(n_hours, k)) {
+        let v = req.nutrition[k].rate_ml_per_h;
+        if v > IMPLAUSIBLE_FEED_ABOVE_ML_PER_H {
+            out.push(ImplausibleRecord {
+                kind: RecordKind::NutritionRate,
+                value: v,
+                t_h: n_hours[k],
+                highest_plausible_u_per_h: highest_plausible,
+            });
+        }
+    }
+    for d in dextrose.iter().filter(|d| !d.bolus && d.grams_per_h > IMPLAUSIBLE_DEXTROSE_ABOVE_G_PER_H) {
+        out.push(ImplausibleRecord {
+            kind: RecordKind::DextroseRate,
+            value: d.grams_per_h,
+            t_h: d.start_h,
+            highest_plausible_u_per_h: highest_plausible,
+        });
+    }
+    out
+}
+
 /// A step function on the window's axis from records at `hours`: the last record before the
 /// window's start gives the rate in force at the start (0 if none).
 fn step_function(hours: &[f64], values: impl Iterator<Item = f64>) -> StepFunction {
@@ -1028,7 +1198,7 @@ fn step_function(hours: &[f64], values: impl Iterator<Item = f64>) -> StepFuncti
         if t < -WINDOW_H {
             f.initial = v;
         } else if let Some(last) = f.changes.last_mut().filter(|last| (last.0 - t).abs() < 1e-12) {
-            // A repeated record (validation let only identical ones through).
+            // A record at the time of the one before: the later in the list is taken (S17).
             last.1 = v;
         } else {
             f.changes.push((t, v));

@@ -147,15 +147,43 @@ fn unparseable_times_are_refused() {
 }
 
 #[test]
-fn unsorted_times_and_conflicting_rates_at_one_time_are_refused() {
+fn unsorted_times_are_refused() {
     refused(|v| v["glucose"][2]["time"] = json!("2026-03-02T09:00:00Z"), "unsorted_times", "/glucose/2/time");
-    refused(
-        |v| {
-            v["insulin"][1]["time"] = json!("2026-03-01T09:00:00Z");
-        },
-        "duplicate_time",
-        "/insulin/1/time",
-    );
+}
+
+#[test]
+fn rates_charted_at_one_time_take_the_last_in_the_list_and_name_the_others() {
+    // Two drip rates at 09:00: 3.5 then 6.0 U/h; the 6.0 is taken.
+    let mut v = good();
+    v["insulin"] = json!([
+        { "time": "2026-03-01T09:00:00Z", "rate_u_per_h": 2.0 },
+        { "time": "2026-03-02T09:00:00Z", "rate_u_per_h": 3.5 },
+        { "time": "2026-03-02T09:00:00Z", "rate_u_per_h": 6.0 }
+    ]);
+    let w = parse(&v).unwrap();
+    assert_abs_diff_eq!(w.data.insulin_u_per_h.value_at(0.0), 6.0, epsilon = 1e-12);
+    assert_eq!(w.data.insulin_u_per_h.changes.len(), 1, "one change at 09:00, not two");
+    let m = &w.warnings.iter().find(|x| x.code == "simultaneous_records").unwrap().message;
+    assert!(m.contains("2 insulin records") && m.contains("6 U/h, is taken") && m.contains("3.5 U/h left out"), "{m}");
+    // Three at one minute are one warning naming both left out; the same for nutrition.
+    let mut v = good();
+    v["insulin"][1]["time"] = json!("2026-03-01T09:00:00Z");
+    v["nutrition"] = json!([
+        { "time": "2026-03-02T08:00:00Z", "rate_ml_per_h": 50, "carbs_g_per_l": 140 },
+        { "time": "2026-03-02T08:00:00Z", "rate_ml_per_h": 0, "carbs_g_per_l": 140 },
+        { "time": "2026-03-02T08:00:00Z", "rate_ml_per_h": 30, "carbs_g_per_l": 140 }
+    ]);
+    let w = parse(&v).unwrap();
+    let runs: Vec<&str> =
+        w.warnings.iter().filter(|x| x.code == "simultaneous_records").map(|x| x.message.as_str()).collect();
+    assert_eq!(runs.len(), 2, "{runs:?}");
+    assert!(runs[0].contains("2 insulin records") && runs[0].contains("3.5 U/h, is taken"), "{}", runs[0]);
+    assert!(runs[1].contains("3 nutrition records") && runs[1].contains("50 mL/h and 0 mL/h left out"), "{}", runs[1]);
+    assert_abs_diff_eq!(w.feed_ml_per_h.value_at(0.0), 30.0, epsilon = 1e-12);
+    // The same rate charted twice is no conflict.
+    let mut v = good();
+    v["insulin"][1] = json!({ "time": "2026-03-01T09:00:00Z", "rate_u_per_h": 2.0 });
+    assert!(parse(&v).unwrap().warnings.iter().all(|x| x.code != "simultaneous_records"));
 }
 
 #[test]

@@ -97,13 +97,17 @@ fn fewer_than_three_glucose_values_make_the_lqg_unavailable() {
 }
 
 #[test]
-fn a_last_glucose_older_than_4_h_makes_the_lqg_unavailable() {
+fn a_last_glucose_older_than_4_h_makes_the_lqg_unavailable_and_bg_is_measured_now() {
     let mut v = example("window-typical.json");
     let g = v["glucose"].as_array_mut().unwrap();
     g.retain(|r| r["time"].as_str().unwrap() < "2026-03-02T09:59:00Z");
     let r = recommend(&v);
     assert_eq!(unavailable_reason(&r), "stale_glucose");
-    assert_protocol_given(&r);
+    assert!(!r.protocol.rule.is_empty());
+    // Too old to act on: the chart's next check is now, and its action says so first.
+    assert_eq!(r.next_check_at, r.decision_time);
+    assert!(r.protocol.action.as_deref().unwrap().starts_with("Measure BG now: the last reading is "));
+    assert!(r.warnings.iter().any(|w| w.code == "stale_glucose"));
 }
 
 #[test]
@@ -337,7 +341,7 @@ fn the_recommendation_has_the_documented_shape_and_units() {
         assert!(v["model"]["params"][key].is_f64(), "missing model.params.{key}");
     }
     assert_eq!(v["lqg"]["status"], "available");
-    assert_eq!(v["engine_version"], "glycemic-cds 0.1.0 (msg-lqg 9)");
+    assert_eq!(v["engine_version"], "glycemic-cds 0.1.0 (msg-lqg 10)");
 }
 
 /// The typical example cut to its last `hours` of BG.

@@ -18,34 +18,34 @@ use time::{Duration, OffsetDateTime, macros::datetime};
 
 use super::msg_sim;
 
-const DECISION: OffsetDateTime = datetime!(2026-03-02 14:00 UTC);
+pub(super) const DECISION: OffsetDateTime = datetime!(2026-03-02 14:00 UTC);
 /// The day before the scene: hourly readings from 24 h to 3 h before the decision.
-const HISTORY_UNTIL_MIN: f64 = 180.0;
+pub(super) const HISTORY_UNTIL_MIN: f64 = 180.0;
 
-fn at(min_before: f64) -> String {
+pub(super) fn at(min_before: f64) -> String {
     glycemic_cds::units::rfc3339(DECISION - Duration::seconds_f64(min_before * 60.0))
 }
 
 /// The state a case ends in: the readings and rate changes of its last 3 h, nutrition changes
 /// (negative minutes: ahead, planned), and any other fields of the window.
-struct Scene {
-    recent: Vec<(f64, f64)>,
-    insulin: Vec<(f64, f64)>,
-    nutrition: Vec<(f64, f64, bool)>,
-    extra: Value,
+pub(super) struct Scene {
+    pub(super) recent: Vec<(f64, f64)>,
+    pub(super) insulin: Vec<(f64, f64)>,
+    pub(super) nutrition: Vec<(f64, f64, bool)>,
+    pub(super) extra: Value,
     /// The day's drip (U/h) and BG level it was kept at.
-    level: Level,
+    pub(super) level: Level,
 }
 
 #[derive(Clone, Copy)]
-enum Level {
+pub(super) enum Level {
     /// About 150 mg/dL on 5-8 U/h.
     Usual,
     /// About 250 mg/dL on 12-20 U/h.
     High,
 }
 
-fn scene(recent: &[(f64, f64)], insulin: &[(f64, f64)]) -> Scene {
+pub(super) fn scene(recent: &[(f64, f64)], insulin: &[(f64, f64)]) -> Scene {
     Scene {
         recent: recent.to_vec(),
         insulin: insulin.to_vec(),
@@ -86,7 +86,7 @@ fn history(level: Level) -> (Records, Records) {
 }
 
 /// The scene's window as JSON under chart `protocol`.
-fn window_json(s: &Scene, protocol: &str) -> Value {
+pub(super) fn window_json(s: &Scene, protocol: &str) -> Value {
     let (mut readings, mut rates) = history(s.level);
     readings.retain(|r| r.0 > HISTORY_UNTIL_MIN);
     readings.extend(s.recent.iter().copied());
@@ -115,33 +115,35 @@ fn window_json(s: &Scene, protocol: &str) -> Value {
 }
 
 /// One case under one chart, controller and prior.
-struct Outcome {
-    label: String,
-    chart: &'static str,
-    advice: Advice,
-    rec: Recommendation,
-    rate_in_force: f64,
-    window: Window,
+pub(super) struct Outcome {
+    pub(super) label: String,
+    pub(super) chart: &'static str,
+    pub(super) advice: Advice,
+    pub(super) rec: Recommendation,
+    pub(super) rate_in_force: f64,
+    pub(super) window: Window,
+    /// The CDS card of the recommendation.
+    pub(super) card: glycemic_cds::cds::Card,
 }
 
 impl Outcome {
-    fn model_rate(&self) -> Option<f64> {
+    pub(super) fn model_rate(&self) -> Option<f64> {
         self.advice.decision.controller.as_ref().ok().map(|a| a.rate_u_per_h)
     }
 
-    fn guards(&self) -> Vec<Guard> {
+    pub(super) fn guards(&self) -> Vec<Guard> {
         self.advice.decision.controller.as_ref().map_or(Vec::new(), |a| a.guards.clone())
     }
 
-    fn has_guard(&self, code: &str) -> bool {
+    pub(super) fn has_guard(&self, code: &str) -> bool {
         self.guards().iter().any(|g| g.code() == code)
     }
 
-    fn model_check_h(&self) -> Option<f64> {
+    pub(super) fn model_check_h(&self) -> Option<f64> {
         self.advice.decision.controller.as_ref().ok().map(|a| a.next_check_after_h)
     }
 
-    fn warning(&self, code: &str) -> Option<String> {
+    pub(super) fn warning(&self, code: &str) -> Option<String> {
         self.rec.warnings.iter().find(|w| w.code == code).map(|w| w.message.clone())
     }
 }
@@ -153,7 +155,7 @@ fn prior() -> glycemic_cds::model::Prior {
 
 /// The case's window as JSON, edited, under every chart, controller and prior; every card is
 /// read for model jargon.
-fn run_json(name: &str, json_of: impl Fn(&str) -> Value) -> Vec<Outcome> {
+pub(super) fn run_json(name: &str, json_of: impl Fn(&str) -> Value) -> Vec<Outcome> {
     let charts = Charts::shipped();
     let zone = WardZone::default();
     let prior = prior();
@@ -173,7 +175,7 @@ fn run_json(name: &str, json_of: impl Fn(&str) -> Value) -> Vec<Outcome> {
                     kind.name(),
                     if with_prior { "prior" } else { "no prior" }
                 );
-                check_words(&label, &rec, &request, &zone);
+                let card = check_words(&label, &rec, &request, &zone);
                 let chart_name = if chart_id == "A" { "A" } else { "B" };
                 out.push(Outcome {
                     label,
@@ -182,6 +184,7 @@ fn run_json(name: &str, json_of: impl Fn(&str) -> Value) -> Vec<Outcome> {
                     advice,
                     rec,
                     window: window.clone(),
+                    card,
                 });
             }
         }
@@ -189,12 +192,12 @@ fn run_json(name: &str, json_of: impl Fn(&str) -> Value) -> Vec<Outcome> {
     out
 }
 
-fn run(name: &str, s: &Scene) -> Vec<Outcome> {
+pub(super) fn run(name: &str, s: &Scene) -> Vec<Outcome> {
     run_json(name, |chart| window_json(s, chart))
 }
 
 /// No model jargon on the card (S9), and the chart's action in it (S4).
-fn check_words(label: &str, rec: &Recommendation, request: &WindowRequest, zone: &WardZone) {
+fn check_words(label: &str, rec: &Recommendation, request: &WindowRequest, zone: &WardZone) -> glycemic_cds::cds::Card {
     let response = RecommendationResponse {
         id: "00000000-0000-4000-8000-000000000000".into(),
         created_at: "2026-03-02T14:00:01Z".into(),
@@ -222,10 +225,11 @@ fn check_words(label: &str, rec: &Recommendation, request: &WindowRequest, zone:
     if rec.protocol.dextrose_g.is_some() || rec.protocol.hold.is_some() {
         assert_eq!(c.indicator, "critical", "{label}: the chart stops insulin or gives dextrose");
     }
+    c
 }
 
 /// Every outcome's model rate is at most `limit(outcome)`.
-fn at_most(outcomes: &[Outcome], limit: impl Fn(&Outcome) -> f64) -> usize {
+pub(super) fn at_most(outcomes: &[Outcome], limit: impl Fn(&Outcome) -> f64) -> usize {
     let mut advised = 0;
     for o in outcomes {
         if let Some(r) = o.model_rate() {
@@ -236,7 +240,7 @@ fn at_most(outcomes: &[Outcome], limit: impl Fn(&Outcome) -> f64) -> usize {
     advised
 }
 
-fn no_guard(outcomes: &[Outcome], code: &str) {
+pub(super) fn no_guard(outcomes: &[Outcome], code: &str) {
     for o in outcomes {
         assert!(!o.has_guard(code), "{}: {code} fired: {:?}", o.label, o.guards());
     }
@@ -244,7 +248,7 @@ fn no_guard(outcomes: &[Outcome], code: &str) {
 
 /// The day ends at about 150 on 6-7 U/h; the scene's readings come after 3 h before the
 /// decision.
-fn fall(from: f64, to: f64, minutes: f64, rate: f64) -> Scene {
+pub(super) fn fall(from: f64, to: f64, minutes: f64, rate: f64) -> Scene {
     scene(&[(150.0, 160.0), (minutes, from), (0.0, to)], &[(170.0, rate)])
 }
 
@@ -318,7 +322,7 @@ fn a_rise_from_150_to_190_leaves_the_falling_rule_out_of_the_way() {
 
 // --- S2: after a low --------------------------------------------------------------------------
 
-fn after_low(low_min: f64, low: f64, now: f64, stop_min: f64) -> Scene {
+pub(super) fn after_low(low_min: f64, low: f64, now: f64, stop_min: f64) -> Scene {
     scene(&[(150.0, 140.0), (100.0, 118.0), (low_min, low), (0.0, now)], &[(170.0, 5.0), (stop_min, 0.0)])
 }
 
@@ -480,7 +484,9 @@ fn chart_a_at_433_on_20_u_h_calls_the_physician_and_the_model_stays_within_the_c
     let out = run("433 on 20 U/h", &s);
     let a = out.iter().find(|o| o.chart == "A").unwrap();
     assert!(a.rec.protocol.rate_u_per_h > 25.0 && a.rec.protocol.call_physician);
-    assert!(a.rec.protocol.action.as_deref().unwrap().ends_with("Call the physician."));
+    // Above the cap the physician's word comes first, then the chart's rate.
+    let action = a.rec.protocol.action.as_deref().unwrap();
+    assert!(action.starts_with("Call the physician before going above 25 U/h. The chart asks"), "{action}");
     at_most(&out, |o| o.rec.protocol.rate_u_per_h.min(25.0));
 }
 
@@ -491,7 +497,7 @@ fn chart_b_above_20_u_h_says_call_the_physician_on_the_card() {
     let out = run("310 on 19.5 U/h", &s);
     let b = out.iter().find(|o| o.chart == "B").unwrap();
     assert!(b.rec.protocol.call_physician, "chart B calls above 20 U/h: {:?}", b.rec.protocol);
-    assert!(b.rec.protocol.action.as_deref().unwrap().contains("Call the physician."));
+    assert!(b.rec.protocol.action.as_deref().unwrap().contains("Call the physician"));
 }
 
 #[test]

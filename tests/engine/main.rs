@@ -8,6 +8,7 @@ mod msg_sim;
 
 mod advice;
 mod clinical_cases;
+mod clinical_round_two;
 mod joint_spread;
 mod model_numerics;
 mod prior;

@@ -41,6 +41,7 @@ mod tests {
             later_rate_u_per_h: 22.0,
             safety: Some(ChartSafety::CallsPhysician),
             hypoglycaemia_mg_dl: 70.0,
+            ..Default::default()
         };
         assert!((run(apply, 25.0, &i).rate_u_per_h - 22.0).abs() < 1e-12);
         assert!(run(apply, 20.0, &i).guards.is_empty());

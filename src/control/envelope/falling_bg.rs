@@ -1,5 +1,5 @@
-//! `falling_bg` (`spec/clinical-safety.md` S1): a falling BG never gets more insulin. The
-//! change is read from the latest reading and the last one 15 min to 3 h before it. When BG
+//! `falling_bg`: a falling BG never gets more insulin. The change is measured over at least
+//! 30 min ([`super::Change::up_to_latest`]). When BG
 //! fell, the model gives at most the rate in force; when it fell faster than the level's hold
 //! threshold ([`super::FallHold`]), it holds the drip for 30 min with the next check within
 //! 30 min, as the chart would. A fall of at most 10 mg/dL per hour, inside a reading's error,
@@ -53,10 +53,10 @@ mod tests {
         let mut i = inputs();
         i.previous_rate_u_per_h = 10.0;
         i.latest_bg_mg_dl = to;
-        i.history.change = Some(Change {
-            from: Observation { t_h: -minutes / 60.0, glucose_mg_dl: from },
-            to: Observation { t_h: 0.0, glucose_mg_dl: to },
-        });
+        i.history.change = Some(Change::between(
+            Observation { t_h: -minutes / 60.0, glucose_mg_dl: from },
+            Observation { t_h: 0.0, glucose_mg_dl: to },
+        ));
         i
     }
 

@@ -4,14 +4,22 @@
 
 use crate::control::guard::ChartSafety;
 use crate::model::{Observation, StepFunction};
-use crate::protocol::{Chart, ChartAdvice, Hold};
-use crate::window::{Window, jumps};
+use crate::protocol::{Chart, ChartAdvice, Hold, Interruption};
+use crate::units::glucose_volume_dl;
+use crate::window::{ImplausibleRecord, NutritionRoute, RecordKind, Window, jumps};
 
-/// The rate of change is read from the latest reading and the last one at least this long
-/// before it (h) (S1).
-pub const CHANGE_MIN_GAP_H: f64 = 0.25;
-/// ... and at most this long before it (h).
+/// The rate of change is measured over at least this long (h): the latest reading against the
+/// last one at least this long and at most [`CHANGE_MAX_GAP_H`] before it; so that one reading's
+/// error among dense readings is not read as a fall (`docs/design/clinical-rules.md`, "A fall
+/// is measured over 30 min").
+pub const CHANGE_MIN_GAP_H: f64 = 0.5;
+/// ... at most this long before it (h).
 pub const CHANGE_MAX_GAP_H: f64 = 3.0;
+/// With readings denser than every 30 min, at least [`CHANGE_DENSE_READINGS`] in the last this
+/// long (h) up to the latest, the change is their least-squares slope instead.
+pub const CHANGE_LOOKBACK_H: f64 = 1.0;
+/// ... (readings).
+pub const CHANGE_DENSE_READINGS: usize = 4;
 /// After a low, BG is back with a reading of at least this (mg/dL) ... (S2)
 pub const RECOVERED_MG_DL: f64 = 100.0;
 /// ... taken at least this long after the low (h).
@@ -24,6 +32,22 @@ pub const NUTRITION_LOOKBACK_H: f64 = 2.0;
 const NUTRITION_CUT_SHARE: f64 = 0.05;
 /// A latest reading that jumped from one this recent (h) is to be repeated (S5).
 pub const JUMP_WITHIN_H: f64 = 1.0;
+
+/// A stop of carbohydrate counts this long after it (h) ...
+pub const CARBOHYDRATE_STOP_LOOKBACK_H: f64 = 2.0;
+/// ... or when planned at most this long ahead (h).
+pub const CARBOHYDRATE_STOP_AHEAD_H: f64 = 1.0;
+/// A stop is a source of carbohydrate (a feed, parenteral nutrition, a dextrose infusion) that
+/// stopped, taking at least this away (g/h).
+pub const CARBOHYDRATE_STOP_G_PER_H: f64 = 5.0;
+/// BG at or above this (mg/dL) at the last two checks, not falling, is a need that rose: the
+/// chart is then the model's floor.
+pub const HIGH_NEED_MG_DL: f64 = 250.0;
+/// BG at or above this (mg/dL) at three checks in a row, or for [`PERSISTENT_HIGH_H`], is
+/// persistent hyperglycaemia: the physician is called.
+pub const PERSISTENT_HIGH_MG_DL: f64 = 300.0;
+/// ... (h).
+pub const PERSISTENT_HIGH_H: f64 = 4.0;
 
 /// A patient is steady when nothing has changed for this long before the decision (h): the
 /// insulin rate, the feed, no bolus, no subcutaneous dose, no dextrose.
@@ -50,19 +74,47 @@ pub struct Steady {
     pub readings: usize,
 }
 
-/// Two readings and the change between them.
+/// The change of BG up to the latest reading: the first reading it was measured from, the
+/// latest, and the slope.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Change {
-    /// The earlier reading.
+    /// The earliest reading the slope was measured from.
     pub from: Observation,
     /// The latest reading.
     pub to: Observation,
+    /// mg/dL per hour (negative: falling).
+    pub slope_mg_dl_per_h: f64,
 }
 
 impl Change {
+    /// The change between two readings.
+    pub fn between(from: Observation, to: Observation) -> Change {
+        Change { from, to, slope_mg_dl_per_h: (to.glucose_mg_dl - from.glucose_mg_dl) / (to.t_h - from.t_h) }
+    }
+
+    /// The change up to the latest of `glucose` (sorted by time): the least-squares slope of
+    /// the readings of the last [`CHANGE_LOOKBACK_H`] when there are [`CHANGE_DENSE_READINGS`] or
+    /// more, else the latest against the last reading [`CHANGE_MIN_GAP_H`] to
+    /// [`CHANGE_MAX_GAP_H`] before it; none when there is no such reading.
+    pub fn up_to_latest(glucose: &[Observation]) -> Option<Change> {
+        let to = *glucose.last()?;
+        let recent: Vec<Observation> =
+            glucose.iter().copied().filter(|o| to.t_h - o.t_h <= CHANGE_LOOKBACK_H + 1e-9).collect();
+        if recent.len() >= CHANGE_DENSE_READINGS && to.t_h - recent[0].t_h >= CHANGE_MIN_GAP_H - 1e-9 {
+            let n = recent.len() as f64;
+            let mean_t = recent.iter().map(|o| o.t_h).sum::<f64>() / n;
+            let mean_g = recent.iter().map(|o| o.glucose_mg_dl).sum::<f64>() / n;
+            let sxy: f64 = recent.iter().map(|o| (o.t_h - mean_t) * (o.glucose_mg_dl - mean_g)).sum();
+            let sxx: f64 = recent.iter().map(|o| (o.t_h - mean_t).powi(2)).sum();
+            return Some(Change { from: recent[0], to, slope_mg_dl_per_h: sxy / sxx });
+        }
+        let from = glucose.iter().rev().find(|o| to.t_h - o.t_h >= CHANGE_MIN_GAP_H - 1e-9)?;
+        (to.t_h - from.t_h <= CHANGE_MAX_GAP_H + 1e-9).then(|| Change::between(*from, to))
+    }
+
     /// mg/dL per hour (negative: falling).
     pub fn per_h(&self) -> f64 {
-        (self.to.glucose_mg_dl - self.from.glucose_mg_dl) / (self.to.t_h - self.from.t_h)
+        self.slope_mg_dl_per_h
     }
 }
 
@@ -97,6 +149,32 @@ pub struct Jump {
     pub latest: Observation,
 }
 
+/// Carbohydrate that stopped (a feed, parenteral nutrition or a dextrose infusion), in the last
+/// 2 h or planned within the hour.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CarbohydrateStop {
+    /// When (h from the decision; positive for a plan).
+    pub t_h: f64,
+    /// What stopped, when the window says (the trial's histories do not).
+    pub route: Option<NutritionRoute>,
+    /// A recorded plan.
+    pub planned: bool,
+    /// Carbohydrate before the stop (g/h).
+    pub before_g_per_h: f64,
+}
+
+/// BG high at the last checks: the need for insulin rose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HighNeed {
+    /// The latest reading (mg/dL).
+    pub latest_mg_dl: f64,
+    /// BG was at or above [`PERSISTENT_HIGH_MG_DL`] at three checks in a row or for 4 h: since
+    /// this time (h from the decision).
+    pub persistent_since_t_h: Option<f64>,
+    /// The insulin rate in force (U/h).
+    pub rate_u_per_h: f64,
+}
+
 /// What the chart does at this decision, as the rules need it.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ChartFacts {
@@ -108,12 +186,17 @@ pub struct ChartFacts {
     pub safety: Option<ChartSafety>,
     /// A low is below this (mg/dL).
     pub hypoglycaemia_mg_dl: f64,
+    /// The drip was interrupted (off with no low): the chart resumed the rate before the stop.
+    pub interruption: Option<Interruption>,
+    /// After an interruption, the most the model restarts at (U/h): the rate before the stop
+    /// and one of the chart's steps.
+    pub restart_limit_u_per_h: f64,
 }
 
 /// Everything the rules read of the window.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct History {
-    /// The change between the latest reading and the last one 15 min-3 h before it.
+    /// The change of BG up to the latest reading, measured over at least 30 min.
     pub change: Option<Change>,
     /// The last reading below the chart's hypoglycaemia threshold.
     pub last_low: Option<Low>,
@@ -125,6 +208,13 @@ pub struct History {
     pub chart: ChartFacts,
     /// The last [`STEADY_H`] unchanged, with its readings' range, when they were.
     pub steady: Option<Steady>,
+    /// A record that cannot be right, left out of the inputs: the first insulin one, else the
+    /// first other.
+    pub implausible: Option<ImplausibleRecord>,
+    /// Carbohydrate that stopped.
+    pub carbohydrate_stop: Option<CarbohydrateStop>,
+    /// BG high at the last two checks and not falling.
+    pub high_need: Option<HighNeed>,
 }
 
 impl History {
@@ -137,10 +227,7 @@ impl History {
         let insulin = &window.data.insulin_u_per_h;
         let hypo = chart.hypoglycaemia_mg_dl();
         let latest = glucose.last().copied();
-        let change = latest.and_then(|to| {
-            let from = glucose.iter().rev().find(|o| to.t_h - o.t_h >= CHANGE_MIN_GAP_H - 1e-9)?;
-            (to.t_h - from.t_h <= CHANGE_MAX_GAP_H + 1e-9).then_some(Change { from: *from, to })
-        });
+        let change = Change::up_to_latest(glucose);
         let last_low = glucose.iter().rposition(|o| o.glucose_mg_dl < hypo).map(|k| {
             let at = glucose[k];
             let recovered = glucose[k + 1..]
@@ -179,17 +266,31 @@ impl History {
             _ if advice.call_physician => Some(ChartSafety::CallsPhysician),
             _ => None,
         };
+        let implausible = window
+            .implausible_records
+            .iter()
+            .find(|r| r.kind == RecordKind::InsulinRate)
+            .or(window.implausible_records.first())
+            .copied();
+        let restart_limit = advice
+            .interruption
+            .map_or(f64::INFINITY, |i| i.last_rate_u_per_h + chart.step_u_per_h(i.last_rate_u_per_h).unwrap_or(0.0));
         History {
             change,
             last_low,
             nutrition_cut: nutrition_cut(&window.sustained_nutrition_mg_dl_per_h),
             latest_jump,
             steady: steady(window),
+            implausible,
+            carbohydrate_stop: carbohydrate_stop(window),
+            high_need: high_need(glucose, insulin.value_at(0.0)),
             chart: ChartFacts {
                 rate_u_per_h: advice.rate_u_per_h,
                 later_rate_u_per_h: later_rate,
                 safety,
                 hypoglycaemia_mg_dl: hypo,
+                interruption: advice.interruption,
+                restart_limit_u_per_h: restart_limit,
             },
         }
     }
@@ -244,6 +345,66 @@ fn last_nonzero_at_or_before(insulin: &StepFunction, t_h: f64) -> f64 {
         .chain(std::iter::once(insulin.initial))
         .find(|&v| v > 0.0)
         .unwrap_or(0.0)
+}
+
+/// The latest stop of carbohydrate in the last [`CARBOHYDRATE_STOP_LOOKBACK_H`], else the first
+/// planned within [`CARBOHYDRATE_STOP_AHEAD_H`]: a source that stopped (all carbohydrate, a
+/// dextrose infusion that ended, the feed set to 0) taking at least [`CARBOHYDRATE_STOP_G_PER_H`]
+/// away, while it is still down.
+fn carbohydrate_stop(window: &Window) -> Option<CarbohydrateStop> {
+    let n = &window.sustained_nutrition_mg_dl_per_h;
+    let g_per_h = |mg_dl_per_h: f64| mg_dl_per_h * glucose_volume_dl(window.weight_kg) / 1000.0;
+    // A source stopped: all carbohydrate, a dextrose infusion that ended, or the feed at 0.
+    let source_stopped = |t: f64, after: f64| {
+        after <= 1e-9
+            || window.dextrose_infusion_ends_h.iter().any(|&e| (e - t).abs() < 1.0 / 60.0)
+            || window.feed_ml_per_h.value_at(t) <= 1e-9
+    };
+    let stops = |t: f64, before: f64, after: f64| {
+        g_per_h(before - after) >= CARBOHYDRATE_STOP_G_PER_H - 1e-9 && source_stopped(t, after)
+    };
+    let route = |t: f64| {
+        if window.dextrose_infusion_ends_h.iter().any(|&e| (e - t).abs() < 1.0 / 60.0) {
+            return Some(NutritionRoute::Dextrose);
+        }
+        // The route of the feed that ran before the change.
+        window.nutrition_routes.iter().rev().find(|r| r.0 < t - 1e-9).or(window.nutrition_routes.first()).map(|r| r.1)
+    };
+    let now = n.value_at(0.0);
+    let mut before = n.value_at(-CARBOHYDRATE_STOP_LOOKBACK_H);
+    let mut past = None;
+    for &(t, v) in n.changes.iter().filter(|c| c.0 > -CARBOHYDRATE_STOP_LOOKBACK_H && c.0 <= 0.0) {
+        if stops(t, before, v) && g_per_h(before - now) >= CARBOHYDRATE_STOP_G_PER_H - 1e-9 {
+            past = Some(CarbohydrateStop { t_h: t, route: route(t), planned: false, before_g_per_h: g_per_h(before) });
+        }
+        before = v;
+    }
+    past.or_else(|| {
+        n.changes
+            .iter()
+            .filter(|c| c.0 > 0.0 && c.0 <= CARBOHYDRATE_STOP_AHEAD_H + 1e-9)
+            .find(|c| stops(c.0, now, c.1))
+            .map(|&(t, _)| CarbohydrateStop { t_h: t, route: route(t), planned: true, before_g_per_h: g_per_h(now) })
+    })
+}
+
+/// BG at or above [`HIGH_NEED_MG_DL`] at the last two readings, the latest not below the one
+/// before; with the time since when BG has been at or above [`PERSISTENT_HIGH_MG_DL`], when it
+/// has been for three readings in a row or [`PERSISTENT_HIGH_H`].
+fn high_need(glucose: &[Observation], rate_u_per_h: f64) -> Option<HighNeed> {
+    let n = glucose.len();
+    let (previous, latest) = (glucose.get(n.checked_sub(2)?)?, glucose[n - 1]);
+    let high = previous.glucose_mg_dl >= HIGH_NEED_MG_DL
+        && latest.glucose_mg_dl >= HIGH_NEED_MG_DL
+        && latest.glucose_mg_dl >= previous.glucose_mg_dl - 1e-9;
+    if !high {
+        return None;
+    }
+    let run = glucose.iter().rev().take_while(|o| o.glucose_mg_dl >= PERSISTENT_HIGH_MG_DL).count();
+    let persistent_since_t_h = (run > 0)
+        .then(|| glucose[n - run].t_h)
+        .filter(|&since| run >= 3 || latest.t_h - since >= PERSISTENT_HIGH_H - 1e-9);
+    Some(HighNeed { latest_mg_dl: latest.glucose_mg_dl, persistent_since_t_h, rate_u_per_h })
 }
 
 /// The most recent cut of nutrition in the last 2 h, else the first planned one.

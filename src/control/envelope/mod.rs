@@ -1,36 +1,48 @@
 //! The safety envelope every controller's rate is held in: an ordered list of named rules,
 //! each one file with its own tests and a name that is its guard code (`spec/clinical-safety.md`
 //! "Design"). The envelope only runs the list; a rule lowers the rate or brings the next check
-//! forward, never the other way, and records a [`Guard`] with its numbers when it changes the
-//! advice. Adding a rule is a new file and one line in [`CLINICAL`].
+//! forward, never the other way (but for `high_need_floor`), and records a [`Guard`] with its
+//! numbers when it changes the advice. Adding a rule is a new file and one line in [`CLINICAL`].
 //!
 //! In order:
 //! 1. `cap`: clip to `[0, max_rate]` (the paper's 25 U/h) and round to the pump increment;
-//! 2. `hypoglycaemia_guard`: latest BG below the chart's hold threshold gives 0 U/h;
-//! 3. `falling_bg` (S1): a fall never gets more insulin; a fast one gets a 30 min hold;
-//! 4. `recent_low` (S2): after a low, nothing until BG is back, then at most the chart's restart;
-//! 5. `nutrition_reduced` (S3): a cut in nutrition, done or planned, never raises the rate;
-//! 6. `chart_safety_action` (S4): when the chart stops, holds, gives dextrose or calls the
-//!    physician, at most the chart's rate;
-//! 7. `confirm_latest_reading` (S5): a latest reading that jumped is repeated before acting;
-//! 8. `dextrose_from_protocol`: the chart's dextrose is carried over unchanged.
+//! 2. `high_need_floor`: BG at or above 250 at the last two checks and not falling: at least
+//!    the chart's rate (the only rule that raises; every later one may lower again);
+//! 3. `hypoglycaemia_guard`: latest BG below the chart's hold threshold gives 0 U/h;
+//! 4. `implausible_record`: while a charted rate is in doubt, at most the highest plausible one;
+//! 5. `falling_bg` (S1): a fall never gets more insulin; a fast one gets a 30 min hold;
+//! 6. `recent_low` (S2): after a low, nothing until BG is back, then at most the chart's restart;
+//! 7. `nutrition_reduced` (S3): a cut in nutrition, done or planned, never raises the rate;
+//! 8. `carbohydrate_stopped`: a stop of 5 g/h or more halves the rate in force;
+//! 9. `interruption_restart`: after a drip was off with no low, at most its rate and one step;
+//! 10. `chart_safety_action` (S4): when the chart stops, holds, gives dextrose or calls the
+//!     physician, at most the chart's rate;
+//! 11. `confirm_latest_reading` (S5): a latest reading that jumped is repeated before acting;
+//! 12. `dextrose_from_protocol`: the chart's dextrose is carried over unchanged.
 //!
-//! The paper's envelope ([`RuleSet::Paper`]) is 1, 2 and 8: what reproduces its tables.
+//! The paper's envelope ([`RuleSet::Paper`]) is 1, 3 and 12: what reproduces its tables.
 //! A rule reads the window through [`History`], built once per decision.
 
 mod cap;
+mod carbohydrate_stopped;
 mod chart_safety_action;
 mod confirm_latest_reading;
 mod dextrose;
 mod falling_bg;
+mod high_need_floor;
 mod history;
 mod hypoglycaemia;
+mod implausible_record;
+mod interruption_restart;
 mod nutrition_reduced;
 mod recent_low;
 
 use serde::Serialize;
 
-pub use history::{Change, ChartFacts, History, Jump, Low, NutritionCut, STEADY_H, STEADY_READINGS, Steady};
+pub use history::{
+    CarbohydrateStop, Change, ChartFacts, HIGH_NEED_MG_DL, HighNeed, History, Jump, Low, NutritionCut,
+    PERSISTENT_HIGH_MG_DL, STEADY_H, STEADY_READINGS, Steady,
+};
 
 use super::{ControlInputs, Guard};
 
@@ -42,12 +54,16 @@ const PAPER: [(&str, Rule); 3] =
     [(cap::CODE, cap::apply), (hypoglycaemia::CODE, hypoglycaemia::apply), (dextrose::CODE, dextrose::apply)];
 
 /// Every rule, in the order they run.
-const CLINICAL: [(&str, Rule); 8] = [
+const CLINICAL: [(&str, Rule); 12] = [
     (cap::CODE, cap::apply),
+    (high_need_floor::CODE, high_need_floor::apply),
     (hypoglycaemia::CODE, hypoglycaemia::apply),
+    (implausible_record::CODE, implausible_record::apply),
     (falling_bg::CODE, falling_bg::apply),
     (recent_low::CODE, recent_low::apply),
     (nutrition_reduced::CODE, nutrition_reduced::apply),
+    (carbohydrate_stopped::CODE, carbohydrate_stopped::apply),
+    (interruption_restart::CODE, interruption_restart::apply),
     (chart_safety_action::CODE, chart_safety_action::apply),
     (confirm_latest_reading::CODE, confirm_latest_reading::apply),
     (dextrose::CODE, dextrose::apply),
@@ -132,10 +148,14 @@ mod tests {
             clinical,
             [
                 "cap",
+                "high_need_floor",
                 "hypoglycaemia_guard",
+                "implausible_record",
                 "falling_bg",
                 "recent_low",
                 "nutrition_reduced",
+                "carbohydrate_stopped",
+                "interruption_restart",
                 "chart_safety_action",
                 "confirm_latest_reading",
                 "dextrose_from_protocol"
