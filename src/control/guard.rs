@@ -116,8 +116,12 @@ pub enum Guard {
     /// Carbohydrate stopped: half the rate in force (or the rate in force when BG is high and
     /// rising), a check within 1 h.
     CarbohydrateStopped {
-        /// The stop.
-        stop: crate::control::envelope::CarbohydrateStop,
+        /// When (h from the decision; positive for a plan).
+        t_h: f64,
+        /// What stopped, when the window says.
+        route: Option<crate::window::NutritionRoute>,
+        /// A recorded plan.
+        planned: bool,
         /// The rate was halved (false: kept at most at the rate in force).
         halved: bool,
         /// The rate the model may give (U/h).
@@ -142,64 +146,6 @@ pub enum Guard {
         /// The rate the model may give (U/h).
         limit_u_per_h: f64,
     },
-}
-
-// The rules of the second clinical review (`docs/design/clinical-rules.md`).
-impl Guard {
-    fn round_two_code(&self) -> Option<&'static str> {
-        Some(match self {
-            Guard::HighNeedFloor { .. } => "high_need_floor",
-            Guard::ImplausibleRecord { .. } => "implausible_record",
-            Guard::CarbohydrateStopped { .. } => "carbohydrate_stopped",
-            Guard::InterruptionRestart { .. } => "interruption_restart",
-            _ => return None,
-        })
-    }
-
-    fn round_two_message(&self, w: &Wording) -> Option<String> {
-        Some(match self {
-            Guard::HighNeedFloor { latest_mg_dl, model_u_per_h: _, chart_u_per_h } => format!(
-                "BG has stayed high (now {}) and is not falling: the need for insulin has risen, so the model gives at least the chart's {chart_u_per_h:.1} U/h",
-                w.bg(*latest_mg_dl)
-            ),
-            Guard::ImplausibleRecord { record, limit_u_per_h } => {
-                let (what, unit) = match record.kind {
-                    crate::window::RecordKind::InsulinRate => ("insulin rate", "U/h"),
-                    crate::window::RecordKind::NutritionRate => ("nutrition rate", "mL/h"),
-                    crate::window::RecordKind::DextroseRate => ("dextrose infusion", "g/h"),
-                };
-                format!(
-                    "the {what} charted at {}, {} {unit}, cannot be right and is left out until it is checked; the model gives {}",
-                    w.clock(record.t_h),
-                    trim(record.value),
-                    limit_words(*limit_u_per_h)
-                )
-            }
-            Guard::CarbohydrateStopped { stop, halved, limit_u_per_h } => {
-                let what = stop.route.map_or("Nutrition", |r| r.words());
-                let when = if stop.planned {
-                    format!("{what} is planned to stop at {}", w.clock(stop.t_h))
-                } else {
-                    format!("{what} stopped at {}", w.clock(stop.t_h))
-                };
-                if *halved {
-                    format!("{when}: insulin halved ({}), BG checked within 1 h", limit_words(*limit_u_per_h))
-                } else {
-                    format!(
-                        "{when}: BG is above {} and rising, so the model does not raise the rate ({}); BG checked within 1 h",
-                        w.bg(200.0),
-                        limit_words(*limit_u_per_h)
-                    )
-                }
-            }
-            Guard::InterruptionRestart { interruption, limit_u_per_h } => format!(
-                "the insulin was off since {} with no low (a line or pump stop, not a low): the model restarts at {}, the rate before the stop and one step at most",
-                w.clock(interruption.stopped_t_h),
-                limit_words(*limit_u_per_h)
-            ),
-            _ => return None,
-        })
-    }
 }
 
 /// `12.5`, `40`: a value without a needless `.0`.
@@ -275,9 +221,6 @@ fn limit_words(u: f64) -> String {
 impl Guard {
     /// Stable machine code.
     pub fn code(&self) -> &'static str {
-        if let Some(code) = self.round_two_code() {
-            return code;
-        }
         match self {
             Guard::CappedAtMaximum { .. } => "capped_at_max_rate",
             Guard::ClippedAtZero => "clipped_at_zero",
@@ -290,18 +233,15 @@ impl Guard {
             Guard::NutritionReduced { .. } => "nutrition_reduced",
             Guard::ChartSafetyAction { .. } => "chart_safety_action",
             Guard::ConfirmLatestReading { .. } => "confirm_latest_reading",
-            Guard::HighNeedFloor { .. }
-            | Guard::ImplausibleRecord { .. }
-            | Guard::CarbohydrateStopped { .. }
-            | Guard::InterruptionRestart { .. } => unreachable!("named by round_two_code"),
+            Guard::HighNeedFloor { .. } => "high_need_floor",
+            Guard::ImplausibleRecord { .. } => "implausible_record",
+            Guard::CarbohydrateStopped { .. } => "carbohydrate_stopped",
+            Guard::InterruptionRestart { .. } => "interruption_restart",
         }
     }
 
     /// Text for the nurse, in `w`'s unit and clock; rates never below 0 or above `cap`.
     pub fn message(&self, w: &Wording, cap_u_per_h: f64) -> String {
-        if let Some(m) = self.round_two_message(w) {
-            return m;
-        }
         match self {
             Guard::CappedAtMaximum { max_rate_u_per_h } => {
                 format!("the model asked for more than the {max_rate_u_per_h:.0} U/h cap; it gives the cap")
@@ -449,10 +389,45 @@ impl Guard {
                 w.clock(*previous_t_h),
                 limit_words(*limit_u_per_h)
             ),
-            Guard::HighNeedFloor { .. }
-            | Guard::ImplausibleRecord { .. }
-            | Guard::CarbohydrateStopped { .. }
-            | Guard::InterruptionRestart { .. } => unreachable!("worded by round_two_message"),
+            Guard::HighNeedFloor { latest_mg_dl, model_u_per_h: _, chart_u_per_h } => format!(
+                "BG has stayed high (now {}) and is not falling: the need for insulin has risen, so the model gives at least the chart's {chart_u_per_h:.1} U/h",
+                w.bg(*latest_mg_dl)
+            ),
+            Guard::ImplausibleRecord { record, limit_u_per_h } => {
+                let (what, unit) = match record.kind {
+                    crate::window::RecordKind::InsulinRate => ("insulin rate", "U/h"),
+                    crate::window::RecordKind::NutritionRate => ("nutrition rate", "mL/h"),
+                    crate::window::RecordKind::DextroseRate => ("dextrose infusion", "g/h"),
+                };
+                format!(
+                    "the {what} charted at {}, {} {unit}, cannot be right and is left out until it is checked; the model gives {}",
+                    w.clock(record.t_h),
+                    trim(record.value),
+                    limit_words(*limit_u_per_h)
+                )
+            }
+            Guard::CarbohydrateStopped { t_h, route, planned, halved, limit_u_per_h } => {
+                let what = route.map_or("Nutrition", |r| r.words());
+                let when = if *planned {
+                    format!("{what} is planned to stop at {}", w.clock(*t_h))
+                } else {
+                    format!("{what} stopped at {}", w.clock(*t_h))
+                };
+                if *halved {
+                    format!("{when}: insulin halved ({}), BG checked within 1 h", limit_words(*limit_u_per_h))
+                } else {
+                    format!(
+                        "{when}: BG is above {} and rising, so the model does not raise the rate ({}); BG checked within 1 h",
+                        w.bg(200.0),
+                        limit_words(*limit_u_per_h)
+                    )
+                }
+            }
+            Guard::InterruptionRestart { interruption, limit_u_per_h } => format!(
+                "the insulin was off since {} with no low (a line or pump stop, not a low): the model restarts at {}, the rate before the stop and one step at most",
+                w.clock(interruption.stopped_t_h),
+                limit_words(*limit_u_per_h)
+            ),
         }
     }
 

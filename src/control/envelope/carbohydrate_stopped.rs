@@ -28,7 +28,14 @@ pub fn apply(d: &Decision<'_>, held: &mut Held) {
     } else {
         i.previous_rate_u_per_h
     };
-    held.limit_and_say(limit, Some(CHECK_H), Guard::CarbohydrateStopped { stop, halved, limit_u_per_h: limit });
+    let guard = Guard::CarbohydrateStopped {
+        t_h: stop.t_h,
+        route: stop.route,
+        planned: stop.planned,
+        halved,
+        limit_u_per_h: limit,
+    };
+    held.limit_and_say(limit, Some(CHECK_H), guard);
 }
 
 #[cfg(test)]
