@@ -22,7 +22,7 @@ use crate::model::{
 use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, Interruption, NoRuleMatched};
 use crate::units::dextrose_rise_mg_dl;
 use crate::window::{ImplausibleRecord, MergedReadings, RecordKind, Warning, Window};
-use crate::wording::Wording;
+use crate::wording::{Wording, number_text};
 
 /// The engine's version, reported with every recommendation; the number after `msg-lqg` changes
 /// whenever the method's numbers can change.
@@ -250,13 +250,13 @@ impl Finding {
                 };
                 format!(
                     "Check {what}: the charted rate is {} {unit} (at {}). It cannot be right, so it is left out of both advices until it is checked",
-                    trim(r.value),
+                    number_text(r.value),
                     w.clock(r.t_h)
                 )
             }
             Finding::StaleGlucose(age_h) => format!(
                 "Measure BG now: the last reading is {} old. Neither advice changes the rate on it",
-                hours_words(*age_h)
+                w.span(*age_h)
             ),
             Finding::CarbohydrateStopped(stop) => {
                 let what = stop.route.map_or("Nutrition", |r| r.words());
@@ -269,7 +269,7 @@ impl Finding {
             Finding::PersistentHyperglycaemia(h) => format!(
                 "BG has been above {} for {} despite {:.1} U/h: call the physician",
                 w.bg(crate::control::envelope::PERSISTENT_HIGH_MG_DL),
-                hours_words(-h.persistent_since_t_h.unwrap_or(0.0)),
+                w.span(h.persistent_since_t_h.unwrap_or(0.0)),
                 h.rate_u_per_h
             ),
             Finding::HighNeed(h) => format!(
@@ -279,7 +279,7 @@ impl Finding {
             ),
             Finding::InsulinInterrupted(i) => format!(
                 "the insulin was off {} (stopped at {} with no low): a line or pump stop is not a low, so both advices restart from its last rate of {:.1} U/h",
-                hours_words(-i.stopped_t_h),
+                w.span(i.stopped_t_h),
                 w.clock(i.stopped_t_h),
                 i.last_rate_u_per_h
             ),
@@ -690,20 +690,6 @@ pub fn advise_with_order(
         }
     };
     Ok(Advice { decision, forecast, findings, warnings, ordered_rate_u_per_h, glucose_span_h: span_h })
-}
-
-/// `12.5`, `40`: a value without a needless `.0`.
-fn trim(x: f64) -> String {
-    if (x - x.round()).abs() < 1e-9 { format!("{x:.0}") } else { format!("{x:.1}") }
-}
-
-/// `5 h`, `1.5 h`, `40 min`: a length of time as a nurse says it.
-fn hours_words(h: f64) -> String {
-    if h < 1.0 {
-        return format!("{:.0} min", (h * 60.0).round());
-    }
-    let half = (h * 2.0).floor() / 2.0;
-    if (half - half.round()).abs() < 1e-9 { format!("{half:.0} h") } else { format!("{half:.1} h") }
 }
 
 /// Every 30 min up to `max(next check, 2 h)`, plus the next check itself when it falls between.

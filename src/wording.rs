@@ -76,6 +76,11 @@ impl<'a> Wording<'a> {
     }
 }
 
+/// A value without a needless `.0`: `12.5`, `25`, `40`.
+pub fn number_text(x: f64) -> String {
+    if (x - x.round()).abs() < 1e-9 { format!("{x:.0}") } else { format!("{x:.1}") }
+}
+
 /// Minutes as a nurse reads them: `15 min`, `2 h`, `1 h 30 min`.
 pub fn minutes_text(minutes: f64) -> String {
     let m = minutes.round() as i64;
@@ -101,5 +106,7 @@ mod tests {
         assert_eq!(mg.bg(55.0), "55 mg/dL");
         assert_eq!(mg.bg_per_h(-73.2), "73 mg/dL per hour");
         assert_eq!(mg.span(-1.25), "1 h 15 min");
+        assert_eq!(number_text(12.5), "12.5");
+        assert_eq!(number_text(40.0), "40");
     }
 }

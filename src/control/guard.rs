@@ -4,7 +4,7 @@
 //! clock; never a negative rate, a rate above the cap, a symbol or a gain. The machine fields
 //! (`code`, `value_u_per_h`) carry the numbers for physicians and auditors.
 
-use crate::wording::Wording;
+use crate::wording::{Wording, number_text};
 
 /// A guard that changed or qualified the advice.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -146,11 +146,6 @@ pub enum Guard {
         /// The rate the model may give (U/h).
         limit_u_per_h: f64,
     },
-}
-
-/// `12.5`, `40`: a value without a needless `.0`.
-fn trim(x: f64) -> String {
-    if (x - x.round()).abs() < 1e-9 { format!("{x:.0}") } else { format!("{x:.1}") }
 }
 
 /// The chart's safety actions that bound the model (S4), the strongest first.
@@ -402,7 +397,7 @@ impl Guard {
                 format!(
                     "the {what} charted at {}, {} {unit}, cannot be right and is left out until it is checked; the model gives {}",
                     w.clock(record.t_h),
-                    trim(record.value),
+                    number_text(record.value),
                     limit_words(*limit_u_per_h)
                 )
             }

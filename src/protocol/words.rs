@@ -5,7 +5,7 @@
 
 use super::chart::InfusionState;
 use super::engine::{ChartAdvice, Hold};
-use crate::wording::minutes_text;
+use crate::wording::{minutes_text, number_text};
 
 /// mL of D50 per gram of dextrose (50 g per 100 mL).
 pub const D50_ML_PER_G: f64 = 2.0;
@@ -27,7 +27,7 @@ impl ChartAdvice {
     pub fn action_text(&self) -> String {
         let mut out: Vec<String> = Vec::new();
         if let Some(age_h) = self.stale_reading_h {
-            out.push(format!("Measure BG now: the last reading is {} old.", hours_words(age_h)));
+            out.push(format!("Measure BG now: the last reading is {} old.", minutes_text(age_h * 60.0)));
         }
         let now = self.rate_in_force_u_per_h;
         let above_cap = self.call_physician && self.highest_rate_u_per_h() > super::SERVICE_CAP_U_PER_H + 1e-9;
@@ -62,7 +62,7 @@ impl ChartAdvice {
             out.push(format!("Give an IV insulin bolus of {b:.1} U."));
         }
         if let Some(g) = self.dextrose_g {
-            out.push(format!("Give {} g D50 ({:.0} mL) now.", trim(g), g * D50_ML_PER_G));
+            out.push(format!("Give {} g D50 ({:.0} mL) now.", number_text(g), g * D50_ML_PER_G));
         }
         if self.stale_reading_h.is_none() {
             out.push(format!("Recheck BG in {}.", minutes_text(self.next_check_after_h * 60.0)));
@@ -80,20 +80,6 @@ impl ChartAdvice {
             _ => self.rate_u_per_h,
         }
     }
-}
-
-/// `5 h`, `3.5 h`, `1 day`: an age as a nurse says it.
-fn hours_words(h: f64) -> String {
-    if h >= 24.0 {
-        return "more than a day".into();
-    }
-    let half = (h * 2.0).floor() / 2.0;
-    if (half - half.round()).abs() < 1e-9 { format!("{half:.0} h") } else { format!("{half:.1} h") }
-}
-
-/// `12.5`, `25`: grams without a needless `.0`.
-fn trim(x: f64) -> String {
-    if (x - x.round()).abs() < 1e-9 { format!("{x:.0}") } else { format!("{x:.1}") }
 }
 
 #[cfg(test)]
@@ -153,7 +139,7 @@ mod tests {
     #[test]
     fn a_stale_reading_is_measured_first_and_an_interruption_restarts() {
         let mut stale = advice(3.0, 3.0, None, None, 0.0);
-        stale.stale_reading_h = Some(5.2);
+        stale.stale_reading_h = Some(5.0);
         assert_eq!(stale.action_text(), "Measure BG now: the last reading is 5 h old. Keep the insulin at 3.0 U/h.");
         let mut resumed = advice(7.0, 0.0, None, None, 60.0);
         resumed.interruption = Some(super::super::Interruption { stopped_t_h: -2.0, last_rate_u_per_h: 6.0 });

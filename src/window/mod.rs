@@ -658,28 +658,16 @@ impl Validator {
             _ => GlucoseUnit::MgDl,
         };
         // Records that cannot be right are left out of every input, and named.
-        let implausible_records = implausible_records(&req, &i_hours, &n_hours, &dextrose);
-        let left_out = |kind: RecordKind, t: f64, v: f64| {
-            implausible_records
-                .iter()
-                .any(|r| r.kind == kind && r.t_h.to_bits() == t.to_bits() && r.value.to_bits() == v.to_bits())
-        };
-        let (i_kept, insulin_kept): (Vec<f64>, Vec<f64>) = i_hours
-            .iter()
-            .zip(req.insulin.iter().map(|r| r.rate_u_per_h))
-            .filter(|&(&t, v)| !left_out(RecordKind::InsulinRate, t, v))
-            .map(|(&t, v)| (t, v))
+        let doubted = implausible_records(&req, &i_hours, &n_hours, &dextrose);
+        let (i_kept, insulin_kept): (Vec<f64>, Vec<f64>) = (0..i_hours.len())
+            .filter(|&k| !doubted.insulin[k])
+            .map(|k| (i_hours[k], req.insulin[k].rate_u_per_h))
             .unzip();
-        let (n_kept, feeds_kept): (Vec<f64>, Vec<&NutritionRecord>) = n_hours
-            .iter()
-            .zip(&req.nutrition)
-            .filter(|&(&t, r)| !left_out(RecordKind::NutritionRate, t, r.rate_ml_per_h))
-            .map(|(&t, r)| (t, r))
-            .unzip();
-        let dextrose: Vec<DextroseInput> = dextrose
-            .into_iter()
-            .filter(|d| d.bolus || !left_out(RecordKind::DextroseRate, d.start_h, d.grams_per_h))
-            .collect();
+        let (n_kept, feeds_kept): (Vec<f64>, Vec<&NutritionRecord>) =
+            (0..n_hours.len()).filter(|&k| !doubted.nutrition[k]).map(|k| (n_hours[k], &req.nutrition[k])).unzip();
+        let dextrose: Vec<DextroseInput> =
+            dextrose.into_iter().zip(&doubted.dextrose).filter(|(_, bad)| !**bad).map(|(d, _)| d).collect();
+        let implausible_records = doubted.records;
         let insulin = step_function(&i_kept, insulin_kept.into_iter());
         let feed = step_function(&n_kept, feeds_kept.iter().map(|r| r.rate_ml_per_h));
         let nutrition = step_function(
@@ -1134,60 +1122,79 @@ struct DextroseInput {
     bolus: bool,
 }
 
+/// The records that cannot be right, and which of each list's records they are.
+struct Doubted {
+    records: Vec<ImplausibleRecord>,
+    insulin: Vec<bool>,
+    nutrition: Vec<bool>,
+    dextrose: Vec<bool>,
+}
+
 /// The records that cannot be right: an insulin rate above the service's cap, or more than
 /// [`IMPLAUSIBLE_RATE_FACTOR`] times the highest other rate in the window and above
 /// [`IMPLAUSIBLE_RATE_ABOVE_U_PER_H`]; a nutrition rate above [`IMPLAUSIBLE_FEED_ABOVE_ML_PER_H`];
 /// a dextrose infusion above [`IMPLAUSIBLE_DEXTROSE_ABOVE_G_PER_H`]. Only records that give a rate
-/// inside the window count (the last one before its start gives the rate at the start).
-fn implausible_records(
-    req: &WindowRequest,
-    i_hours: &[f64],
-    n_hours: &[f64],
-    dextrose: &[DextroseInput],
-) -> Vec<ImplausibleRecord> {
+/// inside the window count (the last one before its start gives the rate at the start). One pass
+/// over each list.
+fn implausible_records(req: &WindowRequest, i_hours: &[f64], n_hours: &[f64], dextrose: &[DextroseInput]) -> Doubted {
     let in_force =
         |hours: &[f64], k: usize| hours[k] >= -WINDOW_H || hours.get(k + 1).is_none_or(|&next| next > -WINDOW_H);
-    let rates: Vec<(f64, f64)> = (0..i_hours.len())
-        .filter(|&k| in_force(i_hours, k))
-        .map(|k| (i_hours[k], req.insulin[k].rate_u_per_h))
-        .collect();
-    let doubtful = |k: usize| {
-        let (_, r) = rates[k];
-        let highest_other = rates.iter().enumerate().filter(|&(j, _)| j != k).map(|(_, &(_, v))| v).fold(0.0, f64::max);
-        r > units::MAX_RATE_U_PER_H + 1e-9
-            || (r > IMPLAUSIBLE_RATE_ABOVE_U_PER_H && r > IMPLAUSIBLE_RATE_FACTOR * highest_other + 1e-9)
-    };
-    let bad: Vec<usize> = (0..rates.len()).filter(|&k| doubtful(k)).collect();
-    let highest_plausible = (0..rates.len()).filter(|k| !bad.contains(k)).map(|k| rates[k].1).fold(0.0, f64::max);
-    let mut out: Vec<ImplausibleRecord> = bad
-        .iter()
-        .map(|&k| ImplausibleRecord {
-            kind: RecordKind::InsulinRate,
-            value: rates[k].1,
-            t_h: rates[k].0,
-            highest_plausible_u_per_h: highest_plausible,
-        })
-        .collect();
-    for k in (0..n_hours.len()).filter(|&k| in_force(n_hours, k)) {
-        let v = req.nutrition[k].rate_ml_per_h;
-        if v > IMPLAUSIBLE_FEED_ABOVE_ML_PER_H {
-            out.push(ImplausibleRecord {
-                kind: RecordKind::NutritionRate,
-                value: v,
-                t_h: n_hours[k],
-                highest_plausible_u_per_h: highest_plausible,
-            });
+    let counted: Vec<bool> = (0..i_hours.len()).map(|k| in_force(i_hours, k)).collect();
+    // The highest rate and the highest of the others: each record's "highest other" is the
+    // second when it is the only one at the top, else the first.
+    let (mut top, mut tops, mut second) = (0.0_f64, 0usize, 0.0_f64);
+    for v in req.insulin.iter().zip(&counted).filter(|(_, c)| **c).map(|(r, _)| r.rate_u_per_h) {
+        if v > top {
+            (second, top, tops) = (top, v, 1);
+        } else if v.to_bits() == top.to_bits() {
+            tops += 1;
+        } else {
+            second = second.max(v);
         }
     }
-    for d in dextrose.iter().filter(|d| !d.bolus && d.grams_per_h > IMPLAUSIBLE_DEXTROSE_ABOVE_G_PER_H) {
-        out.push(ImplausibleRecord {
-            kind: RecordKind::DextroseRate,
-            value: d.grams_per_h,
-            t_h: d.start_h,
-            highest_plausible_u_per_h: highest_plausible,
-        });
-    }
-    out
+    let insulin: Vec<bool> = req
+        .insulin
+        .iter()
+        .enumerate()
+        .map(|(k, rec)| {
+            let r = rec.rate_u_per_h;
+            let highest_other = if r.to_bits() == top.to_bits() && tops == 1 { second } else { top };
+            counted[k]
+                && (r > units::MAX_RATE_U_PER_H + 1e-9
+                    || (r > IMPLAUSIBLE_RATE_ABOVE_U_PER_H && r > IMPLAUSIBLE_RATE_FACTOR * highest_other + 1e-9))
+        })
+        .collect();
+    let highest_plausible = req
+        .insulin
+        .iter()
+        .enumerate()
+        .filter(|&(k, _)| counted[k] && !insulin[k])
+        .map(|(_, r)| r.rate_u_per_h)
+        .fold(0.0, f64::max);
+    let record =
+        |kind, value, t_h| ImplausibleRecord { kind, value, t_h, highest_plausible_u_per_h: highest_plausible };
+    let nutrition: Vec<bool> = (0..n_hours.len())
+        .map(|k| in_force(n_hours, k) && req.nutrition[k].rate_ml_per_h > IMPLAUSIBLE_FEED_ABOVE_ML_PER_H)
+        .collect();
+    let dextrose_doubted: Vec<bool> =
+        dextrose.iter().map(|d| !d.bolus && d.grams_per_h > IMPLAUSIBLE_DEXTROSE_ABOVE_G_PER_H).collect();
+    let mut records: Vec<ImplausibleRecord> = (0..insulin.len())
+        .filter(|&k| insulin[k])
+        .map(|k| record(RecordKind::InsulinRate, req.insulin[k].rate_u_per_h, i_hours[k]))
+        .collect();
+    records.extend(
+        (0..nutrition.len())
+            .filter(|&k| nutrition[k])
+            .map(|k| record(RecordKind::NutritionRate, req.nutrition[k].rate_ml_per_h, n_hours[k])),
+    );
+    records.extend(
+        dextrose
+            .iter()
+            .zip(&dextrose_doubted)
+            .filter(|(_, bad)| **bad)
+            .map(|(d, _)| record(RecordKind::DextroseRate, d.grams_per_h, d.start_h)),
+    );
+    Doubted { records, insulin, nutrition, dextrose: dextrose_doubted }
 }
 
 /// A step function on the window's axis from records at `hours`: the last record before the

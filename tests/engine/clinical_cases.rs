@@ -240,6 +240,30 @@ pub(super) fn at_most(outcomes: &[Outcome], limit: impl Fn(&Outcome) -> f64) -> 
     advised
 }
 
+/// The guards of the second review's rules (`docs/design/clinical-rules.md`).
+const ROUND_TWO_GUARDS: [&str; 4] =
+    ["high_need_floor", "implausible_record", "carbohydrate_stopped", "interruption_restart"];
+
+/// None of the second review's warnings.
+fn no_round_two_warning(outcomes: &[Outcome]) {
+    let codes = [
+        "confirm_insulin_rate",
+        "confirm_nutrition_rate",
+        "confirm_dextrose_rate",
+        "stale_glucose",
+        "high_need",
+        "persistent_hyperglycaemia",
+        "carbohydrate_stopped",
+        "insulin_interrupted",
+        "simultaneous_records",
+    ];
+    for o in outcomes {
+        for code in codes {
+            assert!(o.warning(code).is_none(), "{}: {code}", o.label);
+        }
+    }
+}
+
 pub(super) fn no_guard(outcomes: &[Outcome], code: &str) {
     for o in outcomes {
         assert!(!o.has_guard(code), "{}: {code} fired: {:?}", o.label, o.guards());
@@ -683,9 +707,13 @@ fn no_guard_message_shows_a_negative_rate_or_one_above_the_cap() {
 fn a_patient_kept_in_range_all_day_meets_no_clinical_rule() {
     let s = scene(&[(150.0, 148.0), (90.0, 150.0), (30.0, 151.0), (0.0, 152.0)], &[(170.0, 6.0)]);
     let out = run("steady in range", &s);
-    for code in ["falling_bg", "recent_low", "nutrition_reduced", "confirm_latest_reading", "chart_safety_action"] {
+    for code in ["falling_bg", "recent_low", "nutrition_reduced", "confirm_latest_reading", "chart_safety_action"]
+        .into_iter()
+        .chain(ROUND_TWO_GUARDS)
+    {
         no_guard(&out, code);
     }
+    no_round_two_warning(&out);
     assert!(out.iter().filter_map(Outcome::model_rate).all(|r| r > 0.0), "the model keeps insulin running");
 }
 
@@ -699,8 +727,9 @@ fn the_typical_example_meets_no_clinical_rule() {
         w["protocol"] = json!(chart);
         w
     });
-    for code in ["recent_low", "nutrition_reduced", "confirm_latest_reading"] {
+    for code in ["recent_low", "nutrition_reduced", "confirm_latest_reading"].into_iter().chain(ROUND_TWO_GUARDS) {
         no_guard(&out, code);
     }
+    no_round_two_warning(&out);
     assert!(out.iter().all(|o| o.model_rate().is_some()), "the example is advised on in every combination");
 }

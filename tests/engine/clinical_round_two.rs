@@ -213,16 +213,22 @@ fn d10_stopped_50_minutes_ago_on_7_u_h_halves_the_insulin() {
     }
 }
 
-#[test]
-fn parenteral_nutrition_that_ran_out_is_named_and_the_insulin_halved() {
-    let out = run_json("TPN ran out", |chart| {
+/// A day on 5 U/h at about 150 with nutrition at `ml_per_h` of `carbs` g/L by `route`, stopped
+/// 30 min before the decision.
+fn feed_stopped_30_minutes_ago(ml_per_h: f64, carbs: f64, route: &'static str) -> impl Fn(&str) -> Value {
+    move |chart: &str| {
         let mut w = window_json(&fall(150.0, 150.0, 60.0, 5.0), chart);
         w["nutrition"] = json!([
-            { "time": at(1500.0), "rate_ml_per_h": 80, "carbs_g_per_l": 140, "route": "parenteral" },
-            { "time": at(30.0), "rate_ml_per_h": 0, "carbs_g_per_l": 140, "route": "parenteral" }
+            { "time": at(1500.0), "rate_ml_per_h": ml_per_h, "carbs_g_per_l": carbs, "route": route },
+            { "time": at(30.0), "rate_ml_per_h": 0, "carbs_g_per_l": carbs, "route": route }
         ]);
         w
-    });
+    }
+}
+
+#[test]
+fn parenteral_nutrition_that_ran_out_is_named_and_the_insulin_halved() {
+    let out = run_json("TPN ran out", feed_stopped_30_minutes_ago(80.0, 140.0, "parenteral"));
     at_most(&out, |_| 2.5);
     for o in &out {
         assert!(warned(o, "carbohydrate_stopped").starts_with("Parenteral nutrition stopped at 13:30"), "{}", o.label);
@@ -231,14 +237,7 @@ fn parenteral_nutrition_that_ran_out_is_named_and_the_insulin_halved() {
 
 #[test]
 fn a_trickle_feed_of_1_g_per_h_that_stopped_is_not_a_carbohydrate_stop() {
-    let out = run_json("trickle stopped", |chart| {
-        let mut w = window_json(&fall(150.0, 150.0, 60.0, 5.0), chart);
-        w["nutrition"] = json!([
-            { "time": at(1500.0), "rate_ml_per_h": 10, "carbs_g_per_l": 100 },
-            { "time": at(30.0), "rate_ml_per_h": 0, "carbs_g_per_l": 100 }
-        ]);
-        w
-    });
+    let out = run_json("trickle stopped", feed_stopped_30_minutes_ago(10.0, 100.0, "enteral"));
     no_guard(&out, "carbohydrate_stopped");
     never_warned(&out, "carbohydrate_stopped");
 }

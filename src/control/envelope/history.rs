@@ -436,6 +436,34 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_fall_is_read_over_30_min_and_dense_readings_by_their_slope_over_the_hour() {
+        let obs = |v: &[(f64, f64)]| -> Vec<Observation> {
+            v.iter().map(|&(m, g)| Observation { t_h: -m / 60.0, glucose_mg_dl: g }).collect()
+        };
+        // 15-min readings with a 12 mg/dL dip at the end: slope over the last hour's five
+        // readings, by hand -5.5 / 0.625 = -8.8 mg/dL/h.
+        let dip = obs(&[
+            (90.0, 150.0),
+            (75.0, 151.0),
+            (60.0, 149.0),
+            (45.0, 150.0),
+            (30.0, 152.0),
+            (15.0, 150.0),
+            (0.0, 138.0),
+        ]);
+        let c = Change::up_to_latest(&dip).unwrap();
+        assert!((c.per_h() + 8.8).abs() < 1e-9, "{}", c.per_h());
+        assert!((c.from.t_h + 1.0).abs() < 1e-12);
+        // 20-min readings: three in the hour, so the latest against the one 40 min before.
+        let sparse = obs(&[(40.0, 160.0), (20.0, 150.0), (0.0, 140.0)]);
+        assert!((Change::up_to_latest(&sparse).unwrap().per_h() + 30.0).abs() < 1e-9);
+        // Two readings 20 min apart: no change is read (under 30 min).
+        assert!(Change::up_to_latest(&obs(&[(20.0, 150.0), (0.0, 140.0)])).is_none());
+        // Over 3 h apart: none either.
+        assert!(Change::up_to_latest(&obs(&[(200.0, 150.0), (0.0, 140.0)])).is_none());
+    }
+
+    #[test]
     fn the_rate_before_a_low_is_found_whether_the_stop_was_charted_before_or_after_it() {
         let stop_before = StepFunction { initial: 5.0, changes: vec![(-0.6, 0.0)] };
         let stop_after = StepFunction { initial: 5.0, changes: vec![(-0.55, 0.0)] };
