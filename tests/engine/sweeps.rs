@@ -2,9 +2,13 @@
 //! ICUMM cases each of a fast fall (insulin sensitivity rising), a recent low and a feed stop,
 //! each decided under both controllers with and without the ward's prior. Where S1-S3 forbid
 //! it, no model rate is above the rate in force (or the chart's restart after a low); the
-//! counts, and the cases where the chart's rate and the model's differ, are printed.
+//! counts, and the cases where the chart's rate and the model's differ, are printed. The second
+//! review's rules are swept the same way: a rise in insulin need (the model never below the chart
+//! with BG at or above 250 and not falling; the forecast's band counted against what follows),
+//! carbohydrate stops (half the rate in force) and interruptions (one step above the last rate).
 //!
-//! `cargo test --release --test engine sweeps:: -- --nocapture` prints the README's table.
+//! `cargo test --release --test engine sweeps:: -- --nocapture` prints the tables (the README's for
+//! S1-S3; `docs/results/2026-12-25-clinical-rules-round-two.md` for the second review's rules).
 
 use glycemic_cds::advice::{AdviceSettings, decide};
 use glycemic_cds::control::{Controller, ControllerKind, FallHold};
@@ -301,4 +305,124 @@ fn in_300_recent_lows_the_model_gives_nothing_until_bg_is_back_then_at_most_the_
 #[test]
 fn in_300_feed_stops_done_or_planned_the_model_never_raises_the_rate() {
     sweep("feed stops", feed_stop, "nutrition_reduced", |c, _, _| Some(c.insulin.value_at(c.decision_h)));
+}
+
+// --- The second review's rules (`docs/design/clinical-rules.md`) --------------------------------
+
+/// A rise in insulin need: insulin sensitivity falls to 40-70% of its value at 16 h (a step of
+/// 30-60%) while the schedule's drip runs on; hourly readings to the decision at 24 h.
+/// With `stepped` false, the same courses with no step: the forecast's coverage to compare with.
+fn rising_need(k: usize, stepped: bool) -> (VirtualPatient, Course, f64) {
+    let factor = 0.4 + (k % 4) as f64 * 0.1;
+    let (v, mut c, carbs) = training_day(k, stepped.then_some((16.0 * 60.0, factor)));
+    // Two more readings on the way to a decision at 25 h, so that the last two are an hour apart
+    // after the whole day under the lower sensitivity.
+    let mut v = v;
+    read(&mut v, &mut c, carbs, 24.5);
+    read(&mut v, &mut c, carbs, 25.0);
+    c.decision_h = 25.0;
+    (v, c, carbs)
+}
+
+#[test]
+fn in_300_rises_in_need_the_model_is_never_below_the_chart_above_250_and_its_forecast_is_counted() {
+    let charts = Charts::shipped();
+    let chart = charts.get("A").unwrap();
+    let all = settings();
+    println!(
+        "rising need (insulin sensitivity down 30-60% at 16 h, {CASES} ICUMM cases, chart A): setting | model advised | BG >= 250 not falling | model below the chart there | truth inside the forecast's band at the model's next check"
+    );
+    let mut high_cases = 0;
+    for ((label, s), stepped) in all.iter().flat_map(|x| [(x, true), (x, false)]) {
+        let (mut advised, mut high, mut below, mut inside) = (0, 0, 0, 0);
+        for k in 0..CASES {
+            let (v, c, carbs) = rising_need(k, stepped);
+            let w = c.window(chart);
+            let a = glycemic_cds::advice::advise(&w, chart, s).unwrap();
+            let Ok(model) = &a.decision.controller else { continue };
+            advised += 1;
+            let n = c.glucose.len();
+            let (p, l) = (c.glucose[n - 2].glucose_mg_dl, c.glucose[n - 1].glucose_mg_dl);
+            if p >= 250.0 && l >= 250.0 && l >= p {
+                high += 1;
+                let floor = a.decision.chart.rate_u_per_h.min(25.0);
+                below += usize::from(model.rate_u_per_h < floor - 1e-9);
+                assert!(
+                    model.rate_u_per_h >= floor - 1e-9,
+                    "{label} case {k}: model {} U/h below the chart's {floor} at BG {l}: {:?}",
+                    model.rate_u_per_h,
+                    model.guards
+                );
+            }
+            // What follows under the model's rate, against the forecast at its next check.
+            let check = model.next_check_after_h;
+            let forecast = a.forecast.as_ref().unwrap();
+            let point = forecast.controller.iter().find(|q| (q.t_h - check).abs() < 1e-9).unwrap();
+            let mut truth = v.clone();
+            let mut insulin = c.insulin.clone();
+            insulin.set_from(c.decision_h, model.rate_u_per_h);
+            // The feed held as it is at the decision, as the forecast assumes.
+            let mut feed = c.feed.clone();
+            feed.set_from(c.decision_h, c.feed.value_at(c.decision_h));
+            truth.advance_through(c.decision_h + check, &insulin, &feed, carbs);
+            let g = truth.glucose_mg_dl();
+            inside += usize::from(g >= point.low_mg_dl && g <= point.high_mg_dl);
+        }
+        let course = if stepped { "" } else { " (no step: the same courses as they were)" };
+        println!("  {label}{course} | {advised} | {high} | {below} | {inside} of {advised}");
+        assert_eq!(below, 0);
+        high_cases = high_cases.max(high);
+    }
+    assert!(high_cases > 0, "no case reached 250 mg/dL: the sweep tests nothing");
+}
+
+#[test]
+fn in_300_carbohydrate_stops_the_model_halves_the_rate_unless_bg_is_above_200_and_rising() {
+    sweep("carbohydrate stops", feed_stop, "carbohydrate_stopped", |c, _, _| {
+        // The feed that stopped, in g of carbohydrate an hour: the schedule's carbs (g/L) from
+        // the nutrition's mg/dL per hour back through the glucose volume.
+        let before = c.nutrition.value_at(24.5);
+        let g_per_h = before * glycemic_cds::units::glucose_volume_dl(c.weight_kg) / 1000.0;
+        // The rule looks back 2 h (a stop exactly 2 h before is out of it) and 1 h ahead.
+        let stopped_within_2_h =
+            c.feed.changes.iter().any(|&(t, f)| f <= 1e-9 && t > c.decision_h - 2.0 + 1e-9 && t <= c.decision_h);
+        let planned_within_1_h = c.planned.iter().any(|&(t, v)| v <= 1e-9 && t <= 1.0);
+        if g_per_h < 5.0 || !(stopped_within_2_h || planned_within_1_h) {
+            return None;
+        }
+        let n = c.glucose.len();
+        let (p, l) = (c.glucose[n - 2], c.glucose[n - 1]);
+        let rising = l.glucose_mg_dl > p.glucose_mg_dl && l.t_h - p.t_h >= 0.5 - 1e-9;
+        let rate = c.insulin.value_at(c.decision_h);
+        Some(if l.glucose_mg_dl >= 200.0 && rising { rate } else { 0.5 * rate })
+    });
+}
+
+/// An interruption: the drip stopped at 24 h for 30 min to 3 h, readings every 30 min, the
+/// decision at the end (the sweep keeps the cases with no reading below 100 mg/dL).
+fn interruption(k: usize) -> Course {
+    let (mut v, mut c, carbs) = training_day(k, None);
+    c.insulin.set_from(24.0, 0.0);
+    let off = [0.5, 1.0, 1.5, 2.0, 3.0][k % 5];
+    let mut t = 24.0;
+    while t < 24.0 + off - 1e-9 {
+        t += 0.5;
+        read(&mut v, &mut c, carbs, t);
+    }
+    c.decision_h = 24.0 + off;
+    c
+}
+
+#[test]
+fn in_300_interruptions_the_model_restarts_at_most_one_step_above_the_last_rate() {
+    sweep("interruptions", interruption, "interruption_restart", |c, chart, w| {
+        // No reading below 100 from 6 h before the stop on: an interruption, not a low.
+        let stop = c.decision_h - 24.0;
+        if w.data.glucose.iter().any(|o| o.t_h >= -stop - 6.0 && o.glucose_mg_dl < 100.0) {
+            return None;
+        }
+        // The schedule's rate before the stop; a schedule already off at 24 h stops nothing.
+        let last = c.insulin.value_at(23.99);
+        (last > 0.0).then(|| last + chart.step_u_per_h(last).unwrap_or(0.0))
+    });
 }
