@@ -13,14 +13,14 @@ use serde::Serialize;
 
 use crate::control::envelope::{CarbohydrateStop, HighNeed, Jump};
 use crate::control::{
-    ControlAdvice, ControlInputs, Controller, Envelope, History, Outlook, RiskFigures, RuleSet, SpreadMethod,
-    Unavailable, risk_figures,
+    BoundKind, ControlAdvice, ControlInputs, Controller, Envelope, Guard, History, Outlook, RiskFigures, RuleSet,
+    SpreadMethod, Unavailable, risk_figures,
 };
 use crate::model::{
     self, EventGrid, Fit, FitSettings, FitWarning, ForecastPoint, Observation, PatientData, StateEstimate, StepFunction,
 };
 use crate::protocol::{Chart, ChartAdvice, ChartInput, Hold, Interruption, NoRuleMatched};
-use crate::units::dextrose_rise_mg_dl;
+use crate::units::dextrose_bolus_forecast_rise_mg_dl;
 use crate::window::{ImplausibleRecord, MergedReadings, RecordKind, Warning, Window};
 use crate::wording::{Wording, number_text};
 
@@ -103,6 +103,9 @@ impl PriorInUse {
 /// Under the clinical rules a reading older than the chart's longest wait for a check and this
 /// (h) is too old to act on: 3 h for charts whose longest wait is 2 h.
 pub const STALE_AFTER_LONGEST_CHECK_H: f64 = 1.0;
+
+/// For this long after a low or dextrose (h) no guard speaks of the insulin a high would need.
+pub const AFTER_LOW_QUIET_H: f64 = 1.0;
 
 /// Forecast points are this far apart (h).
 pub const FORECAST_STEP_H: f64 = 0.5;
@@ -520,7 +523,7 @@ fn risk_report(
     let risk = controller.risk_settings();
     let mut start = inputs.estimate;
     if let Some(g) = inputs.dextrose_g {
-        start.mean_mg_dl += dextrose_rise_mg_dl(g, inputs.weight_kg);
+        start.mean_mg_dl += dextrose_bolus_forecast_rise_mg_dl(g, inputs.weight_kg);
     }
     let outlook = Outlook::new(
         inputs.params,
@@ -575,7 +578,20 @@ pub fn advise_with_order(
     settings: &AdviceSettings,
     ordered_rate_u_per_h: Option<f64>,
 ) -> Result<Advice, AdviceError> {
-    let decision = decide_with_hold(window, chart, settings, None, ordered_rate_u_per_h)?;
+    let mut decision = decide_with_hold(window, chart, settings, None, ordered_rate_u_per_h)?;
+    // Within the hour after a low or dextrose, no guard talks of the insulin the model would
+    // need for a high: a nurse treating a BG of 41 must not read "needs 3.1 U/h".
+    let hypo = chart.hypoglycaemia_mg_dl();
+    let treating_a_low = window.data.glucose.iter().any(|o| o.t_h >= -AFTER_LOW_QUIET_H && o.glucose_mg_dl < hypo)
+        || window.dextrose_given_h.iter().any(|&t| t >= -AFTER_LOW_QUIET_H)
+        || decision.chart.dextrose_g.is_some();
+    if settings.envelope.rules == RuleSet::Clinical
+        && treating_a_low
+        && let Ok(a) = &mut decision.controller
+    {
+        a.guards
+            .retain(|g| !matches!(g, Guard::Bound { kind: BoundKind::HyperglycaemiaFloor { .. }, binding: false, .. }));
+    }
     let chart_advice = &decision.chart;
     let mut warnings = window.warnings.clone();
     let mut findings: Vec<Finding> = Vec::new();
@@ -664,7 +680,7 @@ pub fn advise_with_order(
         (Ok(advice), Some(fit), Some(estimate)) => {
             let mut start = estimate;
             if let Some(g) = chart_advice.dextrose_g {
-                start.mean_mg_dl += dextrose_rise_mg_dl(g, window.weight_kg);
+                start.mean_mg_dl += dextrose_bolus_forecast_rise_mg_dl(g, window.weight_kg);
             }
             // Nutrition from the decision on, with any planned change (S3).
             let d = &window.data.nutrition_mg_dl_per_h;

@@ -94,6 +94,18 @@ pub fn dextrose_rise_mg_dl(grams: f64, weight_kg: f64) -> f64 {
     1000.0 * grams / glucose_volume_dl(weight_kg)
 }
 
+/// A dextrose bolus given now is taken to raise BG by at most this much per gram (mg/dL/g) in a
+/// forecast and the risk figures: 25 g of D50 by at most 100 mg/dL, 12.5 g by 50. Spread in the
+/// model's glucose volume at once, 25 g would read as a rise of 160-250 mg/dL for 60-100 kg,
+/// beyond what the dose does (`docs/design/clinical-rules.md`, "No insulin talk after a low").
+pub const DEXTROSE_BOLUS_RISE_AT_MOST_MG_DL_PER_G: f64 = 4.0;
+
+/// The rise (mg/dL) a forecast takes from a dextrose bolus of `grams` given at the decision:
+/// [`dextrose_rise_mg_dl`], at most [`DEXTROSE_BOLUS_RISE_AT_MOST_MG_DL_PER_G`] a gram.
+pub fn dextrose_bolus_forecast_rise_mg_dl(grams: f64, weight_kg: f64) -> f64 {
+    dextrose_rise_mg_dl(grams, weight_kg).min(DEXTROSE_BOLUS_RISE_AT_MOST_MG_DL_PER_G * grams)
+}
+
 /// Rounds a rate to the nearest multiple of `increment`, halves rounded up.
 ///
 /// A small tolerance keeps values such as 2.25 (which binary floating point may hold as

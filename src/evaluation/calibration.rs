@@ -326,7 +326,7 @@ fn pair_forecast(
         // held, the insulin that was given (on hours after the decision).
         let mut start = estimate;
         if let Some(g) = decision.chart.dextrose_g {
-            start.mean_mg_dl += crate::units::dextrose_rise_mg_dl(g, a.weight_kg);
+            start.mean_mg_dl += crate::units::dextrose_bolus_forecast_rise_mg_dl(g, a.weight_kg);
         }
         let nutrition = a.data.nutrition_mg_dl_per_h.value_at(0.0);
         let given = after(&b.data.insulin_u_per_h, from);

@@ -735,7 +735,7 @@ fn forecast_of(
     let belief = settings.controller.risk_settings();
     let mut start = estimate;
     if let Some(g) = decision.chart.dextrose_g {
-        start.mean_mg_dl += crate::units::dextrose_rise_mg_dl(g, window.weight_kg);
+        start.mean_mg_dl += crate::units::dextrose_bolus_forecast_rise_mg_dl(g, window.weight_kg);
     }
     let outlook = Outlook::new(
         fit.params,

@@ -406,3 +406,38 @@ fn a_low_after_the_drip_was_stopped_is_still_a_low_not_an_interruption() {
         assert!(o.has_guard("recent_low"), "{}", o.label);
     }
 }
+
+// --- No insulin talk after a low ---------------------------------------------------------------
+
+#[test]
+fn after_a_bg_of_41_no_guard_speaks_of_insulin_and_the_forecast_keeps_to_what_25_g_can_do() {
+    let out = run("41 now", &scene(&[(150.0, 120.0), (60.0, 95.0), (0.0, 41.0)], &[(170.0, 4.0)]));
+    at_most(&out, |_| 0.0);
+    for o in &out {
+        assert_eq!(o.rec.protocol.dextrose_g, Some(25.0), "{}", o.label);
+        no_guard(std::slice::from_ref(o), "hyperglycaemia_floor");
+        for m in o.rec.lqg_guard_messages() {
+            assert!(!m.contains("would need"), "{}: {m}", o.label);
+        }
+        if let (Some(f), Some(e)) = (&o.advice.forecast, o.advice.decision.estimate) {
+            // 25 g raises BG by at most 100 mg/dL in the forecast (4 mg/dL a gram); in 15 min the
+            // feed adds about 10 more, and insulin, held at 0, nothing.
+            let at_15 = f.controller.iter().find(|p| (p.t_h - 0.25).abs() < 1e-9).unwrap();
+            let rise = at_15.mean_mg_dl - e.mean_mg_dl;
+            assert!((40.0..=115.0).contains(&rise), "{}: a rise of {rise} mg/dL in 15 min", o.label);
+        }
+    }
+}
+
+#[test]
+fn without_a_low_the_model_still_says_what_a_high_would_need() {
+    // The same high window as the rise to 281, with no low in it: the bound that speaks of the
+    // insulin a high needs is kept wherever the model reports it.
+    let s = scene(&[(150.0, 200.0), (60.0, 262.0), (0.0, 281.0)], &[(170.0, 6.0)]);
+    let out = run("281, no low", &s);
+    assert!(
+        out.iter().any(|o| o.has_guard("hyperglycaemia_floor")),
+        "no arm reports the high's need: {:?}",
+        out.iter().map(|o| o.guards()).collect::<Vec<_>>()
+    );
+}
