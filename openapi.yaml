@@ -132,7 +132,10 @@ info:
     against the last reading 30 min to 3 h before it), so one reading's dip among 15-min
     readings is not a fall. Above the cap the chart's `protocol.action` opens with "Call the
     physician before going above 25 U/h. The chart asks ..."; `protocol.next_check_at` may be
-    the decision time (a stale reading). No response field was removed or renamed.
+    the decision time (a stale reading). Within 1 h of a low or dextrose the non-binding
+    `hyperglycaemia_floor` guard is not reported, and a dextrose bolus given now raises the
+    forecast and the risk figures by at most 4 mg/dL a gram (25 g: 100 mg/dL). No response
+    field was removed or renamed.
 
     A ward's recalibration (`spec/risk-aware.md` R11): a settings file that `calibrate` wrote
     may carry `recalibration` (`below_70` and/or `below_80`, each a logistic map on the
