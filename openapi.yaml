@@ -1054,7 +1054,7 @@ components:
             - { type: 'null' }
             - { $ref: '#/components/schemas/Hold' }
         dextrose_g: { type: [number, 'null'], description: Grams of D50. }
-        rule: { type: string, description: "The rule that fired, in words." }
+        rule: { type: string, description: "The rule that fired, in words: the chart's own text for a window sent in mg/dL; for one sent in mmol/L each BG and change of BG it names is given in mmol/L with mg/dL beside (engine msg-lqg 10), and a formula of BG is said to take mg/dL." }
         action:
           type: string
           description: |
@@ -1164,6 +1164,13 @@ components:
                     engine msg-lqg 8; absent under `"spread": "beta_only"`): the advised rate's
                     figures with the uncertainty of insulin sensitivity alone, as every figure was
                     before, for comparison. Never used for a decision.
+                after_low:
+                  type: boolean
+                  description: |
+                    Present and true within 1 h of a reading below the chart's low or of dextrose
+                    (clinical rules, engine msg-lqg 10): the chances of BG above 250 mg/dL are kept
+                    here for the record, and the pages do not show them, so that no figure speaks
+                    of insulin while a low is treated. Absent otherwise.
         - type: object
           additionalProperties: false
           required: [status, reason, message]

@@ -316,6 +316,9 @@ pub struct Advice {
     pub ordered_rate_u_per_h: Option<f64>,
     /// Hours between the first and last BG the fit saw.
     pub glucose_span_h: f64,
+    /// Within the hour after a low or dextrose (clinical rules): no figure that suggests
+    /// insulin is shown to a nurse, the chance of BG above 250 among them.
+    pub after_low: bool,
 }
 
 /// Forecasts under each rate, on the decision's hour axis.
@@ -585,10 +588,8 @@ pub fn advise_with_order(
     let treating_a_low = window.data.glucose.iter().any(|o| o.t_h >= -AFTER_LOW_QUIET_H && o.glucose_mg_dl < hypo)
         || window.dextrose_given_h.iter().any(|&t| t >= -AFTER_LOW_QUIET_H)
         || decision.chart.dextrose_g.is_some();
-    if settings.envelope.rules == RuleSet::Clinical
-        && treating_a_low
-        && let Ok(a) = &mut decision.controller
-    {
+    let after_low = settings.envelope.rules == RuleSet::Clinical && treating_a_low;
+    if after_low && let Ok(a) = &mut decision.controller {
         a.guards
             .retain(|g| !matches!(g, Guard::Bound { kind: BoundKind::HyperglycaemiaFloor { .. }, binding: false, .. }));
     }
@@ -705,7 +706,7 @@ pub fn advise_with_order(
             None
         }
     };
-    Ok(Advice { decision, forecast, findings, warnings, ordered_rate_u_per_h, glucose_span_h: span_h })
+    Ok(Advice { decision, forecast, findings, warnings, ordered_rate_u_per_h, glucose_span_h: span_h, after_low })
 }
 
 /// Every 30 min up to `max(next check, 2 h)`, plus the next check itself when it falls between.

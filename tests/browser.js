@@ -145,6 +145,15 @@ async function axe(page, url, label) {
   const lowId = await post(example('window-low.json'), 'bed-14');
   const unavailableId = await post(example('window-no-insulin.json'), 'bed-15');
   const recentLowId = await post(example('window-recent-low-mmol.json'), 'bed-16');
+  // The second review's states, made from the typical window: a decimal slip on the pump (40 for
+  // 4.0 U/h), a last reading 5 h old, a BG of 41 now.
+  const slipped = JSON.parse(JSON.stringify(typical));
+  slipped.insulin[slipped.insulin.length - 1].rate_u_per_h = 40.0;
+  const slipId = await post(slipped, 'bed-17');
+  const staleId = await post({ ...typical, decision_time: '2026-03-02T19:00:00Z' }, 'bed-18');
+  const low41 = JSON.parse(JSON.stringify(typical));
+  low41.glucose[low41.glucose.length - 1].value = 41;
+  const low41Id = await post(low41, 'bed-19');
   const hostileId = await post(typical, HOSTILE);
   await post(typical, 'bed-12');
 
@@ -233,6 +242,30 @@ async function axe(page, url, label) {
     check(jargon.length === 0, 'no model jargon on the nurse\'s part of the page', jargon);
     await page.screenshot({ path: path.join(ROOT, 'docs/ui/recent-low-mmol-1440.png') });
 
+    // Records that lie and readings too old to act on: the first words a nurse reads.
+    const firstWarning = async () => page.$eval('ul.guards[aria-label=Warnings] li span', (e) => e.textContent.trim());
+    await page.goto(`${BASE}/ui/recommendations/${slipId}`);
+    const slipDetail = (await api('GET', `/v1/recommendations/${slipId}`, 'clinician')).json;
+    await compareNumbers(page, slipDetail, 'a drip charted at 40 U/h');
+    const slipFirst = await firstWarning();
+    check(slipFirst.startsWith('Check the pump: the charted rate is 40 U/h'), 'a decimal slip on the pump is the first warning on the page', slipFirst);
+    check(!slipDetail.protocol.action.includes('40.0 U/h'), 'the chart does not keep the insulin at the slipped rate', slipDetail.protocol.action);
+    check(slipDetail.lqg.status !== 'available' || slipDetail.lqg.rate_u_per_h <= 4.0, "the model gives at most the window's highest believable rate", slipDetail.lqg.rate_u_per_h);
+    await page.goto(`${BASE}/ui/recommendations/${staleId}`);
+    const staleDetail = (await api('GET', `/v1/recommendations/${staleId}`, 'clinician')).json;
+    await compareNumbers(page, staleDetail, 'a reading 5 h old');
+    const staleFirst = await firstWarning();
+    check(staleFirst.startsWith('Measure BG now: the last reading is 5 h'), 'a stale reading is the first warning on the page', staleFirst);
+    const staleAction = await page.$eval('[data-text="protocol.action"]', (e) => e.textContent.trim());
+    check(staleAction.startsWith('Measure BG now'), "the chart's action begins with measuring BG", staleAction);
+    check(staleDetail.next_check_at === staleDetail.decision_time, 'the next check of a stale reading is now', [staleDetail.next_check_at, staleDetail.decision_time]);
+    await page.goto(`${BASE}/ui/recommendations/${low41Id}`);
+    const low41Detail = (await api('GET', `/v1/recommendations/${low41Id}`, 'clinician')).json;
+    await compareNumbers(page, low41Detail, 'a BG of 41');
+    const low41Text = await page.$eval('main', (m) => m.textContent.replace(/\s+/g, ' '));
+    check(!low41Text.includes('Chance of BG above') && !low41Text.includes('would need'), 'after a BG of 41 the page says nothing of a high or the insulin it would need');
+    check(low41Detail.protocol.dextrose_g === 25, 'a BG of 41 gets 25 g of D50', low41Detail.protocol.dextrose_g);
+
     // Feedback through the form, found in the audit log.
     await page.goto(`${BASE}/ui/recommendations/${typicalId}`);
     await page.click('input[name=choice][value=accept_lqg]');
@@ -245,7 +278,7 @@ async function axe(page, url, label) {
     const withFeedback = await compareNumbers(page, after, 'with its feedback');
     check(withFeedback.includes('feedback.0.audit.sequence'), "the feedback's sequence number is on the page");
     const verify = (await api('GET', '/v1/audit/verify', 'auditor')).json;
-    check(verify.ok === true && verify.records === 7, 'the chain verifies with the feedback in it', verify);
+    check(verify.ok === true && verify.records === 10, 'the chain verifies with the feedback in it', verify);
 
     // A patient id holding markup is text.
     for (const url of [`${BASE}/ui/patients/${encodeURIComponent(HOSTILE)}`, `${BASE}/ui/recommendations/${hostileId}`]) {
@@ -262,6 +295,7 @@ async function axe(page, url, label) {
       [`${BASE}/ui`, 'the start page'], [`${BASE}/ui/patients/bed-12`, "the patient's list"],
       [`${BASE}/ui/recommendations/${typicalId}`, 'a recommendation'], [`${BASE}/ui/recommendations/${unavailableId}`, 'an unavailable advice'],
       [`${BASE}/ui/recommendations/${recentLowId}`, 'a recent low in mmol/L'],
+      [`${BASE}/ui/recommendations/${slipId}`, 'a questioned pump rate'], [`${BASE}/ui/recommendations/${staleId}`, 'a stale reading'],
       [`${BASE}/ui/recommendations/00000000-0000-4000-8000-000000000000`, 'the not-found page'],
     ]) await axe(ax, url, label);
     await ax.close();
@@ -286,7 +320,7 @@ async function axe(page, url, label) {
     await apage.goto(`${BASE}/ui/audit`);
     await Promise.all([apage.waitForNavigation(), apage.click('#verify-button')]);
     const verified = await apage.$eval('#verify-result', (e) => e.textContent);
-    check(verified.includes('Verified: all 7 records hold'), 'the audit page verifies the chain', verified);
+    check(verified.includes('Verified: all 10 records hold'), 'the audit page verifies the chain', verified);
     await apage.goto(`${BASE}/ui/audit`);
     const accepted = await apage.$eval('#counts tr[data-protocol=A] td[data-count=accepted]', (e) => e.textContent.trim());
     check(accepted === '1', 'the counts show the one accepted advice', accepted);

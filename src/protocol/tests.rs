@@ -470,3 +470,20 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn every_shipped_rule_reads_in_mmol_per_l_with_each_bg_converted() {
+    let zone = crate::local_time::WardZone::named("UTC").unwrap();
+    let words = crate::wording::Wording::new(&zone, time::OffsetDateTime::UNIX_EPOCH, crate::units::GlucoseUnit::MmolL);
+    for id in ["A", "B"] {
+        for rule in chart(id).rules() {
+            let mmol = words.rule(&rule.text);
+            // Each BG figure is given in both units; one left in mg/dL alone would be counted once.
+            let mmol = mmol.replace(" (the formula takes BG in mg/dL)", "");
+            assert_eq!(mmol.matches("mg/dL").count(), mmol.matches("mmol/L").count(), "{id}: {mmol}");
+            if rule.bg_mg_dl != Interval::ANY {
+                assert!(mmol.contains(" mmol/L ("), "{id}: {} reads {mmol}", rule.text);
+            }
+        }
+    }
+}

@@ -280,6 +280,11 @@ pub struct RiskSection {
     /// comparison, never for a decision.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lqg_beta_only: Option<RiskOut>,
+    /// True within the hour after a reading below the chart's low or after dextrose: the
+    /// chances of BG above 250 are kept here for the record, and pages and cards do not show
+    /// them (a nurse treating a low is not told of a high the insulin would need).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub after_low: bool,
 }
 
 /// The risk of one rate, from the same forecast with the uncertainty of insulin sensitivity.
@@ -462,6 +467,7 @@ impl Recommendation {
                     lqg: r.controller.into(),
                     protocol: r.protocol.into(),
                     lqg_beta_only: r.controller_beta_only.map(RiskOut::from),
+                    after_low: advice.after_low,
                 }),
             },
             Err(reason) => LqgSection::Unavailable {
@@ -503,7 +509,7 @@ impl Recommendation {
                 next_check_at,
                 hold,
                 dextrose_g: chart_advice.dextrose_g.map(rate),
-                rule: chart_advice.rule.clone(),
+                rule: words.rule(&chart_advice.rule),
                 action: Some(chart_advice.action_text()),
                 call_physician: chart_advice.call_physician,
                 change_mg_dl_per_h: glucose(chart_advice.change_mg_dl_per_h),

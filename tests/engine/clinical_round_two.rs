@@ -4,6 +4,7 @@
 //! above the cap. Each is run under charts A and B, both controllers, with and without the
 //! ward's prior (the helpers of `clinical_cases`), and asserts what a pharmacist would.
 
+use glycemic_cds::wire::LqgSection;
 use serde_json::{Value, json};
 use time::OffsetDateTime;
 use time::format_description::well_known::Rfc3339;
@@ -419,6 +420,10 @@ fn after_a_bg_of_41_no_guard_speaks_of_insulin_and_the_forecast_keeps_to_what_25
         for m in o.rec.lqg_guard_messages() {
             assert!(!m.contains("would need"), "{}: {m}", o.label);
         }
+        // The chance of a high is kept for the record and marked for pages not to show.
+        if let LqgSection::Available { risk: Some(r), .. } = &o.rec.lqg {
+            assert!(r.after_low, "{}: the risk figures are not marked as after a low", o.label);
+        }
         if let (Some(f), Some(e)) = (&o.advice.forecast, o.advice.decision.estimate) {
             // 25 g raises BG by at most 100 mg/dL in the forecast (4 mg/dL a gram); in 15 min the
             // feed adds about 10 more, and insulin, held at 0, nothing.
@@ -435,9 +440,41 @@ fn without_a_low_the_model_still_says_what_a_high_would_need() {
     // insulin a high needs is kept wherever the model reports it.
     let s = scene(&[(150.0, 200.0), (60.0, 262.0), (0.0, 281.0)], &[(170.0, 6.0)]);
     let out = run("281, no low", &s);
+    for o in &out {
+        if let LqgSection::Available { risk: Some(r), .. } = &o.rec.lqg {
+            assert!(!r.after_low, "{}: no low, yet the chance of a high is withheld", o.label);
+        }
+    }
     assert!(
         out.iter().any(|o| o.has_guard("hyperglycaemia_floor")),
         "no arm reports the high's need: {:?}",
         out.iter().map(|o| o.guards()).collect::<Vec<_>>()
     );
+}
+
+// --- The chart's words in the window's unit ------------------------------------------------------
+
+#[test]
+fn on_an_mmol_per_l_window_the_charts_rule_reads_in_mmol_per_l() {
+    // BG 12.2 mmol/L (220 mg/dL) rising on 4 U/h, sent in mmol/L: the rule a nurse reads names
+    // its BG in mmol/L with mg/dL beside, never a bare mg/dL figure.
+    let s = scene(&[(150.0, 180.0), (60.0, 200.0), (0.0, 220.0)], &[(170.0, 4.0)]);
+    let out = run_json("220 in mmol/L", |chart| {
+        let mut w = window_json(&s, chart);
+        for g in w["glucose"].as_array_mut().unwrap() {
+            let v = g["value"].as_f64().unwrap() / glycemic_cds::units::MG_DL_PER_MMOL_L;
+            g["value"] = json!((v * 10.0).round() / 10.0);
+            g["unit"] = json!("mmol/L");
+        }
+        w
+    });
+    for o in &out {
+        let rule = o.rec.protocol.rule.replace(" (the formula takes BG in mg/dL)", "");
+        assert!(rule.contains("mmol/L ("), "{}: {rule}", o.label);
+        assert_eq!(rule.matches("mg/dL").count(), rule.matches("mmol/L").count(), "{}: {rule}", o.label);
+    }
+    // The same window in mg/dL keeps the chart's own words.
+    for o in run("220 in mg/dL", &s) {
+        assert!(!o.rec.protocol.rule.contains("mmol/L"), "{}: {}", o.label, o.rec.protocol.rule);
+    }
 }

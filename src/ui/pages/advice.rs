@@ -139,7 +139,8 @@ pub fn list_table(
     }
 }
 
-fn risk_rows(prefix: &str, r: &RiskOut, w: &Wording) -> Markup {
+/// A risk's rows; `after_low` leaves out the chance of a high (no insulin talk after a low).
+fn risk_rows(prefix: &str, r: &RiskOut, w: &Wording, after_low: bool) -> Markup {
     let (b70, b80, a250) = (w.bg(70.0), w.bg(80.0), w.bg(250.0));
     html! {
         // What the next reading can confirm first (R4), then the largest chance before it.
@@ -155,8 +156,10 @@ fn risk_rows(prefix: &str, r: &RiskOut, w: &Wording) -> Markup {
         dd { (percent(&format!("{prefix}.p_below_70_before_next_check"), r.p_below_70_before_next_check)) }
         dt { "Chance of BG below " (b80) " before its next check" }
         dd { (percent(&format!("{prefix}.p_below_80_before_next_check"), r.p_below_80_before_next_check)) }
-        dt { "Chance of BG above " (a250) " at its next check" }
-        dd { (percent(&format!("{prefix}.p_above_250_at_next_check"), r.p_above_250_at_next_check)) }
+        @if !after_low {
+            dt { "Chance of BG above " (a250) " at its next check" }
+            dd { (percent(&format!("{prefix}.p_above_250_at_next_check"), r.p_above_250_at_next_check)) }
+        }
     }
 }
 
@@ -168,9 +171,9 @@ pub fn wording<'a>(r: &Recommendation, zone: &'a WardZone) -> Wording<'a> {
 fn protocol_card(r: &Recommendation, o: &WardZone, charts_name: Option<&str>) -> Markup {
     let p = &r.protocol;
     let w = wording(r, o);
-    let risk = match &r.lqg {
-        LqgSection::Available { risk: Some(risk), .. } => Some(risk.protocol),
-        _ => None,
+    let (risk, after_low) = match &r.lqg {
+        LqgSection::Available { risk: Some(risk), .. } => (Some(risk.protocol), risk.after_low),
+        _ => (None, false),
     };
     let alert = p.dextrose_g.is_some() || p.hold.is_some() || p.call_physician;
     html! {
@@ -200,7 +203,7 @@ fn protocol_card(r: &Recommendation, o: &WardZone, charts_name: Option<&str>) ->
                     dd.alert { "give " (field("protocol.dextrose_g", d)) " g D50 (" (format!("{:.0}", d * crate::protocol::D50_ML_PER_G)) " mL)" }
                 }
                 dt { "Call the physician" } dd class=[p.call_physician.then_some("alert")] { (if p.call_physician { "yes" } else { "no" }) }
-                @if let Some(risk) = risk { (risk_rows("lqg.risk.protocol", &risk, &w)) }
+                @if let Some(risk) = risk { (risk_rows("lqg.risk.protocol", &risk, &w, after_low)) }
             }
             p.rule { span.note { "Rule: " } span data-text="protocol.rule" { (p.rule) } }
         }
@@ -220,7 +223,7 @@ fn model_card(r: &Recommendation, o: &WardZone) -> Markup {
                         dd { (clock(next_check_at.unwrap_or(r.next_check_at), o, Some("lqg.next_check_at"))) }
                         @if let Some(d) = dextrose_g { dt { "Dextrose" } dd.alert { "give the chart's " (field("lqg.dextrose_g", *d)) " g D50" } }
                         dt { "Call the physician" } dd class=[r.protocol.call_physician.then_some("alert")] { (if r.protocol.call_physician { "yes (the chart says so)" } else { "no" }) }
-                        @if let Some(risk) = risk { (risk_rows("lqg.risk.lqg", &risk.lqg, &w)) }
+                        @if let Some(risk) = risk { (risk_rows("lqg.risk.lqg", &risk.lqg, &w, risk.after_low)) }
                     }
                 }
             }
