@@ -134,8 +134,12 @@ info:
     physician before going above 25 U/h. The chart asks ..."; `protocol.next_check_at` may be
     the decision time (a stale reading). Within 1 h of a low or dextrose the non-binding
     `hyperglycaemia_floor` guard is not reported, and a dextrose bolus given now raises the
-    forecast and the risk figures by at most 4 mg/dL a gram (25 g: 100 mg/dL). No response
-    field was removed or renamed.
+    forecast and the risk figures by at most 4 mg/dL a gram (25 g: 100 mg/dL). Under the
+    risk-bounded controller the fit follows a rise of basal glucose within the window (warning
+    `basal_glucose_rose`, `model.basal_change`). On a window sent in mmol/L, `protocol.rule`
+    reads in mmol/L with mg/dL beside. Within 1 h of a low or dextrose `lqg.risk.after_low` is
+    true and the pages leave out the chance of BG above 250. No response field was removed or
+    renamed.
 
     A ward's recalibration (`spec/risk-aware.md` R11): a settings file that `calibrate` wrote
     may carry `recalibration` (`below_70` and/or `below_80`, each a logistic map on the
@@ -1215,6 +1219,22 @@ components:
             `settings.prior_provenance`.
           properties:
             share_of_ln_beta_information: { type: number, minimum: 0, maximum: 1 }
+        basal_change:
+          type: object
+          additionalProperties: false
+          required: [at, before_mg_dl, after_mg_dl, added_nutrition_mg_dl_per_h, statistic]
+          description: >-
+            Present when the fit followed a rise of basal glucose within the window (engine
+            msg-lqg 10; warning `basal_glucose_rose`): BG has run far higher since the reading
+            at `at`, so the fit's data are the window's with `added_nutrition_mg_dl_per_h`
+            (negative) added to the nutrition before `at`, and `params` describe the patient
+            since then. The negative log-likelihood is of those data.
+          properties:
+            at: { type: string, format: date-time }
+            before_mg_dl: { type: number }
+            after_mg_dl: { type: number }
+            added_nutrition_mg_dl_per_h: { type: number }
+            statistic: { type: number, description: "The likelihood ratio of the change against one basal glucose." }
 
     ForecastPoint:
       type: object

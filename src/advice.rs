@@ -149,6 +149,8 @@ pub struct Decision {
     pub excluded_readings: Vec<Observation>,
     /// What the envelope's rules read of the window.
     pub history: History,
+    /// A change of basal glucose within the window that the fit follows.
+    pub basal_change: Option<model::BasalChange>,
 }
 
 /// The risk figures of both rates (`spec/risk-aware.md`, "Risk figures").
@@ -205,6 +207,8 @@ pub enum Finding {
     HighNeed(HighNeed),
     /// The drip was off with no low: both advices restart from the rate before the stop.
     InsulinInterrupted(Interruption),
+    /// BG has run far higher since a reading: the fit's basal glucose is the one since then.
+    BasalGlucoseRose(model::BasalChange),
 }
 
 impl Finding {
@@ -221,6 +225,7 @@ impl Finding {
             Finding::PersistentHyperglycaemia(_) => "persistent_hyperglycaemia",
             Finding::HighNeed(_) => "high_need",
             Finding::InsulinInterrupted(_) => "insulin_interrupted",
+            Finding::BasalGlucoseRose(_) => "basal_glucose_rose",
         }
     }
 
@@ -285,6 +290,12 @@ impl Finding {
                 w.span(i.stopped_t_h),
                 w.clock(i.stopped_t_h),
                 i.last_rate_u_per_h
+            ),
+            Finding::BasalGlucoseRose(c) => format!(
+                "BG has run far higher since {}: the model learns from the readings since then (its resting BG {} before, {} since), not from the whole day",
+                w.clock(c.at_h),
+                w.bg(c.before_mg_dl),
+                w.bg(c.after_mg_dl)
             ),
             Finding::ReadingsMerged(m) => {
                 let values: Vec<String> = m.values_mg_dl.iter().map(|&v| w.bg(v)).collect();
@@ -404,8 +415,11 @@ pub fn decide_with_hold(
         nutrition_mg_dl_per_h: data.nutrition_mg_dl_per_h.clone(),
     };
     let excluded_readings: Vec<Observation> = excluded.iter().map(|&k| data.glucose[k]).collect();
-    let grid = EventGrid::new(&fit_data);
-    let fit = model::fit(&grid, &settings.fit).ok();
+    // Only the risk-bounded controller follows a change: it bounds the chance of a low with the
+    // fit's uncertainty, where the paper's controller, given the higher basal glucose, took a
+    // patient of the 200-patient trial to 61 mg/dL (`docs/design/clinical-rules.md`).
+    let follow = !paper_envelope && settings.controller.kind() == crate::control::ControllerKind::RiskBounded;
+    let (fit_data, grid, fit, basal_change) = fit_following_change(fit_data, &settings.fit, follow);
     let latest = input.current;
     let envelope = &settings.envelope;
     let history = History::read(window, chart, &chart_advice, &excluded);
@@ -499,7 +513,35 @@ pub fn decide_with_hold(
         risk,
         excluded_readings,
         history,
+        basal_change,
     })
+}
+
+/// The fit of `data`; with `follow` and a basal glucose that changed within the window
+/// ([`model::basal_change`]), the fit of the data with the change written in, which the
+/// forecast, the risk figures and the controller then all use. A refit that does not converge
+/// leaves the first fit standing.
+fn fit_following_change(
+    data: PatientData,
+    settings: &FitSettings,
+    follow: bool,
+) -> (PatientData, EventGrid, Option<Fit>, Option<model::BasalChange>) {
+    let grid = EventGrid::new(&data);
+    let fit = model::fit(&grid, settings).ok();
+    let change = fit
+        .as_ref()
+        .filter(|f| follow && f.converged)
+        .and_then(|f| model::basal_change(&data, &grid, &f.params, &settings.change));
+    if let Some(change) = change {
+        let followed = change.applied(&data);
+        let followed_grid = EventGrid::new(&followed);
+        if let Ok(f) = model::fit(&followed_grid, settings)
+            && f.converged
+        {
+            return (followed, followed_grid, Some(f), Some(change));
+        }
+    }
+    (data, grid, fit, None)
 }
 
 /// The chart's insulin over the hours after the decision: its rate, or a timed hold's 0 then
@@ -608,6 +650,9 @@ pub fn advise_with_order(
         } else {
             Finding::HighNeed(high)
         });
+    }
+    if let Some(c) = decision.basal_change.filter(|_| decision.controller.is_ok()) {
+        findings.push(Finding::BasalGlucoseRose(c));
     }
     if let Some(i) = decision.chart.interruption {
         findings.push(Finding::InsulinInterrupted(i));

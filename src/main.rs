@@ -136,6 +136,31 @@ struct EnvelopeChoice {
     /// own rate.
     #[arg(long)]
     fall_up_to_chart: bool,
+    /// Which changes of basal glucose within the window the fit follows: `rise` (the
+    /// default), `both`, or `off` (one basal glucose for the whole window, as the paper).
+    #[arg(long, value_enum, default_value = "rise")]
+    follow_change: FollowChangeArg,
+}
+
+/// `--follow-change`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy)]
+enum FollowChangeArg {
+    /// One basal glucose for the window.
+    Off,
+    /// A rise of basal glucose is followed.
+    Rise,
+    /// Rises and falls.
+    Both,
+}
+
+impl FollowChangeArg {
+    fn follow(self) -> glycemic_cds::model::FollowChange {
+        match self {
+            FollowChangeArg::Off => glycemic_cds::model::FollowChange::Off,
+            FollowChangeArg::Rise => glycemic_cds::model::FollowChange::Rise,
+            FollowChangeArg::Both => glycemic_cds::model::FollowChange::Both,
+        }
+    }
 }
 
 impl EnvelopeChoice {
@@ -849,6 +874,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 fall_hold: e.fall_hold,
                 ..settings.envelope
             };
+            settings.fit.change.follow = envelope.follow_change.follow();
             let started = std::time::Instant::now();
             let (report, text) = commands::evaluate::run(&data, &out, &charts, &settings)?;
             println!("{text}");
@@ -921,6 +947,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 prior: engine.prior()?,
                 admission_h: admission_hours,
                 envelope: envelope.envelope()?,
+                follow_change: envelope.follow_change.follow(),
             };
             let started = std::time::Instant::now();
             let summaries = commands::simulate::run(&opts, &charts)?;

@@ -60,7 +60,7 @@ pub const ORDER_DIFFERS_SHARE: f64 = 0.25;
 /// the card `critical`.
 pub const ORDER_CRITICAL_P_BELOW_70: f64 = 0.05;
 /// Warnings that make the model's advice "limited": the card is then a `warning`.
-pub const LIMITING_WARNINGS: [&str; 11] = [
+pub const LIMITING_WARNINGS: [&str; 12] = [
     "short_window",
     "bg_fell_faster_than_model",
     "parameter_at_bound",
@@ -72,6 +72,7 @@ pub const LIMITING_WARNINGS: [&str; 11] = [
     "insulin_interrupted",
     "simultaneous_records",
     "high_need",
+    "basal_glucose_rose",
 ];
 /// Warnings a nurse reads before the advice: what to check first.
 pub const CHECK_FIRST_WARNINGS: [&str; 11] = [

@@ -50,6 +50,8 @@ pub struct SimulateOptions {
     /// The envelope's rules for every controller arm (`--envelope`, and the experiments'
     /// `--envelope-without` and `--fall-hold`); its other settings are the defaults.
     pub envelope: crate::control::Envelope,
+    /// Which changes of basal glucose the controller arms' fits follow (`--follow-change`).
+    pub follow_change: crate::model::FollowChange,
 }
 
 #[derive(Serialize)]
@@ -82,6 +84,7 @@ pub fn run(opts: &SimulateOptions, charts: &Charts) -> anyhow::Result<Vec<Protoc
                 fall_hold: opts.envelope.fall_hold,
                 ..s.envelope
             };
+            s.fit.change.follow = opts.follow_change;
             match &opts.prior {
                 Some(prior) => prior.apply(s),
                 None => s,

@@ -90,11 +90,19 @@ pub struct FitSettings {
     /// values find its basin; each costs a Newton search. A measured choice: see
     /// `a_coarse_scan_finds_the_mode_of_a_fine_one` in `tests/engine/prior.rs`.
     pub map_gamma_grid_points: usize,
+    /// When a change of basal glucose within the window is followed (`super::change`).
+    pub change: super::ChangeRule,
 }
 
 impl Default for FitSettings {
     fn default() -> Self {
-        Self { bounds: Bounds::default(), max_refine_iters: 200, prior: None, map_gamma_grid_points: 20 }
+        Self {
+            bounds: Bounds::default(),
+            max_refine_iters: 200,
+            prior: None,
+            map_gamma_grid_points: 20,
+            change: super::ChangeRule::default(),
+        }
     }
 }
 
@@ -638,22 +646,7 @@ impl Profile<'_> {
         // recommendation's time). Each w = 1 - A^2 is in (0, 1], so the product only falls.
         let (mut ln_w, mut product) = (0.0f64, 1.0f64);
         for interval in &self.grid.intervals {
-            // One exp per segment: 1 - A is accumulated as a product of the segments' a, and
-            // w = 1 - A^2 = (1 - A)(1 + A).
-            let (mut a_total, mut cd, mut ci) = (1.0, 0.0, 0.0);
-            let mut one_minus_a_total = 0.0;
-            for s in self.grid.interval_segments(interval) {
-                let one_minus_a = -(-gamma * s.h).exp_m1();
-                let a = 1.0 - one_minus_a;
-                cd = a * cd + one_minus_a * s.d_mg_dl_per_h / gamma;
-                ci = a * ci + one_minus_a * s.i_u_per_h / gamma;
-                // 1 - A a = (1 - A) a + (1 - a), without cancellation when both are small.
-                one_minus_a_total = one_minus_a_total * a + one_minus_a;
-                a_total *= a;
-            }
-            let w = one_minus_a_total * (1.0 + a_total);
-            let z = interval.to_mg_dl - a_total * interval.from_mg_dl - cd;
-            let (x1, x2) = (one_minus_a_total, -ci);
+            let [x1, x2, z, w] = interval_row(self.grid, interval, gamma);
             if w < 1e-100 {
                 ln_w += w.ln();
             } else {
@@ -709,6 +702,29 @@ impl Profile<'_> {
         let (lo, hi) = self.bounds.sigma_mg_dl;
         (sum_sq.max(0.0) / s.k).sqrt().clamp(lo, hi)
     }
+}
+
+/// One interval's row of the weighted least squares at `gamma`: `[x1, x2, z, w]`, with
+/// `z = x1 G_b + x2 beta` plus noise of variance `sigma^2 w` (`x1 = 1 - A`, `x2` minus the
+/// insulin's summed effect, `z` the reading less the carried-over and nutrition parts).
+#[inline]
+pub(super) fn interval_row(grid: &EventGrid, interval: &super::Interval, gamma: f64) -> [f64; 4] {
+    // One exp per segment: 1 - A is accumulated as a product of the segments' a, and
+    // w = 1 - A^2 = (1 - A)(1 + A).
+    let (mut a_total, mut cd, mut ci) = (1.0, 0.0, 0.0);
+    let mut one_minus_a_total = 0.0;
+    for s in grid.interval_segments(interval) {
+        let one_minus_a = -(-gamma * s.h).exp_m1();
+        let a = 1.0 - one_minus_a;
+        cd = a * cd + one_minus_a * s.d_mg_dl_per_h / gamma;
+        ci = a * ci + one_minus_a * s.i_u_per_h / gamma;
+        // 1 - A a = (1 - A) a + (1 - a), without cancellation when both are small.
+        one_minus_a_total = one_minus_a_total * a + one_minus_a;
+        a_total *= a;
+    }
+    let w = one_minus_a_total * (1.0 + a_total);
+    let z = interval.to_mg_dl - a_total * interval.from_mg_dl - cd;
+    [one_minus_a_total, -ci, z, w]
 }
 
 /// `S(G_b, beta)` from the sums, at least 0 (rounding).

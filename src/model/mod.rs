@@ -19,6 +19,7 @@
 //!   glucose-insulin system", Chaos 33, 073150 (2023): the MSG model.
 //! - The project's `spec/model-and-control.md`: the ICU form restated, with worked numbers.
 
+mod change;
 mod data;
 mod fit;
 mod forecast;
@@ -26,6 +27,7 @@ mod likelihood;
 mod nested;
 mod prior;
 
+pub use change::{BasalChange, ChangeRule, FollowChange, basal_change};
 pub use data::{EventGrid, Interval, Observation, PatientData, Segment, StepFunction};
 pub use fit::{
     Bounds, Fit, FitError, FitSettings, FitWarning, Posterior, Sums, fit, ln_beta_standard_error, posterior,

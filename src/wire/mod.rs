@@ -7,8 +7,9 @@
 mod recommendation;
 
 pub use recommendation::{
-    Coded, ForecastOut, ForecastSection, GuardOut, HoldSection, LqgSection, ModelSection, OrderSection, ParamsSection,
-    PriorSection, ProtocolAdvice, Recommendation, RiskOut, RiskSection, precision, round_significant, round_to,
+    BasalChangeSection, Coded, ForecastOut, ForecastSection, GuardOut, HoldSection, LqgSection, ModelSection,
+    OrderSection, ParamsSection, PriorSection, ProtocolAdvice, Recommendation, RiskOut, RiskSection, precision,
+    round_significant, round_to,
 };
 
 use serde::{Deserialize, Serialize};

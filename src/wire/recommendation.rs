@@ -374,6 +374,28 @@ pub struct ModelSection {
     /// maximum-likelihood fit. The prior's provenance is in the audit record's settings.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prior: Option<PriorSection>,
+    /// Present when the fit followed a rise of basal glucose within the window (engine
+    /// msg-lqg 10): the fit's data are the window's with `added_nutrition_mg_dl_per_h` added
+    /// to the nutrition before `at`, so that the parameters describe the patient since then.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub basal_change: Option<BasalChangeSection>,
+}
+
+/// A change of basal glucose the fit followed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BasalChangeSection {
+    /// The reading the change begins at.
+    #[serde(with = "time::serde::rfc3339")]
+    pub at: OffsetDateTime,
+    /// Basal glucose before the change, where the change was searched (mg/dL).
+    pub before_mg_dl: f64,
+    /// Basal glucose since (mg/dL).
+    pub after_mg_dl: f64,
+    /// What the fit added to the nutrition before `at` (mg/dL/h; negative for a rise), to five
+    /// significant digits: the record's data are reproduced from it.
+    pub added_nutrition_mg_dl_per_h: f64,
+    /// The likelihood ratio of the change against none.
+    pub statistic: f64,
 }
 
 /// How much the prior (the shipped population prior or a ward's) carried in a fit.
@@ -485,6 +507,16 @@ impl Recommendation {
             warnings: f.warnings.iter().map(|w| Coded { code: w.code().to_string(), message: w.message() }).collect(),
             prior: f.posterior.map(|p| PriorSection {
                 share_of_ln_beta_information: round_to(p.prior_share_ln_beta, precision::SHARE),
+            }),
+            basal_change: decision.basal_change.map(|c| BasalChangeSection {
+                at: at(c.at_h),
+                before_mg_dl: glucose(c.before_mg_dl),
+                after_mg_dl: glucose(c.after_mg_dl),
+                added_nutrition_mg_dl_per_h: round_significant(
+                    c.added_nutrition_mg_dl_per_h(),
+                    precision::PARAMETER_SIGNIFICANT_DIGITS,
+                ),
+                statistic: round_to(c.statistic, 1),
             }),
         });
         let next_check_at = at(chart_advice.next_check_after_h);

@@ -148,7 +148,7 @@ impl Outcome {
     }
 }
 
-fn prior() -> glycemic_cds::model::Prior {
+pub(super) fn prior() -> glycemic_cds::model::Prior {
     let bytes = std::fs::read(format!("{}/examples/prior-ward.json", env!("CARGO_MANIFEST_DIR"))).unwrap();
     PriorFile::parse(&bytes).unwrap().1
 }
@@ -256,6 +256,7 @@ fn no_round_two_warning(outcomes: &[Outcome]) {
         "carbohydrate_stopped",
         "insulin_interrupted",
         "simultaneous_records",
+        "basal_glucose_rose",
     ];
     for o in outcomes {
         for code in codes {

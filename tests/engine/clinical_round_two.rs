@@ -141,9 +141,68 @@ fn bg_305_to_344_for_seven_hours_on_6_u_h_is_treated_at_least_as_the_chart_and_t
         }
         let m = warned(o, "persistent_hyperglycaemia");
         assert!(m.contains("above 300 mg/dL for 7 h despite 6.0 U/h: call the physician"), "{}: {m}", o.label);
+        if o.model_rate().is_some() && o.label.contains("risk-bounded") {
+            // The fit follows the rise from the reading it began at, 8 h before.
+            let m = warned(o, "basal_glucose_rose");
+            assert!(m.starts_with("BG has run far higher since 06:00"), "{}: {m}", o.label);
+        }
         assert_ne!(o.card.indicator, "info", "{}", o.label);
         assert!(o.card.summary.starts_with("BG has been above 300 mg/dL for 7 h"), "{}", o.card.summary);
     }
+}
+
+#[test]
+fn after_seven_hours_at_305_to_344_the_risk_bounded_fit_itself_follows_the_rise_not_only_the_floor() {
+    // The rule that floors the model at the chart left out: what the fit alone gives, with one
+    // basal glucose for the window and with the change followed.
+    use glycemic_cds::advice::AdviceSettings;
+    use glycemic_cds::control::{Controller, ControllerKind, RuleMask};
+    use glycemic_cds::model::FollowChange;
+    use glycemic_cds::protocol::Charts;
+    use glycemic_cds::window::{Window, WindowRequest};
+    let charts = Charts::shipped();
+    let prior = super::clinical_cases::prior();
+    let (mut higher, mut advised) = (0, 0);
+    for chart_id in ["A", "B"] {
+        let request: WindowRequest = serde_json::from_value(rose_for_seven_hours(chart_id)).unwrap();
+        let window = Window::from_request(request, &charts).unwrap();
+        let chart = charts.get(chart_id).unwrap();
+        for kind in ControllerKind::ALL {
+            for with_prior in [false, true] {
+                let rate = |follow: FollowChange| {
+                    let mut s = AdviceSettings { controller: Controller::of_kind(kind), ..AdviceSettings::default() };
+                    s.envelope.without = RuleMask::of(&["high_need_floor"]).unwrap();
+                    s.fit.change.follow = follow;
+                    let s = if with_prior { s.with_prior(prior) } else { s };
+                    let a = glycemic_cds::advice::advise(&window, chart, &s).unwrap();
+                    let basal = a.decision.fit.as_ref().map(|f| f.params.basal_glucose_mg_dl);
+                    (a.decision.controller.as_ref().ok().map(|c| c.rate_u_per_h), basal, a.decision.basal_change)
+                };
+                let (off, basal_off, none) = rate(FollowChange::Off);
+                let (on, basal_on, change) = rate(FollowChange::Rise);
+                let label = format!("chart {chart_id}, {}, prior {with_prior}", kind.name());
+                println!(
+                    "{label}: one basal {basal_off:?} mg/dL -> {off:?} U/h; followed {change:?}: basal {basal_on:?} -> {on:?} U/h"
+                );
+                assert!(none.is_none());
+                if kind == ControllerKind::Paper {
+                    // The paper's controller keeps the paper's fit.
+                    assert!(change.is_none() && on == off, "{label}");
+                    continue;
+                }
+                let change = change.unwrap_or_else(|| panic!("{label}: the rise 7 h ago was not followed"));
+                assert!((-9.0..=-5.0).contains(&change.at_h), "{label}: the change is put at {} h", change.at_h);
+                // The basal glucose is the one BG has run at since (305-344), not the day's.
+                assert!(basal_on.unwrap() >= 300.0, "{label}: basal {basal_on:?} after the change");
+                if let (Some(off), Some(on)) = (off, on) {
+                    advised += 1;
+                    assert!(on >= off - 1e-9, "{label}: following the rise lowered the rate, {off} to {on}");
+                    higher += usize::from(on > off + 0.5);
+                }
+            }
+        }
+    }
+    assert!(advised == 4 && higher == advised, "the rate rose by more than 0.5 U/h in {higher} of {advised}");
 }
 
 #[test]

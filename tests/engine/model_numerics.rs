@@ -257,7 +257,13 @@ fn every_recorded_fit_of_the_corpus_is_reproduced_from_its_recorded_parameters()
         // windows.jsonl holds refused windows too (for the command's exit codes).
         let Ok(advised) = advise(&engine, body, None) else { continue };
         let Some(model) = &advised.recommendation.model else { continue };
-        let grid = EventGrid::new(&advised.window.data);
+        // A followed change of basal glucose is in the record: its input is added back.
+        let mut data = advised.window.data.clone();
+        if let Some(c) = &model.basal_change {
+            let at_h = (c.at - advised.window.decision_time).as_seconds_f64() / 3600.0;
+            data.nutrition_mg_dl_per_h.add_between(f64::NEG_INFINITY, at_h, c.added_nutrition_mg_dl_per_h);
+        }
+        let grid = EventGrid::new(&data);
         let again = neg_log_likelihood(&grid, &model.params.params());
         assert!(reproduced(model.neg_log_likelihood, again), "{} against {again}", model.neg_log_likelihood);
         checked += 1;
