@@ -419,7 +419,8 @@ pub fn decide_with_hold(
     // fit's uncertainty, where the paper's controller, given the higher basal glucose, took a
     // patient of the 200-patient trial to 61 mg/dL (`docs/design/clinical-rules.md`).
     let follow = !paper_envelope && settings.controller.kind() == crate::control::ControllerKind::RiskBounded;
-    let (fit_data, grid, fit, basal_change) = fit_following_change(fit_data, &settings.fit, follow);
+    let (one, followed) = fit_following_change(fit_data, &settings.fit, follow);
+    let (fit_data, fit) = (&one.data, &one.fit);
     let latest = input.current;
     let envelope = &settings.envelope;
     let history = History::read(window, chart, &chart_advice, &excluded);
@@ -439,7 +440,7 @@ pub fn decide_with_hold(
     if age_h > stale_after_h + 1e-9 {
         reasons.push(Unavailable::StaleGlucose);
     }
-    match &fit {
+    match fit {
         Some(f) if f.converged => {
             if beta_at_lower_bound(f, &settings.fit) {
                 reasons.push(Unavailable::InsulinEffectNotIdentified);
@@ -447,60 +448,92 @@ pub fn decide_with_hold(
         }
         _ => reasons.push(Unavailable::FitNotConverged),
     }
-    let (lqg, estimate, se_ln_beta, whole_fit, risk) = match (reasons.into_iter().min(), &fit) {
+    // The controller on one fit of the data: its advice, the state estimate, the standard error
+    // of ln beta, the whole fit's posterior and the risk figures.
+    let control = |run: &FitRun, f: &Fit, history: History| {
+        let (fit_data, grid) = (&run.data, &run.grid);
+        let start = StateEstimate { mean_mg_dl: latest.glucose_mg_dl, var_mg2_dl2: envelope.measurement_var_mg2_dl2 };
+        let estimate = model::predict_state(
+            &f.params,
+            start,
+            latest.t_h,
+            decision_h,
+            &fit_data.insulin_u_per_h,
+            &fit_data.nutrition_mg_dl_per_h,
+        );
+        let hold_h = if let Some(h) = hold_override_h.filter(|h| *h > 0.0) {
+            h
+        } else if chart_advice.next_check_after_h > 0.0 {
+            chart_advice.next_check_after_h
+        } else {
+            envelope.default_hold_h
+        };
+        // With a prior, the posterior's standard error: the prior is part of what is known.
+        let se_ln_beta = f.posterior.map_or_else(|| model::ln_beta_standard_error(grid, &f.params), |p| p.se_ln_beta);
+        let spread = settings.controller.risk_settings().spread;
+        let whole_fit = (spread != SpreadMethod::BetaOnly)
+            .then(|| model::posterior_covariance(grid, &f.params, settings.fit.prior.as_ref()))
+            .flatten()
+            .map(|covariance| crate::control::joint::WholeFitPosterior {
+                covariance,
+                nested: (spread == SpreadMethod::WholeFitNested)
+                    .then(|| model::nested_posterior(grid, &f.params, settings.fit.prior.as_ref(), &covariance))
+                    .flatten()
+                    .map(std::sync::Arc::new),
+            });
+        let inputs = ControlInputs {
+            params: f.params,
+            estimate,
+            nutrition_mg_dl_per_h: data.nutrition_mg_dl_per_h.value_at(decision_h),
+            target: window.target_override_mg_dl.unwrap_or(chart.target_mg_dl()),
+            hold_h,
+            latest_bg_mg_dl: latest.glucose_mg_dl,
+            hypo_threshold_mg_dl: chart.hold_threshold_mg_dl(),
+            dextrose_g: chart_advice.dextrose_g,
+            previous_rate_u_per_h: data.insulin_u_per_h.value_at(decision_h),
+            se_ln_beta,
+            whole_fit: whole_fit.clone(),
+            innovation_z: model::last_innovation_z(grid, &f.params),
+            weight_kg: window.weight_kg,
+            history,
+        };
+        let advice = settings.controller.advise(&inputs, envelope);
+        let risk = risk_report(&inputs, &advice, &chart_advice, &settings.controller, ordered_rate_u_per_h);
+        (advice, estimate, se_ln_beta, whole_fit, risk)
+    };
+    let reason = reasons.into_iter().min();
+    // A followed rise is taken when it gives at least the one-basal fit's rate: the step limit
+    // holds what it adds (`History::basal_followed`), and it never lowers the insulin.
+    let mut basal_change = None;
+    let mut fit = fit.clone();
+    let mut history = history;
+    let outcome = match (reason, &fit) {
         (None, Some(f)) => {
-            let start =
-                StateEstimate { mean_mg_dl: latest.glucose_mg_dl, var_mg2_dl2: envelope.measurement_var_mg2_dl2 };
-            let estimate = model::predict_state(
-                &f.params,
-                start,
-                latest.t_h,
-                decision_h,
-                &fit_data.insulin_u_per_h,
-                &fit_data.nutrition_mg_dl_per_h,
-            );
-            let hold_h = if let Some(h) = hold_override_h.filter(|h| *h > 0.0) {
-                h
-            } else if chart_advice.next_check_after_h > 0.0 {
-                chart_advice.next_check_after_h
-            } else {
-                envelope.default_hold_h
-            };
-            // With a prior, the posterior's standard error: the prior is part of what is known.
-            let se_ln_beta =
-                f.posterior.map_or_else(|| model::ln_beta_standard_error(&grid, &f.params), |p| p.se_ln_beta);
-            let spread = settings.controller.risk_settings().spread;
-            let whole_fit = (spread != SpreadMethod::BetaOnly)
-                .then(|| model::posterior_covariance(&grid, &f.params, settings.fit.prior.as_ref()))
-                .flatten()
-                .map(|covariance| crate::control::joint::WholeFitPosterior {
-                    covariance,
-                    nested: (spread == SpreadMethod::WholeFitNested)
-                        .then(|| model::nested_posterior(&grid, &f.params, settings.fit.prior.as_ref(), &covariance))
-                        .flatten()
-                        .map(std::sync::Arc::new),
-                });
-            let inputs = ControlInputs {
-                params: f.params,
-                estimate,
-                nutrition_mg_dl_per_h: data.nutrition_mg_dl_per_h.value_at(decision_h),
-                target: window.target_override_mg_dl.unwrap_or(chart.target_mg_dl()),
-                hold_h,
-                latest_bg_mg_dl: latest.glucose_mg_dl,
-                hypo_threshold_mg_dl: chart.hold_threshold_mg_dl(),
-                dextrose_g: chart_advice.dextrose_g,
-                previous_rate_u_per_h: data.insulin_u_per_h.value_at(decision_h),
-                se_ln_beta,
-                whole_fit: whole_fit.clone(),
-                innovation_z: model::last_innovation_z(&grid, &f.params),
-                weight_kg: window.weight_kg,
-                history,
-            };
-            let advice = settings.controller.advise(&inputs, envelope);
-            let risk = risk_report(&inputs, &advice, &chart_advice, &settings.controller, ordered_rate_u_per_h);
-            (Ok(advice), Some(estimate), Some(se_ln_beta), whole_fit, Some(risk))
+            let plain = control(&one, f, history);
+            Some(match &followed {
+                Some((run, change)) => {
+                    let g = run.fit.as_ref().expect("a followed fit converged");
+                    let lifted = History { basal_followed: true, ..history };
+                    let with = control(run, g, lifted);
+                    if with.0.rate_u_per_h >= plain.0.rate_u_per_h - 1e-9 {
+                        basal_change = Some(*change);
+                        history = lifted;
+                        fit = Some(g.clone());
+                        with
+                    } else {
+                        plain
+                    }
+                }
+                None => plain,
+            })
         }
-        (Some(reason), _) => (Err(reason), None, None, None, None),
+        _ => None,
+    };
+    let (lqg, estimate, se_ln_beta, whole_fit, risk) = match (outcome, reason) {
+        (Some((advice, estimate, se, whole_fit, risk)), _) => {
+            (Ok(advice), Some(estimate), Some(se), whole_fit, Some(risk))
+        }
+        (None, Some(reason)) => (Err(reason), None, None, None, None),
         (None, None) => (Err(Unavailable::FitNotConverged), None, None, None, None),
     };
     Ok(Decision {
@@ -517,31 +550,37 @@ pub fn decide_with_hold(
     })
 }
 
+/// One fit of the data: the data it saw, their grid and the fit.
+struct FitRun {
+    data: PatientData,
+    grid: EventGrid,
+    fit: Option<Fit>,
+}
+
 /// The fit of `data`; with `follow` and a basal glucose that changed within the window
-/// ([`model::basal_change`]), the fit of the data with the change written in, which the
-/// forecast, the risk figures and the controller then all use. A refit that does not converge
-/// leaves the first fit standing.
+/// ([`model::basal_change`]), also the fit of the data with the change written in (which the
+/// forecast, the risk figures and the controller then use when it is taken). A refit that does
+/// not converge is not offered.
 fn fit_following_change(
     data: PatientData,
     settings: &FitSettings,
     follow: bool,
-) -> (PatientData, EventGrid, Option<Fit>, Option<model::BasalChange>) {
+) -> (FitRun, Option<(FitRun, model::BasalChange)>) {
     let grid = EventGrid::new(&data);
     let fit = model::fit(&grid, settings).ok();
     let change = fit
         .as_ref()
         .filter(|f| follow && f.converged)
         .and_then(|f| model::basal_change(&data, &grid, &f.params, &settings.change));
-    if let Some(change) = change {
-        let followed = change.applied(&data);
-        let followed_grid = EventGrid::new(&followed);
-        if let Ok(f) = model::fit(&followed_grid, settings)
-            && f.converged
-        {
-            return (followed, followed_grid, Some(f), Some(change));
+    let followed = change.and_then(|change| {
+        let data = change.applied(&data);
+        let grid = EventGrid::new(&data);
+        match model::fit(&grid, settings) {
+            Ok(f) if f.converged => Some((FitRun { data, grid, fit: Some(f) }, change)),
+            _ => None,
         }
-    }
-    (data, grid, fit, None)
+    });
+    (FitRun { data, grid, fit }, followed)
 }
 
 /// The chart's insulin over the hours after the decision: its rate, or a timed hold's 0 then

@@ -725,7 +725,14 @@ pub fn risk_bounded_lqg(
         u_max_closed_form: outlook.u_max_closed_form(risk.low_mg_dl, alpha, h + risk.late_margin_h),
         u_eq: outlook.u_eq(risk.equilibrium_floor_mg_dl, h),
         u_step: u_prev + risk.step_limit_u_per_h.max(risk.step_limit_share * u_prev),
-        u_hi: calm.u_hi(risk, h),
+        // A followed rise of basal glucose is a premise the next readings must confirm: the
+        // rate climbs to it a step a decision, not at once (the 1,000-patient drift trial's
+        // patient 875 went from a lowest BG of 103 to 54 mg/dL when it jumped).
+        u_hi: if inputs.history.basal_followed {
+            calm.u_hi(risk, h).min(u_prev + risk.step_limit_u_per_h.max(risk.step_limit_share * u_prev))
+        } else {
+            calm.u_hi(risk, h)
+        },
     };
     let mut guards = Vec::new();
     let (raw, forced_check) = if bounds.u_max < 0.0 || !bounds.u_max.is_finite() {

@@ -3,15 +3,16 @@
 //! 100 mg/dL higher since a steroid dose or an infection. The fit follows such a change by
 //! finding its time among the readings and refitting from it.
 //!
-//! At the fitted `gamma` the likelihood is a weighted least-squares problem in `(G_b, beta)`
+//! At a given `gamma` the likelihood is a weighted least-squares problem in `(G_b, beta)`
 //! ([`super::Sums`]); a basal glucose that steps at reading `j` makes it one in
-//! `(G_b before, G_b after, beta)`, solved exactly for each candidate time. The best step is
-//! kept when the likelihood ratio `K ln(S_one / S_two)` clears [`ChangeRule::statistic`] and the
-//! step is at least [`ChangeRule::min_step_mg_dl`]. Then the window's nutrition before the step
-//! carries `gamma (G_b before - G_b after)` more (a basal step is exactly an added input), and the
-//! ordinary fit runs on that: its basal glucose is the one since the step, and the posterior,
-//! the risk figures and the forecast all see the same data. The step's own uncertainty is not
-//! carried into the risk figures.
+//! `(G_b before, G_b after, beta)`, solved exactly for each candidate reading and each `gamma` of
+//! a scan. The best step is kept when twice the fall of the negative log-likelihood (both
+//! profiled over `sigma` and `gamma`) clears [`ChangeRule::statistic`], the step is at least
+//! [`ChangeRule::min_step_mg_dl`] and BG is high now (the gates of [`ChangeRule`]). Then the
+//! window's nutrition before the step carries `gamma (G_b before - G_b after)` more (a basal
+//! step is exactly an added input), and the ordinary fit runs on that: its basal glucose is the
+//! one since the step, and the posterior, the risk figures and the forecast all see the same
+//! data. The step's own uncertainty is not carried into the risk figures.
 
 use serde::Serialize;
 
@@ -50,8 +51,13 @@ pub struct ChangeRule {
     pub min_readings_after: usize,
     /// Intervals before the change.
     pub min_intervals_before: usize,
-    /// The change is followed only while BG is high: the latest reading at least this (mg/dL).
+    /// The change is followed only while BG is high: the last two readings at least this
+    /// (mg/dL), the latest not below the one before (the state in which the chart is the
+    /// model's floor). At 200 with the latest reading alone, the 1,000-patient drift trial
+    /// gained a patient below 70 (`docs/results/2026-12-25-fit-follows-a-rise.md`).
     pub min_latest_mg_dl: f64,
+    /// ... and the latest not below the one before.
+    pub not_falling: bool,
     /// ... and the readings since the change at least this far above the one-basal fit's basal
     /// glucose on average, or above the readings before the change when those are lower
     /// (mg/dL): the premise of one basal glucose is then contradicted.
@@ -67,7 +73,8 @@ impl Default for ChangeRule {
             earliest_h: 16.0,
             min_readings_after: 4,
             min_intervals_before: 4,
-            min_latest_mg_dl: 200.0,
+            min_latest_mg_dl: 250.0,
+            not_falling: true,
             min_above_fit_mg_dl: 100.0,
         }
     }
@@ -115,8 +122,13 @@ pub fn basal_change(data: &PatientData, grid: &EventGrid, params: &Params, rule:
     if rule.follow == FollowChange::Off || grid.intervals.len() < rule.min_intervals_before + 2 {
         return None;
     }
-    let latest = data.glucose.last()?.glucose_mg_dl;
-    if latest < rule.min_latest_mg_dl {
+    // BG high at the last two readings and not falling: the state in which the chart is the
+    // model's floor (S13); elsewhere one basal glucose stands.
+    let [previous, latest] = match data.glucose.as_slice() {
+        [.., p, l] => [p.glucose_mg_dl, l.glucose_mg_dl],
+        _ => return None,
+    };
+    if previous < rule.min_latest_mg_dl || latest < rule.min_latest_mg_dl || (rule.not_falling && latest < previous) {
         return None;
     }
     // The premise of one basal glucose is contradicted when BG since the change has run well
@@ -241,7 +253,12 @@ mod tests {
 
     /// The default rule without its gates on how high BG is: the statistic alone.
     fn ungated() -> ChangeRule {
-        ChangeRule { min_latest_mg_dl: 0.0, min_above_fit_mg_dl: f64::NEG_INFINITY, ..ChangeRule::default() }
+        ChangeRule {
+            min_latest_mg_dl: 0.0,
+            not_falling: false,
+            min_above_fit_mg_dl: f64::NEG_INFINITY,
+            ..ChangeRule::default()
+        }
     }
 
     fn found_with(data: &PatientData, rule: &ChangeRule) -> Option<BasalChange> {
@@ -256,15 +273,16 @@ mod tests {
 
     #[test]
     fn a_change_is_followed_only_while_bg_is_high() {
-        // A step of 120 mg/dL to a BG near 256: followed in most courses under the default rule.
+        // A step of 120 mg/dL to a BG near 296: followed where the last two readings are at or
+        // above 250 and the latest is not the lower (about half of the courses).
         let high =
-            (0..20).filter(|&s| found_with(&course(140.0, 260.0, -8.0, s), &ChangeRule::default()).is_some()).count();
-        assert!(high >= 10, "followed in {high} of 20");
-        // The same step from 40 to 160 mg/dL ends near 156: never followed.
+            (0..20).filter(|&s| found_with(&course(180.0, 300.0, -8.0, s), &ChangeRule::default()).is_some()).count();
+        assert!(high >= 6, "followed in {high} of 20");
+        // The same step from 40 to 160 mg/dL ends near 156: never followed, though the
+        // statistic alone finds it.
         let low =
             (0..20).filter(|&s| found_with(&course(40.0, 160.0, -8.0, s), &ChangeRule::default()).is_some()).count();
         assert_eq!(low, 0);
-        // With the change found by the statistic alone.
         assert!((0..20).filter(|&s| found(&course(40.0, 160.0, -8.0, s)).is_some()).count() >= 10);
     }
 

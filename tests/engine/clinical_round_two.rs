@@ -132,6 +132,7 @@ fn rose_for_seven_hours(chart: &str) -> Value {
 #[test]
 fn bg_305_to_344_for_seven_hours_on_6_u_h_is_treated_at_least_as_the_chart_and_the_physician_is_called() {
     let out = run_json("305-344 for 7 h", rose_for_seven_hours);
+    assert!(out.iter().any(|o| o.advice.decision.basal_change.is_some()), "the rise is followed nowhere");
     let advised = at_most(&out, |_| 25.0);
     assert!(advised >= 4, "the model advised in too few combinations");
     for o in &out {
@@ -141,7 +142,7 @@ fn bg_305_to_344_for_seven_hours_on_6_u_h_is_treated_at_least_as_the_chart_and_t
         }
         let m = warned(o, "persistent_hyperglycaemia");
         assert!(m.contains("above 300 mg/dL for 7 h despite 6.0 U/h: call the physician"), "{}: {m}", o.label);
-        if o.model_rate().is_some() && o.label.contains("risk-bounded") {
+        if o.advice.decision.basal_change.is_some() {
             // The fit follows the rise from the reading it began at, 8 h before.
             let m = warned(o, "basal_glucose_rose");
             assert!(m.starts_with("BG has run far higher since 06:00"), "{}: {m}", o.label);
@@ -190,19 +191,31 @@ fn after_seven_hours_at_305_to_344_the_risk_bounded_fit_itself_follows_the_rise_
                     assert!(change.is_none() && on == off, "{label}");
                     continue;
                 }
-                let change = change.unwrap_or_else(|| panic!("{label}: the rise 7 h ago was not followed"));
-                assert!((-9.0..=-5.0).contains(&change.at_h), "{label}: the change is put at {} h", change.at_h);
-                // The basal glucose is the one BG has run at since (305-344), not the day's.
-                assert!(basal_on.unwrap() >= 300.0, "{label}: basal {basal_on:?} after the change");
-                if let (Some(off), Some(on)) = (off, on) {
-                    advised += 1;
-                    assert!(on >= off - 1e-9, "{label}: following the rise lowered the rate, {off} to {on}");
-                    higher += usize::from(on > off + 0.5);
+                let (Some(off), Some(on)) = (off, on) else { continue };
+                advised += 1;
+                // Following never lowers the rate; it is taken where it lifts it, by at most the
+                // step limit over the 6 U/h in force (6 + max(3, 3) = 9 U/h).
+                assert!(on >= off - 1e-9, "{label}: following the rise lowered the rate, {off} to {on}");
+                match change {
+                    Some(change) => {
+                        assert!(
+                            (-9.0..=-5.0).contains(&change.at_h),
+                            "{label}: the change is put at {} h",
+                            change.at_h
+                        );
+                        // The basal glucose is the one BG has run at since (305-344), not the day's.
+                        assert!(basal_on.unwrap() >= 300.0, "{label}: basal {basal_on:?} after the change");
+                        assert!(on > off + 0.5 && on <= off.max(9.0) + 1e-9, "{label}: {off} -> {on} U/h");
+                        higher += 1;
+                    }
+                    None => assert!((on - off).abs() < 1e-9, "{label}: {off} -> {on}"),
                 }
             }
         }
     }
-    assert!(advised == 4 && higher == advised, "the rate rose by more than 0.5 U/h in {higher} of {advised}");
+    // Without the prior (the one-basal fit's basal glucose at its bound, the equilibrium cap at
+    // 6 U/h) the rise is followed under both charts.
+    assert!(advised == 4 && higher >= 2, "the rate rose in {higher} of {advised}");
 }
 
 #[test]

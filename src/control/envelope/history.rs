@@ -215,6 +215,9 @@ pub struct History {
     pub carbohydrate_stop: Option<CarbohydrateStop>,
     /// BG high at the last two checks and not falling.
     pub high_need: Option<HighNeed>,
+    /// The fit follows a rise of basal glucose within the window (set by the advice after the
+    /// fit): the bound that lifts the rate for a high may not pass the step limit on it.
+    pub basal_followed: bool,
 }
 
 impl History {
@@ -284,6 +287,7 @@ impl History {
             implausible,
             carbohydrate_stop: carbohydrate_stop(window),
             high_need: high_need(glucose, insulin.value_at(0.0)),
+            basal_followed: false,
             chart: ChartFacts {
                 rate_u_per_h: advice.rate_u_per_h,
                 later_rate_u_per_h: later_rate,
