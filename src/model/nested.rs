@@ -489,6 +489,12 @@ impl Node<'_> {
                 break;
             }
             let step = [(m[1][1] * g[0] - m[0][1] * g[1]) / det, (m[0][0] * g[1] - m[0][1] * g[0]) / det];
+            // Converged: no step could move `y` by more than the stopping rule below allows.
+            if (step[0] / y[0]).abs().max((step[1] / y[1]).abs()) <= 1e-10
+                || 0.5 * (g[0] * step[0] + g[1] * step[1]) <= 4.0 * f64::EPSILON * f.abs()
+            {
+                break;
+            }
             let mut t = 1.0;
             let mut moved = false;
             while t > 1e-10 {
@@ -632,7 +638,11 @@ impl Node<'_> {
         for _ in 0..Self::MAX_STEPS {
             let (gradient, curvature) = derivatives(g);
             let step = gradient / curvature;
-            if !step.is_finite() {
+            // A Newton step this small is convergence: the line search below could only move
+            // `g` by as little and stop (it halved such a step 34 times, a logarithm each).
+            // So is one whose predicted decrease of `f` (half the Newton decrement) is within
+            // rounding of `f`: no candidate could then be told lower.
+            if !step.is_finite() || (step / g).abs() <= 1e-10 || 0.5 * gradient * step <= 4.0 * f64::EPSILON * f.abs() {
                 break;
             }
             let mut t = 1.0;
