@@ -138,6 +138,18 @@ pub fn basal_change(data: &PatientData, grid: &EventGrid, params: &Params, rule:
         let reference = params.basal_glucose_mg_dl.min(mean(&data.glucose[..j]));
         mean(&data.glucose[j..]) >= reference + rule.min_above_fit_mg_dl
     };
+    // The readings a change may start at, whatever `gamma`: none, and nothing is scanned.
+    let candidate: Vec<bool> = (0..grid.intervals.len())
+        .map(|j| {
+            j >= rule.min_intervals_before
+                && data.glucose[j].t_h >= -rule.earliest_h
+                && data.glucose.len() - j >= rule.min_readings_after
+                && high_since(j)
+        })
+        .collect();
+    if !candidate.contains(&true) {
+        return None;
+    }
     let k = grid.intervals.len() as f64;
     // Profiled over sigma, the negative log-likelihood is sum ln w / 2 + K ln S / 2 + constants.
     let nll = |half_ln_w: f64, s: f64| half_ln_w + 0.5 * k * s.ln();
@@ -162,10 +174,7 @@ pub fn basal_change(data: &PatientData, grid: &EventGrid, params: &Params, rule:
             // Interval j runs from reading j to reading j + 1: a change at reading j has
             // intervals 0..j before it.
             let at_h = data.glucose[j].t_h;
-            if j >= rule.min_intervals_before
-                && at_h >= -rule.earliest_h
-                && data.glucose.len() - j >= rule.min_readings_after
-                && high_since(j)
+            if candidate[j]
                 && let Some((s_two, g_before, g_after, beta)) = least_squares_two(&before, &total)
                 && beta > 0.0
                 && s_two > 0.0
@@ -315,6 +324,22 @@ mod tests {
             errors.1 += (followed.params.basal_glucose_mg_dl - 260.0).abs();
         }
         assert!(errors.1 < 0.5 * errors.0, "basal error with one basal {} and followed {}", errors.0, errors.1);
+    }
+
+    /// The likelihood ratio's quantiles on courses with and without a step, the figures
+    /// [`ChangeRule::statistic`] was set from:
+    /// `cargo test --lib model::change -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "a measurement, not a check: prints the statistic's quantiles"]
+    fn the_statistic_on_courses_with_and_without_a_step() {
+        for (name, before, after) in [("no change at 180", 180.0, 180.0), ("a step 140 -> 260", 140.0, 260.0)] {
+            let rule = ChangeRule { statistic: f64::NEG_INFINITY, ..ungated() };
+            let mut v: Vec<f64> = (0..100)
+                .map(|s| found_with(&course(before, after, -8.0, 1000 + s), &rule).map_or(0.0, |c| c.statistic))
+                .collect();
+            v.sort_by(f64::total_cmp);
+            println!("{name}: 25th {:.1}, median {:.1}, 95th {:.1}, 99th {:.1}", v[25], v[50], v[95], v[99]);
+        }
     }
 
     #[test]

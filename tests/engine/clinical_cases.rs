@@ -664,18 +664,20 @@ fn a_patient_in_dka_gets_neither_advice_and_is_told_to_use_the_dka_protocol() {
 
 // --- S9: words ------------------------------------------------------------------------------------
 
+/// The window with its readings sent in mmol/L, to one decimal as a meter shows them.
+pub(super) fn in_mmol_per_l(mut w: Value) -> Value {
+    for g in w["glucose"].as_array_mut().unwrap() {
+        let v = g["value"].as_f64().unwrap() / glycemic_cds::units::MG_DL_PER_MMOL_L;
+        g["value"] = json!((v * 10.0).round() / 10.0);
+        g["unit"] = json!("mmol/L");
+    }
+    w
+}
+
 #[test]
 fn a_window_sent_in_mmol_per_l_is_answered_in_mmol_per_l_with_mg_per_dl_beside() {
     let s = after_low(30.0, 55.0, 110.0, 29.0);
-    let out = run_json("mmol/L", |chart| {
-        let mut w = window_json(&s, chart);
-        for g in w["glucose"].as_array_mut().unwrap() {
-            let v = g["value"].as_f64().unwrap() / glycemic_cds::units::MG_DL_PER_MMOL_L;
-            g["value"] = json!((v * 10.0).round() / 10.0);
-            g["unit"] = json!("mmol/L");
-        }
-        w
-    });
+    let out = run_json("mmol/L", |chart| in_mmol_per_l(window_json(&s, chart)));
     for o in &out {
         assert_eq!(o.rec.glucose_unit_sent, Some(glycemic_cds::units::GlucoseUnit::MmolL));
         let m = o.rec.lqg_guard_messages().join(" ");

@@ -10,7 +10,8 @@ use time::OffsetDateTime;
 use time::format_description::well_known::Rfc3339;
 
 use super::clinical_cases::{
-    DECISION, Level, Outcome, Scene, after_low, at, at_most, fall, no_guard, run, run_json, scene, window_json,
+    DECISION, Level, Outcome, Scene, after_low, at, at_most, fall, in_mmol_per_l, no_guard, run, run_json, scene,
+    window_json,
 };
 
 /// Minutes before the decision of a record's time.
@@ -216,6 +217,34 @@ fn after_seven_hours_at_305_to_344_the_risk_bounded_fit_itself_follows_the_rise_
     // Without the prior (the one-basal fit's basal glucose at its bound, the equilibrium cap at
     // 6 U/h) the rise is followed under both charts.
     assert!(advised == 4 && higher >= 2, "the rate rose in {higher} of {advised}");
+}
+
+#[test]
+fn the_same_rise_with_its_last_reading_falling_to_300_is_not_followed() {
+    // BG fell from 338 to 300 at the last check: the need may be falling back, so one basal
+    // glucose stands (no `basal_glucose_rose`), though the step is there to be found.
+    use glycemic_cds::advice::{AdviceSettings, advise};
+    use glycemic_cds::control::{Controller, ControllerKind};
+    use glycemic_cds::protocol::Charts;
+    use glycemic_cds::window::{Window, WindowRequest};
+    let fell = |chart: &str| {
+        let mut w = rose_for_seven_hours(chart);
+        let glucose = w["glucose"].as_array_mut().unwrap();
+        let last = glucose.len() - 1;
+        glucose[last]["value"] = json!(300.0);
+        w
+    };
+    let out = run_json("rose, then 300", fell);
+    never_warned(&out, "basal_glucose_rose");
+    assert!(out.iter().all(|o| o.advice.decision.basal_change.is_none()));
+    // The gate is what keeps it out: without "not falling" the same window is followed.
+    let charts = Charts::shipped();
+    let window = Window::from_request(serde_json::from_value::<WindowRequest>(fell("A")).unwrap(), &charts).unwrap();
+    let mut s =
+        AdviceSettings { controller: Controller::of_kind(ControllerKind::RiskBounded), ..AdviceSettings::default() };
+    s.fit.change.not_falling = false;
+    let a = advise(&window, charts.get("A").unwrap(), &s).unwrap();
+    assert!(a.decision.basal_change.is_some(), "the step is not found even without the gate");
 }
 
 #[test]
@@ -531,15 +560,7 @@ fn on_an_mmol_per_l_window_the_charts_rule_reads_in_mmol_per_l() {
     // BG 12.2 mmol/L (220 mg/dL) rising on 4 U/h, sent in mmol/L: the rule a nurse reads names
     // its BG in mmol/L with mg/dL beside, never a bare mg/dL figure.
     let s = scene(&[(150.0, 180.0), (60.0, 200.0), (0.0, 220.0)], &[(170.0, 4.0)]);
-    let out = run_json("220 in mmol/L", |chart| {
-        let mut w = window_json(&s, chart);
-        for g in w["glucose"].as_array_mut().unwrap() {
-            let v = g["value"].as_f64().unwrap() / glycemic_cds::units::MG_DL_PER_MMOL_L;
-            g["value"] = json!((v * 10.0).round() / 10.0);
-            g["unit"] = json!("mmol/L");
-        }
-        w
-    });
+    let out = run_json("220 in mmol/L", |chart| in_mmol_per_l(window_json(&s, chart)));
     for o in &out {
         let rule = o.rec.protocol.rule.replace(" (the formula takes BG in mg/dL)", "");
         assert!(rule.contains("mmol/L ("), "{}: {rule}", o.label);
