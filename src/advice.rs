@@ -504,30 +504,25 @@ pub fn decide_with_hold(
     let reason = reasons.into_iter().min();
     // A followed rise is taken when it gives at least the one-basal fit's rate: the step limit
     // holds what it adds (`History::basal_followed`), and it never lowers the insulin.
-    let mut basal_change = None;
-    let mut fit = fit.clone();
-    let mut history = history;
-    let outcome = match (reason, &fit) {
+    let mut taken = false;
+    let outcome = match (reason, fit) {
         (None, Some(f)) => {
             let plain = control(&one, f, history);
             Some(match &followed {
-                Some((run, change)) => {
-                    let g = run.fit.as_ref().expect("a followed fit converged");
-                    let lifted = History { basal_followed: true, ..history };
-                    let with = control(run, g, lifted);
-                    if with.0.rate_u_per_h >= plain.0.rate_u_per_h - 1e-9 {
-                        basal_change = Some(*change);
-                        history = lifted;
-                        fit = Some(g.clone());
-                        with
-                    } else {
-                        plain
-                    }
+                Some((run @ FitRun { fit: Some(g), .. }, _)) => {
+                    let with = control(run, g, History { basal_followed: true, ..history });
+                    taken = with.0.rate_u_per_h >= plain.0.rate_u_per_h - 1e-9;
+                    if taken { with } else { plain }
                 }
-                None => plain,
+                _ => plain,
             })
         }
         _ => None,
+    };
+    let history = History { basal_followed: taken, ..history };
+    let (fit, basal_change) = match followed {
+        Some((run, change)) if taken => (run.fit, Some(change)),
+        _ => (one.fit, None),
     };
     let (lqg, estimate, se_ln_beta, whole_fit, risk) = match (outcome, reason) {
         (Some((advice, estimate, se, whole_fit, risk)), _) => {
